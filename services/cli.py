@@ -1,0 +1,118 @@
+"""The ``eyesurg`` command: one entry point for running, inspecting and evaluating the system.
+
+Subcommands are imported lazily so ``eyesurg status`` does not pay for torch.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+import time
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "up": ("services.launcher:main", "run the whole stack on the twin (what `make run` does)"),
+    "router": ("services.cli:router_main", "a Zenoh router on this machine (stand-in for zenohd)"),
+    "status": ("services.cli:status_main", "which services are alive, and the rate of each topic"),
+    "robot": ("services.robot.service:main", "the robot control service"),
+    "oct": ("services.oct.service:main", "the OCT and camera acquisition service"),
+    "inference": ("services.inference.service:main", "the CNN inference service"),
+    "gateway": ("services.gateway.app:main", "the operator UI and latency monitor"),
+    "dataset": ("shared.twin.dataset:main_dataset", "render labelled training/test sets from the twin"),
+    "gallery": ("shared.twin.gallery:main_gallery", "write representative twin images as PNGs"),
+    "train": ("services.inference.train:main_train", "train one network (microscope, bscan, layers)"),
+    "calibrate": ("services.oct.calibrate:main", "calibrate the galvo scanner (`eyesurg calibrate galvo`)"),
+    "trials": ("shared.trials.campaign:main", "run the paper's trial campaign on the twin"),
+    "record": ("shared.recording:record_main", "record all topics to an MCAP file"),
+    "replay": ("shared.recording:replay_main", "play an MCAP recording back onto the bus"),
+    "soak": ("shared.trials.soak:main", "repeated live trials, with memory/backlog/rate figures"),
+}
+
+
+def _resolve(spec: str):
+    mod, fn = spec.split(":")
+    return getattr(importlib.import_module(mod), fn)
+
+
+def router_main(argv: list[str] | None = None) -> int:
+    import signal
+    import threading
+
+    from shared.bus import open_session, zenoh_config
+
+    ap = argparse.ArgumentParser(prog="eyesurg router")
+    ap.add_argument("--listen", action="append", default=None, help="endpoint, e.g. tcp/127.0.0.1:7447")
+    ap.add_argument("--config", default=None, help="a zenoh JSON5 config (deploy/zenoh/router.json5)")
+    args = ap.parse_args(argv)
+    session = open_session(zenoh_config("router", listen=args.listen or ["tcp/127.0.0.1:7447"],
+                                        config_file=args.config))
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    print(f"eyesurg router listening on {', '.join(args.listen or ['tcp/127.0.0.1:7447'])}", flush=True)
+    stop.wait()
+    session.close()
+    return 0
+
+
+def status_main(argv: list[str] | None = None) -> int:
+    from shared.bus import alive_services, collect_status, open_session, zenoh_config
+    from shared.settings import ServiceSettings, SettingsError, load_settings
+
+    ap = argparse.ArgumentParser(prog="eyesurg status")
+    ap.add_argument("--connect", action="append", default=None, help="router endpoint (default from settings)")
+    ap.add_argument("--seconds", type=float, default=2.5, help="how long to listen for rates")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        s = load_settings(ServiceSettings)
+    except SettingsError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    connect = args.connect or s.zenoh.connect
+    session = open_session(zenoh_config("client", connect))
+    try:
+        time.sleep(0.3)
+        alive = alive_services(session, s.prefix, s.rig)
+        statuses = collect_status(session, args.seconds, s.prefix, s.rig)
+    finally:
+        session.close()
+    if args.json:
+        print(json.dumps({"alive": alive, "status": {k: {"pub_hz": v.pub_hz, "sub_hz": v.sub_hz,
+                          "decode_errors": v.decode_errors, "drops": v.drops, "info": v.info}
+                          for k, v in statuses.items()}}, indent=2))
+        return 0
+    from services.launcher import SERVICES
+
+    for name in SERVICES:
+        print(f"{name:10s} {'alive' if name in alive else 'DEAD'}")
+        st = statuses.get(name)
+        if st:
+            for topic, hz in sorted(st.pub_hz.items()):
+                print(f"    pub {topic:28s} {hz:8.1f} Hz")
+            for topic, hz in sorted(st.sub_hz.items()):
+                print(f"    sub {topic:28s} {hz:8.1f} Hz")
+            if st.decode_errors:
+                print(f"    decode errors: {st.decode_errors}")
+    others = [a for a in alive if a not in SERVICES]
+    for name in others:
+        print(f"{name:10s} alive")
+    return 0 if all(n in alive for n in SERVICES) else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print("usage: eyesurg COMMAND [options]\n\ncommands:")
+        for name, (_, help_) in COMMANDS.items():
+            print(f"  {name:10s} {help_}")
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"eyesurg: unknown command {name!r}; try `eyesurg --help`", file=sys.stderr)
+        return 2
+    return int(_resolve(COMMANDS[name][0])(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

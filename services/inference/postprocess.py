@@ -1,0 +1,151 @@
+"""Turning network outputs into what the controller needs: sub-pixel keypoints with a confidence, and one ILM
+and one RPE depth per A-line with a validity flag.
+
+Keypoints: each keypoint map is a spatial softmax over all pixels plus one "no keypoint" bin of fixed logit
+(``nets.NULL_LOGIT``).  The location is the argmax refined by a soft-argmax over a small window around it
+(a plain argmax is quantised to whole pixels; a global soft-argmax is pulled by far-away mass).  The
+confidence is the probability mass inside that window, so it is low both for an empty map (mass in the
+null bin) and for a map split between two places.
+
+Layers: per A-line (image column) the ILM row is the argmax of the ILM class probability refined the same
+way along the column; it is valid when that peak probability exceeds a threshold.  Likewise for the RPE.
+
+Coordinates: networks may run at a reduced resolution; ``net_to_full`` maps pixel-centre coordinates back to
+the full-resolution image (pixel centres at integers in both), so every value leaving this module is in
+full-resolution pixels.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .nets import NULL_LOGIT
+
+
+@dataclass
+class Keypoints:
+    """Keypoints at the resolution of the map they came from: ``xy`` (K, 2) as (x=col, y=row)."""
+
+    xy: np.ndarray
+    confidence: np.ndarray  # (K,) in [0, 1]
+
+
+def _softmax_with_null(logits: np.ndarray, null_logit: float) -> tuple[np.ndarray, np.ndarray]:
+    """Spatial softmax of (K, H, W) logits with one extra null bin each; returns (probs (K,H,W), p_null (K,))."""
+    k = logits.shape[0]
+    flat = logits.reshape(k, -1).astype(np.float64)
+    m = np.maximum(flat.max(axis=1), null_logit)[:, None]
+    e = np.exp(flat - m)
+    e_null = np.exp(null_logit - m[:, 0])
+    z = e.sum(axis=1) + e_null
+    return (e / z[:, None]).reshape(logits.shape), e_null / z
+
+
+def decode_keypoints(logits: np.ndarray, window: int = 3, null_logit: float = NULL_LOGIT) -> Keypoints:
+    """Sub-pixel location and confidence of each keypoint map in (K, H, W) logits.
+
+    ``window`` is the half-size of the soft-argmax window in map pixels ((2*window+1)^2 pixels).
+    """
+    probs, _ = _softmax_with_null(logits, null_logit)
+    k, h, w = probs.shape
+    xy = np.zeros((k, 2))
+    conf = np.zeros(k)
+    for i in range(k):
+        r, c = np.unravel_index(int(np.argmax(probs[i])), (h, w))
+        r0, r1 = max(r - window, 0), min(r + window + 1, h)
+        c0, c1 = max(c - window, 0), min(c + window + 1, w)
+        patch = probs[i, r0:r1, c0:c1]
+        mass = float(patch.sum())
+        conf[i] = min(mass, 1.0)
+        if mass <= 0.0:
+            xy[i] = (c, r)
+            continue
+        rows = np.arange(r0, r1)[:, None]
+        cols = np.arange(c0, c1)[None, :]
+        xy[i] = ((patch * cols).sum() / mass, (patch * rows).sum() / mass)
+    return Keypoints(xy=xy, confidence=conf)
+
+
+def net_to_full(coord: np.ndarray | float, scale: float) -> np.ndarray:
+    """Map pixel-centre coordinates at a map ``scale`` times smaller than the full image to full resolution."""
+    return (np.asarray(coord, dtype=np.float64) + 0.5) * scale - 0.5
+
+
+def full_to_net(coord: np.ndarray | float, scale: float) -> np.ndarray:
+    """Inverse of ``net_to_full``."""
+    return (np.asarray(coord, dtype=np.float64) + 0.5) / scale - 0.5
+
+
+@dataclass
+class LayerRows:
+    """Per-A-line layer depth (row index, fractional) and validity, at the resolution of the map."""
+
+    ilm_row: np.ndarray  # (W,) float, NaN where invalid
+    rpe_row: np.ndarray
+    ilm_valid: np.ndarray  # (W,) bool
+    rpe_valid: np.ndarray
+
+
+def _class_probs(logits: np.ndarray) -> np.ndarray:
+    x = logits.astype(np.float64)
+    x = x - x.max(axis=0, keepdims=True)
+    e = np.exp(x)
+    return e / e.sum(axis=0, keepdims=True)
+
+
+def _column_peaks(p: np.ndarray, window: int, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """Refined row of the maximum of ``p`` (H, W) in each column, and whether that maximum beats ``threshold``."""
+    h, w = p.shape
+    r = np.argmax(p, axis=0)
+    offsets = np.arange(-window, window + 1)
+    rows = np.clip(r[None, :] + offsets[:, None], 0, h - 1)  # (2w+1, W)
+    inside = (r[None, :] + offsets[:, None] >= 0) & (r[None, :] + offsets[:, None] < h)
+    vals = np.take_along_axis(p, rows, axis=0) * inside
+    mass = vals.sum(axis=0)
+    refined = np.where(mass > 0, (vals * rows).sum(axis=0) / np.maximum(mass, 1e-12), r)
+    peak = p[r, np.arange(w)]
+    valid = peak > threshold
+    return np.where(valid, refined, np.nan), valid
+
+
+def extract_layers(logits: np.ndarray, window: int = 3, threshold: float = 0.5) -> LayerRows:
+    """ILM and RPE rows per column from (3, H, W) segmentation logits (classes: background, ILM, RPE)."""
+    p = _class_probs(logits)
+    ilm, ilm_v = _column_peaks(p[1], window, threshold)
+    rpe, rpe_v = _column_peaks(p[2], window, threshold)
+    return LayerRows(ilm_row=ilm, rpe_row=rpe, ilm_valid=ilm_v, rpe_valid=rpe_v)
+
+
+def layers_to_full(rows: LayerRows, scale: float, full_width: int) -> LayerRows:
+    """Layer rows at map resolution to full resolution: rows rescaled, columns linearly resampled.
+
+    A full-resolution column is valid when the map columns it is interpolated from are both valid.
+    """
+    w = rows.ilm_row.shape[0]
+    src = np.clip(full_to_net(np.arange(full_width), scale), 0, w - 1)
+    lo = np.floor(src).astype(int)
+    hi = np.minimum(lo + 1, w - 1)
+    f = src - lo
+
+    def resample(r: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        valid = v[lo] & v[hi]
+        rr = np.where(v, r, 0.0)
+        val = (1 - f) * rr[lo] + f * rr[hi]
+        # where only one neighbour is valid but it is the one we sit on, keep it
+        exact = (f == 0) & v[lo]
+        valid = valid | exact
+        val = np.where(exact, rr[lo], val)
+        return np.where(valid, net_to_full(val, scale), np.nan), valid
+
+    ilm, ilm_v = resample(rows.ilm_row, rows.ilm_valid)
+    rpe, rpe_v = resample(rows.rpe_row, rows.rpe_valid)
+    return LayerRows(ilm_row=ilm, rpe_row=rpe, ilm_valid=ilm_v, rpe_valid=rpe_v)
+
+
+def gaussian_heatmap(h: int, w: int, xy: tuple[float, float], sigma: float) -> np.ndarray:
+    """Normalised Gaussian (sums to 1) centred at ``xy`` = (x, y): the soft target used in training."""
+    ys = np.arange(h)[:, None]
+    xs = np.arange(w)[None, :]
+    g = np.exp(-((xs - xy[0]) ** 2 + (ys - xy[1]) ** 2) / (2 * sigma**2))
+    return g / g.sum()

@@ -1,0 +1,368 @@
+"""``eyesurg train NET``: train one perception network on a dataset rendered by the twin.
+
+NET is ``microscope``, ``bscan``, ``layers`` or ``fused`` (B-scan keypoints + layers in one net).  The run is
+reproducible from ``--seed`` (weights init, shuffling, augmentation), shows a progress bar, evaluates on the
+held-out set (``--val``: the twin's test eyes) every epoch, keeps a checkpoint in ``--ckpt-dir`` after each
+epoch (``--resume`` continues from it), and at the end writes the best epoch's weights as an fp16 state dict
+to ``<out>/<net>.pt`` with a model card ``<out>/<net>.json`` (+ ``.md``) carrying the held-out metrics, the
+dataset it saw, the training time on this machine and the sha256 the engine checks.
+
+Precision: bfloat16 autocast with channels_last on a CPU with AMX, fp16 autocast on CUDA, fp32 elsewhere.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .data import Dataset, layer_mask, load_dataset
+from .engine import PIXEL_MEAN, PIXEL_STD, has_amx, sha256_file
+from .losses import TIP_BASE_SPACING_PX, keypoint_loss, layer_loss
+from .nets import build_net, count_params
+from .postprocess import decode_keypoints, extract_layers, layers_to_full, net_to_full
+
+DATA_KIND = {"microscope": "microscope", "bscan": "bscan", "layers": "bscan", "fused": "bscan"}
+FAIL_PX = 10.0
+CONF_THRESHOLD = 0.3  # below this the detection is reported as not trustworthy
+
+
+def _augment(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Photometric jitter on a uint8 batch (B, C, H, W) -> float32 in [0, 255]."""
+    b = x.shape[0]
+    x = x.astype(np.float32)
+    gain = rng.uniform(0.75, 1.3, size=(b, 1, 1, 1)).astype(np.float32)
+    bias = rng.uniform(-20, 20, size=(b, 1, 1, 1)).astype(np.float32)
+    if x.shape[1] == 3:
+        gain = gain * rng.uniform(0.9, 1.1, size=(b, 3, 1, 1)).astype(np.float32)
+    x = x * gain + bias
+    sigma = rng.uniform(0, 6, size=(b, 1, 1, 1)).astype(np.float32)
+    x = x + rng.standard_normal(x.shape, dtype=np.float32) * sigma
+    return np.clip(x, 0, 255)
+
+
+def _flip(ds: Dataset, idx: np.ndarray, flip: np.ndarray) -> dict[str, np.ndarray]:
+    """Batch arrays with a horizontal flip applied where ``flip`` is set (labels follow)."""
+    w = ds.images.shape[-1]
+    imgs = ds.images[idx].copy()
+    imgs[flip] = imgs[flip][..., ::-1]
+    tip, base = ds.tip[idx].copy(), ds.base[idx].copy()
+    tip[flip, 0] = w - 1 - tip[flip, 0]
+    base[flip, 0] = w - 1 - base[flip, 0]
+    out = {"images": imgs, "tip": tip, "base": base, "visible": ds.visible[idx]}
+    if ds.ilm_row is not None and ds.rpe_row is not None:
+        ilm, rpe = ds.ilm_row[idx].copy(), ds.rpe_row[idx].copy()
+        ilm[flip] = ilm[flip][:, ::-1]
+        rpe[flip] = rpe[flip][:, ::-1]
+        out["ilm"], out["rpe"] = ilm, rpe
+    return out
+
+
+def _to_input(x: np.ndarray, device: str, channels_last: bool) -> torch.Tensor:
+    t = (torch.from_numpy(np.ascontiguousarray(x)).float() - PIXEL_MEAN) / PIXEL_STD
+    t = t.to(device)
+    return t.contiguous(memory_format=torch.channels_last) if channels_last else t
+
+
+def compute_loss(net: str, out: torch.Tensor, batch: dict[str, np.ndarray], scale: float, sigma: float,
+                 spacing_weight: float) -> tuple[torch.Tensor, dict[str, float]]:
+    total = torch.zeros((), device=out.device)
+    parts: dict[str, float] = {}
+    if net in ("microscope", "bscan", "fused"):
+        xy = torch.from_numpy(np.stack([batch["tip"], batch["base"]], axis=1)).float().to(out.device)
+        vis = torch.from_numpy(batch["visible"]).to(out.device)
+        spacing = TIP_BASE_SPACING_PX[DATA_KIND[net]] / scale
+        l, p = keypoint_loss(out[:, :2], xy, vis, sigma, spacing, spacing_weight)
+        total = total + l
+        parts.update({f"kp_{k}": v for k, v in p.items()})
+    if net in ("layers", "fused"):
+        h = out.shape[-2]
+        mask = torch.from_numpy(layer_mask(batch["ilm"], batch["rpe"], h, scale)).to(out.device)
+        l, p = layer_loss(out[:, -3:], mask)
+        total = total + l
+        parts.update({f"layer_{k}": v for k, v in p.items()})
+    return total, parts
+
+
+def _percentile(x: np.ndarray, q: float) -> float:
+    return float(np.percentile(x, q)) if x.size else float("nan")
+
+
+def evaluate(net: str, model: torch.nn.Module, ds: Dataset, device: str, channels_last: bool,
+             amp_dtype: torch.dtype | None, batch_size: int = 8) -> dict[str, float]:
+    """Held-out metrics in full-resolution pixels, decoded exactly as the engine decodes them."""
+    model.eval()
+    tip_err, base_err, tip_depth_err, conf_tip, vis = [], [], [], [], []
+    ilm_err, rpe_err = [], []
+    layer_counts = {"gt_cols": 0, "missed": 0, "false_valid": 0, "outlier": 0, "pred_cols": 0}
+    s = ds.scale
+    with torch.inference_mode():
+        for i0 in range(0, len(ds), batch_size):
+            x = _to_input(ds.images[i0:i0 + batch_size], device, channels_last)
+            with torch.autocast(device, dtype=amp_dtype, enabled=amp_dtype is not None):
+                y = model(x).float().cpu().numpy()
+            for j in range(y.shape[0]):
+                k = i0 + j
+                if net in ("microscope", "bscan", "fused"):
+                    kp = decode_keypoints(y[j, :2])
+                    pred = net_to_full(kp.xy, s)
+                    gt_t, gt_b = net_to_full(ds.tip[k], s), net_to_full(ds.base[k], s)
+                    tip_err.append(float(np.linalg.norm(pred[0] - gt_t)))
+                    base_err.append(float(np.linalg.norm(pred[1] - gt_b)))
+                    tip_depth_err.append(float(abs(pred[0, 1] - gt_t[1])))
+                    conf_tip.append(float(kp.confidence[0]))
+                    vis.append(bool(ds.visible[k]))
+                if net in ("layers", "fused"):
+                    rows = extract_layers(y[j, -3:])
+                    if ds.ilm_full is not None and ds.rpe_full is not None:
+                        rows = layers_to_full(rows, s, ds.ilm_full.shape[1])
+                        gts = (ds.ilm_full[k], ds.rpe_full[k])
+                    else:  # toy data without full-resolution labels: compare at network resolution
+                        gts = (ds.ilm_row[k], ds.rpe_row[k])  # type: ignore[index]
+                    for pr, pv, gt, acc in ((rows.ilm_row, rows.ilm_valid, gts[0], ilm_err),
+                                            (rows.rpe_row, rows.rpe_valid, gts[1], rpe_err)):
+                        g_ok = np.isfinite(gt)
+                        both = g_ok & pv
+                        e = np.abs(pr[both] - gt[both])
+                        acc.extend(e.tolist())
+                        layer_counts["gt_cols"] += int(g_ok.sum())
+                        layer_counts["pred_cols"] += int(both.sum())
+                        layer_counts["missed"] += int((g_ok & ~pv).sum())
+                        layer_counts["false_valid"] += int((~g_ok & pv).sum())
+                        layer_counts["outlier"] += int((e > FAIL_PX).sum())
+    m: dict[str, float] = {}
+    if tip_err:
+        te, be, de = np.array(tip_err), np.array(base_err), np.array(tip_depth_err)
+        c, v = np.array(conf_tip), np.array(vis)
+        tv, bv, dv, cv = te[v], be[v], de[v], c[v]
+        failed = tv > FAIL_PX
+        m.update({
+            "n_visible": int(v.sum()), "n_not_visible": int((~v).sum()),
+            "tip_median_px": _percentile(tv, 50), "tip_p95_px": _percentile(tv, 95),
+            "base_median_px": _percentile(bv, 50), "base_p95_px": _percentile(bv, 95),
+            "tip_depth_median_px": _percentile(dv, 50), "tip_depth_p95_px": _percentile(dv, 95),
+            "tip_fail_rate": float(failed.mean()) if failed.size else float("nan"),
+            "tip_fail_flagged": float((cv[failed] < CONF_THRESHOLD).mean()) if failed.any() else float("nan"),
+            "tip_unflagged_fail_rate": float((failed & (cv >= CONF_THRESHOLD)).mean()) if failed.size else float("nan"),
+            "good_rejected_rate": float(((~failed) & (cv < CONF_THRESHOLD)).mean()) if failed.size else float("nan"),
+            "not_visible_false_alarm": float((c[~v] >= CONF_THRESHOLD).mean()) if (~v).any() else float("nan"),
+        })
+    if ilm_err or rpe_err or layer_counts["gt_cols"]:
+        ie, re_ = np.array(ilm_err), np.array(rpe_err)
+        g = max(layer_counts["gt_cols"], 1)
+        m.update({
+            "ilm_mae_px": float(ie.mean()) if ie.size else float("nan"),
+            "rpe_mae_px": float(re_.mean()) if re_.size else float("nan"),
+            "ilm_median_px": _percentile(ie, 50), "rpe_median_px": _percentile(re_, 50),
+            "layer_missed_rate": layer_counts["missed"] / g,
+            "layer_outlier_rate": layer_counts["outlier"] / max(layer_counts["pred_cols"], 1),
+            "layer_false_valid_cols": layer_counts["false_valid"],
+        })
+    model.train()
+    return m
+
+
+def score(net: str, m: dict[str, float]) -> float:
+    """Lower is better: what picks the best epoch."""
+    s = 0.0
+    if "tip_median_px" in m:
+        s += m["tip_median_px"] + 0.2 * m["tip_p95_px"] + 50.0 * m["tip_fail_rate"]
+    if "ilm_mae_px" in m:
+        s += m["ilm_mae_px"] + m["rpe_mae_px"] + 20.0 * m["layer_missed_rate"]
+    return s
+
+
+def save_weights(model: torch.nn.Module, path: str) -> None:
+    state = {k: (v.half() if v.is_floating_point() else v) for k, v in model.state_dict().items()}
+    torch.save(state, path)
+
+
+def write_card(out_dir: str, net: str, card: dict[str, Any]) -> None:
+    with open(os.path.join(out_dir, f"{net}.json"), "w") as f:
+        json.dump(card, f, indent=2, sort_keys=True)
+    lines = [f"# Model card: `{net}`", "",
+             f"- Architecture: {card['architecture']}",
+             f"- Parameters: {card['params']:,}",
+             f"- Input: {card['input_size']} (network), full image {card['full_size']}, scale {card['scale']}; "
+             f"outputs mapped back to full-resolution pixels",
+             f"- Weights: `{net}.pt`, fp16 state dict, {card['size_bytes'] / 1e6:.1f} MB, sha256 `{card['sha256']}`",
+             f"- Training data: {card['train_data']}",
+             f"- Held-out data: {card['val_data']}",
+             f"- Training: {card['epochs_run']} epochs, {card['steps']} steps, batch {card['batch_size']}, "
+             f"Adam lr {card['lr']}, seed {card['seed']}, precision {card['train_precision']}, "
+             f"best epoch {card['best_epoch']}",
+             f"- Training time: {card['train_seconds'] / 60:.1f} min on {card['machine']}",
+             f"- Retrain: `{card['retrain']}`", "", "## Held-out metrics (best epoch, full-resolution px)", ""]
+    lines += [f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |"
+              for k, v in sorted(card["heldout_metrics"].items())]
+    lines.insert(len(lines) - len(card["heldout_metrics"]), "| metric | value |")
+    lines.insert(len(lines) - len(card["heldout_metrics"]), "|---|---|")
+    lines += ["", "## Per-epoch history", "", "```", json.dumps(card["history"], indent=None)[:4000], "```", ""]
+    with open(os.path.join(out_dir, f"{net}.md"), "w") as f:
+        f.write("\n".join(lines))
+
+
+def _describe(ds: Dataset, path: str) -> dict[str, Any]:
+    meta = ds.meta or {}
+    return {"dir": path, "n": len(ds), "n_visible": int(ds.visible.sum()),
+            "seed": meta.get("seed"), "eyes": meta.get("eyes"), "meta": meta}
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="eyesurg train", description=__doc__.split("\n")[0])
+    p.add_argument("net", choices=["microscope", "bscan", "layers", "fused"])
+    p.add_argument("--data", required=True, help="training shards directory (twin's training eyes)")
+    p.add_argument("--val", default=None, help="held-out shards directory (twin's test eyes); "
+                                                "default: last 10%% of --data")
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--max-minutes", type=float, default=None, help="stop after the epoch that passes this")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="models", help="where <net>.pt and its card go")
+    p.add_argument("--ckpt-dir", default=None, help="default runs/<net>")
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--scale", type=float, default=2.0, help="full-res px per network px (2 = half resolution)")
+    p.add_argument("--sigma", type=float, default=1.0, help="Gaussian target sigma, network px")
+    p.add_argument("--spacing-weight", type=float, default=0.1)
+    p.add_argument("--limit", type=int, default=None, help="use at most this many training images")
+    p.add_argument("--val-limit", type=int, default=None)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto")
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def main_train(argv: list[str]) -> int:
+    a = parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    torch.manual_seed(a.seed)
+    rng = np.random.default_rng(a.seed)
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda":
+        amp: torch.dtype | None = torch.float16
+    else:
+        prec = a.precision if a.precision != "auto" else ("bf16" if has_amx() else "fp32")
+        amp = torch.bfloat16 if prec == "bf16" else None
+    channels_last = amp is not None
+    kind = DATA_KIND[a.net]
+    t_load = time.perf_counter()
+    train = load_dataset(a.data, kind, a.scale, a.limit)
+    if a.val:
+        val = load_dataset(a.val, kind, a.scale, a.val_limit)
+    else:
+        n_val = max(1, len(train) // 10)
+        idx = np.arange(len(train))
+        val = _subset(train, idx[-n_val:])
+        train = _subset(train, idx[:-n_val])
+    print(f"loaded {len(train)} training / {len(val)} held-out {kind} images at 1/{a.scale:g} resolution "
+          f"in {time.perf_counter() - t_load:.0f} s; device {device}, precision {amp or 'fp32'}", flush=True)
+
+    model = build_net(a.net).to(device)
+    if channels_last:
+        model = model.to(memory_format=torch.channels_last)
+    opt = torch.optim.Adam(model.parameters(), lr=a.lr)
+    scaler = torch.amp.GradScaler("cuda") if device == "cuda" else None
+    ckpt_dir = a.ckpt_dir or os.path.join("runs", a.net)
+    os.makedirs(ckpt_dir, exist_ok=True)
+    os.makedirs(a.out, exist_ok=True)
+    ckpt_path = os.path.join(ckpt_dir, "ckpt.pt")
+    start_epoch, steps, history, best, elapsed0 = 0, 0, [], None, 0.0
+    if a.resume and os.path.exists(ckpt_path):
+        ck = torch.load(ckpt_path, map_location=device, weights_only=False)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        start_epoch, steps, history, best, elapsed0 = ck["epoch"], ck["steps"], ck["history"], ck["best"], ck["elapsed"]
+        rng = np.random.default_rng([a.seed, start_epoch])
+        print(f"resumed from {ckpt_path} at epoch {start_epoch}", flush=True)
+    best_path = os.path.join(ckpt_dir, "best.pt")
+    t0 = time.perf_counter() - elapsed0
+    model.train()
+    for epoch in range(start_epoch, a.epochs):
+        order = rng.permutation(len(train))
+        n_batches = len(order) // a.batch_size
+        bar = tqdm(range(n_batches), desc=f"{a.net} epoch {epoch + 1}/{a.epochs}", disable=a.no_progress,
+                   file=sys.stdout, mininterval=5.0)
+        run_loss = 0.0
+        for bi in bar:
+            idx = np.sort(order[bi * a.batch_size:(bi + 1) * a.batch_size])
+            batch = _flip(train, idx, rng.random(len(idx)) < 0.5)
+            x = _to_input(_augment(batch["images"], rng), device, channels_last)
+            with torch.autocast(device, dtype=amp, enabled=amp is not None):
+                out = model(x)
+            loss, parts = compute_loss(a.net, out, batch, a.scale, a.sigma, a.spacing_weight)
+            opt.zero_grad(set_to_none=True)
+            if scaler is not None:
+                scaler.scale(loss).backward()
+                scaler.step(opt)
+                scaler.update()
+            else:
+                loss.backward()
+                opt.step()
+            steps += 1
+            run_loss = 0.9 * run_loss + 0.1 * float(loss) if bi else float(loss)
+            bar.set_postfix(loss=f"{run_loss:.4f}", **{k: f"{v:.3f}" for k, v in parts.items()})
+        bar.close()
+        m = evaluate(a.net, model, val, device, channels_last, amp)
+        elapsed = time.perf_counter() - t0
+        sc = score(a.net, m)
+        history.append({"epoch": epoch + 1, "steps": steps, "minutes": round(elapsed / 60, 2),
+                        "train_loss": round(run_loss, 5), "score": round(sc, 4),
+                        **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in m.items()}})
+        print(json.dumps(history[-1]), flush=True)
+        if best is None or sc < best["score"]:
+            best = {"score": sc, "epoch": epoch + 1, "metrics": m, "steps": steps}
+            torch.save(model.state_dict(), best_path)
+        torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "epoch": epoch + 1, "steps": steps,
+                    "history": history, "best": best, "elapsed": elapsed}, ckpt_path)
+        if a.max_minutes is not None and elapsed / 60 > a.max_minutes:
+            print(f"stopping after epoch {epoch + 1}: {elapsed / 60:.1f} min > --max-minutes {a.max_minutes}")
+            break
+    total = time.perf_counter() - t0
+    assert best is not None
+    model.load_state_dict(torch.load(best_path, map_location=device, weights_only=True))
+    w_path = os.path.join(a.out, f"{a.net}.pt")
+    save_weights(model.cpu().to(memory_format=torch.contiguous_format), w_path)
+    c_in = 3 if kind == "microscope" else 1
+    h, w = train.images.shape[-2:]
+    full = [int(round(h * a.scale)), int(round(w * a.scale))]
+    from .engine import retrain_command  # noqa: PLC0415  (engine imports nets only)
+    card = {
+        "net": a.net, "arch_kind": a.net,
+        "architecture": f"ResNet-18 encoder (BasicBlock [2,2,2,2]) + U-Net decoder(s) "
+                        f"({type(model).__name__}, in_ch={c_in})",
+        "params": count_params(model), "input_size": [c_in, int(h), int(w)], "full_size": full,
+        "scale": a.scale, "sha256": sha256_file(w_path), "size_bytes": os.path.getsize(w_path),
+        "train_data": _describe(train, a.data), "val_data": _describe(val, a.val or f"{a.data} (last 10%)"),
+        "epochs_run": len(history), "steps": steps, "best_epoch": best["epoch"], "batch_size": a.batch_size,
+        "lr": a.lr, "seed": a.seed, "sigma_net_px": a.sigma, "spacing_weight": a.spacing_weight,
+        "train_precision": str(amp or "fp32"), "train_seconds": round(total, 1),
+        "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, {device}",
+        "conf_threshold": CONF_THRESHOLD, "heldout_metrics": best["metrics"], "history": history,
+        "retrain": retrain_command(a.net),
+    }
+    write_card(a.out, a.net, card)
+    print(f"trained {a.net} in {total / 60:.1f} min on this machine ({steps} steps); best epoch {best['epoch']}: "
+          f"{json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in best['metrics'].items()})}")
+    print(f"wrote {w_path} ({os.path.getsize(w_path) / 1e6:.1f} MB) and its card {a.out}/{a.net}.json/.md")
+    return 0
+
+
+def _subset(ds: Dataset, idx: np.ndarray) -> Dataset:
+    def pick(x: np.ndarray | None) -> np.ndarray | None:
+        return None if x is None else x[idx]
+    return Dataset(kind=ds.kind, scale=ds.scale, images=ds.images[idx], tip=ds.tip[idx], base=ds.base[idx],
+                   visible=ds.visible[idx], ilm_row=pick(ds.ilm_row), rpe_row=pick(ds.rpe_row),
+                   ilm_full=pick(ds.ilm_full), rpe_full=pick(ds.rpe_full), meta=ds.meta)
+
+
+if __name__ == "__main__":
+    sys.exit(main_train(sys.argv[1:]))

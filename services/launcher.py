@@ -1,0 +1,108 @@
+"""``eyesurg up``: the whole stack on one machine, each service its own process, on loopback Zenoh.
+
+Starts a Zenoh router (a Python session in router mode, standing in for zenohd), then the
+services connected to it, prints the UI address and waits.  Ctrl-C (or SIGTERM) stops every
+child; children also die with the launcher (PR_SET_PDEATHSIG), so nothing is orphaned.
+"""
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+SERVICES = ("robot", "oct", "inference", "gateway")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _die_with_parent() -> None:
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def spawn(args: list[str], env: dict[str, str], log_dir: Path | None = None, name: str = "") -> subprocess.Popen:
+    out = None
+    if log_dir is not None:
+        log_dir.mkdir(parents=True, exist_ok=True)
+        out = open(log_dir / f"{name}.log", "ab")
+    return subprocess.Popen(args, env=env, stdout=out, stderr=subprocess.STDOUT if out else None,
+                            preexec_fn=_die_with_parent)
+
+
+def stack_env(port: int, extra: dict[str, str] | None = None) -> dict[str, str]:
+    env = dict(os.environ)
+    env["EYESURG_ZENOH__CONNECT"] = json.dumps([f"tcp/127.0.0.1:{port}"])
+    env["EYESURG_ZENOH__MODE"] = "peer"
+    root = str(Path(__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env.update(extra or {})
+    return env
+
+
+def stop_all(procs: list[subprocess.Popen], timeout: float = 8.0) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + timeout
+    for p in procs:
+        try:
+            p.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="eyesurg up", description="run the whole stack on the twin")
+    ap.add_argument("--port", type=int, default=7447, help="loopback Zenoh router port (0: pick a free one)")
+    ap.add_argument("--http-port", type=int, default=8000)
+    ap.add_argument("--services", default=",".join(SERVICES), help="comma-separated subset to start")
+    ap.add_argument("--logs", type=Path, default=None, help="write each service's output to DIR/NAME.log")
+    args = ap.parse_args(argv)
+    port = args.port or free_port()
+    wanted = [s.strip() for s in args.services.split(",") if s.strip()]
+    bad = [s for s in wanted if s not in SERVICES]
+    if bad:
+        print(f"unknown service(s): {', '.join(bad)} (known: {', '.join(SERVICES)})", file=sys.stderr)
+        return 2
+    env = stack_env(port, {"EYESURG_HTTP_PORT": str(args.http_port)})
+    py = sys.executable
+    procs = [spawn([py, "-m", "services.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"], env, args.logs, "router")]
+    time.sleep(0.5)
+    for name in wanted:
+        procs.append(spawn([py, "-m", "services.cli", name], env, args.logs, name))
+    print(f"eyesurg: stack up on tcp/127.0.0.1:{port}; UI at http://127.0.0.1:{args.http_port}/  (Ctrl-C stops)",
+          flush=True)
+    stopping = False
+
+    def on_signal(_s: int, _f: object) -> None:
+        nonlocal stopping
+        stopping = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        while not stopping:
+            for p, name in zip(procs, ["router", *wanted]):
+                if p.poll() is not None:
+                    print(f"eyesurg: {name} exited with {p.returncode}; stopping the stack", file=sys.stderr)
+                    stopping = True
+            time.sleep(0.2)
+    finally:
+        stop_all(procs)
+    print("eyesurg: stopped", flush=True)
+    return 0

@@ -1,0 +1,104 @@
+"""Settings objects: one per service, from a YAML file and ``EYESURG_*`` environment variables.
+
+Precedence: environment over file over defaults.  Nested fields use ``__`` in variable names
+(``EYESURG_ZENOH__CONNECT='["tcp/10.0.0.2:7447"]'``).  Invalid settings raise ``SettingsError``
+whose message names each bad field, and the service exits before touching any device.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Literal, TypeVar
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from shared import topics as tp
+
+
+class SettingsError(ValueError):
+    """Settings that cannot be used; the message says which field and why."""
+
+
+class ZenohSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    mode: Literal["peer", "client", "router"] = "peer"
+    connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    listen: list[str] = Field(default_factory=list)
+    shared_memory: bool | None = None
+    multicast: bool = False
+    config_file: str | None = None  # a deploy/ JSON5 file used as the base config
+
+    @field_validator("connect", "listen")
+    @classmethod
+    def _endpoints(cls, v: list[str]) -> list[str]:
+        for e in v:
+            if "/" not in e or e.split("/", 1)[0] not in ("tcp", "udp", "tls", "quic", "unixsock-stream", "ws"):
+                raise ValueError(f"endpoint {e!r} is not of the form proto/address (e.g. tcp/127.0.0.1:7447)")
+        return v
+
+
+class DeviceSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    type: str = "sim"  # "sim" or a registered driver name
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class ServiceSettings(BaseSettings):
+    """Fields every service has."""
+
+    model_config = SettingsConfigDict(env_prefix="EYESURG_", env_nested_delimiter="__", extra="forbid")
+    rig: str = tp.DEFAULT_RIG
+    prefix: str = tp.DEFAULT_PREFIX
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    seed: int = 0
+    eye: str = "eye1"
+    log_level: str = "INFO"
+    status_period_s: float = Field(1.0, gt=0, le=60)
+
+    @field_validator("rig", "prefix")
+    @classmethod
+    def _chunk(cls, v: str) -> str:
+        tp.check_chunk(v, "name")
+        return v
+
+
+S = TypeVar("S", bound=ServiceSettings)
+
+
+def _format(exc: ValidationError, source: str) -> str:
+    lines = [f"invalid settings ({source}):"]
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err["loc"]) or "(root)"
+        lines.append(f"  {where}: {err['msg']}")
+    return "\n".join(lines)
+
+
+def load_settings(cls: type[S], path: str | Path | None = None, **overrides: Any) -> S:
+    """Build ``cls`` from ``path`` (YAML) or ``$EYESURG_CONFIG``, environment and ``overrides``."""
+    path = path or os.environ.get("EYESURG_CONFIG")
+    data: dict[str, Any] = {}
+    source = "defaults and environment"
+    if path:
+        p = Path(path)
+        source = str(p)
+        if not p.is_file():
+            raise SettingsError(f"settings file {p} does not exist")
+        try:
+            loaded = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise SettingsError(f"settings file {p} is not valid YAML: {exc}") from None
+        if not isinstance(loaded, dict):
+            raise SettingsError(f"settings file {p} must hold a mapping at the top level")
+        data.update(loaded)
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    try:
+        # pydantic-settings gives init kwargs precedence over env; we want env over file,
+        # so drop file keys that the environment sets.
+        for name in list(data):
+            if f"EYESURG_{name.upper()}" in os.environ and name not in overrides:
+                data.pop(name)
+        return cls(**data)
+    except ValidationError as exc:
+        raise SettingsError(_format(exc, source)) from None

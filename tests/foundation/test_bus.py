@@ -1,0 +1,84 @@
+"""The bus over real Zenoh sessions on loopback, and the in-process LocalBus."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from shared import messages as m
+from shared import topics as tp
+from shared.bus import LocalBus, LocalHub, ZenohBus, alive_services
+
+
+def test_local_bus_stamps_and_latest_only():
+    hub = LocalHub()
+    a, b = LocalBus("oct", hub), LocalBus("inference", hub)
+    sub = b.subscribe(tp.BSCAN)
+    for _ in range(5):
+        a.publish(tp.BSCAN, m.BScan())
+    got = sub.recv(0.1)
+    assert got.header.seq == 5 and sub.drops == 4
+    assert [s for s, _ in got.header.stamps] == ["oct:bscan:pub", "inference:bscan:recv"]
+    assert sub.recv(0.01) is None
+
+
+def test_local_bus_commands_are_fifo():
+    hub = LocalHub()
+    a, b = LocalBus("gateway", hub), LocalBus("robot", hub)
+    sub = b.subscribe(tp.OPERATOR)
+    for action in ("start", "pause", "resume"):
+        a.publish(tp.OPERATOR, m.OperatorCommand(action=action))
+    assert [sub.recv(0.1).action for _ in range(3)] == ["start", "pause", "resume"]
+
+
+def test_bad_bytes_are_counted_and_skipped():
+    hub = LocalHub()
+    b = LocalBus("robot", hub)
+    seen = []
+    sub = b.subscribe(tp.ESTOP, seen.append)
+    sub._deliver(b"\x00garbage")
+    sub._deliver(m.encode(m.EStop(reason="x")))
+    assert sub.decode_errors == 1 and b.decode_errors == 1 and [e.reason for e in seen] == ["x"]
+
+
+def test_zenoh_bscans_flow_latest_only_over_tcp(peer_factory):
+    a = ZenohBus(peer_factory(shared_memory=False), "oct")
+    b = ZenohBus(peer_factory(shared_memory=False), "inference")
+    sub = b.subscribe(tp.BSCAN)
+    pub = a.publisher(tp.BSCAN)
+    assert pub.wait_for_subscribers(5.0)
+    img = np.arange(1024 * 512, dtype=np.uint32).astype(np.uint8).reshape(1024, 512)
+    for _ in range(50):
+        pub.put(m.BScan(image=img))
+    deadline = time.time() + 5
+    last = None
+    while time.time() < deadline:
+        got = sub.recv(0.5)
+        if got is None:
+            break
+        last = got
+    assert last is not None and last.header.seq == 50  # BLOCK: the last one always arrives
+    assert np.array_equal(last.image, img)
+    assert sub.rate.count == 50  # nothing lost in transport
+    a.close()
+    b.close()
+
+
+def test_zenoh_query_and_liveliness(peer_factory):
+    robot = ZenohBus(peer_factory(), "robot")
+    gw = ZenohBus(peer_factory(), "gateway")
+    robot.queryable(tp.GOAL, lambda g: m.GoalReply(accepted=g.view == "microscope", message="ok"))
+    time.sleep(0.3)
+    r = gw.query(tp.GOAL, m.Goal(view="microscope", px=np.array([1.0, 2.0])), m.GoalReply)
+    assert r is not None and r.accepted
+    observer = peer_factory()
+    deadline = time.time() + 5
+    while time.time() < deadline and alive_services(observer) != ["gateway", "robot"]:
+        time.sleep(0.1)
+    assert alive_services(observer) == ["gateway", "robot"]
+    robot.close()
+    deadline = time.time() + 5
+    while time.time() < deadline and "robot" in alive_services(observer):
+        time.sleep(0.1)
+    assert alive_services(observer) == ["gateway"]
+    gw.close()

@@ -1,0 +1,202 @@
+"""Perception networks, decoding, weight checks and a training step (fast: small inputs, a few steps)."""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from services.inference import engine as eng
+from services.inference.data import layer_mask, load_dataset, resample_columns, synthetic_dataset
+from services.inference.losses import keypoint_loss, layer_loss, soft_argmax
+from services.inference.nets import NULL_LOGIT, FusedBScanNet, KeypointNet, LayerNet, ResNet18Encoder, count_params
+from services.inference.postprocess import (LayerRows, decode_keypoints, extract_layers, full_to_net,
+                                            gaussian_heatmap, layers_to_full, net_to_full)
+
+torch.set_num_threads(2)
+
+
+def test_encoder_is_resnet18():
+    enc = ResNet18Encoder(3)
+    # ResNet-18 without fc: 11,176,512 parameters (torchvision's resnet18 minus its 513,000-parameter fc)
+    assert count_params(enc) == 11_176_512
+    feats = enc(torch.zeros(1, 3, 64, 96))
+    assert [f.shape[1] for f in feats] == [64, 64, 128, 256, 512]
+    assert [f.shape[-1] for f in feats] == [48, 24, 12, 6, 3]
+
+
+@pytest.mark.parametrize("net,c,out", [(KeypointNet(3), 3, 2), (KeypointNet(1), 1, 2), (LayerNet(1), 1, 3),
+                                       (FusedBScanNet(1), 1, 5)])
+def test_outputs_at_input_size(net, c, out):
+    with torch.no_grad():
+        y = net.eval()(torch.zeros(1, c, 96, 64))
+    assert y.shape == (1, out, 96, 64)
+
+
+def test_subpixel_decoding_on_gaussian_maps():
+    rng = np.random.default_rng(0)
+    errs_soft, errs_arg = [], []
+    for _ in range(20):
+        xy = rng.uniform(10, 50, size=2)
+        logits = np.log(gaussian_heatmap(60, 60, tuple(xy), 1.0) * 1e4 + 1e-9)[None]
+        kp = decode_keypoints(logits)
+        errs_soft.append(np.linalg.norm(kp.xy[0] - xy))
+        errs_arg.append(np.linalg.norm(np.round(xy) - xy))
+        assert kp.confidence[0] > 0.5
+    assert np.mean(errs_soft) < 0.02 and np.mean(errs_arg) > 0.2
+
+
+def test_confidence_low_on_empty_and_ambiguous_maps():
+    empty = np.full((1, 120, 160), NULL_LOGIT - 5.0)
+    assert decode_keypoints(empty).confidence[0] < 0.01
+    flat = np.zeros((1, 120, 160))
+    assert decode_keypoints(flat).confidence[0] < 0.01
+    two = np.log(gaussian_heatmap(60, 60, (15, 15), 1.0) + gaussian_heatmap(60, 60, (45, 45), 1.0) + 1e-12)
+    assert decode_keypoints(two[None] + 20).confidence[0] < 0.6
+
+
+def test_coordinate_mapping_round_trip():
+    x = np.array([0.0, 10.3, 319.0])
+    assert np.allclose(full_to_net(net_to_full(x, 2.0), 2.0), x)
+    assert net_to_full(0.0, 2.0) == pytest.approx(0.5)  # half-res pixel 0 covers full-res pixels 0 and 1
+
+
+def test_layer_rows_from_mask_logits():
+    h, w = 100, 40
+    ilm = 30 + 5 * np.sin(np.arange(w) / 7.0)
+    rpe = ilm + 25.3
+    ilm[5] = np.nan  # no layer on this A-line
+    mask = layer_mask(ilm[None].astype(np.float32), rpe[None].astype(np.float32), h, scale=1.0)[0]
+    assert (mask[:, 5] != 1).all() and (mask == 2).any()
+    # logits from a smooth probability picture of the bands
+    rows = np.arange(h)[:, None]
+    logits = np.zeros((3, h, w))
+    logits[1] = np.where(np.isfinite(ilm), -((rows - np.nan_to_num(ilm)) ** 2) / 2.0 + 6, -10)
+    logits[2] = -((rows - rpe) ** 2) / 2.0 + 6
+    out = extract_layers(logits)
+    assert not out.ilm_valid[5] and np.isnan(out.ilm_row[5])
+    ok = np.isfinite(ilm)
+    assert np.abs(out.ilm_row[ok] - ilm[ok]).max() < 0.1
+    assert np.abs(out.rpe_row - rpe).max() < 0.1
+    full = layers_to_full(out, 2.0, 2 * w)
+    assert full.ilm_row.shape == (2 * w,)
+    assert not full.ilm_valid[10] and not full.ilm_valid[11]  # both full-res columns of invalid column 5
+    assert full.rpe_valid.all()
+    assert np.allclose(full.rpe_row[20], net_to_full(out.rpe_row[10], 2.0), atol=1.0)
+
+
+def test_resample_columns_marks_partial_layers_missing():
+    rows = np.array([[10.0, 12.0, np.nan, 20.0]])
+    r = resample_columns(rows, 2.0)
+    assert r[0, 0] == pytest.approx(full_to_net(11.0, 2.0)) and np.isnan(r[0, 1])
+
+
+def test_keypoint_loss_targets_null_bin_when_not_visible():
+    logits = torch.full((2, 2, 20, 20), -20.0)
+    xy = torch.tensor([[[5.0, 5.0], [15.0, 5.0]]] * 2)
+    vis = torch.tensor([False, False])
+    low, _ = keypoint_loss(logits, xy, vis)
+    high, _ = keypoint_loss(logits + 25.0, xy, vis)
+    assert float(low) < 0.01 < float(high)
+
+
+def test_soft_argmax_and_spacing_term():
+    maps = torch.from_numpy(np.log(np.stack([gaussian_heatmap(40, 40, (10, 20), 1.0),
+                                             gaussian_heatmap(40, 40, (30, 20), 1.0)]) + 1e-12))[None].float()
+    pts = soft_argmax(maps)
+    assert torch.allclose(pts[0], torch.tensor([[10.0, 20.0], [30.0, 20.0]]), atol=1e-3)
+    xy = pts.clone()
+    _, parts_ok = keypoint_loss(maps, xy, torch.tensor([True]), spacing_net_px=20.0)
+    _, parts_bad = keypoint_loss(maps, xy, torch.tensor([True]), spacing_net_px=40.0)
+    assert parts_ok["spacing"] < 1e-4 < parts_bad["spacing"]
+
+
+def test_training_steps_reduce_loss_on_toy_batch():
+    torch.manual_seed(0)
+    ds = synthetic_dataset("bscan", 4, seed=1, scale=1.0, size=(64, 64))
+    ds.visible[:] = True
+    net = FusedBScanNet(1)
+    opt = torch.optim.Adam(net.parameters(), lr=3e-4)
+    x = (torch.from_numpy(ds.images).float() - eng.PIXEL_MEAN) / eng.PIXEL_STD
+    xy = torch.from_numpy(np.stack([ds.tip, ds.base], 1)).float()
+    vis = torch.from_numpy(ds.visible)
+    mask = torch.from_numpy(layer_mask(ds.ilm_row, ds.rpe_row, 64, 1.0))
+
+    def loss_now() -> torch.Tensor:
+        y = net(x)
+        return keypoint_loss(y[:, :2], xy, vis, spacing_net_px=20.0)[0] + layer_loss(y[:, 2:], mask)[0]
+
+    first = float(loss_now())
+    for _ in range(8):
+        opt.zero_grad()
+        loss_now().backward()
+        opt.step()
+    assert float(loss_now()) < 0.8 * first
+
+
+def _write_shards(tmp_path, kind: str, n: int = 3):
+    ds = synthetic_dataset(kind, n, seed=3, scale=1.0)
+    if kind == "microscope":
+        arrays = {"images": ds.images.transpose(0, 2, 3, 1)}
+    else:
+        arrays = {"images": ds.images[:, 0], "ilm_row": ds.ilm_row, "rpe_row": ds.rpe_row}
+    np.savez(tmp_path / f"{kind}_000.npz", tip_px=ds.tip, base_px=ds.base, visible=ds.visible, **arrays)
+    (tmp_path / "meta.json").write_text(json.dumps({"seed": 3, "eyes": [0]}))
+    return ds
+
+
+@pytest.mark.parametrize("kind", ["microscope", "bscan"])
+def test_loader_reads_contract_format(tmp_path, kind):
+    full = _write_shards(tmp_path, kind)
+    ds = load_dataset(str(tmp_path), kind, scale=2.0)
+    expect = (3, 3, 240, 320) if kind == "microscope" else (3, 1, 512, 256)
+    assert ds.images.shape == expect and ds.images.dtype == np.uint8
+    assert np.allclose(net_to_full(ds.tip, 2.0), full.tip, atol=1e-4)
+    assert ds.meta == {"seed": 3, "eyes": [0]}
+    if kind == "bscan":
+        assert ds.ilm_row.shape == (3, 256) and ds.ilm_full.shape == (3, 512)
+
+
+def _tiny_weights(tmp_path, net: str = "layers") -> str:
+    model = LayerNet(1)
+    path = tmp_path / f"{net}.pt"
+    torch.save({k: v.half() if v.is_floating_point() else v for k, v in model.state_dict().items()}, path)
+    card = {"net": net, "arch_kind": net, "scale": 2.0, "full_size": [1024, 512], "sha256": eng.sha256_file(str(path))}
+    (tmp_path / f"{net}.json").write_text(json.dumps(card))
+    return str(path)
+
+
+def test_corrupt_or_missing_weights_raise_clear_error(tmp_path):
+    path = _tiny_weights(tmp_path)
+    eng.load_weights("layers", str(tmp_path))  # intact: loads
+    with open(path, "r+b") as f:
+        f.seek(100)
+        f.write(b"\x00\x01\x02\x03")
+    with pytest.raises(eng.WeightsError) as e:
+        eng.load_weights("layers", str(tmp_path))
+    msg = str(e.value)
+    assert "layers.pt" in msg and "corrupt" in msg and "eyesurg train layers" in msg
+    os.remove(path)
+    with pytest.raises(eng.WeightsError, match=r"missing.*eyesurg train layers"):
+        eng.load_weights("layers", str(tmp_path))
+    with pytest.raises(eng.WeightsError, match=r"microscope.json is missing.*eyesurg train microscope"):
+        eng.load_weights("microscope", str(tmp_path))
+
+
+def test_segmenter_returns_full_resolution_rows(tmp_path):
+    _tiny_weights(tmp_path)
+    seg = eng.LayerSegmenter(str(tmp_path), eng.Backend("cpu", "fp32", False))
+    out = seg.segment(np.zeros((1024, 512), np.uint8))
+    assert out.ilm_row.shape == out.rpe_row.shape == out.valid.shape == (512,)
+    assert out.valid.dtype == bool
+    with pytest.raises(ValueError, match="1024x512"):
+        seg.segment(np.zeros((512, 256), np.uint8))
+
+
+def test_backend_selection():
+    be = eng.select_backend("cpu", "auto")
+    assert be.precision == ("bf16" if eng.has_amx() else "fp32")
+    assert be.channels_last == (be.precision != "fp32")
+    assert eng.select_backend("cpu", "fp32").autocast_dtype is None
