@@ -14,6 +14,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "up": ("services.launcher:main", "run the whole stack on the twin (what `make run` does)"),
     "router": ("services.cli:router_main", "a Zenoh router on this machine (stand-in for zenohd)"),
     "status": ("services.cli:status_main", "which services are alive, and the rate of each topic"),
+    "health": ("services.cli:health_main", "exit 0 if the named service is alive (container healthcheck)"),
     "robot": ("services.robot.service:main", "the robot control service"),
     "oct": ("services.oct.service:main", "the OCT and camera acquisition service"),
     "inference": ("services.inference.service:main", "the CNN inference service"),
@@ -98,6 +99,22 @@ def status_main(argv: list[str] | None = None) -> int:
     for name in others:
         print(f"{name:10s} alive")
     return 0 if all(n in alive for n in SERVICES) else 1
+
+
+def health_main(argv: list[str] | None = None) -> int:
+    from shared.bus import alive_services, open_session, zenoh_config
+    from shared.settings import ServiceSettings, load_settings
+
+    ap = argparse.ArgumentParser(prog="eyesurg health")
+    ap.add_argument("service")
+    args = ap.parse_args(argv)
+    s = load_settings(ServiceSettings)
+    session = open_session(zenoh_config("client", s.zenoh.connect))
+    try:
+        time.sleep(0.3)
+        return 0 if args.service in alive_services(session, s.prefix, s.rig) else 1
+    finally:
+        session.close()
 
 
 def main(argv: list[str] | None = None) -> int:

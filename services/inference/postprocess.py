@@ -95,21 +95,26 @@ def _class_probs(logits: np.ndarray) -> np.ndarray:
 
 
 def _column_peaks(p: np.ndarray, window: int, threshold: float) -> tuple[np.ndarray, np.ndarray]:
-    """Refined row of the maximum of ``p`` (H, W) in each column, and whether that maximum beats ``threshold``."""
+    """Refined row of the maximum of ``p`` (H, W) in each column, and whether that maximum beats ``threshold``.
+
+    The refinement is the centroid of the half-maximum region within ``window`` rows of the argmax.
+    """
     h, w = p.shape
     r = np.argmax(p, axis=0)
     offsets = np.arange(-window, window + 1)
     rows = np.clip(r[None, :] + offsets[:, None], 0, h - 1)  # (2w+1, W)
     inside = (r[None, :] + offsets[:, None] >= 0) & (r[None, :] + offsets[:, None] < h)
-    vals = np.take_along_axis(p, rows, axis=0) * inside
+    peak = p[r, np.arange(w)]
+    # centroid of the part above half the peak: class probabilities saturate into plateaus, and a plain
+    # centroid over a window centred on an integer argmax is biased toward that integer
+    vals = np.clip(np.take_along_axis(p, rows, axis=0) - 0.5 * peak[None, :], 0.0, None) * inside
     mass = vals.sum(axis=0)
     refined = np.where(mass > 0, (vals * rows).sum(axis=0) / np.maximum(mass, 1e-12), r)
-    peak = p[r, np.arange(w)]
     valid = peak > threshold
     return np.where(valid, refined, np.nan), valid
 
 
-def extract_layers(logits: np.ndarray, window: int = 3, threshold: float = 0.5) -> LayerRows:
+def extract_layers(logits: np.ndarray, window: int = 6, threshold: float = 0.5) -> LayerRows:
     """ILM and RPE rows per column from (3, H, W) segmentation logits (classes: background, ILM, RPE)."""
     p = _class_probs(logits)
     ilm, ilm_v = _column_peaks(p[1], window, threshold)

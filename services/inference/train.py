@@ -171,11 +171,14 @@ def evaluate(net: str, model: torch.nn.Module, ds: Dataset, device: str, channel
 
 def score(net: str, m: dict[str, float]) -> float:
     """Lower is better: what picks the best epoch."""
+    def g(k: str) -> float:
+        v = m.get(k, float("nan"))
+        return 1e3 if not np.isfinite(v) else float(v)
     s = 0.0
     if "tip_median_px" in m:
-        s += m["tip_median_px"] + 0.2 * m["tip_p95_px"] + 50.0 * m["tip_fail_rate"]
+        s += g("tip_median_px") + 0.2 * g("tip_p95_px") + 50.0 * g("tip_fail_rate")
     if "ilm_mae_px" in m:
-        s += m["ilm_mae_px"] + m["rpe_mae_px"] + 20.0 * m["layer_missed_rate"]
+        s += g("ilm_mae_px") + g("rpe_mae_px") + 20.0 * g("layer_missed_rate")
     return s
 
 
@@ -184,9 +187,21 @@ def save_weights(model: torch.nn.Module, path: str) -> None:
     torch.save(state, path)
 
 
+def _finite(x: Any) -> Any:
+    """NaN/inf -> None, recursively, so cards are strict JSON."""
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_finite(v) for v in x]
+    return x
+
+
 def write_card(out_dir: str, net: str, card: dict[str, Any]) -> None:
+    card = _finite(card)
     with open(os.path.join(out_dir, f"{net}.json"), "w") as f:
-        json.dump(card, f, indent=2, sort_keys=True)
+        json.dump(card, f, indent=2, sort_keys=True, allow_nan=False)
     lines = [f"# Model card: `{net}`", "",
              f"- Architecture: {card['architecture']}",
              f"- Parameters: {card['params']:,}",
@@ -308,7 +323,8 @@ def main_train(argv: list[str]) -> int:
                 loss.backward()
                 opt.step()
             steps += 1
-            run_loss = 0.9 * run_loss + 0.1 * float(loss) if bi else float(loss)
+            lv = float(loss.detach())
+            run_loss = 0.9 * run_loss + 0.1 * lv if bi else lv
             bar.set_postfix(loss=f"{run_loss:.4f}", **{k: f"{v:.3f}" for k, v in parts.items()})
         bar.close()
         m = evaluate(a.net, model, val, device, channels_last, amp)

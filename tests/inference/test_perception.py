@@ -118,7 +118,7 @@ def test_training_steps_reduce_loss_on_toy_batch():
     ds = synthetic_dataset("bscan", 4, seed=1, scale=1.0, size=(64, 64))
     ds.visible[:] = True
     net = FusedBScanNet(1)
-    opt = torch.optim.Adam(net.parameters(), lr=3e-4)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     x = (torch.from_numpy(ds.images).float() - eng.PIXEL_MEAN) / eng.PIXEL_STD
     xy = torch.from_numpy(np.stack([ds.tip, ds.base], 1)).float()
     vis = torch.from_numpy(ds.visible)
@@ -128,12 +128,12 @@ def test_training_steps_reduce_loss_on_toy_batch():
         y = net(x)
         return keypoint_loss(y[:, :2], xy, vis, spacing_net_px=20.0)[0] + layer_loss(y[:, 2:], mask)[0]
 
-    first = float(loss_now())
-    for _ in range(8):
+    first = float(loss_now().detach())
+    for _ in range(10):
         opt.zero_grad()
         loss_now().backward()
         opt.step()
-    assert float(loss_now()) < 0.8 * first
+    assert float(loss_now().detach()) < 0.7 * first
 
 
 def _write_shards(tmp_path, kind: str, n: int = 3):

@@ -1,0 +1,113 @@
+"""Benchmark of the perception networks at deployment resolution and precision; prints JSON.
+
+For each network (microscope, bscan, layers, fused) it times the whole engine call (resize, forward pass,
+decoding to full-resolution pixels) on the automatically chosen backend, and the bare forward pass in fp32
+and in bf16 + channels_last, all in the same run, so the ratio is measured on this machine now.  Trained
+weights from models/ are used when present (speed does not depend on them; ``weights`` says which).
+
+    python bench/bench_inference.py [--threads 2] [--iters 20] [--nets microscope,bscan,layers,fused]
+                                    [--full-res]   # also time the nets at full input resolution
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from services.inference import engine as eng  # noqa: E402
+from services.inference.nets import build_net  # noqa: E402
+
+FULL = {"microscope": (480, 640, 3), "bscan": (1024, 512), "layers": (1024, 512), "fused": (1024, 512)}
+CLASSES = {"microscope": eng.MicroscopeDetector, "bscan": eng.BScanDetector, "layers": eng.LayerSegmenter,
+           "fused": eng.FusedBScanDetector}
+
+
+def _time(fn, iters: int, warmup: int = 3) -> dict[str, float]:
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    med = float(np.median(ts))
+    return {"median_ms": round(med * 1e3, 2), "p90_ms": round(float(np.percentile(ts, 90)) * 1e3, 2),
+            "hz": round(1.0 / med, 1)}
+
+
+def _runner(net: str, backend: eng.Backend) -> tuple[eng._Runner, str]:
+    try:
+        return CLASSES[net](eng.DEFAULT_MODELS_DIR, backend), "trained"
+    except eng.WeightsError:
+        card = {"scale": 2.0, "full_size": list(FULL[net][:2])}
+        return CLASSES[net](eng.DEFAULT_MODELS_DIR, backend, model=build_net(net), card=card), "random-init"
+
+
+def _call(r: eng._Runner, img: np.ndarray):
+    if isinstance(r, (eng.MicroscopeDetector, eng.BScanDetector)):
+        return lambda: r.detect(img)
+    if isinstance(r, eng.LayerSegmenter):
+        return lambda: r.segment(img)
+    return lambda: r.process(img)  # type: ignore[attr-defined]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--iters", type=int, default=20)
+    ap.add_argument("--nets", default="microscope,bscan,layers,fused")
+    ap.add_argument("--full-res", action="store_true")
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    auto = eng.select_backend("auto", "auto", a.threads)
+    rng = np.random.default_rng(0)
+    out: dict = {"machine": platform.processor() or platform.machine(), "threads": a.threads,
+                 "amx": eng.has_amx(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+                 "auto_backend": {"device": auto.device, "precision": auto.precision,
+                                  "channels_last": auto.channels_last}, "nets": {}}
+    for net in a.nets.split(","):
+        img = rng.integers(0, 255, size=FULL[net], dtype=np.uint8)
+        r, weights = _runner(net, auto)
+        res: dict = {"weights": weights, "input_px": list(r.preprocess(img).shape[-2:]),
+                     "full_px": list(FULL[net][:2]), "engine": _time(_call(r, img), a.iters)}
+        x = r.preprocess(img)
+        model = r.model
+        for prec in ("fp32", "bf16"):
+            if auto.device != "cpu" and prec == "bf16":
+                continue
+            cl = prec != "fp32"
+            m = model.to(memory_format=torch.channels_last if cl else torch.contiguous_format)
+            xx = x.contiguous(memory_format=torch.channels_last if cl else torch.contiguous_format)
+
+            def fwd(m=m, xx=xx, prec=prec) -> None:
+                with torch.inference_mode(), torch.autocast(auto.device, dtype=torch.bfloat16, enabled=prec == "bf16"):
+                    m(xx)
+            res[f"forward_{prec}"] = _time(fwd, max(a.iters // 2, 5))
+            if a.full_res:
+                xf = torch.zeros((1, model.in_ch) + tuple(FULL[net][:2]), device=auto.device)
+                xf = xf.contiguous(memory_format=torch.channels_last if cl else torch.contiguous_format)
+                res[f"forward_{prec}_full_res"] = _time(lambda m=m, xf=xf, prec=prec: _fwd(m, xf, prec, auto.device),
+                                                        5, warmup=1)
+        if "forward_bf16" in res:
+            res["fp32_over_bf16"] = round(res["forward_fp32"]["median_ms"] / res["forward_bf16"]["median_ms"], 2)
+        res["meets_20hz"] = res["engine"]["hz"] >= 20.0
+        out["nets"][net] = res
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+def _fwd(m: torch.nn.Module, x: torch.Tensor, prec: str, device: str) -> None:
+    with torch.inference_mode(), torch.autocast(device, dtype=torch.bfloat16, enabled=prec == "bf16"):
+        m(x)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

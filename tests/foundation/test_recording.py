@@ -1,0 +1,50 @@
+"""MCAP recording and replay over real Zenoh."""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from shared import messages as m
+from shared import topics as tp
+from shared.bus import ZenohBus
+from shared.recording import Recorder, read_recording, record_session, replay, summary
+
+
+def test_recorder_round_trip(tmp_path):
+    path = tmp_path / "r.mcap"
+    rec = Recorder(path, {"trial": "t1"})
+    msg = m.ToolDetection(tip_px=np.array([3.0, 4.0]))
+    msg.header.capture_time = 10.0
+    rec.write(tp.TOOL_DETECTION.key(), m.encode(msg), 10.5, 10.0)
+    rec.write(tp.ESTOP.key(), m.encode(m.EStop(reason="test")), 11.0)
+    rec.close()
+    items = list(read_recording(path))
+    assert [i.key for i in items] == [tp.TOOL_DETECTION.key(), tp.ESTOP.key()]
+    assert np.allclose(items[0].decode().tip_px, [3, 4]) and items[0].log_time_s == 10.5
+    assert summary(path)["metadata"] == {"trial": "t1"}
+
+
+def test_record_live_topics_then_replay_them(tmp_path, peer_factory):
+    path = tmp_path / "live.mcap"
+    rec_session = peer_factory()
+    stop = threading.Event()
+    t = threading.Thread(target=record_session, args=(rec_session, path, "eyesurg", "rig0", stop))
+    t.start()
+    pub_bus = ZenohBus(peer_factory(), "gateway")
+    pub = pub_bus.publisher(tp.OPERATOR)
+    assert pub.wait_for_subscribers(5)
+    for action in ("start", "pause", "resume"):
+        pub.put(m.OperatorCommand(action=action))
+    time.sleep(0.5)
+    stop.set()
+    t.join(5)
+    got = [r.decode().action for r in read_recording(path) if r.key == tp.OPERATOR.key()]
+    assert got == ["start", "pause", "resume"]
+
+    listener = ZenohBus(peer_factory(), "robot")
+    sub = listener.subscribe(tp.OPERATOR)
+    time.sleep(0.5)
+    assert replay(peer_factory(), path, speed=0) >= 3
+    assert [sub.recv(2).action for _ in range(3)] == ["start", "pause", "resume"]
