@@ -34,12 +34,12 @@ class Keypoints:
 def _softmax_with_null(logits: np.ndarray, null_logit: float) -> tuple[np.ndarray, np.ndarray]:
     """Spatial softmax of (K, H, W) logits with one extra null bin each; returns (probs (K,H,W), p_null (K,))."""
     k = logits.shape[0]
-    flat = logits.reshape(k, -1).astype(np.float64)
+    flat = logits.reshape(k, -1).astype(np.float32, copy=False)
     m = np.maximum(flat.max(axis=1), null_logit)[:, None]
     e = np.exp(flat - m)
     e_null = np.exp(null_logit - m[:, 0])
     z = e.sum(axis=1) + e_null
-    return (e / z[:, None]).reshape(logits.shape), e_null / z
+    return (e / z[:, None].astype(np.float32)).reshape(logits.shape), e_null / z
 
 
 def decode_keypoints(logits: np.ndarray, window: int = 3, null_logit: float = NULL_LOGIT) -> Keypoints:
@@ -88,7 +88,7 @@ class LayerRows:
 
 
 def _class_probs(logits: np.ndarray) -> np.ndarray:
-    x = logits.astype(np.float64)
+    x = logits.astype(np.float32, copy=False)
     x = x - x.max(axis=0, keepdims=True)
     e = np.exp(x)
     return e / e.sum(axis=0, keepdims=True)

@@ -1,0 +1,252 @@
+"""Tool-tracking scan planning: from a microscope tool detection to the galvo scan V(t) = V0 + t ΔV.
+
+The paper (Microscope-OCT Calibration, eqs. 7-10) centres a B-scan of a predefined length on the
+needle tip X0, along the needle axis ΔX:  V0 = R⁻¹ (X0 - T),  ΔV = R⁻¹ ΔX.  This planner adds what
+makes that usable on a live stream:
+
+* the scan centre may sit ahead of (or behind) the tip by a fraction of the scan length, so the
+  tip and the retina it is heading for are both in view;
+* the axis angle is low-pass filtered (time constant ``angle_tau_s``) against detection jitter,
+  and the filter restarts when tracking is re-acquired;
+* low-confidence / invisible detections and a gap longer than ``detection_timeout_s`` (judged on
+  the receiver's clock) hold the last good scan, flagged stale;
+* the scan segment is clipped to the galvo voltage limits along its own line, so the line still
+  passes through the tip whenever the tip is within reach.
+
+``ScanPlan`` carries both the image-frame line (x0_px, dx_px) and the voltages; ``geometry_for``
+turns the voltages a scanner actually applied back into a ``ScanGeometry`` for publishing.
+Plain Python and numpy; no I/O, no clocks of its own.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from services.oct.calibration import GalvoCalibration
+from shared.messages import ScanGeometry
+
+DEFAULT_SCAN_LENGTH_M = 512 * 5.3e-6  # 512 A-lines at the paper's 5.3 µm A-line spacing
+MICROSCOPE_PX_M = 13.6e-6  # the paper's microscope conversion factor (µm/px, Table I), in m/px
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    scan_length_m: float = DEFAULT_SCAN_LENGTH_M
+    microscope_px_m: float = MICROSCOPE_PX_M
+    center_offset: float = 0.25  # scan centre = tip + center_offset * length along the axis (tip -> ahead)
+    angle_tau_s: float = 0.08  # axis-angle smoothing time constant; 0 disables smoothing
+    min_confidence: float = 0.5
+    detection_timeout_s: float = 0.3
+    min_axis_px: float = 3.0  # tip-base distances below this give no usable direction
+    mode: str = "track"  # "track": follow detections; "fixed": never move after the first placement
+    fixed_center_px: tuple[float, float] | None = None  # "fixed" mode: where; None = first good detection
+    fixed_angle_rad: float = 0.0  # "fixed" mode with a fixed centre: axis angle in the image
+    default_center_px: tuple[float, float] = (320.0, 240.0)  # before the first detection
+    default_angle_rad: float = 0.0
+
+    @property
+    def scan_length_px(self) -> float:
+        return self.scan_length_m / self.microscope_px_m
+
+
+@dataclass(frozen=True)
+class Detection:
+    """The planner's view of a tool detection; ``time`` is when it was received (receiver clock)."""
+
+    tip_px: np.ndarray
+    base_px: np.ndarray
+    confidence: float
+    visible: bool
+    time: float
+    seq: int = 0
+
+
+@dataclass(frozen=True)
+class ScanPlan:
+    x0_px: np.ndarray  # scan centre in the microscope image (px)
+    dx_px: np.ndarray  # half-scan tangent: the line is x0_px + t dx_px, t in (-1, 1)
+    v0: np.ndarray  # V, after clipping to the limits
+    dv: np.ndarray
+    tracking: bool  # follows a fresh detection
+    stale: bool  # held from an older detection
+    clamped: bool = False  # the voltage limits shortened or moved the scan
+    detection_seq: int = -1
+    detection_time: float = math.nan
+    tip_px: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    reason: str = ""
+
+    def slice_offset(self, offset_m: float, cal: GalvoCalibration, limits: tuple[np.ndarray, np.ndarray],
+                     microscope_px_m: float = MICROSCOPE_PX_M) -> "ScanPlan":
+        """The same scan moved ``offset_m`` perpendicular to its axis (a C-scan slice)."""
+        u = _unit_or(self.dx_px, np.array([1.0, 0.0]))
+        n = np.array([-u[1], u[0]])
+        x0 = self.x0_px + (offset_m / microscope_px_m) * n
+        v0, dv, clamped = clip_scan(cal.voltage_for(x0), cal.delta_voltage_for(self.dx_px), *limits)
+        return replace(self, x0_px=cal.pixel_for(v0), dx_px=cal.R @ dv, v0=v0, dv=dv, clamped=clamped)
+
+
+def _unit_or(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return v / n if n > 1e-12 and math.isfinite(n) else fallback
+
+
+def clip_scan(v0: np.ndarray, dv: np.ndarray, v_min: np.ndarray, v_max: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Clip the segment v0 + t dv, t in [-1, 1], to the box [v_min, v_max] along its own line.
+
+    Returns (v0', dv', clamped).  When the line misses the box entirely, the centre is clamped
+    into the box and the half-length shrunk until both ends fit.
+    """
+    v0 = np.asarray(v0, dtype=float)
+    dv = np.asarray(dv, dtype=float)
+    lo = np.asarray(v_min, dtype=float)
+    hi = np.asarray(v_max, dtype=float)
+    t_lo, t_hi = -1.0, 1.0
+    feasible = True
+    for i in range(2):
+        if abs(dv[i]) < 1e-15:
+            if v0[i] < lo[i] or v0[i] > hi[i]:
+                feasible = False
+            continue
+        a = (lo[i] - v0[i]) / dv[i]
+        b = (hi[i] - v0[i]) / dv[i]
+        t_lo = max(t_lo, min(a, b))
+        t_hi = min(t_hi, max(a, b))
+    if feasible and t_hi > t_lo:
+        if t_lo == -1.0 and t_hi == 1.0:
+            return v0, dv, False
+        mid, half = 0.5 * (t_lo + t_hi), 0.5 * (t_hi - t_lo)
+        return v0 + mid * dv, half * dv, True
+    c = np.clip(v0, lo, hi)
+    s = 1.0
+    for i in range(2):
+        if abs(dv[i]) > 1e-15:
+            s = min(s, min(hi[i] - c[i], c[i] - lo[i]) / abs(dv[i]))
+    return c, max(s, 0.0) * dv, True
+
+
+class ScanPlanner:
+    """Turns detections into scan plans; call ``update`` per detection and ``plan`` per B-scan."""
+
+    def __init__(self, cal: GalvoCalibration, v_min: np.ndarray, v_max: np.ndarray,
+                 config: PlannerConfig = PlannerConfig()) -> None:
+        if config.mode not in ("track", "fixed"):
+            raise ValueError(f"planner mode must be 'track' or 'fixed', not {config.mode!r}")
+        self.cal = cal
+        self.v_min = np.asarray(v_min, dtype=float)
+        self.v_max = np.asarray(v_max, dtype=float)
+        self.config = config
+        self._axis: np.ndarray | None = None  # smoothed unit axis (base -> tip)
+        self._last_good: Detection | None = None
+        self._good: ScanPlan | None = None
+        self.n_updates = 0
+        self.n_rejected = 0
+        if config.mode == "fixed" and config.fixed_center_px is not None:
+            a = config.fixed_angle_rad
+            self._good = self._make(np.asarray(config.fixed_center_px, float), np.array([math.cos(a), math.sin(a)]),
+                                    tracking=False, stale=False, det=None, centre_is_tip=False, reason="fixed scan")
+        self._initial = self._make(np.asarray(config.default_center_px, float),
+                                   np.array([math.cos(config.default_angle_rad), math.sin(config.default_angle_rad)]),
+                                   tracking=False, stale=False, det=None, centre_is_tip=False,
+                                   reason="no detection yet")
+
+    @property
+    def limits(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.v_min, self.v_max
+
+    def _make(self, point_px: np.ndarray, axis: np.ndarray, *, tracking: bool, stale: bool,
+              det: Detection | None, centre_is_tip: bool, reason: str) -> ScanPlan:
+        half = 0.5 * self.config.scan_length_px
+        centre = point_px + self.config.center_offset * 2.0 * half * axis if centre_is_tip else point_px
+        dx = half * axis
+        v0, dv, clamped = clip_scan(self.cal.voltage_for(centre), self.cal.delta_voltage_for(dx),
+                                    self.v_min, self.v_max)
+        if clamped:
+            centre, dx = self.cal.pixel_for(v0), self.cal.R @ dv
+        return ScanPlan(
+            x0_px=centre, dx_px=dx, v0=v0, dv=dv, tracking=tracking, stale=stale, clamped=clamped,
+            detection_seq=det.seq if det else -1, detection_time=det.time if det else math.nan,
+            tip_px=np.asarray(det.tip_px, float) if det else np.full(2, np.nan), reason=reason,
+        )
+
+    def _usable(self, det: Detection) -> str:
+        if not det.visible:
+            return "tool not visible"
+        if not (det.confidence >= self.config.min_confidence):
+            return f"low confidence {det.confidence:.2f}"
+        if not (np.isfinite(det.tip_px).all() and np.isfinite(det.base_px).all()):
+            return "non-finite detection"
+        return ""
+
+    def update(self, det: Detection) -> ScanPlan:
+        """Take a detection into account and return the plan to scan from now on."""
+        why = self._usable(det)
+        if why:
+            self.n_rejected += 1
+            return self._held(why)
+        if self.config.mode == "fixed" and self._good is not None:
+            return self._good
+        tip = np.asarray(det.tip_px, dtype=float)
+        d = tip - np.asarray(det.base_px, dtype=float)
+        length = float(np.linalg.norm(d))
+        fresh_start = self._last_good is None or (det.time - self._last_good.time) > self.config.detection_timeout_s
+        if length >= self.config.min_axis_px:
+            raw = d / length
+            if self._axis is None or fresh_start or self.config.angle_tau_s <= 0.0:
+                self._axis = raw
+            else:
+                dt = max(det.time - self._last_good.time, 0.0)  # type: ignore[union-attr]
+                alpha = 1.0 - math.exp(-dt / self.config.angle_tau_s)
+                blended = (1.0 - alpha) * self._axis + alpha * raw
+                self._axis = _unit_or(blended, raw)
+        elif self._axis is None:
+            self.n_rejected += 1
+            return self._held(f"tip and base only {length:.1f} px apart")
+        self._last_good = det
+        self.n_updates += 1
+        fixed = self.config.mode == "fixed"
+        self._good = self._make(tip, self._axis, tracking=not fixed, stale=False, det=det, centre_is_tip=True,
+                                reason="fixed scan" if fixed else "tracking")
+        return self._good
+
+    def _held(self, reason: str) -> ScanPlan:
+        if self._good is None:
+            return replace(self._initial, reason=f"{self._initial.reason} ({reason})")
+        if self.config.mode == "fixed":
+            return self._good
+        self._good = replace(self._good, tracking=False, stale=True, reason=f"held: {reason}")
+        return self._good
+
+    def plan(self, now: float) -> ScanPlan:
+        """The scan to use for a B-scan starting at ``now`` (receiver clock)."""
+        if self._good is None:
+            return self._initial
+        if self.config.mode == "fixed":
+            return self._good
+        if self._good.tracking and self._last_good is not None \
+                and now - self._last_good.time > self.config.detection_timeout_s:
+            self._good = replace(self._good, tracking=False, stale=True,
+                                 reason=f"held: no detection for {now - self._last_good.time:.2f} s")
+        return self._good
+
+
+def geometry_for(cal: GalvoCalibration | None, v0: np.ndarray, dv: np.ndarray, *, n_alines: int, n_depth: int,
+                 aline_spacing_m: float, depth_spacing_m: float, start_time: float, end_time: float,
+                 tracking: bool, stale: bool, slice_offset_m: float = 0.0) -> ScanGeometry:
+    """ScanGeometry of a B-scan acquired with voltages (v0, dv); the image line follows from the
+    calibration (X0 = R V0 + T, ΔX = R ΔV).  Without a calibration the image line is unknown and
+    ``x0_px`` / ``dx_px`` are zero."""
+    v0 = np.asarray(v0, dtype=float)
+    dv = np.asarray(dv, dtype=float)
+    if cal is None:
+        x0, dx = np.zeros(2), np.zeros(2)
+    else:
+        x0, dx = cal.pixel_for(v0), cal.R @ dv
+    return ScanGeometry(
+        x0_px=x0, dx_px=dx, v0=v0.copy(), dv=dv.copy(), aline_spacing_m=float(aline_spacing_m),
+        depth_spacing_m=float(depth_spacing_m), n_alines=int(n_alines), n_depth=int(n_depth),
+        start_time=float(start_time), end_time=float(end_time), tracking=bool(tracking), stale=bool(stale),
+        slice_offset_m=float(slice_offset_m),
+    )

@@ -1,0 +1,163 @@
+"""Parameters of the robot logic, with the paper's values as defaults.
+
+Plain frozen dataclasses (no I/O): the service shell builds them from its pydantic settings and
+the simulation from its campaign files.  SI units throughout; the few pixel quantities carry
+``px`` in their names.  Paper values: Broyden step ``beta = 0.5``, Jacobian updates only after
+more than 8 px of tip motion in the image and 20 µm of robot motion, realignment above 1 px of
+pixel error, a 30 µm safety offset above the ILM.  The rest are this project's choices, tuned on
+the kinematic plant in ``simplant`` (50 Hz, horizon 20, Clarabel).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class ServoSettings:
+    """2D visual servoing with an online (Broyden) image Jacobian."""
+
+    beta: float = 0.5  # Broyden step size (paper)
+    update_min_px: float = 8.0  # update only after more tip motion in the image than this (paper)
+    update_min_m: float = 20e-6  # ... and more robot XY motion than this (paper)
+    # Initial image Jacobian (px per m of tool-tip XY motion): any non-singular matrix (paper).
+    j0_px_per_m: tuple[tuple[float, float], tuple[float, float]] = ((1.0, 0.0), (0.0, 1.0))
+    servo_gain: float = 0.8  # fraction of the estimated correction taken per waypoint update
+    max_step_m: float = 300e-6  # longest XY waypoint step (bounds exploration with a poor Jacobian)
+    max_condition: float = 1e9  # a Broyden update that leaves the Jacobian worse than this is refused
+
+
+@dataclass(frozen=True)
+class NavigationSettings:
+    """Navigation above the retina: align in XY, lower along -Z in steps, repeat."""
+
+    align_px: float = 1.0  # aligned when the microscope pixel error is at most this (paper)
+    realign_px: float = 1.0  # while lowering, realign when the error exceeds this (paper)
+    hover_m: float = 30e-6  # stop this far above the ILM point below the tip (paper)
+    depth_tol_m: float = 5e-6  # accepted error on the hover distance
+    lower_step_m: float = 100e-6  # largest single lowering step along -Z
+    reach_tol_m: float = 3e-6  # a waypoint counts as reached within this distance ...
+    settle_speed_m_s: float = 20e-6  # ... and below this tip speed
+
+
+@dataclass(frozen=True)
+class InsertionSettings:
+    goal_axis_tol_m: float = 30e-6  # a B-scan goal must lie this close to the needle's axis
+    reach_tol_m: float = 3e-6  # insertion counts as done within this distance of the end point
+    retract_clearance_m: float = 500e-6  # retract this much beyond the insertion start point
+    min_retract_m: float = 500e-6  # shortest retraction when nothing was inserted
+
+
+@dataclass(frozen=True)
+class PerceptionSettings:
+    """When the workflow trusts detections; below this it pauses and asks the operator."""
+
+    min_confidence: float = 0.5
+    detection_stale_s: float = 0.5  # microscope detections older than this are 'lost'
+    bscan_stale_s: float = 0.5  # B-scan perceptions older than this are 'lost'
+
+
+@dataclass(frozen=True)
+class WorkflowSettings:
+    navigation: NavigationSettings = field(default_factory=NavigationSettings)
+    insertion: InsertionSettings = field(default_factory=InsertionSettings)
+    perception: PerceptionSettings = field(default_factory=PerceptionSettings)
+    servo: ServoSettings = field(default_factory=ServoSettings)
+    auto_start: bool = False  # start a phase as soon as its goal is accepted (no 'start' needed)
+    history_s: float = 2.0  # robot pose history kept to pair detections with the pose at capture
+    microscope_size_px: tuple[int, int] = (640, 480)  # (width, height) until a detection says
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    """Linear time-varying MPC over the tool-tip pose (see ``mpc`` for the formulation)."""
+
+    rate_hz: float = 50.0
+    horizon: int = 20
+    # Tool-frame bounds (tool x, y lateral; z along the tool axis).
+    v_lateral_max_m_s: float = 1.0e-3
+    v_axial_max_m_s: float = 1.0e-3
+    insert_speed_m_s: float = 0.25e-3  # axial bound while inserting or retracting
+    w_max_rad_s: float = 0.15
+    a_max_m_s2: float = 5e-3
+    alpha_max_rad_s2: float = 0.5
+    rcm_contraction: float = 0.7  # RCM error at step k is constrained to contraction**k times now
+    line_contraction: float = 0.7  # same for the tip's distance from the insertion line
+    # Cost weights, in the QP's internal units (mm, mm/s, rad, rad/s).
+    w_position: float = 50.0
+    w_terminal: float = 500.0
+    w_direction: float = 10.0  # used only without an RCM (then nothing else fixes the direction)
+    w_v: float = 0.05
+    w_w: float = 1.0
+    w_dv: float = 5.0
+    w_dw: float = 20.0
+    w_slack_linear: float = 1e4
+    w_slack_quadratic: float = 1e6
+    delay_steps: int = 1  # commands in flight before the next one takes effect
+    max_fallback_steps: int = 3  # shifted previous plan used this many cycles, then stop
+    solve_time_limit_s: float | None = None  # Clarabel time limit (real-time shells set ~0.8/rate)
+    static_regularization: float = 1e-7
+    max_iter: int = 60
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+@dataclass(frozen=True)
+class SupervisorSettings:
+    """Independent safety limits, checked every control cycle."""
+
+    rate_hz: float = 50.0
+    qd_max: tuple[float, ...] | None = None  # None: the robot model's qd_max
+    qdd_max: tuple[float, ...] = (0.02, 0.02, 0.02, 1.0, 1.0)  # m/s^2, rad/s^2
+    tip_speed_max_m_s: float = 2e-3
+    rcm_error_max_m: float = 50e-6
+    rpe_margin_m: float = 10e-6  # the tip must stay at least this far above the RPE
+    goal_margin_m: float = 30e-6  # ... and never more than this below the subretinal goal
+    ilm_margin_m: float = 5e-6  # ... and this far above the ILM while not inserting
+    beam_direction: tuple[float, float, float] = (0.0, 0.0, -1.0)  # OCT depth axis, robot frame
+    deeper_speed_eps_m_s: float = 1e-6  # slower than this along the beam is 'not deeper'
+    detection_stale_s: float = 0.5
+    bscan_stale_s: float = 0.5
+    command_timeout_s: float = 0.1
+    robot_state_timeout_s: float = 0.1
+    max_fallback_steps: int = 3  # plans older than this many cycles stop the robot
+    history_s: float = 2.0
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+@dataclass(frozen=True)
+class AssistSettings:
+    """The robot-assisted (cooperative, steady-hand) baseline with a simulated operator."""
+
+    tremor_amplitude_m: float = 180e-6  # freehand physiological tremor amplitude (paper's ~180 µm)
+    tremor_freqs_hz: tuple[float, ...] = (8.0, 9.7, 11.3)
+    drift_amplitude_m: float = 40e-6  # slow involuntary drift (< 1 Hz)
+    drift_freqs_hz: tuple[float, ...] = (0.31, 0.57, 0.83)
+    contact_stiffness_n_m: float = 250.0  # hand-handle coupling
+    admittance_m_s_n: float = 0.02  # robot velocity per handle force at full pedal
+    pedal_gain: float = 1.0  # foot pedal, 0..1, scales the admittance
+    reaction_time_s: float = 0.18
+    human_gain_1_s: float = 2.0  # proportional gain of the operator's visual correction
+    human_max_speed_m_s: float = 0.8e-3
+    perception_noise_px: float = 1.0  # operator's tip-localisation noise in either view
+    accept_px: float = 3.0  # operator stops correcting XY below this error
+    accept_depth_m: float = 10e-6  # ... and depth below this error
+    image_rotation_error_rad: float = 0.15  # operator's mental image-to-robot mapping error
+    image_scale_px_per_m: float = 1.0 / 13.6e-6  # operator's belief of the microscope scale
+    axis_error_rad: float = 0.03  # operator's pushing direction error during insertion
+    rcm_gain_1_s: float = 5.0  # virtual RCM correction of the cooperative controller
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class RobotSettings:
+    """Everything the robot logic needs, in one object."""
+
+    workflow: WorkflowSettings = field(default_factory=WorkflowSettings)
+    mpc: MPCSettings = field(default_factory=MPCSettings)
+    supervisor: SupervisorSettings = field(default_factory=SupervisorSettings)
+    assist: AssistSettings = field(default_factory=AssistSettings)

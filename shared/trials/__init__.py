@@ -1,0 +1,1 @@
+"""The paper's experiment on the twin: trial harness, operator script, metrics, campaign, report."""

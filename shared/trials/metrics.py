@@ -1,0 +1,101 @@
+"""The paper's evaluation metrics, as it defines them (Section "Experiments"), with its factors.
+
+Pixel errors are converted with the paper's Table I: 13.6 µm/px in the microscope image,
+2.6 µm/px along the B-scan height, 5.3 µm/px along its width, 13.6 µm between B-scan slices.
+Every function is pure and takes pixel quantities as the paper does; outputs are in µm (named so).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+MICROSCOPE_UM_PER_PX = 13.6
+BSCAN_HEIGHT_UM_PER_PX = 2.6
+BSCAN_WIDTH_UM_PER_PX = 5.3
+SLICE_UM = 13.6
+
+
+def nav_error_2d_um(goal_px: np.ndarray, true_tip_px: np.ndarray) -> float:
+    """||i_g_ILM - i*_tt_RGB||_2 in the microscope view."""
+    return float(np.linalg.norm(np.asarray(goal_px, float) - np.asarray(true_tip_px, float)) * MICROSCOPE_UM_PER_PX)
+
+
+def depth_error_um(ilm_row_below_tip: float, true_tip_row: float, standoff_um: float = 0.0) -> float:
+    """|S i_ILM - S i*_tt_OCT| along the B-scan height.
+
+    ``standoff_um`` is the safety offset above the ILM that the navigation targets (30 µm in the
+    paper's workflow); with 0 this is exactly the paper's formula against the ILM itself.
+    """
+    target_row = ilm_row_below_tip - standoff_um / BSCAN_HEIGHT_UM_PER_PX
+    return float(abs(target_row - true_tip_row) * BSCAN_HEIGHT_UM_PER_PX)
+
+
+def l2_nav_error_um(nav_2d_um: float, depth_um: float) -> float:
+    return float(np.hypot(nav_2d_um, depth_um))
+
+
+def insertion_error_um(goal_px: np.ndarray, gt_slice: float, true_tip_px: np.ndarray, actual_slice: float) -> float:
+    """||[i_g_subretina, gt_slice] - [i*_tt_OCT, actual_slice]||_2 over (width, height, slice) voxels."""
+    d = np.array([
+        (goal_px[0] - true_tip_px[0]) * BSCAN_WIDTH_UM_PER_PX,
+        (goal_px[1] - true_tip_px[1]) * BSCAN_HEIGHT_UM_PER_PX,
+        (gt_slice - actual_slice) * SLICE_UM,
+    ])
+    return float(np.linalg.norm(d))
+
+
+def insertion_depth_error_um(goal_row: float, true_tip_row: float) -> float:
+    return float(abs(goal_row - true_tip_row) * BSCAN_HEIGHT_UM_PER_PX)
+
+
+def rcm_errors_um(tips_m: np.ndarray, needle_dirs: np.ndarray, p_rcm_m: np.ndarray) -> np.ndarray:
+    """Distance (µm) from the sclera entry point to the needle axis at each sample."""
+    tips = np.asarray(tips_m, float).reshape(-1, 3)
+    d = np.asarray(needle_dirs, float).reshape(-1, 3)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    r = np.asarray(p_rcm_m, float)[None, :] - tips
+    perp = r - np.sum(r * d, axis=1, keepdims=True) * d
+    return np.linalg.norm(perp, axis=1) * 1e6
+
+
+def ade_fde_um(executed_m: np.ndarray, start_m: np.ndarray, axis: np.ndarray, distance_m: float) -> tuple[float, float]:
+    """Average and final displacement of an executed insertion from the intended straight one.
+
+    The intended trajectory runs from ``start_m`` along ``axis`` for ``distance_m``; both are
+    sampled at the same number of points, evenly in progress, and compared point by point.
+    """
+    ex = np.asarray(executed_m, float).reshape(-1, 3)
+    if len(ex) < 2:
+        raise ValueError("an insertion trajectory needs at least two samples")
+    a = np.asarray(axis, float)
+    a = a / np.linalg.norm(a)
+    s = np.linspace(0.0, distance_m, len(ex))
+    ideal = np.asarray(start_m, float)[None, :] + s[:, None] * a[None, :]
+    err = np.linalg.norm(ex - ideal, axis=1) * 1e6
+    return float(err.mean()), float(err[-1])
+
+
+@dataclass
+class TTest:
+    t: float
+    p: float
+    n_a: int
+    n_b: int
+
+
+def two_sided_ttest(a: list[float] | np.ndarray, b: list[float] | np.ndarray) -> TTest:
+    """Two-sided t-test of two independent samples (Welch's, not assuming equal variances)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if len(a) < 2 or len(b) < 2:
+        return TTest(float("nan"), float("nan"), len(a), len(b))
+    r = stats.ttest_ind(a, b, equal_var=False)
+    return TTest(float(r.statistic), float(r.pvalue), len(a), len(b))
+
+
+def mean_std(x: list[float] | np.ndarray) -> tuple[float, float]:
+    x = np.asarray([v for v in x if np.isfinite(v)], float)
+    if len(x) == 0:
+        return float("nan"), float("nan")
+    return float(x.mean()), float(x.std(ddof=1)) if len(x) > 1 else 0.0

@@ -1,0 +1,61 @@
+"""Each metric against a hand-worked example."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from shared.trials import metrics as mt
+
+
+def test_nav_error_2d():
+    # 3-4-5 triangle in pixels -> 5 px * 13.6 µm/px
+    assert mt.nav_error_2d_um([100, 100], [103, 104]) == pytest.approx(68.0)
+
+
+def test_depth_error_and_standoff():
+    # ILM at row 500, tip at row 490: 10 px * 2.6 = 26 µm from the ILM
+    assert mt.depth_error_um(500, 490) == pytest.approx(26.0)
+    # with a 26 µm standoff the tip is exactly on target
+    assert mt.depth_error_um(500, 490, standoff_um=26.0) == pytest.approx(0.0)
+
+
+def test_l2():
+    assert mt.l2_nav_error_um(3.0, 4.0) == pytest.approx(5.0)
+
+
+def test_insertion_error_voxels():
+    # 1 px wide (5.3), 2 px high (5.2), 1 slice (13.6)
+    e = mt.insertion_error_um([10, 20], 5, [11, 22], 6)
+    assert e == pytest.approx(math.sqrt(5.3**2 + 5.2**2 + 13.6**2))
+    assert mt.insertion_depth_error_um(20, 22) == pytest.approx(5.2)
+
+
+def test_rcm_error():
+    tips = np.array([[0, 0, 0], [0, 0, 0]], float)
+    dirs = np.array([[1, 0, 0], [0, 1, 0]], float)
+    p = np.array([1e-3, 2e-6, 0])
+    # first: needle along x passes 2 µm from p; second: along y, p is 1 mm off the axis
+    assert np.allclose(mt.rcm_errors_um(tips, dirs, p), [2.0, 1000.0], atol=1e-6)
+
+
+def test_ade_fde():
+    axis = np.array([0, 0, -1.0])
+    start = np.zeros(3)
+    ideal = np.array([[0, 0, 0], [0, 0, -1e-4], [0, 0, -2e-4]])
+    assert mt.ade_fde_um(ideal, start, axis, 2e-4) == pytest.approx((0.0, 0.0), abs=1e-9)
+    off = ideal + np.array([3e-6, 0, 0])  # 3 µm lateral everywhere
+    assert mt.ade_fde_um(off, start, axis, 2e-4) == pytest.approx((3.0, 3.0))
+    with pytest.raises(ValueError):
+        mt.ade_fde_um(ideal[:1], start, axis, 1e-4)
+
+
+def test_ttest_distinguishes_and_handles_tiny_samples():
+    rng = np.random.default_rng(0)
+    a = rng.normal(20, 6, 30)
+    b = rng.normal(59, 19, 10)
+    r = mt.two_sided_ttest(a, b)
+    assert r.p < 1e-4 and r.t < 0
+    assert math.isnan(mt.two_sided_ttest([1.0], [2.0, 3.0]).p)
+    assert mt.mean_std([1.0, 3.0, float("nan")]) == pytest.approx((2.0, math.sqrt(2)))
