@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import sys
@@ -237,7 +238,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--val", default=None, help="held-out shards directory (twin's test eyes); "
                                                 "default: last 10%% of --data")
     p.add_argument("--epochs", type=int, default=10)
-    p.add_argument("--max-minutes", type=float, default=None, help="stop after the epoch that passes this")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="training time budget: stop (and evaluate) once it is spent, even mid-epoch")
+    p.add_argument("--schedule", choices=["cosine", "constant"], default="cosine",
+                   help="learning rate: cosine from --lr down to 5%% over the run (epochs or time budget), "
+                        "or constant")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="models", help="where <net>.pt and its card go")
     p.add_argument("--ckpt-dir", default=None, help="default runs/<net>")
@@ -307,7 +312,18 @@ def main_train(argv: list[str]) -> int:
         bar = tqdm(range(n_batches), desc=f"{a.net} epoch {epoch + 1}/{a.epochs}", disable=a.no_progress,
                    file=sys.stdout, mininterval=5.0)
         run_loss = 0.0
+        out_of_time = False
         for bi in bar:
+            progress = (epoch * n_batches + bi) / max(a.epochs * n_batches, 1)
+            if a.max_minutes is not None:
+                t_frac = (time.perf_counter() - t0) / (60 * a.max_minutes)
+                if t_frac >= 1.0:
+                    out_of_time = True
+                    break
+                progress = max(progress, t_frac)
+            if a.schedule == "cosine":
+                for group in opt.param_groups:
+                    group["lr"] = a.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
             idx = np.sort(order[bi * a.batch_size:(bi + 1) * a.batch_size])
             batch = _flip(train, idx, rng.random(len(idx)) < 0.5)
             x = _to_input(_augment(batch["images"], rng), device, channels_last)
@@ -339,8 +355,8 @@ def main_train(argv: list[str]) -> int:
             torch.save(model.state_dict(), best_path)
         torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "epoch": epoch + 1, "steps": steps,
                     "history": history, "best": best, "elapsed": elapsed}, ckpt_path)
-        if a.max_minutes is not None and elapsed / 60 > a.max_minutes:
-            print(f"stopping after epoch {epoch + 1}: {elapsed / 60:.1f} min > --max-minutes {a.max_minutes}")
+        if out_of_time:
+            print(f"stopping in epoch {epoch + 1}: the --max-minutes {a.max_minutes} budget is spent", flush=True)
             break
     total = time.perf_counter() - t0
     assert best is not None
@@ -359,7 +375,8 @@ def main_train(argv: list[str]) -> int:
         "scale": a.scale, "sha256": sha256_file(w_path), "size_bytes": os.path.getsize(w_path),
         "train_data": _describe(train, a.data), "val_data": _describe(val, a.val or f"{a.data} (last 10%)"),
         "epochs_run": len(history), "steps": steps, "best_epoch": best["epoch"], "batch_size": a.batch_size,
-        "lr": a.lr, "seed": a.seed, "sigma_net_px": a.sigma, "spacing_weight": a.spacing_weight,
+        "lr": a.lr, "lr_schedule": a.schedule, "max_minutes": a.max_minutes, "seed": a.seed,
+        "sigma_net_px": a.sigma, "spacing_weight": a.spacing_weight,
         "train_precision": str(amp or "fp32"), "train_seconds": round(total, 1),
         "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, {device}",
         "conf_threshold": CONF_THRESHOLD, "heldout_metrics": best["metrics"], "history": history,

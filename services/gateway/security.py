@@ -1,0 +1,80 @@
+"""Who may command: the operator token, origin checks, and loopback host pinning.
+
+* Bound to loopback (the default), requests must name a loopback host (this defeats DNS
+  rebinding, where a foreign page resolves its own name to 127.0.0.1).
+* Bound elsewhere (or with ``require_token``), commands that can move the robot need the operator
+  token in ``X-Operator-Token`` or ``Authorization: Bearer``; viewers without it still see.
+* A browser's ``Origin`` must be the gateway's own (or listed in ``allowed_origins``), for
+  commands and for every WebSocket; off loopback a WebSocket without an Origin is refused.
+* The e-stop needs neither token nor origin: stopping is always allowed.
+"""
+from __future__ import annotations
+
+import hmac
+from typing import Mapping
+from urllib.parse import urlsplit
+
+from fastapi import HTTPException, Request
+
+from .settings import GatewaySettings, is_loopback
+
+
+def host_name(host_header: str) -> str:
+    """The host part of a Host header (``[::1]:8000`` -> ``::1``)."""
+    h = host_header.strip()
+    if h.startswith("["):
+        return h[1:h.find("]")] if "]" in h else h[1:]
+    return h.rsplit(":", 1)[0] if h.count(":") == 1 else h
+
+
+def host_allowed(settings: GatewaySettings, host_header: str | None) -> bool:
+    if not is_loopback(settings.host):
+        return True
+    return bool(host_header) and is_loopback(host_name(host_header or ""))
+
+
+def origin_allowed(settings: GatewaySettings, origin: str | None, host_header: str | None) -> bool:
+    """Same origin as the page (Origin's host:port equals the Host header) or explicitly allowed."""
+    if origin is None:
+        return True
+    o = origin.rstrip("/")
+    if "*" in settings.allowed_origins or o in settings.allowed_origins:
+        return True
+    parts = urlsplit(o)
+    if parts.scheme not in ("http", "https") or not parts.netloc:
+        return False
+    return bool(host_header) and parts.netloc.lower() == host_header.strip().lower()
+
+
+def ws_origin_allowed(settings: GatewaySettings, headers: Mapping[str, str]) -> bool:
+    origin = headers.get("origin")
+    if origin is None:
+        return is_loopback(settings.host)  # non-browser clients only on loopback
+    return origin_allowed(settings, origin, headers.get("host"))
+
+
+def presented_token(headers: Mapping[str, str]) -> str | None:
+    tok = headers.get("x-operator-token")
+    if tok:
+        return tok.strip()
+    auth = headers.get("authorization", "")
+    if auth.lower().startswith("bearer "):
+        return auth[7:].strip()
+    return None
+
+
+def token_ok(expected: str | None, presented: str | None) -> bool:
+    if expected is None:
+        return False
+    return presented is not None and hmac.compare_digest(presented.encode(), expected.encode())
+
+
+def require_operator(request: Request) -> None:
+    """FastAPI dependency for commands: origin check, then the token where required."""
+    settings: GatewaySettings = request.app.state.settings
+    if not origin_allowed(settings, request.headers.get("origin"), request.headers.get("host")):
+        raise HTTPException(403, "commands from this origin are not allowed")
+    if not settings.auth_required:
+        return
+    if not token_ok(request.app.state.token, presented_token(request.headers)):
+        raise HTTPException(401, "operator token required: viewers can watch but not command")

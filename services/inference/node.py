@@ -1,0 +1,90 @@
+"""The inference node: latest camera frame -> tool detection, latest B-scan -> tool + layers.
+
+No threads and no device I/O: each ``process_*`` call takes the newest input (latest-only, so a
+slow network never builds a backlog), runs the engine and publishes the result with the input's
+header stamps carried forward plus ``inference:<net>:start``/``done`` stamps.  The Zenoh service
+runs the two calls in two loops; the lockstep runtime calls them on its simulated clock.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from shared import messages as m
+from shared import topics as tp
+from shared.bus import BaseBus, RateMeter
+
+
+class Engine(Protocol):
+    def detect_microscope(self, image: np.ndarray) -> Any: ...
+
+    def process_bscan(self, bscan: np.ndarray) -> tuple[Any, Any]: ...
+
+
+@dataclass
+class InferenceConfig:
+    min_confidence: float = 0.3  # below this a keypoint is reported as not visible
+    model_version: str = ""
+
+
+def _inside(px: tuple[float, float], width: int, height: int) -> bool:
+    return bool(np.isfinite(px).all() and 0 <= px[0] < width and 0 <= px[1] < height)
+
+
+class InferenceNode:
+    def __init__(self, bus: BaseBus, engine: Engine, config: InferenceConfig | None = None) -> None:
+        self.bus = bus
+        self.engine = engine
+        self.config = config or InferenceConfig()
+        self.frames = bus.subscribe(tp.CAMERA_FRAME)
+        self.bscans = bus.subscribe(tp.BSCAN)
+        self.tool_pub = bus.publisher(tp.TOOL_DETECTION)
+        self.bscan_pub = bus.publisher(tp.BSCAN_PERCEPTION)
+        self.rates = {"microscope": RateMeter(), "bscan": RateMeter()}
+        self._seq = {"microscope": 0, "bscan": 0}
+
+    def process_frame(self, timeout: float | None = None) -> bool:
+        frame = self.frames.recv(timeout)
+        if frame is None:
+            return False
+        clock = self.bus.clock
+        header = frame.header.derived("inference", frame.header.seq)
+        header.stamp("inference:microscope:start", clock.now())
+        kp = self.engine.detect_microscope(frame.image)
+        header.stamp("inference:microscope:done", clock.now())
+        h, w = frame.image.shape[:2]
+        visible = kp.confidence >= self.config.min_confidence and _inside(kp.tip_px, w, h)
+        self.tool_pub.put(m.ToolDetection(
+            header=header, tip_px=np.array(kp.tip_px), base_px=np.array(kp.base_px), confidence=float(kp.confidence),
+            visible=bool(visible), frame_seq=frame.header.seq, image_width=w, image_height=h,
+            model_version=self.config.model_version))
+        self.rates["microscope"].tick()
+        return True
+
+    def process_bscan(self, timeout: float | None = None) -> bool:
+        bscan = self.bscans.recv(timeout)
+        if bscan is None:
+            return False
+        clock = self.bus.clock
+        header = bscan.header.derived("inference", bscan.header.seq)
+        header.stamp("inference:bscan:start", clock.now())
+        kp, layers = self.engine.process_bscan(bscan.image)
+        header.stamp("inference:bscan:done", clock.now())
+        rows, cols = bscan.image.shape
+        visible = kp.confidence >= self.config.min_confidence and _inside(kp.tip_px, cols, rows)
+        valid = np.asarray(layers.valid, bool) & np.isfinite(layers.ilm_row) & np.isfinite(layers.rpe_row)
+        # Physically impossible layers (RPE above ILM, outside the image) are never reported valid.
+        valid &= (layers.rpe_row > layers.ilm_row) & (layers.ilm_row >= 0) & (layers.rpe_row < rows)
+        self.bscan_pub.put(m.BScanPerception(
+            header=header, tip_px=np.array(kp.tip_px), base_px=np.array(kp.base_px),
+            tool_confidence=float(kp.confidence), tool_visible=bool(visible),
+            ilm_row=np.asarray(layers.ilm_row, np.float32), rpe_row=np.asarray(layers.rpe_row, np.float32),
+            layer_valid=valid, geometry=bscan.geometry, bscan_seq=bscan.header.seq,
+            model_version=self.config.model_version))
+        self.rates["bscan"].tick()
+        return True
+
+    def rate_info(self) -> dict[str, str]:
+        return {f"rate.{k}_hz": f"{r.hz():.1f}" for k, r in self.rates.items()}

@@ -1,0 +1,72 @@
+"""The inference service (the paper's GPU workstation): thin Zenoh shell around ``InferenceNode``.
+
+Two loops, one per input kind, each taking the latest message only.  Missing or corrupt weights
+stop start-up with a message naming the file and the command that retrains it.  Optionally hosts
+the microscope camera (``camera_enabled``), as in the paper's wiring.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+from typing import Any
+
+from pydantic import Field
+
+from shared.bus import ZenohBus
+from shared.service import run_service
+from shared.settings import DeviceSettings, ServiceSettings
+
+log = logging.getLogger(__name__)
+
+
+class InferenceSettings(ServiceSettings):
+    device: str = "auto"  # auto | cuda | cpu
+    precision: str = "auto"  # auto | fp32 | bf16 | fp16 | measure
+    threads: int | None = Field(None, ge=1, le=256)
+    fused: bool = False  # one B-scan network for keypoints and layers instead of two
+    models_dir: str | None = None
+    min_confidence: float = Field(0.3, ge=0.0, le=1.0)
+    camera_enabled: bool = False  # host the microscope camera here instead of on the OCT host
+    camera: DeviceSettings = Field(default_factory=DeviceSettings)
+
+
+class InferenceService:
+    def __init__(self, bus: ZenohBus, settings: InferenceSettings) -> None:
+        from services.inference.engine import DEFAULT_MODELS_DIR, PerceptionEngine
+        from services.inference.node import InferenceConfig, InferenceNode
+
+        self.bus = bus
+        engine = PerceptionEngine(settings.models_dir or DEFAULT_MODELS_DIR, settings.device, settings.precision,
+                                  settings.threads, settings.fused)
+        version = getattr(engine, "version", "") or ("fused" if settings.fused else "three-nets")
+        self.node = InferenceNode(bus, engine, InferenceConfig(settings.min_confidence, str(version)))
+        bus.info["backend"] = str(getattr(engine, "backend", ""))
+        self.camera: Any = None
+        if settings.camera_enabled:
+            from services.oct.camera import CameraNode
+
+            self.camera = CameraNode.from_settings(bus, settings)
+
+    def _loop(self, fn: Any, stop: threading.Event) -> None:
+        while not stop.is_set():
+            try:
+                fn(timeout=0.1)
+            except Exception:
+                log.exception("inference step failed")
+                stop.wait(0.1)
+            self.bus.info.update(self.node.rate_info())
+
+    def run(self, stop: threading.Event) -> None:
+        threads = [threading.Thread(target=self._loop, args=(f, stop), daemon=True, name=n)
+                   for n, f in (("microscope", self.node.process_frame), ("bscan", self.node.process_bscan))]
+        if self.camera is not None:
+            threads.append(threading.Thread(target=self.camera.run, args=(stop,), daemon=True, name="camera"))
+        for t in threads:
+            t.start()
+        stop.wait()
+        for t in threads:
+            t.join(timeout=2.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service("inference", InferenceSettings, InferenceService, argv)

@@ -1,0 +1,101 @@
+"""Settings of the OCT service and of the camera node (which the inference service may host instead).
+
+Environment examples: ``EYESURG_CAMERA_ENABLED=false`` (the camera runs on the GPU host),
+``EYESURG_SCANNER__TYPE=mylab_oct``, ``EYESURG_CALIBRATION__PATH=/var/lib/eyesurg/galvo.json``,
+``EYESURG_PLANNER__CENTER_OFFSET=0.3``.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from services.oct.calibration import FitLimits
+from services.oct.scan_planner import DEFAULT_SCAN_LENGTH_M, MICROSCOPE_PX_M, PlannerConfig
+from shared.settings import DeviceSettings, ServiceSettings
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+class CameraSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    device: DeviceSettings = Field(default_factory=DeviceSettings)
+    preview_hz: float = Field(12.0, gt=0, le=60)
+    jpeg_quality: int = Field(80, ge=10, le=100)
+    preview_max_width: int = Field(640, ge=64)
+
+
+class ScannerSettings(DeviceSettings):
+    n_alines: int = Field(512, ge=16, le=8192)
+    bscan_preview_hz: float = Field(12.0, gt=0, le=60)
+    jpeg_quality: int = Field(75, ge=10, le=100)
+    fixed_scan_dv: tuple[float, float] = (1.4, 0.0)  # V, the scan used while there is no calibration
+
+
+class CalibrationSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    path: str = ""  # default: calibration/galvo_<rig>.json under the repository
+    max_age_s: float = Field(7 * 24 * 3600.0, gt=0)
+    publish_period_s: float = Field(1.0, gt=0, le=60)
+    # "sim": calibrate at start when the scanner is the twin's and no usable calibration exists.
+    auto_calibrate: Literal["never", "sim"] = "sim"
+    grid_v_min: tuple[float, float] = (-2.0, -2.0)
+    grid_v_max: tuple[float, float] = (2.0, 2.0)
+    grid_n: int = Field(5, ge=3, le=25)
+    settle_frames: int = Field(1, ge=0, le=30)  # frames discarded after moving the beam
+    frames_per_point: int = Field(2, ge=1, le=30)  # frames averaged per grid point
+    max_condition: float = Field(1e3, gt=1)
+    max_rms_px: float = Field(1.5, gt=0)
+    max_point_px: float = Field(4.0, gt=0)
+
+    def file_for(self, rig: str) -> Path:
+        return Path(self.path) if self.path else REPO_ROOT / "calibration" / f"galvo_{rig}.json"
+
+    def limits(self) -> FitLimits:
+        return FitLimits(max_condition=self.max_condition, max_rms_px=self.max_rms_px,
+                         max_point_px=self.max_point_px)
+
+
+class PlannerSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    mode: Literal["track", "fixed"] = "track"
+    scan_length_m: float = Field(DEFAULT_SCAN_LENGTH_M, gt=0, le=0.02)
+    microscope_px_m: float = Field(MICROSCOPE_PX_M, gt=0)
+    center_offset: float = Field(0.25, ge=-0.5, le=0.5)
+    angle_tau_s: float = Field(0.08, ge=0, le=5)
+    min_confidence: float = Field(0.5, ge=0, le=1)
+    detection_timeout_s: float = Field(0.3, gt=0, le=10)
+    fixed_center_px: tuple[float, float] | None = None
+    fixed_angle_rad: float = 0.0
+
+    def config(self, image_size: tuple[int, int] = (640, 480)) -> PlannerConfig:
+        return PlannerConfig(
+            scan_length_m=self.scan_length_m, microscope_px_m=self.microscope_px_m,
+            center_offset=self.center_offset, angle_tau_s=self.angle_tau_s, min_confidence=self.min_confidence,
+            detection_timeout_s=self.detection_timeout_s, mode=self.mode, fixed_center_px=self.fixed_center_px,
+            fixed_angle_rad=self.fixed_angle_rad, default_center_px=(image_size[0] / 2.0, image_size[1] / 2.0),
+        )
+
+
+class VolumeSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    interleave: int = Field(1, ge=0, le=16)  # tracking B-scans between two volume slices
+    max_queued: int = Field(4, ge=1, le=64)
+
+
+class OctSettings(ServiceSettings):
+    camera_enabled: bool = True  # false when the camera node runs in the inference service
+    camera: CameraSettings = Field(default_factory=CameraSettings)
+    scanner: ScannerSettings = Field(default_factory=ScannerSettings)
+    calibration: CalibrationSettings = Field(default_factory=CalibrationSettings)
+    planner: PlannerSettings = Field(default_factory=PlannerSettings)
+    volume: VolumeSettings = Field(default_factory=VolumeSettings)
+    sim_extrapolate: bool = True  # twin backends: extrapolate the latest SIM_TRUTH to the render time
+
+    @field_validator("scanner")
+    @classmethod
+    def _dv(cls, v: ScannerSettings) -> ScannerSettings:
+        if not any(abs(x) > 0 for x in v.fixed_scan_dv):
+            raise ValueError("scanner.fixed_scan_dv must not be zero")
+        return v

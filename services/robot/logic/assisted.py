@@ -1,0 +1,205 @@
+"""The robot-assisted baseline: a simulated operator's hand driving the robot in steady-hand mode.
+
+In the paper's robot-assisted mode the surgeon holds the tool handle and the robot moves with a
+velocity proportional to the handle force, the proportion set with a foot pedal (cooperative,
+"steady-hand" control).  This module models both sides so autonomous and robot-assisted trials
+run through the same supervisor and are scored on the same metrics:
+
+* ``PhysiologicalTremor``: a deterministic 3D hand tremor (sum of sinusoids in the 8-12 Hz band,
+  amplitude ~180 µm freehand: ``amplitude = sqrt(2) x RMS`` per axis) plus slow drift.
+* ``CooperativeController``: the robot's admittance law ``v = pedal * admittance * F`` with the
+  needle pivoting about the sclera point (a virtual RCM), mapped to joint velocities.
+* ``SimulatedOperator``: the human.  It sees what a surgeon sees, with a reaction delay and
+  localisation noise: the tip and goal in the microscope view and the tip, layers and goal in
+  the B-scan; it never reads ground truth.  Its hand-eye mapping is a belief that it refines
+  from what it sees (the same Broyden rule a visuomotor adaptation would follow).  The handle
+  force is ``F = v_intended / (pedal * admittance) + k_contact * tremor(t)``: the intended part
+  is what the operator pushes for, the tremor part is the hand's tremor pressing against the
+  handle, so the tool's tremor is the freehand tremor low-passed and scaled by the gain
+  (``pedal * admittance * k_contact / (2 pi f)`` at frequency ``f``).
+"""
+from __future__ import annotations
+
+import enum
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.robot.logic.kinematics import Kinematics, axis_offset, perpendicular_basis, rodrigues
+from services.robot.logic.servo import BroydenJacobian
+from services.robot.logic.settings import AssistSettings, ServoSettings
+from services.robot.logic.types import BScanPerception, JointVelocityCommand, MicroscopeDetection, RobotState
+
+
+class PhysiologicalTremor:
+    def __init__(self, settings: AssistSettings | None = None, seed: int | None = None) -> None:
+        s = settings or AssistSettings()
+        rng = np.random.default_rng(s.seed if seed is None else seed)
+        self._parts = []
+        for amp, freqs in ((s.tremor_amplitude_m, s.tremor_freqs_hz), (s.drift_amplitude_m, s.drift_freqs_hz)):
+            f = np.asarray(freqs, float)[None, :] * rng.uniform(0.95, 1.05, (3, len(freqs)))
+            w = rng.uniform(0.5, 1.0, (3, len(freqs)))
+            a = amp * w / np.linalg.norm(w, axis=1, keepdims=True)  # per axis: sum a_i^2 = amp^2
+            phi = rng.uniform(0.0, 2 * np.pi, (3, len(freqs)))
+            self._parts.append((a, 2 * np.pi * f, phi))
+
+    def displacement(self, t: float, drift: bool = True) -> np.ndarray:
+        """Hand displacement (m) at time ``t`` (the freehand tremor, plus drift if asked)."""
+        parts = self._parts if drift else self._parts[:1]
+        return sum(np.sum(a * np.sin(w * t + phi), axis=1) for a, w, phi in parts)
+
+
+class CooperativeController:
+    """Steady-hand admittance control with a virtual RCM: handle force -> joint velocities."""
+
+    def __init__(self, settings: AssistSettings | None = None, kinematics: Kinematics | None = None,
+                 dt: float = 0.02) -> None:
+        self.s = settings or AssistSettings()
+        self.kin = kinematics or Kinematics()
+        self.dt = dt
+
+    @property
+    def gain(self) -> float:
+        return self.s.pedal_gain * self.s.admittance_m_s_n
+
+    def step(self, t: float, q: np.ndarray, force: np.ndarray, p_rcm: np.ndarray | None,
+             pedal_gain: float | None = None) -> JointVelocityCommand:
+        pedal = self.s.pedal_gain if pedal_gain is None else float(np.clip(pedal_gain, 0.0, 1.0))
+        v = pedal * self.s.admittance_m_s_n * np.asarray(force, float)
+        pose = self.kin.measured_cp(q)
+        w = np.zeros(3)
+        if p_rcm is not None:
+            d = pose.d
+            a = max(float((pose.p - p_rcm) @ d), 1e-3)  # tip's distance ahead of the sclera point
+            d_dot = (v - (v @ d) * d) / a
+            e = axis_offset(np.asarray(p_rcm, float), pose.p, d)
+            d_dot = d_dot - self.s.rcm_gain_1_s * e / a
+            w = np.cross(d, d_dot)
+        qdot = self.kin.servo_cv(v, w, q, self.dt)
+        return JointVelocityCommand(t, qdot, "assist", 0, self.kin.twist(q, qdot))
+
+
+class OperatorPhase(str, enum.Enum):
+    NAVIGATE = "navigate"
+    WAIT_GOAL = "wait_bscan_goal"
+    INSERT = "insert"
+    HOLD = "hold"
+
+
+@dataclass(frozen=True)
+class _Seen:
+    t: float
+    tip_px: np.ndarray | None
+    tip_p: np.ndarray  # proprioception: where the hand (tool) was when this was seen
+    to_ilm: float | None
+    tip_row: float | None
+    depth_spacing: float | None
+
+
+@dataclass(frozen=True)
+class OperatorOutput:
+    force: np.ndarray  # (3,) N on the handle
+    intended_velocity: np.ndarray  # (3,) m/s the operator is pushing for
+    phase: OperatorPhase
+    pixel_error_px: float | None
+    tip_to_ilm_m: float | None
+
+
+class SimulatedOperator:
+    """A surgeon model performing the two paper tasks by hand in steady-hand mode."""
+
+    def __init__(self, settings: AssistSettings | None = None, kinematics: Kinematics | None = None,
+                 microscope_goal_px: tuple[float, float] | None = None, hover_m: float = 30e-6) -> None:
+        self.s = settings or AssistSettings()
+        self.kin = kinematics or Kinematics()
+        self.rng = np.random.default_rng(self.s.seed + 1)
+        self.tremor = PhysiologicalTremor(self.s)
+        self.goal_px = None if microscope_goal_px is None else np.asarray(microscope_goal_px, float)
+        self.goal_row: float | None = None
+        self.hover_m = hover_m
+        c, sn = np.cos(self.s.image_rotation_error_rad), np.sin(self.s.image_rotation_error_rad)
+        J0 = self.s.image_scale_px_per_m * np.array([[c, -sn], [sn, c]])
+        self.mapping = BroydenJacobian(ServoSettings(servo_gain=1.0, max_step_m=1.0), J0)
+        axis = perpendicular_basis(np.array([0.0, 0.0, 1.0])) @ self.rng.normal(size=2)
+        self._axis_rot = rodrigues(self.s.axis_error_rad * axis / np.linalg.norm(axis))
+        self._seen: deque[_Seen] = deque()
+        self._last_det: MicroscopeDetection | None = None
+        self._last_bscan: BScanPerception | None = None
+        self.phase = OperatorPhase.NAVIGATE
+        self._ok_since: float | None = None
+
+    def set_bscan_goal(self, col_row: tuple[float, float]) -> None:
+        """The operator's subretinal goal (they aim for its depth row)."""
+        self.goal_row = float(col_row[1])
+        if self.phase is OperatorPhase.WAIT_GOAL:
+            self.phase = OperatorPhase.INSERT
+
+    def _perceive(self, t: float, p: np.ndarray) -> _Seen | None:
+        det, b = self._last_det, self._last_bscan
+        tip_px = None
+        if det is not None and det.tip_px is not None:
+            tip_px = np.asarray(det.tip_px, float) + self.rng.normal(0.0, self.s.perception_noise_px, 2)
+        to_ilm = tip_row = dz = None
+        if b is not None and b.tip_px is not None:
+            dz = b.geometry.depth_spacing_m
+            tip_row = float(b.tip_px[1]) + float(self.rng.normal(0.0, self.s.perception_noise_px))
+            ilm = b.ilm_at(b.tip_px[0])
+            to_ilm = None if ilm is None else (ilm - tip_row) * dz
+        self._seen.append(_Seen(t, tip_px, p.copy(), to_ilm, tip_row, dz))
+        while len(self._seen) > 1 and self._seen[1].t <= t - self.s.reaction_time_s:
+            self._seen.popleft()
+        seen = self._seen[0]
+        return seen if seen.t <= t - self.s.reaction_time_s + 1e-9 else None
+
+    def step(self, t: float, robot: RobotState, detection: MicroscopeDetection | None = None,
+             bscan: BScanPerception | None = None, pedal_gain: float | None = None) -> OperatorOutput:
+        s = self.s
+        if detection is not None:
+            self._last_det = detection
+        if bscan is not None:
+            self._last_bscan = bscan
+        pose = self.kin.measured_cp(robot.q)
+        seen = self._perceive(t, pose.p)
+        v = np.zeros(3)
+        err_px = None
+        vmax = s.human_max_speed_m_s
+        if seen is not None and self.phase is OperatorPhase.NAVIGATE and self.goal_px is not None:
+            xy_ok = depth_ok = False
+            if seen.tip_px is not None:
+                self.mapping.observe(seen.tip_px, seen.tip_p)
+                e = self.goal_px - seen.tip_px
+                err_px = float(np.linalg.norm(e))
+                if err_px > s.accept_px:
+                    v[:2] = s.human_gain_1_s * np.linalg.solve(self.mapping.J, e)
+                else:
+                    xy_ok = True
+            if seen.to_ilm is not None and (err_px is not None and err_px < 10 * s.accept_px):
+                remaining = seen.to_ilm - self.hover_m
+                if abs(remaining) > s.accept_depth_m:
+                    v[2] = -s.human_gain_1_s * remaining
+                else:
+                    depth_ok = True
+            if xy_ok and depth_ok:
+                self._ok_since = t if self._ok_since is None else self._ok_since
+                if t - self._ok_since >= s.reaction_time_s:
+                    self.phase = OperatorPhase.INSERT if self.goal_row is not None else OperatorPhase.WAIT_GOAL
+            else:
+                self._ok_since = None
+        elif seen is not None and self.phase is OperatorPhase.INSERT and self.goal_row is not None:
+            vmax = 0.3e-3
+            if seen.tip_row is not None and seen.depth_spacing is not None:
+                remaining = (self.goal_row - seen.tip_row) * seen.depth_spacing
+                if remaining > s.accept_depth_m:
+                    d_push = self._axis_rot @ pose.d
+                    along = s.human_gain_1_s * remaining / max(abs(float(pose.d[2])), 0.2)
+                    v = min(along, vmax) * d_push
+                else:
+                    self.phase = OperatorPhase.HOLD
+        n = float(np.linalg.norm(v))
+        if n > vmax:
+            v *= vmax / n
+        gain = (s.pedal_gain if pedal_gain is None else pedal_gain) * s.admittance_m_s_n
+        force = (v / gain if gain > 0 else np.zeros(3)) + s.contact_stiffness_n_m * self.tremor.displacement(t)
+        to_ilm = seen.to_ilm if seen is not None else None
+        return OperatorOutput(force, v, self.phase, err_px, to_ilm)

@@ -1,0 +1,384 @@
+"""Linear time-varying MPC of the needle tip with the remote centre of motion, solved by Clarabel.
+
+Formulation (one sparse QP per control cycle, horizon N, step dt):
+
+* State ``x_k = [p_k, d_k]``: tip position and needle direction (handle -> tip) in the robot's
+  spatial frame.  Input ``u_k = [nu_k, omega_k]``: the tip's linear velocity in the tool frame
+  (3) and the angular velocity about the tool's x and y axes (2).  There is no input about the
+  needle axis, so "no spin about the tool axis" holds by construction (the robot has 5 joints).
+* Dynamics, linearised along a nominal trajectory (the previous plan, shifted by one step, rolled
+  out exactly): ``p_{k+1} = p_k + dt Rb_k nu_k`` and ``d' = w x d`` with ``w = Rb_k [omega; 0]``,
+  i.e. ``d_{k+1} = d_k + dt Rb_k [-omega_y, omega_x, 0]`` plus the rollout's residual.  ``Rb_k``
+  is the nominal tool orientation.
+* RCM: the offset ``e(p, d) = (I - d d^T)(p_rcm - p)`` of the sclera entry point from the needle
+  axis, linearised at the nominal, projected on the two axes perpendicular to the needle, is an
+  equality ``e_k = rho^k e_0`` (``rho`` = ``rcm_contraction``): a hard one-step correction is
+  infeasible with rate limits, a contraction is not.
+* Insertion/retraction: the tip's offset from the insertion line (two perpendicular axes) is an
+  equality ``f_k = rho_line^k f_0``, so the needle moves only along its own axis.
+* Cost: tip tracking of the goal (stage and terminal), direction tracking only when there is no
+  RCM, effort ``u^T W u`` and effort rate ``du^T W_d du`` (from the last command sent).
+* Bounds: tool-frame velocity boxes (axial bound lowered while inserting), tool-frame
+  acceleration boxes (on ``du/dt``), joint velocity limits through the tool-twist -> joint map at
+  the current pose, and a depth half-space ``n . p <= c`` with a heavily penalised slack (the
+  independent supervisor holds the hard depth guard).
+* Delay: the state is predicted over the commands still in flight (``delay_steps``) before
+  planning, so the first planned input is the one that will actually take effect next.
+* Failure: an infeasible, failed or late solve replays the shifted previous plan for at most
+  ``max_fallback_steps`` cycles, then commands zero velocity (source ``"stop"``).
+
+Internally lengths are in mm (velocities mm/s) to keep the QP well scaled; inputs and outputs
+are SI.  Matrices are CSC with a fixed sparsity pattern per constraint structure, P is its upper
+triangle, equalities use ``ZeroConeT``, no bound is infinite, so ``update()`` reuses the solver.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import clarabel
+import numpy as np
+import scipy.sparse as sp
+
+from services.robot.logic.kinematics import Kinematics, axis_offset, perpendicular_basis, rodrigues
+from services.robot.logic.settings import MPCSettings
+from services.robot.logic.types import JointVelocityCommand, MotionTarget
+
+MM = 1e3  # m -> internal mm
+NX, NU = 6, 5
+_FAR_MM = 1e4  # an inactive depth limit sits this far away (finite: update() needs finite bounds)
+_OK = ("Solved", "AlmostSolved")
+
+
+@dataclass(frozen=True)
+class MPCOutput:
+    command: JointVelocityCommand
+    status: str  # Clarabel status, or "fallback"/"stopped" wording when the solve failed
+    solve_time_s: float  # Clarabel's own solve time
+    iterations: int
+    plan_m: np.ndarray  # (N, 3) planned tip positions
+    q_predicted: np.ndarray  # the state the plan starts from (measured + commands in flight)
+    rcm_error_m: float | None  # at the predicted start state
+    line_error_m: float | None
+    goal_distance_m: float
+
+
+class _Pattern:
+    """Fixed COO pattern -> CSC with a cached permutation (values change, structure does not)."""
+
+    def __init__(self, rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> None:
+        self.order = np.lexsort((rows, cols))
+        self.indices = rows[self.order].astype(np.int64)
+        counts = np.bincount(cols, minlength=shape[1])
+        self.indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self.shape = shape
+
+    def csc(self, data: np.ndarray) -> sp.csc_matrix:
+        return sp.csc_matrix((data[self.order], self.indices, self.indptr), shape=self.shape)
+
+    def values(self, data: np.ndarray) -> np.ndarray:
+        return data[self.order]
+
+
+class _Blocks:
+    """Collects dense blocks of a sparse matrix in a deterministic order.
+
+    With ``index=False`` only the values are collected (the pattern is already cached), which
+    keeps the per-cycle Python work small.
+    """
+
+    def __init__(self, index: bool = True) -> None:
+        self.index = index
+        self.rows: list[np.ndarray] = []
+        self.cols: list[np.ndarray] = []
+        self.vals: list[np.ndarray] = []
+
+    def add(self, r0: int, c0: int, block: np.ndarray) -> None:
+        block = np.atleast_2d(block)
+        self.vals.append(block.ravel())
+        if self.index:
+            nr, nc = block.shape
+            self.rows.append(np.repeat(np.arange(nr) + r0, nc))
+            self.cols.append(np.tile(np.arange(nc) + c0, nr))
+
+    def diag(self, r0: int, c0: int, values: np.ndarray) -> None:
+        values = np.asarray(values, dtype=float)
+        self.vals.append(values)
+        if self.index:
+            idx = np.arange(len(values))
+            self.rows.append(idx + r0)
+            self.cols.append(idx + c0)
+
+    def values(self) -> np.ndarray:
+        return np.concatenate(self.vals)
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return (np.concatenate(self.rows), np.concatenate(self.cols), np.concatenate(self.vals))
+
+
+class MPCController:
+    """Receding-horizon tip controller: ``step(t, q, target) -> MPCOutput`` once per cycle."""
+
+    def __init__(self, settings: MPCSettings | None = None, kinematics: Kinematics | None = None) -> None:
+        self.s = settings or MPCSettings()
+        self.kin = kinematics or Kinematics()
+        if self.s.horizon < 2:
+            raise ValueError("horizon must be at least 2")
+        self.N = int(self.s.horizon)
+        self.dt = self.s.dt
+        self.reset()
+
+    # ---- public ------------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        self._pending: deque[np.ndarray] = deque(np.zeros(5) for _ in range(self.s.delay_steps))
+        self._last_sent = np.zeros(5)
+        self._plan_u: np.ndarray | None = None
+        self._plan_age = 0
+        self._key: tuple | None = None
+        self._solver: clarabel.DefaultSolver | None = None
+        self._pattern: _Pattern | None = None
+        self._cones: list | None = None
+
+    def notify_sent(self, qdot: np.ndarray) -> None:
+        """Tell the MPC what actually went to the driver this cycle (after the supervisor)."""
+        qdot = np.asarray(qdot, dtype=float).copy()
+        self._last_sent = qdot
+        if self._pending:
+            self._pending[-1] = qdot
+
+    def step(self, t: float, q: np.ndarray, target: MotionTarget) -> MPCOutput:
+        s, N, dt = self.s, self.N, self.dt
+        q = np.asarray(q, dtype=float)
+        q0 = q + dt * np.sum(np.array(self._pending), axis=0) if self._pending else q.copy()
+        pose0 = self.kin.measured_cp(q0)
+        M = self.kin.tool_twist_map(q0)
+        M_qp = M.copy()
+        M_qp[:, :3] /= MM
+        u_prev = self.kin.tool_twist_of(q0, self._last_sent)
+        u_prev[:3] *= MM
+
+        nominal = self._nominal_inputs()
+        rcm_err = line_err = None
+        try:
+            z, info = self._solve(q0, pose0, M_qp, u_prev, nominal, target)
+        except (ValueError, RuntimeError, np.linalg.LinAlgError) as exc:  # pragma: no cover - defensive
+            z, info = None, (f"error: {exc}", 0.0, 0)
+        status, solve_time, iters = info
+        if target.rcm is not None:
+            rcm_err = float(np.linalg.norm(axis_offset(np.asarray(target.rcm, float), pose0.p, pose0.d)))
+        if target.on_line:
+            line_err = float(np.linalg.norm(axis_offset(pose0.p, target.line_origin, target.line_direction)))
+
+        if z is not None:
+            U = z[NX * N: NX * N + NU * N].reshape(N, NU)
+            X = z[: NX * N].reshape(N, NX)
+            self._plan_u, self._plan_age = U.copy(), 0
+            u0, source, age = U[0], "mpc", 0
+            plan = X[:, :3] / MM
+        elif self._plan_u is not None and self._plan_age < s.max_fallback_steps:
+            self._plan_age += 1
+            u0, source, age = self._plan_u[min(self._plan_age, N - 1)], "fallback", self._plan_age
+            plan = np.repeat(pose0.p[None], N, axis=0)
+            status = f"{status}; fallback {age}/{s.max_fallback_steps}"
+        else:
+            self._plan_age = min(self._plan_age + 1, s.max_fallback_steps + 1)
+            u0, source, age = np.zeros(NU), "stop", s.max_fallback_steps + 1
+            plan = np.repeat(pose0.p[None], N, axis=0)
+            status = f"{status}; stopped after {s.max_fallback_steps} fallback steps"
+
+        qdot, _ = self.kin.scale_to_limits(M_qp @ u0)
+        twist = self.kin.twist(q0, qdot)
+        cmd = JointVelocityCommand(t, qdot, source, age, twist)
+        self._last_sent = qdot.copy()
+        if self._pending:
+            self._pending.popleft()
+            self._pending.append(qdot.copy())
+        return MPCOutput(cmd, status, solve_time, iters, plan, q0, rcm_err, line_err,
+                         float(np.linalg.norm(np.asarray(target.position) - pose0.p)))
+
+    # ---- internals ---------------------------------------------------------------------------
+
+    def _nominal_inputs(self) -> np.ndarray:
+        N = self.N
+        if self._plan_u is None:
+            return np.zeros((N, NU))
+        shift = self._plan_age + 1
+        U = self._plan_u[min(shift, N - 1):]
+        if len(U) < N:
+            U = np.vstack([U, np.repeat(U[-1:], N - len(U), axis=0)])
+        return U
+
+    def _bounds(self, on_line: bool) -> tuple[np.ndarray, np.ndarray]:
+        s = self.s
+        axial = s.insert_speed_m_s if on_line else s.v_axial_max_m_s
+        umax = np.array([s.v_lateral_max_m_s * MM, s.v_lateral_max_m_s * MM, axial * MM, s.w_max_rad_s, s.w_max_rad_s])
+        dumax = self.dt * np.array([s.a_max_m_s2 * MM] * 3 + [s.alpha_max_rad_s2] * 2)
+        return umax, dumax
+
+    def _cost(self, use_dir: bool) -> sp.csc_matrix:
+        s, N = self.s, self.N
+        nz = 12 * N
+        diag = np.zeros(nz)
+        for k in range(1, N + 1):
+            xo = (k - 1) * NX
+            diag[xo: xo + 3] = 2 * (s.w_position + (s.w_terminal if k == N else 0.0))
+            if use_dir:
+                diag[xo + 3: xo + 6] = 2 * s.w_direction
+        wu = np.array([s.w_v] * 3 + [s.w_w] * 2)
+        wd = np.array([s.w_dv] * 3 + [s.w_dw] * 2)
+        b = _Blocks()
+        for k in range(N):
+            uo = NX * N + NU * k
+            diag[uo: uo + NU] = 2 * wu + 2 * wd * (2.0 if k < N - 1 else 1.0)
+            if k >= 1:
+                b.diag(uo - NU, uo, -2 * wd)  # upper triangle: row u_{k-1}, column u_k
+        diag[11 * N:] = 2 * s.w_slack_quadratic
+        b.diag(0, 0, diag)
+        rows, cols, vals = b.arrays()
+        return sp.csc_matrix((vals, (rows, cols)), shape=(nz, nz))
+
+    def _solve(self, q0, pose0, M_qp, u_prev, nominal, target: MotionTarget):
+        s, N, dt = self.s, self.N, self.dt
+        rcm_on = target.rcm is not None
+        line_on = target.on_line
+        use_dir = not rcm_on
+        key = (rcm_on, line_on)
+
+        # Nominal rollout (exact integration of the shifted previous plan).
+        Rb = np.empty((N + 1, 3, 3))
+        pb = np.empty((N + 1, 3))
+        Rb[0], pb[0] = pose0.R, pose0.p * MM
+        for k in range(N):
+            nu, om = nominal[k, :3], nominal[k, 3:]
+            pb[k + 1] = pb[k] + dt * Rb[k] @ nu
+            Rb[k + 1] = rodrigues(dt * (Rb[k][:, :2] @ om)) @ Rb[k]
+        db = -Rb[:, :, 2]
+
+        nz = 12 * N
+        n_eq = 6 * N + (2 * N if rcm_on else 0) + (2 * N if line_on else 0)
+        n_in = 30 * N + 2 * N
+        rebuild = key != self._key or self._solver is None
+        A = _Blocks(index=rebuild)
+        bvec = np.zeros(n_eq + n_in)
+        x0 = np.concatenate([pb[0], db[0]])
+        row = 0
+        # Dynamics: x_{k+1} - x_k - B_k u_k = c_k
+        I6 = np.eye(6)
+        for k in range(N):
+            R = Rb[k]
+            xo = k * NX
+            uo = NX * N + NU * k
+            A.add(row, xo, I6)
+            if k >= 1:
+                A.add(row, xo - NX, -I6)
+            A.add(row, uo, -dt * R)  # p rows, nu columns
+            Bw = dt * np.column_stack([R[:, 1], -R[:, 0]])
+            A.add(row + 3, uo + 3, -Bw)  # d rows, omega columns
+            c = np.zeros(6)
+            c[3:] = db[k + 1] - db[k] - Bw @ nominal[k, 3:]
+            bvec[row: row + 6] = c + (x0 if k == 0 else 0.0)
+            row += 6
+        # RCM: G^T (e_bar + Ep dp + Ed dd) = rho^k G^T e0
+        if rcm_on:
+            c_mm = np.asarray(target.rcm, float) * MM
+            e0 = axis_offset(c_mm, pb[0], db[0])
+            I3 = np.eye(3)
+            for k in range(1, N + 1):
+                d, p = db[k], pb[k]
+                r = c_mm - p
+                e_bar = r - np.dot(r, d) * d
+                Ep = -(I3 - np.outer(d, d))
+                Ed = -(np.outer(d, r) + np.dot(r, d) * I3)
+                G = Rb[k][:, :2]
+                xo = (k - 1) * NX
+                A.add(row, xo, G.T @ Ep)
+                A.add(row, xo + 3, G.T @ Ed)
+                bvec[row: row + 2] = s.rcm_contraction**k * (G.T @ e0) - G.T @ (e_bar - Ep @ p - Ed @ d)
+                row += 2
+        # Insertion line: F^T (p_k - o) = rho^k F^T (p_0 - o)
+        if line_on:
+            o = np.asarray(target.line_origin, float) * MM
+            F = perpendicular_basis(np.asarray(target.line_direction, float))
+            f0 = F.T @ (pb[0] - o)
+            for k in range(1, N + 1):
+                A.add(row, (k - 1) * NX, F.T)
+                bvec[row: row + 2] = F.T @ o + s.line_contraction**k * f0
+                row += 2
+        assert row == n_eq
+        # Inequalities (A z <= b).
+        umax, dumax = self._bounds(line_on)
+        I5 = np.eye(NU)
+        qd_max = self.kin.qd_max
+        if target.depth_limit is not None:
+            n_vec = np.asarray(target.depth_limit.normal, float)
+            c_lim = target.depth_limit.offset * MM
+        else:
+            n_vec, c_lim = np.array([0.0, 0.0, -1.0]), _FAR_MM
+        for k in range(N):
+            uo = NX * N + NU * k
+            A.diag(row, uo, np.ones(NU))
+            A.diag(row + NU, uo, -np.ones(NU))
+            bvec[row: row + 2 * NU] = np.concatenate([umax, umax])
+            row += 2 * NU
+            A.diag(row, uo, np.ones(NU))
+            A.diag(row + NU, uo, -np.ones(NU))
+            if k == 0:
+                bvec[row: row + 2 * NU] = np.concatenate([dumax + u_prev, dumax - u_prev])
+            else:
+                A.diag(row, uo - NU, -np.ones(NU))
+                A.diag(row + NU, uo - NU, np.ones(NU))
+                bvec[row: row + 2 * NU] = np.concatenate([dumax, dumax])
+            row += 2 * NU
+            A.add(row, uo, M_qp)
+            A.add(row + NU, uo, -M_qp)
+            bvec[row: row + 2 * NU] = np.concatenate([qd_max, qd_max])
+            row += 2 * NU
+        for k in range(1, N + 1):
+            so = 11 * N + (k - 1)
+            A.add(row, (k - 1) * NX, n_vec[None, :])
+            A.add(row, so, np.array([[-1.0]]))
+            bvec[row] = c_lim
+            A.add(row + 1, so, np.array([[-1.0]]))
+            bvec[row + 1] = 0.0
+            row += 2
+        assert row == n_eq + n_in
+
+        qvec = np.zeros(nz)
+        g = np.asarray(target.position, float) * MM
+        for k in range(1, N + 1):
+            xo = (k - 1) * NX
+            qvec[xo: xo + 3] = -2 * (s.w_position + (s.w_terminal if k == N else 0.0)) * g
+            if use_dir:
+                d_goal = target.direction if target.direction is not None else db[0]
+                qvec[xo + 3: xo + 6] = -2 * s.w_direction * np.asarray(d_goal, float)
+        wd = np.array([s.w_dv] * 3 + [s.w_dw] * 2)
+        qvec[NX * N: NX * N + NU] = -2 * wd * u_prev
+        qvec[11 * N:] = s.w_slack_linear
+
+        if rebuild:
+            rows, cols, vals = A.arrays()
+            pat = _Pattern(rows, cols, (n_eq + n_in, nz))
+            P = self._cost(use_dir)
+            settings = clarabel.DefaultSettings()
+            settings.verbose = False
+            settings.static_regularization_constant = s.static_regularization
+            settings.max_iter = s.max_iter
+            if s.solve_time_limit_s is not None:
+                settings.time_limit = s.solve_time_limit_s
+            self._cones = [clarabel.ZeroConeT(n_eq), clarabel.NonnegativeConeT(n_in)]
+            self._solver = clarabel.DefaultSolver(sp.triu(P).tocsc(), qvec, pat.csc(vals), bvec, self._cones, settings)
+            self._pattern = pat
+            self._key = key
+        else:
+            self._solver.update(q=qvec, A=self._pattern.values(A.values()), b=bvec)
+        sol = self._solver.solve()
+        status = str(sol.status)
+        late = s.solve_time_limit_s is not None and sol.solve_time > s.solve_time_limit_s
+        info = (status + (" (late)" if late else ""), float(sol.solve_time), int(sol.iterations))
+        if status not in _OK or late:
+            return None, info
+        z = np.asarray(sol.x)
+        if not np.all(np.isfinite(z)):
+            return None, info
+        return z, info

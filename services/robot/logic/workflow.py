@@ -1,0 +1,570 @@
+"""The subretinal-injection workflow as a state machine (paper, Sec. III-IV).
+
+States and what moves them on:
+
+``wait_entry``            operator inserts the needle through the sclera, then ``confirm_entry``
+                          (the sclera point is recorded: the tip, or ``shaft_offset_m`` behind it)
+``wait_microscope_goal``  a click in the microscope view (validated), then ``start``
+``navigate``              ``align``: 2D visual servoing in the robot's XY plane with the Broyden
+                          image Jacobian, realigning whenever the pixel error exceeds 1 px;
+                          ``lower``: steps along -Z, each one sized from a B-scan captured after
+                          the previous step settled, until the tip is 30 µm above the ILM point
+                          below it (``hover_m``) and aligned
+``wait_bscan_goal``       a click in the B-scan on the needle's axis, below the ILM and above the
+                          RPE, then ``start``; insertion distance = tip-goal distance in the
+                          B-scan, with lateral and depth pixel spacings
+``insert``                along the needle axis by that distance (MPC insertion mode)
+``inject``                hold for the injection; ``retract`` when done
+``retract``               back along the axis past the insertion start point
+``done``                  ``new_trial`` returns to ``wait_microscope_goal`` (sclera point kept)
+
+``pause``/``resume`` in ``navigate``, ``insert`` and ``retract``; ``abort`` anywhere (hold);
+``retract`` from any state with a recorded sclera point; ``estop`` anywhere, cleared only by
+``reset`` (then ``aborted``).  When perception loses the needle, its confidence drops, or its
+data is stale in a state that relies on it, the workflow pauses and asks the operator rather
+than moving on bad data; a supervisor stop pauses it too.  Invalid goals and commands are
+rejected with a message and change nothing.
+
+Plain class, deterministic: inputs are explicit and time-stamped (``t`` from the caller's
+clock), outputs are the MPC's motion target, the state, what it waits for and events.
+"""
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.robot.logic.kinematics import Kinematics
+from services.robot.logic.servo import VisualServo2D
+from services.robot.logic.settings import WorkflowSettings
+from services.robot.logic.supervisor import PoseHistory, data_age
+from services.robot.logic.types import (
+    BScanPerception,
+    CommandKind,
+    CommandReply,
+    Event,
+    HalfSpace,
+    MicroscopeDetection,
+    MotionMode,
+    MotionTarget,
+    OperatorCommand,
+    RobotState,
+    Stop,
+    StopCode,
+)
+
+
+class TaskState(str, enum.Enum):
+    WAIT_ENTRY = "wait_entry"
+    WAIT_MICROSCOPE_GOAL = "wait_microscope_goal"
+    NAVIGATE = "navigate"
+    WAIT_BSCAN_GOAL = "wait_bscan_goal"
+    INSERT = "insert"
+    INJECT = "inject"
+    RETRACT = "retract"
+    DONE = "done"
+    PAUSED = "paused"
+    ABORTED = "aborted"
+    ESTOPPED = "estopped"
+
+
+class NavPhase(str, enum.Enum):
+    ALIGN = "align"
+    LOWER = "lower"
+
+
+MOTION_STATES = (TaskState.NAVIGATE, TaskState.INSERT, TaskState.RETRACT)
+_Z = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class WorkflowOutput:
+    t: float
+    state: TaskState
+    phase: str  # navigation phase ("align"/"lower") or ""
+    waiting_for: str  # what the workflow needs from the operator ("" while the robot works)
+    message: str  # the latest human-readable status
+    target: MotionTarget
+    events: tuple[Event, ...]
+    requires_microscope: bool  # supervisor: motion relies on microscope detections
+    allow_below_ilm: bool  # supervisor: the tip may be inside the retina
+    p_rcm: np.ndarray | None
+    microscope_goal_px: np.ndarray | None
+    bscan_goal_px: np.ndarray | None
+    pixel_error_px: float | None
+    tip_to_ilm_m: float | None
+    tip_to_goal_m: float | None  # remaining insertion distance along the axis
+    insertion_distance_m: float | None
+    durations_s: dict[str, float] = field(default_factory=dict)
+    jacobian_px_per_m: np.ndarray | None = None
+
+
+class Workflow:
+    def __init__(self, settings: WorkflowSettings | None = None, kinematics: Kinematics | None = None) -> None:
+        self.s = settings or WorkflowSettings()
+        self.kin = kinematics or Kinematics()
+        self.servo = VisualServo2D(self.s.servo)
+        self.history = PoseHistory(self.s.history_s)
+        self.state = TaskState.WAIT_ENTRY
+        self.phase: NavPhase | None = None
+        self.p_rcm: np.ndarray | None = None
+        self.message = "waiting for the needle to enter the eye"
+        self._events: list[Event] = []
+        self._t = 0.0
+        self._t_last: float | None = None
+        self._robot: RobotState | None = None
+        self._p: np.ndarray | None = None
+        self._d: np.ndarray | None = None
+        self._det: MicroscopeDetection | None = None
+        self._bscan: BScanPerception | None = None
+        self._hold_p: np.ndarray | None = None
+        self._hold_d: np.ndarray | None = None
+        self._paused_from: TaskState | None = None
+        self._pause_reason = ""
+        self.durations_s: dict[str, float] = {}
+        self._new_trial()
+
+    def _new_trial(self) -> None:
+        self.goal_px: np.ndarray | None = None
+        self.bscan_goal: np.ndarray | None = None
+        self.insertion_distance_m: float | None = None
+        self._wp: np.ndarray | None = None
+        self._arrived_t: float | None = None
+        self._err_px: float | None = None
+        self._line_o: np.ndarray | None = None
+        self._line_u: np.ndarray | None = None
+        self._retract_o: np.ndarray | None = None
+        self._retract_u: np.ndarray | None = None
+        self._retract_dist = 0.0
+        self._inserted = False
+        self.durations_s = {}
+
+    # ---- helpers -----------------------------------------------------------------------------
+
+    def _event(self, kind: str, message: str, **data) -> None:
+        self._events.append(Event(self._t, kind, message, data))
+
+    def _go(self, state: TaskState, message: str) -> None:
+        prev = self.state
+        self.state = state
+        self.message = message
+        if state not in MOTION_STATES and self._p is not None:
+            self._hold_p, self._hold_d = self._p.copy(), self._d.copy()
+        self._event("state", message, previous=prev.value, state=state.value)
+
+    def _reject(self, message: str) -> CommandReply:
+        self._event("rejected", message)
+        return CommandReply(False, message)
+
+    def _accept(self, message: str) -> CommandReply:
+        self._event("accepted", message)
+        return CommandReply(True, message)
+
+    def _detection_problem(self) -> str | None:
+        det, ps = self._det, self.s.perception
+        if det is None:
+            return "no microscope detection received"
+        age = data_age(self._t, det.received_t, det.latency_s)
+        if age > ps.detection_stale_s:
+            return f"microscope detection is {age * 1e3:.0f} ms old"
+        if det.tip_px is None:
+            return "needle not detected in the microscope view"
+        if det.confidence < ps.min_confidence:
+            return f"microscope detection confidence {det.confidence:.2f} < {ps.min_confidence:.2f}"
+        return None
+
+    def _bscan_problem(self, need_ilm: bool = True) -> str | None:
+        b, ps = self._bscan, self.s.perception
+        if b is None:
+            return "no B-scan perception received"
+        age = data_age(self._t, b.received_t, b.latency_s)
+        if age > ps.bscan_stale_s:
+            return f"B-scan perception is {age * 1e3:.0f} ms old"
+        if b.tip_px is None:
+            return "needle not detected in the B-scan"
+        if b.confidence < ps.min_confidence:
+            return f"B-scan detection confidence {b.confidence:.2f} < {ps.min_confidence:.2f}"
+        if need_ilm and b.tip_to_ilm_m() is None:
+            return "no ILM segmentation below the needle tip"
+        return None
+
+    def _speed(self) -> float:
+        return self.history.speed()
+
+    def _settled_at(self, wp: np.ndarray) -> bool:
+        nav = self.s.navigation
+        return bool(np.linalg.norm(self._p - wp) <= nav.reach_tol_m and self._speed() <= nav.settle_speed_m_s)
+
+    # ---- operator commands -------------------------------------------------------------------
+
+    def handle(self, cmd: OperatorCommand) -> CommandReply:
+        """Apply one operator command now; invalid ones are rejected and change nothing."""
+        self._t = max(self._t, cmd.received_t)
+        k, st = cmd.kind, self.state
+        if k is CommandKind.ESTOP:
+            if st is not TaskState.ESTOPPED:
+                self._paused_from = None
+                self._go(TaskState.ESTOPPED, f"e-stop engaged{': ' + cmd.note if cmd.note else ''}")
+            return self._accept("e-stop engaged")
+        if k is CommandKind.RESET:
+            if st is not TaskState.ESTOPPED:
+                return self._reject("reset only clears an engaged e-stop")
+            self._go(TaskState.ABORTED, "e-stop reset; robot holding. Retract or start a new trial")
+            return self._accept("e-stop reset")
+        if st is TaskState.ESTOPPED:
+            return self._reject(f"e-stop engaged: '{k.value}' refused until reset")
+        if self._robot is None:
+            return self._reject("no robot state received yet")
+
+        if k is CommandKind.CONFIRM_ENTRY:
+            if st is not TaskState.WAIT_ENTRY:
+                return self._reject("the sclera entry point is already recorded")
+            off = float(cmd.shaft_offset_m)
+            if not (0.0 <= off < 0.05):
+                return self._reject(f"shaft offset {off} m out of range [0, 0.05)")
+            self.p_rcm = self._p - off * self._d
+            self._go(TaskState.WAIT_MICROSCOPE_GOAL, "sclera entry recorded; click the goal in the microscope view")
+            return self._accept("sclera entry point recorded")
+        if k is CommandKind.MICROSCOPE_GOAL:
+            return self._microscope_goal(cmd)
+        if k is CommandKind.BSCAN_GOAL:
+            return self._bscan_goal(cmd)
+        if k is CommandKind.START:
+            return self._start()
+        if k is CommandKind.PAUSE:
+            if st not in MOTION_STATES:
+                return self._reject(f"nothing to pause in state '{st.value}'")
+            self._pause(f"paused by the operator{': ' + cmd.note if cmd.note else ''}")
+            return self._accept("paused")
+        if k is CommandKind.RESUME:
+            return self._resume()
+        if k is CommandKind.ABORT:
+            if st in (TaskState.ABORTED, TaskState.WAIT_ENTRY):
+                return self._reject(f"nothing to abort in state '{st.value}'")
+            self._paused_from = None
+            self._go(TaskState.ABORTED, "aborted by the operator; robot holding. Retract or start a new trial")
+            return self._accept("aborted")
+        if k is CommandKind.RETRACT:
+            return self._retract()
+        if k is CommandKind.NEW_TRIAL:
+            if st not in (TaskState.DONE, TaskState.ABORTED):
+                return self._reject(f"a new trial starts from 'done' or 'aborted', not '{st.value}'")
+            if self._inserted:
+                return self._reject("the needle is still inserted: retract first")
+            self._new_trial()
+            self._go(TaskState.WAIT_MICROSCOPE_GOAL, "new trial; click the goal in the microscope view")
+            return self._accept("new trial")
+        return self._reject(f"unknown command {k!r}")  # pragma: no cover
+
+    def _microscope_goal(self, cmd: OperatorCommand) -> CommandReply:
+        st = self.state
+        if st not in (TaskState.WAIT_MICROSCOPE_GOAL, TaskState.NAVIGATE):
+            return self._reject(f"a microscope goal is not accepted in state '{st.value}'")
+        if cmd.px is None or len(cmd.px) != 2 or not np.all(np.isfinite(cmd.px)):
+            return self._reject("microscope goal needs a finite (u, v) pixel")
+        w, h = self._det.image_size if self._det is not None else self.s.microscope_size_px
+        u, v = float(cmd.px[0]), float(cmd.px[1])
+        if not (0.0 <= u < w and 0.0 <= v < h):
+            return self._reject(f"microscope goal ({u:.1f}, {v:.1f}) px is outside the {w}x{h} image")
+        self.goal_px = np.array([u, v])
+        self.servo.set_goal(self.goal_px)
+        self._event("goal", f"microscope goal ({u:.1f}, {v:.1f}) px", view="microscope", px=[u, v])
+        if st is TaskState.NAVIGATE:
+            self.phase = NavPhase.ALIGN
+            return self._accept("microscope goal replaced; realigning")
+        if self.s.auto_start:
+            return self._start()
+        self.message = "microscope goal set; press start to navigate"
+        return self._accept("microscope goal accepted")
+
+    def _bscan_goal(self, cmd: OperatorCommand) -> CommandReply:
+        if self.state is not TaskState.WAIT_BSCAN_GOAL:
+            return self._reject(f"a B-scan goal is not accepted in state '{self.state.value}'")
+        if cmd.px is None or len(cmd.px) != 2 or not np.all(np.isfinite(cmd.px)):
+            return self._reject("B-scan goal needs a finite (column, row) pixel")
+        problem = self._bscan_problem(need_ilm=False)
+        if problem is not None:
+            return self._reject(f"cannot place a B-scan goal: {problem}")
+        b = self._bscan
+        g = b.geometry
+        col, row = float(cmd.px[0]), float(cmd.px[1])
+        if not (0.0 <= col < g.n_alines and 0.0 <= row < g.n_depth):
+            return self._reject(f"B-scan goal ({col:.1f}, {row:.1f}) is outside the {g.n_alines}x{g.n_depth} B-scan")
+        ilm, rpe = b.ilm_at(col), b.rpe_at(col)
+        if ilm is None or rpe is None:
+            return self._reject(f"no ILM/RPE segmentation at column {col:.0f}")
+        if row <= ilm:
+            return self._reject(f"B-scan goal is above the ILM (row {row:.1f} <= ILM row {ilm:.1f})")
+        if row >= rpe:
+            return self._reject(f"B-scan goal is below the RPE (row {row:.1f} >= RPE row {rpe:.1f})")
+        if b.base_px is None:
+            return self._reject("the needle's base is not detected in the B-scan, so its axis is unknown")
+        tip, base, goal = b.to_metric(b.tip_px), b.to_metric(b.base_px), b.to_metric((col, row))
+        axis = tip - base
+        if np.linalg.norm(axis) < 1e-9:
+            return self._reject("needle tip and base coincide in the B-scan; axis unknown")
+        axis /= np.linalg.norm(axis)
+        rel = goal - tip
+        along = float(rel @ axis)
+        off = float(abs(rel[0] * axis[1] - rel[1] * axis[0]))
+        if along <= 0.0:
+            return self._reject("B-scan goal is behind the needle tip (insertion only moves forward)")
+        tol = self.s.insertion.goal_axis_tol_m
+        if off > tol:
+            return self._reject(f"B-scan goal is {off * 1e6:.0f} µm off the needle axis (tolerance {tol * 1e6:.0f} µm)")
+        self.bscan_goal = np.array([col, row])
+        self.insertion_distance_m = float(np.linalg.norm(rel))
+        self._event("goal", f"B-scan goal ({col:.1f}, {row:.1f}); insertion {self.insertion_distance_m * 1e6:.0f} µm",
+                    view="bscan", px=[col, row], distance_m=self.insertion_distance_m)
+        if self.s.auto_start:
+            return self._start()
+        self.message = f"subretinal goal set ({self.insertion_distance_m * 1e6:.0f} µm); press start to insert"
+        return self._accept("B-scan goal accepted")
+
+    def _start(self) -> CommandReply:
+        st = self.state
+        if st is TaskState.WAIT_MICROSCOPE_GOAL:
+            if self.goal_px is None:
+                return self._reject("click the goal in the microscope view first")
+            problem = self._detection_problem()
+            if problem is not None:
+                return self._reject(f"cannot start navigation: {problem}")
+            self.phase = NavPhase.ALIGN
+            self._wp = self._p.copy()
+            self._arrived_t = None
+            self._go(TaskState.NAVIGATE, "navigating: aligning with the microscope goal")
+            return self._accept("navigation started")
+        if st is TaskState.WAIT_BSCAN_GOAL:
+            if self.bscan_goal is None or self.insertion_distance_m is None:
+                return self._reject("click the subretinal goal in the B-scan first")
+            problem = self._bscan_problem(need_ilm=False)
+            if problem is not None:
+                return self._reject(f"cannot start insertion: {problem}")
+            self._line_o, self._line_u = self._p.copy(), self._d.copy()
+            self._inserted = True
+            self._go(TaskState.INSERT, f"inserting {self.insertion_distance_m * 1e6:.0f} µm along the needle axis")
+            return self._accept("insertion started")
+        return self._reject(f"nothing to start in state '{st.value}'")
+
+    def _pause(self, reason: str) -> None:
+        self._paused_from = self.state
+        self._pause_reason = reason
+        self._go(TaskState.PAUSED, reason)
+        self._event("paused", reason, resume_to=self._paused_from.value)
+
+    def _resume(self) -> CommandReply:
+        if self.state is not TaskState.PAUSED or self._paused_from is None:
+            return self._reject(f"nothing to resume in state '{self.state.value}'")
+        to = self._paused_from
+        if to is TaskState.NAVIGATE:
+            problem = self._detection_problem()
+            if problem is None and self.phase is NavPhase.LOWER:
+                problem = self._bscan_problem()
+            if problem is not None:
+                return self._reject(f"cannot resume navigation: {problem}")
+            self.phase = NavPhase.ALIGN
+            self._wp = self._p.copy()
+            self._arrived_t = None
+        elif to is TaskState.INSERT:
+            problem = self._bscan_problem(need_ilm=False)
+            if problem is not None:
+                return self._reject(f"cannot resume insertion: {problem}")
+        self._paused_from = None
+        self._go(to, f"resumed: {to.value}")
+        return self._accept("resumed")
+
+    def _retract(self) -> CommandReply:
+        st = self.state
+        if self.p_rcm is None or st in (TaskState.WAIT_ENTRY, TaskState.RETRACT, TaskState.DONE):
+            return self._reject(f"retract is not available in state '{st.value}'")
+        if st is TaskState.PAUSED and self._paused_from is TaskState.RETRACT:
+            return self._resume()
+        ins = self.s.insertion
+        if self._line_o is not None and self._inserted:
+            u = self._line_u
+            inserted = max(0.0, float((self._p - self._line_o) @ u))
+            dist = max(inserted + ins.retract_clearance_m, ins.min_retract_m)
+        else:
+            u = self._d.copy()
+            dist = ins.min_retract_m
+        self._retract_o, self._retract_u, self._retract_dist = self._p.copy(), -u, dist
+        self._paused_from = None
+        self._go(TaskState.RETRACT, f"retracting {dist * 1e6:.0f} µm along the needle axis")
+        return self._accept("retracting")
+
+    def notify_stop(self, stop: Stop) -> None:
+        """A supervisor stop: pause a moving workflow (or mark the e-stop) so it asks the operator."""
+        self._t = max(self._t, stop.t)
+        if stop.code is StopCode.ESTOP:
+            if self.state is not TaskState.ESTOPPED:
+                self._paused_from = None
+                self._go(TaskState.ESTOPPED, stop.message)
+            return
+        if self.state in MOTION_STATES:
+            self._pause(f"supervisor stop {stop.code.value}: {stop.message}")
+
+    # ---- the cycle ---------------------------------------------------------------------------
+
+    def step(self, t: float, robot: RobotState, detection: MicroscopeDetection | None = None,
+             bscan: BScanPerception | None = None, commands: tuple[OperatorCommand, ...] | list = ()) -> WorkflowOutput:
+        self._events = []
+        self._t = max(self._t, t)
+        if self._t_last is not None:
+            key = self.state.value
+            self.durations_s[key] = self.durations_s.get(key, 0.0) + max(0.0, t - self._t_last)
+        self._t_last = t
+        self._robot = robot
+        pose = self.kin.measured_cp(robot.q)
+        self._p, self._d = pose.p, pose.d
+        self.history.add(robot.t, self._p)
+        if self._hold_p is None:
+            self._hold_p, self._hold_d = self._p.copy(), self._d.copy()
+        new_det = detection is not None
+        new_bscan = bscan is not None
+        if new_det:
+            self._det = detection
+        if new_bscan:
+            self._bscan = bscan
+        for cmd in commands:
+            self.handle(cmd)
+
+        if self.state is TaskState.NAVIGATE:
+            self._navigate(new_det, new_bscan)
+        elif self.state is TaskState.INSERT:
+            problem = self._bscan_problem(need_ilm=False)
+            if problem is not None:
+                self._pause(f"insertion paused: {problem}")
+            elif self._settled_at(self._line_o + self.insertion_distance_m * self._line_u):
+                self._go(TaskState.INJECT, "subretinal goal reached; holding for injection")
+                self._event("volume_request", "volume scan for the insertion error")
+        elif self.state is TaskState.RETRACT:
+            if self._settled_at(self._retract_o + self._retract_dist * self._retract_u):
+                self._inserted = False
+                self._go(TaskState.DONE, "retracted; trial done")
+        return self._output()
+
+    def _navigate(self, new_det: bool, new_bscan: bool) -> None:
+        nav = self.s.navigation
+        problem = self._detection_problem()
+        if problem is None and self.phase is NavPhase.LOWER:
+            problem = self._bscan_problem()
+        if problem is not None:
+            self._pause(f"navigation paused: {problem}")
+            return
+        if new_det:
+            det = self._det
+            p_cap = self.history.at(det.capture_t)
+            step = self.servo.update(np.asarray(det.tip_px, float), p_cap)
+            if step.jacobian_updated:
+                self._event("jacobian", "image Jacobian updated", J=self.servo.jacobian.J.tolist())
+            err = float(np.linalg.norm(step.error_px))
+            self._err_px = err
+            if self.phase is NavPhase.ALIGN:
+                if err <= nav.align_px:
+                    self._wp = np.array([p_cap[0], p_cap[1], self._wp[2]])
+                    self.phase = NavPhase.LOWER
+                    self._arrived_t = None
+                    self.message = f"aligned ({err:.2f} px); lowering towards the retina"
+                    self._event("info", self.message)
+                else:
+                    self._wp = np.array([step.waypoint_xy[0], step.waypoint_xy[1], self._wp[2]])
+            elif err > nav.realign_px:
+                self.phase = NavPhase.ALIGN
+                self._wp = np.array([step.waypoint_xy[0], step.waypoint_xy[1], self._wp[2]])
+                self.message = f"pixel error {err:.2f} px; realigning"
+                self._event("info", self.message)
+        if self.phase is NavPhase.LOWER:
+            if self._arrived_t is None and self._settled_at(self._wp):
+                self._arrived_t = self._t
+            b = self._bscan
+            if new_bscan and self._arrived_t is not None and b.capture_t >= self._arrived_t:
+                remaining = b.tip_to_ilm_m() - nav.hover_m
+                if abs(remaining) <= nav.depth_tol_m:
+                    if self._err_px is not None and self._err_px <= nav.align_px:
+                        self.phase = None
+                        self._go(TaskState.WAIT_BSCAN_GOAL,
+                                 f"{b.tip_to_ilm_m() * 1e6:.0f} µm above the ILM; click the subretinal goal in the B-scan")
+                    return
+                z_cap = self.history.at(b.capture_t)[2]
+                dz = float(np.clip(remaining, -nav.lower_step_m, nav.lower_step_m))
+                self._wp = np.array([self._wp[0], self._wp[1], z_cap - dz])
+                self._arrived_t = None
+
+    # ---- outputs -----------------------------------------------------------------------------
+
+    def _depth_limit(self) -> HalfSpace | None:
+        """While navigating: a plane halfway between the hover height and the ILM (from the
+        latest B-scan, ILM depth ~ along -Z); while inserting: just past the insertion end."""
+        if self.state is TaskState.NAVIGATE and self._bscan is not None:
+            to_ilm = self._bscan.tip_to_ilm_m()
+            p_cap = self.history.at(self._bscan.capture_t)
+            if to_ilm is not None and p_cap is not None:
+                z_ilm = p_cap[2] - to_ilm
+                return HalfSpace(-_Z, -(z_ilm + 0.5 * self.s.navigation.hover_m))
+        if self.state is TaskState.INSERT and self._line_o is not None:
+            end = self.insertion_distance_m + self.s.insertion.reach_tol_m
+            return HalfSpace(self._line_u.copy(), float(self._line_u @ self._line_o) + end)
+        return None
+
+    def _target(self) -> MotionTarget:
+        st = self.state
+        if st is TaskState.NAVIGATE:
+            return MotionTarget(MotionMode.MOVE, self._wp.copy(), self.p_rcm, depth_limit=self._depth_limit())
+        if st is TaskState.INSERT:
+            return MotionTarget.along_line(MotionMode.INSERT, self._line_o, self._line_u, self.insertion_distance_m,
+                                           self.p_rcm, self._depth_limit())
+        if st is TaskState.RETRACT:
+            return MotionTarget.along_line(MotionMode.RETRACT, self._retract_o, self._retract_u, self._retract_dist,
+                                           self.p_rcm)
+        return MotionTarget.hold(self._hold_p, self.p_rcm, direction=self._hold_d)
+
+    def _waiting_for(self) -> str:
+        st = self.state
+        if st is TaskState.WAIT_ENTRY:
+            return "operator: insert the needle through the sclera, then confirm entry"
+        if st is TaskState.WAIT_MICROSCOPE_GOAL:
+            return "operator: start navigation" if self.goal_px is not None else "operator: click the goal in the microscope view"
+        if st is TaskState.WAIT_BSCAN_GOAL:
+            return "operator: start insertion" if self.bscan_goal is not None else "operator: click the subretinal goal in the B-scan"
+        if st is TaskState.INJECT:
+            return "operator: inject, then retract"
+        if st is TaskState.DONE:
+            return "operator: new trial"
+        if st is TaskState.PAUSED:
+            return f"operator: resume, retract or abort ({self._pause_reason})"
+        if st is TaskState.ABORTED:
+            return "operator: retract or start a new trial"
+        if st is TaskState.ESTOPPED:
+            return "operator: reset the e-stop"
+        return ""
+
+    def _remaining(self) -> float | None:
+        if self.state is TaskState.INSERT and self._line_o is not None:
+            return float(self.insertion_distance_m - (self._p - self._line_o) @ self._line_u)
+        return None
+
+    def _output(self) -> WorkflowOutput:
+        st = self.state
+        inside = st in (TaskState.INSERT, TaskState.INJECT, TaskState.RETRACT) or self._inserted
+        to_ilm = self._bscan.tip_to_ilm_m() if self._bscan is not None else None
+        return WorkflowOutput(
+            t=self._t,
+            state=st,
+            phase=self.phase.value if (st is TaskState.NAVIGATE and self.phase is not None) else "",
+            waiting_for=self._waiting_for(),
+            message=self.message,
+            target=self._target(),
+            events=tuple(self._events),
+            requires_microscope=st is TaskState.NAVIGATE,
+            allow_below_ilm=bool(inside),
+            p_rcm=None if self.p_rcm is None else self.p_rcm.copy(),
+            microscope_goal_px=None if self.goal_px is None else self.goal_px.copy(),
+            bscan_goal_px=None if self.bscan_goal is None else self.bscan_goal.copy(),
+            pixel_error_px=self._err_px,
+            tip_to_ilm_m=to_ilm,
+            tip_to_goal_m=self._remaining(),
+            insertion_distance_m=self.insertion_distance_m,
+            durations_s=dict(self.durations_s),
+            jacobian_px_per_m=self.servo.jacobian.J.copy(),
+        )

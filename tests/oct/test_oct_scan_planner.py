@@ -1,0 +1,132 @@
+"""Scan geometry (paper eqs. 7-10) and the planner's smoothing, hold-last-good and clamping."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.oct.calibration import GalvoCalibration
+from services.oct.scan_planner import Detection, PlannerConfig, ScanPlanner, clip_scan, geometry_for
+from shared.geometry import point_line_distance
+
+R = np.array([[48.0, -9.0], [7.0, 51.0]])
+T = np.array([318.0, 243.0])
+CAL = GalvoCalibration(R=R, T=T, rig_id="rig0", created_unix=0.0)
+V_MIN, V_MAX = np.array([-10.0, -10.0]), np.array([10.0, 10.0])
+
+
+def _det(tip, base, t, conf=0.9, visible=True, seq=1):
+    return Detection(np.asarray(tip, float), np.asarray(base, float), conf, visible, t, seq)
+
+
+def _line_through(plan_x0, plan_dx, point):
+    """Distance of ``point`` from the scan line and the scan parameter t of its foot."""
+    d = point_line_distance(point, plan_x0, plan_dx)
+    t = float(np.dot(point - plan_x0, plan_dx) / np.dot(plan_dx, plan_dx))
+    return d, t
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.25, -0.3])
+def test_scan_line_passes_through_tip_along_axis(offset):
+    rng = np.random.default_rng(0)
+    cfg = PlannerConfig(center_offset=offset, angle_tau_s=0.0)
+    for k in range(200):
+        tip = rng.uniform([100, 80], [540, 400])
+        ang = rng.uniform(-math.pi, math.pi)
+        base = tip - 50.0 * np.array([math.cos(ang), math.sin(ang)])
+        planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+        plan = planner.update(_det(tip, base, t=float(k)))
+        assert plan.tracking and not plan.stale and not plan.clamped
+        # The galvo line V(t) = V0 + t dV, mapped through the calibration, is the image line.
+        for t in (-1.0, -0.3, 0.0, 0.7, 1.0):
+            assert np.allclose(CAL.pixel_for(plan.v0 + t * plan.dv), plan.x0_px + t * plan.dx_px, atol=1e-9)
+        geo = geometry_for(CAL, plan.v0, plan.dv, n_alines=512, n_depth=1024, aline_spacing_m=5.3e-6,
+                           depth_spacing_m=2.6e-6, start_time=0, end_time=0, tracking=True, stale=False)
+        dist, t_tip = _line_through(geo.x0_px, geo.dx_px, tip)
+        assert dist < 0.5  # the tip lies on the scan line (microscope frame)
+        assert t_tip == pytest.approx(-2.0 * offset, abs=1e-6)
+        axis = (tip - base) / np.linalg.norm(tip - base)
+        assert np.dot(geo.dx_px / np.linalg.norm(geo.dx_px), axis) > 1 - 1e-9  # along the tool, base -> tip
+        assert 2 * np.linalg.norm(geo.dx_px) == pytest.approx(cfg.scan_length_px)
+        # Column mapping: the column of the tip maps back onto the tip.
+        col = (t_tip + 1.0) * geo.n_alines / 2.0 - 0.5
+        assert np.linalg.norm(geo.column_to_image_px(col) - tip) < 0.5
+
+
+def test_default_scan_length_is_512_alines_at_5_3_um():
+    cfg = PlannerConfig()
+    assert cfg.scan_length_m == pytest.approx(512 * 5.3e-6)
+    assert cfg.scan_length_px == pytest.approx(512 * 5.3 / 13.6)
+
+
+def test_angle_smoothing_reduces_jitter_and_follows_real_turns():
+    rng = np.random.default_rng(2)
+    tip = np.array([320.0, 240.0])
+    raw, smooth = [], []
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, PlannerConfig(angle_tau_s=0.1))
+    for k in range(300):
+        a = 0.4 + rng.normal(0, 0.05)
+        plan = planner.update(_det(tip, tip - 50 * np.array([math.cos(a), math.sin(a)]), t=k / 30.0))
+        raw.append(a)
+        smooth.append(math.atan2(plan.dx_px[1], plan.dx_px[0]))
+    assert np.std(smooth[30:]) < 0.5 * np.std(raw[30:])
+    assert abs(np.mean(smooth[30:]) - 0.4) < 0.02
+    # A real turn of the tool is followed within a few time constants.
+    for k in range(300, 330):
+        plan = planner.update(_det(tip, tip - 50 * np.array([math.cos(1.2), math.sin(1.2)]), t=k / 30.0))
+    assert abs(math.atan2(plan.dx_px[1], plan.dx_px[0]) - 1.2) < 0.01
+
+
+def test_hold_last_good_when_low_confidence_invisible_or_timed_out():
+    cfg = PlannerConfig(detection_timeout_s=0.3, min_confidence=0.5)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    first = planner.plan(0.0)
+    assert not first.tracking and not first.stale  # nothing seen yet: the default scan
+    good = planner.update(_det([300, 200], [260, 230], t=1.0))
+    assert good.tracking and planner.plan(1.1).tracking
+    low = planner.update(_det([500, 100], [460, 130], t=1.15, conf=0.2))
+    assert low.stale and not low.tracking and np.allclose(low.v0, good.v0)
+    assert planner.plan(1.16).stale  # stays held until a good detection comes back
+    again = planner.update(_det([310, 205], [270, 235], t=1.2))
+    assert again.tracking and not again.stale and not np.allclose(again.v0, good.v0)
+    assert planner.plan(1.4).tracking
+    timed_out = planner.plan(1.6)  # 0.4 s after the last detection, on the receiver's clock
+    assert timed_out.stale and np.allclose(timed_out.v0, again.v0) and "no detection" in timed_out.reason
+    hidden = planner.update(_det([0, 0], [0, 0], t=1.7, visible=False))
+    assert hidden.stale and np.allclose(hidden.v0, again.v0)
+
+
+def test_clamps_to_voltage_limits_and_keeps_the_line():
+    v_min, v_max = np.array([-2.0, -2.0]), np.array([2.0, 2.0])
+    planner = ScanPlanner(CAL, v_min, v_max, PlannerConfig(center_offset=0.25, angle_tau_s=0.0))
+    tip = CAL.pixel_for(np.array([1.9, 0.0]))  # near the edge of reach
+    plan = planner.update(_det(tip, tip - [50.0, 0.0], t=0.0))
+    assert plan.clamped
+    for t in (-1.0, 1.0):
+        v = plan.v0 + t * plan.dv
+        assert np.all(v >= v_min - 1e-9) and np.all(v <= v_max + 1e-9)
+    dist, t_tip = _line_through(plan.x0_px, plan.dx_px, tip)
+    assert dist < 0.5 and -1.0 <= t_tip <= 1.0  # still on the line and within the scan
+    # Completely out of reach: centre clamped into the box, both ends inside.
+    v0, dv, clamped = clip_scan(np.array([5.0, 0.0]), np.array([0.0, 1.0]), v_min, v_max)
+    assert clamped and np.allclose(v0, [2.0, 0.0]) and np.all(np.abs(v0 + dv) <= 2.0 + 1e-12)
+    v0, dv, clamped = clip_scan(np.array([0.0, 0.0]), np.array([1.0, 1.0]), v_min, v_max)
+    assert not clamped and np.allclose(dv, [1.0, 1.0])
+
+
+def test_fixed_mode_never_follows():
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, PlannerConfig(mode="fixed"))
+    first = planner.update(_det([300, 200], [260, 230], t=0.0))
+    later = planner.update(_det([400, 300], [360, 290], t=0.1))
+    assert np.allclose(first.v0, later.v0) and not later.tracking
+    assert np.allclose(planner.plan(10.0).v0, first.v0) and not planner.plan(10.0).stale
+
+
+def test_slice_offset_is_perpendicular():
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, PlannerConfig(angle_tau_s=0.0))
+    plan = planner.update(_det([300, 200], [260, 230], t=0.0))
+    sl = plan.slice_offset(3 * 13.6e-6, CAL, planner.limits)
+    d = sl.x0_px - plan.x0_px
+    assert np.linalg.norm(d) == pytest.approx(3.0)
+    assert abs(np.dot(d, plan.dx_px)) < 1e-9 and np.allclose(sl.dx_px, plan.dx_px)
