@@ -132,6 +132,7 @@ class Subscription(Generic[M]):
         self.slot = _Slot(latest_only)
         self.rate = RateMeter()
         self.decode_errors = 0
+        self.last_recv_time: float | None = None  # local clock, when the last decoded message arrived
         self._undeclare: Callable[[], None] | None = None
 
     @property
@@ -140,17 +141,18 @@ class Subscription(Generic[M]):
 
     def _deliver(self, payload: bytes | memoryview) -> None:
         self.rate.tick()
+        t_recv = self.bus.clock.now()
         if self.callback is None:
-            self.slot.push(bytes(payload) if isinstance(payload, memoryview) else payload)
+            self.slot.push((t_recv, bytes(payload) if isinstance(payload, memoryview) else payload))
             return
-        msg = self._decode(payload)
+        msg = self._decode(payload, t_recv)
         if msg is not None:
             try:
                 self.callback(msg)
             except Exception:  # a bad handler must not kill the transport thread
                 log.exception("handler for %s failed", self.topic.id)
 
-    def _decode(self, payload: bytes | memoryview) -> M | None:
+    def _decode(self, payload: bytes | memoryview, t_recv: float) -> M | None:
         try:
             msg = m.decode(payload, self.topic.msg)
         except m.DecodeError as exc:
@@ -158,16 +160,17 @@ class Subscription(Generic[M]):
             self.bus.decode_errors += 1
             log.warning("dropped a bad %s message: %s", self.topic.id, exc)
             return None
-        msg.header.stamp(f"{self.bus.service}:{self.topic.name}:recv", self.bus.clock.now())
+        msg.header.stamp(f"{self.bus.service}:{self.topic.name}:recv", t_recv)
+        self.last_recv_time = t_recv
         return msg  # type: ignore[return-value]
 
     def recv(self, timeout: float | None = None) -> M | None:
         """Next message (the latest one for latest-only topics), or None after ``timeout`` s."""
         while True:
-            raw = self.slot.pop(timeout)
-            if raw is None:
+            item = self.slot.pop(timeout)
+            if item is None:
                 return None
-            msg = self._decode(raw)
+            msg = self._decode(item[1], item[0])
             if msg is not None:
                 return msg
 

@@ -159,7 +159,8 @@ class LatencyMonitor:
             "camera_to_scan": SlidingWindow(window_s, max_samples),
         }
         self._used_bscans: collections.OrderedDict[tuple[str, int], float] = collections.OrderedDict()
-        self._used_rate = RateWindow(rate_window_s)
+        self._used_rate = RateWindow(rate_window_s)  # first command per B-scan
+        self._bscan_commands = RateWindow(rate_window_s)  # every command that used a B-scan
         self._scan_updates: collections.OrderedDict[float, None] = collections.OrderedDict()
 
     # ---------------------------------------------------------------------------------- input
@@ -204,6 +205,7 @@ class LatencyMonitor:
     def _observe_command(self, header: m.Header, recv_time: float, bscan_seq: int | None) -> None:
         if bscan_seq is None or bscan_seq < 0:
             return
+        self._bscan_commands.add(recv_time)
         key = (header.source, bscan_seq)
         if key in self._used_bscans:
             return  # only the first command that used a B-scan counts
@@ -251,7 +253,7 @@ class LatencyMonitor:
         if oct_s is not None and tp.BSCAN.id in oct_s.pub_hz:
             entry("acquired", labels["acquired"], oct_s.pub_hz[tp.BSCAN.id], "oct status")
         else:
-            entry("acquired", labels["acquired"], self.gateway_hz(tp.BSCAN.id, now), "gateway receive")
+            entry("acquired", labels["acquired"], self.gateway_hz(tp.BSCAN.id, now) or None, "gateway receive")
         if inf_s is not None and tp.BSCAN.id in inf_s.sub_hz:
             entry("delivered", labels["delivered"], inf_s.sub_hz[tp.BSCAN.id], "inference status")
         else:
@@ -259,8 +261,11 @@ class LatencyMonitor:
         if inf_s is not None and tp.BSCAN_PERCEPTION.id in inf_s.pub_hz:
             entry("processed", labels["processed"], inf_s.pub_hz[tp.BSCAN_PERCEPTION.id], "inference status")
         else:
-            entry("processed", labels["processed"], self.gateway_hz(tp.BSCAN_PERCEPTION.id, now), "gateway receive")
-        entry("used", labels["used"], self._used_rate.hz(now), "robot commands (distinct bscan_seq)")
+            hz = self.gateway_hz(tp.BSCAN_PERCEPTION.id, now)
+            entry("processed", labels["processed"], hz or None, "gateway receive")
+        # Only while control runs on B-scans (not, e.g., during visual servoing on the camera).
+        used = self._used_rate.hz(now) if self._bscan_commands.hz(now) > 0 else None
+        entry("used", labels["used"], used, "robot commands (distinct bscan_seq)")
         return out
 
     @staticmethod

@@ -289,3 +289,53 @@ def voltage_grid(v_min: np.ndarray, v_max: np.ndarray, n: int = 5, margin: float
     a = np.linspace(lo[0], hi[0], n)
     b = np.linspace(lo[1], hi[1], n)
     return np.array([[x, y] for y in b for x in a])
+
+
+@dataclass(frozen=True)
+class Spot:
+    x_px: np.ndarray  # (2,) [u, v], sub-pixel
+    prominence: float  # peak response over the image's robust noise level
+    peak: float
+
+
+def find_spot(image: np.ndarray, *, sigma_px: float = 2.0, min_prominence: float = 8.0,
+              background: np.ndarray | None = None) -> Spot | None:
+    """The laser aiming spot: the strongest small bright blob, located to sub-pixel precision.
+
+    A difference of Gaussians (``sigma_px`` and 4x) per colour channel, combined as a norm, finds a
+    spot of any colour and suppresses the card's uneven illumination and vignetting; the peak must
+    stand ``min_prominence`` robust standard deviations (MAD) above the response elsewhere,
+    otherwise None (no spot, or only noise).  ``background`` (an image
+    of the same scene without the spot) is subtracted first when given.
+    """
+    import cv2
+
+    img = np.asarray(image, dtype=np.float32)
+    if background is not None:
+        img = img - np.asarray(background, dtype=np.float32)
+    if img.ndim == 2:
+        img = img[..., None]
+    # Per-channel difference of Gaussians, combined as a norm: a spot of any colour on a card of any
+    # colour stands out, while smooth illumination changes cancel.
+    resp2 = np.zeros(img.shape[:2], np.float32)
+    for c in range(img.shape[2]):
+        ch = np.ascontiguousarray(img[..., c])
+        d = cv2.GaussianBlur(ch, (0, 0), sigma_px) - cv2.GaussianBlur(ch, (0, 0), 4.0 * sigma_px)
+        resp2 += d * d
+    resp = np.sqrt(resp2)
+    v, u = np.unravel_index(int(np.argmax(resp)), resp.shape)
+    peak = float(resp[v, u])
+    med = float(np.median(resp))
+    mad = float(np.median(np.abs(resp - med))) * 1.4826 + 1e-6
+    prominence = (peak - med) / mad
+    if prominence < min_prominence:
+        return None
+    r = int(math.ceil(3.0 * sigma_px))
+    v0, v1 = max(v - r, 0), min(v + r + 1, resp.shape[0])
+    u0, u1 = max(u - r, 0), min(u + r + 1, resp.shape[1])
+    win = resp[v0:v1, u0:u1] - 0.5 * peak
+    w = np.clip(win, 0.0, None)
+    if w.sum() <= 0:
+        return Spot(np.array([float(u), float(v)]), prominence, peak)
+    vv, uu = np.mgrid[v0:v1, u0:u1]
+    return Spot(np.array([float((w * uu).sum() / w.sum()), float((w * vv).sum() / w.sum())]), prominence, peak)

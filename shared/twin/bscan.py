@@ -117,8 +117,8 @@ def build_lut(eye_params, app: BScanAppearance) -> np.ndarray:
     rpe_um = RPE_BAND_M * 1e6
     below = np.select(
         [d < rpe_um, d < rpe_um + 12, d < 260],
-        [31.0 + eye_params.rpe_gain_db + app.rpe_db, 19.0, 15.0 + app.choroid_db - 0.035 * (d - rpe_um - 12)],
-        9.0 + app.choroid_db - 0.05 * (d - 260),
+        [32.0 + eye_params.rpe_gain_db + app.rpe_db, 17.0, 12.0 + app.choroid_db - 0.04 * (d - rpe_um - 12)],
+        4.0 + app.choroid_db - 0.05 * (d - 260),
     )
     lut[:, W0 + N_RET:W0 + N_RET + N_BELOW] = np.maximum(below + g, -40.0)
     # Vessel row: bright lumen wall, then a shadow.
@@ -258,11 +258,11 @@ class BScanRenderer:
         if len(cols) == 0:
             return
         cosi = geo.needle_cos[cols]
-        peak = 36.0 + extra_db + 10.0 * cosi ** 4  # specular when the coating faces the beam
-        offs = np.arange(-2, 10)
+        peak = 39.0 + extra_db + 8.0 * cosi ** 4  # specular when the coating faces the beam
+        offs = np.arange(-2, 14)
         rows = np.floor(r0)[None, :] + offs[:, None]
         d = rows + 0.5 - r0[None, :]
-        prof = np.where(d < 0, -((d / 0.8) ** 2) * 4.3, -d * 2.2)  # dB: sharp top, decaying tail
+        prof = np.where(d < 0, -((d / 0.8) ** 2) * 4.3, -d * 1.6)  # dB: sharp top, decaying tail
         val = peak[None, :] + prof + rng.normal(0.0, 2.0, prof.shape)
         v8 = np.clip((val - lo) * alpha, 0, 255)
         rr = rows.astype(np.int64)

@@ -62,7 +62,7 @@ class CameraConfig:
     noise_sigma: float = 3.0  # DN
     vignetting: float = 0.35  # relative fall-off at the image corner
     light_tilt_deg: float = 6.0  # illumination direction from the optical axis (needle shadow offset)
-    light_azimuth_deg: float = 200.0
+    light_azimuth_deg: float = 110.0
     shadow_strength: float = 0.35
     magnification: float = 1.0
     mag_range: list[float] = field(default_factory=lambda: [0.6, 2.0])

@@ -26,17 +26,17 @@ from shared.twin.config import EyeMotionConfig, EyeParams, TwinConfig, load_eye_
 # Retinal interfaces as fractions of the ILM(0) -> RPE top(1) distance, with relative reflectivity (dB)
 # of the layer that starts there: NFL, GCL, IPL, INL, OPL, ONL, ELM, IS, EZ (IS/OS), OS, IZ.
 LAYERS: tuple[tuple[float, float], ...] = (
-    (0.00, 25.0),  # nerve fibre layer
-    (0.10, 15.0),  # ganglion cell layer
-    (0.19, 19.0),  # inner plexiform layer
-    (0.33, 9.0),  # inner nuclear layer
-    (0.45, 17.0),  # outer plexiform layer
-    (0.52, 5.0),  # outer nuclear layer
-    (0.72, 15.0),  # external limiting membrane
-    (0.74, 9.0),  # inner segments
-    (0.82, 24.0),  # ellipsoid zone (IS/OS)
-    (0.86, 14.0),  # outer segments
-    (0.95, 19.0),  # interdigitation zone
+    (0.00, 28.0),  # nerve fibre layer
+    (0.10, 16.0),  # ganglion cell layer
+    (0.19, 21.0),  # inner plexiform layer
+    (0.33, 8.0),  # inner nuclear layer
+    (0.45, 18.0),  # outer plexiform layer
+    (0.52, 3.0),  # outer nuclear layer
+    (0.72, 13.0),  # external limiting membrane
+    (0.74, 7.0),  # inner segments
+    (0.82, 26.0),  # ellipsoid zone (IS/OS)
+    (0.86, 13.0),  # outer segments
+    (0.95, 21.0),  # interdigitation zone
 )
 RPE_BAND_M = 26e-6  # thickness of the bright RPE/Bruch band below the RPE top
 VESSEL_DEPTH_FRAC = 0.14  # retinal vessels sit in the inner retina

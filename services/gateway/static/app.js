@@ -491,7 +491,8 @@
 
   function frameLoop() {
     for (const v of views) {
-      if (v.dirty || performance.now() - v.lastFrame > 2000) v.draw();
+      const now = performance.now();
+      if (v.dirty || now - (v.lastDraw || 0) > 500) { v.lastDraw = now; v.draw(); }
     }
     requestAnimationFrame(frameLoop);
   }

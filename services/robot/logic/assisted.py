@@ -12,11 +12,12 @@ run through the same supervisor and are scored on the same metrics:
 * ``SimulatedOperator``: the human.  It sees what a surgeon sees, with a reaction delay and
   localisation noise: the tip and goal in the microscope view and the tip, layers and goal in
   the B-scan; it never reads ground truth.  Its hand-eye mapping is a belief that it refines
-  from what it sees (the same Broyden rule a visuomotor adaptation would follow).  The handle
-  force is ``F = v_intended / (pedal * admittance) + k_contact * tremor(t)``: the intended part
-  is what the operator pushes for, the tremor part is the hand's tremor pressing against the
-  handle, so the tool's tremor is the freehand tremor low-passed and scaled by the gain
-  (``pedal * admittance * k_contact / (2 pi f)`` at frequency ``f``).
+  from what it sees (the same Broyden rule a visuomotor adaptation would follow).  The hand is
+  where the operator means it to be (integrating the velocity they push for) plus tremor, and
+  presses on the handle through the contact stiffness: ``F = k_contact (x_hand - x_tool)``.  With
+  ``v = pedal * admittance * F`` the tool follows the hand as a first-order low-pass of bandwidth
+  ``pedal * admittance * k_contact``, so the tool's tremor is the freehand tremor scaled by the
+  gain (about ``gain * k_contact / (2 pi f)`` at tremor frequency ``f``).
 """
 from __future__ import annotations
 
@@ -109,6 +110,8 @@ class OperatorOutput:
 class SimulatedOperator:
     """A surgeon model performing the two paper tasks by hand in steady-hand mode."""
 
+    MAX_REACH_M = 1e-3
+
     def __init__(self, settings: AssistSettings | None = None, kinematics: Kinematics | None = None,
                  microscope_goal_px: tuple[float, float] | None = None, hover_m: float = 30e-6) -> None:
         self.s = settings or AssistSettings()
@@ -128,6 +131,8 @@ class SimulatedOperator:
         self._last_bscan: BScanPerception | None = None
         self.phase = OperatorPhase.NAVIGATE
         self._ok_since: float | None = None
+        self._x_intent: np.ndarray | None = None
+        self._t_prev: float | None = None
 
     def set_bscan_goal(self, col_row: tuple[float, float]) -> None:
         """The operator's subretinal goal (they aim for its depth row)."""
@@ -153,7 +158,7 @@ class SimulatedOperator:
         return seen if seen.t <= t - self.s.reaction_time_s + 1e-9 else None
 
     def step(self, t: float, robot: RobotState, detection: MicroscopeDetection | None = None,
-             bscan: BScanPerception | None = None, pedal_gain: float | None = None) -> OperatorOutput:
+             bscan: BScanPerception | None = None) -> OperatorOutput:
         s = self.s
         if detection is not None:
             self._last_det = detection
@@ -199,7 +204,15 @@ class SimulatedOperator:
         n = float(np.linalg.norm(v))
         if n > vmax:
             v *= vmax / n
-        gain = (s.pedal_gain if pedal_gain is None else pedal_gain) * s.admittance_m_s_n
-        force = (v / gain if gain > 0 else np.zeros(3)) + s.contact_stiffness_n_m * self.tremor.displacement(t)
+        if self._x_intent is None:
+            self._x_intent = pose.p.copy()
+        dt = 0.0 if self._t_prev is None else max(0.0, t - self._t_prev)
+        self._t_prev = t
+        self._x_intent = self._x_intent + dt * v
+        gap = self._x_intent - pose.p
+        if np.linalg.norm(gap) > self.MAX_REACH_M:  # the hand cannot run away from a stopped tool
+            self._x_intent = pose.p + gap * (self.MAX_REACH_M / np.linalg.norm(gap))
+        x_hand = self._x_intent + self.tremor.displacement(t)
+        force = s.contact_stiffness_n_m * (x_hand - pose.p)
         to_ilm = seen.to_ilm if seen is not None else None
         return OperatorOutput(force, v, self.phase, err_px, to_ilm)

@@ -98,6 +98,7 @@ class WorkflowOutput:
     insertion_distance_m: float | None
     durations_s: dict[str, float] = field(default_factory=dict)
     jacobian_px_per_m: np.ndarray | None = None
+    replies: tuple[CommandReply, ...] = ()  # one per command handled in this step, in order
 
 
 class Workflow:
@@ -110,7 +111,11 @@ class Workflow:
         self.phase: NavPhase | None = None
         self.p_rcm: np.ndarray | None = None
         self.message = "waiting for the needle to enter the eye"
+        # Events since the last delivered output; anything emitted after an output (a command
+        # handled between cycles) is delivered with the next step's output.
         self._events: list[Event] = []
+        self._delivered = 0
+        self._replies: list[CommandReply] = []
         self._t = 0.0
         self._t_last: float | None = None
         self._robot: RobotState | None = None
@@ -408,7 +413,9 @@ class Workflow:
 
     def step(self, t: float, robot: RobotState, detection: MicroscopeDetection | None = None,
              bscan: BScanPerception | None = None, commands: tuple[OperatorCommand, ...] | list = ()) -> WorkflowOutput:
-        self._events = []
+        """One cycle: take the new inputs (``None``: nothing new), apply ``commands``, advance."""
+        del self._events[: self._delivered]
+        self._delivered = 0
         self._t = max(self._t, t)
         if self._t_last is not None:
             key = self.state.value
@@ -426,8 +433,7 @@ class Workflow:
             self._det = detection
         if new_bscan:
             self._bscan = bscan
-        for cmd in commands:
-            self.handle(cmd)
+        self._replies = [self.handle(cmd) for cmd in commands]
 
         if self.state is TaskState.NAVIGATE:
             self._navigate(new_det, new_bscan)
@@ -442,7 +448,7 @@ class Workflow:
             if self._settled_at(self._retract_o + self._retract_dist * self._retract_u):
                 self._inserted = False
                 self._go(TaskState.DONE, "retracted; trial done")
-        return self._output()
+        return self.output()
 
     def _navigate(self, new_det: bool, new_bscan: bool) -> None:
         nav = self.s.navigation
@@ -544,7 +550,9 @@ class Workflow:
             return float(self.insertion_distance_m - (self._p - self._line_o) @ self._line_u)
         return None
 
-    def _output(self) -> WorkflowOutput:
+    def output(self) -> WorkflowOutput:
+        """The current outputs; events: everything since the previous step's output was taken."""
+        self._delivered = len(self._events)
         st = self.state
         inside = st in (TaskState.INSERT, TaskState.INJECT, TaskState.RETRACT) or self._inserted
         to_ilm = self._bscan.tip_to_ilm_m() if self._bscan is not None else None
@@ -567,4 +575,5 @@ class Workflow:
             insertion_distance_m=self.insertion_distance_m,
             durations_s=dict(self.durations_s),
             jacobian_px_per_m=self.servo.jacobian.J.copy(),
+            replies=tuple(self._replies),
         )

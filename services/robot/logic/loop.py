@@ -1,0 +1,145 @@
+"""One control cycle, wired the same way in the Zenoh service and in the lockstep simulation.
+
+``AutonomyLoop``: workflow -> MPC -> supervisor -> joint velocities.  Supervisor stops pause the
+workflow (an e-stop marks it e-stopped), the MPC is told what was actually sent, and e-stop and
+reset reach both the workflow and the supervisor.  ``AssistedLoop``: the robot-assisted baseline,
+simulated operator -> cooperative controller -> the same supervisor.
+
+The shell calls ``step`` at the control rate with whatever arrived since the last cycle (``None``
+when nothing new) and sends ``LoopOutput.command.qdot`` to the driver's ``servo_jv``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.robot.logic.assisted import CooperativeController, OperatorOutput, SimulatedOperator
+from services.robot.logic.kinematics import Kinematics
+from services.robot.logic.mpc import MPCController, MPCOutput
+from services.robot.logic.settings import RobotSettings
+from services.robot.logic.supervisor import Supervisor, SupervisorContext
+from services.robot.logic.types import (
+    BScanPerception,
+    CommandKind,
+    CommandReply,
+    JointVelocityCommand,
+    MicroscopeDetection,
+    OperatorCommand,
+    RobotState,
+    Stop,
+)
+from services.robot.logic.workflow import TaskState, Workflow, WorkflowOutput
+from shared.devices import OperatingState
+
+
+@dataclass(frozen=True)
+class LoopOutput:
+    t: float
+    command: JointVelocityCommand  # what goes to the driver (supervised)
+    stop: Stop | None
+    operating_state: OperatingState
+    workflow: WorkflowOutput | None = None
+    mpc: MPCOutput | None = None
+    operator: OperatorOutput | None = None
+    replies: tuple[CommandReply, ...] = ()
+
+
+class _Perception:
+    def __init__(self) -> None:
+        self.detection: MicroscopeDetection | None = None
+        self.bscan: BScanPerception | None = None
+
+    def take(self, detection: MicroscopeDetection | None, bscan: BScanPerception | None) -> None:
+        if detection is not None:
+            self.detection = detection
+        if bscan is not None:
+            self.bscan = bscan
+
+
+class AutonomyLoop:
+    def __init__(self, settings: RobotSettings | None = None, kinematics: Kinematics | None = None) -> None:
+        self.settings = settings or RobotSettings()
+        self.kin = kinematics or Kinematics()
+        self.workflow = Workflow(self.settings.workflow, self.kin)
+        self.mpc = MPCController(self.settings.mpc, self.kin)
+        self.supervisor = Supervisor(self.settings.supervisor, self.kin)
+        self._seen = _Perception()
+
+    def _couple(self, cmd: OperatorCommand) -> None:
+        """E-stop and reset act on the supervisor as well as on the workflow."""
+        if cmd.kind is CommandKind.ESTOP:
+            self.supervisor.estop(cmd.received_t, cmd.note or "operator e-stop")
+        elif cmd.kind is CommandKind.RESET and self.workflow.state is TaskState.ESTOPPED:
+            self.supervisor.reset(cmd.received_t)
+            self.mpc.reset()
+
+    def handle(self, cmd: OperatorCommand) -> CommandReply:
+        """An operator command, applied now (the shell's goal queries get this reply)."""
+        self._couple(cmd)
+        return self.workflow.handle(cmd)
+
+    def step(self, t: float, robot: RobotState, detection: MicroscopeDetection | None = None,
+             bscan: BScanPerception | None = None, commands: tuple[OperatorCommand, ...] | list = ()) -> LoopOutput:
+        self._seen.take(detection, bscan)
+        for cmd in commands:
+            self._couple(cmd)
+        wf = self.workflow.step(t, robot, detection, bscan, commands)
+        mpc_out = None
+        command = None
+        if self.supervisor.latched is None:
+            mpc_out = self.mpc.step(t, robot.q, wf.target)
+            command = mpc_out.command
+        ctx = SupervisorContext(
+            t=t, robot=robot, p_rcm=wf.p_rcm, bscan=self._seen.bscan, detection=self._seen.detection,
+            requires_microscope=wf.requires_microscope, allow_below_ilm=wf.allow_below_ilm,
+            subretinal_goal_row=None if wf.bscan_goal_px is None else float(wf.bscan_goal_px[1]),
+        )
+        safe, stop = self.supervisor.check(command, ctx)
+        self.mpc.notify_sent(safe.qdot)
+        if stop is not None:
+            self.workflow.notify_stop(stop)
+            wf = self.workflow.output()
+        return LoopOutput(t, safe, stop, self._operating_state(wf, stop), wf, mpc_out, None, wf.replies)
+
+    def _operating_state(self, wf: WorkflowOutput, stop: Stop | None) -> OperatingState:
+        if self.supervisor.latched is not None or wf.state is TaskState.ESTOPPED:
+            return OperatingState.FAULT
+        if stop is not None or wf.state in (TaskState.PAUSED, TaskState.ABORTED):
+            return OperatingState.PAUSED
+        return OperatingState.ENABLED
+
+
+class AssistedLoop:
+    """Robot-assisted trials: the simulated operator drives the robot through the supervisor."""
+
+    def __init__(self, p_rcm: np.ndarray, microscope_goal_px: tuple[float, float],
+                 settings: RobotSettings | None = None, kinematics: Kinematics | None = None) -> None:
+        self.settings = settings or RobotSettings()
+        self.kin = kinematics or Kinematics()
+        self.p_rcm = np.asarray(p_rcm, float)
+        self.operator = SimulatedOperator(self.settings.assist, self.kin, microscope_goal_px,
+                                          self.settings.workflow.navigation.hover_m)
+        self.controller = CooperativeController(self.settings.assist, self.kin, self.settings.mpc.dt)
+        self.supervisor = Supervisor(self.settings.supervisor, self.kin)
+        self._seen = _Perception()
+
+    def set_bscan_goal(self, col_row: tuple[float, float]) -> None:
+        self.operator.set_bscan_goal(col_row)
+        self._goal_row = float(col_row[1])
+
+    def step(self, t: float, robot: RobotState, detection: MicroscopeDetection | None = None,
+             bscan: BScanPerception | None = None) -> LoopOutput:
+        self._seen.take(detection, bscan)
+        op = self.operator.step(t, robot, detection, bscan)
+        cmd = self.controller.step(t, robot.q, op.force, self.p_rcm)
+        inserting = op.phase.value in ("insert", "hold")
+        ctx = SupervisorContext(
+            t=t, robot=robot, p_rcm=self.p_rcm, bscan=self._seen.bscan, detection=self._seen.detection,
+            requires_microscope=False, allow_below_ilm=inserting,
+            subretinal_goal_row=getattr(self, "_goal_row", None) if inserting else None,
+        )
+        safe, stop = self.supervisor.check(cmd, ctx)
+        state = OperatingState.FAULT if self.supervisor.latched is not None else (
+            OperatingState.PAUSED if stop is not None else OperatingState.ENABLED)
+        return LoopOutput(t, safe, stop, state, None, None, op)

@@ -1,0 +1,212 @@
+"""Campaign outputs: per-trial CSV and JSON, a Markdown report beside the paper's figures, PNG plots.
+
+A trial that failed (timeout, supervisor stop, intervention) stays in every table with its reason;
+summary statistics are over successful trials and say how many that is.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared.trials.metrics import mean_std, two_sided_ttest
+
+# The paper's results (mean ± std) for the side-by-side table.
+PAPER = {
+    "nav_l2_um": (20.0, 6.0),
+    "nav_2d_um": (19.0, 6.0),
+    "insertion_um": (26.0, 12.0),
+    "insertion_depth_um": (7.0, 11.0),
+    "rcm_mean_um": (6.0, 4.0),
+    "total_s": (55.0, 10.8),
+    "assisted_nav_2d_um": (59.0, 19.0),
+}
+
+LABELS = {
+    "nav_2d_um": "2D navigation error (µm)",
+    "nav_depth_um": "OCT depth error (µm)",
+    "nav_l2_um": "Navigation error, L2 (µm)",
+    "insertion_um": "Needle insertion error (µm)",
+    "insertion_depth_um": "Insertion depth error (µm)",
+    "rcm_mean_um": "RCM error, mean per trial (µm)",
+    "rcm_max_um": "RCM error, max per trial (µm)",
+    "navigation_s": "Navigation duration (s)",
+    "insertion_s": "Insertion duration (s)",
+    "total_s": "Total duration (s)",
+    "ade_um": "Insertion ADE (µm)",
+    "fde_um": "Insertion FDE (µm)",
+}
+
+
+@dataclass
+class TrialResult:
+    trial_id: str
+    eye: str
+    mode: str  # "autonomous" | "robot-assisted"
+    seed: int
+    success: bool
+    failure: str = ""
+    interventions: int = 0
+    metrics: dict[str, float] = field(default_factory=dict)
+    goals: dict[str, list[float]] = field(default_factory=dict)
+    trajectory: dict[str, list[list[float]]] = field(default_factory=dict)  # insertion path, for figures
+    wall_s: float = 0.0
+
+    def row(self) -> dict[str, Any]:
+        r = {"trial_id": self.trial_id, "eye": self.eye, "mode": self.mode, "seed": self.seed,
+             "success": self.success, "failure": self.failure, "interventions": self.interventions,
+             "wall_s": round(self.wall_s, 2)}
+        r.update({k: (round(v, 3) if isinstance(v, float) and math.isfinite(v) else v) for k, v in self.metrics.items()})
+        return r
+
+
+def write_records(results: list[TrialResult], out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "trials.json").write_text(json.dumps([asdict(r) for r in results], indent=1))
+    keys: list[str] = []
+    for r in results:
+        for k in r.row():
+            if k not in keys:
+                keys.append(k)
+    with open(out / "trials.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        for r in results:
+            w.writerow(r.row())
+
+
+def load_records(path: Path) -> list[TrialResult]:
+    return [TrialResult(**d) for d in json.loads(Path(path).read_text())]
+
+
+def _fmt(ms: tuple[float, float]) -> str:
+    m, s = ms
+    return "n/a" if not math.isfinite(m) else f"{m:.1f} ± {s:.1f}"
+
+
+def summary_table(results: list[TrialResult]) -> dict[str, tuple[float, float]]:
+    auto = [r for r in results if r.mode == "autonomous" and r.success]
+    out = {k: mean_std([r.metrics.get(k, float("nan")) for r in auto]) for k in LABELS}
+    assisted = [r for r in results if r.mode == "robot-assisted" and r.success]
+    if assisted:
+        out["assisted_nav_2d_um"] = mean_std([r.metrics.get("nav_2d_um", float("nan")) for r in assisted])
+        for k in ("ade_um", "fde_um"):
+            out[f"assisted_{k}"] = mean_std([r.metrics.get(k, float("nan")) for r in assisted])
+    return out
+
+
+def markdown_report(results: list[TrialResult], command: str, extra: dict[str, Any] | None = None) -> str:
+    auto = [r for r in results if r.mode == "autonomous"]
+    assisted = [r for r in results if r.mode == "robot-assisted"]
+    table = summary_table(results)
+    lines = ["# Trial campaign", "", f"Command: `{command}`", ""]
+    if extra:
+        lines += [f"- {k}: {v}" for k, v in extra.items()] + [""]
+    ok = sum(r.success for r in auto)
+    lines += [f"Autonomous trials: {len(auto)}, successful {ok}, interventions {sum(r.interventions for r in auto)}."]
+    if assisted:
+        lines += [f"Robot-assisted trials: {len(assisted)}, completed {sum(r.success for r in assisted)}."]
+    lines += ["", "| metric | this system (twin) | paper |", "|---|---|---|"]
+    for key, label in LABELS.items():
+        paper = PAPER.get(key)
+        lines.append(f"| {label} | {_fmt(table[key])} | {_fmt(paper) if paper else '—'} |")
+    if assisted:
+        lines.append(f"| Robot-assisted 2D navigation error (µm) | {_fmt(table['assisted_nav_2d_um'])} | "
+                     f"{_fmt(PAPER['assisted_nav_2d_um'])} |")
+        lines.append(f"| Robot-assisted insertion ADE (µm) | {_fmt(table['assisted_ade_um'])} | hundreds |")
+        lines.append(f"| Robot-assisted insertion FDE (µm) | {_fmt(table['assisted_fde_um'])} | hundreds |")
+        tt = two_sided_ttest([r.metrics.get("nav_2d_um", math.nan) for r in auto if r.success],
+                             [r.metrics.get("nav_2d_um", math.nan) for r in assisted if r.success])
+        lines += ["", f"Two-sided t-test (Welch) of 2D navigation error, autonomous vs robot-assisted: "
+                      f"t = {tt.t:.2f}, p = {tt.p:.3g} (paper: p = 4.15e-12)."]
+    failed = [r for r in results if not r.success]
+    if failed:
+        lines += ["", "## Failed trials", "", "| trial | eye | mode | reason |", "|---|---|---|---|"]
+        lines += [f"| {r.trial_id} | {r.eye} | {r.mode} | {r.failure} |" for r in failed]
+    lines += ["", "## Per trial", "", "| trial | eye | ok | nav L2 µm | insertion µm | depth µm | RCM µm | total s |",
+              "|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        g = r.metrics.get
+        lines.append(f"| {r.trial_id} | {r.eye} | {'yes' if r.success else 'no'} | {g('nav_l2_um', math.nan):.1f} | "
+                     f"{g('insertion_um', math.nan):.1f} | {g('insertion_depth_um', math.nan):.1f} | "
+                     f"{g('rcm_mean_um', math.nan):.1f} | {g('total_s', math.nan):.1f} |")
+    lines += ["", "Figures: `metrics.png` (box plots), `durations.png`, `trajectories.png`, `ade_fde.png`."]
+    return "\n".join(lines) + "\n"
+
+
+def figures(results: list[TrialResult], out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    auto = [r for r in results if r.mode == "autonomous" and r.success]
+    assisted = [r for r in results if r.mode == "robot-assisted" and r.success]
+    paths = []
+
+    def vals(rs: list[TrialResult], k: str) -> list[float]:
+        return [r.metrics[k] for r in rs if k in r.metrics and math.isfinite(r.metrics[k])]
+
+    fig, axes = plt.subplots(1, 4, figsize=(14, 3.6))
+    groups = [("A: navigation", ["nav_2d_um", "nav_depth_um", "nav_l2_um"], ["2D", "depth", "L2"]),
+              ("B: insertion", ["insertion_um", "insertion_depth_um"], ["L2", "depth"]),
+              ("C: RCM", ["rcm_mean_um"], ["mean"]),
+              ("E: 2D nav, modes", None, ["autonomous", "assisted"])]
+    for ax, (title, keys, names) in zip(axes, groups):
+        data = [vals(auto, k) for k in keys] if keys else [vals(auto, "nav_2d_um"), vals(assisted, "nav_2d_um")]
+        data = [d if d else [math.nan] for d in data]
+        ax.boxplot(data, tick_labels=names)
+        ax.set_title(title)
+        ax.set_ylabel("µm")
+    fig.tight_layout()
+    p = out / "metrics.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    fig, ax = plt.subplots(figsize=(5, 3.6))
+    ax.boxplot([vals(auto, "navigation_s") or [math.nan], vals(auto, "insertion_s") or [math.nan],
+                vals(auto, "total_s") or [math.nan]], tick_labels=["navigation", "insertion", "total"])
+    ax.set_title("D: duration by task")
+    ax.set_ylabel("s")
+    fig.tight_layout()
+    p = out / "durations.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for rs, colour, label in ((auto, "tab:blue", "autonomous"), (assisted, "tab:red", "robot-assisted")):
+        for i, r in enumerate(rs):
+            path = np.asarray(r.trajectory.get("tip_m", []), float)
+            if len(path) > 1:
+                ax.plot((path[:, 0] - path[0, 0]) * 1e3, (path[:, 2] - path[0, 2]) * 1e3, color=colour, alpha=0.5,
+                        lw=1, label=label if i == 0 else None)
+    ax.set_xlabel("x from start (mm)")
+    ax.set_ylabel("z from start (mm)")
+    ax.set_title("F/G: tip trajectories, side view")
+    ax.legend()
+    fig.tight_layout()
+    p = out / "trajectories.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    fig, ax = plt.subplots(figsize=(5, 3.6))
+    ax.boxplot([vals(auto, "ade_um") or [math.nan], vals(auto, "fde_um") or [math.nan],
+                vals(assisted, "ade_um") or [math.nan], vals(assisted, "fde_um") or [math.nan]],
+               tick_labels=["ADE auto", "FDE auto", "ADE assist", "FDE assist"])
+    ax.set_title("H: deviation from the insertion axis")
+    ax.set_ylabel("µm")
+    fig.tight_layout()
+    p = out / "ade_fde.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+    return paths

@@ -1,0 +1,255 @@
+"""HTTP API of the gateway on a LocalBus: status, commands, goals (every refusal), security."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from shared import messages as m
+from shared import topics as tp
+
+from gw_support import jpeg_bytes, make_client, perception
+
+
+def test_pages_and_static_files_are_served(client):
+    r = client.get("/")
+    assert r.status_code == 200 and "E-STOP" in r.text and "/static/app.js" in r.text
+    for path in ("/static/app.js", "/static/style.css", "/static/monitor.js"):
+        assert client.get(path).status_code == 200
+    assert "latency monitor" in client.get("/monitor").text
+    # No CDN, no external fetches: every script and stylesheet is local.
+    for page in ("/", "/monitor"):
+        assert "https://" not in client.get(page).text
+
+
+def test_status_reports_services_calibration_models_robot(client, rig):
+    core = client.app.state.core
+    core.on_status(m.ServiceStatus(service="oct", pid=42, pub_hz={"oct/bscan": 100.0}))
+    rig.oct.publish(tp.CALIBRATION, m.Calibration(status="ok", rms_residual_px=0.8, n_points=25))
+    rig.detection()
+    rig.inference.publish(tp.BSCAN_PERCEPTION, perception())
+    rig.robot.publish(tp.ROBOT_STATE, m.RobotState(q=np.array([0.001, 0.002, 0.003, 0.0, 0.1]),
+                                                   rcm_error_m=6e-6, operating_state="ENABLED"))
+    s = client.get("/api/status").json()
+    assert s["services"]["oct"]["alive"] and s["services"]["oct"]["pid"] == 42
+    assert not s["services"]["robot"]["alive"]
+    assert s["calibration"]["status"] == "ok" and s["calibration"]["n_points"] == 25
+    assert s["models"] == {"microscope": "micro-test-1", "bscan": "bscan-test-1"}
+    assert s["robot"]["rcm_error_um"] == pytest.approx(6.0) and s["robot"]["q"][2] == pytest.approx(0.003)
+    assert s["auth_required"] is False
+
+
+def test_state_carries_overlays(client, rig):
+    rig.detection()
+    rig.bscan()
+    rig.inference.publish(tp.BSCAN_PERCEPTION, perception())
+    rig.robot.publish(tp.TASK_STATE, m.TaskState(state="navigating", waiting_for="", tip_to_ilm_m=85e-6,
+                                                 tip_to_goal_m=np.nan, microscope_goal_px=np.array([300.0, 200.0])))
+    rig.robot.publish(tp.SUPERVISOR_STOP, m.SupervisorStop(code="rcm", message="RCM error 60 µm", latched=True))
+    s = client.get("/api/state").json()
+    assert s["views"]["microscope"]["width"] == 640 and s["views"]["bscan"]["height"] == 1024
+    assert s["tool"]["tip"] == [320.0, 240.0]
+    assert s["scan"]["x0"] == [0.0, 0.0] and len(s["perception"]["ilm"]) == 512
+    assert s["task"]["tip_to_ilm_um"] == pytest.approx(85.0) and s["task"]["tip_to_goal_um"] is None
+    assert s["task"]["microscope_goal"] == [300.0, 200.0] and s["task"]["bscan_goal"] is None
+    assert s["stop"]["code"] == "rcm" and "RCM" in s["stop"]["message"]
+
+
+def test_trials_view(client, rig):
+    rig.trials.publish(tp.TRIAL_RECORD, m.TrialRecord(trial_id="t1", eye="eye1", success=True,
+                                                      metrics={"insertion_error_m": 26e-6}))
+    t = client.get("/api/trials").json()
+    assert [x["trial_id"] for x in t["trials"]] == ["t1"] and t["trials"][0]["metrics"]["insertion_error_m"] == 26e-6
+
+
+@pytest.mark.parametrize("action", m.OPERATOR_ACTIONS)
+def test_operator_actions_are_published(client, rig, action):
+    r = client.post(f"/api/command/{action}", json={"note": "n"})
+    assert r.status_code == 200 and r.json()["ok"]
+    got = rig.operator.recv(0.5)
+    assert got.action == action and got.note == "n"
+
+
+def test_unknown_action_changes_nothing(client, rig):
+    assert client.post("/api/command/launch").status_code == 404
+    assert rig.operator.recv(0.05) is None
+
+
+def test_estop_is_published(client, rig):
+    r = client.post("/api/estop", json={"reason": "test"})
+    assert r.status_code == 200
+    e = rig.estop.recv(0.5)
+    assert e.engaged and e.reason == "test"
+
+
+# ---------------------------------------------------------------------------- goals
+
+
+def _ready(rig):
+    rig.serve_goals()
+    rig.detection()
+    rig.bscan()
+    rig.inference.publish(tp.BSCAN_PERCEPTION, perception())
+
+
+def test_microscope_goal_accepted_reaches_robot(client, rig):
+    _ready(rig)
+    r = client.post("/api/goal", json={"view": "microscope", "px": [300.5, 200.0]})
+    assert r.status_code == 200 and r.json()["accepted"]
+    assert len(rig.goal_replies) == 1
+    g = rig.goal_replies[0]
+    assert g.view == "microscope" and list(g.px) == [300.5, 200.0]
+
+
+def test_bscan_goal_on_axis_between_layers_accepted(client, rig):
+    _ready(rig)
+    # Axis from base (100,150) through tip (200,250): the point (260, 310) is on it, ahead of the tip.
+    r = client.post("/api/goal", json={"view": "bscan", "px": [260.0, 310.0], "bscan_seq": 7})
+    assert r.status_code == 200, r.json()
+    assert rig.goal_replies[0].view == "bscan" and rig.goal_replies[0].bscan_seq == 7
+
+
+@pytest.mark.parametrize(
+    "body, code",
+    [
+        ({"view": "microscope", "px": [640.0, 10.0]}, "outside_image"),
+        ({"view": "microscope", "px": [-1.0, 10.0]}, "outside_image"),
+        ({"view": "bscan", "px": [10.0, 1024.0]}, "outside_image"),
+        ({"view": "bscan", "px": [600.0, 400.0]}, "outside_image"),
+        ({"view": "bscan", "px": [240.0, 290.0]}, "above_ilm"),   # on the axis, but above the ILM (row 300)
+        ({"view": "bscan", "px": [350.0, 510.0]}, "below_rpe"),
+        ({"view": "bscan", "px": [400.0, 350.0]}, "off_axis"),
+    ],
+)
+def test_every_rejected_goal_says_why_and_changes_nothing(client, rig, body, code):
+    _ready(rig)
+    r = client.post("/api/goal", json=body)
+    assert r.status_code == 422
+    j = r.json()
+    assert j["accepted"] is False and j["code"] == code and j["message"]
+    assert rig.goal_replies == []  # never reached the robot
+
+
+def test_bscan_goal_without_layers_or_needle_is_refused(client, rig):
+    rig.serve_goals()
+    rig.bscan()
+    assert client.post("/api/goal", json={"view": "bscan", "px": [260.0, 310.0]}).json()["code"] == "no_perception"
+    p = perception(visible=False)
+    rig.inference.publish(tp.BSCAN_PERCEPTION, p)
+    assert client.post("/api/goal", json={"view": "bscan", "px": [260.0, 310.0]}).json()["code"] == "no_tool"
+    p = perception(bscan_seq=8)
+    p.layer_valid = np.zeros(512, bool)
+    rig.inference.publish(tp.BSCAN_PERCEPTION, p)
+    assert client.post("/api/goal", json={"view": "bscan", "px": [260.0, 310.0]}).json()["code"] == "no_layers"
+    assert rig.goal_replies == []
+
+
+def test_goal_checked_against_the_bscan_the_operator_saw(client, rig):
+    _ready(rig)  # seq 7: ILM at 300
+    rig.inference.publish(tp.BSCAN_PERCEPTION, perception(ilm=320.0, bscan_seq=8))
+    assert client.post("/api/goal", json={"view": "bscan", "px": [260.0, 310.0], "bscan_seq": 7}).status_code == 200
+    r = client.post("/api/goal", json={"view": "bscan", "px": [260.0, 310.0], "bscan_seq": 8})
+    assert r.json()["code"] == "above_ilm"
+
+
+def test_goal_when_workflow_is_not_waiting_is_refused_by_robot(client, rig):
+    _ready(rig)
+    rig.reply = m.GoalReply(accepted=False, message="not waiting for a microscope goal (state: inserting)")
+    r = client.post("/api/goal", json={"view": "microscope", "px": [100.0, 100.0]})
+    assert r.status_code == 409
+    j = r.json()
+    assert j["accepted"] is False and j["code"] == "refused_by_robot" and "not waiting" in j["message"]
+
+
+def test_goal_without_robot_is_a_clear_error(client, rig):
+    rig.detection()
+    r = client.post("/api/goal", json={"view": "microscope", "px": [100.0, 100.0]})
+    assert r.status_code == 503 and r.json()["message"].startswith("robot service not reachable")
+
+
+def test_goal_before_any_image_is_refused(client, rig):
+    rig.serve_goals()
+    r = client.post("/api/goal", json={"view": "microscope", "px": [1.0, 1.0]})
+    assert r.status_code == 422 and r.json()["code"] == "outside_image"
+
+
+def test_microscope_size_falls_back_to_preview(client, rig):
+    rig.serve_goals()
+    rig.camera.publish(tp.CAMERA_PREVIEW, m.JpegImage(view="microscope", jpeg=jpeg_bytes(), width=64, height=48))
+    assert client.post("/api/goal", json={"view": "microscope", "px": [70.0, 1.0]}).json()["code"] == "outside_image"
+    assert client.post("/api/goal", json={"view": "microscope", "px": [60.0, 1.0]}).status_code == 200
+
+
+@pytest.mark.parametrize("body", [{"view": "side", "px": [1, 2]}, {"view": "microscope", "px": [1]},
+                                  {"view": "microscope", "px": [1, 2, 3]}, {"view": "microscope"}])
+def test_malformed_goals_are_refused(client, rig, body):
+    rig.serve_goals()
+    r = client.post("/api/goal", json=body)
+    assert r.status_code == 422 and r.json()["accepted"] is False and r.json()["message"]
+    assert rig.goal_replies == []
+
+
+# ---------------------------------------------------------------------------- security
+
+
+def test_loopback_needs_no_token_but_pins_the_host(hub, rig):
+    with make_client(hub) as c:
+        assert c.post("/api/command/start").status_code == 200
+        # DNS rebinding: a foreign host name resolving to 127.0.0.1 is refused.
+        assert c.get("/api/state", headers={"host": "evil.example:8000"}).status_code == 403
+        # A page from another origin cannot command.
+        assert c.post("/api/command/start", headers={"origin": "http://evil.example"}).status_code == 403
+        assert c.post("/api/command/pause", headers={"origin": "http://127.0.0.1:8000"}).status_code == 200
+
+
+def test_off_loopback_commands_need_the_token(hub, rig):
+    rig.serve_goals()
+    with make_client(hub, host="0.0.0.0", operator_token="s3cret") as c:
+        rig.detection()
+        assert c.app.state.settings.auth_required
+        assert c.get("/api/state").status_code == 200  # viewers see
+        for path, body in (("/api/command/start", None), ("/api/command/reset", None),
+                           ("/api/goal", {"view": "microscope", "px": [10.0, 10.0]})):
+            assert c.post(path, json=body).status_code == 401
+            assert c.post(path, json=body, headers={"x-operator-token": "wrong"}).status_code == 401
+        assert rig.operator.recv(0.05) is None and rig.goal_replies == []
+        assert c.post("/api/command/start", headers={"x-operator-token": "s3cret"}).status_code == 200
+        assert c.post("/api/command/reset", headers={"authorization": "Bearer s3cret"}).status_code == 200
+        assert [rig.operator.recv(0.5).action for _ in range(2)] == ["start", "reset"]
+        r = c.post("/api/goal", json={"view": "microscope", "px": [10.0, 10.0]}, headers={"x-operator-token": "s3cret"})
+        assert r.status_code == 200
+        # The e-stop never needs the token.
+        assert c.post("/api/estop").status_code == 200
+        assert rig.estop.recv(0.5).engaged
+
+
+def test_off_loopback_without_a_token_one_is_generated(hub):
+    from services.gateway.app import create_app
+    from services.gateway.settings import GatewaySettings
+    from shared.bus import LocalBus
+
+    app = create_app(GatewaySettings(host="10.0.0.5"), bus=LocalBus("gateway", hub))
+    assert app.state.token_generated and len(app.state.token) >= 16
+    app2 = create_app(GatewaySettings(), bus=LocalBus("gateway", hub))
+    assert app2.state.token is None and not app2.state.token_generated
+
+
+def test_http_port_from_environment(monkeypatch):
+    from services.gateway.settings import GatewaySettings
+    from shared.settings import load_settings
+
+    monkeypatch.setenv("EYESURG_HTTP_PORT", "8123")
+    monkeypatch.setenv("EYESURG_OPERATOR_TOKEN", "abc")
+    s = load_settings(GatewaySettings)
+    assert s.http_port == 8123 and s.operator_token == "abc" and s.host == "127.0.0.1"
+
+
+def test_metrics_endpoints(client, rig):
+    rig.bscan()
+    rig.inference.publish(tp.BSCAN_PERCEPTION, perception())
+    j = client.get("/api/metrics").json()
+    assert "oct/bscan" in j["topics"] and j["topics"]["oct/bscan"]["count"] == 1
+    assert [e["stage"] for e in j["chain"]] == ["acquired", "delivered", "processed", "used"]
+    r = client.get("/metrics")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
+    assert 'eyesurg_stage_latency_seconds_count{topic="oct/bscan",stage="oct:bscan:pub -> gateway:bscan:recv"} 1' in r.text
+    assert "# TYPE eyesurg_e2e_latency_seconds summary" in r.text

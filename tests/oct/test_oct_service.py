@@ -1,0 +1,193 @@
+"""The OCT service shell on the in-process bus with test-double devices, and the galvo sweep."""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from conftest import R_FAKE, T_FAKE, FakeScanner, SpotCamera
+
+from services.oct.calibrate import sweep_and_fit
+from services.oct.calibration import CalibrationError, calibrate, find_spot, voltage_grid
+from services.oct.service import OctService
+from services.oct.settings import CalibrationSettings, OctSettings
+from shared import messages as m
+from shared import topics as tp
+from shared.bus import LocalBus, LocalHub
+from shared.geometry import point_line_distance
+
+
+def _grab(cam):
+    return lambda after: cam.read().image
+
+
+def test_find_spot_subpixel_and_rejects_noise():
+    sc = FakeScanner()
+    cam = SpotCamera(sc, noise=5.0)
+    sc.set_viewing_card(True)
+    errs = []
+    for v in voltage_grid(np.array([-2.0, -2.0]), np.array([2.0, 2.0]), 4):
+        sc.point_beam(v)
+        spot = find_spot(cam.read().image)
+        assert spot is not None
+        errs.append(np.linalg.norm(spot.x_px - cam.spot_px()))
+    assert max(errs) < 0.3
+    sc.set_viewing_card(False)
+    assert find_spot(cam.read().image) is None  # noise and uneven illumination only
+
+
+def test_sweep_and_fit_recovers_the_galvo_map():
+    sc = FakeScanner()
+    cal = sweep_and_fit(sc, _grab(SpotCamera(sc, noise=4.0)), CalibrationSettings(), "rig0")
+    assert np.allclose(cal.R, R_FAKE, atol=0.3) and np.allclose(cal.T, T_FAKE, atol=0.3)
+    assert cal.rms_px < 0.3 and cal.residuals_px.size == 25
+    assert not sc.viewing_card  # card taken out again
+
+
+def test_sweep_refuses_when_spot_is_not_visible():
+    sc = FakeScanner()
+    cam = SpotCamera(sc)
+    cam.scanner = FakeScanner()  # the camera looks at another scanner: the card never shows a spot
+    with pytest.raises(CalibrationError, match="viewing card"):
+        sweep_and_fit(sc, _grab(cam), CalibrationSettings(), "rig0")
+
+
+def _settings(tmp_path, **kw) -> OctSettings:
+    return OctSettings(camera_enabled=False, calibration={"path": str(tmp_path / "galvo.json"),
+                                                         "auto_calibrate": "never", "publish_period_s": 0.05}, **kw)
+
+
+def _write_cal(tmp_path, rig="rig0", created=None):
+    V = voltage_grid(np.array([-2.0, -2.0]), np.array([2.0, 2.0]), 5)
+    calibrate(V, V @ R_FAKE.T + T_FAKE, rig, time.time() if created is None else created).save(tmp_path / "galvo.json")
+
+
+@pytest.fixture()
+def running():
+    started = []
+
+    def start(svc):
+        stop = threading.Event()
+        svc.start(stop)
+        started.append((svc, stop))
+        return svc
+
+    yield start
+    for svc, stop in started:
+        stop.set()
+        svc.close()
+
+
+def _wait(pred, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.01)
+    return pred()
+
+
+def test_tracking_bscans_follow_detections(tmp_path, running):
+    _write_cal(tmp_path)
+    hub = LocalHub()
+    bus, other = LocalBus("oct", hub), LocalBus("inference", hub)
+    got: list[m.BScan] = []
+    other.subscribe(tp.BSCAN, got.append)
+    cals = other.subscribe(tp.CALIBRATION)
+    svc = running(OctService(bus, _settings(tmp_path), scanner=FakeScanner()))
+    assert svc.assessment.status == "ok"
+    assert _wait(lambda: cals.recv(0.5)).status == "ok"
+    tip, base = np.array([350.0, 260.0]), np.array([310.0, 290.0])
+    for k in range(5):
+        det = m.ToolDetection(tip_px=tip + k, base_px=base + k, confidence=0.95, visible=True)
+        det.header.capture_time = time.time() - 0.01
+        other.publish(tp.TOOL_DETECTION, det)
+        time.sleep(0.02)
+    last_tip = tip + 4
+    b = _wait(lambda: next((x for x in reversed(got) if x.geometry.tracking
+                            and point_line_distance(last_tip, x.geometry.x0_px, x.geometry.dx_px) < 0.5), None))
+    assert b is not None, "no tracking B-scan through the last detected tip"
+    g = b.geometry
+    assert not g.stale and g.end_time >= g.start_time and g.aline_spacing_m == 5.3e-6
+    assert np.allclose(g.x0_px, R_FAKE @ g.v0 + T_FAKE) and np.allclose(g.dx_px, R_FAKE @ g.dv)
+    stages = [s for s, _ in b.header.stamps]
+    assert "oct:scan_from_detection" in stages and "oct:acquired" in stages and "inference:tool:pub" in stages
+    assert b.header.stamp_time("oct:acquired") == pytest.approx(g.end_time)
+    # Detections stop: the scan is held, flagged stale.
+    time.sleep(0.4)
+    n = len(got)
+    late = _wait(lambda: got[-1] if len(got) > n else None)
+    assert late.geometry.stale and not late.geometry.tracking and np.allclose(late.geometry.v0, g.v0)
+
+
+def test_missing_calibration_reports_and_does_not_track(tmp_path, running):
+    hub = LocalHub()
+    bus, other = LocalBus("oct", hub), LocalBus("gateway", hub)
+    cals = other.subscribe(tp.CALIBRATION)
+    got: list[m.BScan] = []
+    other.subscribe(tp.BSCAN, got.append)
+    vols: list[m.CScan] = []
+    other.subscribe(tp.CSCAN, vols.append)
+    sc = FakeScanner()
+    svc = running(OctService(bus, _settings(tmp_path), scanner=sc))
+    c = _wait(lambda: cals.recv(0.5))
+    assert c.status == "missing" and "eyesurg calibrate galvo" in c.message
+    other.publish(tp.TOOL_DETECTION, m.ToolDetection(tip_px=np.array([400.0, 100.0]), base_px=np.array([350.0, 120.0]),
+                                                     confidence=1.0, visible=True))
+    other.publish(tp.VOLUME_REQUEST, m.VolumeRequest(n_slices=3, request_id="v1"))
+    assert _wait(lambda: len(got) > 10)
+    assert not any(b.geometry.tracking for b in got) and np.all(got[-1].geometry.dx_px == 0)
+    assert np.allclose(sc.commands[-1].v0, 0.0)  # the fixed scan, not the detection
+    assert svc.counts["volume_rejected"] == 1 and not vols
+    # A calibration appearing on disk is picked up while running.
+    _write_cal(tmp_path)
+    assert _wait(lambda: svc.assessment.status == "ok")
+
+
+def test_stale_calibration_other_rig_is_not_used(tmp_path, running):
+    _write_cal(tmp_path, rig="rig9")
+    svc = OctService(LocalBus("oct", LocalHub()), _settings(tmp_path), scanner=FakeScanner())
+    assert svc.assessment.status == "stale" and svc.planner is None
+    _write_cal(tmp_path, created=time.time() - 30 * 24 * 3600)
+    svc2 = OctService(LocalBus("oct", LocalHub()), _settings(tmp_path), scanner=FakeScanner())
+    assert svc2.assessment.status == "stale" and "old" in svc2.assessment.message
+
+
+def test_volume_is_published_while_tracking_continues(tmp_path, running):
+    _write_cal(tmp_path)
+    hub = LocalHub()
+    bus, other = LocalBus("oct", hub), LocalBus("robot", hub)
+    got: list[m.BScan] = []
+    other.subscribe(tp.BSCAN, got.append)
+    vols: list[m.CScan] = []
+    other.subscribe(tp.CSCAN, vols.append)
+    running(OctService(bus, _settings(tmp_path), scanner=FakeScanner()))
+    tip, base = np.array([330.0, 250.0]), np.array([290.0, 280.0])
+    stop = threading.Event()
+
+    def detect():
+        while not stop.is_set():
+            other.publish(tp.TOOL_DETECTION, m.ToolDetection(tip_px=tip, base_px=base, confidence=0.9, visible=True))
+            time.sleep(0.03)
+
+    th = threading.Thread(target=detect, daemon=True)
+    th.start()
+    try:
+        assert _wait(lambda: any(b.geometry.tracking for b in got))
+        n_before = len(got)
+        other.publish(tp.VOLUME_REQUEST, m.VolumeRequest(n_slices=9, slice_spacing_m=13.6e-6, request_id="after-1"))
+        v = _wait(lambda: vols[0] if vols else None)
+    finally:
+        stop.set()
+        th.join()
+    assert v is not None and v.request_id == "after-1" and v.volume.shape == (9, 32, 512)
+    offs = [g.slice_offset_m for g in v.geometries]
+    assert np.allclose(np.diff(offs), 13.6e-6) and offs[4] == pytest.approx(0.0)
+    centre = v.geometries[4]
+    assert point_line_distance(tip, centre.x0_px, centre.dx_px) < 0.5  # centred on the tool
+    # Slices are parallel to the axis, 1 px (13.6 um) apart in the microscope image.
+    d = v.geometries[5].x0_px - centre.x0_px
+    assert np.linalg.norm(d) == pytest.approx(1.0) and abs(np.dot(d, centre.dx_px)) < 1e-6
+    assert len(got) - n_before >= 9  # tracking B-scans kept coming while the volume was acquired

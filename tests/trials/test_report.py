@@ -1,0 +1,44 @@
+"""Campaign outputs: records keep failures, the report has the paper's table, figures are written."""
+from __future__ import annotations
+
+import numpy as np
+
+from shared.trials.report import TrialResult, figures, load_records, markdown_report, write_records
+
+
+def _results():
+    rng = np.random.default_rng(1)
+    rs = []
+    for i in range(4):
+        rs.append(TrialResult(f"a{i}", "eye1", "autonomous", i, True, metrics={
+            "nav_2d_um": float(rng.normal(20, 5)), "nav_depth_um": 5.0, "nav_l2_um": 21.0, "insertion_um": 25.0,
+            "insertion_depth_um": 6.0, "rcm_mean_um": 4.0, "total_s": 50.0, "navigation_s": 30.0,
+            "insertion_s": 20.0, "ade_um": 1.0, "fde_um": 2.0},
+            trajectory={"tip_m": [[0, 0, 0], [1e-4, 0, -1e-4]]}))
+    rs.append(TrialResult("a4", "eye2", "autonomous", 4, False, failure="supervisor stop: STALE_BSCAN"))
+    for i in range(3):
+        rs.append(TrialResult(f"r{i}", "eye1", "robot-assisted", i, True,
+                              metrics={"nav_2d_um": float(rng.normal(60, 10)), "ade_um": 150.0, "fde_um": 200.0}))
+    return rs
+
+
+def test_records_round_trip_and_keep_failures(tmp_path):
+    rs = _results()
+    write_records(rs, tmp_path)
+    back = load_records(tmp_path / "trials.json")
+    assert [r.trial_id for r in back] == [r.trial_id for r in rs]
+    csv = (tmp_path / "trials.csv").read_text()
+    assert "STALE_BSCAN" in csv and csv.count("\n") == len(rs) + 1
+
+
+def test_report_has_paper_columns_and_ttest():
+    md = markdown_report(_results(), "eyesurg trials --n 5")
+    assert "| Needle insertion error (µm) | 25.0 ± 0.0 | 26.0 ± 12.0 |" in md
+    assert "t-test" in md and "a4" in md and "STALE_BSCAN" in md
+
+
+def test_figures_are_pngs(tmp_path):
+    paths = figures(_results(), tmp_path)
+    assert len(paths) == 4
+    for p in paths:
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
