@@ -69,7 +69,8 @@ def create_app(settings: GatewaySettings | None = None, bus: BaseBus | None = No
                 the_bus.close()
                 session.close()
 
-    app = FastAPI(title="eyesurg gateway", version="1", lifespan=lifespan, docs_url="/api/docs", redoc_url=None)
+    # No Swagger UI: it loads its assets from a CDN and the rig has no internet (/openapi.json stays).
+    app = FastAPI(title="eyesurg gateway", version="1", lifespan=lifespan, docs_url=None, redoc_url=None)
     app.state.settings = settings
     app.state.token = token
     app.state.token_generated = generated

@@ -1,11 +1,12 @@
 """The gateway's bus side: what it subscribes to, what it keeps, and the commands it sends.
 
-``GatewayCore`` subscribes (with callbacks, so every message is seen once and at once) to the
-previews, detections, B-scan geometry, robot and task state, supervisor stops, calibration,
-trial records and, on Zenoh, every service's status and liveliness.  It keeps only the latest
-of each (B-scan images are never kept or re-encoded: only their geometry and size), feeds
-every header to the ``LatencyMonitor``, fans previews out to the browsers' latest-only slots,
-and turns operator actions into bus messages (goals are queried: the robot has the last word).
+``GatewayCore`` subscribes with callbacks (every message seen once, at once) to the previews,
+detections, B-scan perception, robot and task state, robot commands, supervisor stops,
+calibration, trial records and, on Zenoh, every service's status and liveliness.  B-scans come
+through a latest-only slot polled at the state rate: only their geometry and size are kept, their
+images are never decoded for display nor re-encoded.  The core keeps only the latest of each,
+feeds the headers to the ``LatencyMonitor``, fans previews out to the browsers' latest-only
+slots, and turns operator actions into bus messages (goals are queries: the robot decides).
 
 Bus callbacks run on transport threads; one lock guards the state, and nothing here waits on a
 browser.
@@ -99,6 +100,9 @@ class GatewayCore:
         self._zenoh_handles: list[Any] = []
         self._state_cache: tuple[float, str] | None = None
         self._started = False
+        self._stop = threading.Event()
+        self._bscan_sub: Any = None
+        self._bscan_thread: threading.Thread | None = None
 
     # ------------------------------------------------------------------------------ lifecycle
 
@@ -111,7 +115,11 @@ class GatewayCore:
             b.subscribe(topic, lambda msg, v=view, t=topic: self._on_preview(t, v, msg))
         b.subscribe(tp.TOOL_DETECTION, self._on_detection)
         b.subscribe(tp.BSCAN_PERCEPTION, self._on_perception)
-        b.subscribe(tp.BSCAN, self._on_bscan)
+        # B-scans: only their geometry and size are needed, so a latest-only slot (no decoding on
+        # the transport thread, nothing kept back) polled at the state rate.
+        self._bscan_sub = b.subscribe(tp.BSCAN, latest_only=True)
+        self._bscan_thread = threading.Thread(target=self._bscan_loop, name="gateway-bscan", daemon=True)
+        self._bscan_thread.start()
         b.subscribe(tp.ROBOT_STATE, self._on_robot)
         b.subscribe(tp.ROBOT_COMMAND, self._on_command)
         b.subscribe(tp.TASK_STATE, self._on_task)
@@ -152,6 +160,11 @@ class GatewayCore:
             tp.liveliness_pattern(self.bus.prefix, self.bus.rig), on_alive, history=True))
 
     def close(self) -> None:
+        self._stop.set()
+        if self._bscan_sub is not None:
+            self._bscan_sub.close()
+        if self._bscan_thread is not None:
+            self._bscan_thread.join(2.0)
         for h in self._zenoh_handles:
             try:
                 h.undeclare()
@@ -189,8 +202,20 @@ class GatewayCore:
             while len(self.perceptions) > MAX_PERCEPTIONS:
                 self.perceptions.popitem(last=False)
 
+    def _bscan_loop(self) -> None:
+        period = 1.0 / max(self.settings.state_hz, 1.0)
+        while not self._stop.is_set():
+            t0 = time.monotonic()
+            msg = self._bscan_sub.recv(timeout=0.5)
+            if msg is not None:
+                try:
+                    self._on_bscan(msg)
+                except Exception:
+                    log.exception("B-scan geometry update failed")
+            self._stop.wait(max(0.0, period - (time.monotonic() - t0)))
+
     def _on_bscan(self, msg: m.BScan) -> None:
-        now = self._observe(tp.BSCAN, msg)
+        now = self._observe(tp.BSCAN, msg, sampled=True)
         h, w = (msg.image.shape[0], msg.image.shape[1]) if msg.image.ndim == 2 else (0, 0)
         with self._lock:
             self.scan = _ScanInfo(msg.geometry, int(w), int(h), msg.header.seq, now)
@@ -239,8 +264,11 @@ class GatewayCore:
 
     def _event(self, level: str, text: str) -> None:
         with self._lock:
+            now = self._now()
+            if self.events and self.events[-1]["text"] == text and now - self.events[-1]["t"] < 1.0:
+                return  # the same thing twice at once (e.g. an e-stop sent over two paths)
             self._event_id += 1
-            self.events.append({"id": self._event_id, "t": self._now(), "level": level, "text": text})
+            self.events.append({"id": self._event_id, "t": now, "level": level, "text": text})
 
     # ------------------------------------------------------------------------------ commands
 

@@ -31,6 +31,8 @@ MAX_STAGES_PER_TOPIC = 64
 ACQUIRED_STAMP = "oct:acquired"
 SCAN_UPDATE_STAMP = "oct:scan_from_detection"
 COMMAND_PUB_STAMP = "robot:command:pub"
+DETECTION_CAPTURE_STAMP = "oct:detection_capture"
+OUT_OF_ORDER_S = 1e-3
 
 # The B-scan chain: (name, label, where its rate comes from).
 CHAIN = (
@@ -109,27 +111,38 @@ class _TopicStats:
     sources: dict[str, _SourceSeq] = field(default_factory=dict)
     stages: dict[str, SlidingWindow] = field(default_factory=dict)
     stage_order: list[str] = field(default_factory=list)
+    out_of_order: int = 0
+    sampled: bool = False
 
 
-def stage_pairs(header: m.Header) -> list[tuple[str, float]]:
-    """Latency of each hop in the header: ``[("capture -> s0", t0 - capture), ("s0 -> s1", t1 - t0), ...]``."""
+def stage_pairs(header: m.Header, tolerance_s: float = OUT_OF_ORDER_S) -> tuple[list[tuple[str, float]], int]:
+    """Latency of each hop in the header: ``[("capture -> s0", t0 - capture), ("s0 -> s1", t1 - t0), ...]``,
+    and how many stamps were skipped because they lie in the past of the stamp before them (a stamp
+    that records an earlier event, or clocks that disagree by more than ``tolerance_s``)."""
     out: list[tuple[str, float]] = []
     stamps = header.stamps
     if not stamps:
-        return out
-    if header.capture_time > 0:
+        return out, 0
+    skipped = 0
+    if header.capture_time > 0 and stamps[0][1] - header.capture_time >= -tolerance_s:
         out.append((f"capture -> {stamps[0][0]}", stamps[0][1] - header.capture_time))
-    for (a, ta), (b, tb) in zip(stamps, stamps[1:]):
-        out.append((f"{a} -> {b}", tb - ta))
-    return out
+    prev_name, prev_t = stamps[0]
+    for name, t in stamps[1:]:
+        if t - prev_t < -tolerance_s:
+            skipped += 1
+            continue
+        out.append((f"{prev_name} -> {name}", t - prev_t))
+        prev_name, prev_t = name, t
+    return out, skipped
 
 
 def camera_capture_time(header: m.Header) -> float | None:
-    """When the camera frame behind this message was captured: its first ``camera:*`` stamp."""
+    """When the camera frame behind this message was captured: its first ``camera:*`` stamp, else
+    the OCT's record of the detection's capture time."""
     for stage, t in header.stamps:
         if stage.startswith("camera:"):
             return t
-    return None
+    return header.stamp_time(DETECTION_CAPTURE_STAMP)
 
 
 def bscan_acquisition_time(header: m.Header) -> float | None:
@@ -172,13 +185,20 @@ class LatencyMonitor:
             self._topics[topic_id] = st
         return st
 
-    def observe(self, topic_id: str, header: m.Header, recv_time: float, *, bscan_seq: int | None = None) -> None:
-        """One message as received.  ``bscan_seq``: for robot commands, the B-scan they used."""
+    def observe(self, topic_id: str, header: m.Header, recv_time: float, *, bscan_seq: int | None = None,
+                sampled: bool = False) -> None:
+        """One message as received.  ``bscan_seq``: for robot commands, the B-scan they used.
+        ``sampled``: the subscriber looks at only some messages (the latest when it polls), so
+        they count for latencies but not for the rate or for sequence gaps."""
         st = self._topic(topic_id)
-        st.count += 1
-        st.rate.add(recv_time)
-        self._seq(st, header)
-        for label, dt in stage_pairs(header):
+        st.sampled = st.sampled or sampled
+        if not sampled:
+            st.count += 1
+            st.rate.add(recv_time)
+            self._seq(st, header)
+        pairs, skipped = stage_pairs(header)
+        st.out_of_order += skipped
+        for label, dt in pairs:
             w = st.stages.get(label)
             if w is None:
                 if len(st.stages) >= MAX_STAGES_PER_TOPIC:
@@ -188,8 +208,8 @@ class LatencyMonitor:
             w.add(recv_time, dt)
         if topic_id == tp.ROBOT_COMMAND.id:
             self._observe_command(header, recv_time, bscan_seq)
-        elif topic_id == tp.BSCAN.id:
-            self._observe_bscan(header, recv_time)
+        elif topic_id in (tp.BSCAN.id, tp.BSCAN_PERCEPTION.id):  # perceptions carry their B-scan's stamps
+            self._observe_scan_update(header, recv_time)
 
     def _seq(self, st: _TopicStats, header: m.Header) -> None:
         src = st.sources.get(header.source)
@@ -218,7 +238,7 @@ class LatencyMonitor:
         if acquired is not None:
             self.e2e["bscan_to_command"].add(recv_time, (sent if sent is not None else recv_time) - acquired)
 
-    def _observe_bscan(self, header: m.Header, recv_time: float) -> None:
+    def _observe_scan_update(self, header: m.Header, recv_time: float) -> None:
         t_scan = header.stamp_time(SCAN_UPDATE_STAMP)
         t_cam = camera_capture_time(header)
         if t_scan is None or t_cam is None or t_scan in self._scan_updates:
@@ -237,8 +257,14 @@ class LatencyMonitor:
         return {k: st for k, (t, st) in self._status.items() if now - t <= self.status_max_age_s}
 
     def gateway_hz(self, topic_id: str, now: float) -> float | None:
+        """Rate at which the gateway receives a topic (from its own status for sampled topics)."""
         st = self._topics.get(topic_id)
-        return st.rate.hz(now) if st is not None else None
+        if st is not None and not st.sampled:
+            return st.rate.hz(now)
+        own = self.fresh_status(now).get("gateway")
+        if own is not None and topic_id in own.sub_hz:
+            return own.sub_hz[topic_id]
+        return None
 
     def chain(self, now: float) -> list[dict[str, Any]]:
         """The B-scan rate along the chain, each with where the figure comes from."""
@@ -301,11 +327,13 @@ class LatencyMonitor:
                 "publishers": pubs,
                 "subscribers": subs,
                 "slot_drops": slot_drops,
-                "gateway_hz": round(ts.rate.hz(now), 3) if ts else None,
+                "gateway_hz": None if (hz := self.gateway_hz(tid, now)) is None else round(hz, 3),
+                "sampled": ts.sampled if ts else False,
                 "count": ts.count if ts else 0,
                 "drops": sum(s.drops for s in ts.sources.values()) if ts else 0,
                 "drops_by_source": {k: v.drops for k, v in ts.sources.items()} if ts else {},
                 "restarts": sum(s.restarts for s in ts.sources.values()) if ts else 0,
+                "out_of_order_stamps": ts.out_of_order if ts else 0,
                 "stages": [],
             }
             if ts:

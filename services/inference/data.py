@@ -46,6 +46,7 @@ class Dataset:
     rpe_row: np.ndarray | None = None
     ilm_full: np.ndarray | None = None  # (N, W_full) the labels at full resolution, for evaluation
     rpe_full: np.ndarray | None = None
+    shadow_full: np.ndarray | None = None  # (N, W_full) bool: A-lines under the needle's shadow, if given
     meta: dict | None = None
 
     def __len__(self) -> int:
@@ -82,7 +83,7 @@ def resample_columns(rows_full: np.ndarray, scale: float) -> np.ndarray:
 
 def load_dataset(data_dir: str, kind: str, scale: float = 2.0, limit: int | None = None) -> Dataset:
     """Read every shard of ``kind`` from ``data_dir`` and reduce it to network resolution."""
-    imgs, tips, bases, vis, ilms, rpes, ilmf, rpef = [], [], [], [], [], [], [], []
+    imgs, tips, bases, vis, ilms, rpes, ilmf, rpef, shad = [], [], [], [], [], [], [], [], []
     count = 0
     for path in shard_paths(data_dir, kind):
         with np.load(path) as z:
@@ -96,6 +97,7 @@ def load_dataset(data_dir: str, kind: str, scale: float = 2.0, limit: int | None
             if kind == "bscan":
                 ilmf.append(z["ilm_row"].astype(np.float32))
                 rpef.append(z["rpe_row"].astype(np.float32))
+                shad.append(z["shadow"].astype(bool) if "shadow" in z.files else np.zeros(ilmf[-1].shape, bool))
                 ilms.append(resample_columns(ilmf[-1].astype(np.float64), scale))
                 rpes.append(resample_columns(rpef[-1].astype(np.float64), scale))
         count += len(images)
@@ -121,6 +123,7 @@ def load_dataset(data_dir: str, kind: str, scale: float = 2.0, limit: int | None
         ds.rpe_row = np.concatenate(rpes)[:n]
         ds.ilm_full = np.concatenate(ilmf)[:n]
         ds.rpe_full = np.concatenate(rpef)[:n]
+        ds.shadow_full = np.concatenate(shad)[:n]
     return ds
 
 

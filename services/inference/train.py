@@ -102,6 +102,7 @@ def evaluate(net: str, model: torch.nn.Module, ds: Dataset, device: str, channel
     model.eval()
     tip_err, base_err, tip_depth_err, conf_tip, vis = [], [], [], [], []
     ilm_err, rpe_err = [], []
+    ilm_err_lit, rpe_err_lit = [], []  # A-lines not under the needle's shadow
     layer_counts = {"gt_cols": 0, "missed": 0, "false_valid": 0, "outlier": 0, "pred_cols": 0}
     s = ds.scale
     with torch.inference_mode():
@@ -125,14 +126,18 @@ def evaluate(net: str, model: torch.nn.Module, ds: Dataset, device: str, channel
                     if ds.ilm_full is not None and ds.rpe_full is not None:
                         rows = layers_to_full(rows, s, ds.ilm_full.shape[1])
                         gts = (ds.ilm_full[k], ds.rpe_full[k])
+                        lit = ~ds.shadow_full[k] if ds.shadow_full is not None else np.ones(len(gts[0]), bool)
                     else:  # toy data without full-resolution labels: compare at network resolution
                         gts = (ds.ilm_row[k], ds.rpe_row[k])  # type: ignore[index]
-                    for pr, pv, gt, acc in ((rows.ilm_row, rows.ilm_valid, gts[0], ilm_err),
-                                            (rows.rpe_row, rows.rpe_valid, gts[1], rpe_err)):
+                        lit = np.ones(len(gts[0]), bool)
+                    for pr, pv, gt, acc, acc_lit in (
+                            (rows.ilm_row, rows.ilm_valid, gts[0], ilm_err, ilm_err_lit),
+                            (rows.rpe_row, rows.rpe_valid, gts[1], rpe_err, rpe_err_lit)):
                         g_ok = np.isfinite(gt)
                         both = g_ok & pv
                         e = np.abs(pr[both] - gt[both])
                         acc.extend(e.tolist())
+                        acc_lit.extend(e[lit[both]].tolist())
                         layer_counts["gt_cols"] += int(g_ok.sum())
                         layer_counts["pred_cols"] += int(both.sum())
                         layer_counts["missed"] += int((g_ok & ~pv).sum())
@@ -162,6 +167,9 @@ def evaluate(net: str, model: torch.nn.Module, ds: Dataset, device: str, channel
             "ilm_mae_px": float(ie.mean()) if ie.size else float("nan"),
             "rpe_mae_px": float(re_.mean()) if re_.size else float("nan"),
             "ilm_median_px": _percentile(ie, 50), "rpe_median_px": _percentile(re_, 50),
+            "ilm_p95_px": _percentile(ie, 95), "rpe_p95_px": _percentile(re_, 95),
+            "ilm_mae_unshadowed_px": float(np.mean(ilm_err_lit)) if ilm_err_lit else float("nan"),
+            "rpe_mae_unshadowed_px": float(np.mean(rpe_err_lit)) if rpe_err_lit else float("nan"),
             "layer_missed_rate": layer_counts["missed"] / g,
             "layer_outlier_rate": layer_counts["outlier"] / max(layer_counts["pred_cols"], 1),
             "layer_false_valid_cols": layer_counts["false_valid"],
@@ -389,6 +397,29 @@ def main_train(argv: list[str]) -> int:
     return 0
 
 
+def main_eval(argv: list[str]) -> int:
+    """``python -m services.inference.train --eval NET --val DIR``: held-out metrics of the shipped weights."""
+    p = argparse.ArgumentParser(prog="eval")
+    p.add_argument("net", choices=["microscope", "bscan", "layers", "fused"])
+    p.add_argument("--val", required=True)
+    p.add_argument("--models", default="models")
+    p.add_argument("--limit", type=int, default=None)
+    p.add_argument("--threads", type=int, default=None)
+    a = p.parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    from .engine import load_weights, select_backend  # noqa: PLC0415
+    model, card = load_weights(a.net, a.models)
+    be = select_backend("auto", "auto", a.threads)
+    ds = load_dataset(a.val, DATA_KIND[a.net], float(card.get("scale", 2.0)), a.limit)
+    model = model.to(be.device)
+    if be.channels_last:
+        model = model.to(memory_format=torch.channels_last)
+    m = evaluate(a.net, model, ds, be.device, be.channels_last, be.autocast_dtype)
+    print(json.dumps(_finite({"net": a.net, "val": a.val, "n": len(ds), "backend": be.precision, **m}), indent=2))
+    return 0
+
+
 def _subset(ds: Dataset, idx: np.ndarray) -> Dataset:
     def pick(x: np.ndarray | None) -> np.ndarray | None:
         return None if x is None else x[idx]
@@ -398,4 +429,6 @@ def _subset(ds: Dataset, idx: np.ndarray) -> Dataset:
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] == ["--eval"]:
+        sys.exit(main_eval(sys.argv[2:]))
     sys.exit(main_train(sys.argv[1:]))

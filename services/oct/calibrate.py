@@ -43,27 +43,38 @@ class SweepResult:
 def sweep(scanner: OCTScanner, grab: Grab, grid: np.ndarray, clock: Callable[[], float], *,
           settle_frames: int = 1, frames_per_point: int = 2, settle_s: float = 0.002,
           log: Callable[[str], None] = lambda s: None) -> SweepResult:
-    """Park the beam at each grid point and locate the spot (viewing card in for the duration)."""
-    found_v, found_x, missing, prom = [], [], [], []
+    """Park the beam at each grid point and locate the spot (viewing card in for the duration).
+
+    The spot moves from image to image while everything else (card texture, a reflection, an
+    instrument left in the field) stays put, so the per-pixel median of all the sweep's images is
+    the scene without the spot; it is subtracted before detection.  A point whose spot is hidden
+    gives no detection and is left out.
+    """
+    grid = np.asarray(grid, dtype=float)
+    images: list[np.ndarray] = []
     scanner.set_viewing_card(True)
     try:
-        for i, v in enumerate(np.asarray(grid, dtype=float)):
+        for v in grid:
             scanner.point_beam(v)
             t_after = clock() + settle_s
             for _ in range(settle_frames):
                 grab(t_after)
             frames = [grab(t_after).astype(np.float32) for _ in range(frames_per_point)]
-            spot = find_spot(np.mean(frames, axis=0))
-            if spot is None:
-                missing.append(v.tolist())
-                log(f"  point {i:2d}  V = [{v[0]:+.3f}, {v[1]:+.3f}]  no spot found")
-                continue
-            found_v.append(v)
-            found_x.append(spot.x_px)
-            prom.append(spot.prominence)
-            log(f"  point {i:2d}  V = [{v[0]:+.3f}, {v[1]:+.3f}]  spot at ({spot.x_px[0]:7.2f}, {spot.x_px[1]:7.2f}) px")
+            images.append(np.clip(np.mean(frames, axis=0), 0, 255).astype(np.uint8))
     finally:
         scanner.set_viewing_card(False)
+    background = np.median(np.stack(images), axis=0) if len(images) >= 5 else None
+    found_v, found_x, missing, prom = [], [], [], []
+    for i, (v, img) in enumerate(zip(grid, images)):
+        spot = find_spot(img, background=background)
+        if spot is None:
+            missing.append(v.tolist())
+            log(f"  point {i:2d}  V = [{v[0]:+.3f}, {v[1]:+.3f}]  no spot found")
+            continue
+        found_v.append(v)
+        found_x.append(spot.x_px)
+        prom.append(spot.prominence)
+        log(f"  point {i:2d}  V = [{v[0]:+.3f}, {v[1]:+.3f}]  spot at ({spot.x_px[0]:7.2f}, {spot.x_px[1]:7.2f}) px")
     return SweepResult(np.array(found_v).reshape(-1, 2), np.array(found_x).reshape(-1, 2), missing, prom)
 
 

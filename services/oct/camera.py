@@ -147,8 +147,10 @@ class CameraNode:
         if driver is None:
             if cam.device.type == "sim" and truth is None:
                 from shared.twin.feed import SimTruthFeed
+                from shared.twin.rig import Rig
 
-                self._feed = SimTruthFeed(bus)
+                rig = rig or Rig(eye=str(eye if eye is not None else getattr(settings, "eye", "eye1")))
+                self._feed = SimTruthFeed(bus, fallback=lambda t: rig.static_truth(None, t))
                 truth = self._feed.truth
             driver = make_camera(cam.device.type, **device_kwargs(
                 cam.device.type, cam.device.options, clock=self.clock,

@@ -64,15 +64,17 @@ class OctService:
         self.rig = None
         sim_scanner = scanner is None and settings.scanner.type == "sim"
         sim_camera = camera_driver is None and settings.camera_enabled and settings.camera.device.type == "sim"
-        if (sim_scanner or sim_camera) and truth is None:
-            from shared.twin.feed import SimTruthFeed
-
-            self.feed = SimTruthFeed(bus, extrapolate=settings.sim_extrapolate)
-            truth = self.feed.truth
         if sim_scanner or sim_camera:
             from shared.twin.rig import Rig
 
             self.rig = Rig(eye=settings.eye)  # one simulated rig: the camera sees the scanner's beam
+            if truth is None:
+                from shared.twin.feed import SimTruthFeed
+
+                rig = self.rig
+                self.feed = SimTruthFeed(bus, extrapolate=settings.sim_extrapolate,
+                                         fallback=lambda t: rig.static_truth(None, t))
+                truth = self.feed.truth
         self.truth = truth
         if scanner is None:
             st = settings.scanner

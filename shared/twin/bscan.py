@@ -41,7 +41,7 @@ class BScanAppearance:
     """Knobs for domain randomization; the defaults are the rig's look."""
 
     gain_db: float = 0.0  # tissue signal vs noise floor
-    noise_db: float = 0.0  # noise floor level
+    noise_db: float = 0.0  # noise floor raise (>= 0)
     contrast: float = 1.0  # display window scale
     layer_jitter_db: list[float] = field(default_factory=lambda: [0.0] * len(LAYERS))
     rpe_db: float = 0.0
@@ -65,6 +65,7 @@ class BScanGeometry:
     vessel: np.ndarray  # (n,) vessel strength in [0, 1]
     needle_row: np.ndarray  # (n,) row where the beam enters the needle (inf: no hit)
     needle_cos: np.ndarray  # (n,) cosine of incidence on the needle surface
+    card: bool = False  # laser viewing card in the beam instead of the eye
 
 
 def _speckle_db(rng: np.random.Generator, shape: tuple[int, int], s_row: float, s_col: float, looks: int = 2
@@ -150,6 +151,44 @@ def visible_below_rows(lut: np.ndarray) -> int:
     return int(above[-1]) + 4 if len(above) else 8
 
 
+def bscan_geometry(rig, v0: np.ndarray, dv: np.ndarray, n: int, t: float, truth: ToolTruth,
+                   v_prev: np.ndarray | None = None, flyback_s: float = 0.0, with_vessels: bool = True
+                   ) -> BScanGeometry:
+    """Where each A-line of the scan ``V = v0 + t dv`` meets the retina and the needle.
+
+    ``v_prev`` (the galvo voltage at the end of the previous B-scan) adds the settling transient
+    after a flyback of ``flyback_s``.  With the laser viewing card in, the card (at the focal plane)
+    replaces the retina.
+    """
+    o = rig.cfg.oct
+    dz, zd = float(o.depth_spacing_m), float(o.zero_delay_above_focus_m)
+    pose = rig.camera_pose()
+    tc = -1.0 + (2.0 * np.arange(n) + 1.0) / n
+    V = np.asarray(v0, float)[None, :] + tc[:, None] * np.asarray(dv, float)[None, :]
+    if v_prev is not None:
+        dt = flyback_s + np.arange(n) / o.aline_rate_hz
+        V = V + (np.asarray(v_prev, float) - V[0])[None, :] * np.exp(-dt / rig.cfg.galvo.tau_s)[:, None]
+    ab = rig.galvo.beam(V)
+    b = pose.Rwc[:, 2].copy()
+    origins = pose.focal_plane_point(ab) - zd * b
+    ent, cosi = rig.needle.ray_hits(origins, b, truth.tip_array, truth.direction_array)
+    if rig.viewing_card:
+        card = np.full(n, zd / dz)
+        return BScanGeometry(n=n, t_mid=t, origins=origins, beam=b, ab=ab, ilm_row=card, rpe_row=card.copy(),
+                             xy=np.zeros((n, 2)), vessel=np.zeros(n, np.float32), needle_row=ent / dz,
+                             needle_cos=cosi, card=True)
+    eye = rig.eye
+    lay = eye.ray_layers(origins, b, eye.origin(t))
+    tissue = TissueState(truth.indentation, truth.punctured, tuple(truth.contact_xy))
+    d_ilm, d_rpe = eye.dimple(lay["xy"], tissue)
+    cz = max(-b[2], 1e-6)
+    ilm = (lay["s_ilm"] + d_ilm / cz) / dz
+    rpe = (lay["s_rpe"] + d_rpe / cz) / dz
+    vessel = rig.textures.vessel_at(lay["xy"]).astype(np.float32) if with_vessels else np.zeros(n, np.float32)
+    return BScanGeometry(n=n, t_mid=t, origins=origins, beam=b, ab=ab, ilm_row=ilm, rpe_row=rpe, xy=lay["xy"],
+                         vessel=vessel, needle_row=ent / dz, needle_cos=cosi)
+
+
 class BScanRenderer:
     def __init__(self, rig) -> None:
         self.rig = rig
@@ -166,32 +205,9 @@ class BScanRenderer:
         self._lut_default = build_lut(rig.eye_params, BScanAppearance())
         self._below_default = visible_below_rows(self._lut_default)
 
-    # ---- geometry ----
     def geometry(self, v0: np.ndarray, dv: np.ndarray, n: int, t: float, truth: ToolTruth,
                  v_prev: np.ndarray | None = None, flyback_s: float = 0.0) -> BScanGeometry:
-        rig = self.rig
-        pose = rig.camera_pose()
-        tc = -1.0 + (2.0 * np.arange(n) + 1.0) / n
-        V = np.asarray(v0, float)[None, :] + tc[:, None] * np.asarray(dv, float)[None, :]
-        if v_prev is not None:
-            g = rig.cfg.galvo
-            dt = flyback_s + np.arange(n) / rig.cfg.oct.aline_rate_hz
-            V = V + (np.asarray(v_prev, float) - V[0])[None, :] * np.exp(-dt / g.tau_s)[:, None]
-        ab = rig.galvo.beam(V)
-        b = pose.Rwc[:, 2].copy()
-        origins = pose.focal_plane_point(ab) - self.zd * b
-        eye = rig.eye
-        O = eye.origin(t)
-        lay = eye.ray_layers(origins, b, O)
-        tissue = TissueState(truth.indentation, truth.punctured, tuple(truth.contact_xy))
-        d_ilm, d_rpe = eye.dimple(lay["xy"], tissue)
-        cz = max(-b[2], 1e-6)
-        ilm = (lay["s_ilm"] + d_ilm / cz) / self.dz
-        rpe = (lay["s_rpe"] + d_rpe / cz) / self.dz
-        ent, cosi = rig.needle.ray_hits(origins, b, truth.tip_array, truth.direction_array)
-        vessel = rig.textures.vessel_at(lay["xy"])
-        return BScanGeometry(n=n, t_mid=t, origins=origins, beam=b, ab=ab, ilm_row=ilm, rpe_row=rpe, xy=lay["xy"],
-                             vessel=vessel.astype(np.float32), needle_row=ent / self.dz, needle_cos=cosi)
+        return bscan_geometry(self.rig, v0, dv, n, t, truth, v_prev, flyback_s)
 
     # ---- image ----
     def render(self, geo: BScanGeometry, rng: np.random.Generator, app: BScanAppearance | None = None) -> np.ndarray:
@@ -209,9 +225,13 @@ class BScanRenderer:
             hi = lo + (hi - lo) / app.contrast
         alpha = 255.0 / (hi - lo)
         beta = -lo * alpha
-        if app is not None and app.noise_db != 0.0:
-            beta += app.noise_db * alpha
-        img = cv2.convertScaleAbs(noise, alpha=alpha, beta=beta)
+        nshift = 0.0 if app is None else float(app.noise_db)
+        img = cv2.convertScaleAbs(noise, alpha=alpha, beta=beta + nshift * alpha)
+        if geo.card:
+            self._draw_card(img, geo, rng, alpha, lo)
+            if np.isfinite(geo.needle_row).any():
+                self._draw_needle(img, geo, np.isfinite(geo.needle_row), rng, alpha, lo, 0.0)
+            return img
         ilm = geo.ilm_row.astype(np.float32)
         rpe = geo.rpe_row.astype(np.float32)
         top = int(np.floor(np.nanmin(ilm))) - 6
@@ -240,13 +260,29 @@ class BScanRenderer:
             if app is not None and app.falloff_scale != 1.0:
                 sig += ((app.falloff_scale - 1.0) * self.falloff[a:b])[:, None]
             nz = noise[a:b]
-            if app is not None and app.noise_db != 0.0:
-                nz = nz + np.float32(app.noise_db)
+            if nshift != 0.0:
+                nz = nz + np.float32(nshift)
             img[a:b] = cv2.convertScaleAbs(cv2.max(sig, nz), alpha=alpha, beta=beta)
         if np.isfinite(geo.needle_row).any():
             self._draw_needle(img, geo, np.isfinite(geo.needle_row), rng, alpha, lo,
                               0.0 if app is None else app.needle_db)
         return img
+
+    def _draw_card(self, img: np.ndarray, geo: BScanGeometry, rng: np.random.Generator, alpha: float,
+                   lo: float) -> None:
+        n = geo.n
+        r0 = geo.ilm_row
+        offs = np.arange(-3, 10)
+        rows = np.floor(r0)[None, :] + offs[:, None]
+        d = rows + 0.5 - r0[None, :]
+        prof = np.where(d < 0, -((d / 1.0) ** 2) * 4.3, -d * 2.5)
+        shadow = np.isfinite(geo.needle_row) & (geo.needle_row < r0)
+        val = 30.0 + prof + rng.normal(0.0, 4.0, prof.shape) - 40.0 * shadow[None, :]
+        rr = rows.astype(np.int64)
+        cc = np.broadcast_to(np.arange(n)[None, :], rr.shape)
+        inb = (rr >= 0) & (rr < img.shape[0])
+        v8 = np.clip((val - lo) * alpha, 0, 255).astype(np.uint8)
+        img[rr[inb], cc[inb]] = np.maximum(img[rr[inb], cc[inb]], v8[inb])
 
     def _draw_needle(self, img: np.ndarray, geo: BScanGeometry, hit: np.ndarray, rng: np.random.Generator,
                      alpha: float, lo: float, extra_db: float) -> None:

@@ -58,7 +58,7 @@ class CameraConfig:
     closed_eye_k2: float = 0.04
     closed_eye_mag: float = 0.85
     closed_eye_pupil_px: float = 225.0
-    defocus_px_per_mm: float = 2.0  # blur sigma (px at magnification 1) per mm away from the focal plane
+    defocus_px_per_mm: float = 3.0  # blur sigma (px at magnification 1) per mm away from the focal plane
     noise_sigma: float = 3.0  # DN
     vignetting: float = 0.35  # relative fall-off at the image corner
     light_tilt_deg: float = 6.0  # illumination direction from the optical axis (needle shadow offset)

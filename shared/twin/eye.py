@@ -214,23 +214,25 @@ def _vessel_tree(rng: np.random.Generator, params: EyeParams) -> list[tuple[np.n
         start = disc + params.disc_radius_m * 0.3 * np.array([np.cos(heading), np.sin(heading)])
         stack.append((start, heading, rng.uniform(100e-6, 150e-6), 0))
     step = 80e-6
-    while stack and len(out) < 400:
+    while stack and len(out) < 160:
         p, h, w, depth = stack.pop()
         pts = [p.copy()]
-        curv = rng.normal(0, 0.01)
+        curv = rng.normal(0, 0.004)
         for _ in range(400):
-            curv = 0.9 * curv + rng.normal(0, 0.012)
+            radial = np.arctan2(p[1] - disc[1], p[0] - disc[0])
+            pull = np.angle(np.exp(1j * (radial - h)))  # vessels keep running away from the disc
+            curv = 0.95 * curv + rng.normal(0, 0.0035) + 0.004 * pull
             h += curv
             p = p + step * np.array([np.cos(h), np.sin(h)])
             pts.append(p.copy())
-            w *= 0.9985
+            w *= 0.9975
             if np.any(np.abs(p) > lim) or w < 14e-6:
                 break
-            if depth < 5 and rng.random() < 0.022 and len(pts) > 6:
+            if depth < 4 and rng.random() < 0.018 and len(pts) > 8:
                 side = rng.choice([-1.0, 1.0])
-                cw = w * rng.uniform(0.5, 0.75)
-                stack.append((p.copy(), h + side * rng.uniform(0.45, 1.0), cw, depth + 1))
-                w *= 0.92
+                cw = w * rng.uniform(0.45, 0.7)
+                stack.append((p.copy(), h + side * rng.uniform(0.5, 0.9), cw, depth + 1))
+                w *= 0.93
         out.append((np.array(pts), w))
     return out
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import replace
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -73,14 +73,14 @@ class TruthTracker:
 class SimTruthFeed:
     """Subscribes to ``SIM_TRUTH`` on ``bus``; ``truth(t)`` is what the sim drivers take.
 
-    Until the first message arrives ``truth(t)`` returns ``default`` (None: the drivers' own
-    default, the robot at its start pose).
+    Until the first message arrives ``truth(t)`` returns ``fallback(t)`` (for instance
+    ``lambda t: rig.static_truth(None, t)``, the robot standing at its start pose), or None.
     """
 
     def __init__(self, bus: Any, *, model: RobotModel | None = None, extrapolate: bool = True,
-                 max_extrapolation_s: float = 0.1, default: ToolTruth | None = None) -> None:
+                 max_extrapolation_s: float = 0.1, fallback: Callable[[float], ToolTruth] | None = None) -> None:
         self.tracker = TruthTracker(model, extrapolate=extrapolate, max_extrapolation_s=max_extrapolation_s)
-        self.default = default
+        self.fallback = fallback
         self.bad = 0
         self._sub = bus.subscribe(tp.SIM_TRUTH, self._on_msg)
 
@@ -92,7 +92,9 @@ class SimTruthFeed:
 
     def truth(self, t: float) -> ToolTruth | None:
         tr = self.tracker.at(t)
-        return self.default if tr is None else tr
+        if tr is None and self.fallback is not None:
+            return self.fallback(t)
+        return tr
 
     def latest(self) -> ToolTruth | None:
         return self.tracker.latest()

@@ -265,8 +265,11 @@ class MicroscopeRenderer:
             ww = w / np.sqrt(1.0 + 0.64 * sr * sr)
             facing = np.sqrt(np.clip(1.0 - ww * ww, 0.0, 1.0))
             hi = 0.85 * np.exp(-((ww - 0.18) ** 2) / (2 * sw * sw)) * np.sqrt(0.10 / sw)
-            col = dark[None, :] + facing[:, None] * (body - dark)[None, :] + hi[:, None] * (spec - body)[None, :]
+            rim = np.exp(-((np.abs(ww) - 0.85) ** 2) / (2 * (0.08 + 0.5 * sr) ** 2)) * 0.25
             px = flat_img[flat].astype(np.float32)
+            # the coating mirrors the surroundings (tinted by the fundus below) plus the coaxial light
+            col = (dark[None, :] + facing[:, None] * (body - dark)[None, :]) * 0.6 + 0.45 * px * (0.4 + facing[:, None])
+            col += (hi + rim)[:, None] * (spec[None, :] - col)
             flat_img[flat] = np.clip(px + cov[:, None] * (col - px), 0, 255).astype(np.uint8)
 
     def _draw_dimple(self, img: np.ndarray, pose, truth: ToolTruth, origin: np.ndarray) -> None:
@@ -313,11 +316,11 @@ class MicroscopeRenderer:
         yy, xx = np.mgrid[y0:y1, x0:x1].astype(np.float32)
         inten = np.zeros_like(xx)
         for p in uv:
-            inten = np.maximum(inten, np.exp(-((xx - p[0]) ** 2 + (yy - p[1]) ** 2) / (2 * 2.2 ** 2)))
+            inten = np.maximum(inten, np.exp(-((xx - p[0]) ** 2 + (yy - p[1]) ** 2) / (2 * 3.2 ** 2)))
         glow = np.array([90.0, 255.0, 60.0], np.float32)
         roi = img[y0:y1, x0:x1].astype(np.float32)
         a = np.clip(inten * 1.3, 0, 1)[..., None]
-        img[y0:y1, x0:x1] = np.clip(roi * (1 - a) + a * glow + 120 * inten[..., None] ** 4, 0, 255).astype(np.uint8)
+        img[y0:y1, x0:x1] = np.clip(roi * (1 - a) + a * glow + 160 * inten[..., None] ** 3, 0, 255).astype(np.uint8)
 
     # ---- frame ----
     def render(self, truth: ToolTruth | None, t: float, rng: np.random.Generator,

@@ -11,6 +11,18 @@ from shared import topics as tp
 from shared.bus import LocalBus, LocalHub
 
 
+def until(fn, timeout: float = 5.0, period: float = 0.01):
+    """Poll ``fn`` until it returns something truthy (or the timeout passes); return its value."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while True:
+        v = fn()
+        if v or time.monotonic() > deadline:
+            return v
+        time.sleep(period)
+
+
 def jpeg_bytes(w: int = 64, h: int = 48, value: int = 128) -> bytes:
     import cv2
 

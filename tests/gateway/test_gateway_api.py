@@ -7,7 +7,7 @@ import pytest
 from shared import messages as m
 from shared import topics as tp
 
-from gw_support import jpeg_bytes, make_client, perception
+from gw_support import jpeg_bytes, make_client, perception, until
 
 
 def test_pages_and_static_files_are_served(client):
@@ -45,7 +45,7 @@ def test_state_carries_overlays(client, rig):
     rig.robot.publish(tp.TASK_STATE, m.TaskState(state="navigating", waiting_for="", tip_to_ilm_m=85e-6,
                                                  tip_to_goal_m=np.nan, microscope_goal_px=np.array([300.0, 200.0])))
     rig.robot.publish(tp.SUPERVISOR_STOP, m.SupervisorStop(code="rcm", message="RCM error 60 µm", latched=True))
-    s = client.get("/api/state").json()
+    s = until(lambda: (lambda j: j if j["scan"] else None)(client.get("/api/state").json()))
     assert s["views"]["microscope"]["width"] == 640 and s["views"]["bscan"]["height"] == 1024
     assert s["tool"]["tip"] == [320.0, 240.0]
     assert s["scan"]["x0"] == [0.0, 0.0] and len(s["perception"]["ilm"]) == 512
@@ -84,15 +84,16 @@ def test_estop_is_published(client, rig):
 # ---------------------------------------------------------------------------- goals
 
 
-def _ready(rig):
+def _ready(rig, client):
     rig.serve_goals()
     rig.detection()
-    rig.bscan()
+    rig.bscan(w=512, h=1000)  # B-scan size comes from the B-scan itself, not the perception's geometry
     rig.inference.publish(tp.BSCAN_PERCEPTION, perception())
+    assert until(lambda: client.app.state.core.image_dims("bscan") == (512, 1000))
 
 
 def test_microscope_goal_accepted_reaches_robot(client, rig):
-    _ready(rig)
+    _ready(rig, client)
     r = client.post("/api/goal", json={"view": "microscope", "px": [300.5, 200.0]})
     assert r.status_code == 200 and r.json()["accepted"]
     assert len(rig.goal_replies) == 1
@@ -101,7 +102,7 @@ def test_microscope_goal_accepted_reaches_robot(client, rig):
 
 
 def test_bscan_goal_on_axis_between_layers_accepted(client, rig):
-    _ready(rig)
+    _ready(rig, client)
     # Axis from base (100,150) through tip (200,250): the point (260, 310) is on it, ahead of the tip.
     r = client.post("/api/goal", json={"view": "bscan", "px": [260.0, 310.0], "bscan_seq": 7})
     assert r.status_code == 200, r.json()
@@ -113,7 +114,7 @@ def test_bscan_goal_on_axis_between_layers_accepted(client, rig):
     [
         ({"view": "microscope", "px": [640.0, 10.0]}, "outside_image"),
         ({"view": "microscope", "px": [-1.0, 10.0]}, "outside_image"),
-        ({"view": "bscan", "px": [10.0, 1024.0]}, "outside_image"),
+        ({"view": "bscan", "px": [10.0, 1000.0]}, "outside_image"),
         ({"view": "bscan", "px": [600.0, 400.0]}, "outside_image"),
         ({"view": "bscan", "px": [240.0, 290.0]}, "above_ilm"),   # on the axis, but above the ILM (row 300)
         ({"view": "bscan", "px": [350.0, 510.0]}, "below_rpe"),
@@ -121,7 +122,7 @@ def test_bscan_goal_on_axis_between_layers_accepted(client, rig):
     ],
 )
 def test_every_rejected_goal_says_why_and_changes_nothing(client, rig, body, code):
-    _ready(rig)
+    _ready(rig, client)
     r = client.post("/api/goal", json=body)
     assert r.status_code == 422
     j = r.json()
@@ -132,6 +133,7 @@ def test_every_rejected_goal_says_why_and_changes_nothing(client, rig, body, cod
 def test_bscan_goal_without_layers_or_needle_is_refused(client, rig):
     rig.serve_goals()
     rig.bscan()
+    assert until(lambda: client.app.state.core.image_dims("bscan") == (512, 1024))
     assert client.post("/api/goal", json={"view": "bscan", "px": [260.0, 310.0]}).json()["code"] == "no_perception"
     p = perception(visible=False)
     rig.inference.publish(tp.BSCAN_PERCEPTION, p)
@@ -144,7 +146,7 @@ def test_bscan_goal_without_layers_or_needle_is_refused(client, rig):
 
 
 def test_goal_checked_against_the_bscan_the_operator_saw(client, rig):
-    _ready(rig)  # seq 7: ILM at 300
+    _ready(rig, client)  # seq 7: ILM at 300
     rig.inference.publish(tp.BSCAN_PERCEPTION, perception(ilm=320.0, bscan_seq=8))
     assert client.post("/api/goal", json={"view": "bscan", "px": [260.0, 310.0], "bscan_seq": 7}).status_code == 200
     r = client.post("/api/goal", json={"view": "bscan", "px": [260.0, 310.0], "bscan_seq": 8})
@@ -152,7 +154,7 @@ def test_goal_checked_against_the_bscan_the_operator_saw(client, rig):
 
 
 def test_goal_when_workflow_is_not_waiting_is_refused_by_robot(client, rig):
-    _ready(rig)
+    _ready(rig, client)
     rig.reply = m.GoalReply(accepted=False, message="not waiting for a microscope goal (state: inserting)")
     r = client.post("/api/goal", json={"view": "microscope", "px": [100.0, 100.0]})
     assert r.status_code == 409
@@ -246,10 +248,18 @@ def test_http_port_from_environment(monkeypatch):
 def test_metrics_endpoints(client, rig):
     rig.bscan()
     rig.inference.publish(tp.BSCAN_PERCEPTION, perception())
+    stage = "oct:bscan:pub -> gateway:bscan:recv"
+
+    def sampled():
+        t = client.get("/api/metrics").json()["topics"].get("oct/bscan")
+        return t if t and any(s["stage"] == stage and s["n"] == 1 for s in t["stages"]) else None
+
+    t = until(sampled)
+    assert t["sampled"] and t["count"] == 0  # polled latest-only: latencies, not counts
     j = client.get("/api/metrics").json()
-    assert "oct/bscan" in j["topics"] and j["topics"]["oct/bscan"]["count"] == 1
+    assert j["topics"]["inference/bscan"]["count"] == 1
     assert [e["stage"] for e in j["chain"]] == ["acquired", "delivered", "processed", "used"]
     r = client.get("/metrics")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
-    assert 'eyesurg_stage_latency_seconds_count{topic="oct/bscan",stage="oct:bscan:pub -> gateway:bscan:recv"} 1' in r.text
+    assert f'eyesurg_stage_latency_seconds_count{{topic="oct/bscan",stage="{stage}"}} 1' in r.text
     assert "# TYPE eyesurg_e2e_latency_seconds summary" in r.text

@@ -14,11 +14,29 @@ def H(seq, capture, *stamps, source="oct"):
 
 def test_stage_pairs_are_consecutive_hops():
     h = H(1, 10.0, ("oct:acquired", 10.001), ("oct:bscan:pub", 10.004), ("inference:bscan:recv", 10.010))
-    pairs = stage_pairs(h)
+    pairs, skipped = stage_pairs(h)
+    assert skipped == 0
     assert [p[0] for p in pairs] == ["capture -> oct:acquired", "oct:acquired -> oct:bscan:pub",
                                      "oct:bscan:pub -> inference:bscan:recv"]
     assert [round(p[1], 6) for p in pairs] == [0.001, 0.003, 0.006]
-    assert stage_pairs(H(1, 0.0)) == []
+    assert stage_pairs(H(1, 0.0)) == ([], 0)
+
+
+def test_stamps_of_earlier_events_are_skipped_not_negative():
+    # The OCT copies the detection's stamps, then records the detection's capture time (earlier).
+    h = H(1, 5.0, ("camera:captured", 4.9), ("inference:tool:pub", 4.92), ("oct:detection_capture", 4.9),
+          ("oct:scan_from_detection", 4.93), ("oct:acquired", 5.01))
+    pairs, skipped = stage_pairs(h)
+    assert skipped == 1
+    assert [p[0] for p in pairs] == ["camera:captured -> inference:tool:pub",
+                                     "inference:tool:pub -> oct:scan_from_detection",
+                                     "oct:scan_from_detection -> oct:acquired"]
+    assert all(p[1] >= 0 for p in pairs)
+    mon = LatencyMonitor()
+    mon.observe(tp.BSCAN.id, h, 5.02)
+    snap = mon.snapshot(5.02)
+    assert snap["topics"]["oct/bscan"]["out_of_order_stamps"] == 1
+    assert snap["e2e"]["camera_to_scan"]["p50_s"] == pytest.approx(0.03)
 
 
 def test_percentiles_over_a_sliding_window():
@@ -120,6 +138,8 @@ def test_chain_and_bottleneck():
     assert hz["acquired"] == 100.0 and hz["delivered"] == 11.0 and hz["processed"] == 11.0
     assert hz["used"] == pytest.approx(11.0, abs=0.01)
     assert snap["bottleneck"] == "delivered"
+    # Without commands that use B-scans (e.g. visual servoing on the camera) "used" is not a rate.
+    assert {e["stage"]: e["hz"] for e in mon.chain(10.0)}["used"] is None
     assert LatencyMonitor.bottleneck([{"stage": "a", "hz": 30.0}, {"stage": "b", "hz": 29.0}]) is None
     assert LatencyMonitor.bottleneck([{"stage": "a", "hz": 30.0}, {"stage": "b", "hz": None},
                                       {"stage": "c", "hz": 10.0}]) == "c"

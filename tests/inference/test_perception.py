@@ -200,3 +200,27 @@ def test_backend_selection():
     assert be.precision == ("bf16" if eng.has_amx() else "fp32")
     assert be.channels_last == (be.precision != "fp32")
     assert eng.select_backend("cpu", "fp32").autocast_dtype is None
+
+
+def test_train_cli_writes_weights_and_card_the_engine_loads(tmp_path):
+    from services.inference.train import main_train
+
+    for split, seed in (("train", 1), ("test", 2)):
+        d = tmp_path / split
+        d.mkdir()
+        ds = synthetic_dataset("bscan", 8, seed=seed, scale=1.0, size=(128, 64))
+        np.savez(d / "bscan_000.npz", images=ds.images[:, 0], tip_px=ds.tip, base_px=ds.base, visible=ds.visible,
+                 ilm_row=ds.ilm_row, rpe_row=ds.rpe_row)
+    out = tmp_path / "models"
+    rc = main_train(["fused", "--data", str(tmp_path / "train"), "--val", str(tmp_path / "test"), "--epochs", "1",
+                     "--batch-size", "4", "--out", str(out), "--ckpt-dir", str(tmp_path / "runs"), "--no-progress",
+                     "--precision", "fp32"])
+    assert rc == 0
+    card = json.loads((out / "fused.json").read_text())
+    assert card["sha256"] == eng.sha256_file(str(out / "fused.pt"))
+    assert card["steps"] == 2 and card["full_size"] == [128, 64] and card["input_size"] == [1, 64, 32]
+    assert "tip_median_px" in card["heldout_metrics"] and "ilm_mae_px" in card["heldout_metrics"]
+    assert (out / "fused.md").read_text().startswith("# Model card: `fused`")
+    det = eng.FusedBScanDetector(str(out), eng.Backend("cpu", "fp32", False))
+    kp, layers = det.process(np.zeros((128, 64), np.uint8))
+    assert layers.ilm_row.shape == (64,) and 0.0 <= kp.confidence <= 1.0

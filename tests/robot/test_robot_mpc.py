@@ -150,3 +150,37 @@ def test_horizons_in_the_workable_range_track(horizon):
     assert outs[0].plan_m.shape == (horizon, 3)
     assert np.linalg.norm(KIN.tip(qs[-1]) - goal) < 5e-6
     assert max(KIN.rcm_error(q, rcm) for q in qs) < 5e-6
+
+
+@pytest.mark.parametrize("offset", [30e-6, 300e-6])
+def test_a_large_rcm_error_is_corrected_not_deadlocked(offset):
+    """From rest the rate limits cannot follow the contraction; the elastic equality still converges."""
+    from services.robot.logic.kinematics import perpendicular_basis
+
+    p0, d0, rcm = _setup()
+    rcm_off = rcm + perpendicular_basis(d0)[:, 0] * offset
+    qs, outs, _ = _run(MotionTarget(MotionMode.MOVE, p0, rcm_off), 60)
+    err = np.array([KIN.rcm_error(q, rcm_off) for q in qs])
+    assert all(o.command.source == "mpc" for o in outs)
+    assert np.all(np.diff(err[:10]) < 0)  # shrinking from the first step
+    assert err[-20:].max() < 2e-6
+
+
+def test_insertion_started_off_its_line_converges_onto_it():
+    p0, d0, rcm = _setup(rcm_depth=0.018)
+    from services.robot.logic.kinematics import perpendicular_basis
+
+    origin = p0 + perpendicular_basis(d0)[:, 1] * 20e-6  # the line passes 20 µm beside the tip
+    qs, outs, _ = _run(MotionTarget.along_line(MotionMode.INSERT, origin, d0, 150e-6, rcm), 100, seed=6)
+    tips = np.array([KIN.tip(q) for q in qs])
+    off = np.array([np.linalg.norm(axis_offset(p, origin, d0)) for p in tips])
+    assert all(o.command.source == "mpc" for o in outs)
+    assert off[-30:].max() < 2e-6
+
+
+def test_a_late_solve_counts_as_failed():
+    p0, d0, rcm = _setup()
+    mpc = MPCController(MPCSettings(solve_time_limit_s=1e-9), KIN)  # no solve can be this fast
+    out = mpc.step(0.0, Q0, MotionTarget(MotionMode.MOVE, p0 + np.array([1e-3, 0.0, 0.0]), rcm))
+    assert out.command.source == "stop" and "MaxTime" in out.status
+    assert np.all(out.command.qdot == 0)

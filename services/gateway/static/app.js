@@ -107,6 +107,10 @@
       const f = this.frame();
       return [this.rect.x + (p[0] / f.w) * this.rect.w, this.rect.y + (p[1] / f.h) * this.rect.h];
     }
+    toClient(p) {  // source px -> page coordinates (used by the browser test to click a goal)
+      const c = this.toCanvas(p), b = this.canvas.getBoundingClientRect(), dpr = this.dpr || 1;
+      return [b.left + c[0] / dpr, b.top + c[1] / dpr];
+    }
     toSource(ev) {
       const b = this.canvas.getBoundingClientRect();
       const dpr = this.dpr || 1;
@@ -194,13 +198,20 @@
   function drawMicroscope(v, c) {
     const s = gw.state, o = gw.overlays;
     if (!s) return;
-    if (o.scan && s.scan && s.scan.x0 && s.scan.dx) {
+    if (o.scan && s.scan && s.scan.x0 && s.scan.dx && (s.scan.dx[0] || s.scan.dx[1])) {
       const x0 = s.scan.x0, dx = s.scan.dx;
       const a = v.toCanvas([x0[0] - dx[0], x0[1] - dx[1]]), b = v.toCanvas([x0[0] + dx[0], x0[1] + dx[1]]);
       const col = s.scan.stale ? "#9a8a6a" : COLORS.scan;
-      line(c, a, b, col, 2.5, s.scan.stale ? [8, 6] : null);
-      ring(c, a, 3, col, 2); ring(c, b, 3, col, 2);
-      label(c, b, "OCT" + (s.scan.tracking ? " · tracking" : "") + (s.scan.stale ? " · stale" : ""), col);
+      // A translucent band under the tool overlay: the scan follows the needle, so they overlap.
+      c.save(); c.globalAlpha = 0.35; line(c, a, b, col, 12); c.restore();
+      line(c, a, b, col, 1.5, s.scan.stale ? [8, 6] : null);
+      for (const e of [a, b]) {  // end ticks across the line
+        const L = Math.hypot(b[0] - a[0], b[1] - a[1]) || 1, nx = (-(b[1] - a[1]) / L) * S(9), ny = ((b[0] - a[0]) / L) * S(9);
+        line(c, [e[0] - nx, e[1] - ny], [e[0] + nx, e[1] + ny], col, 2.5);
+      }
+      const tip = s.tool && s.tool.tip ? v.toCanvas(s.tool.tip) : a;
+      const far = Math.hypot(a[0] - tip[0], a[1] - tip[1]) > Math.hypot(b[0] - tip[0], b[1] - tip[1]) ? a : b;
+      label(c, far, "OCT scan" + (s.scan.tracking ? " · tracking" : "") + (s.scan.stale ? " · stale" : ""), col);
     }
     if (o.tool && s.tool && s.tool.visible && s.tool.tip && s.tool.base) {
       drawAxis(v, c, s.tool.base, s.tool.tip, COLORS.tool);
@@ -378,11 +389,12 @@
     $("task-stop").textContent = stopText || "—";
     const w = ((t && t.waiting_for) || "").toLowerCase();
     $("hint-microscope").classList.toggle("now", /microscope/.test(w));
-    $("hint-bscan").classList.toggle("now", /bscan|b-scan|subretinal|insertion/.test(w));
+    $("hint-bscan").classList.toggle("now", /bscan|b-scan|subretinal/.test(w));
     document.querySelectorAll("[data-action]").forEach((b) => {
       const a = b.dataset.action;
-      const sugg = (a === "confirm_entry" && /entry|sclera|confirm/.test(w)) || (a === "start" && /start/.test(w)) ||
-        (a === "resume" && /resume/.test(w)) || (a === "reset" && (/reset/.test(w) || estopOn));
+      const sugg = (a === "confirm_entry" && /entry|sclera|confirm/.test(w)) || (a === "start" && /start (navigation|insertion)|^start|: start/.test(w)) ||
+        (a === "resume" && /resume/.test(w)) || (a === "reset" && (/reset/.test(w) || estopOn)) ||
+        (a === "new_trial" && /new trial/.test(w)) || (a === "retract" && /then retract/.test(w));
       b.classList.toggle("suggested", !!sugg);
     });
     const ab = $("auth-badge");
@@ -464,6 +476,7 @@
   // ---------------------------------------------------------------- wiring
   loadToken();
   const views = [new View("microscope"), new View("bscan")];
+  gw.views = { microscope: views[0], bscan: views[1] };
   connectState();
 
   document.querySelectorAll("[data-action]").forEach((b) => b.addEventListener("click", () => command(b.dataset.action, b)));

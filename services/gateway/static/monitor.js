@@ -86,7 +86,7 @@
     drawChainBars(chain, m.bottleneck);
     const b = chain.find((e) => e.stage === m.bottleneck);
     $("bottleneck").innerHTML = b ? `Bottleneck: <span class="bottleneck">${b.label}</span> (${b.hz.toFixed(1)} Hz)` : "No bottleneck along the B-scan chain (every link keeps ≥ 80% of its input).";
-    $("chain-note").textContent = chain.map((e) => `${e.stage}: ${e.source}`).join(" · ");
+    $("chain-note").textContent = "sources: " + chain.map((e) => `${e.stage} ← ${e.source}`).join(" · ");
     push(hist.t, m.t);
     for (const e of chain) { hist.chain[e.stage] = hist.chain[e.stage] || []; push(hist.chain[e.stage], e.hz); }
     drawSeries("chain-plot", hist.chain, CHAIN_COLORS, "Hz");
@@ -109,7 +109,13 @@
     const sb = $("stages").querySelector("tbody");
     const rows = [];
     let maxP99 = 0;
-    for (const [tid, t] of Object.entries(m.topics)) for (const s of t.stages) if (s.n) { rows.push([tid, s]); maxP99 = Math.max(maxP99, s.p99_s); }
+    let zero = 0;
+    for (const [tid, t] of Object.entries(m.topics)) for (const s of t.stages) {
+      if (!s.n) continue;
+      if (Math.abs(s.max_s) < 1e-6) { zero++; continue; }  // a stamp equal to the capture time: nothing to show
+      rows.push([tid, s]); maxP99 = Math.max(maxP99, s.p99_s);
+    }
+    $("stage-note").textContent = `between consecutive header stamps, ms${zero ? ` (${zero} zero-length stages hidden)` : ""}`;
     sb.replaceChildren(...rows.map(([tid, s]) => {
       const tr = document.createElement("tr");
       const bar = document.createElement("td");

@@ -110,7 +110,7 @@ class OperatorOutput:
 class SimulatedOperator:
     """A surgeon model performing the two paper tasks by hand in steady-hand mode."""
 
-    MAX_REACH_M = 1e-3
+    MAX_REACH_M = 200e-6  # how far the hand runs ahead of a tool that the supervisor holds
 
     def __init__(self, settings: AssistSettings | None = None, kinematics: Kinematics | None = None,
                  microscope_goal_px: tuple[float, float] | None = None, hover_m: float = 30e-6) -> None:
@@ -130,7 +130,6 @@ class SimulatedOperator:
         self._last_det: MicroscopeDetection | None = None
         self._last_bscan: BScanPerception | None = None
         self.phase = OperatorPhase.NAVIGATE
-        self._ok_since: float | None = None
         self._x_intent: np.ndarray | None = None
         self._t_prev: float | None = None
 
@@ -185,14 +184,10 @@ class SimulatedOperator:
                     v[2] = -s.human_gain_1_s * remaining
                 else:
                     depth_ok = True
-            if xy_ok and depth_ok:
-                self._ok_since = t if self._ok_since is None else self._ok_since
-                if t - self._ok_since >= s.reaction_time_s:
-                    self.phase = OperatorPhase.INSERT if self.goal_row is not None else OperatorPhase.WAIT_GOAL
-            else:
-                self._ok_since = None
+            if xy_ok and depth_ok:  # satisfied with what they see: on to the B-scan goal
+                self.phase = OperatorPhase.INSERT if self.goal_row is not None else OperatorPhase.WAIT_GOAL
         elif seen is not None and self.phase is OperatorPhase.INSERT and self.goal_row is not None:
-            vmax = 0.3e-3
+            vmax = s.human_insert_speed_m_s
             if seen.tip_row is not None and seen.depth_spacing is not None:
                 remaining = (self.goal_row - seen.tip_row) * seen.depth_spacing
                 if remaining > s.accept_depth_m:

@@ -1,6 +1,8 @@
 """One control cycle, wired the same way in the Zenoh service and in the lockstep simulation.
 
-``AutonomyLoop``: workflow -> MPC -> supervisor -> joint velocities.  Supervisor stops pause the
+``AutonomyLoop``: workflow -> MPC -> supervisor -> joint velocities; while the workflow holds
+(waiting for the operator, paused, injecting) the command is zero velocity, ramped down by the
+supervisor's acceleration clamp, and the MPC idles.  Supervisor stops pause the
 workflow (an e-stop marks it e-stopped), the MPC is told what was actually sent, and e-stop and
 reset reach both the workflow and the supervisor.  ``AssistedLoop``: the robot-assisted baseline,
 simulated operator -> cooperative controller -> the same supervisor.
@@ -25,6 +27,7 @@ from services.robot.logic.types import (
     CommandReply,
     JointVelocityCommand,
     MicroscopeDetection,
+    MotionMode,
     OperatorCommand,
     RobotState,
     Stop,
@@ -87,16 +90,23 @@ class AutonomyLoop:
         wf = self.workflow.step(t, robot, detection, bscan, commands)
         mpc_out = None
         command = None
+        planning = wf.target.mode is not MotionMode.HOLD
         if self.supervisor.latched is None:
-            mpc_out = self.mpc.step(t, robot.q, wf.target)
-            command = mpc_out.command
+            if planning:
+                mpc_out = self.mpc.step(t, robot.q, wf.target)
+                command = mpc_out.command
+            else:  # holding: zero velocity (the supervisor's acceleration clamp ramps down)
+                command = JointVelocityCommand.zero(t, "hold")
         ctx = SupervisorContext(
             t=t, robot=robot, p_rcm=wf.p_rcm, bscan=self._seen.bscan, detection=self._seen.detection,
             requires_microscope=wf.requires_microscope, allow_below_ilm=wf.allow_below_ilm,
             subretinal_goal_row=None if wf.bscan_goal_px is None else float(wf.bscan_goal_px[1]),
         )
         safe, stop = self.supervisor.check(command, ctx)
-        self.mpc.notify_sent(safe.qdot)
+        if mpc_out is not None:
+            self.mpc.notify_sent(safe.qdot)
+        else:
+            self.mpc.idle(safe.qdot)
         if stop is not None:
             self.workflow.notify_stop(stop)
             wf = self.workflow.output()

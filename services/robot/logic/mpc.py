@@ -12,10 +12,17 @@ Formulation (one sparse QP per control cycle, horizon N, step dt):
   is the nominal tool orientation.
 * RCM: the offset ``e(p, d) = (I - d d^T)(p_rcm - p)`` of the sclera entry point from the needle
   axis, linearised at the nominal, projected on the two axes perpendicular to the needle, is an
-  equality ``e_k = rho^k e_0`` (``rho`` = ``rcm_contraction``): a hard one-step correction is
-  infeasible with rate limits, a contraction is not.
+  equality ``e_k = rho^k e_0 + sigma_k`` (``rho`` = ``rcm_contraction``): a hard one-step
+  correction is infeasible with rate limits, a contraction is not -- for small errors.  From rest
+  the acceleration bounds cap how fast the axis can move, so an error of a few tens of µm
+  (after a pause, a bump, a manual entry) makes even the contraction infeasible and the QP would
+  fail every cycle, leaving the robot stuck with the error.  ``sigma_k`` is an elastic variable
+  with a very large quadratic weight (``w_elastic``): zero to numerical precision whenever the
+  contraction is feasible (its multiplier / ``w_elastic`` is ~1e-11 m), and otherwise the error
+  shrinks as fast as the bounds allow.
 * Insertion/retraction: the tip's offset from the insertion line (two perpendicular axes) is an
-  equality ``f_k = rho_line^k f_0``, so the needle moves only along its own axis.
+  equality ``f_k = rho_line^k f_0 + sigma_k`` (same elastic treatment), so the needle moves only
+  along its own axis.
 * Cost: tip tracking of the goal (stage and terminal), direction tracking only when there is no
   RCM, effort ``u^T W u`` and effort rate ``du^T W_d du`` (from the last command sent).
 * Bounds: tool-frame velocity boxes (axial bound lowered while inserting), tool-frame
@@ -147,6 +154,15 @@ class MPCController:
         if self._pending:
             self._pending[-1] = qdot
 
+    def idle(self, qdot_sent: np.ndarray) -> None:
+        """A cycle without planning (the robot holds): keep the delay model, drop the plan."""
+        qdot = np.asarray(qdot_sent, dtype=float).copy()
+        if self._pending:
+            self._pending.popleft()
+            self._pending.append(qdot)
+        self._last_sent = qdot
+        self._plan_u, self._plan_age = None, 0
+
     def step(self, t: float, q: np.ndarray, target: MotionTarget) -> MPCOutput:
         s, N, dt = self.s, self.N, self.dt
         q = np.asarray(q, dtype=float)
@@ -209,6 +225,10 @@ class MPCController:
             U = np.vstack([U, np.repeat(U[-1:], N - len(U), axis=0)])
         return U
 
+    def _joint_steps(self) -> int:
+        n = self.s.joint_limit_steps
+        return self.N if n is None else max(1, min(int(n), self.N))
+
     def _bounds(self, on_line: bool) -> tuple[np.ndarray, np.ndarray]:
         s = self.s
         axial = s.insert_speed_m_s if on_line else s.v_axial_max_m_s
@@ -216,9 +236,13 @@ class MPCController:
         dumax = self.dt * np.array([s.a_max_m_s2 * MM] * 3 + [s.alpha_max_rad_s2] * 2)
         return umax, dumax
 
-    def _cost(self, use_dir: bool) -> sp.csc_matrix:
+    def _n_vars(self, rcm_on: bool, line_on: bool) -> int:
+        return 12 * self.N + 2 * self.N * (int(rcm_on) + int(line_on))
+
+    def _cost(self, rcm_on: bool, line_on: bool) -> sp.csc_matrix:
         s, N = self.s, self.N
-        nz = 12 * N
+        use_dir = not rcm_on
+        nz = self._n_vars(rcm_on, line_on)
         diag = np.zeros(nz)
         for k in range(1, N + 1):
             xo = (k - 1) * NX
@@ -233,7 +257,8 @@ class MPCController:
             diag[uo: uo + NU] = 2 * wu + 2 * wd * (2.0 if k < N - 1 else 1.0)
             if k >= 1:
                 b.diag(uo - NU, uo, -2 * wd)  # upper triangle: row u_{k-1}, column u_k
-        diag[11 * N:] = 2 * s.w_slack_quadratic
+        diag[11 * N: 12 * N] = 2 * s.w_slack_quadratic
+        diag[12 * N:] = 2 * s.w_elastic
         b.diag(0, 0, diag)
         rows, cols, vals = b.arrays()
         return sp.csc_matrix((vals, (rows, cols)), shape=(nz, nz))
@@ -255,9 +280,11 @@ class MPCController:
             Rb[k + 1] = rodrigues(dt * (Rb[k][:, :2] @ om)) @ Rb[k]
         db = -Rb[:, :, 2]
 
-        nz = 12 * N
+        nz = self._n_vars(rcm_on, line_on)
+        elastic = 12 * N  # next free elastic variable (one per RCM / line equality row)
         n_eq = 6 * N + (2 * N if rcm_on else 0) + (2 * N if line_on else 0)
-        n_in = 30 * N + 2 * N
+        nj = self._joint_steps()
+        n_in = 20 * N + 10 * nj + 2 * N
         rebuild = key != self._key or self._solver is None
         A = _Blocks(index=rebuild)
         bvec = np.zeros(n_eq + n_in)
@@ -294,6 +321,8 @@ class MPCController:
                 xo = (k - 1) * NX
                 A.add(row, xo, G.T @ Ep)
                 A.add(row, xo + 3, G.T @ Ed)
+                A.diag(row, elastic, -np.ones(2))
+                elastic += 2
                 bvec[row: row + 2] = s.rcm_contraction**k * (G.T @ e0) - G.T @ (e_bar - Ep @ p - Ed @ d)
                 row += 2
         # Insertion line: F^T (p_k - o) = rho^k F^T (p_0 - o)
@@ -303,6 +332,8 @@ class MPCController:
             f0 = F.T @ (pb[0] - o)
             for k in range(1, N + 1):
                 A.add(row, (k - 1) * NX, F.T)
+                A.diag(row, elastic, -np.ones(2))
+                elastic += 2
                 bvec[row: row + 2] = F.T @ o + s.line_contraction**k * f0
                 row += 2
         assert row == n_eq
@@ -330,10 +361,11 @@ class MPCController:
                 A.diag(row + NU, uo - NU, np.ones(NU))
                 bvec[row: row + 2 * NU] = np.concatenate([dumax, dumax])
             row += 2 * NU
-            A.add(row, uo, M_qp)
-            A.add(row + NU, uo, -M_qp)
-            bvec[row: row + 2 * NU] = np.concatenate([qd_max, qd_max])
-            row += 2 * NU
+            if k < nj:
+                A.add(row, uo, M_qp)
+                A.add(row + NU, uo, -M_qp)
+                bvec[row: row + 2 * NU] = np.concatenate([qd_max, qd_max])
+                row += 2 * NU
         for k in range(1, N + 1):
             so = 11 * N + (k - 1)
             A.add(row, (k - 1) * NX, n_vec[None, :])
@@ -354,12 +386,12 @@ class MPCController:
                 qvec[xo + 3: xo + 6] = -2 * s.w_direction * np.asarray(d_goal, float)
         wd = np.array([s.w_dv] * 3 + [s.w_dw] * 2)
         qvec[NX * N: NX * N + NU] = -2 * wd * u_prev
-        qvec[11 * N:] = s.w_slack_linear
+        qvec[11 * N: 12 * N] = s.w_slack_linear
 
         if rebuild:
             rows, cols, vals = A.arrays()
             pat = _Pattern(rows, cols, (n_eq + n_in, nz))
-            P = self._cost(use_dir)
+            P = self._cost(rcm_on, line_on)
             settings = clarabel.DefaultSettings()
             settings.verbose = False
             settings.static_regularization_constant = s.static_regularization

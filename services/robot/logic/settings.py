@@ -92,6 +92,8 @@ class MPCSettings:
     w_dw: float = 20.0
     w_slack_linear: float = 1e4
     w_slack_quadratic: float = 1e6
+    w_elastic: float = 1e9  # on the RCM / line equality residuals (per mm^2): exact when feasible
+    joint_limit_steps: int | None = None  # joint velocity limits on the first n steps (None: all)
     delay_steps: int = 1  # commands in flight before the next one takes effect
     max_fallback_steps: int = 3  # shifted previous plan used this many cycles, then stop
     solve_time_limit_s: float | None = None  # Clarabel time limit (real-time shells set ~0.8/rate)
@@ -143,6 +145,7 @@ class AssistSettings:
     reaction_time_s: float = 0.18
     human_gain_1_s: float = 2.0  # proportional gain of the operator's visual correction
     human_max_speed_m_s: float = 0.8e-3
+    human_insert_speed_m_s: float = 0.3e-3
     perception_noise_px: float = 1.0  # operator's tip-localisation noise in either view
     accept_px: float = 3.0  # operator stops correcting XY below this error
     accept_depth_m: float = 10e-6  # ... and depth below this error

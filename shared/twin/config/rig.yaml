@@ -29,7 +29,7 @@ camera:
   closed_eye_k1: -0.14
   closed_eye_k2: 0.04
   closed_eye_mag: 0.85
-  defocus_px_per_mm: 2.0
+  defocus_px_per_mm: 3.0
   noise_sigma: 3.0
   vignetting: 0.35
   magnification: 1.0

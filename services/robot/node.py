@@ -1,0 +1,246 @@
+"""The robot node: bus messages in, one supervised control cycle, driver command and state out.
+
+It converts bus messages into the logic's plain types (``services.robot.logic.types``), runs
+``AutonomyLoop`` (workflow -> MPC -> supervisor) and sends the supervised joint velocities to the
+driver.  Freshness is judged by the time each message *arrived here* (the bus's receive stamp on
+this host's clock), never by the sender's clock.  The same node runs in the Zenoh service (a loop
+at the control rate) and in the lockstep runtime (called by the scheduler).
+
+Operator commands and goal queries may arrive on transport threads; everything that touches the
+loop holds one lock.  An e-stop is applied the moment it arrives, and the driver is told to hold
+at once rather than at the next cycle.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from typing import Any
+
+import numpy as np
+
+from services.robot.logic import types as lt
+from services.robot.logic.kinematics import Kinematics
+from services.robot.logic.loop import AutonomyLoop, LoopOutput
+from services.robot.logic.settings import RobotSettings
+from shared import messages as m
+from shared import topics as tp
+from shared.bus import BaseBus
+from shared.devices import RobotDriver
+
+log = logging.getLogger(__name__)
+
+_ACTIONS = {
+    "confirm_entry": lt.CommandKind.CONFIRM_ENTRY,
+    "start": lt.CommandKind.START,
+    "pause": lt.CommandKind.PAUSE,
+    "resume": lt.CommandKind.RESUME,
+    "abort": lt.CommandKind.ABORT,
+    "retract": lt.CommandKind.RETRACT,
+    "reset": lt.CommandKind.RESET,
+    "new_trial": lt.CommandKind.NEW_TRIAL,
+}
+
+
+def _recv_time(msg: m.Message, service: str, topic: tp.Topic, fallback: float) -> float:
+    t = msg.header.stamp_time(f"{service}:{topic.name}:recv")
+    return fallback if t is None else t
+
+
+def _latency(msg: m.Message, received: float) -> float:
+    # Capture time comes from another host's clock: it may only make data look older.
+    return max(0.0, received - msg.header.capture_time) if msg.header.capture_time > 0 else 0.0
+
+
+def to_detection(msg: m.ToolDetection, received: float) -> lt.MicroscopeDetection:
+    visible = msg.visible and bool(np.isfinite(msg.tip_px).all() and np.isfinite(msg.base_px).all())
+    return lt.MicroscopeDetection(
+        received_t=received,
+        tip_px=(float(msg.tip_px[0]), float(msg.tip_px[1])) if visible else None,
+        base_px=(float(msg.base_px[0]), float(msg.base_px[1])) if visible else None,
+        confidence=float(msg.confidence) if visible else 0.0,
+        latency_s=_latency(msg, received),
+        image_size=(int(msg.image_width), int(msg.image_height)),
+    )
+
+
+def to_bscan(msg: m.BScanPerception, received: float) -> lt.BScanPerception:
+    g = msg.geometry
+    n = int(g.n_alines)
+    ilm = np.asarray(msg.ilm_row, float)
+    rpe = np.asarray(msg.rpe_row, float)
+    valid = np.asarray(msg.layer_valid, bool)
+    if not (len(ilm) == len(rpe) == len(valid) == n):
+        ilm = np.full(n, np.nan)
+        rpe = np.full(n, np.nan)
+        valid = np.zeros(n, bool)
+    visible = msg.tool_visible and bool(np.isfinite(msg.tip_px).all())
+    return lt.BScanPerception(
+        received_t=received,
+        tip_px=(float(msg.tip_px[0]), float(msg.tip_px[1])) if visible else None,
+        base_px=(float(msg.base_px[0]), float(msg.base_px[1])) if visible else None,
+        confidence=float(msg.tool_confidence) if visible else 0.0,
+        ilm_row=ilm, rpe_row=rpe, layer_valid=valid & np.isfinite(ilm) & np.isfinite(rpe),
+        geometry=lt.BScanGeometry(g.aline_spacing_m, g.depth_spacing_m, n, int(g.n_depth)),
+        latency_s=_latency(msg, received),
+    )
+
+
+class RobotNode:
+    def __init__(self, bus: BaseBus, driver: RobotDriver, settings: RobotSettings | None = None,
+                 kinematics: Kinematics | None = None, *, publish_truth: bool = True,
+                 task_period_s: float = 0.1) -> None:
+        self.bus = bus
+        self.driver = driver
+        self.settings = settings or RobotSettings()
+        self.kin = kinematics or Kinematics()
+        self.loop = AutonomyLoop(self.settings, self.kin)
+        self.lock = threading.RLock()
+        self.tool_sub = bus.subscribe(tp.TOOL_DETECTION)
+        self.bscan_sub = bus.subscribe(tp.BSCAN_PERCEPTION)
+        bus.subscribe(tp.OPERATOR, self._on_operator)
+        bus.subscribe(tp.ESTOP, self._on_estop)
+        bus.queryable(tp.GOAL, self._on_goal)
+        self.state_pub = bus.publisher(tp.ROBOT_STATE)
+        self.cmd_pub = bus.publisher(tp.ROBOT_COMMAND)
+        self.task_pub = bus.publisher(tp.TASK_STATE)
+        self.stop_pub = bus.publisher(tp.SUPERVISOR_STOP)
+        self.volume_pub = bus.publisher(tp.VOLUME_REQUEST)
+        self.truth_pub = bus.publisher(tp.SIM_TRUTH) if publish_truth and hasattr(driver, "truth_now") else None
+        self.task_period_s = task_period_s
+        self._pending: list[lt.OperatorCommand] = []
+        self._last_task_t = -math.inf
+        self._last_stop: lt.Stop | None = None
+        self._last_stop_text = ""
+        self._last_bscan_msg: m.BScanPerception | None = None
+        self._last_tool_msg: m.ToolDetection | None = None
+        self._volume_seq = 0
+        self.last_output: LoopOutput | None = None
+        self.driver.enable()
+
+    # ---- inputs from transport threads -------------------------------------------------------
+
+    def _on_operator(self, msg: m.OperatorCommand) -> None:
+        kind = _ACTIONS.get(msg.action)
+        if kind is None:
+            log.warning("unknown operator action %r ignored", msg.action)
+            self._publish_task(force=True, message=f"unknown command {msg.action!r} ignored")
+            return
+        cmd = lt.OperatorCommand(kind, self.bus.clock.now(), note=msg.note)
+        with self.lock:
+            reply = self.loop.handle(cmd)
+        self._publish_task(force=True, message=reply.message)
+
+    def _on_estop(self, msg: m.EStop) -> None:
+        if not msg.engaged:
+            return  # releasing is an explicit, token-protected 'reset' operator command
+        with self.lock:
+            self.driver.hold()
+            self.loop.handle(lt.OperatorCommand(lt.CommandKind.ESTOP, self.bus.clock.now(), note=msg.reason))
+        self._publish_task(force=True)
+
+    def _on_goal(self, goal: m.Goal) -> m.GoalReply:
+        if goal.view not in m.GOAL_VIEWS:
+            return m.GoalReply(accepted=False, message=f"unknown view {goal.view!r}")
+        kind = lt.CommandKind.MICROSCOPE_GOAL if goal.view == "microscope" else lt.CommandKind.BSCAN_GOAL
+        cmd = lt.OperatorCommand(kind, self.bus.clock.now(), px=(float(goal.px[0]), float(goal.px[1])))
+        with self.lock:
+            reply = self.loop.handle(cmd)
+        self._publish_task(force=True, message=reply.message)
+        return m.GoalReply(accepted=reply.accepted, message=reply.message)
+
+    def command(self, action: str, note: str = "") -> lt.CommandReply:
+        """Apply an operator action directly (lockstep harness, tests)."""
+        kind = _ACTIONS[action]
+        with self.lock:
+            return self.loop.handle(lt.OperatorCommand(kind, self.bus.clock.now(), note=note))
+
+    # ---- the control cycle -------------------------------------------------------------------
+
+    def control_step(self) -> LoopOutput:
+        now = self.bus.clock.now()
+        det = bsc = None
+        tool_msg = self.tool_sub.latest()
+        if tool_msg is not None:
+            det = to_detection(tool_msg, _recv_time(tool_msg, self.bus.service, tp.TOOL_DETECTION, now))
+            self._last_tool_msg = tool_msg
+        bscan_msg = self.bscan_sub.latest()
+        if bscan_msg is not None:
+            bsc = to_bscan(bscan_msg, _recv_time(bscan_msg, self.bus.service, tp.BSCAN_PERCEPTION, now))
+            self._last_bscan_msg = bscan_msg
+        with self.lock:
+            js = self.driver.measured_js()
+            robot = lt.RobotState(now, np.asarray(js.position, float).copy(), np.asarray(js.velocity, float).copy())
+            out = self.loop.step(now, robot, det, bsc)
+            self.driver.servo_jv(out.command.qdot)
+        self.last_output = out
+        self._publish(out, robot)
+        return out
+
+    # ---- outputs -----------------------------------------------------------------------------
+
+    def _publish(self, out: LoopOutput, robot: lt.RobotState) -> None:
+        now = self.bus.clock.now()
+        src = self._last_bscan_msg or self._last_tool_msg
+        header = src.header.derived("robot", 0) if src is not None else m.Header()
+        header.stamp("robot:command", now)
+        self.cmd_pub.put(m.RobotCommand(
+            header=header, qd=np.asarray(out.command.qdot, float), mode=out.workflow.target.mode.value if out.workflow
+            else "hold", bscan_seq=self._last_bscan_msg.bscan_seq if self._last_bscan_msg else -1,
+            frame_seq=self._last_tool_msg.frame_seq if self._last_tool_msg else -1,
+            solve_time_s=float(out.mpc.solve_time_s) if out.mpc else 0.0))
+        p = self.kin.tip(robot.q)
+        d = self.kin.needle_direction(robot.q)
+        qd = robot.qd if robot.qd is not None else np.zeros(5)
+        twist = self.kin.twist(robot.q, qd)
+        wf = out.workflow
+        rcm = wf.p_rcm if wf is not None and wf.p_rcm is not None else None
+        rcm_err = self.kin.rcm_error(robot.q, rcm) if rcm is not None else math.nan
+        self.state_pub.put(m.RobotState(
+            q=robot.q, qd=qd, tip_m=np.asarray(p, float), needle_dir=np.asarray(d, float), twist=twist,
+            operating_state=out.operating_state.value, mode=wf.target.mode.value if wf else "hold",
+            rcm_m=np.asarray(rcm, float) if rcm is not None else np.full(3, np.nan), rcm_error_m=rcm_err,
+            estop=self.loop.supervisor.latched is not None))
+        if out.stop is not None and (self._last_stop is None or out.stop.code != self._last_stop.code):
+            self._last_stop_text = f"{out.stop.code.value}: {out.stop.message}"
+            self.stop_pub.put(m.SupervisorStop(code=out.stop.code.value, message=out.stop.message,
+                                               latched=out.stop.latched))
+        self._last_stop = out.stop
+        if wf is not None:
+            for ev in wf.events:
+                if ev.kind == "volume_request":
+                    self._volume_seq += 1
+                    self.volume_pub.put(m.VolumeRequest(request_id=f"v{self._volume_seq}"))
+        if self.truth_pub is not None:
+            self.truth_pub.put(m.SimTruth(payload=self.driver.truth_now().to_dict()))  # type: ignore[attr-defined]
+        changed = wf is not None and any(ev.kind == "state" for ev in wf.events)
+        self._publish_task(force=changed)
+
+    def _publish_task(self, force: bool = False, message: str | None = None) -> None:
+        now = self.bus.clock.now()
+        if not force and now - self._last_task_t < self.task_period_s:
+            return
+        self._last_task_t = now
+        with self.lock:
+            wf = self.loop.workflow.output() if self.last_output is not None else None
+        if wf is None:
+            self.task_pub.put(m.TaskState(state=self.loop.workflow.state.value, message=message or ""))
+            return
+
+        def arr2(x: Any) -> np.ndarray:
+            return np.asarray(x, float) if x is not None else np.full(2, np.nan)
+
+        def num(x: float | None) -> float:
+            return float(x) if x is not None else math.nan
+
+        self.task_pub.put(m.TaskState(
+            state=wf.state.value, waiting_for=wf.waiting_for, message=message or wf.message,
+            last_stop=self._last_stop_text, microscope_goal_px=arr2(wf.microscope_goal_px),
+            bscan_goal_px=arr2(wf.bscan_goal_px), tip_to_ilm_m=num(wf.tip_to_ilm_m),
+            tip_to_goal_m=num(wf.tip_to_goal_m), durations_s={k: float(v) for k, v in wf.durations_s.items()}))
+
+    def close(self) -> None:
+        try:
+            self.driver.hold()
+        finally:
+            self.driver.close()

@@ -1,0 +1,77 @@
+"""The robot service (the paper's robot computer): thin Zenoh shell around ``RobotNode``.
+
+Runs the control cycle at the configured rate on the wall clock.  It starts in a safe state: the
+workflow waits for the sclera entry confirmation, nothing moves until the operator commands it,
+and a restarted service never resumes a motion by itself (the e-stop is latched at start when
+``start_latched`` is set, the default for lab robots).  With the simulated robot it also publishes
+the twin's true tool state on the sim-only truth key for the simulated camera and OCT.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import replace
+
+from pydantic import Field
+
+from services.robot.logic.settings import RobotSettings as LogicSettings
+from services.robot.logic.types import CommandKind, OperatorCommand
+from services.robot.node import RobotNode
+from shared.bus import ZenohBus
+from shared.devices import make_robot
+from shared.service import run_service
+from shared.settings import DeviceSettings, ServiceSettings
+
+log = logging.getLogger(__name__)
+
+
+class RobotServiceSettings(ServiceSettings):
+    robot: DeviceSettings = Field(default_factory=DeviceSettings)
+    control_rate_hz: float = Field(50.0, gt=1.0, le=1000.0)
+    start_latched: bool = False  # come up with the e-stop engaged (lab default: true)
+    auto_start: bool = False  # begin a phase as soon as its goal is accepted
+
+
+class RobotService:
+    def __init__(self, bus: ZenohBus, settings: RobotServiceSettings) -> None:
+        kwargs = dict(settings.robot.options)
+        if settings.robot.type == "sim":
+            kwargs.setdefault("seed", settings.seed)
+            kwargs.setdefault("eye", settings.eye)
+        self.driver = make_robot(settings.robot.type, **kwargs)
+        logic = LogicSettings()
+        logic = replace(logic, workflow=replace(logic.workflow, auto_start=settings.auto_start),
+                        mpc=replace(logic.mpc, rate_hz=settings.control_rate_hz,
+                                    solve_time_limit_s=0.8 / settings.control_rate_hz))
+        self.node = RobotNode(bus, self.driver, logic)
+        self.period = 1.0 / settings.control_rate_hz
+        if settings.start_latched:
+            self.node.loop.handle(OperatorCommand(CommandKind.ESTOP, bus.clock.now(),
+                                                  note="service started: e-stop latched until reset"))
+        bus.info["driver"] = settings.robot.type
+
+    def run(self, stop: threading.Event) -> None:
+        next_t = time.monotonic()
+        overruns = 0
+        while not stop.is_set():
+            try:
+                self.node.control_step()
+            except Exception:
+                log.exception("control step failed: holding")
+                self.driver.hold()
+            next_t += self.period
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                stop.wait(delay)
+            else:
+                overruns += 1
+                next_t = time.monotonic()
+                self.node.bus.info["control_overruns"] = str(overruns)
+
+    def close(self) -> None:
+        self.node.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service("robot", RobotServiceSettings, RobotService, argv)

@@ -1,0 +1,424 @@
+"""The workflow state machine: transitions, goal validation, perception loss, and a closed-loop trial."""
+from __future__ import annotations
+
+import copy
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from services.robot.logic.kinematics import Kinematics
+from services.robot.logic.loop import AutonomyLoop
+from services.robot.logic.settings import RobotSettings
+from services.robot.logic.simplant import KinematicPlant, PlanarRetina, SyntheticCamera
+from services.robot.logic.types import CommandKind as K
+from services.robot.logic.types import MotionMode, OperatorCommand, RobotState, Stop, StopCode
+from services.robot.logic.workflow import TaskState, Workflow
+
+KIN = Kinematics()
+Q0 = np.zeros(5)
+P0 = KIN.tip(Q0)
+GOAL_PX = (372.0, 205.0)
+
+
+def cmd(kind, t, px=None, **kw):
+    return OperatorCommand(kind, t, px, **kw)
+
+
+class World:
+    """Plant + synthetic camera and B-scan + the autonomy loop, stepped in lockstep."""
+
+    def __init__(self, seed=0):
+        self.settings = RobotSettings()
+        self.dt = self.settings.mpc.dt
+        self.loop = AutonomyLoop(self.settings, KIN)
+        self.plant = KinematicPlant(Q0, self.dt, seed=seed)
+        self.cam = SyntheticCamera(centre_m=P0[:2].copy())
+        self.retina = PlanarRetina(z_ilm0=P0[2] - 0.6e-3, slope=np.array([0.02, -0.01]))
+        self.retina.z_ilm0 -= self.retina.slope @ P0[:2]  # ILM 600 µm below the start
+        self.rng = np.random.default_rng(seed)
+        self.k = 0
+        self.max_rcm = 0.0
+        self.events = []
+        self.stops = []
+
+    def sense(self):
+        t = self.plant.t
+        det = self.cam.detect(self.plant.tip, t, 0.2, self.rng) if self.k % 2 == 0 else None
+        b = (self.retina.perceive(self.plant.tip, KIN.needle_direction(self.plant.q), t, 0.3, self.rng)
+             if self.k % 4 == 0 else None)
+        return det, b
+
+    def step(self, commands=()):
+        det, b = self.sense()
+        out = self.loop.step(self.plant.t, self.plant.measure(), det, b, list(commands))
+        self.plant.apply(out.command.qdot)
+        self.k += 1
+        self.events += list(out.workflow.events)
+        if out.stop is not None:
+            self.stops.append(out.stop)
+        if out.workflow.p_rcm is not None:
+            self.max_rcm = max(self.max_rcm, KIN.rcm_error(self.plant.q, out.workflow.p_rcm))
+        return out
+
+    def run_until(self, state, max_steps, commands_at=None):
+        commands_at = commands_at or {}
+        for i in range(max_steps):
+            out = self.step(commands_at.get(i, ()))
+            if out.workflow.state is state:
+                return out
+        raise AssertionError(f"did not reach {state} in {max_steps} steps; now {out.workflow.state}: {out.workflow.message}")
+
+    def bscan_goal_on_axis(self, depth_below_ilm_m: float):
+        """A goal pixel on the needle's axis in the current B-scan, this far below the ILM."""
+        b = self.retina.perceive(self.plant.tip, KIN.needle_direction(self.plant.q), self.plant.t)
+        tip, base = b.to_metric(b.tip_px), b.to_metric(b.base_px)
+        ax = (tip - base) / np.linalg.norm(tip - base)
+        g = b.geometry
+        to_ilm = b.tip_to_ilm_m()
+        s = (to_ilm + depth_below_ilm_m) / ax[1]
+        gm = tip + s * ax
+        return (gm[0] / g.aline_spacing_m, gm[1] / g.depth_spacing_m), s
+
+
+@pytest.fixture(scope="module")
+def trial():
+    """One autonomous trial; the magnification changes and the microscope moves mid-navigation."""
+    w = World(seed=3)
+    t = lambda: w.plant.t  # noqa: E731
+    w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
+    w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
+    w.step([cmd(K.START, t())])
+    for _ in range(60):
+        w.step()
+    w.cam.scale_px_per_m *= 1.4
+    w.cam.offset_px = w.cam.offset_px + np.array([6.0, -4.0])
+    n_events = len(w.events)
+    J_zoom = w.loop.workflow.servo.jacobian.J.copy()
+    nav = w.run_until(TaskState.WAIT_BSCAN_GOAL, 1500)
+    rec = {"nav": nav, "tip_px_err": float(np.linalg.norm(w.cam.project(w.plant.tip) - GOAL_PX)),
+           "hover": float(w.plant.tip[2] - w.retina.z_ilm(w.plant.tip[:2])), "max_rcm_nav": w.max_rcm,
+           "wf_at_goal": copy.deepcopy(w.loop.workflow), "robot_at_goal": w.plant.measure(),
+           "bscan_at_goal": w.retina.perceive(w.plant.tip, KIN.needle_direction(w.plant.q), w.plant.t),
+           "world": w, "J_zoom": J_zoom,
+           "jacobian_updates_after_zoom": sum(e.kind == "jacobian" for e in w.events[n_events:])}
+    goal_px, dist = w.bscan_goal_on_axis(100e-6)
+    p_start, d_start = w.plant.tip.copy(), KIN.needle_direction(w.plant.q)
+    out = w.step([cmd(K.BSCAN_GOAL, t(), goal_px)])
+    rec["goal_reply"] = out.replies[0]
+    rec["expected_distance"] = dist
+    w.step([cmd(K.START, t())])
+    inject = w.run_until(TaskState.INJECT, 400)
+    rec["inject"] = inject
+    rec["tip_inserted"] = w.plant.tip.copy()
+    rec["p_start"], rec["d_start"] = p_start, d_start
+    rec["depth_below_ilm"] = float(w.retina.z_ilm(w.plant.tip[:2]) - w.plant.tip[2])
+    for _ in range(10):
+        w.step()
+    done = w.run_until(TaskState.DONE, 600, {0: [cmd(K.RETRACT, t())]})
+    rec["done"] = done
+    rec["max_rcm"] = w.max_rcm
+    return rec
+
+
+# ---- closed loop -----------------------------------------------------------------------------
+
+
+def test_navigation_reaches_the_goal_pixel_30um_above_the_ilm(trial):
+    assert trial["tip_px_err"] < 1.5  # true projection; the workflow saw <= 1 px on noisy detections
+    assert trial["nav"].workflow.pixel_error_px <= 1.0
+    assert abs(trial["hover"] - 30e-6) < 8e-6
+    assert trial["max_rcm_nav"] < 5e-6
+
+
+def test_jacobian_adapted_to_the_new_magnification(trial):
+    """Broyden corrects the Jacobian along the directions moved: the image scale it implies grows."""
+    assert trial["jacobian_updates_after_zoom"] >= 1
+    J = trial["nav"].workflow.jacobian_px_per_m
+    scale = lambda M: np.sqrt(abs(np.linalg.det(M)))  # noqa: E731
+    assert scale(J) > 1.1 * scale(trial["J_zoom"])
+
+
+def test_insertion_reaches_the_goal_along_the_axis(trial):
+    assert trial["goal_reply"].accepted, trial["goal_reply"].message
+    assert trial["inject"].workflow.insertion_distance_m == pytest.approx(trial["expected_distance"], abs=3e-6)
+    moved = trial["tip_inserted"] - trial["p_start"]
+    along = moved @ trial["d_start"]
+    off_axis = np.linalg.norm(moved - along * trial["d_start"])
+    assert along == pytest.approx(trial["expected_distance"], abs=5e-6)
+    assert off_axis < 5e-6
+    assert trial["depth_below_ilm"] == pytest.approx(100e-6, abs=10e-6)
+    assert any(e.kind == "volume_request" for e in trial["world"].events)
+
+
+def test_retract_finishes_the_trial(trial):
+    done = trial["done"].workflow
+    assert done.state is TaskState.DONE
+    assert trial["world"].plant.tip[2] > trial["tip_inserted"][2] + 300e-6
+    assert trial["max_rcm"] < 5e-6
+    assert {"navigate", "insert", "retract"} <= set(done.durations_s)
+    assert trial["world"].stops == []
+
+
+# ---- goal validation (on a copy of the workflow at wait_bscan_goal) ---------------------------
+
+
+def _at_goal(trial):
+    wf = copy.deepcopy(trial["wf_at_goal"])
+    robot = trial["robot_at_goal"]
+    b = replace(trial["bscan_at_goal"], received_t=robot.t)
+    wf.step(robot.t, robot, None, b)
+    return wf, robot, b
+
+
+def _goal_reply(wf, robot, px):
+    out = wf.step(robot.t, robot, commands=[cmd(K.BSCAN_GOAL, robot.t, px)])
+    return out.replies[0], out
+
+
+def test_bscan_goal_rejections_change_nothing(trial):
+    wf, robot, b = _at_goal(trial)
+    col, row = b.tip_px
+    ilm, rpe = b.ilm_at(col), b.rpe_at(col)
+    cases = {
+        "outside": (b.geometry.n_alines + 5.0, row),
+        "above the ILM": (col, ilm - 3.0),
+        "below the RPE": (col, rpe + 3.0),
+        "off the needle axis": (col + 40.0, 0.5 * (ilm + rpe)),
+    }
+    for what, px in cases.items():
+        reply, out = _goal_reply(wf, robot, px)
+        assert not reply.accepted and what in reply.message, (what, reply.message)
+        assert out.state is TaskState.WAIT_BSCAN_GOAL and out.bscan_goal_px is None
+        assert out.insertion_distance_m is None
+        assert any(e.kind == "rejected" for e in out.events)
+
+
+def test_bscan_goal_behind_the_tip_is_rejected(trial):
+    wf, robot, b = _at_goal(trial)
+    inside = replace(b, ilm_row=b.ilm_row - 60.0)  # the tip 126 µm inside the retina
+    wf.step(robot.t, robot, None, inside)
+    tip, base = b.to_metric(b.tip_px), b.to_metric(b.base_px)
+    ax = (tip - base) / np.linalg.norm(tip - base)
+    back = tip - 20e-6 * ax
+    reply, _ = _goal_reply(wf, robot, (back[0] / 5.3e-6, back[1] / 2.6e-6))
+    assert not reply.accepted and "behind the needle tip" in reply.message
+
+
+def test_bscan_goal_needs_layers_at_its_column(trial):
+    wf, robot, b = _at_goal(trial)
+    valid = b.layer_valid.copy()
+    valid[:] = False
+    wf.step(robot.t, robot, None, replace(b, layer_valid=valid))
+    reply, _ = _goal_reply(wf, robot, (b.tip_px[0] + 5, b.tip_px[1] + 20))
+    assert not reply.accepted and "segmentation" in reply.message
+
+
+def test_bscan_goal_distance_uses_anisotropic_spacing(trial):
+    wf, robot, b = _at_goal(trial)
+    tip, base = b.to_metric(b.tip_px), b.to_metric(b.base_px)
+    ax = (tip - base) / np.linalg.norm(tip - base)
+    g = b.tip_to_ilm_m() + 60e-6
+    gm = tip + (g / ax[1]) * ax
+    px = (gm[0] / b.geometry.aline_spacing_m, gm[1] / b.geometry.depth_spacing_m)
+    reply, out = _goal_reply(wf, robot, px)
+    assert reply.accepted, reply.message
+    dcol, drow = px[0] - b.tip_px[0], px[1] - b.tip_px[1]
+    expected = np.hypot(dcol * 5.3e-6, drow * 2.6e-6)
+    assert out.insertion_distance_m == pytest.approx(expected, rel=1e-9)
+    assert out.waiting_for == "operator: start insertion"
+
+
+def test_insert_pause_resume_abort_retract(trial):
+    wf, robot, b = _at_goal(trial)
+    tip, base = b.to_metric(b.tip_px), b.to_metric(b.base_px)
+    ax = (tip - base) / np.linalg.norm(tip - base)
+    gm = tip + ((b.tip_to_ilm_m() + 60e-6) / ax[1]) * ax
+    _goal_reply(wf, robot, (gm[0] / 5.3e-6, gm[1] / 2.6e-6))
+    t = robot.t
+    out = wf.step(t, robot, None, b, [cmd(K.START, t)])
+    assert out.state is TaskState.INSERT and out.target.mode is MotionMode.INSERT
+    assert out.allow_below_ilm
+    out = wf.step(t, robot, None, b, [cmd(K.PAUSE, t)])
+    assert out.state is TaskState.PAUSED and out.target.mode is MotionMode.HOLD
+    assert "resume" in out.waiting_for
+    out = wf.step(t, robot, None, b, [cmd(K.RESUME, t)])
+    assert out.state is TaskState.INSERT
+    out = wf.step(t, robot, None, b, [cmd(K.ABORT, t)])
+    assert out.state is TaskState.ABORTED
+    out = wf.step(t, robot, None, b, [cmd(K.NEW_TRIAL, t)])
+    assert not out.replies[0].accepted and "retract first" in out.replies[0].message
+    out = wf.step(t, robot, None, b, [cmd(K.RETRACT, t)])
+    assert out.state is TaskState.RETRACT and out.target.mode is MotionMode.RETRACT
+
+
+def test_bscan_loss_during_insertion_pauses(trial):
+    wf, robot, b = _at_goal(trial)
+    tip, base = b.to_metric(b.tip_px), b.to_metric(b.base_px)
+    ax = (tip - base) / np.linalg.norm(tip - base)
+    gm = tip + ((b.tip_to_ilm_m() + 60e-6) / ax[1]) * ax
+    _goal_reply(wf, robot, (gm[0] / 5.3e-6, gm[1] / 2.6e-6))
+    wf.step(robot.t, robot, None, b, [cmd(K.START, robot.t)])
+    lost = replace(b, tip_px=None, received_t=robot.t + 0.02)
+    out = wf.step(robot.t + 0.02, replace(robot, t=robot.t + 0.02), None, lost)
+    assert out.state is TaskState.PAUSED and "not detected in the B-scan" in out.message
+    out = wf.step(robot.t + 0.04, replace(robot, t=robot.t + 0.04), commands=[cmd(K.RESUME, robot.t + 0.04)])
+    assert out.state is TaskState.PAUSED and not out.replies[0].accepted
+
+
+def test_supervisor_stop_pauses_the_motion(trial):
+    wf, robot, b = _at_goal(trial)
+    wf.handle(cmd(K.RETRACT, robot.t))
+    assert wf.state is TaskState.RETRACT
+    wf.notify_stop(Stop(StopCode.RCM_ERROR, "RCM error 60 µm would exceed the 50 µm bound", robot.t))
+    out = wf.output()
+    assert out.state is TaskState.PAUSED and "RCM_ERROR" in out.message
+    assert any(e.kind == "paused" for e in out.events)
+
+
+# ---- transitions without motion --------------------------------------------------------------
+
+
+def _robot(t):
+    return RobotState(t, Q0.copy())
+
+
+def _det(t, conf=0.9, tip=(320.0, 240.0)):
+    from services.robot.logic.types import MicroscopeDetection
+
+    return MicroscopeDetection(t, tip, None if tip is None else (tip[0] - 50, tip[1]), conf)
+
+
+def test_entry_goal_and_start_transitions():
+    wf = Workflow()
+    out = wf.step(0.0, _robot(0.0))
+    assert out.state is TaskState.WAIT_ENTRY and "confirm entry" in out.waiting_for
+    out = wf.step(0.02, _robot(0.02), commands=[cmd(K.MICROSCOPE_GOAL, 0.02, (100.0, 100.0))])
+    assert not out.replies[0].accepted and out.microscope_goal_px is None
+    out = wf.step(0.04, _robot(0.04), commands=[cmd(K.CONFIRM_ENTRY, 0.04, shaft_offset_m=0.01)])
+    assert out.state is TaskState.WAIT_MICROSCOPE_GOAL
+    np.testing.assert_allclose(out.p_rcm, P0 - 0.01 * KIN.needle_direction(Q0))
+    assert not wf.handle(cmd(K.CONFIRM_ENTRY, 0.05)).accepted
+    for px in [(-1.0, 10.0), (640.0, 10.0), (10.0, 480.0), (np.nan, 3.0)]:
+        reply = wf.handle(cmd(K.MICROSCOPE_GOAL, 0.05, px))
+        assert not reply.accepted and wf.goal_px is None
+    assert "outside the 640x480 image" in wf.handle(cmd(K.MICROSCOPE_GOAL, 0.05, (700.0, 1.0))).message
+    assert not wf.handle(cmd(K.START, 0.05)).accepted  # no goal yet
+    assert wf.handle(cmd(K.MICROSCOPE_GOAL, 0.05, (400.0, 300.0))).accepted
+    reply = wf.handle(cmd(K.START, 0.05))
+    assert not reply.accepted and "no microscope detection" in reply.message
+    out = wf.step(0.06, _robot(0.06), _det(0.06), commands=[cmd(K.START, 0.06)])
+    assert out.state is TaskState.NAVIGATE and out.requires_microscope and out.target.mode is MotionMode.MOVE
+    assert not wf.handle(cmd(K.BSCAN_GOAL, 0.06, (10.0, 10.0))).accepted  # wrong state
+
+
+def _navigating(t0=0.0):
+    wf = Workflow()
+    wf.step(t0, _robot(t0), commands=[cmd(K.CONFIRM_ENTRY, t0)])
+    wf.step(t0 + 0.02, _robot(t0 + 0.02), _det(t0 + 0.02),
+            commands=[cmd(K.MICROSCOPE_GOAL, t0 + 0.02, (400.0, 300.0)), cmd(K.START, t0 + 0.02)])
+    assert wf.state is TaskState.NAVIGATE
+    return wf
+
+
+def test_low_confidence_pauses_navigation_and_resume_needs_good_perception():
+    wf = _navigating()
+    out = wf.step(0.04, _robot(0.04), _det(0.04, conf=0.2))
+    assert out.state is TaskState.PAUSED and "confidence 0.20" in out.message
+    assert out.target.mode is MotionMode.HOLD
+    reply = wf.handle(cmd(K.RESUME, 0.05))
+    assert not reply.accepted and "cannot resume" in reply.message
+    out = wf.step(0.06, _robot(0.06), _det(0.06), commands=[cmd(K.RESUME, 0.06)])
+    assert out.replies[0].accepted and out.state is TaskState.NAVIGATE
+
+
+def test_lost_needle_and_stale_detections_pause_navigation():
+    wf = _navigating()
+    out = wf.step(0.04, _robot(0.04), _det(0.04, tip=None))
+    assert out.state is TaskState.PAUSED and "not detected" in out.message
+    wf = _navigating()
+    out = wf.step(0.3, _robot(0.3))
+    assert out.state is TaskState.NAVIGATE
+    out = wf.step(0.6, _robot(0.6))  # last detection at 0.02: 580 ms old
+    assert out.state is TaskState.PAUSED and "ms old" in out.message
+
+
+def test_pause_resume_abort_and_new_trial():
+    wf = _navigating()
+    assert not wf.handle(cmd(K.RESUME, 0.03)).accepted
+    assert wf.handle(cmd(K.PAUSE, 0.03)).accepted and wf.state is TaskState.PAUSED
+    assert not wf.handle(cmd(K.PAUSE, 0.03)).accepted
+    wf.step(0.04, _robot(0.04), _det(0.04), commands=[cmd(K.RESUME, 0.04)])
+    assert wf.state is TaskState.NAVIGATE
+    assert wf.handle(cmd(K.ABORT, 0.05)).accepted and wf.state is TaskState.ABORTED
+    assert not wf.handle(cmd(K.ABORT, 0.05)).accepted
+    assert not wf.handle(cmd(K.START, 0.05)).accepted
+    assert wf.handle(cmd(K.NEW_TRIAL, 0.06)).accepted and wf.state is TaskState.WAIT_MICROSCOPE_GOAL
+    assert wf.goal_px is None and wf.p_rcm is not None
+
+
+def test_estop_latches_and_reset_leads_to_aborted():
+    wf = _navigating()
+    assert not wf.handle(cmd(K.RESET, 0.03)).accepted
+    assert wf.handle(cmd(K.ESTOP, 0.03)).accepted and wf.state is TaskState.ESTOPPED
+    for k in (K.RESUME, K.START, K.RETRACT, K.MICROSCOPE_GOAL):
+        assert not wf.handle(cmd(k, 0.04, (10.0, 10.0))).accepted
+    out = wf.step(0.05, _robot(0.05), _det(0.05))
+    assert out.state is TaskState.ESTOPPED and out.target.mode is MotionMode.HOLD
+    assert wf.handle(cmd(K.RESET, 0.06)).accepted and wf.state is TaskState.ABORTED
+
+
+def test_auto_start_starts_on_a_valid_goal():
+    from services.robot.logic.settings import WorkflowSettings
+
+    wf = Workflow(WorkflowSettings(auto_start=True))
+    wf.step(0.0, _robot(0.0), _det(0.0), commands=[cmd(K.CONFIRM_ENTRY, 0.0)])
+    out = wf.step(0.02, _robot(0.02), _det(0.02), commands=[cmd(K.MICROSCOPE_GOAL, 0.02, (330.0, 250.0))])
+    assert out.state is TaskState.NAVIGATE
+
+
+def test_loop_estop_reaches_the_supervisor_and_reset_clears_both():
+    loop = AutonomyLoop()
+    loop.step(0.0, _robot(0.0), _det(0.0), commands=[cmd(K.CONFIRM_ENTRY, 0.0)])
+    out = loop.step(0.02, _robot(0.02), _det(0.02), commands=[cmd(K.ESTOP, 0.02, note="pedal")])
+    assert out.stop is not None and out.stop.code is StopCode.ESTOP
+    assert out.workflow.state is TaskState.ESTOPPED and out.operating_state.value == "FAULT"
+    out = loop.step(0.04, _robot(0.04), _det(0.04))
+    assert out.stop.code is StopCode.ESTOP and np.all(out.command.qdot == 0)
+    out = loop.step(0.06, _robot(0.06), _det(0.06), commands=[cmd(K.RESET, 0.06)])
+    assert out.stop is None and out.workflow.state is TaskState.ABORTED
+    assert out.operating_state.value == "PAUSED"
+
+
+def test_loop_holds_with_zero_velocity_and_no_stops_while_waiting():
+    """Waiting states hold still: no MPC corrections, so no B-scan is needed and no stop is raised."""
+    loop = AutonomyLoop()
+    plant = KinematicPlant(Q0, 0.02, seed=1)
+    outs = [loop.step(plant.t, plant.measure(), _det(plant.t))]
+    plant.apply(outs[-1].command.qdot)
+    outs.append(loop.step(plant.t, plant.measure(), _det(plant.t), commands=[cmd(K.CONFIRM_ENTRY, plant.t)]))
+    for _ in range(20):
+        plant.apply(outs[-1].command.qdot)
+        outs.append(loop.step(plant.t, plant.measure(), _det(plant.t)))
+    assert outs[-1].workflow.state is TaskState.WAIT_MICROSCOPE_GOAL
+    assert all(o.stop is None and o.mpc is None for o in outs)
+    assert all(np.all(o.command.qdot == 0) for o in outs)
+    assert outs[-1].operating_state.value == "ENABLED"
+
+
+def test_loop_pauses_the_workflow_on_a_supervisor_stop():
+    """Navigation starts without any B-scan: the first deeper correction is stopped, the workflow pauses."""
+    loop = AutonomyLoop()
+    plant = KinematicPlant(Q0, 0.02, seed=1)
+    cam = SyntheticCamera(centre_m=P0[:2].copy())
+    first = [cmd(K.CONFIRM_ENTRY, 0.0), cmd(K.MICROSCOPE_GOAL, 0.0, GOAL_PX), cmd(K.START, 0.0)]
+    out = loop.step(plant.t, plant.measure(), cam.detect(plant.tip, plant.t), commands=first)
+    assert [r.accepted for r in out.replies] == [True, True, True]
+    for _ in range(100):
+        if out.stop is not None:
+            break
+        plant.apply(out.command.qdot)
+        out = loop.step(plant.t, plant.measure(), cam.detect(plant.tip, plant.t))
+    assert out.stop is not None and out.stop.code is StopCode.STALE_BSCAN
+    assert out.workflow.state is TaskState.PAUSED and "STALE_BSCAN" in out.workflow.message
+    assert np.all(out.command.qdot == 0)
