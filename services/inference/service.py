@@ -14,7 +14,8 @@ from pydantic import Field
 
 from shared.bus import ZenohBus
 from shared.service import run_service
-from shared.settings import DeviceSettings, ServiceSettings
+from services.oct.settings import CameraSettings
+from shared.settings import ServiceSettings
 
 log = logging.getLogger(__name__)
 
@@ -27,7 +28,7 @@ class InferenceSettings(ServiceSettings):
     models_dir: str | None = None
     min_confidence: float = Field(0.3, ge=0.0, le=1.0)
     camera_enabled: bool = False  # host the microscope camera here instead of on the OCT host
-    camera: DeviceSettings = Field(default_factory=DeviceSettings)
+    camera: CameraSettings = Field(default_factory=CameraSettings)
 
 
 class InferenceService:
@@ -45,7 +46,7 @@ class InferenceService:
         if settings.camera_enabled:
             from services.oct.camera import CameraNode
 
-            self.camera = CameraNode.from_settings(bus, settings)
+            self.camera = CameraNode(bus, settings)
 
     def _loop(self, fn: Any, stop: threading.Event) -> None:
         while not stop.is_set():
@@ -60,7 +61,7 @@ class InferenceService:
         threads = [threading.Thread(target=self._loop, args=(f, stop), daemon=True, name=n)
                    for n, f in (("microscope", self.node.process_frame), ("bscan", self.node.process_bscan))]
         if self.camera is not None:
-            threads.append(threading.Thread(target=self.camera.run, args=(stop,), daemon=True, name="camera"))
+            self.camera.start(stop)
         for t in threads:
             t.start()
         stop.wait()

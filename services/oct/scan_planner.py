@@ -8,6 +8,10 @@ makes that usable on a live stream:
   tip and the retina it is heading for are both in view;
 * the axis angle is low-pass filtered (time constant ``angle_tau_s``) against detection jitter,
   and the filter restarts when tracking is re-acquired;
+* the tip is predicted forward to the middle of the B-scan about to be acquired, from a linear
+  fit over the last ``predict_window_s`` of detections (their capture times), so the camera ->
+  inference -> OCT latency does not leave a moving needle behind the scan plane; the horizon is
+  bounded by ``max_predict_s`` and prediction is off for a held scan;
 * low-confidence / invisible detections and a gap longer than ``detection_timeout_s`` (judged on
   the receiver's clock) hold the last good scan, flagged stale;
 * the scan segment is clipped to the galvo voltage limits along its own line, so the line still
@@ -19,6 +23,7 @@ Plain Python and numpy; no I/O, no clocks of its own.
 """
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass, field, replace
 
@@ -45,6 +50,9 @@ class PlannerConfig:
     fixed_angle_rad: float = 0.0  # "fixed" mode with a fixed centre: axis angle in the image
     default_center_px: tuple[float, float] = (320.0, 240.0)  # before the first detection
     default_angle_rad: float = 0.0
+    predict: bool = True  # extrapolate the tip to the B-scan's time (latency compensation)
+    predict_window_s: float = 0.25
+    max_predict_s: float = 0.15
 
     @property
     def scan_length_px(self) -> float:
@@ -61,6 +69,7 @@ class Detection:
     visible: bool
     time: float
     seq: int = 0
+    capture_time: float = math.nan  # camera capture time of the frame (for prediction)
 
 
 @dataclass(frozen=True)
@@ -141,6 +150,7 @@ class ScanPlanner:
         self._axis: np.ndarray | None = None  # smoothed unit axis (base -> tip)
         self._last_good: Detection | None = None
         self._good: ScanPlan | None = None
+        self._history: collections.deque[tuple[float, np.ndarray]] = collections.deque(maxlen=64)
         self.n_updates = 0
         self.n_rejected = 0
         if config.mode == "fixed" and config.fixed_center_px is not None:
@@ -204,6 +214,10 @@ class ScanPlanner:
         elif self._axis is None:
             self.n_rejected += 1
             return self._held(f"tip and base only {length:.1f} px apart")
+        if fresh_start:
+            self._history.clear()
+        t_cap = det.capture_time if math.isfinite(det.capture_time) else det.time
+        self._history.append((t_cap, tip))
         self._last_good = det
         self.n_updates += 1
         fixed = self.config.mode == "fixed"
@@ -219,8 +233,26 @@ class ScanPlanner:
         self._good = replace(self._good, tracking=False, stale=True, reason=f"held: {reason}")
         return self._good
 
-    def plan(self, now: float) -> ScanPlan:
-        """The scan to use for a B-scan starting at ``now`` (receiver clock)."""
+    def predicted_tip(self, t_target: float) -> np.ndarray | None:
+        """Tip position (px) extrapolated to ``t_target`` by a linear fit over recent detections."""
+        if not self._history:
+            return None
+        t_last, tip_last = self._history[-1]
+        pts = [(t, x) for t, x in self._history if t >= t_last - self.config.predict_window_s]
+        if len(pts) < 3:
+            return None
+        t = np.array([p[0] for p in pts]) - t_last
+        X = np.array([p[1] for p in pts])
+        if float(np.ptp(t)) < 1e-3:
+            return None
+        A = np.column_stack([np.ones_like(t), t])
+        coef, *_ = np.linalg.lstsq(A, X, rcond=None)
+        h = float(np.clip(t_target - t_last, 0.0, self.config.max_predict_s))
+        return coef[0] + coef[1] * h
+
+    def plan(self, now: float, t_target: float | None = None) -> ScanPlan:
+        """The scan to use for a B-scan starting at ``now`` (receiver clock) and centred in time on
+        ``t_target`` (default ``now``): the tip is predicted to ``t_target`` when tracking."""
         if self._good is None:
             return self._initial
         if self.config.mode == "fixed":
@@ -229,6 +261,12 @@ class ScanPlanner:
                 and now - self._last_good.time > self.config.detection_timeout_s:
             self._good = replace(self._good, tracking=False, stale=True,
                                  reason=f"held: no detection for {now - self._last_good.time:.2f} s")
+        if self._good.tracking and self.config.predict and self._axis is not None:
+            tip = self.predicted_tip(now if t_target is None else t_target)
+            if tip is not None:
+                plan = self._make(tip, self._axis, tracking=True, stale=False, det=self._last_good, centre_is_tip=True,
+                                  reason="tracking (predicted)")
+                return replace(plan, tip_px=tip)
         return self._good
 
 

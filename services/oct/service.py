@@ -116,6 +116,7 @@ class OctService:
         self.vol_sub = bus.subscribe(tp.VOLUME_REQUEST, self._on_volume_request)
         self._threads: list[threading.Thread] = []
         self.last_plan: ScanPlan | None = None
+        self._bscan_half_s = 0.0  # half the duration of the last B-scan: where its middle will be
 
     # ------------------------------------------------------------------ calibration
     def _image_size(self) -> tuple[int, int]:
@@ -210,7 +211,8 @@ class OctService:
             if len(self._det_header) > 64:
                 self._det_header.pop(next(iter(self._det_header)))
             self.planner.update(Detection(np.asarray(det.tip_px, float), np.asarray(det.base_px, float),
-                                          float(det.confidence), bool(det.visible), now, int(det.header.seq)))
+                                          float(det.confidence), bool(det.visible), now, int(det.header.seq),
+                                          capture_time=float(det.header.capture_time) or math.nan))
 
     def _on_volume_request(self, req: m.VolumeRequest) -> None:
         with self._lock:
@@ -235,7 +237,8 @@ class OctService:
         with self._lock:
             if self.planner is None:
                 return NextScan("track", self._fixed_plan())
-            plan = self.planner.plan(self.clock.now())
+            now = self.clock.now()
+            plan = self.planner.plan(now, now + self._bscan_half_s)
             return self.scheduler.next(plan, self.cal, (self.v_min, self.v_max))
 
     def step(self) -> m.BScan | None:
@@ -244,6 +247,7 @@ class OctService:
         plan = nxt.plan
         self.scanner.set_scan(ScanCommand(plan.v0.copy(), plan.dv.copy(), self.s.scanner.n_alines))
         raw = self.scanner.acquire()
+        self._bscan_half_s = 0.5 * max(raw.end_time - raw.start_time, 0.0)
         self.counts["bscans"] += 1
         self.last_plan = plan
         with self._lock:

@@ -68,6 +68,9 @@ class PlannerSettings(BaseModel):
     detection_timeout_s: float = Field(0.3, gt=0, le=10)
     fixed_center_px: tuple[float, float] | None = None
     fixed_angle_rad: float = 0.0
+    predict: bool = True
+    predict_window_s: float = Field(0.25, gt=0, le=2)
+    max_predict_s: float = Field(0.15, ge=0, le=1)
 
     def config(self, image_size: tuple[int, int] = (640, 480)) -> PlannerConfig:
         return PlannerConfig(
@@ -75,6 +78,7 @@ class PlannerSettings(BaseModel):
             center_offset=self.center_offset, angle_tau_s=self.angle_tau_s, min_confidence=self.min_confidence,
             detection_timeout_s=self.detection_timeout_s, mode=self.mode, fixed_center_px=self.fixed_center_px,
             fixed_angle_rad=self.fixed_angle_rad, default_center_px=(image_size[0] / 2.0, image_size[1] / 2.0),
+            predict=self.predict, predict_window_s=self.predict_window_s, max_predict_s=self.max_predict_s,
         )
 
 

@@ -130,12 +130,13 @@ class MicroscopeRenderer:
         return {"s": s, "P": P, "uv": uv, "depth": depth, "r": nd.radius(s)}
 
     def _rod_layers(self, uv: np.ndarray, rho: np.ndarray, sig: np.ndarray, lam_cap: float, rho_cap: float,
-                    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+                    exact: bool = True) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
         """Pixels covered by a blurred tapered rod: (flat pixel index, coverage, cross-section w, blur/radius).
 
         ``uv`` (K, 2) projected axis samples from the tip; ``rho`` radius (px); ``sig`` blur (px); the tip
         is a cap of radius ``rho_cap`` centred ``lam_cap`` px behind the tip point.  Work is done in
-        chunks along the axis so that only a band around the rod is visited.
+        chunks along the axis so that only a band around the rod is visited; blurred parts are
+        evaluated on a 2-4 px grid, per pixel when ``exact`` (else each block takes its centre's value).
         """
         u0 = uv[0]
         e = uv[min(len(uv) - 1, 8)] - u0
@@ -169,7 +170,7 @@ class MicroscopeRenderer:
         ex, ey, nx, ny = (np.float32(v) for v in (e[0], e[1], nrm[0], nrm[1]))
         while i < i_end:
             smin = float(t_sig[i])
-            st = 1 if smin < 2.0 else (2 if smin < 6.0 else 3)  # blurred parts are computed on a coarser grid
+            st = 1 if smin < 2.0 else (2 if smin < 5.0 else (3 if smin < 9.0 else 4))
             j = min(i + (40 if st == 1 else 90), i_end)
             reach = float(t_reach[i:j].max())
             xs_, ys_ = gx[i:j], gy[i:j]
@@ -199,6 +200,21 @@ class MicroscopeRenderer:
             Ls = L[yy, xx]
             px_y = yy * st + y0
             px_x = xx * st + x0
+            if st > 1 and not exact:  # each block takes its centre's value
+                rr = t_rho[ks]
+                ss = t_sig[ks]
+                kk = np.float32(1.0 / np.sqrt(2.0)) / ss
+                cov = 0.5 * (_erf((rr - d) * kk) + _erf((rr + d) * kk))
+                ok = (cov > 0.004) & (Ls >= a_) & (Ls < b_)
+                oy, ox = np.divmod(np.arange(st * st), st)
+                py = (px_y[ok][:, None] + oy[None, :]).ravel()
+                pxx = (px_x[ok][:, None] + ox[None, :]).ravel()
+                keep = (py < y1) & (pxx < x1)
+                rr_ = np.maximum(rr[ok], 0.3)
+                rep = lambda v: np.repeat(v, st * st)[keep]  # noqa: E731
+                out.append(((py[keep] * self.W + pxx[keep]), rep(cov[ok].astype(np.float32)),
+                            rep(np.clip(w[ok] / rr_, -1.5, 1.5).astype(np.float32)), rep(ss[ok] / rr_)))
+                continue
             if st > 1:  # expand blocks into their pixels, keeping those whose own lambda is in this chunk
                 oy, ox = np.divmod(np.arange(st * st), st)
                 px_y = (px_y[:, None] + oy[None, :]).ravel()
@@ -252,25 +268,45 @@ class MicroscopeRenderer:
             Ps = smp["P"] - Ld[None, :] * (hz / Ld[2])[:, None]
             uvs = pose.project(Ps)
             sig_s = 0.6 + 0.035 * hz / (c.pixel_size_m / pose.mag) + 0.2 * sig
-            for flat, cov, _, _ in self._rod_layers(uvs, rho_cone, sig_s, lam_cap, rho_cap):
+            for flat, cov, _, _ in self._rod_layers(uvs, rho_cone, sig_s, lam_cap, rho_cap, exact=False):
                 px = flat_img[flat].astype(np.float32)
                 flat_img[flat] = (px * (1.0 - strength * cov)[:, None]).astype(np.uint8)
+        A, B = self._needle_tables(app)
+        nw, ns = A.shape[0], A.shape[1]
+        for flat, cov, w, sr in self._rod_layers(smp["uv"], rho_cone, sig, lam_cap, rho_cap):
+            iw = np.clip((w + 1.5) * ((nw - 1) / 3.0) + 0.5, 0, nw - 1).astype(np.int32)
+            js = np.clip(sr * ((ns - 1) / 4.0) + 0.5, 0, ns - 1).astype(np.int32)
+            idx = iw * ns + js
+            a = A.reshape(-1, 3)[idx]
+            b = B.reshape(-1)[idx]
+            px = flat_img[flat].astype(np.float32)
+            # out = px + cov (col - px) with col = A + B px (coating mirrors the fundus, plus the light)
+            f = 1.0 - cov * (1.0 - b)
+            flat_img[flat] = np.clip(px * f[:, None] + cov[:, None] * a, 0, 255).astype(np.uint8)
+
+    def _needle_tables(self, app: MicroscopeAppearance) -> tuple[np.ndarray, np.ndarray]:
+        """Needle colour as ``A + B * background`` over (cross-section w in [-1.5, 1.5], blur/radius in [0, 4])."""
+        key = (app.needle_gray, tuple(app.needle_tint))
+        if getattr(self, "_nt_key", None) == key:
+            return self._nt
         g = app.needle_gray
         tint = np.asarray(app.needle_tint, np.float32)
         body = np.array([118.0, 108.0, 104.0], np.float32) * g * tint
         dark = np.array([42.0, 36.0, 36.0], np.float32) * g * tint
         spec = np.array([252.0, 248.0, 242.0], np.float32) * min(1.0, g * 1.1)
-        for flat, cov, w, sr in self._rod_layers(smp["uv"], rho_cone, sig, lam_cap, rho_cap):
-            sw = np.sqrt(0.01 + 0.36 * sr * sr)
-            ww = w / np.sqrt(1.0 + 0.64 * sr * sr)
-            facing = np.sqrt(np.clip(1.0 - ww * ww, 0.0, 1.0))
-            hi = 0.85 * np.exp(-((ww - 0.18) ** 2) / (2 * sw * sw)) * np.sqrt(0.10 / sw)
-            rim = np.exp(-((np.abs(ww) - 0.85) ** 2) / (2 * (0.08 + 0.5 * sr) ** 2)) * 0.25
-            px = flat_img[flat].astype(np.float32)
-            # the coating mirrors the surroundings (tinted by the fundus below) plus the coaxial light
-            col = (dark[None, :] + facing[:, None] * (body - dark)[None, :]) * 0.6 + 0.45 * px * (0.4 + facing[:, None])
-            col += (hi + rim)[:, None] * (spec[None, :] - col)
-            flat_img[flat] = np.clip(px + cov[:, None] * (col - px), 0, 255).astype(np.uint8)
+        w = np.linspace(-1.5, 1.5, 97, dtype=np.float32)[:, None]
+        sr = np.linspace(0.0, 4.0, 33, dtype=np.float32)[None, :]
+        sw = np.sqrt(0.01 + 0.36 * sr * sr)
+        ww = w / np.sqrt(1.0 + 0.64 * sr * sr)
+        facing = np.sqrt(np.clip(1.0 - ww * ww, 0.0, 1.0))
+        hi = 0.85 * np.exp(-((ww - 0.18) ** 2) / (2 * sw * sw)) * np.sqrt(0.10 / sw)
+        rim = np.exp(-((np.abs(ww) - 0.85) ** 2) / (2 * (0.08 + 0.5 * sr) ** 2)) * 0.25
+        h = np.clip(hi + rim, 0.0, 1.0)
+        base = dark[None, None, :] + facing[..., None] * (body - dark)[None, None, :]
+        A = (0.6 * base * (1 - h[..., None]) + h[..., None] * spec[None, None, :]).astype(np.float32)
+        B = (0.45 * (0.4 + facing) * (1 - h)).astype(np.float32)
+        self._nt_key, self._nt = key, (A, B)
+        return A, B
 
     def _draw_dimple(self, img: np.ndarray, pose, truth: ToolTruth, origin: np.ndarray) -> None:
         """Light reflex of the indentation (bright ring), and the whitening at a puncture site."""
@@ -316,7 +352,7 @@ class MicroscopeRenderer:
         yy, xx = np.mgrid[y0:y1, x0:x1].astype(np.float32)
         inten = np.zeros_like(xx)
         for p in uv:
-            inten = np.maximum(inten, np.exp(-((xx - p[0]) ** 2 + (yy - p[1]) ** 2) / (2 * 3.2 ** 2)))
+            inten = np.maximum(inten, np.exp(-((xx - p[0]) ** 2 + (yy - p[1]) ** 2) / (2 * 4.5 ** 2)))
         glow = np.array([90.0, 255.0, 60.0], np.float32)
         roi = img[y0:y1, x0:x1].astype(np.float32)
         a = np.clip(inten * 1.3, 0, 1)[..., None]

@@ -119,7 +119,10 @@ def test_tracking_bscans_follow_detections(tmp_path, running):
     time.sleep(0.4)
     n = len(got)
     late = _wait(lambda: got[-1] if len(got) > n else None)
-    assert late.geometry.stale and not late.geometry.tracking and np.allclose(late.geometry.v0, g.v0)
+    lg = late.geometry
+    assert lg.stale and not lg.tracking
+    # Held where the needle was last seen (no extrapolation into the unknown), same axis.
+    assert point_line_distance(last_tip, lg.x0_px, lg.dx_px) < 0.5 and np.allclose(lg.dv, g.dv, atol=1e-6)
 
 
 def test_missing_calibration_reports_and_does_not_track(tmp_path, running):

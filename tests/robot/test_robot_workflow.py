@@ -422,3 +422,25 @@ def test_loop_pauses_the_workflow_on_a_supervisor_stop():
     assert out.stop is not None and out.stop.code is StopCode.STALE_BSCAN
     assert out.workflow.state is TaskState.PAUSED and "STALE_BSCAN" in out.workflow.message
     assert np.all(out.command.qdot == 0)
+
+
+def test_estop_before_entry_resets_to_wait_entry():
+    """A service that starts latched must not end up navigating without a sclera point."""
+    wf = Workflow()
+    assert wf.handle(cmd(K.ESTOP, 0.0, note="service started")).accepted  # before any robot state
+    wf.step(0.02, _robot(0.02))
+    assert wf.handle(cmd(K.RESET, 0.03)).accepted
+    assert wf.state is TaskState.WAIT_ENTRY and wf.p_rcm is None
+    assert not wf.handle(cmd(K.MICROSCOPE_GOAL, 0.04, (300.0, 200.0))).accepted
+
+
+def test_events_are_delivered_once():
+    wf = Workflow()
+    out = wf.step(0.0, _robot(0.0), commands=[cmd(K.CONFIRM_ENTRY, 0.0)])
+    assert [e.kind for e in out.events] == ["state", "accepted"]
+    wf.output()  # a look from elsewhere (task-state publisher) does not consume them
+    reply = wf.handle(cmd(K.MICROSCOPE_GOAL, 0.01, (300.0, 200.0)))  # between cycles
+    assert reply.accepted
+    out = wf.step(0.02, _robot(0.02))
+    assert [e.kind for e in out.events] == ["goal", "accepted"]
+    assert wf.step(0.04, _robot(0.04)).events == ()

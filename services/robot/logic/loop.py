@@ -109,7 +109,7 @@ class AutonomyLoop:
             self.mpc.idle(safe.qdot)
         if stop is not None:
             self.workflow.notify_stop(stop)
-            wf = self.workflow.output()
+            wf = self.workflow.output(mark_delivered=True)
         return LoopOutput(t, safe, stop, self._operating_state(wf, stop), wf, mpc_out, None, wf.replies)
 
     def _operating_state(self, wf: WorkflowOutput, stop: Stop | None) -> OperatingState:

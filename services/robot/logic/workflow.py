@@ -215,7 +215,10 @@ class Workflow:
         if k is CommandKind.RESET:
             if st is not TaskState.ESTOPPED:
                 return self._reject("reset only clears an engaged e-stop")
-            self._go(TaskState.ABORTED, "e-stop reset; robot holding. Retract or start a new trial")
+            if self.p_rcm is None:
+                self._go(TaskState.WAIT_ENTRY, "e-stop reset; waiting for the needle to enter the eye")
+            else:
+                self._go(TaskState.ABORTED, "e-stop reset; robot holding. Retract or start a new trial")
             return self._accept("e-stop reset")
         if st is TaskState.ESTOPPED:
             return self._reject(f"e-stop engaged: '{k.value}' refused until reset")
@@ -264,6 +267,8 @@ class Workflow:
 
     def _microscope_goal(self, cmd: OperatorCommand) -> CommandReply:
         st = self.state
+        if self.p_rcm is None:
+            return self._reject("confirm the sclera entry first")
         if st not in (TaskState.WAIT_MICROSCOPE_GOAL, TaskState.NAVIGATE):
             return self._reject(f"a microscope goal is not accepted in state '{st.value}'")
         if cmd.px is None or len(cmd.px) != 2 or not np.all(np.isfinite(cmd.px)):
@@ -448,7 +453,7 @@ class Workflow:
             if self._settled_at(self._retract_o + self._retract_dist * self._retract_u):
                 self._inserted = False
                 self._go(TaskState.DONE, "retracted; trial done")
-        return self.output()
+        return self.output(mark_delivered=True)
 
     def _navigate(self, new_det: bool, new_bscan: bool) -> None:
         nav = self.s.navigation
@@ -550,9 +555,14 @@ class Workflow:
             return float(self.insertion_distance_m - (self._p - self._line_o) @ self._line_u)
         return None
 
-    def output(self) -> WorkflowOutput:
-        """The current outputs; events: everything since the previous step's output was taken."""
-        self._delivered = len(self._events)
+    def output(self, mark_delivered: bool = False) -> WorkflowOutput:
+        """The current outputs; events: those of the latest step plus any emitted since.
+
+        ``step`` (and the loop, after a supervisor stop) marks the events it returns as delivered,
+        so the next step does not repeat them; any other caller just looks.
+        """
+        if mark_delivered:
+            self._delivered = len(self._events)
         st = self.state
         inside = st in (TaskState.INSERT, TaskState.INJECT, TaskState.RETRACT) or self._inserted
         to_ilm = self._bscan.tip_to_ilm_m() if self._bscan is not None else None

@@ -1,0 +1,177 @@
+"""The lockstep runtime: the whole system in one process on a simulated clock, deterministic by seed.
+
+The same node classes the services run (``CameraNode``, ``OctService``, ``InferenceNode``,
+``RobotNode``) are wired to one in-process ``LocalHub`` and driven by a ``Scheduler`` at their
+configured rates; the twin's simulated drivers share one ``Rig`` and read the simulated robot's
+true state directly.  Only rates stand in for the live system's compute latency: inference runs at
+``infer_*_hz`` on the latest input, as a real service that keeps up at that rate would.
+
+``LockstepRig`` also implements ``shared.trials.harness.TrialRig`` so the operator script can run
+trials on it.
+"""
+from __future__ import annotations
+
+import math
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared import messages as m
+from shared import topics as tp
+from shared.bus import LocalBus, LocalHub
+from shared.clock import SimClock
+from shared.runtime.scheduler import Scheduler
+
+
+@dataclass
+class LockstepConfig:
+    eye: str = "eye1"
+    seed: int = 0
+    camera_hz: float = 30.0
+    bscan_hz: float = 30.0  # tracking B-scans acquired per simulated second (the live OCT does ~170)
+    infer_microscope_hz: float = 15.0
+    infer_bscan_hz: float = 15.0
+    control_hz: float = 50.0
+    calibration_dir: str | None = None
+    models_dir: str | None = None
+    engine: Any = None  # a PerceptionEngine to reuse across trials (loading weights once)
+    auto_start: bool = False
+
+
+def default_engine(models_dir: str | None = None) -> Any:
+    from services.inference.engine import DEFAULT_MODELS_DIR, PerceptionEngine
+
+    return PerceptionEngine(models_dir or DEFAULT_MODELS_DIR)
+
+
+class LockstepRig:
+    def __init__(self, cfg: LockstepConfig) -> None:
+        from dataclasses import replace
+
+        from services.inference.node import InferenceNode
+        from services.oct.camera import CameraNode
+        from services.oct.service import OctService
+        from services.oct.settings import OctSettings
+        from services.robot.logic.settings import RobotSettings
+        from services.robot.node import RobotNode
+        from shared.devices import make_camera, make_robot, make_scanner
+        from shared.twin.rig import Rig
+
+        self.cfg = cfg
+        self.clock = SimClock(0.0)
+        self.hub = LocalHub()
+        self.sched = Scheduler(self.clock)
+        self.rig = Rig(eye=cfg.eye)
+        self.robot_driver = make_robot("sim", clock=self.clock, seed=cfg.seed, eye=cfg.eye, rig=self.rig)
+        truth = self.robot_driver.truth_at
+        self.camera_driver = make_camera("sim", clock=self.clock, seed=cfg.seed, eye=cfg.eye, rig=self.rig, truth=truth)
+        self.scanner = make_scanner("sim", clock=self.clock, seed=cfg.seed + 1, eye=cfg.eye, rig=self.rig, truth=truth)
+
+        def bus(name: str) -> LocalBus:
+            return LocalBus(name, self.hub, clock=self.clock)
+
+        cal_dir = Path(cfg.calibration_dir or tempfile.mkdtemp(prefix="eyesurg-cal-"))
+        oct_settings = OctSettings(seed=cfg.seed, eye=cfg.eye, camera_enabled=False,
+                                   calibration={"path": str(cal_dir / "galvo_rig0.json")})
+        self.camera = CameraNode(bus("camera"), oct_settings, clock=self.clock, driver=self.camera_driver)
+        self.oct = OctService(bus("oct"), oct_settings, clock=self.clock, scanner=self.scanner, truth=truth)
+        self.engine = cfg.engine or default_engine(cfg.models_dir)
+        self.inference = InferenceNode(bus("inference"), self.engine)
+        rs = RobotSettings()
+        rs = replace(rs, workflow=replace(rs.workflow, auto_start=cfg.auto_start),
+                     mpc=replace(rs.mpc, rate_hz=cfg.control_hz))
+        self.robot = RobotNode(bus("robot"), self.robot_driver, rs, publish_truth=False)
+
+        # The operator's / evaluator's view of the bus, like the gateway's.
+        self.obs = bus("trials")
+        self._task = self.obs.subscribe(tp.TASK_STATE)
+        self._state_sub = self.obs.subscribe(tp.ROBOT_STATE, self._on_state)
+        self._det = self.obs.subscribe(tp.TOOL_DETECTION)
+        self._perc = self.obs.subscribe(tp.BSCAN_PERCEPTION)
+        self._bscan_geo: m.ScanGeometry | None = None
+        self.obs.subscribe(tp.BSCAN, lambda b: setattr(self, "_bscan_geo", b.geometry))
+        self._volumes: list[tuple[float, m.CScan]] = []
+        self.obs.subscribe(tp.CSCAN, lambda v: self._volumes.append((self.clock.now(), v)))
+        self._op = self.obs.publisher(tp.OPERATOR)
+        self._last: dict[str, Any] = {}
+        self._samples: list[tuple[float, str, m.RobotState]] = []
+
+        self.sched.every("camera", 1.0 / cfg.camera_hz, lambda t: self.camera.step())
+        self.sched.every("oct", 1.0 / cfg.bscan_hz, lambda t: self._oct_step(), phase=0.001)
+        self.sched.every("infer_microscope", 1.0 / cfg.infer_microscope_hz,
+                         lambda t: self.inference.process_frame(timeout=None), phase=0.002)
+        self.sched.every("infer_bscan", 1.0 / cfg.infer_bscan_hz,
+                         lambda t: self.inference.process_bscan(timeout=None), phase=0.003)
+        self.sched.every("control", 1.0 / cfg.control_hz, lambda t: self.robot.control_step(), phase=0.004)
+
+    def _oct_step(self) -> None:
+        self.oct.step()
+        self.oct.publish_pending()
+        # Volumes are acquired at the OCT's own rate while tracking continues.
+        while self.oct.scheduler.busy:
+            self.oct.step()
+            self.oct.publish_pending()
+
+    def _on_state(self, s: m.RobotState) -> None:
+        t = self._task_latest()
+        self._samples.append((self.clock.now(), t.state if t is not None else "", s))
+
+    def _latest(self, name: str, sub: Any) -> Any:
+        msg = sub.latest()
+        if msg is not None:
+            self._last[name] = msg
+        return self._last.get(name)
+
+    def _task_latest(self) -> m.TaskState | None:
+        return self._latest("task", self._task)
+
+    # ---- TrialRig --------------------------------------------------------------------------
+    def now(self) -> float:
+        return self.clock.now()
+
+    def advance(self, dt: float) -> None:
+        self.sched.run(self.clock.now() + dt)
+
+    def task(self) -> m.TaskState | None:
+        return self._task_latest()
+
+    def robot_state(self) -> m.RobotState | None:
+        return self._samples[-1][2] if self._samples else None
+
+    def detection(self) -> m.ToolDetection | None:
+        return self._latest("det", self._det)
+
+    def perception(self) -> m.BScanPerception | None:
+        return self._latest("perc", self._perc)
+
+    def last_bscan_geometry(self) -> m.ScanGeometry | None:
+        return self._bscan_geo
+
+    def truth(self) -> Any:
+        return self.robot_driver.truth_now()
+
+    def goal(self, view: str, px: np.ndarray) -> m.GoalReply:
+        reply = self.obs.query(tp.GOAL, m.Goal(view=view, px=np.asarray(px, float)), m.GoalReply)
+        return reply or m.GoalReply(accepted=False, message="robot not reachable")
+
+    def command(self, action: str) -> None:
+        self._op.put(m.OperatorCommand(action=action))
+
+    def volume(self, after: float) -> m.CScan | None:
+        for t, v in reversed(self._volumes):
+            if t >= after:
+                return v
+        return None
+
+    def samples(self) -> list[tuple[float, str, m.RobotState]]:
+        return self._samples
+
+    def close(self) -> None:
+        self.oct.close()
+
+
+def inf_if_none(x: float | None) -> float:
+    return math.inf if x is None else x

@@ -1,0 +1,293 @@
+"""One trial of the paper's experiment, run against any runtime through a ``TrialRig``.
+
+The operator script does what a person at the UI would: confirms sclera entry, clicks a
+microscope goal, presses start, clicks a subretinal goal on the needle axis in the B-scan, waits
+for the insertion, and retracts.  It reads the twin's ground truth only to stand in for a
+person's eyes (choosing a sensible goal, as a person looking at the image would) and to score the
+trial; it never feeds truth to the system.  The same script runs on the lockstep runtime (one
+process, simulated clock) and the live runtime (the real services over Zenoh).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from shared import messages as m
+from shared.trials import metrics as mt
+from shared.twin.tool import ToolTruth
+from shared.twin.truth import bscan_label, microscope_label
+
+NAV_STANDOFF_UM = 30.0
+
+
+class TrialRig(Protocol):
+    """What the operator script needs from a runtime (see ``shared.runtime.lockstep`` and ``live``)."""
+
+    rig: Any  # the twin's Rig, for labels
+
+    def now(self) -> float: ...
+
+    def advance(self, dt: float) -> None: ...
+
+    def task(self) -> m.TaskState | None: ...
+
+    def robot_state(self) -> m.RobotState | None: ...
+
+    def detection(self) -> m.ToolDetection | None: ...
+
+    def perception(self) -> m.BScanPerception | None: ...
+
+    def last_bscan_geometry(self) -> m.ScanGeometry | None: ...
+
+    def truth(self) -> ToolTruth | None: ...
+
+    def goal(self, view: str, px: np.ndarray) -> m.GoalReply: ...
+
+    def command(self, action: str) -> None: ...
+
+    def volume(self, after: float) -> m.CScan | None: ...
+
+    def samples(self) -> list[tuple[float, str, m.RobotState]]: ...
+
+
+@dataclass
+class OperatorConfig:
+    goal_offset_px: tuple[float, float] = (40.0, 110.0)  # microscope goal this far from the tip
+    margin_px: float = 70.0
+    goal_above_rpe_um: tuple[float, float] = (15.0, 35.0)  # subretinal goal height above the RPE
+    think_s: float = 1.0  # time "thinking" before a click (excluded from task durations)
+    max_interventions: int = 3
+    nav_timeout_s: float = 150.0
+    insert_timeout_s: float = 60.0
+    retract_timeout_s: float = 30.0
+
+
+class TrialFailed(Exception):
+    pass
+
+
+@dataclass
+class TrialOutcome:
+    success: bool
+    failure: str = ""
+    interventions: int = 0
+    metrics: dict[str, float] = field(default_factory=dict)
+    goals: dict[str, list[float]] = field(default_factory=dict)
+    trajectory: dict[str, list[list[float]]] = field(default_factory=dict)
+
+
+def _wait(rig: TrialRig, cond, timeout: float, step: float = 0.05) -> bool:
+    t_end = rig.now() + timeout
+    while rig.now() < t_end:
+        if cond():
+            return True
+        rig.advance(step)
+    return bool(cond())
+
+
+def _state(rig: TrialRig) -> str:
+    t = rig.task()
+    return t.state if t is not None else ""
+
+
+def choose_microscope_goal(rng: np.random.Generator, tip_px: np.ndarray, cfg: OperatorConfig,
+                           size: tuple[int, int] = (640, 480)) -> np.ndarray:
+    w, h = size
+    for _ in range(100):
+        r = rng.uniform(*cfg.goal_offset_px)
+        a = rng.uniform(0, 2 * np.pi)
+        g = tip_px + r * np.array([np.cos(a), np.sin(a)])
+        if cfg.margin_px <= g[0] <= w - cfg.margin_px and cfg.margin_px <= g[1] <= h - cfg.margin_px:
+            return g
+    return np.clip(tip_px, cfg.margin_px, [w - cfg.margin_px, h - cfg.margin_px])
+
+
+def choose_bscan_goal(rng: np.random.Generator, tip: np.ndarray, base: np.ndarray, rpe_row: np.ndarray,
+                      depth_spacing_m: float, cfg: OperatorConfig) -> np.ndarray | None:
+    """A point on the needle's axis (extended beyond the tip) a little above the RPE."""
+    u = tip - base
+    if not np.all(np.isfinite(u)) or np.linalg.norm(u) < 1e-6:
+        return None
+    u = u / np.linalg.norm(u)
+    above_px = rng.uniform(*cfg.goal_above_rpe_um) * 1e-6 / depth_spacing_m
+    n = len(rpe_row)
+    for s in np.arange(1.0, 600.0, 0.5):
+        p = tip + s * u
+        c = int(round(p[0]))
+        if not (0 <= c < n) or not np.isfinite(rpe_row[c]):
+            return None
+        if p[1] >= rpe_row[c] - above_px:
+            return p
+    return None
+
+
+class TrialProcedure:
+    def __init__(self, rig: TrialRig, seed: int, cfg: OperatorConfig | None = None) -> None:
+        self.rig = rig
+        self.rng = np.random.default_rng(seed)
+        self.cfg = cfg or OperatorConfig()
+        self.interventions = 0
+
+    # -- helpers ---------------------------------------------------------------------------------
+    def _run_phase(self, done_states: tuple[str, ...], timeout: float) -> None:
+        """Advance until the workflow reaches one of ``done_states``; handle perception pauses."""
+        t_end = self.rig.now() + timeout
+        while self.rig.now() < t_end:
+            st = _state(self.rig)
+            if st in done_states:
+                return
+            if st in ("aborted", "estopped"):
+                t = self.rig.task()
+                raise TrialFailed(f"workflow {st}: {t.message if t else ''} {t.last_stop if t else ''}".strip())
+            if st == "paused":
+                self.interventions += 1
+                t = self.rig.task()
+                if self.interventions > self.cfg.max_interventions:
+                    raise TrialFailed(f"paused {self.interventions} times; last: {t.message if t else ''}")
+                self.rig.advance(self.cfg.think_s)
+                self.rig.command("resume")
+                self.rig.advance(0.2)
+                continue
+            self.rig.advance(0.05)
+        t = self.rig.task()
+        raise TrialFailed(f"timeout in state {_state(self.rig)!r} after {timeout:.0f} s: {t.message if t else ''}")
+
+    # -- the trial --------------------------------------------------------------------------------
+    def run(self) -> TrialOutcome:
+        metrics: dict[str, float] = {}
+        goals: dict[str, list[float]] = {}
+        traj: dict[str, list[list[float]]] = {}
+        try:
+            if not _wait(self.rig, lambda: self.rig.robot_state() is not None and self.rig.perception() is not None
+                         and self.rig.detection() is not None, 20.0):
+                raise TrialFailed("no perception or robot state within 20 s")
+            self.rig.command("confirm_entry")
+            if not _wait(self.rig, lambda: _state(self.rig) == "wait_microscope_goal", 5.0):
+                raise TrialFailed(f"sclera entry not accepted (state {_state(self.rig)!r})")
+            self.rig.advance(self.cfg.think_s)
+            truth = self.rig.truth()
+            lab = microscope_label(self.rig.rig, truth)
+            for _ in range(5):
+                g = choose_microscope_goal(self.rng, lab.tip_px, self.cfg)
+                reply = self.rig.goal("microscope", g)
+                if reply.accepted:
+                    break
+            else:
+                raise TrialFailed(f"microscope goal refused: {reply.message}")
+            goals["microscope_px"] = [float(g[0]), float(g[1])]
+            self.rig.command("start")
+            self._run_phase(("wait_bscan_goal",), self.cfg.nav_timeout_s)
+            self.rig.advance(0.3)  # let the latest B-scan come through
+            metrics.update(self._navigation_metrics(g))
+            self.rig.advance(self.cfg.think_s)
+            bgoal = self._click_bscan_goal()
+            goals["bscan_px"] = [float(bgoal[0]), float(bgoal[1])]
+            self.rig.command("start")
+            insert_t0 = self.rig.now()
+            self._run_phase(("inject", "done"), self.cfg.insert_timeout_s)
+            metrics.update(self._insertion_metrics(bgoal, insert_t0, traj))
+            t = self.rig.task()
+            if t is not None:
+                metrics["navigation_s"] = float(t.durations_s.get("navigate", math.nan))
+                metrics["insertion_s"] = float(t.durations_s.get("insert", math.nan))
+                metrics["total_s"] = metrics["navigation_s"] + metrics["insertion_s"]
+            self.rig.command("retract")
+            self._run_phase(("done",), self.cfg.retract_timeout_s)
+            metrics.update(self._rcm_metrics())
+            return TrialOutcome(True, "", self.interventions, metrics, goals, traj)
+        except TrialFailed as exc:
+            metrics.update(self._rcm_metrics())
+            return TrialOutcome(False, str(exc), self.interventions, metrics, goals, traj)
+
+    def _navigation_metrics(self, goal_px: np.ndarray) -> dict[str, float]:
+        truth = self.rig.truth()
+        lab = microscope_label(self.rig.rig, truth)
+        nav2d = mt.nav_error_2d_um(goal_px, lab.tip_px)
+        geo = self.rig.last_bscan_geometry()
+        out = {"nav_2d_um": nav2d}
+        if geo is not None:
+            bl = bscan_label(self.rig.rig, truth, geo.v0, geo.dv, geo.n_alines)
+            c = int(round(bl.tip_px[0]))
+            if 0 <= c < len(bl.ilm_row) and np.isfinite(bl.ilm_row[c]):
+                depth = mt.depth_error_um(float(bl.ilm_row[c]), float(bl.tip_px[1]), NAV_STANDOFF_UM)
+                out["nav_depth_um"] = depth
+                out["nav_l2_um"] = mt.l2_nav_error_um(nav2d, depth)
+                out["tip_above_ilm_um"] = (float(bl.ilm_row[c]) - float(bl.tip_px[1])) * mt.BSCAN_HEIGHT_UM_PER_PX
+        return out
+
+    def _click_bscan_goal(self) -> np.ndarray:
+        for _ in range(5):
+            truth = self.rig.truth()
+            geo = self.rig.last_bscan_geometry()
+            if geo is None:
+                raise TrialFailed("no B-scan to click in")
+            bl = bscan_label(self.rig.rig, truth, geo.v0, geo.dv, geo.n_alines)
+            if not bl.visible:
+                self.rig.advance(0.2)
+                continue
+            g = choose_bscan_goal(self.rng, bl.tip_px, bl.base_px, bl.rpe_row, geo.depth_spacing_m, self.cfg)
+            if g is None:
+                self.rig.advance(0.2)
+                continue
+            reply = self.rig.goal("bscan", g)
+            if reply.accepted:
+                return g
+            self.rig.advance(0.3)
+        raise TrialFailed(f"no acceptable subretinal goal: {reply.message if 'reply' in dir() else 'needle not in B-scan'}")
+
+    def _insertion_metrics(self, goal: np.ndarray, insert_t0: float, traj: dict) -> dict[str, float]:
+        out: dict[str, float] = {}
+        samples = [(t, st, s) for t, st, s in self.rig.samples() if t >= insert_t0 and st == "insert"]
+        if len(samples) >= 2:
+            tips = np.array([s.tip_m for _, _, s in samples])
+            d0 = samples[0][2].needle_dir
+            dist = float(np.dot(tips[-1] - tips[0], d0 / np.linalg.norm(d0)))
+            ade, fde = mt.ade_fde_um(tips, tips[0], d0, max(dist, 0.0))
+            out["ade_um"], out["fde_um"] = ade, fde
+            traj["tip_m"] = tips[:: max(1, len(tips) // 200)].tolist()
+        truth = self.rig.truth()
+        vol = self.rig.volume(after=self.rig.now() - 0.5)
+        if vol is None:
+            self.rig.advance(0.1)
+            vol = _poll_volume(self.rig, 10.0)
+        if vol is None or not vol.geometries:
+            out["volume_missing"] = 1.0
+            return out
+        truth = self.rig.truth()
+        best = None
+        for i, g in enumerate(vol.geometries):
+            bl = bscan_label(self.rig.rig, truth, g.v0, g.dv, g.n_alines)
+            if best is None or bl.plane_distance_m < best[1].plane_distance_m:
+                best = (i, bl)
+        i_act, bl = best
+        gt_slice = (len(vol.geometries) - 1) / 2.0
+        out["insertion_um"] = mt.insertion_error_um(goal, gt_slice, bl.tip_px, i_act)
+        out["insertion_depth_um"] = mt.insertion_depth_error_um(goal[1], bl.tip_px[1])
+        out["below_rpe"] = float(truth.below_rpe)
+        out["punctured"] = float(truth.punctured)
+        return out
+
+    def _rcm_metrics(self) -> dict[str, float]:
+        errs = [s.rcm_error_m for _, _, s in self.rig.samples() if math.isfinite(s.rcm_error_m)]
+        if not errs:
+            return {}
+        e = np.asarray(errs) * 1e6
+        return {"rcm_mean_um": float(e.mean()), "rcm_max_um": float(e.max())}
+
+
+def _poll_volume(rig: TrialRig, timeout: float) -> m.CScan | None:
+    t_end = rig.now() + timeout
+    while rig.now() < t_end:
+        v = rig.volume(after=-math.inf)
+        if v is not None:
+            return v
+        rig.advance(0.1)
+    return None
+
+
+def wall_clock() -> float:
+    return time.perf_counter()
