@@ -18,16 +18,18 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def _median_ms(fn, n: int) -> tuple[float, float]:
+def _median_ms(fn, n: int) -> tuple[float, float, float]:
+    """(wall median, wall p90, CPU-time median) in ms; CPU time excludes waiting on a shared machine."""
     for _ in range(3):
         fn()
-    ts = []
+    ts, cs = [], []
     for _ in range(n):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         ts.append(time.perf_counter() - t0)
+        cs.append(time.process_time() - c0)
     a = np.array(ts) * 1e3
-    return float(np.median(a)), float(np.percentile(a, 90))
+    return float(np.median(a)), float(np.percentile(a, 90)), float(np.median(cs) * 1e3)
 
 
 def main() -> int:
@@ -53,14 +55,20 @@ def main() -> int:
     m = MicroscopeRenderer(rig)
     rig.textures  # built once per eye, outside the timing
     n = int(os.environ.get("BENCH_N", "60"))
-    bscan_med, bscan_p90 = _median_ms(lambda: b.render(b.geometry(v0, dv, 512, 0.0, truth), rng), n)
-    micro_med, micro_p90 = _median_ms(lambda: m.render(truth, 0.0, rng), n)
-    label_med, _ = _median_ms(lambda: microscope_label(rig, truth), n)
+    start = rig.static_truth()  # 1.5 mm above the retina: the most defocused needle
+    bscan = _median_ms(lambda: b.render(b.geometry(v0, dv, 512, 0.0, truth), rng), n)
+    micro = _median_ms(lambda: m.render(truth, 0.0, rng), n)
+    micro_start = _median_ms(lambda: m.render(start, 0.0, rng), n)
+    label = _median_ms(lambda: microscope_label(rig, truth), n)
+    r = lambda v: round(v, 3)  # noqa: E731
     print(json.dumps({
-        "bscan_ms_median": round(bscan_med, 3), "bscan_ms_p90": round(bscan_p90, 3), "bscan_target_ms": 5.0,
-        "microscope_ms_median": round(micro_med, 3), "microscope_ms_p90": round(micro_p90, 3),
-        "microscope_target_ms": 10.0, "microscope_label_ms_median": round(label_med, 3),
-        "n": n, "threads": 1, "cpu": platform.processor() or platform.machine(), "python": platform.python_version(),
+        "bscan_ms_median": r(bscan[0]), "bscan_ms_p90": r(bscan[1]), "bscan_cpu_ms_median": r(bscan[2]),
+        "bscan_target_ms": 5.0,
+        "microscope_ms_median": r(micro[0]), "microscope_ms_p90": r(micro[1]), "microscope_cpu_ms_median": r(micro[2]),
+        "microscope_start_pose_ms_median": r(micro_start[0]), "microscope_start_pose_cpu_ms_median": r(micro_start[2]),
+        "microscope_target_ms": 10.0, "microscope_label_ms_median": r(label[0]),
+        "n": n, "threads": 1, "load_average_1min": round(os.getloadavg()[0], 2),
+        "cpu": platform.processor() or platform.machine(), "python": platform.python_version(),
     }, indent=2))
     return 0
 

@@ -48,12 +48,18 @@ def soft_argmax(logits: torch.Tensor) -> torch.Tensor:
 def keypoint_loss(logits: torch.Tensor, xy: torch.Tensor, visible: torch.Tensor, sigma: float = 1.0,
                   spacing_net_px: float | None = None, spacing_weight: float = 0.1
                   ) -> tuple[torch.Tensor, dict[str, float]]:
-    """Cross-entropy (+ spacing MSE) for (B, 2, H, W) logits, targets ``xy`` (B, 2, 2) and ``visible`` (B,)."""
+    """Cross-entropy (+ spacing MSE) for (B, 2, H, W) logits, targets ``xy`` (B, 2, 2) and ``visible``.
+
+    ``visible`` is (B,) for the whole sample or (B, K) per keypoint (a base outside the image is "no keypoint"
+    for that map only); the spacing term uses samples where both keypoints are visible.
+    """
     b, k, h, w = logits.shape
+    vis_k = visible[:, None].expand(b, k) if visible.ndim == 1 else visible
     lp = torch.log_softmax(_with_null(logits), dim=-1)  # (B, K, HW+1)
     target = torch.zeros_like(lp)
-    target[..., :-1] = gaussian_targets(xy, h, w, sigma) * visible[:, None, None].float()
-    target[..., -1] = (~visible)[:, None].float()
+    target[..., :-1] = gaussian_targets(xy, h, w, sigma) * vis_k[..., None].float()
+    target[..., -1] = (~vis_k).float()
+    visible = vis_k.all(dim=1)
     ce = -(target * lp).sum(-1).mean()
     total = ce
     parts = {"ce": float(ce.detach())}

@@ -66,6 +66,51 @@ def _flip(ds: Dataset, idx: np.ndarray, flip: np.ndarray) -> dict[str, np.ndarra
     return out
 
 
+def _inside(xy: np.ndarray, h: int, w: int) -> np.ndarray:
+    return (xy[:, 0] >= -0.5) & (xy[:, 0] <= w - 0.5) & (xy[:, 1] >= -0.5) & (xy[:, 1] <= h - 0.5)
+
+
+def _crop(batch: dict[str, np.ndarray], crop: tuple[int, int], rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Random (crop_h, crop_w) windows, three in four placed to contain the tip when it is visible.
+
+    Fully convolutional nets train on crops at a fraction of the cost; a keypoint that falls outside its
+    window becomes "no keypoint" for that map, as it would at the image border.
+    """
+    imgs = batch["images"]
+    n, c, h, w = imgs.shape
+    ch, cw = min(crop[0], h), min(crop[1], w)
+    out_img = np.empty((n, c, ch, cw), imgs.dtype)
+    tip, base = batch["tip"].copy(), batch["base"].copy()
+    ilm = batch.get("ilm")
+    rpe = batch.get("rpe")
+    new_ilm = np.empty((n, cw), np.float32) if ilm is not None else None
+    new_rpe = np.empty((n, cw), np.float32) if rpe is not None else None
+    for i in range(n):
+        if batch["visible"][i] and rng.random() < 0.75:
+            r0 = int(np.clip(tip[i, 1] - rng.uniform(0.1, 0.9) * ch, 0, h - ch))
+            c0 = int(np.clip(tip[i, 0] - rng.uniform(0.1, 0.9) * cw, 0, w - cw))
+        else:
+            r0, c0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+        out_img[i] = imgs[i, :, r0:r0 + ch, c0:c0 + cw]
+        tip[i] -= (c0, r0)
+        base[i] -= (c0, r0)
+        for src, dst in ((ilm, new_ilm), (rpe, new_rpe)):
+            if src is not None and dst is not None:
+                r = src[i, c0:c0 + cw] - r0
+                dst[i] = np.where((r >= -0.5) & (r <= ch - 0.5), r, np.nan)
+    out = dict(batch, images=out_img, tip=tip, base=base)
+    if new_ilm is not None:
+        out["ilm"], out["rpe"] = new_ilm, new_rpe
+    return out
+
+
+def _keypoint_visibility(batch: dict[str, np.ndarray]) -> np.ndarray:
+    """(B, 2) visibility of tip and base: the sample's flag and the keypoint inside the image."""
+    h, w = batch["images"].shape[-2:]
+    v = batch["visible"].astype(bool)
+    return np.stack([v & _inside(batch["tip"], h, w), v & _inside(batch["base"], h, w)], axis=1)
+
+
 def _to_input(x: np.ndarray, device: str, channels_last: bool) -> torch.Tensor:
     t = (torch.from_numpy(np.ascontiguousarray(x)).float() - PIXEL_MEAN) / PIXEL_STD
     t = t.to(device)
@@ -78,7 +123,7 @@ def compute_loss(net: str, out: torch.Tensor, batch: dict[str, np.ndarray], scal
     parts: dict[str, float] = {}
     if net in ("microscope", "bscan", "fused"):
         xy = torch.from_numpy(np.stack([batch["tip"], batch["base"]], axis=1)).float().to(out.device)
-        vis = torch.from_numpy(batch["visible"]).to(out.device)
+        vis = torch.from_numpy(_keypoint_visibility(batch)).to(out.device)
         spacing = TIP_BASE_SPACING_PX[DATA_KIND[net]] / scale
         l, p = keypoint_loss(out[:, :2], xy, vis, sigma, spacing, spacing_weight)
         total = total + l
@@ -260,6 +305,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--scale", type=float, default=2.0, help="full-res px per network px (2 = half resolution)")
     p.add_argument("--sigma", type=float, default=1.0, help="Gaussian target sigma, network px")
     p.add_argument("--spacing-weight", type=float, default=0.1)
+    p.add_argument("--crop", type=int, nargs=2, default=None, metavar=("H", "W"),
+                   help="train on random crops of this size (network px); evaluation uses whole images")
     p.add_argument("--limit", type=int, default=None, help="use at most this many training images")
     p.add_argument("--val-limit", type=int, default=None)
     p.add_argument("--threads", type=int, default=None)
@@ -334,6 +381,8 @@ def main_train(argv: list[str]) -> int:
                     group["lr"] = a.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
             idx = np.sort(order[bi * a.batch_size:(bi + 1) * a.batch_size])
             batch = _flip(train, idx, rng.random(len(idx)) < 0.5)
+            if a.crop:
+                batch = _crop(batch, (a.crop[0], a.crop[1]), rng)
             x = _to_input(_augment(batch["images"], rng), device, channels_last)
             with torch.autocast(device, dtype=amp, enabled=amp is not None):
                 out = model(x)
@@ -384,7 +433,7 @@ def main_train(argv: list[str]) -> int:
         "train_data": _describe(train, a.data), "val_data": _describe(val, a.val or f"{a.data} (last 10%)"),
         "epochs_run": len(history), "steps": steps, "best_epoch": best["epoch"], "batch_size": a.batch_size,
         "lr": a.lr, "lr_schedule": a.schedule, "max_minutes": a.max_minutes, "seed": a.seed,
-        "sigma_net_px": a.sigma, "spacing_weight": a.spacing_weight,
+        "sigma_net_px": a.sigma, "spacing_weight": a.spacing_weight, "train_crop_net_px": a.crop,
         "train_precision": str(amp or "fp32"), "train_seconds": round(total, 1),
         "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, {device}",
         "conf_threshold": CONF_THRESHOLD, "heldout_metrics": best["metrics"], "history": history,
@@ -403,6 +452,8 @@ def main_eval(argv: list[str]) -> int:
     p.add_argument("net", choices=["microscope", "bscan", "layers", "fused"])
     p.add_argument("--val", required=True)
     p.add_argument("--models", default="models")
+    p.add_argument("--crop", type=int, nargs=2, default=None, metavar=("H", "W"),
+                   help="train on random crops of this size (network px); evaluation uses whole images")
     p.add_argument("--limit", type=int, default=None)
     p.add_argument("--threads", type=int, default=None)
     a = p.parse_args(argv)

@@ -21,6 +21,7 @@ import json
 import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -178,7 +179,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dry-run", action="store_true", help="fit and report, do not save")
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
     ap.add_argument("-q", "--quiet", action="store_true")
-    args = ap.parse_args(argv)
+    try:
+        args = ap.parse_args(argv)
+    except SystemExit as exc:  # usage errors and --help: an exit status, not an exception
+        return int(exc.code or 0)
     try:
         s = load_settings(OctSettings, args.config)
     except SettingsError as exc:
@@ -195,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.max_rms:
         upd["max_rms_px"] = args.max_rms
     cs = cs.model_copy(update=upd)
-    out = cs.file_for(s.rig) if not args.out else __import__("pathlib").Path(args.out)
+    out = Path(args.out) if args.out else cs.file_for(s.rig)
     log = (lambda _s: None) if (args.quiet or args.json) else (lambda line: print(line, flush=True))
 
     session = bus = None

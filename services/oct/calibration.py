@@ -298,44 +298,49 @@ class Spot:
     peak: float
 
 
-def find_spot(image: np.ndarray, *, sigma_px: float = 2.0, min_prominence: float = 8.0,
-              background: np.ndarray | None = None) -> Spot | None:
-    """The laser aiming spot: the strongest small bright blob, located to sub-pixel precision.
+def find_spot(image: np.ndarray, *, background: np.ndarray | None = None, sigma_px: float = 1.5,
+              min_prominence: float = 10.0, max_radius_px: int = 25) -> Spot | None:
+    """The laser aiming spot: the strongest compact blob that differs from the background, to sub-pixel precision.
 
-    A difference of Gaussians (``sigma_px`` and 4x) per colour channel, combined as a norm, finds a
-    spot of any colour and suppresses the card's uneven illumination and vignetting; the peak must
-    stand ``min_prominence`` robust standard deviations (MAD) above the response elsewhere,
-    otherwise None (no spot, or only noise).  ``background`` (an image
-    of the same scene without the spot) is subtracted first when given.
+    The image's deviation from ``background`` (the same scene without the spot; without one, a
+    wide box-filtered copy of the image) is taken as a colour-difference magnitude, so a spot of any
+    colour on a card of any colour shows, saturated or not.  The peak of its lightly smoothed
+    version must stand ``min_prominence`` robust standard deviations (MAD) above the rest of the
+    image, otherwise None (no spot, or only noise).  The position is the weighted centroid of the
+    connected region above half the peak around it, which stays centred on a saturated,
+    flat-topped spot.
     """
     import cv2
 
     img = np.asarray(image, dtype=np.float32)
-    if background is not None:
-        img = img - np.asarray(background, dtype=np.float32)
     if img.ndim == 2:
         img = img[..., None]
-    # Per-channel difference of Gaussians, combined as a norm: a spot of any colour on a card of any
-    # colour stands out, while smooth illumination changes cancel.
-    resp2 = np.zeros(img.shape[:2], np.float32)
-    for c in range(img.shape[2]):
-        ch = np.ascontiguousarray(img[..., c])
-        d = cv2.GaussianBlur(ch, (0, 0), sigma_px) - cv2.GaussianBlur(ch, (0, 0), 4.0 * sigma_px)
-        resp2 += d * d
-    resp = np.sqrt(resp2)
-    v, u = np.unravel_index(int(np.argmax(resp)), resp.shape)
-    peak = float(resp[v, u])
-    med = float(np.median(resp))
-    mad = float(np.median(np.abs(resp - med))) * 1.4826 + 1e-6
+    if background is not None:
+        bg = np.asarray(background, dtype=np.float32).reshape(img.shape)
+    else:
+        k = 4 * int(max_radius_px) + 1  # a box filter costs the same at any size
+        bg = cv2.blur(img, (k, k), borderType=cv2.BORDER_REFLECT).reshape(img.shape)
+    diff = img - bg
+    mag = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
+    sm = cv2.GaussianBlur(mag, (0, 0), sigma_px)
+    v, u = np.unravel_index(int(np.argmax(sm)), sm.shape)
+    peak = float(sm[v, u])
+    med = float(np.median(sm))
+    mad = float(np.median(np.abs(sm - med))) * 1.4826 + 1e-6
     prominence = (peak - med) / mad
     if prominence < min_prominence:
         return None
-    r = int(math.ceil(3.0 * sigma_px))
-    v0, v1 = max(v - r, 0), min(v + r + 1, resp.shape[0])
-    u0, u1 = max(u - r, 0), min(u + r + 1, resp.shape[1])
-    win = resp[v0:v1, u0:u1] - 0.5 * peak
-    w = np.clip(win, 0.0, None)
-    if w.sum() <= 0:
-        return Spot(np.array([float(u), float(v)]), prominence, peak)
+    r = int(max_radius_px)
+    v0, v1 = max(v - r, 0), min(v + r + 1, sm.shape[0])
+    u0, u1 = max(u - r, 0), min(u + r + 1, sm.shape[1])
+    win = sm[v0:v1, u0:u1]
+    half = med + 0.5 * (peak - med)
+    mask = (win > half).astype(np.uint8)
+    _, labels = cv2.connectedComponents(mask, connectivity=8)
+    region = labels == labels[v - v0, u - u0]
+    w = np.where(region, win - half, 0.0)
     vv, uu = np.mgrid[v0:v1, u0:u1]
-    return Spot(np.array([float((w * uu).sum() / w.sum()), float((w * vv).sum() / w.sum())]), prominence, peak)
+    tot = float(w.sum())
+    if tot <= 0:
+        return Spot(np.array([float(u), float(v)]), prominence, peak)
+    return Spot(np.array([float((w * uu).sum() / tot), float((w * vv).sum() / tot)]), prominence, peak)

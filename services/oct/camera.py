@@ -105,7 +105,6 @@ class PreviewWorker:
             try:
                 jpeg, w, h = encode_jpeg(image, self.quality, self.max_width, rgb=image.ndim == 3)
                 msg = m.JpegImage(header=header.derived("", 0), view=self.view, jpeg=jpeg, width=w, height=h)
-                msg.header.source = ""
                 pub.put(msg)
                 self.published += 1
             except Exception:

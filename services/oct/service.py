@@ -8,7 +8,8 @@ Threads:
   publish thread (latest-only hand-off) with the geometry that produced it, plus a reduced-rate
   JPEG preview;
 * bus callbacks: every ``ToolDetection`` updates the scan planner (V0 = R⁻¹(X0 - T),
-  ΔV = R⁻¹ ΔX); every ``VolumeRequest`` queues a C-scan, interleaved with tracking;
+  ΔV = R⁻¹ ΔX), and each B-scan's scan is planned with the tip predicted to that B-scan's middle;
+  every ``VolumeRequest`` queues a C-scan, interleaved with tracking;
 * status: the ``Calibration`` state (ok/missing/stale/invalid) every ``publish_period_s``, and the
   calibration file is reloaded when it changes.
 
@@ -299,18 +300,29 @@ class OctService:
                 log.exception("B-scan acquisition failed")
                 stop.wait(0.05)
 
+    def publish_pending(self, timeout: float = 0.0) -> int:
+        """Publish the newest acquired B-scan and any finished volumes; returns how many messages.
+
+        The Zenoh service calls this from its publish thread; the lockstep runtime after each step.
+        """
+        n = 0
+        msg = self._out.take(timeout)
+        if msg is not None:
+            self._bscan_pub.put(msg)
+            self.counts["published"] += 1
+            self.preview.offer(msg.image, msg.header)
+            n += 1
+        with self._cscan_cv:
+            vols, self._cscan_out = self._cscan_out, []
+        for v in vols:
+            self._cscan_pub.put(v)
+            self.counts["volumes"] += 1
+            n += 1
+        return n
+
     def _publish_loop(self, stop: threading.Event) -> None:
         while not stop.is_set():
-            msg = self._out.take(0.2)
-            if msg is not None:
-                self._bscan_pub.put(msg)
-                self.counts["published"] += 1
-                self.preview.offer(msg.image, msg.header)
-            with self._cscan_cv:
-                vols, self._cscan_out = self._cscan_out, []
-            for v in vols:
-                self._cscan_pub.put(v)
-                self.counts["volumes"] += 1
+            self.publish_pending(0.2)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, stop: threading.Event) -> None:
@@ -331,6 +343,7 @@ class OctService:
                 calibration=self.assessment.status,
                 scan="none" if plan is None else ("tracking" if plan.tracking else ("stale" if plan.stale else "fixed")),
                 bscans=str(self.counts["bscans"]), volumes=str(self.counts["volumes"]),
+                bscans_not_published=str(self._out.overwritten), detections=str(self.counts["detections"]),
             )
 
     def close(self) -> None:

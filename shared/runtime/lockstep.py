@@ -76,6 +76,9 @@ class LockstepRig:
         cal_dir = Path(cfg.calibration_dir or tempfile.mkdtemp(prefix="eyesurg-cal-"))
         oct_settings = OctSettings(seed=cfg.seed, eye=cfg.eye, camera_enabled=False,
                                    calibration={"path": str(cal_dir / "galvo_rig0.json")})
+        cal_path = oct_settings.calibration.file_for(oct_settings.rig)
+        if not cal_path.is_file():
+            self._calibrate(oct_settings, cal_path)
         self.camera = CameraNode(bus("camera"), oct_settings, clock=self.clock, driver=self.camera_driver)
         self.oct = OctService(bus("oct"), oct_settings, clock=self.clock, scanner=self.scanner, truth=truth)
         self.engine = cfg.engine or default_engine(cfg.models_dir)
@@ -107,6 +110,29 @@ class LockstepRig:
                          lambda t: self.inference.process_bscan(timeout=None), phase=0.003)
         self.sched.every("control", 1.0 / cfg.control_hz, lambda t: self.robot.control_step(), phase=0.004)
 
+    def _calibrate(self, settings: Any, path: Path) -> None:
+        """The galvo calibration a lab runs once per rig set-up (``eyesurg calibrate galvo``), with the
+        viewing card in the field and the needle not yet in the eye."""
+        import time
+
+        from services.oct.calibrate import sweep_and_fit
+        from shared.devices import make_camera
+
+        q_out = self.rig.cfg.start_q_array() + np.array([0.0, 0.0, 0.02, 0.0, 0.0])  # tool 20 mm up
+        out_of_view = self.rig.static_truth(q_out)
+        cam = make_camera("sim", clock=self.clock, seed=self.cfg.seed, eye=self.cfg.eye, rig=self.rig,
+                          truth=lambda t: out_of_view)
+
+        def grab(after: float) -> np.ndarray:
+            while True:
+                f = cam.read()
+                if f.capture_time >= after:
+                    return f.image
+
+        cal = sweep_and_fit(self.scanner, grab, settings.calibration, settings.rig, clock=self.clock.now)
+        cal.created_unix = time.time()
+        cal.save(path)
+
     def _oct_step(self) -> None:
         self.oct.step()
         self.oct.publish_pending()
@@ -114,6 +140,7 @@ class LockstepRig:
         while self.oct.scheduler.busy:
             self.oct.step()
             self.oct.publish_pending()
+
 
     def _on_state(self, s: m.RobotState) -> None:
         t = self._task_latest()

@@ -254,7 +254,7 @@ class SimOCTScanner(OCTScanner):
         return raw
 
 
-def acquire_volume(scanner: OCTScanner, v0: np.ndarray, dv: np.ndarray, n_slices: int, spacing_m: float,
+def acquire_volume(scanner: OCTScanner, v0: np.ndarray, dv: np.ndarray, n_slices: int, spacing_m: float = 13.6e-6,
                    n_alines: int = 512) -> list[RawBScan]:
     """A C-scan: ``n_slices`` B-scans parallel to ``(v0, dv)``, ``spacing_m`` apart in the focal plane, centred.
 

@@ -243,6 +243,13 @@ class EyeTextures:
     vessel: np.ndarray  # (TEX_SIZE, TEX_SIZE) float32 in [0, 1]
     px_m: float = TEX_PX_M
 
+    @property
+    def rgba(self) -> np.ndarray:
+        """The colour texture with a fourth channel (OpenCV's remap is much faster on 4 channels)."""
+        if getattr(self, "_rgba", None) is None:
+            self._rgba = cv2.cvtColor(self.rgb, cv2.COLOR_RGB2RGBA)
+        return self._rgba
+
     def to_tex(self, xy: np.ndarray) -> np.ndarray:
         """Eye-frame metres (..., 2) -> texture (col, row) pixel coordinates."""
         return xy / self.px_m + (TEX_SIZE - 1) / 2.0

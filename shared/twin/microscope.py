@@ -87,6 +87,7 @@ class MicroscopeRenderer:
         return np.clip(base[None, None, :] * (1 + 0.05 * n[..., None]), 0, 255).astype(np.uint8)
 
     def _gain(self, closed: bool, vignetting: float, brightness: float) -> np.ndarray:
+        """Vignetting, illumination hot spot and brightness (and the pupil stop if ``closed``), x128 uint8."""
         key = (closed, round(vignetting, 3), round(brightness, 3))
         g = self._gain_cache.get(key)
         if g is None:
@@ -108,7 +109,10 @@ class MicroscopeRenderer:
     # ---- background ----
     def background_maps(self, pose, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         eye = self.rig.eye
-        C, d = pose.rays(self._grid)
+        key = (pose.F.tobytes(), pose.Rwc.tobytes(), pose.f_px, pose.k1, pose.k2, pose.pp.tobytes())
+        if getattr(self, "_ray_key", None) != key:  # rays change only with the optics, not with eye motion
+            self._ray_key, self._rays = key, pose.rays(self._grid)
+        C, d = self._rays
         centre = origin + np.array([0.0, 0.0, eye.R])
         rel = np.broadcast_to(C - centre, d.shape)
         B = np.einsum("ij,ij->i", rel, d)
@@ -130,7 +134,8 @@ class MicroscopeRenderer:
         return {"s": s, "P": P, "uv": uv, "depth": depth, "r": nd.radius(s)}
 
     def _rod_layers(self, uv: np.ndarray, rho: np.ndarray, sig: np.ndarray, lam_cap: float, rho_cap: float,
-                    exact: bool = True) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+                    exact: bool = True, min_stride: int = 1
+                    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
         """Pixels covered by a blurred tapered rod: (flat pixel index, coverage, cross-section w, blur/radius).
 
         ``uv`` (K, 2) projected axis samples from the tip; ``rho`` radius (px); ``sig`` blur (px); the tip
@@ -157,7 +162,7 @@ class MicroscopeRenderer:
         capd = grid - lam_cap
         t_rho = np.where(capd < 0, np.sqrt(np.maximum(rho_cap ** 2 - capd ** 2, 0.0)), t_rho).astype(np.float32)
         t_sig = np.interp(grid, lam, sig).astype(np.float32)
-        t_reach = t_rho + 3.0 * t_sig + 1.0
+        t_reach = t_rho + 2.5 * t_sig + 1.0
         # visible extent: the part of the axis whose band touches the image
         gx = u0[0] + grid * e[0] + t_mu * nrm[0]
         gy = u0[1] + grid * e[1] + t_mu * nrm[1]
@@ -170,7 +175,7 @@ class MicroscopeRenderer:
         ex, ey, nx, ny = (np.float32(v) for v in (e[0], e[1], nrm[0], nrm[1]))
         while i < i_end:
             smin = float(t_sig[i])
-            st = 1 if smin < 2.0 else (2 if smin < 5.0 else (3 if smin < 9.0 else 4))
+            st = max(min_stride, 1 if smin < 2.0 else (2 if smin < 5.0 else (3 if smin < 9.0 else 4)))
             j = min(i + (40 if st == 1 else 90), i_end)
             reach = float(t_reach[i:j].max())
             xs_, ys_ = gx[i:j], gy[i:j]
@@ -200,16 +205,18 @@ class MicroscopeRenderer:
             Ls = L[yy, xx]
             px_y = yy * st + y0
             px_x = xx * st + x0
-            if st > 1 and not exact:  # each block takes its centre's value
+            if st > 1 and not exact:  # each block takes its centre's value (pixels kept by their own lambda)
                 rr = t_rho[ks]
                 ss = t_sig[ks]
                 kk = np.float32(1.0 / np.sqrt(2.0)) / ss
                 cov = 0.5 * (_erf((rr - d) * kk) + _erf((rr + d) * kk))
-                ok = (cov > 0.004) & (Ls >= a_) & (Ls < b_)
+                ok = cov > 0.008
                 oy, ox = np.divmod(np.arange(st * st), st)
                 py = (px_y[ok][:, None] + oy[None, :]).ravel()
                 pxx = (px_x[ok][:, None] + ox[None, :]).ravel()
-                keep = (py < y1) & (pxx < x1)
+                dl = (oy.astype(np.float32) - off) * ey + (ox.astype(np.float32) - off) * ex
+                Lp = (Ls[ok][:, None] + dl[None, :]).ravel()
+                keep = (py < y1) & (pxx < x1) & (Lp >= a_) & (Lp < b_)
                 rr_ = np.maximum(rr[ok], 0.3)
                 rep = lambda v: np.repeat(v, st * st)[keep]  # noqa: E731
                 out.append(((py[keep] * self.W + pxx[keep]), rep(cov[ok].astype(np.float32)),
@@ -235,7 +242,7 @@ class MicroscopeRenderer:
             ss = t_sig[ks]
             kk = np.float32(1.0 / np.sqrt(2.0)) / ss
             cov = 0.5 * (_erf((rr - d) * kk) + _erf((rr + d) * kk))
-            ok = cov > 0.004
+            ok = cov > 0.008
             rr_ = np.maximum(rr[ok], 0.3)
             out.append(((px_y[ok] * self.W + px_x[ok]), cov[ok].astype(np.float32),
                         np.clip(w[ok] / rr_, -1.5, 1.5).astype(np.float32), ss[ok] / rr_))
@@ -268,15 +275,17 @@ class MicroscopeRenderer:
             Ps = smp["P"] - Ld[None, :] * (hz / Ld[2])[:, None]
             uvs = pose.project(Ps)
             sig_s = 0.6 + 0.035 * hz / (c.pixel_size_m / pose.mag) + 0.2 * sig
-            for flat, cov, _, _ in self._rod_layers(uvs, rho_cone, sig_s, lam_cap, rho_cap, exact=False):
+            layers = self._rod_layers(uvs, rho_cone, sig_s, lam_cap, rho_cap, exact=False, min_stride=2)
+            for flat, cov, _, _ in layers:
                 px = flat_img[flat].astype(np.float32)
                 flat_img[flat] = (px * (1.0 - strength * cov)[:, None]).astype(np.uint8)
         A, B = self._needle_tables(app)
         nw, ns = A.shape[0], A.shape[1]
         for flat, cov, w, sr in self._rod_layers(smp["uv"], rho_cone, sig, lam_cap, rho_cap):
-            iw = np.clip((w + 1.5) * ((nw - 1) / 3.0) + 0.5, 0, nw - 1).astype(np.int32)
-            js = np.clip(sr * ((ns - 1) / 4.0) + 0.5, 0, ns - 1).astype(np.int32)
-            idx = iw * ns + js
+            iw = np.clip((w + 1.5) * np.float32((nw - 1) / 3.0) + np.float32(0.5), 0, nw - 1).astype(np.int32)
+            js = np.minimum(sr * np.float32((ns - 1) / 4.0) + np.float32(0.5), ns - 1).astype(np.int32)
+            iw *= ns
+            idx = iw + js
             a = A.reshape(-1, 3)[idx]
             b = B.reshape(-1)[idx]
             px = flat_img[flat].astype(np.float32)
@@ -371,13 +380,16 @@ class MicroscopeRenderer:
             self._draw_card_beam(img, pose)
         else:
             mx, my = self.background_maps(pose, origin)
-            img = cv2.remap(rig.textures.rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+            img = cv2.cvtColor(cv2.remap(rig.textures.rgba, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT),
+                               cv2.COLOR_RGBA2RGB)
             if truth is not None:
                 self._draw_dimple(img, pose, truth, origin)
         vig = c.vignetting if app.vignetting is None else app.vignetting
-        img = cv2.multiply(img, self._gain(rig.closed_eye, vig, app.brightness), scale=1.0 / 128.0)
+        img = cv2.multiply(img, self._gain(False, vig, app.brightness), scale=1.0 / 128.0)
         if truth is not None:
             self._draw_needle(img, pose, truth, origin, app)
+        if rig.closed_eye:  # everything inside the eye is seen through the pupil
+            img = cv2.multiply(img, self._gain(True, 0.0, 1.0), scale=1.0 / 128.0)
         if app.specular > 0 and not rig.viewing_card:
             spec = self._spec if app.specular == 1.0 else cv2.convertScaleAbs(self._spec, alpha=app.specular)
             if rig.closed_eye:

@@ -67,8 +67,9 @@ class Rig:
         pp = np.array([c.width / 2.0 - 0.5 + c.principal_offset_px[0], c.height / 2.0 - 0.5 + c.principal_offset_px[1]])
         k1 = c.k1 + (c.closed_eye_k1 if self.closed_eye else 0.0)
         k2 = c.k2 + (c.closed_eye_k2 if self.closed_eye else 0.0)
-        return CameraPose(F=F, Rwc=camera_rotation(self.cfg, self.yaw_deg), f_px=c.working_distance_m * mag / c.pixel_size_m,
-                          pp=pp, k1=k1, k2=k2, dist_r=c.distortion_radius_px, wd=c.working_distance_m, mag=mag)
+        f_px = c.working_distance_m * mag / c.pixel_size_m
+        return CameraPose(F=F, Rwc=camera_rotation(self.cfg, self.yaw_deg), f_px=f_px, pp=pp, k1=k1, k2=k2,
+                          dist_r=c.distortion_radius_px, wd=c.working_distance_m, mag=mag)
 
     def galvo_RT(self) -> tuple[np.ndarray, np.ndarray]:
         """The true linear galvo-to-image mapping ``X = R V + T`` (px) at the current magnification."""

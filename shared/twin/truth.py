@@ -9,9 +9,10 @@ Label conventions (also those of the datasets):
   ``t = -1 + (2 col + 1)/n``, row = depth below the zero-delay plane / depth spacing); ``base_px =
   tip_px + 100 px`` along the needle's image line towards the handle, in pixel units (pixels are
   anisotropic); ``visible`` when the tip is within ``in_plane_tol_m`` of the scan plane and inside
-  the image.  ``ilm_row`` / ``rpe_row`` per A-line are the true (indented) ILM and RPE-top rows,
-  including under the needle's shadow (``shadow`` marks those A-lines); NaN where the layer is
-  outside the image or there is no retina (viewing card).
+  the image; ``needle_alines`` counts the A-lines that hit the needle at all.  ``ilm_row`` /
+  ``rpe_row`` per A-line are the true (indented) ILM and RPE-top rows, including under the
+  needle's shadow (``shadow`` marks those A-lines); NaN where the layer is outside the image or
+  there is no retina (viewing card).
 * galvo: ``X = R V + T`` with the true linear ``R``, ``T`` at the current magnification (the
   residual is the galvo's cubic term and the lens distortion, a few px at the field edge).
 """
@@ -47,6 +48,7 @@ class BScanLabel:
     ilm_row: np.ndarray  # (n,) float32
     rpe_row: np.ndarray  # (n,) float32
     shadow: np.ndarray  # (n,) bool, A-lines under the needle
+    needle_alines: int = 0  # A-lines whose beam hits the needle (0: the scan misses the tool)
 
 
 def microscope_label(rig: Rig, truth: ToolTruth) -> MicroscopeLabel:
@@ -110,7 +112,7 @@ def bscan_label(rig: Rig, truth: ToolTruth, v0: np.ndarray, dv: np.ndarray, n: i
     for r in (ilm, rpe):
         r[(r < 0) | (r > o.n_depth - 1)] = np.nan
     return BScanLabel(tip_px=tip_px, base_px=base_px, visible=vis, plane_distance_m=dist, ilm_row=ilm, rpe_row=rpe,
-                      shadow=shadow)
+                      shadow=shadow, needle_alines=int(np.isfinite(geo.needle_row).sum()))
 
 
 def galvo_RT(rig: Rig) -> tuple[np.ndarray, np.ndarray]:

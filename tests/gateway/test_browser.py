@@ -59,6 +59,26 @@ def browser_page():
         browser.close()
 
 
+def _wait_services(url: str, names: tuple[str, ...], timeout: float, proc: subprocess.Popen) -> None:
+    import json
+
+    deadline = time.time() + timeout
+    alive: list[str] = []
+    while time.time() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(f"the stack exited ({proc.returncode}) before all services came up; alive: {alive}")
+        try:
+            with urllib.request.urlopen(url + "api/status", timeout=2.0) as r:
+                services = json.load(r)["services"]
+            alive = [n for n, v in services.items() if v["liveliness"]]
+            if all(n in alive for n in names):
+                return
+        except OSError:
+            pass
+        time.sleep(0.5)
+    raise AssertionError(f"services not alive within {timeout} s: want {names}, alive {alive}")
+
+
 def _js(page, expr: str):
     return page.evaluate(expr)
 
@@ -181,6 +201,7 @@ def test_ui_full_stack(browser_page, tmp_path):
     try:
         url = f"http://127.0.0.1:{http}/"
         _wait_http(url + "healthz", 120, stack)
+        _wait_services(url, ("robot", "oct", "inference", "gateway"), 180, stack)
         run_procedure(page, errors, url, "full-stack", timeout_s=180)
     except BaseException:
         for log in sorted((tmp_path / "logs").glob("*.log")):

@@ -224,3 +224,22 @@ def test_train_cli_writes_weights_and_card_the_engine_loads(tmp_path):
     det = eng.FusedBScanDetector(str(out), eng.Backend("cpu", "fp32", False))
     kp, layers = det.process(np.zeros((128, 64), np.uint8))
     assert layers.ilm_row.shape == (64,) and 0.0 <= kp.confidence <= 1.0
+
+
+def test_crops_move_labels_and_drop_keypoints_outside():
+    from services.inference.train import _crop, _keypoint_visibility
+
+    ds = synthetic_dataset("bscan", 6, seed=4, scale=2.0, size=(256, 128))
+    batch = {"images": ds.images, "tip": ds.tip, "base": ds.base, "visible": ds.visible,
+             "ilm": ds.ilm_row, "rpe": ds.rpe_row}
+    out = _crop(batch, (40, 64), np.random.default_rng(0))
+    assert out["images"].shape == (6, 1, 40, 64) and out["ilm"].shape == (6, 64)
+    vis = _keypoint_visibility(out)
+    for i in range(6):
+        r0 = ds.tip[i, 1] - out["tip"][i, 1]
+        c0 = ds.tip[i, 0] - out["tip"][i, 0]
+        assert np.array_equal(out["images"][i, 0], ds.images[i, 0, int(r0):int(r0) + 40, int(c0):int(c0) + 64])
+        inside = -0.5 <= out["tip"][i, 0] <= 63.5 and -0.5 <= out["tip"][i, 1] <= 39.5
+        assert vis[i, 0] == (inside and ds.visible[i])
+        r = out["ilm"][i]
+        assert np.all(np.isnan(r) | ((r >= -0.5) & (r <= 39.5)))

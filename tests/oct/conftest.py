@@ -55,13 +55,13 @@ class SpotCamera(CameraDriver):
     """Shows a Gaussian aiming spot at R_FAKE V + T_FAKE (plus noise) when the card is in."""
 
     def __init__(self, scanner: FakeScanner, noise: float = 4.0, seed: int = 0, sigma_px: float = 1.8,
-                 period_s: float = 0.0, distortion: bool = False) -> None:
+                 period_s: float = 0.0, amplitude: float = 120.0) -> None:
         self.scanner = scanner
         self.rng = np.random.default_rng(seed)
         self.noise = noise
         self.sigma = sigma_px
         self.period_s = period_s
-        self.distortion = distortion
+        self.amplitude = amplitude
         vv, uu = np.mgrid[0:self.height, 0:self.width]
         self._uu, self._vv = uu.astype(np.float32), vv.astype(np.float32)
 
@@ -75,8 +75,9 @@ class SpotCamera(CameraDriver):
         img = np.repeat(base[..., None], 3, axis=2)
         if self.scanner.viewing_card:
             x = self.spot_px()
-            spot = 120.0 * np.exp(-((self._uu - x[0]) ** 2 + (self._vv - x[1]) ** 2) / (2 * self.sigma ** 2))
+            spot = self.amplitude * np.exp(-((self._uu - x[0]) ** 2 + (self._vv - x[1]) ** 2) / (2 * self.sigma ** 2))
             img[..., 0] += spot
+            img[..., 1] += 0.8 * spot  # a saturating amplitude gives a flat-topped spot
         img += self.rng.normal(0, self.noise, img.shape)
         return Frame(image=np.clip(img, 0, 255).astype(np.uint8), capture_time=time.time())
 

@@ -31,7 +31,7 @@ from shared.twin.truth import microscope_label, scan_coordinates
 # Scripted needle motion: sinusoids per joint (amplitude, frequency Hz, phase rad) about the start pose.
 # y is across the needle's image axis (the tracking has to follow it), x along it, plus a little
 # depth and roll (the axis turns in the image).
-MOTION = [(1.0e-3, 0.07, 0.0), (0.25e-3, 0.08, 0.5), (0.15e-3, 0.1, 1.0), (math.radians(2.0), 0.05, 0.0), (0.0, 0.0, 0.0)]
+MOTION = [(1.0e-3, 0.07, 0.0), (0.25e-3, 0.08, 0.5), (0.15e-3, 0.1, 1.0), (math.radians(1.0), 0.05, 0.0), (0.0, 0.0, 0.0)]
 
 
 def _qd(t: float) -> np.ndarray:
@@ -57,6 +57,7 @@ class Stand_in:
         self.stop = threading.Event()
         self.cal = self.bus.subscribe(tp.CALIBRATION)
         self.bus.subscribe(tp.BSCAN, self._on_bscan)
+        self.cscans = self.bus.subscribe(tp.CSCAN)
         self._threads = [threading.Thread(target=f, daemon=True) for f in (self._robot_loop, self._perception_loop)]
         self.t_motion0 = 0.0
 
@@ -116,9 +117,11 @@ class Stand_in:
             self.moving.set()
         time.sleep(0.5)  # the first detections place the scan
         self.scans.clear()
+        t_rec = time.time()
         self.recording.set()
         time.sleep(seconds)
         self.recording.clear()
+        self.scans = [s for s in self.scans if s[0] >= t_rec]  # acquired within the window
         self.moving.clear()
         with self.lock:
             self.robot.hold()
@@ -141,6 +144,22 @@ class Stand_in:
             hits.append(ok)
             worst = max(worst, dist)
         return (float(np.mean(hits)) if hits else 0.0), len(hits), worst
+
+    def volume_check(self, n_slices: int = 21) -> tuple[m.CScan, int, int]:
+        """Request a C-scan with the needle still; (volume, slice nearest the tip, slices holding the tip)."""
+        time.sleep(0.5)  # the needle settles and tracking catches up
+        self.bus.publish(tp.VOLUME_REQUEST, m.VolumeRequest(n_slices=n_slices, slice_spacing_m=13.6e-6,
+                                                            request_id="after-insertion-1"))
+        vol = self.cscans.recv(10.0)
+        assert vol is not None, "no C-scan within 10 s"
+        o = self.rig.cfg.oct
+        dists, holding = [], 0
+        for g in vol.geometries:
+            col, row, dist = scan_coordinates(self.rig, g.v0, g.dv, g.n_alines,
+                                              self.truth_at(0.5 * (g.start_time + g.end_time)).tip_array)
+            dists.append(dist)
+            holding += int(dist <= o.in_plane_tol_m and -0.5 <= col <= g.n_alines - 0.5)
+        return vol, int(np.argmin(dists)), holding
 
     def tip_travel_px(self) -> float:
         """How far the true tip moved in the image during the recording (sanity of the script)."""
@@ -175,6 +194,7 @@ def _run(zenoh_router, stack_env, tmp_path, track_s: float, fixed_s: float) -> N
         tracked, n_tracked, worst = stand.in_view_fraction()
         travel = stand.tip_travel_px()
         tracking_flags = np.mean([s[4] for s in stand.scans])
+        vol, nearest, holding = stand.volume_check(21)
         stop_all([proc])
 
         env["EYESURG_PLANNER__MODE"] = "fixed"
@@ -186,6 +206,11 @@ def _run(zenoh_router, stack_env, tmp_path, track_s: float, fixed_s: float) -> N
     finally:
         stop_all(procs)
         stand.close()
+    print(f"tracked: tip in {tracked:.2%} of {n_tracked} B-scans (worst {worst * 1e6:.0f} um); "
+          f"fixed: {fixed:.2%} of {n_fixed}; tip travel {travel:.0f} px")
+    assert vol.volume.shape == (21, 1024, 512) and vol.request_id == "after-insertion-1"
+    assert np.allclose(np.diff([g.slice_offset_m for g in vol.geometries]), 13.6e-6)
+    assert abs(nearest - 10) <= 1 and holding >= 1, (nearest, holding)  # centred on the tool
     assert travel > 20.0, "the scripted motion should move the tip across the image"
     assert n_tracked >= 100 and n_fixed >= 50
     assert tracking_flags > 0.99

@@ -130,3 +130,33 @@ def test_slice_offset_is_perpendicular():
     d = sl.x0_px - plan.x0_px
     assert np.linalg.norm(d) == pytest.approx(3.0)
     assert abs(np.dot(d, plan.dx_px)) < 1e-9 and np.allclose(sl.dx_px, plan.dx_px)
+
+
+def test_prediction_compensates_latency_and_holds_without_extrapolating():
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=True, max_predict_s=0.15)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    rng = np.random.default_rng(4)
+    vel = np.array([0.0, 20.0])  # px/s, across the axis
+    axis = np.array([1.0, 0.0])
+    for k in range(10):
+        t_cap = k / 30.0
+        tip = np.array([300.0, 200.0]) + vel * t_cap + rng.normal(0, 0.3, 2)
+        planner.update(Detection(tip, tip - 50 * axis, 0.9, True, time=t_cap + 0.03, seq=k, capture_time=t_cap))
+    t_last = 9 / 30.0
+    t_target = t_last + 0.08  # detection latency plus half a B-scan
+    plan = planner.plan(now=t_last + 0.075, t_target=t_target)
+    truth = np.array([300.0, 200.0]) + vel * t_target
+    assert plan.tracking and point_line_distance(truth, plan.x0_px, plan.dx_px) < 0.5
+    unpredicted = planner._good
+    assert point_line_distance(truth, unpredicted.x0_px, unpredicted.dx_px) > 1.0  # 1.6 px behind without it
+    # Horizon is bounded: far-future targets extrapolate at most max_predict_s.
+    far = planner.plan(now=t_last + 0.1, t_target=t_last + 5.0)
+    capped = np.array([300.0, 200.0]) + vel * (t_last + 0.15)
+    assert point_line_distance(capped, far.x0_px, far.dx_px) < 0.5
+    # Once the detections stop, the held scan sits where the tool was last seen.
+    held = planner.plan(now=t_last + 1.0, t_target=t_last + 1.0)
+    assert held.stale and point_line_distance(planner._last_good.tip_px, held.x0_px, held.dx_px) < 1e-6
+    no_pred = ScanPlanner(CAL, V_MIN, V_MAX, PlannerConfig(predict=False, angle_tau_s=0.0))
+    no_pred.update(Detection(np.array([300.0, 200.0]), np.array([250.0, 200.0]), 0.9, True, time=0.0, capture_time=0.0))
+    no_pred.update(Detection(np.array([300.0, 210.0]), np.array([250.0, 210.0]), 0.9, True, time=0.1, capture_time=0.1))
+    assert np.allclose(no_pred.plan(0.12, 0.2).v0, no_pred._good.v0)

@@ -18,13 +18,17 @@ from shared.bus import LocalBus, LocalHub
 from shared.geometry import point_line_distance
 
 
+FAST = CalibrationSettings(settle_frames=0, frames_per_point=1)
+
+
 def _grab(cam):
     return lambda after: cam.read().image
 
 
-def test_find_spot_subpixel_and_rejects_noise():
+@pytest.mark.parametrize("sigma,amplitude", [(1.8, 120.0), (4.5, 600.0)])
+def test_find_spot_subpixel_and_rejects_noise(sigma, amplitude):
     sc = FakeScanner()
-    cam = SpotCamera(sc, noise=5.0)
+    cam = SpotCamera(sc, noise=5.0, sigma_px=sigma, amplitude=amplitude)
     sc.set_viewing_card(True)
     errs = []
     for v in voltage_grid(np.array([-2.0, -2.0]), np.array([2.0, 2.0]), 4):
@@ -39,7 +43,7 @@ def test_find_spot_subpixel_and_rejects_noise():
 
 def test_sweep_and_fit_recovers_the_galvo_map():
     sc = FakeScanner()
-    cal = sweep_and_fit(sc, _grab(SpotCamera(sc, noise=4.0)), CalibrationSettings(), "rig0")
+    cal = sweep_and_fit(sc, _grab(SpotCamera(sc, noise=4.0)), FAST, "rig0")
     assert np.allclose(cal.R, R_FAKE, atol=0.3) and np.allclose(cal.T, T_FAKE, atol=0.3)
     assert cal.rms_px < 0.3 and cal.residuals_px.size == 25
     assert not sc.viewing_card  # card taken out again
@@ -50,7 +54,7 @@ def test_sweep_refuses_when_spot_is_not_visible():
     cam = SpotCamera(sc)
     cam.scanner = FakeScanner()  # the camera looks at another scanner: the card never shows a spot
     with pytest.raises(CalibrationError, match="viewing card"):
-        sweep_and_fit(sc, _grab(cam), CalibrationSettings(), "rig0")
+        sweep_and_fit(sc, _grab(cam), FAST, "rig0")
 
 
 def _settings(tmp_path, **kw) -> OctSettings:

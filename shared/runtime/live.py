@@ -1,0 +1,172 @@
+"""The live runtime's trial rig: the operator script against the real services over Zenoh.
+
+``LiveRig`` is a ``TrialRig`` backed by a ``ZenohBus`` (service name "trials"): it clicks goals by
+querying the robot, sends operator commands, and scores with the twin's ground truth received on
+the sim-only truth key (``SIM_TRUTH``, published by the simulated robot driver's service).  Time is
+the wall clock, as in the services.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared import messages as m
+from shared import topics as tp
+from shared.bus import ZenohBus, open_session, zenoh_config
+from shared.trials.harness import OperatorConfig, TrialProcedure
+from shared.trials.report import TrialResult
+
+
+class LiveRig:
+    def __init__(self, session: Any, eye: str, prefix: str = tp.DEFAULT_PREFIX, rig_id: str = tp.DEFAULT_RIG) -> None:
+        from shared.twin.rig import Rig
+        from shared.twin.tool import ToolTruth
+
+        self._ToolTruth = ToolTruth
+        self.rig = Rig(eye=eye)
+        self.bus = ZenohBus(session, "trials", rig=rig_id, prefix=prefix, alive=False)
+        self._lock = threading.Lock()
+        self._samples: list[tuple[float, str, m.RobotState]] = []
+        self._volumes: list[tuple[float, m.CScan]] = []
+        self._last: dict[str, Any] = {}
+        self._task = self.bus.subscribe(tp.TASK_STATE, lambda x: self._set("task", x))
+        self.bus.subscribe(tp.ROBOT_STATE, self._on_state)
+        self.bus.subscribe(tp.TOOL_DETECTION, lambda x: self._set("det", x))
+        self.bus.subscribe(tp.BSCAN_PERCEPTION, lambda x: self._set("perc", x))
+        self.bus.subscribe(tp.BSCAN, lambda x: self._set("geo", x.geometry))
+        self.bus.subscribe(tp.CSCAN, lambda v: self._volumes.append((time.time(), v)))
+        self.bus.subscribe(tp.SIM_TRUTH, lambda x: self._set("truth", x))
+        self._op = self.bus.publisher(tp.OPERATOR)
+        self._op.wait_for_subscribers(10.0)
+
+    def _set(self, k: str, v: Any) -> None:
+        with self._lock:
+            self._last[k] = v
+
+    def _get(self, k: str) -> Any:
+        with self._lock:
+            return self._last.get(k)
+
+    def _on_state(self, s: m.RobotState) -> None:
+        t = self._get("task")
+        with self._lock:
+            self._samples.append((time.time(), t.state if t is not None else "", s))
+
+    def reset_samples(self) -> None:
+        with self._lock:
+            self._samples = []
+
+    def now(self) -> float:
+        return time.time()
+
+    def advance(self, dt: float) -> None:
+        time.sleep(dt)
+
+    def task(self) -> m.TaskState | None:
+        return self._get("task")
+
+    def robot_state(self) -> m.RobotState | None:
+        with self._lock:
+            return self._samples[-1][2] if self._samples else None
+
+    def detection(self) -> m.ToolDetection | None:
+        return self._get("det")
+
+    def perception(self) -> m.BScanPerception | None:
+        return self._get("perc")
+
+    def last_bscan_geometry(self) -> m.ScanGeometry | None:
+        return self._get("geo")
+
+    def truth(self) -> Any:
+        msg = self._get("truth")
+        return None if msg is None else self._ToolTruth.from_dict(msg.payload)
+
+    def goal(self, view: str, px: np.ndarray) -> m.GoalReply:
+        r = self.bus.query(tp.GOAL, m.Goal(view=view, px=np.asarray(px, float)), m.GoalReply, timeout=3.0)
+        return r or m.GoalReply(accepted=False, message="robot service not reachable")
+
+    def command(self, action: str) -> None:
+        self._op.put(m.OperatorCommand(action=action))
+
+    def volume(self, after: float) -> m.CScan | None:
+        with self._lock:
+            for t, v in reversed(self._volumes):
+                if t >= after:
+                    return v
+        return None
+
+    def samples(self) -> list[tuple[float, str, m.RobotState]]:
+        with self._lock:
+            return list(self._samples)
+
+    def close(self) -> None:
+        self.bus.close()
+
+
+def run_live_campaign(args: argparse.Namespace, eyes: list[str], out: Path) -> list[TrialResult]:
+    """Trials against running services; with several eyes, the stack is restarted per eye."""
+    from services.launcher import free_port, spawn, stack_env, stop_all
+
+    results: list[TrialResult] = []
+    per_eye = [[i for i in range(args.n) if i % len(eyes) == k] for k in range(len(eyes))]
+    for eye, idx in zip(eyes, per_eye):
+        if not idx:
+            continue
+        procs = []
+        connect = args.connect
+        if connect is None:
+            port = free_port()
+            env = stack_env(port, {"EYESURG_EYE": eye, "EYESURG_SEED": str(args.seed), "EYESURG_LOG_LEVEL": "WARNING"})
+            if args.bscan_hz:
+                env["EYESURG_BSCAN_LIMIT_HZ"] = str(args.bscan_hz)
+            import sys
+
+            procs.append(spawn([sys.executable, "-m", "services.cli", "up", "--port", str(port), "--services",
+                                "robot,oct,inference", "--http-port", "0"], env, out / "logs", f"stack-{eye}"))
+            connect = f"tcp/127.0.0.1:{port}"
+            time.sleep(2.0)
+        session = open_session(zenoh_config("peer", [connect]))
+        rig = LiveRig(session, eye)
+        recorder_stop = None
+        try:
+            for n, i in enumerate(idx):
+                seed = args.seed + i
+                rig.reset_samples()
+                if n > 0:
+                    rig.command("new_trial")
+                    time.sleep(1.0)
+                rec = None
+                if args.record:
+                    from shared.recording import record_session
+
+                    recorder_stop = threading.Event()
+                    rec = threading.Thread(target=record_session, args=(session, out / f"trial-{eye}-{seed}.mcap",
+                                                                        tp.DEFAULT_PREFIX, tp.DEFAULT_RIG, recorder_stop),
+                                           daemon=True)
+                    rec.start()
+                t0 = time.perf_counter()
+                outc = TrialProcedure(rig, seed, OperatorConfig()).run()
+                if rec is not None and recorder_stop is not None:
+                    recorder_stop.set()
+                    rec.join(10)
+                results.append(TrialResult(f"live-{eye}-{seed}", eye, "autonomous", seed, outc.success, outc.failure,
+                                           outc.interventions, outc.metrics, outc.goals, outc.trajectory,
+                                           time.perf_counter() - t0))
+                print(f"trial {len(results)}/{args.n} {eye} seed {seed}: "
+                      f"{'ok' if outc.success else outc.failure}", flush=True)
+        finally:
+            rig.close()
+            session.close()
+            stop_all(procs)
+    return results
+
+
+def _unused() -> None:  # pragma: no cover - keeps os imported for type checkers on some platforms
+    os.getpid()

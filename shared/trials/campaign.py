@@ -1,0 +1,118 @@
+"""``eyesurg trials``: the paper's campaign on the twin (30 autonomous trials over 3 eyes by default).
+
+``--runtime lockstep`` (default) runs every trial in one process on a simulated clock,
+deterministically by seed; ``--runtime live`` drives the real services over Zenoh in real time
+(start them first with ``eyesurg up``, or pass ``--start-stack``).  ``--mode robot-assisted`` runs
+the paper's baseline.  Every trial is recorded, failed ones with their reason.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from shared.trials.harness import OperatorConfig, TrialProcedure
+from shared.trials.report import TrialResult, figures, markdown_report, write_records
+
+PAPER_EYES = ("eye1", "eye2", "eye3")
+
+
+def parse(argv: list[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="eyesurg trials", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, default=None, help="number of trials (default 30; 10 robot-assisted)")
+    ap.add_argument("--eyes", type=int, default=3, help="number of eyes, cycled over eye1..eyeM")
+    ap.add_argument("--runtime", choices=("lockstep", "live"), default="lockstep")
+    ap.add_argument("--mode", choices=("autonomous", "robot-assisted"), default="autonomous")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=None, help="results folder (default results/trials-<time>)")
+    ap.add_argument("--bscan-hz", type=float, default=None,
+                    help="limit the B-scan rate reaching inference (11 reproduces the paper's link)")
+    ap.add_argument("--connect", default=None, help="live: router endpoint (default tcp/127.0.0.1:7447)")
+    ap.add_argument("--record", action="store_true", help="live: record every trial to MCAP")
+    args = ap.parse_args(argv)
+    if args.n is None:
+        args.n = 30 if args.mode == "autonomous" else 10
+    if args.n < 1:
+        ap.error("--n must be at least 1")
+    if not 1 <= args.eyes <= 9:
+        ap.error("--eyes must be between 1 and 9")
+    if args.bscan_hz is not None and not 0 < args.bscan_hz <= 1000:
+        ap.error("--bscan-hz must be in (0, 1000]")
+    return args
+
+
+def eye_names(m: int) -> list[str]:
+    from shared.twin.config import list_eyes
+
+    known = [e for e in list_eyes() if e.startswith("eye")]
+    names = [f"eye{i + 1}" for i in range(m)]
+    missing = [n for n in names if n not in known]
+    if missing:
+        raise SystemExit(f"eyes {missing} are not defined in the twin's eyes.yaml (known: {known})")
+    return names
+
+
+def run_lockstep_trial(eye: str, seed: int, mode: str, engine: Any, cal_dir: str, bscan_hz: float | None) -> TrialResult:
+    from shared.runtime.lockstep import LockstepConfig, LockstepRig
+
+    cfg = LockstepConfig(eye=eye, seed=seed, engine=engine, calibration_dir=cal_dir)
+    if bscan_hz is not None:
+        cfg.infer_bscan_hz = min(cfg.infer_bscan_hz, bscan_hz)
+        cfg.bscan_hz = min(cfg.bscan_hz, bscan_hz)
+    t0 = time.perf_counter()
+    rig = LockstepRig(cfg)
+    try:
+        if mode == "robot-assisted":
+            from shared.trials.assisted import AssistedProcedure
+
+            out = AssistedProcedure(rig, seed).run()
+        else:
+            out = TrialProcedure(rig, seed, OperatorConfig()).run()
+    finally:
+        rig.close()
+    return TrialResult(f"{mode[:4]}-{eye}-{seed}", eye, mode, seed, out.success, out.failure, out.interventions,
+                       out.metrics, out.goals, out.trajectory, time.perf_counter() - t0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    eyes = eye_names(args.eyes)
+    out = args.out or Path("results") / time.strftime("trials-%Y%m%d-%H%M%S")
+    out.mkdir(parents=True, exist_ok=True)
+    command = "eyesurg trials " + " ".join(sys.argv[2:] if argv is None else argv)
+    results: list[TrialResult] = []
+    if args.runtime == "lockstep":
+        from shared.runtime.lockstep import default_engine
+
+        engine = default_engine()
+        cal_dir = str(out / "calibration")
+        bar = tqdm(range(args.n), desc=f"{args.mode} trials", unit="trial")
+        for i in bar:
+            eye = eyes[i % len(eyes)]
+            r = run_lockstep_trial(eye, args.seed + i, args.mode, engine, cal_dir, args.bscan_hz)
+            results.append(r)
+            bar.set_postfix(ok=sum(x.success for x in results), last=("ok" if r.success else r.failure[:30]))
+            write_records(results, out)
+    else:
+        from shared.runtime.live import run_live_campaign
+
+        results = run_live_campaign(args, eyes, out)
+    write_records(results, out)
+    md = markdown_report(results, command, {"runtime": args.runtime, "seed": args.seed,
+                                            "bscan_hz_limit": args.bscan_hz or "none"})
+    (out / "report.md").write_text(md)
+    figures(results, out)
+    print(md)
+    print(f"results in {out}")
+    ok = sum(r.success for r in results)
+    (out / "summary.json").write_text(json.dumps({"n": len(results), "successful": ok}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Reliability tests: fuzzing, fault handling, safety invariants, access control (issue 9)."""

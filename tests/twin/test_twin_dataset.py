@@ -1,0 +1,81 @@
+"""Datasets: format, determinism by seed, pose coverage, half resolution, CLI."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from shared.twin.dataset import main_dataset, render_dataset, sample_pose
+from shared.twin.rig import Rig
+
+
+def test_microscope_and_bscan_shards(tmp_path: Path) -> None:
+    pm = render_dataset("microscope", 5, 7, ["train1", "train2"], tmp_path, shard_size=3, progress=False)
+    pb = render_dataset("bscan", 4, 7, ["train1"], tmp_path, shard_size=10, progress=False)
+    assert [p.name for p in pm] == ["microscope_000.npz", "microscope_001.npz"]
+    assert [p.name for p in pb] == ["bscan_000.npz"]
+    with np.load(pm[0]) as z:
+        assert z["images"].shape == (3, 480, 640, 3) and z["images"].dtype == np.uint8
+        assert z["tip_px"].shape == (3, 2) and z["tip_px"].dtype == np.float32
+        assert z["base_px"].dtype == np.float32 and z["visible"].dtype == bool
+        d = np.linalg.norm(z["base_px"] - z["tip_px"], axis=1)
+        assert np.allclose(d, 50.0, atol=1e-3)
+    with np.load(pb[0]) as z:
+        assert z["images"].shape == (4, 1024, 512) and z["images"].dtype == np.uint8
+        assert z["ilm_row"].shape == (4, 512) and z["rpe_row"].dtype == np.float32
+        ok = np.isfinite(z["ilm_row"]) & np.isfinite(z["rpe_row"])
+        assert ok.mean() > 0.9
+        th_um = (z["rpe_row"][ok] - z["ilm_row"][ok]) * 2.6
+        assert 100 < np.median(th_um) < 320
+        for k in ("shadow", "aligned", "mode", "height_um", "eye_index"):
+            assert k in z
+    meta = json.loads((tmp_path / "meta.json").read_text())
+    assert set(meta["kinds"]) == {"microscope", "bscan"}
+    assert meta["kinds"]["microscope"]["eyes"] == ["train1", "train2"] and meta["seed"] == 7
+
+
+def test_deterministic_by_seed(tmp_path: Path) -> None:
+    a = render_dataset("bscan", 2, 3, ["train3"], tmp_path / "a", progress=False)[0]
+    b = render_dataset("bscan", 2, 3, ["train3"], tmp_path / "b", progress=False)[0]
+    c = render_dataset("bscan", 2, 4, ["train3"], tmp_path / "c", progress=False)[0]
+    with np.load(a) as za, np.load(b) as zb, np.load(c) as zc:
+        for k in za:
+            assert np.array_equal(za[k], zb[k], equal_nan=True), k
+        assert not np.array_equal(za["images"], zc["images"])
+
+
+def test_half_resolution(tmp_path: Path) -> None:
+    p = render_dataset("bscan", 2, 1, ["train1"], tmp_path, half=True, progress=False)[0]
+    full = render_dataset("bscan", 2, 1, ["train1"], tmp_path / "full", progress=False)[0]
+    with np.load(p) as z, np.load(full) as f:
+        assert z["images"].shape == (2, 512, 256) and z["ilm_row"].shape == (2, 256)
+        assert np.allclose(z["tip_px"], (f["tip_px"] + 0.5) / 2 - 0.5, atol=1e-4)
+    assert json.loads((tmp_path / "meta.json").read_text())["kinds"]["bscan"]["scale"] == 2
+
+
+def test_pose_sampling_covers_the_closed_loop() -> None:
+    rig = Rig(eye="train4")
+    rng = np.random.default_rng(0)
+    modes, heights, inserted_frac = [], [], []
+    for _ in range(300):
+        tr, mode, h = sample_pose(rig, rng, float(rng.uniform(0, 100)))
+        modes.append(mode)
+        heights.append(h)
+        if mode == 2:
+            assert tr.punctured and 0 <= tr.depth_in_tissue <= tr.retina_thickness + 1e-9
+            inserted_frac.append(tr.depth_in_tissue / tr.retina_thickness)
+        elif mode == 1:
+            assert not tr.punctured and tr.indentation > 0
+    heights = np.array(heights)
+    assert set(modes) == {0, 1, 2}
+    assert heights.max() > 1.5e-3 and (heights > 0).mean() > 0.3
+    assert max(inserted_frac) > 0.9  # down to the RPE
+
+
+def test_cli_refuses_training_eyes_in_a_test_split(tmp_path: Path) -> None:
+    assert main_dataset(["--split", "test", "--eyes", "train1", "--out", str(tmp_path), "--quiet"]) == 2
+    assert main_dataset(["--kind", "microscope", "--n", "1", "--split", "test", "--out", str(tmp_path),
+                         "--quiet"]) == 0
+    meta = json.loads((tmp_path / "meta.json").read_text())
+    assert meta["eyes"] == ["eye1", "eye2", "eye3"]
