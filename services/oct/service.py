@@ -38,7 +38,7 @@ from shared import messages as m
 from shared import topics as tp
 from shared.bus import BaseBus
 from shared.clock import Clock, RealClock
-from shared.devices import CameraDriver, OCTScanner, RawBScan, ScanCommand, make_camera, make_scanner
+from shared.devices import CameraDriver, OCTScanner, ScanCommand, make_camera, make_scanner
 from shared.service import run_service
 
 log = logging.getLogger(__name__)
@@ -77,6 +77,7 @@ class OctService:
                                          fallback=lambda t: rig.static_truth(None, t))
                 truth = self.feed.truth
         self.truth = truth
+        self._sim_camera = sim_camera
         if scanner is None:
             st = settings.scanner
             scanner = make_scanner(st.type, **device_kwargs(st.type, st.options, clock=self.clock, seed=settings.seed,
@@ -144,7 +145,7 @@ class OctService:
     def _auto_calibrate(self) -> None:
         """Twin only: run the galvo sweep with a camera on the shared simulated rig."""
         log.info("no usable galvo calibration (%s): calibrating the simulated rig", self.assessment.status)
-        cam = self.camera.driver if self.camera is not None and self.rig is not None else None
+        cam = self.camera.driver if self.camera is not None and self._sim_camera else None
         own = None
         if cam is None:
             own = cam = make_camera("sim", **device_kwargs("sim", {}, clock=self.clock, seed=self.s.seed,

@@ -1,14 +1,13 @@
 """The camera node (frames with capture stamps, reduced-rate JPEG preview) and the SIM_TRUTH feed."""
 from __future__ import annotations
 
-import time
 
 import cv2
 import numpy as np
 import pytest
 
 from services.oct.camera import CameraNode, PreviewWorker, encode_jpeg
-from services.oct.settings import CameraSettings, OctSettings
+from services.oct.settings import OctSettings
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import LocalBus, LocalHub

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import bisect
 import math
+import sys
 import threading
 import time
 
@@ -38,7 +39,7 @@ def _qd(t: float) -> np.ndarray:
     return np.array([a * 2 * math.pi * f * math.cos(2 * math.pi * f * t + ph) for a, f, ph in MOTION])
 
 
-class Stand_in:
+class StandIn:
     """Robot service (truth publisher) and perception (detections) stand-ins, plus the B-scan log."""
 
     def __init__(self, endpoint: str, rng_seed: int = 0, noise_px: float = 0.3) -> None:
@@ -180,12 +181,10 @@ def _run(zenoh_router, stack_env, tmp_path, track_s: float, fixed_s: float) -> N
     env = dict(stack_env)
     env.update({"EYESURG_CALIBRATION__PATH": str(tmp_path / "galvo_rig0.json"), "EYESURG_CAMERA_ENABLED": "false",
                 "EYESURG_LOG_LEVEL": "WARNING"})
-    stand = Stand_in(zenoh_router)
+    stand = StandIn(zenoh_router)
     stand.start()
     procs = []
     try:
-        import sys
-
         proc = spawn([sys.executable, "-m", "services.cli", "oct"], env, tmp_path, "oct-track")
         procs.append(proc)
         cal = stand.wait_calibrated(proc, 90.0)  # self-calibration of the twin at first start

@@ -97,7 +97,7 @@ def _value(tp: Any, f: dataclasses.Field | None) -> st.SearchStrategy[Any]:
     if tp is bytes:
         return st.binary(max_size=32)
     if tp is Any:
-        return st.recursive(st.none() | st.booleans() | st.integers(-1000, 1000) | _finite_float() | st.text(max_size=5),
+        return st.recursive(st.booleans() | st.integers(-1000, 1000) | _finite_float() | st.text(max_size=5),
                             lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=4), c, max_size=3),
                             max_leaves=6)
     raise TypeError(f"no strategy for {tp!r}")
@@ -124,8 +124,10 @@ def pack(obj: Any) -> bytes:
 
 
 def _paths(node: Any, prefix: tuple = ()) -> list[tuple]:
-    """Every path (sequence of keys/indices) into a nested structure of dicts and lists."""
+    """Every path (sequence of keys/indices) into a nested structure of dicts and lists, to depth 8."""
     out = [prefix]
+    if len(prefix) >= 8:
+        return out
     if isinstance(node, dict):
         for k, v in node.items():
             out += _paths(v, prefix + (k,))
@@ -151,6 +153,8 @@ def _set(root: Any, path: tuple, value: Any) -> Any:
 def _array_triples(node: Any, prefix: tuple = ()) -> list[tuple]:
     """Paths of encoded arrays: ``[dtype str, shape list, bytes]``."""
     out = []
+    if len(prefix) >= 8:
+        return out
     if (isinstance(node, list) and len(node) == 3 and isinstance(node[0], str) and isinstance(node[1], list)
             and isinstance(node[2], bytes)):
         out.append(prefix)

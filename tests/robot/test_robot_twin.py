@@ -16,6 +16,7 @@ to the controller), servo lag, encoder quantisation and the needle indenting the
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -47,8 +48,10 @@ class TwinStandIn:
         self.rig = Rig(load_twin_config(**overrides), eye=eye)
         self.robot = make_robot("sim", clock=self.clock, seed=seed, eye=eye, rig=self.rig)
         self.hub = LocalHub()
-        self.node = RobotNode(LocalBus("robot", self.hub, clock=self.clock), self.robot, settings or RobotSettings(),
-                              publish_truth=False)
+        settings = settings or RobotSettings()
+        # The twin starts with the needle already rcm_back_m through the sclera.
+        settings = replace(settings, workflow=replace(settings.workflow, entry_offset_m=self.rig.cfg.rcm_back_m))
+        self.node = RobotNode(LocalBus("robot", self.hub, clock=self.clock), self.robot, settings, publish_truth=False)
         self.perc = LocalBus("inference", self.hub, clock=self.clock)
         self.ui = LocalBus("ui", self.hub, clock=self.clock)
         self.task_sub = self.ui.subscribe(tp.TASK_STATE)

@@ -63,6 +63,9 @@ class WorkflowSettings:
     perception: PerceptionSettings = field(default_factory=PerceptionSettings)
     servo: ServoSettings = field(default_factory=ServoSettings)
     auto_start: bool = False  # start a phase as soon as its goal is accepted (no 'start' needed)
+    # At 'confirm entry' the sclera point is this far behind the tip along the shaft: 0 when the
+    # operator confirms as the tip passes the sclera; the twin's start pose has it rcm_back_m (10 mm) in.
+    entry_offset_m: float = 0.0
     history_s: float = 2.0  # robot pose history kept to pair detections with the pose at capture
     microscope_size_px: tuple[int, int] = (640, 480)  # (width, height) until a detection says
 

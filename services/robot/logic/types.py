@@ -125,7 +125,9 @@ class OperatorCommand:
     kind: CommandKind
     received_t: float
     px: tuple[float, float] | None = None  # goal pixel for the two goal kinds
-    shaft_offset_m: float = 0.0  # confirm_entry: entry point this far behind the tip, on the shaft
+    # confirm_entry: the sclera entry point lies this far behind the tip, on the shaft (None: the
+    # workflow's ``entry_offset_m`` setting)
+    shaft_offset_m: float | None = None
     note: str = ""
 
 

@@ -3,7 +3,8 @@
 States and what moves them on:
 
 ``wait_entry``            operator inserts the needle through the sclera, then ``confirm_entry``
-                          (the sclera point is recorded: the tip, or ``shaft_offset_m`` behind it)
+                          (the sclera point is recorded: the tip, or ``shaft_offset_m`` behind it,
+                          by default ``entry_offset_m``)
 ``wait_microscope_goal``  a click in the microscope view (validated), then ``start``
 ``navigate``              ``align``: 2D visual servoing in the robot's XY plane with the Broyden
                           image Jacobian, realigning whenever the pixel error exceeds 1 px;
@@ -228,7 +229,7 @@ class Workflow:
         if k is CommandKind.CONFIRM_ENTRY:
             if st is not TaskState.WAIT_ENTRY:
                 return self._reject("the sclera entry point is already recorded")
-            off = float(cmd.shaft_offset_m)
+            off = float(self.s.entry_offset_m if cmd.shaft_offset_m is None else cmd.shaft_offset_m)
             if not (0.0 <= off < 0.05):
                 return self._reject(f"shaft offset {off} m out of range [0, 0.05)")
             self.p_rcm = self._p - off * self._d
