@@ -86,6 +86,18 @@ def to_bscan(msg: m.BScanPerception, received: float) -> lt.BScanPerception:
     )
 
 
+def robot_state_message(kin: Kinematics, robot: lt.RobotState, operating_state: str, mode: str,
+                        p_rcm: np.ndarray | None, estop: bool) -> m.RobotState:
+    """The ``ROBOT_STATE`` message for a measured joint state (tip, needle axis, twist, RCM error)."""
+    qd = robot.qd if robot.qd is not None else np.zeros(5)
+    return m.RobotState(
+        q=robot.q, qd=qd, tip_m=np.asarray(kin.tip(robot.q), float),
+        needle_dir=np.asarray(kin.needle_direction(robot.q), float), twist=kin.twist(robot.q, qd),
+        operating_state=operating_state, mode=mode,
+        rcm_m=np.asarray(p_rcm, float) if p_rcm is not None else np.full(3, np.nan),
+        rcm_error_m=kin.rcm_error(robot.q, p_rcm) if p_rcm is not None else math.nan, estop=estop)
+
+
 class RobotNode:
     def __init__(self, bus: BaseBus, driver: RobotDriver, settings: RobotSettings | None = None,
                  kinematics: Kinematics | None = None, *, publish_truth: bool = True,
@@ -189,18 +201,10 @@ class RobotNode:
             else "hold", bscan_seq=self._last_bscan_msg.bscan_seq if self._last_bscan_msg else -1,
             frame_seq=self._last_tool_msg.frame_seq if self._last_tool_msg else -1,
             solve_time_s=float(out.mpc.solve_time_s) if out.mpc else 0.0))
-        p = self.kin.tip(robot.q)
-        d = self.kin.needle_direction(robot.q)
-        qd = robot.qd if robot.qd is not None else np.zeros(5)
-        twist = self.kin.twist(robot.q, qd)
         wf = out.workflow
-        rcm = wf.p_rcm if wf is not None and wf.p_rcm is not None else None
-        rcm_err = self.kin.rcm_error(robot.q, rcm) if rcm is not None else math.nan
-        self.state_pub.put(m.RobotState(
-            q=robot.q, qd=qd, tip_m=np.asarray(p, float), needle_dir=np.asarray(d, float), twist=twist,
-            operating_state=out.operating_state.value, mode=wf.target.mode.value if wf else "hold",
-            rcm_m=np.asarray(rcm, float) if rcm is not None else np.full(3, np.nan), rcm_error_m=rcm_err,
-            estop=self.loop.supervisor.latched is not None))
+        self.state_pub.put(robot_state_message(
+            self.kin, robot, out.operating_state.value, wf.target.mode.value if wf else "hold",
+            wf.p_rcm if wf is not None else None, self.loop.supervisor.latched is not None))
         if out.stop is not None and (self._last_stop is None or out.stop.code != self._last_stop.code):
             self._last_stop_text = f"{out.stop.code.value}: {out.stop.message}"
             self.stop_pub.put(m.SupervisorStop(code=out.stop.code.value, message=out.stop.message,

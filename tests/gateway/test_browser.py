@@ -84,12 +84,22 @@ def _js(page, expr: str):
 
 
 def _wait_js(page, expr: str, timeout_s: float, what: str) -> None:
-    try:
-        page.wait_for_function(expr, timeout=timeout_s * 1000)
-    except Exception as exc:
-        state = _js(page, "JSON.stringify({task: gw.state && gw.state.task, robot: gw.state && gw.state.robot && "
-                          "gw.state.robot.q, frames: gw.frames, goal: gw.lastGoal})")
-        raise AssertionError(f"timed out waiting for {what}; UI state: {state}") from exc
+    """Wait for ``expr`` to be truthy in the page, failing at once if the server under test exits."""
+    deadline = time.time() + timeout_s
+    while True:
+        if _SERVER and _SERVER[0].poll() is not None:
+            raise AssertionError(f"the server under test exited ({_SERVER[0].returncode}) while waiting for {what}")
+        try:
+            page.wait_for_function(expr, timeout=1000)
+            return
+        except Exception as exc:
+            if "Timeout" not in type(exc).__name__ or time.time() > deadline:
+                state = _js(page, "JSON.stringify({task: gw.state && gw.state.task, robot: gw.state && gw.state.robot && "
+                                  "gw.state.robot.q, frames: gw.frames, goal: gw.lastGoal})")
+                raise AssertionError(f"timed out waiting for {what}; UI state: {state}") from exc
+
+
+_SERVER: list[subprocess.Popen] = []  # the process serving the UI, while a test runs
 
 
 def _task_state(page) -> str:
@@ -173,6 +183,7 @@ def test_ui_with_stand_in_rig(browser_page, zenoh_router, peer_factory, stack_en
     http = free_port()
     env = dict(stack_env, EYESURG_HTTP_PORT=str(http))
     gw = subprocess.Popen([sys.executable, "-m", "services.cli", "gateway"], env=env, cwd=ROOT)
+    _SERVER[:] = [gw]
     rig = None
     try:
         url = f"http://127.0.0.1:{http}/"
@@ -180,6 +191,7 @@ def test_ui_with_stand_in_rig(browser_page, zenoh_router, peer_factory, stack_en
         rig = FakeRig({n: peer_factory() for n in ("camera", "oct", "inference", "robot", "trials")}).start()
         run_procedure(page, errors, url, "stand-in", timeout_s=30)
     finally:
+        _SERVER.clear()
         if rig is not None:
             rig.close()
         stop_all([gw])
@@ -198,6 +210,7 @@ def test_ui_full_stack(browser_page, tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT), EYESURG_LOG_LEVEL="WARNING")
     stack = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--port", "0", "--http-port", str(http),
                               "--logs", str(tmp_path / "logs")], env=env, cwd=ROOT)
+    _SERVER[:] = [stack]
     try:
         url = f"http://127.0.0.1:{http}/"
         _wait_http(url + "healthz", 120, stack)
@@ -208,4 +221,5 @@ def test_ui_full_stack(browser_page, tmp_path):
             print(f"----- {log.name}\n{log.read_text()[-3000:]}")
         raise
     finally:
+        _SERVER.clear()
         stop_all([stack], timeout=15)

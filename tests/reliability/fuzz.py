@@ -191,13 +191,13 @@ def _mutate(draw: Any, env: dict[str, Any]) -> Any:
     elif kind == "envelope":
         what = draw(st.sampled_from(["drop_k", "drop_m", "extra", "list", "m_not_map"]))
         if what == "drop_k":
-            del env["k"]
+            env.pop("k", None)
         elif what == "drop_m":
-            del env["m"]
+            env.pop("m", None)
         elif what == "extra":
             env["x"] = 1
         elif what == "list":
-            return [env["k"], env["v"], env["m"]]
+            return [env.get("k"), env.get("v"), env.get("m")]
         else:
             env["m"] = draw(msgpack_values.filter(lambda v: not isinstance(v, dict)))
     elif kind == "replace":
@@ -248,7 +248,7 @@ def _mutate(draw: Any, env: dict[str, Any]) -> Any:
     elif kind == "deep":
         path = draw(st.sampled_from(_paths(body)))
         body = _set(body, path, _deep(draw(st.sampled_from([10, 200, 500, 2000]))))
-    if "m" in env and kind in ("replace", "deep", "nonfinite", "array"):
+    if kind in ("replace", "deep", "nonfinite", "array"):
         env["m"] = body
     return env
 

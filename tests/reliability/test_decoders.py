@@ -11,6 +11,7 @@ Any other exception fails the test, and hypothesis prints the payload that cause
 from __future__ import annotations
 
 import math
+import os
 
 import msgpack
 import numpy as np
@@ -22,8 +23,10 @@ from shared import messages as m
 
 from .fuzz import envelope, msgpack_values, mutated_payload, pack, schema_problems, valid_message
 
-FUZZ = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow,
-                                                                          HealthCheck.data_too_large])
+#: Examples per kind and test; the default keeps the suite fast, EYESURG_FUZZ_EXAMPLES=2000 digs deeper.
+N = int(os.environ.get("EYESURG_FUZZ_EXAMPLES", "15"))
+_HC = [HealthCheck.too_slow, HealthCheck.data_too_large]
+FUZZ = settings(max_examples=N, deadline=None, suppress_health_check=_HC)
 KINDS = pytest.mark.parametrize("cls", m.ALL_MESSAGES, ids=lambda c: c.KIND)
 
 
@@ -90,7 +93,7 @@ def test_corrupted_bytes(cls, data):
 
 
 @KINDS
-@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@settings(max_examples=3 * N, deadline=None, suppress_health_check=_HC)
 @given(data=st.data())
 def test_mutated_envelopes(cls, data):
     payload = data.draw(mutated_payload(cls))

@@ -133,6 +133,7 @@
       }
       c.save();
       c.beginPath(); c.rect(r.x, r.y, r.w, r.h); c.clip();
+      clipRect = r;
       if (this.name === "microscope") drawMicroscope(this, c); else drawBscan(this, c);
       drawClick(this, c);
       c.restore();
@@ -143,6 +144,7 @@
 
   // ---------------------------------------------------------------- overlay drawing
   const S = (v) => v * (window.devicePixelRatio || 1);
+  let clipRect = null;  // the image rectangle of the view being drawn
   function line(c, a, b, color, width, dash) {
     c.save(); c.strokeStyle = color; c.lineWidth = S(width); c.setLineDash((dash || []).map(S));
     c.beginPath(); c.moveTo(a[0], a[1]); c.lineTo(b[0], b[1]); c.stroke(); c.restore();
@@ -168,6 +170,10 @@
     const w = c.measureText(text).width + S(8), h = S(17);
     let x = p[0] + S(9), y = p[1] - S(9) - h;
     if (align === "left") x = p[0] - S(9) - w;
+    if (clipRect) {  // keep labels inside the image
+      x = Math.max(clipRect.x + S(2), Math.min(x, clipRect.x + clipRect.w - w - S(2)));
+      y = Math.max(clipRect.y + S(2), Math.min(y, clipRect.y + clipRect.h - h - S(2)));
+    }
     c.fillStyle = "rgba(5,8,12,.72)"; c.fillRect(x, y, w, h);
     c.fillStyle = color; c.textBaseline = "middle"; c.fillText(text, x + S(4), y + h / 2);
     c.restore();

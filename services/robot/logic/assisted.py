@@ -86,6 +86,8 @@ class OperatorPhase(str, enum.Enum):
     WAIT_GOAL = "wait_bscan_goal"
     INSERT = "insert"
     HOLD = "hold"
+    RETRACT = "retract"
+    DONE = "done"
 
 
 @dataclass(frozen=True)
@@ -132,12 +134,29 @@ class SimulatedOperator:
         self.phase = OperatorPhase.NAVIGATE
         self._x_intent: np.ndarray | None = None
         self._t_prev: float | None = None
+        self._insert_start: np.ndarray | None = None  # tip where the insertion began (proprioception)
+
+    def set_microscope_goal(self, px: tuple[float, float]) -> None:
+        """The point the operator means to bring the tip over (they navigate once it is set)."""
+        self.goal_px = np.asarray(px, float).copy()
 
     def set_bscan_goal(self, col_row: tuple[float, float]) -> None:
         """The operator's subretinal goal (they aim for its depth row)."""
         self.goal_row = float(col_row[1])
         if self.phase is OperatorPhase.WAIT_GOAL:
-            self.phase = OperatorPhase.INSERT
+            self._start_insert()
+
+    def _start_insert(self) -> None:
+        self.phase = OperatorPhase.INSERT
+        self._insert_start = None  # set from the pose at the next step
+
+    def retract(self) -> None:
+        """Pull the needle back along (what the operator takes for) its axis, out of the retina."""
+        self.phase = OperatorPhase.RETRACT
+
+    def regrip(self) -> None:
+        """The hand re-settles on the handle (after an e-stop): no force stored from before."""
+        self._x_intent = None
 
     def _perceive(self, t: float, p: np.ndarray) -> _Seen | None:
         det, b = self._last_det, self._last_bscan
@@ -185,9 +204,23 @@ class SimulatedOperator:
                 else:
                     depth_ok = True
             if xy_ok and depth_ok:  # satisfied with what they see: on to the B-scan goal
-                self.phase = OperatorPhase.INSERT if self.goal_row is not None else OperatorPhase.WAIT_GOAL
+                if self.goal_row is not None:
+                    self._start_insert()
+                else:
+                    self.phase = OperatorPhase.WAIT_GOAL
+        elif self.phase is OperatorPhase.RETRACT:
+            vmax = s.human_insert_speed_m_s
+            start = self._insert_start if self._insert_start is not None else pose.p
+            behind = float((start - pose.p) @ pose.d)  # how far back past the insertion start
+            above = seen.to_ilm if seen is not None else None
+            if (above is not None and above >= self.hover_m) or behind >= self.hover_m:
+                self.phase = OperatorPhase.DONE
+            else:
+                v = -vmax * (self._axis_rot @ pose.d)
         elif seen is not None and self.phase is OperatorPhase.INSERT and self.goal_row is not None:
             vmax = s.human_insert_speed_m_s
+            if self._insert_start is None:
+                self._insert_start = pose.p.copy()
             if seen.tip_row is not None and seen.depth_spacing is not None:
                 remaining = (self.goal_row - seen.tip_row) * seen.depth_spacing
                 if remaining > s.accept_depth_m:

@@ -121,33 +121,55 @@ class AutonomyLoop:
 
 
 class AssistedLoop:
-    """Robot-assisted trials: the simulated operator drives the robot through the supervisor."""
+    """Robot-assisted trials: the simulated operator drives the robot through the supervisor.
 
-    def __init__(self, p_rcm: np.ndarray, microscope_goal_px: tuple[float, float],
+    ``p_rcm`` (the sclera point the cooperative controller pivots about) and the operator's goals
+    may be given later; until the sclera point is known the robot holds.
+    """
+
+    def __init__(self, p_rcm: np.ndarray | None = None, microscope_goal_px: tuple[float, float] | None = None,
                  settings: RobotSettings | None = None, kinematics: Kinematics | None = None) -> None:
         self.settings = settings or RobotSettings()
         self.kin = kinematics or Kinematics()
-        self.p_rcm = np.asarray(p_rcm, float)
+        self.p_rcm = None if p_rcm is None else np.asarray(p_rcm, float).copy()
         self.operator = SimulatedOperator(self.settings.assist, self.kin, microscope_goal_px,
                                           self.settings.workflow.navigation.hover_m)
         self.controller = CooperativeController(self.settings.assist, self.kin, self.settings.mpc.dt)
         self.supervisor = Supervisor(self.settings.supervisor, self.kin)
         self._seen = _Perception()
+        self._goal_row: float | None = None
+
+    def set_microscope_goal(self, px: tuple[float, float]) -> None:
+        self.operator.set_microscope_goal(px)
 
     def set_bscan_goal(self, col_row: tuple[float, float]) -> None:
         self.operator.set_bscan_goal(col_row)
         self._goal_row = float(col_row[1])
 
+    def retract(self) -> None:
+        self.operator.retract()
+
+    def estop(self, t: float, reason: str = "operator e-stop") -> Stop:
+        return self.supervisor.estop(t, reason)
+
+    def reset(self, t: float) -> bool:
+        """Clear a latched e-stop; the operator's hand re-settles on the handle."""
+        self.operator.regrip()
+        return self.supervisor.reset(t)
+
     def step(self, t: float, robot: RobotState, detection: MicroscopeDetection | None = None,
              bscan: BScanPerception | None = None) -> LoopOutput:
         self._seen.take(detection, bscan)
         op = self.operator.step(t, robot, detection, bscan)
-        cmd = self.controller.step(t, robot.q, op.force, self.p_rcm)
-        inserting = op.phase.value in ("insert", "hold")
+        if self.p_rcm is None:  # no pivot yet: nothing may move
+            cmd = JointVelocityCommand.zero(t, "hold")
+        else:
+            cmd = self.controller.step(t, robot.q, op.force, self.p_rcm)
+        inside = op.phase.value in ("insert", "hold", "retract")
         ctx = SupervisorContext(
             t=t, robot=robot, p_rcm=self.p_rcm, bscan=self._seen.bscan, detection=self._seen.detection,
-            requires_microscope=False, allow_below_ilm=inserting,
-            subretinal_goal_row=getattr(self, "_goal_row", None) if inserting else None,
+            requires_microscope=False, allow_below_ilm=inside,
+            subretinal_goal_row=self._goal_row if op.phase.value in ("insert", "hold") else None,
         )
         safe, stop = self.supervisor.check(cmd, ctx)
         state = OperatingState.FAULT if self.supervisor.latched is not None else (

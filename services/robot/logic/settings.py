@@ -32,6 +32,11 @@ class NavigationSettings:
 
     align_px: float = 1.0  # aligned when the microscope pixel error is at most this (paper)
     realign_px: float = 1.0  # while lowering, realign when the error exceeds this (paper)
+    # Hysteresis: a realignment runs until the error is at most realign_px - this, so a tip that
+    # sits at the 1 px trigger (detection noise, each lowering step shifting it a little in the
+    # tilted view) does not flip between aligning and lowering every detection.  0: the paper's
+    # single threshold.
+    realign_hysteresis_px: float = 0.5
     hover_m: float = 30e-6  # stop this far above the ILM point below the tip (paper)
     depth_tol_m: float = 5e-6  # accepted error on the hover distance
     lower_step_m: float = 100e-6  # largest single lowering step along -Z

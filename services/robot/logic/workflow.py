@@ -7,7 +7,8 @@ States and what moves them on:
                           by default ``entry_offset_m``)
 ``wait_microscope_goal``  a click in the microscope view (validated), then ``start``
 ``navigate``              ``align``: 2D visual servoing in the robot's XY plane with the Broyden
-                          image Jacobian, realigning whenever the pixel error exceeds 1 px;
+                          image Jacobian, realigning whenever the pixel error exceeds 1 px
+                          (until it is back under 1 px - ``realign_hysteresis_px``);
                           ``lower``: steps along -Z, each one sized from a B-scan captured after
                           the previous step settled, until the tip is 30 µm above the ILM point
                           below it (``hover_m``) and aligned
@@ -138,6 +139,7 @@ class Workflow:
         self._wp: np.ndarray | None = None
         self._arrived_t: float | None = None
         self._err_px: float | None = None
+        self._realigning = False  # aligning again after the error passed realign_px while lowering
         self._line_o: np.ndarray | None = None
         self._line_u: np.ndarray | None = None
         self._retract_o: np.ndarray | None = None
@@ -283,6 +285,7 @@ class Workflow:
         self._event("goal", f"microscope goal ({u:.1f}, {v:.1f}) px", view="microscope", px=[u, v])
         if st is TaskState.NAVIGATE:
             self.phase = NavPhase.ALIGN
+            self._realigning = False
             return self._accept("microscope goal replaced; realigning")
         if self.s.auto_start:
             return self._start()
@@ -342,6 +345,7 @@ class Workflow:
             if problem is not None:
                 return self._reject(f"cannot start navigation: {problem}")
             self.phase = NavPhase.ALIGN
+            self._realigning = False
             self._wp = self._p.copy()
             self._arrived_t = None
             self._go(TaskState.NAVIGATE, "navigating: aligning with the microscope goal")
@@ -375,6 +379,7 @@ class Workflow:
             if problem is not None:
                 return self._reject(f"cannot resume navigation: {problem}")
             self.phase = NavPhase.ALIGN
+            self._realigning = False
             self._wp = self._p.copy()
             self._arrived_t = None
         elif to is TaskState.INSERT:
@@ -473,9 +478,11 @@ class Workflow:
             err = float(np.linalg.norm(step.error_px))
             self._err_px = err
             if self.phase is NavPhase.ALIGN:
-                if err <= nav.align_px:
+                done_px = max(0.0, nav.realign_px - nav.realign_hysteresis_px) if self._realigning else nav.align_px
+                if err <= done_px:
                     self._wp = np.array([p_cap[0], p_cap[1], self._wp[2]])
                     self.phase = NavPhase.LOWER
+                    self._realigning = False
                     self._arrived_t = None
                     self.message = f"aligned ({err:.2f} px); lowering towards the retina"
                     self._event("info", self.message)
@@ -483,6 +490,7 @@ class Workflow:
                     self._wp = np.array([step.waypoint_xy[0], step.waypoint_xy[1], self._wp[2]])
             elif err > nav.realign_px:
                 self.phase = NavPhase.ALIGN
+                self._realigning = True
                 self._wp = np.array([step.waypoint_xy[0], step.waypoint_xy[1], self._wp[2]])
                 self.message = f"pixel error {err:.2f} px; realigning"
                 self._event("info", self.message)
