@@ -8,7 +8,6 @@ the wall clock, as in the services.
 from __future__ import annotations
 
 import argparse
-import os
 import threading
 import time
 from pathlib import Path
@@ -110,6 +109,19 @@ class LiveRig:
         self.bus.close()
 
 
+def bscan_limit_profile(hz: float, out: Path) -> Path:
+    """A Zenoh config limiting B-scans to ``hz`` on ingress (deploy/profiles/paper-11hz.json5 is the 11 Hz one)."""
+    import json
+
+    path = out / f"bscan-{hz:g}hz.json5"
+    path.write_text(json.dumps({
+        "scouting": {"multicast": {"enabled": False}},
+        "downsampling": [{"id": "bscan-limit", "flows": ["ingress"], "messages": ["put"],
+                          "rules": [{"key_expr": "*/*/oct/bscan", "freq": float(hz)}]}],
+    }, indent=1))
+    return path
+
+
 def run_live_campaign(args: argparse.Namespace, eyes: list[str], out: Path) -> list[TrialResult]:
     """Trials against running services; with several eyes, the stack is restarted per eye."""
     from services.launcher import free_port, spawn, stack_env, stop_all
@@ -125,7 +137,8 @@ def run_live_campaign(args: argparse.Namespace, eyes: list[str], out: Path) -> l
             port = free_port()
             env = stack_env(port, {"EYESURG_EYE": eye, "EYESURG_SEED": str(args.seed), "EYESURG_LOG_LEVEL": "WARNING"})
             if args.bscan_hz:
-                env["EYESURG_BSCAN_LIMIT_HZ"] = str(args.bscan_hz)
+                # Zenoh downsampling on the sessions' ingress, as in the paper-11hz deploy profile.
+                env["EYESURG_ZENOH__CONFIG_FILE"] = str(bscan_limit_profile(args.bscan_hz, out))
             import sys
 
             procs.append(spawn([sys.executable, "-m", "services.cli", "up", "--port", str(port), "--services",
@@ -167,6 +180,3 @@ def run_live_campaign(args: argparse.Namespace, eyes: list[str], out: Path) -> l
             stop_all(procs)
     return results
 
-
-def _unused() -> None:  # pragma: no cover - keeps os imported for type checkers on some platforms
-    os.getpid()
