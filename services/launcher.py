@@ -72,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--http-port", type=int, default=8000)
     ap.add_argument("--services", default=",".join(SERVICES), help="comma-separated subset to start")
     ap.add_argument("--logs", type=Path, default=None, help="write each service's output to DIR/NAME.log")
+    ap.add_argument("--profile", default=None, help="a deploy profile, e.g. paper-11hz (deploy/profiles/NAME.json5)")
     args = ap.parse_args(argv)
     port = args.port or free_port()
     wanted = [s.strip() for s in args.services.split(",") if s.strip()]
@@ -79,7 +80,14 @@ def main(argv: list[str] | None = None) -> int:
     if bad:
         print(f"unknown service(s): {', '.join(bad)} (known: {', '.join(SERVICES)})", file=sys.stderr)
         return 2
-    env = stack_env(port, {"EYESURG_HTTP_PORT": str(args.http_port)})
+    extra = {"EYESURG_HTTP_PORT": str(args.http_port)}
+    if args.profile:
+        prof = Path(__file__).resolve().parent.parent / "deploy" / "profiles" / f"{args.profile}.json5"
+        if not prof.is_file():
+            print(f"unknown profile {args.profile!r}: {prof} does not exist", file=sys.stderr)
+            return 2
+        extra["EYESURG_ZENOH__CONFIG_FILE"] = str(prof)
+    env = stack_env(port, extra)
     py = sys.executable
     procs = [spawn([py, "-m", "services.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"], env, args.logs, "router")]
     time.sleep(0.5)

@@ -185,8 +185,10 @@ class Subscription(Generic[M]):
 
 
 class Publisher(Generic[M]):
-    def __init__(self, bus: "BaseBus", topic: tp.Topic, send: Callable[[bytes], None], matching: Callable[[], bool]) -> None:
+    def __init__(self, bus: "BaseBus", topic: tp.Topic, send: Callable[[bytes], None], matching: Callable[[], bool],
+                 close: Callable[[], None] | None = None) -> None:
         self.bus = bus
+        self._close = close
         self.topic = topic
         self._send = send
         self._matching = matching
@@ -212,6 +214,14 @@ class Publisher(Generic[M]):
             self._send(data)
         self.rate.tick()
         return msg
+
+    def close(self) -> None:
+        if self._close is not None:
+            try:
+                self._close()
+            except Exception:
+                pass
+            self._close = None
 
     def has_subscribers(self) -> bool:
         return self._matching()
@@ -432,7 +442,7 @@ class ZenohBus(BaseBus):
             priority=_priority(q.priority),
             express=q.express,
         )
-        return Publisher(self, topic, zp.put, lambda: bool(zp.matching_status.matching))
+        return Publisher(self, topic, zp.put, lambda: bool(zp.matching_status.matching), zp.undeclare)
 
     def _attach(self, sub: Subscription[Any]) -> None:
         def on_sample(sample: Any) -> None:
@@ -483,6 +493,14 @@ class ZenohBus(BaseBus):
 
     def close(self) -> None:
         super().close()
+        for q in self._queryables:
+            try:
+                q.undeclare()
+            except Exception:
+                pass
+        self._queryables.clear()
+        for p in self.publishers.values():
+            p.close()
         if self._token is not None:
             try:
                 self._token.undeclare()

@@ -205,8 +205,9 @@ def _mutate(draw: Any, env: dict[str, Any]) -> Any:
         body = _set(body, path, draw(msgpack_values))
     elif kind == "delete":
         maps = [p for p in _paths(body) if isinstance(_get(body, p), dict) and _get(body, p)]
-        p = draw(st.sampled_from(maps))
-        del _get(body, p)[draw(st.sampled_from(sorted(_get(body, p))))]
+        if maps:
+            p = draw(st.sampled_from(maps))
+            del _get(body, p)[draw(st.sampled_from(sorted(_get(body, p), key=repr)))]
     elif kind == "add_field":
         maps = [p for p in _paths(body) if isinstance(_get(body, p), dict)]
         p = draw(st.sampled_from(maps))
@@ -217,7 +218,7 @@ def _mutate(draw: Any, env: dict[str, Any]) -> Any:
         if nums:
             body = _set(body, draw(st.sampled_from(nums)), draw(st.sampled_from(NONFINITE + HUGE_INTS)))
         else:
-            body["header"]["capture_time"] = math.nan
+            env["v"] = math.nan
     elif kind == "array":
         triples = _array_triples(body)
         if triples:
@@ -235,7 +236,7 @@ def _mutate(draw: Any, env: dict[str, Any]) -> Any:
                 data = draw(st.binary(max_size=64))
             elif what == "ndim":
                 shape = shape + [1] if draw(st.booleans()) else shape[:-1]
-            else:
+            elif all(type(x) is int for x in shape):
                 itemsize = max(1, len(data) // max(1, math.prod(shape)))
                 if dtype in ("<f8", "<f4") and data:
                     fmt = "<d" if dtype == "<f8" else "<f"

@@ -21,6 +21,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from services.robot.assisted_node import AssistedNode
 from services.robot.logic.settings import RobotSettings
 from services.robot.node import RobotNode
 from shared import messages as m
@@ -42,7 +43,7 @@ class TwinStandIn:
 
     def __init__(self, eye: str = "eye1", seed: int = 0, eye_motion: bool = False, det_noise_px: float = 0.3,
                  row_noise_px: float = 0.7, latency_s: float = 0.04, det_period_s: float = 1 / 15,
-                 bscan_period_s: float = 1 / 15, settings: RobotSettings | None = None) -> None:
+                 bscan_period_s: float = 1 / 15, settings: RobotSettings | None = None, assisted: bool = False) -> None:
         overrides = {} if eye_motion else {"eye_motion": {"breathing_amp_m": 0.0, "drift_amp_m": 0.0}}
         self.clock = SimClock(0.0)
         self.rig = Rig(load_twin_config(**overrides), eye=eye)
@@ -51,7 +52,10 @@ class TwinStandIn:
         settings = settings or RobotSettings()
         # The twin starts with the needle already rcm_back_m through the sclera.
         settings = replace(settings, workflow=replace(settings.workflow, entry_offset_m=self.rig.cfg.rcm_back_m))
-        self.node = RobotNode(LocalBus("robot", self.hub, clock=self.clock), self.robot, settings, publish_truth=False)
+        bus = LocalBus("robot", self.hub, clock=self.clock)
+        self.node: RobotNode | AssistedNode = (AssistedNode(bus, self.robot, settings, publish_truth=False) if assisted
+                                               else RobotNode(bus, self.robot, settings, publish_truth=False))
+        self.samples: list[tuple[float, str, np.ndarray, np.ndarray]] = []  # (t, task state, tip, needle dir)
         self.perc = LocalBus("inference", self.hub, clock=self.clock)
         self.ui = LocalBus("ui", self.hub, clock=self.clock)
         self.task_sub = self.ui.subscribe(tp.TASK_STATE)
@@ -127,7 +131,8 @@ class TwinStandIn:
             self.stops.append(stop.code)
         truth = self.robot.truth_now()
         self.below_rpe |= truth.below_rpe
-        rcm = self.node.loop.workflow.p_rcm
+        self.samples.append((t, self.state, np.asarray(truth.tip), np.asarray(truth.direction)))
+        rcm = self.node.loop.p_rcm if isinstance(self.node, AssistedNode) else self.node.loop.workflow.p_rcm
         if rcm is not None:
             self.rcm_max_m = max(self.rcm_max_m, self.robot.model.rcm_error(np.asarray(truth.q), rcm))
 

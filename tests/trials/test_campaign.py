@@ -1,0 +1,47 @@
+"""A short campaign on the lockstep runtime with the real networks: metrics computed and sane.
+
+The full 30-trial campaign is `eyesurg trials` (results committed under results/); this runs two
+trials so CI exercises the whole closed loop: twin -> camera/OCT -> CNNs -> workflow/MPC/supervisor.
+"""
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from shared.trials.campaign import main
+
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory):
+    out = tmp_path_factory.mktemp("campaign")
+    assert main(["--n", "2", "--eyes", "2", "--seed", "7", "--out", str(out)]) == 0
+    return out
+
+
+def test_records_report_and_figures_are_written(campaign):
+    trials = json.loads((campaign / "trials.json").read_text())
+    assert len(trials) == 2  # failed trials are kept, never dropped
+    assert {t["eye"] for t in trials} == {"eye1", "eye2"}
+    md = (campaign / "report.md").read_text()
+    assert "| Needle insertion error (µm)" in md and "26.0 ± 12.0" in md
+    for png in ("metrics.png", "durations.png", "trajectories.png", "ade_fde.png"):
+        assert (campaign / png).stat().st_size > 1000
+
+
+def test_metrics_are_within_sane_bounds(campaign):
+    trials = json.loads((campaign / "trials.json").read_text())
+    for t in trials:
+        m = t["metrics"]
+        if not t["success"]:
+            assert t["failure"], "a failed trial must say why"
+            continue
+        assert 0 <= m["nav_2d_um"] < 300
+        assert 0 <= m["nav_l2_um"] < 400
+        assert 0 <= m["insertion_um"] < 400
+        assert 0 <= m["rcm_mean_um"] < 50
+        assert 5 < m["total_s"] < 300
+        assert m.get("below_rpe", 0.0) == 0.0, "the needle must never pass the RPE"
+        assert all(math.isfinite(v) for v in m.values())
+    assert any(t["success"] for t in trials), [t["failure"] for t in trials]
