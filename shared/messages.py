@@ -582,7 +582,7 @@ def decode(data: bytes | bytearray | memoryview, expected: type[M] | None = None
         raise DecodeError(f"unknown message kind {kind!r}")
     if expected is not None and cls is not expected:
         raise DecodeError(f"expected {expected.KIND!r}, got {kind!r}")
-    if version != cls.VERSION:
+    if type(version) is not int or version != cls.VERSION:
         raise DecodeError(f"{kind}: version {version!r}, this build speaks {cls.VERSION}")
     try:
         return _dec_dc(env["m"], cls, cls.__name__)  # type: ignore[return-value]

@@ -98,7 +98,7 @@ class TwinStandIn:
         n = 512
         t_mid = t - self.latency_s
         lab = bscan_label(self.rig, self.robot.truth_at(t_mid), v0, dv, n, t_mid)
-        self.last_label = lab
+        self.last_label, self.label_scan = lab, (v0, dv)
         o = self.rig.cfg.oct
         geo = m.ScanGeometry(v0=v0, dv=dv, aline_spacing_m=float(np.linalg.norm(self.rig.galvo.G @ dv)) * 2.0 / n,
                              depth_spacing_m=o.depth_spacing_m, n_alines=n, n_depth=o.n_depth,
@@ -152,7 +152,33 @@ class TwinStandIn:
         for _ in range(int(round(seconds / CONTROL_DT))):
             self.step()
 
-    # ---- what the evaluation sees ------------------------------------------------------------
+    # ---- what the evaluation (and a person choosing goals) sees --------------------------------
+    def bscan_goal_on_axis(self, above_rpe_m: float) -> np.ndarray | None:
+        """A B-scan pixel on the needle's axis beyond the tip, ``above_rpe_m`` above the true RPE."""
+        lab = self.last_label
+        if lab is None or not lab.visible or not np.isfinite(lab.base_px).all():
+            return None
+        u = (lab.tip_px - lab.base_px) / np.linalg.norm(lab.tip_px - lab.base_px)
+        above_px = above_rpe_m / self.rig.cfg.oct.depth_spacing_m
+        for s in np.arange(1.0, 600.0, 0.5):
+            p = lab.tip_px + s * u
+            c = int(round(p[0]))
+            if not (0 <= c < len(lab.rpe_row)) or not np.isfinite(lab.rpe_row[c]):
+                return None
+            if p[1] >= lab.rpe_row[c] - above_px:
+                return p
+        return None
+
+    def bscan_point_m(self, col_row: np.ndarray) -> np.ndarray:
+        """Robot-frame point of a pixel of the latest B-scan (inverse of ``truth.scan_coordinates``)."""
+        v0, dv = self.label_scan
+        pose = self.rig.camera_pose()
+        o = self.rig.cfg.oct
+        t = -1.0 + (2.0 * float(col_row[0]) + 1.0) / 512
+        ab = self.rig.galvo.beam(v0 + t * dv)
+        return pose.focal_plane_point(ab) + (float(col_row[1]) * o.depth_spacing_m - o.zero_delay_above_focus_m) \
+            * pose.Rwc[:, 2]
+
     def true_tip_px(self) -> np.ndarray:
         return microscope_label(self.rig, self.robot.truth_now()).tip_px
 

@@ -98,6 +98,7 @@ class _Seen:
     to_ilm: float | None
     tip_row: float | None
     depth_spacing: float | None
+    to_rpe: float | None = None  # tip height above the RPE below it
 
 
 @dataclass(frozen=True)
@@ -122,12 +123,18 @@ class SimulatedOperator:
         self.tremor = PhysiologicalTremor(self.s)
         self.goal_px = None if microscope_goal_px is None else np.asarray(microscope_goal_px, float)
         self.goal_row: float | None = None
+        self.goal_above_rpe_m: float | None = None
         self.hover_m = hover_m
         c, sn = np.cos(self.s.image_rotation_error_rad), np.sin(self.s.image_rotation_error_rad)
         J0 = self.s.image_scale_px_per_m * np.array([[c, -sn], [sn, c]])
         self.mapping = BroydenJacobian(ServoSettings(servo_gain=1.0, max_step_m=1.0), J0)
-        axis = perpendicular_basis(np.array([0.0, 0.0, 1.0])) @ self.rng.normal(size=2)
-        self._axis_rot = rodrigues(self.s.axis_error_rad * axis / np.linalg.norm(axis))
+        # Pushing-direction error: a rotation of the needle axis about an axis perpendicular to it,
+        # drawn once per operator (2D Gaussian rotation vector, so its size is Rayleigh-distributed
+        # with mode ``axis_error_rad``).
+        self._push_error = self.s.axis_error_rad * self.rng.normal(size=2)
+        # Where the operator believes the glass tip is, relative to where it is: constant per operator.
+        self._bias_px = self.s.perception_bias_px * self.rng.normal(size=2)
+        self._content_since: float | None = None  # satisfied with the navigation since then
         self._seen: deque[_Seen] = deque()
         self._last_det: MicroscopeDetection | None = None
         self._last_bscan: BScanPerception | None = None
@@ -141,14 +148,22 @@ class SimulatedOperator:
         self.goal_px = np.asarray(px, float).copy()
 
     def set_bscan_goal(self, col_row: tuple[float, float]) -> None:
-        """The operator's subretinal goal (they aim for its depth row)."""
+        """The operator's subretinal goal.  They aim for its height above the RPE as they see it
+        in the latest B-scan (so for the tissue, as it moves), or for its row if the RPE is unknown."""
         self.goal_row = float(col_row[1])
+        b = self._last_bscan
+        rpe = b.rpe_at(col_row[0]) if b is not None else None
+        self.goal_above_rpe_m = None if rpe is None else (rpe - self.goal_row) * b.geometry.depth_spacing_m
         if self.phase is OperatorPhase.WAIT_GOAL:
             self._start_insert()
 
     def _start_insert(self) -> None:
         self.phase = OperatorPhase.INSERT
         self._insert_start = None  # set from the pose at the next step
+
+    def _push_direction(self, d: np.ndarray) -> np.ndarray:
+        """Where the operator pushes when they mean to push along the needle axis ``d``."""
+        return rodrigues(perpendicular_basis(d) @ self._push_error) @ d
 
     def retract(self) -> None:
         """Pull the needle back along (what the operator takes for) its axis, out of the retina."""
@@ -162,14 +177,15 @@ class SimulatedOperator:
         det, b = self._last_det, self._last_bscan
         tip_px = None
         if det is not None and det.tip_px is not None:
-            tip_px = np.asarray(det.tip_px, float) + self.rng.normal(0.0, self.s.perception_noise_px, 2)
-        to_ilm = tip_row = dz = None
+            tip_px = np.asarray(det.tip_px, float) + self._bias_px + self.rng.normal(0.0, self.s.perception_noise_px, 2)
+        to_ilm = tip_row = dz = to_rpe = None
         if b is not None and b.tip_px is not None:
             dz = b.geometry.depth_spacing_m
             tip_row = float(b.tip_px[1]) + float(self.rng.normal(0.0, self.s.perception_noise_px))
-            ilm = b.ilm_at(b.tip_px[0])
+            ilm, rpe = b.ilm_at(b.tip_px[0]), b.rpe_at(b.tip_px[0])
             to_ilm = None if ilm is None else (ilm - tip_row) * dz
-        self._seen.append(_Seen(t, tip_px, p.copy(), to_ilm, tip_row, dz))
+            to_rpe = None if rpe is None else (rpe - tip_row) * dz
+        self._seen.append(_Seen(t, tip_px, p.copy(), to_ilm, tip_row, dz, to_rpe))
         while len(self._seen) > 1 and self._seen[1].t <= t - self.s.reaction_time_s:
             self._seen.popleft()
         seen = self._seen[0]
@@ -187,7 +203,8 @@ class SimulatedOperator:
         v = np.zeros(3)
         err_px = None
         vmax = s.human_max_speed_m_s
-        if seen is not None and self.phase is OperatorPhase.NAVIGATE and self.goal_px is not None:
+        if seen is not None and self.phase in (OperatorPhase.NAVIGATE, OperatorPhase.WAIT_GOAL) \
+                and self.goal_px is not None:  # navigating, or holding above the goal
             xy_ok = depth_ok = False
             if seen.tip_px is not None:
                 self.mapping.observe(seen.tip_px, seen.tip_p)
@@ -203,7 +220,12 @@ class SimulatedOperator:
                     v[2] = -s.human_gain_1_s * remaining
                 else:
                     depth_ok = True
-            if xy_ok and depth_ok:  # satisfied with what they see: on to the B-scan goal
+            if not (xy_ok and depth_ok):
+                self._content_since = None
+            elif self._content_since is None:
+                self._content_since = seen.t
+            if self.phase is OperatorPhase.NAVIGATE and self._content_since is not None \
+                    and seen.t - self._content_since >= s.settle_s:  # it stays there: on to the B-scan goal
                 if self.goal_row is not None:
                     self._start_insert()
                 else:
@@ -216,18 +238,22 @@ class SimulatedOperator:
             if (above is not None and above >= self.hover_m) or behind >= self.hover_m:
                 self.phase = OperatorPhase.DONE
             else:
-                v = -vmax * (self._axis_rot @ pose.d)
-        elif seen is not None and self.phase is OperatorPhase.INSERT and self.goal_row is not None:
+                v = -vmax * self._push_direction(pose.d)
+        elif seen is not None and self.phase in (OperatorPhase.INSERT, OperatorPhase.HOLD) \
+                and self.goal_row is not None:  # inserting, or holding the depth for the injection
             vmax = s.human_insert_speed_m_s
             if self._insert_start is None:
                 self._insert_start = pose.p.copy()
-            if seen.tip_row is not None and seen.depth_spacing is not None:
+            remaining = None  # how much deeper the operator wants the tip
+            if self.goal_above_rpe_m is not None and seen.to_rpe is not None:
+                remaining = seen.to_rpe - self.goal_above_rpe_m
+            elif seen.tip_row is not None and seen.depth_spacing is not None:
                 remaining = (self.goal_row - seen.tip_row) * seen.depth_spacing
-                if remaining > s.accept_depth_m:
-                    d_push = self._axis_rot @ pose.d
+            if remaining is not None:
+                if abs(remaining) > s.accept_depth_m:  # push in, or pull back when too deep
                     along = s.human_gain_1_s * remaining / max(abs(float(pose.d[2])), 0.2)
-                    v = min(along, vmax) * d_push
-                else:
+                    v = float(np.clip(along, -vmax, vmax)) * self._push_direction(pose.d)
+                elif self.phase is OperatorPhase.INSERT:
                     self.phase = OperatorPhase.HOLD
         n = float(np.linalg.norm(v))
         if n > vmax:
@@ -236,7 +262,9 @@ class SimulatedOperator:
             self._x_intent = pose.p.copy()
         dt = 0.0 if self._t_prev is None else max(0.0, t - self._t_prev)
         self._t_prev = t
-        self._x_intent = self._x_intent + dt * v
+        # The hand follows the intended velocity and, where the tool does not follow (a supervisor
+        # stop, the admittance lag), relaxes onto the handle instead of building up force.
+        self._x_intent = self._x_intent + dt * v - min(1.0, dt / s.hand_relax_s) * (self._x_intent - pose.p)
         gap = self._x_intent - pose.p
         if np.linalg.norm(gap) > self.MAX_REACH_M:  # the hand cannot run away from a stopped tool
             self._x_intent = pose.p + gap * (self.MAX_REACH_M / np.linalg.norm(gap))

@@ -152,9 +152,12 @@ class AssistSettings:
     pedal_gain: float = 1.0  # foot pedal, 0..1, scales the admittance
     reaction_time_s: float = 0.18
     human_gain_1_s: float = 2.0  # proportional gain of the operator's visual correction
+    hand_relax_s: float = 0.3  # the hand's push relaxes onto a tool that does not follow (time constant)
     human_max_speed_m_s: float = 0.8e-3
     human_insert_speed_m_s: float = 0.3e-3
     perception_noise_px: float = 1.0  # operator's tip-localisation noise in either view
+    perception_bias_px: float = 0.0  # per-operator constant error of where they see the microscope tip
+    settle_s: float = 0.0  # the operator moves on once the tip has looked right for this long
     accept_px: float = 3.0  # operator stops correcting XY below this error
     accept_depth_m: float = 10e-6  # ... and depth below this error
     image_rotation_error_rad: float = 0.15  # operator's mental image-to-robot mapping error

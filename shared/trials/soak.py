@@ -1,0 +1,170 @@
+"""``eyesurg soak``: repeated live trials against the real services, watching for slow failure.
+
+Starts the stack (router + robot, oct, inference, gateway) on loopback, runs trials back to back
+for ``--minutes``, and samples every service once a second: resident memory (from /proc), the
+rates and subscriber drops it reports in its ServiceStatus, and its liveliness.  At the end it
+prints the figures and checks them against stated bounds: memory growth per service after warm-up,
+no subscriber backlog (latest-only slots cannot grow; FIFO command queues must stay empty), and
+no drop of the achieved rates between the first and the last minute.  Exit code 1 if a bound is
+broken.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared import messages as m
+from shared import topics as tp
+
+
+@dataclass
+class Bounds:
+    memory_growth_mb: float = 64.0  # per service, from the end of warm-up to the end
+    rate_drop_fraction: float = 0.25  # achieved rate in the last window vs the first
+    warmup_s: float = 60.0
+
+
+@dataclass
+class Sampler:
+    session: Any
+    pids: dict[str, int]
+    samples: list[dict[str, Any]] = field(default_factory=list)
+    _status: dict[str, m.ServiceStatus] = field(default_factory=dict)
+
+    def start(self) -> None:
+        def on(sample: Any) -> None:
+            try:
+                st = m.decode(sample.payload.to_bytes(), m.ServiceStatus)
+            except m.DecodeError:
+                return
+            self._status[st.service] = st
+
+        self._sub = self.session.declare_subscriber(tp.status_pattern(), on)
+
+    def sample(self, t: float) -> None:
+        row: dict[str, Any] = {"t": t}
+        for name, pid in self.pids.items():
+            row[f"{name}.rss_mb"] = rss_mb(pid)
+            st = self._status.get(name)
+            if st is not None:
+                for k, v in st.pub_hz.items():
+                    row[f"{name}.pub.{k}"] = v
+                row[f"{name}.drops"] = sum(st.drops.values())
+        self.samples.append(row)
+
+    def stop(self) -> None:
+        self._sub.undeclare()
+
+
+def rss_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def evaluate(samples: list[dict[str, Any]], bounds: Bounds) -> tuple[dict[str, Any], list[str]]:
+    """Figures and broken bounds from the samples (pure, for tests)."""
+    if not samples:
+        return {}, ["no samples"]
+    t0 = samples[0]["t"]
+    warm = [s for s in samples if s["t"] - t0 >= bounds.warmup_s] or samples
+    keys = sorted({k for s in samples for k in s if k != "t"})
+    figures: dict[str, Any] = {"duration_s": samples[-1]["t"] - t0, "samples": len(samples)}
+    broken: list[str] = []
+    window = max(1, len(warm) // 5)
+    for k in keys:
+        first = [s[k] for s in warm[:window] if k in s and np.isfinite(s[k])]
+        last = [s[k] for s in warm[-window:] if k in s and np.isfinite(s[k])]
+        if not first or not last:
+            continue
+        a, b = float(np.median(first)), float(np.median(last))
+        figures[k] = {"first": round(a, 2), "last": round(b, 2)}
+        if k.endswith(".rss_mb") and b - a > bounds.memory_growth_mb:
+            broken.append(f"{k}: grew {b - a:.1f} MB (bound {bounds.memory_growth_mb} MB)")
+        if ".pub." in k and a > 1.0 and b < (1.0 - bounds.rate_drop_fraction) * a:
+            broken.append(f"{k}: rate fell from {a:.1f} to {b:.1f} Hz")
+        if k.endswith(".drops") and k.startswith("robot.") and b > a:
+            broken.append(f"{k}: the robot's command queue dropped messages")
+    return figures, broken
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="eyesurg soak", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--out", type=Path, default=Path("results") / "soak")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    if args.minutes <= 0:
+        ap.error("--minutes must be positive")
+    from services.launcher import free_port, spawn, stack_env, stop_all
+    from shared.bus import alive_services, open_session, zenoh_config
+    from shared.runtime.live import LiveRig
+    from shared.trials.harness import TrialProcedure
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    port = free_port()
+    env = stack_env(port, {"EYESURG_LOG_LEVEL": "WARNING", "EYESURG_HTTP_PORT": str(free_port())})
+    router = spawn([sys.executable, "-m", "services.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"], env,
+                   args.out / "logs", "router")
+    time.sleep(0.5)
+    names = ("robot", "oct", "inference", "gateway")
+    procs = {n: spawn([sys.executable, "-m", "services.cli", n], env, args.out / "logs", n) for n in names}
+    session = open_session(zenoh_config("peer", [f"tcp/127.0.0.1:{port}"]))
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and set(alive_services(session)) < set(names):
+            time.sleep(0.5)
+        sampler = Sampler(session, {n: p.pid for n, p in procs.items()})
+        sampler.start()
+        stop = threading.Event()
+        t_start = time.time()
+
+        def sample_loop() -> None:
+            while not stop.wait(1.0):
+                sampler.sample(time.time() - t_start)
+
+        th = threading.Thread(target=sample_loop, daemon=True)
+        th.start()
+        rig = LiveRig(session, "eye1")
+        results = []
+        i = 0
+        while time.time() - t_start < args.minutes * 60:
+            if i > 0:
+                rig.command("new_trial")
+                time.sleep(1.0)
+            rig.reset_samples()
+            out = TrialProcedure(rig, args.seed + i).run()
+            results.append({"trial": i, "success": out.success, "failure": out.failure})
+            print(f"soak trial {i}: {'ok' if out.success else out.failure}", flush=True)
+            i += 1
+            if not out.success:
+                rig.command("abort")
+                rig.command("retract")
+                time.sleep(5.0)
+        stop.set()
+        th.join(3)
+        sampler.stop()
+        figures, broken = evaluate(sampler.samples, Bounds(warmup_s=min(60.0, args.minutes * 15)))
+        report = {"minutes": args.minutes, "trials": results, "figures": figures, "broken_bounds": broken}
+        (args.out / "soak.json").write_text(json.dumps(report, indent=1))
+        print(json.dumps(report, indent=1))
+        return 1 if broken else 0
+    finally:
+        session.close()
+        stop_all(list(procs.values()) + [router])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
