@@ -129,9 +129,10 @@ class SimulatedOperator:
         J0 = self.s.image_scale_px_per_m * np.array([[c, -sn], [sn, c]])
         self.mapping = BroydenJacobian(ServoSettings(servo_gain=1.0, max_step_m=1.0), J0)
         # Pushing-direction error: a rotation of the needle axis about an axis perpendicular to it,
-        # drawn once per operator (2D Gaussian rotation vector, so its size is Rayleigh-distributed
-        # with mode ``axis_error_rad``).
-        self._push_error = self.s.axis_error_rad * self.rng.normal(size=2)
+        # drawn once per operator: direction uniform, size uniform in [0.5, 1.5] x axis_error_rad.
+        phi = self.rng.uniform(0.0, 2.0 * np.pi)
+        size = self.s.axis_error_rad * self.rng.uniform(0.5, 1.5)
+        self._push_error = size * np.array([np.cos(phi), np.sin(phi)])
         # Where the operator believes the glass tip is, relative to where it is: constant per operator.
         self._bias_px = self.s.perception_bias_px * self.rng.normal(size=2)
         self._content_since: float | None = None  # satisfied with the navigation since then

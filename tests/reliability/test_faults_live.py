@@ -1,0 +1,179 @@
+"""Faults injected during a live procedure: real service processes on loopback Zenoh, the twin behind them.
+
+Each test kills or restarts a real process while the needle is moving and checks what the robot
+does, how fast, and that it says why.  Bounds (also in README "Reliability"):
+
+* perception lost (inference or OCT killed) -> robot stopped within ``STOP_BOUND_S`` of the kill:
+  the supervisor's staleness limit (0.5 s) plus one control period plus deceleration;
+* a restarted robot service comes back holding, never resuming a motion by itself;
+* a restarted router: the services reconnect by themselves and data flows again.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.launcher import free_port, stack_env
+from shared import messages as m
+from shared import topics as tp
+from shared.bus import ZenohBus, alive_services, open_session, zenoh_config
+from shared.runtime.live import LiveRig
+
+ROOT = Path(__file__).resolve().parents[2]
+PY = sys.executable
+STOP_BOUND_S = 1.0
+MOVING_M_S = 20e-6
+STILL_M_S = 2e-6
+
+pytestmark = pytest.mark.skipif(not (ROOT / "models" / "microscope.json").is_file(),
+                                reason="trained weights not present (run `eyesurg train`)")
+
+
+class Stack:
+    """Router + services as separate processes, each restartable."""
+
+    def __init__(self, tmp: Path, services: tuple[str, ...] = ("robot", "oct", "inference")) -> None:
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.env = stack_env(self.port, {"EYESURG_LOG_LEVEL": "WARNING",
+                                         "EYESURG_CALIBRATION__PATH": str(tmp / "galvo.json"),
+                                         "EYESURG_HTTP_PORT": str(free_port())})
+        self.logs = tmp / "logs"
+        self.logs.mkdir(exist_ok=True)
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.start("router")
+        time.sleep(0.5)
+        for s in services:
+            self.start(s)
+
+    def start(self, name: str) -> None:
+        args = ["router", "--listen", self.endpoint] if name == "router" else [name]
+        log = open(self.logs / f"{name}.log", "ab")
+        self.procs[name] = subprocess.Popen([PY, "-m", "services.cli", *args], env=self.env, stdout=log,
+                                            stderr=subprocess.STDOUT, cwd=ROOT)
+
+    def kill(self, name: str) -> None:
+        p = self.procs[name]
+        p.send_signal(signal.SIGKILL)
+        p.wait(10)
+
+    def close(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in self.procs.values():
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def _speed(s: m.RobotState) -> float:
+    return float(np.linalg.norm(s.twist[:3]))
+
+
+def _wait(cond, timeout: float, step: float = 0.05) -> bool:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if cond():
+            return True
+        time.sleep(step)
+    return bool(cond())
+
+
+@pytest.fixture()
+def stack(tmp_path):
+    st = Stack(tmp_path)
+    yield st
+    st.close()
+
+
+@pytest.fixture()
+def live(stack):
+    session = open_session(zenoh_config("peer", [stack.endpoint]))
+    assert _wait(lambda: {"robot", "oct", "inference"} <= set(alive_services(session, timeout=0.5)), 90), \
+        (stack.logs / "inference.log").read_text()[-2000:] if (stack.logs / "inference.log").exists() else ""
+    rig = LiveRig(session, "eye1")
+    stops: list[m.SupervisorStop] = []
+    bus = ZenohBus(session, "faults", alive=False)
+    bus.subscribe(tp.SUPERVISOR_STOP, stops.append)
+    yield rig, session, stops
+    rig.close()
+    bus.close()
+    session.close()
+
+
+def _navigating(rig: LiveRig) -> None:
+    assert _wait(lambda: rig.perception() is not None and rig.detection() is not None, 60)
+    rig.command("confirm_entry")
+    assert _wait(lambda: rig.task() is not None and rig.task().state == "wait_microscope_goal", 10)
+    det = rig.detection()
+    goal = np.clip(np.asarray(det.tip_px) + np.array([-60.0, 40.0]), 80, [560, 400])
+    reply = rig.goal("microscope", goal)
+    assert reply.accepted, reply.message
+    rig.command("start")
+    assert _wait(lambda: rig.task().state == "navigate" and rig.robot_state() is not None
+                 and _speed(rig.robot_state()) > MOVING_M_S, 30), rig.task()
+
+
+def _time_to_still(rig: LiveRig, t0: float, timeout: float = 5.0) -> float:
+    assert _wait(lambda: rig.robot_state() is not None and rig.samples()[-1][0] > t0 + 0.05
+                 and _speed(rig.robot_state()) < STILL_M_S, timeout)
+    for t, _st, s in rig.samples():
+        if t > t0 and _speed(s) < STILL_M_S:
+            return t - t0
+    return float("inf")
+
+
+@pytest.mark.parametrize("victim, code", [("inference", "STALE_"), ("oct", "STALE_")])
+def test_perception_loss_stops_the_robot_and_waits_for_the_operator(stack, live, victim, code):
+    rig, session, stops = live
+    _navigating(rig)
+    t_kill = time.time()
+    stack.kill(victim)
+    dt = _time_to_still(rig, t_kill)
+    assert dt <= STOP_BOUND_S, f"robot still moving {dt:.2f} s after {victim} died"
+    assert _wait(lambda: rig.task().state == "paused", 3.0), rig.task()
+    assert any(s.code.startswith(code) for s in stops), [s.code for s in stops]
+    rig.command("resume")  # refused while perception is gone
+    time.sleep(1.0)
+    assert rig.task().state == "paused" and _speed(rig.robot_state()) < STILL_M_S
+    stack.start(victim)
+    assert _wait(lambda: victim in alive_services(session, timeout=0.5), 90)
+    time.sleep(3.0)
+    assert rig.task().state == "paused", "must not resume by itself"
+    rig.command("resume")
+    assert _wait(lambda: rig.task().state == "navigate", 10), rig.task()
+    print(f"{victim} killed: robot still after {dt * 1e3:.0f} ms")
+
+
+def test_restarted_robot_service_comes_back_holding(stack, live):
+    rig, session, _ = live
+    _navigating(rig)
+    stack.kill("robot")
+    stack.start("robot")
+    assert _wait(lambda: "robot" in alive_services(session, timeout=0.5), 60)
+    time.sleep(2.0)
+    s = rig.robot_state()
+    assert s is not None and _speed(s) < STILL_M_S
+    assert rig.task().state in ("wait_entry", "estopped"), rig.task()
+
+
+def test_router_restart_sessions_reconnect(stack, live):
+    rig, session, _ = live
+    assert _wait(lambda: rig.robot_state() is not None, 20)
+    stack.kill("router")
+    time.sleep(1.0)
+    stack.start("router")
+    n0 = len(rig.samples())
+    assert _wait(lambda: len(rig.samples()) > n0 + 50, 30), "robot state did not flow again"
+    assert _wait(lambda: {"robot", "oct", "inference"} <= set(alive_services(session, timeout=0.5)), 30)
+    for name in ("robot", "oct", "inference"):
+        assert stack.procs[name].poll() is None, f"{name} had to restart"
