@@ -39,6 +39,7 @@ class LockstepConfig:
     models_dir: str | None = None
     engine: Any = None  # a PerceptionEngine to reuse across trials (loading weights once)
     auto_start: bool = False
+    mode: str = "autonomous"  # or "robot-assisted": the simulated surgeon drives the robot
 
 
 def default_engine(models_dir: str | None = None) -> Any:
@@ -86,7 +87,12 @@ class LockstepRig:
         rs = RobotSettings()
         rs = replace(rs, workflow=replace(rs.workflow, auto_start=cfg.auto_start),
                      mpc=replace(rs.mpc, rate_hz=cfg.control_hz))
-        self.robot = RobotNode(bus("robot"), self.robot_driver, rs, publish_truth=False)
+        if cfg.mode == "robot-assisted":
+            from services.robot.assisted_node import AssistedNode
+
+            self.robot = AssistedNode(bus("robot"), self.robot_driver, rs, publish_truth=False)
+        else:
+            self.robot = RobotNode(bus("robot"), self.robot_driver, rs, publish_truth=False)
 
         # The operator's / evaluator's view of the bus, like the gateway's.
         self.obs = bus("trials")

@@ -16,7 +16,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from shared.trials.harness import OperatorConfig, TrialProcedure
+from shared.trials.harness import ASSISTED, AUTONOMOUS, OperatorConfig, TrialProcedure
 from shared.trials.report import TrialResult, figures, markdown_report, write_records
 
 PAPER_EYES = ("eye1", "eye2", "eye3")
@@ -60,19 +60,15 @@ def eye_names(m: int) -> list[str]:
 def run_lockstep_trial(eye: str, seed: int, mode: str, engine: Any, cal_dir: str, bscan_hz: float | None) -> TrialResult:
     from shared.runtime.lockstep import LockstepConfig, LockstepRig
 
-    cfg = LockstepConfig(eye=eye, seed=seed, engine=engine, calibration_dir=cal_dir)
+    cfg = LockstepConfig(eye=eye, seed=seed, engine=engine, calibration_dir=cal_dir, mode=mode)
     if bscan_hz is not None:
         cfg.infer_bscan_hz = min(cfg.infer_bscan_hz, bscan_hz)
         cfg.bscan_hz = min(cfg.bscan_hz, bscan_hz)
     t0 = time.perf_counter()
     rig = LockstepRig(cfg)
     try:
-        if mode == "robot-assisted":
-            from shared.trials.assisted import AssistedProcedure
-
-            out = AssistedProcedure(rig, seed).run()
-        else:
-            out = TrialProcedure(rig, seed, OperatorConfig()).run()
+        states = ASSISTED if mode == "robot-assisted" else AUTONOMOUS
+        out = TrialProcedure(rig, seed, OperatorConfig(), states).run()
     finally:
         rig.close()
     return TrialResult(f"{mode[:4]}-{eye}-{seed}", eye, mode, seed, out.success, out.failure, out.interventions,

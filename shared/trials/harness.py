@@ -125,8 +125,25 @@ def choose_bscan_goal(rng: np.random.Generator, tip: np.ndarray, base: np.ndarra
     return None
 
 
+@dataclass(frozen=True)
+class ModeStates:
+    """Workflow state names that the operator script waits for, per mode."""
+
+    navigate: str = "navigate"
+    nav_done: tuple[str, ...] = ("wait_bscan_goal",)
+    insert: str = "insert"
+    insert_done: tuple[str, ...] = ("inject", "done")
+    needs_start: bool = True  # the operator presses start after each goal
+
+
+AUTONOMOUS = ModeStates()
+ASSISTED = ModeStates("assist_navigate", ("wait_bscan_goal",), "assist_insert", ("assist_hold", "done"), False)
+
+
 class TrialProcedure:
-    def __init__(self, rig: TrialRig, seed: int, cfg: OperatorConfig | None = None) -> None:
+    def __init__(self, rig: TrialRig, seed: int, cfg: OperatorConfig | None = None,
+                 states: ModeStates = AUTONOMOUS) -> None:
+        self.states = states
         self.rig = rig
         self.rng = np.random.default_rng(seed)
         self.cfg = cfg or OperatorConfig()
@@ -179,21 +196,23 @@ class TrialProcedure:
             else:
                 raise TrialFailed(f"microscope goal refused: {reply.message}")
             goals["microscope_px"] = [float(g[0]), float(g[1])]
-            self.rig.command("start")
-            self._run_phase(("wait_bscan_goal",), self.cfg.nav_timeout_s)
+            if self.states.needs_start:
+                self.rig.command("start")
+            self._run_phase(self.states.nav_done, self.cfg.nav_timeout_s)
             self.rig.advance(0.3)  # let the latest B-scan come through
             metrics.update(self._navigation_metrics(g))
             self.rig.advance(self.cfg.think_s)
             bgoal = self._click_bscan_goal()
             goals["bscan_px"] = [float(bgoal[0]), float(bgoal[1])]
-            self.rig.command("start")
+            if self.states.needs_start:
+                self.rig.command("start")
             insert_t0 = self.rig.now()
-            self._run_phase(("inject", "done"), self.cfg.insert_timeout_s)
+            self._run_phase(self.states.insert_done, self.cfg.insert_timeout_s)
             metrics.update(self._insertion_metrics(bgoal, insert_t0, traj))
             t = self.rig.task()
             if t is not None:
-                metrics["navigation_s"] = float(t.durations_s.get("navigate", math.nan))
-                metrics["insertion_s"] = float(t.durations_s.get("insert", math.nan))
+                metrics["navigation_s"] = float(t.durations_s.get(self.states.navigate, math.nan))
+                metrics["insertion_s"] = float(t.durations_s.get(self.states.insert, math.nan))
                 metrics["total_s"] = metrics["navigation_s"] + metrics["insertion_s"]
             self.rig.command("retract")
             self._run_phase(("done",), self.cfg.retract_timeout_s)
@@ -241,7 +260,7 @@ class TrialProcedure:
 
     def _insertion_metrics(self, goal: np.ndarray, insert_t0: float, traj: dict) -> dict[str, float]:
         out: dict[str, float] = {}
-        samples = [(t, st, s) for t, st, s in self.rig.samples() if t >= insert_t0 and st == "insert"]
+        samples = [(t, st, s) for t, st, s in self.rig.samples() if t >= insert_t0 and st == self.states.insert]
         if len(samples) >= 2:
             tips = np.array([s.tip_m for _, _, s in samples])
             d0 = samples[0][2].needle_dir
