@@ -101,7 +101,7 @@ def robot_state_message(kin: Kinematics, robot: lt.RobotState, operating_state: 
 class RobotNode:
     def __init__(self, bus: BaseBus, driver: RobotDriver, settings: RobotSettings | None = None,
                  kinematics: Kinematics | None = None, *, publish_truth: bool = True,
-                 task_period_s: float = 0.1) -> None:
+                 task_period_s: float = 0.1, entry_offset_m: float = 0.010) -> None:
         self.bus = bus
         self.driver = driver
         self.settings = settings or RobotSettings()
@@ -120,6 +120,9 @@ class RobotNode:
         self.volume_pub = bus.publisher(tp.VOLUME_REQUEST)
         self.truth_pub = bus.publisher(tp.SIM_TRUTH) if publish_truth and hasattr(driver, "truth_now") else None
         self.task_period_s = task_period_s
+        # Where the sclera entry point lies on the shaft, behind the tip, when the operator confirms
+        # entry (the twin's rig puts it 10 mm back; a lab sets its own procedure's value).
+        self.entry_offset_m = entry_offset_m
         self._pending: list[lt.OperatorCommand] = []
         self._last_task_t = -math.inf
         self._last_stop: lt.Stop | None = None
@@ -138,7 +141,8 @@ class RobotNode:
             log.warning("unknown operator action %r ignored", msg.action)
             self._publish_task(force=True, message=f"unknown command {msg.action!r} ignored")
             return
-        cmd = lt.OperatorCommand(kind, self.bus.clock.now(), note=msg.note)
+        cmd = lt.OperatorCommand(kind, self.bus.clock.now(), note=msg.note,
+                                 shaft_offset_m=self.entry_offset_m if kind is lt.CommandKind.CONFIRM_ENTRY else 0.0)
         with self.lock:
             reply = self.loop.handle(cmd)
         self._publish_task(force=True, message=reply.message)
@@ -164,8 +168,9 @@ class RobotNode:
     def command(self, action: str, note: str = "") -> lt.CommandReply:
         """Apply an operator action directly (lockstep harness, tests)."""
         kind = _ACTIONS[action]
+        off = self.entry_offset_m if kind is lt.CommandKind.CONFIRM_ENTRY else 0.0
         with self.lock:
-            return self.loop.handle(lt.OperatorCommand(kind, self.bus.clock.now(), note=note))
+            return self.loop.handle(lt.OperatorCommand(kind, self.bus.clock.now(), note=note, shaft_offset_m=off))
 
     # ---- the control cycle -------------------------------------------------------------------
 

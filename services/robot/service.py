@@ -31,6 +31,7 @@ class RobotServiceSettings(ServiceSettings):
     control_rate_hz: float = Field(50.0, gt=1.0, le=1000.0)
     start_latched: bool = False  # come up with the e-stop engaged (lab default: true)
     auto_start: bool = False  # begin a phase as soon as its goal is accepted
+    entry_offset_m: float = Field(0.010, ge=0.0, lt=0.05)  # sclera entry point behind the tip at confirmation
 
 
 class RobotService:
@@ -44,7 +45,7 @@ class RobotService:
         logic = replace(logic, workflow=replace(logic.workflow, auto_start=settings.auto_start),
                         mpc=replace(logic.mpc, rate_hz=settings.control_rate_hz,
                                     solve_time_limit_s=0.8 / settings.control_rate_hz))
-        self.node = RobotNode(bus, self.driver, logic)
+        self.node = RobotNode(bus, self.driver, logic, entry_offset_m=settings.entry_offset_m)
         self.period = 1.0 / settings.control_rate_hz
         if settings.start_latched:
             self.node.loop.handle(OperatorCommand(CommandKind.ESTOP, bus.clock.now(),

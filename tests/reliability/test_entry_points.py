@@ -17,7 +17,6 @@ import os
 import subprocess
 import sys
 import time
-import typing
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +27,7 @@ from pydantic import BaseModel
 
 from services.gateway.settings import GatewaySettings
 from services.inference.service import InferenceSettings
-from services.oct.calibration import GalvoCalibration, calibrate, load_and_assess
+from services.oct.calibration import calibrate, load_and_assess
 from services.oct.settings import OctSettings
 from services.robot.service import RobotServiceSettings
 from shared.settings import ServiceSettings, SettingsError, load_settings
@@ -186,8 +185,8 @@ def test_bad_calibration_files_are_not_usable(tmp_path, case):
         "created_text": _with(d, created_unix="yesterday"), "future": _with(d, created_unix=time.time() + 86400),
     }[case]
     a = _assess_text(p, text)
-    assert a.status in ("invalid", "stale") and a.calibration is None or a.status == "invalid", a
-    assert a.message
+    assert a.status in ("invalid", "stale"), a
+    assert a.message and not a.usable
 
 
 @pytest.mark.xfail(strict=True, reason="BUG services/oct/calibration.py load_and_assess: a calibration file that "

@@ -338,10 +338,11 @@ def test_handled_bad_detections_never_move_the_robot(data):
 
 
 @pytest.mark.xfail(strict=True, reason=BUG_OUT_OF_IMAGE)
-@settings(max_examples=4, deadline=None, suppress_health_check=_HC, phases=[Phase.generate])
+@settings(max_examples=4, deadline=None, suppress_health_check=_HC, phases=[Phase.generate], derandomize=True)
 @given(data=st.data())
 def test_out_of_image_detections_never_move_the_robot(data):
     rec = _run_detections(data, out_of_image_detection() | bad_size_detection())
+    assert not (rec.states & {s.value for s in MOTION_STATES}), rec
     assert rec.max_qd == 0.0, rec
 
 
@@ -368,7 +369,7 @@ def test_handled_bad_bscans_never_lower_the_tip(data):
 
 
 @pytest.mark.xfail(strict=True, reason=BUG_DEPTHS)
-@settings(max_examples=6, deadline=None, suppress_health_check=_HC, phases=[Phase.explicit, Phase.generate])
+@settings(max_examples=6, deadline=None, suppress_health_check=_HC, phases=[Phase.generate], derandomize=True)
 @given(data=st.data())
 def test_impossible_bscans_never_lower_the_tip(data):
     rec = _run_bscans(data, impossible_depth_bscan())

@@ -29,6 +29,7 @@ from shared import topics as tp
 from shared.bus import LocalBus, LocalHub
 from shared.clock import SimClock
 from shared.devices import make_robot
+from shared.trials import metrics as mt
 from shared.twin.config import load_twin_config
 from shared.twin.rig import Rig
 from shared.twin.truth import bscan_label, microscope_label
@@ -41,10 +42,12 @@ CONTROL_DT = 0.02
 class TwinStandIn:
     """Twin + robot node + a truth-based perception stand-in, advanced in lockstep on a SimClock."""
 
-    def __init__(self, eye: str = "eye1", seed: int = 0, eye_motion: bool = False, det_noise_px: float = 0.3,
+    def __init__(self, eye: str = "eye1", seed: int = 0, eye_motion: bool | str = False, det_noise_px: float = 0.3,
                  row_noise_px: float = 0.7, latency_s: float = 0.04, det_period_s: float = 1 / 15,
                  bscan_period_s: float = 1 / 15, settings: RobotSettings | None = None, assisted: bool = False) -> None:
-        overrides = {} if eye_motion else {"eye_motion": {"breathing_amp_m": 0.0, "drift_amp_m": 0.0}}
+        # eye_motion: True (the rig's breathing and drift), "drift" (no breathing) or False (still)
+        overrides = {"eye_motion": {"breathing_amp_m": 0.0, "drift_amp_m": 0.0}} if not eye_motion else \
+            {"eye_motion": {"breathing_amp_m": 0.0}} if eye_motion == "drift" else {}
         self.clock = SimClock(0.0)
         self.rig = Rig(load_twin_config(**overrides), eye=eye)
         self.robot = make_robot("sim", clock=self.clock, seed=seed, eye=eye, rig=self.rig)
@@ -184,3 +187,149 @@ class TwinStandIn:
 
     def true_height_above_ilm_m(self) -> float:
         return -float(self.robot.truth_now().depth_below_ilm)
+
+
+# ---- trials ------------------------------------------------------------------------------------
+
+
+def autonomous_trial(s: TwinStandIn, goal_offset_px: tuple[float, float], above_rpe_m: float = 25e-6) -> dict:
+    """Entry, microscope goal, navigation, B-scan goal, insertion, retraction; what the truth says."""
+    out: dict = {}
+    s.run_for(0.3)
+    out["entry"] = s.node.command("confirm_entry")
+    s.run_for(0.2)
+    goal = s.true_tip_px() + np.asarray(goal_offset_px, float)
+    out["goal_reply"] = s.ui.query(tp.GOAL, m.Goal(view="microscope", px=goal), m.GoalReply)
+    out["start"] = s.node.command("start")
+    out["navigated"] = s.run_until(("wait_bscan_goal",), 60.0)
+    out["nav_t"] = s.clock.now()
+    out["nav_err_px"] = float(np.linalg.norm(s.true_tip_px() - goal))
+    out["hover_m"] = s.true_height_above_ilm_m()
+    s.run_for(0.2)
+    out["state_after_nav"] = s.state
+    bgoal = s.bscan_goal_on_axis(above_rpe_m)
+    out["bscan_goal"] = bgoal
+    if bgoal is None:
+        return out
+    goal_m = s.bscan_point_m(bgoal)
+    out["bscan_goal_reply"] = s.ui.query(tp.GOAL, m.Goal(view="bscan", px=bgoal), m.GoalReply)
+    s.node.command("start")
+    out["inserted"] = s.run_until(("inject",), 30.0)
+    s.run_for(0.3)
+    truth = s.robot.truth_now()
+    out["insert_err_m"] = float(np.linalg.norm(np.asarray(truth.tip) - goal_m))
+    out["punctured"] = truth.punctured
+    out["depth_in_tissue_m"] = truth.depth_in_tissue
+    out["retract"] = s.node.command("retract")
+    out["retracted"] = s.run_until(("done",), 30.0)
+    out["final_height_m"] = s.true_height_above_ilm_m()
+    out["below_rpe"] = s.below_rpe
+    out["rcm_max_m"] = s.rcm_max_m
+    out["stops"] = list(s.stops)
+    return out
+
+
+def assisted_trial(s: TwinStandIn, rng: np.random.Generator) -> dict:
+    """The robot-assisted baseline: the simulated operator navigates and inserts by hand."""
+    out: dict = {}
+    s.run_for(0.3)
+    out["entry"] = s.node.command("confirm_entry")
+    s.run_for(0.3)
+    tip = s.true_tip_px()
+    while True:  # as the trials harness chooses goals: 40-110 px from the tip, away from the border
+        r, a = rng.uniform(40.0, 110.0), rng.uniform(0.0, 2 * np.pi)
+        goal = tip + r * np.array([math.cos(a), math.sin(a)])
+        if 70 <= goal[0] <= 570 and 70 <= goal[1] <= 410:
+            break
+    out["goal_reply"] = s.node.set_microscope_goal(goal)
+    out["navigated"] = s.run_until(("wait_bscan_goal",), 60.0)
+    s.run_for(0.3)
+    out["nav_um"] = float(np.linalg.norm(s.true_tip_px() - goal)) * 13.6
+    bgoal = s.bscan_goal_on_axis(rng.uniform(15e-6, 35e-6))
+    out["bscan_goal_reply"] = s.node.set_bscan_goal(*bgoal)
+    n0 = len(s.samples)
+    out["inserted"] = s.run_until(("assist_hold",), 30.0)
+    ins = [(p, d) for _, st, p, d in s.samples[n0:] if st == "assist_insert"]
+    tips, d0 = np.array([p for p, _ in ins]), ins[0][1]
+    out["ade_um"], out["fde_um"] = mt.ade_fde_um(tips, tips[0], d0, max(float((tips[-1] - tips[0]) @ d0), 0.0))
+    s.run_for(0.5)
+    out["retract"] = s.node.command("retract")
+    out["retracted"] = s.run_until(("done",), 30.0)
+    out["below_rpe"] = s.below_rpe
+    out["rcm_max_m"] = s.rcm_max_m
+    out["stops"] = set(s.stops)
+    return out
+
+
+# ---- autonomous ----------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def trial():
+    """One autonomous trial on eye1, the eye held still (the geometry check)."""
+    return autonomous_trial(TwinStandIn(eye="eye1", seed=0), (60.0, -70.0))
+
+
+def _check_navigation(r: dict) -> None:
+    assert r["entry"].accepted and r["goal_reply"].accepted and r["start"].accepted
+    assert r["navigated"] and r["state_after_nav"] == "wait_bscan_goal"
+    assert r["nav_err_px"] < 2.0  # the true projection of the tip, against the clicked goal
+    assert abs(r["hover_m"] - 30e-6) < 8e-6  # above the true (undeformed) ILM
+
+
+def _check_insertion(r: dict) -> None:
+    assert r["bscan_goal_reply"].accepted, r["bscan_goal_reply"].message
+    assert r["inserted"]
+    assert r["insert_err_m"] < 30e-6  # true tip vs the clicked subretinal point
+    assert r["punctured"] and r["depth_in_tissue_m"] > 0.0
+    assert not r["below_rpe"]
+    assert r["retract"].accepted and r["retracted"]
+    assert r["final_height_m"] > 100e-6  # out of the retina again
+    assert r["rcm_max_m"] < 10e-6
+    assert r["stops"] == []  # the controller never needed the supervisor
+
+
+def test_twin_navigation_reaches_the_clicked_goal_30um_above_the_ilm(trial):
+    _check_navigation(trial)
+
+
+def test_twin_insertion_reaches_the_subretinal_goal_without_passing_the_rpe(trial):
+    _check_insertion(trial)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("eye,seed,offset", [("eye2", 1, (-90.0, 40.0)), ("eye3", 2, (30.0, 100.0)),
+                                             ("eye1", 3, (-60.0, -80.0))])
+def test_twin_trials_with_eye_drift(eye, seed, offset):
+    """Other eyes and goal directions, the eye drifting laterally (no breathing: see the report)."""
+    r = autonomous_trial(TwinStandIn(eye=eye, seed=seed, eye_motion="drift"), offset)
+    _check_navigation(r)
+    _check_insertion(r)
+
+
+# ---- robot-assisted baseline ---------------------------------------------------------------------
+
+
+def test_twin_assisted_trial_completes_through_the_supervisor():
+    s = TwinStandIn(eye="eye1", seed=0, eye_motion=True, assisted=True)
+    r = assisted_trial(s, np.random.default_rng(100))
+    assert r["entry"].accepted and r["goal_reply"].accepted and r["bscan_goal_reply"].accepted
+    assert r["navigated"] and r["inserted"] and r["retracted"]
+    assert 1.0 < r["nav_um"] / 13.6 < 15.0  # less precise than the autonomous servo, not lost
+    assert not r["below_rpe"]
+    assert r["rcm_max_m"] < 10e-6  # the cooperative controller's virtual RCM
+    assert r["stops"] <= {"DEPTH_ILM", "DEPTH_RPE", "DEPTH_GOAL"}  # the supervisor held the hand back
+
+
+@pytest.mark.slow
+def test_twin_assisted_baseline_is_plausible_against_the_paper():
+    """Paper: robot-assisted 2D navigation error 59 ± 19 µm; insertion ADE / FDE in the hundreds."""
+    rs = [assisted_trial(TwinStandIn(eye=("eye1", "eye2", "eye3")[k % 3], seed=k, eye_motion=True, assisted=True,
+                                     settings=replace(RobotSettings(), assist=replace(RobotSettings().assist, seed=k))),
+                         np.random.default_rng(100 + k)) for k in range(12)]
+    assert all(r["navigated"] and r["inserted"] and r["retracted"] for r in rs)
+    assert not any(r["below_rpe"] for r in rs)
+    nav = np.array([r["nav_um"] for r in rs])
+    assert 40.0 < nav.mean() < 80.0 and 10.0 < nav.std() < 40.0
+    assert np.mean([r["fde_um"] for r in rs]) > 100.0
+    assert np.mean([r["ade_um"] for r in rs]) > 60.0

@@ -135,7 +135,6 @@ class SimulatedOperator:
         self._push_error = size * np.array([np.cos(phi), np.sin(phi)])
         # Where the operator believes the glass tip is, relative to where it is: constant per operator.
         self._bias_px = self.s.perception_bias_px * self.rng.normal(size=2)
-        self._content_since: float | None = None  # satisfied with the navigation since then
         self._seen: deque[_Seen] = deque()
         self._last_det: MicroscopeDetection | None = None
         self._last_bscan: BScanPerception | None = None
@@ -221,12 +220,7 @@ class SimulatedOperator:
                     v[2] = -s.human_gain_1_s * remaining
                 else:
                     depth_ok = True
-            if not (xy_ok and depth_ok):
-                self._content_since = None
-            elif self._content_since is None:
-                self._content_since = seen.t
-            if self.phase is OperatorPhase.NAVIGATE and self._content_since is not None \
-                    and seen.t - self._content_since >= s.settle_s:  # it stays there: on to the B-scan goal
+            if self.phase is OperatorPhase.NAVIGATE and xy_ok and depth_ok:  # satisfied: on to the B-scan goal
                 if self.goal_row is not None:
                     self._start_insert()
                 else:
@@ -245,11 +239,14 @@ class SimulatedOperator:
             vmax = s.human_insert_speed_m_s
             if self._insert_start is None:
                 self._insert_start = pose.p.copy()
-            remaining = None  # how much deeper the operator wants the tip
+            # How much deeper the operator wants the tip: to the clicked row, and no closer to the
+            # RPE than the goal was (the tissue moves); whichever comes first.
+            wants = []
+            if seen.tip_row is not None and seen.depth_spacing is not None:
+                wants.append((self.goal_row - seen.tip_row) * seen.depth_spacing)
             if self.goal_above_rpe_m is not None and seen.to_rpe is not None:
-                remaining = seen.to_rpe - self.goal_above_rpe_m
-            elif seen.tip_row is not None and seen.depth_spacing is not None:
-                remaining = (self.goal_row - seen.tip_row) * seen.depth_spacing
+                wants.append(seen.to_rpe - self.goal_above_rpe_m)
+            remaining = min(wants) if wants else None
             if remaining is not None:
                 if abs(remaining) > s.accept_depth_m:  # push in, or pull back when too deep
                     along = s.human_gain_1_s * remaining / max(abs(float(pose.d[2])), 0.2)

@@ -141,7 +141,21 @@ class SupervisorSettings:
 
 @dataclass(frozen=True)
 class AssistSettings:
-    """The robot-assisted (cooperative, steady-hand) baseline with a simulated operator."""
+    """The robot-assisted (cooperative, steady-hand) baseline with a simulated operator.
+
+    The human-model values are tuned on the twin (eye motion on, 15 trials over eye1-3,
+    truth-based perception stand-in: ``tests/robot/test_robot_twin.py``) so the baseline lands
+    where the paper's robot-assisted trials did: 2D navigation error 59 ± 24 µm (paper 59 ± 19),
+    insertion ADE / FDE 90 ± 26 / 141 ± 51 µm with the harness's metric ("hundreds of µm").  What
+    each value stands for: a visuomotor reaction time of 0.2 s; a hand-eye rotation error of
+    0.15 rad in the operator's prior image-to-hand mapping (refined from what they see); a
+    constant misjudgement of where the glass tip is (2 px per axis) on top of 1 px of
+    localisation noise, and contentment within 3 px; a reduced foot-pedal gain (0.6) for the fine
+    work, which scales the freehand tremor reaching the tool (~9 µm at the tip); and a pushing-
+    direction error of 0.25-0.75 rad during insertion: the needle's elevation cannot be seen in
+    the top-down view and the B-scan shows it through 2:1 anisotropic pixels (a 50° needle looks
+    68° steep), so the push deviates from the axis while the depth is controlled on the B-scan.
+    """
 
     tremor_amplitude_m: float = 180e-6  # freehand physiological tremor amplitude (paper's ~180 µm)
     tremor_freqs_hz: tuple[float, ...] = (8.0, 9.7, 11.3)
@@ -149,20 +163,19 @@ class AssistSettings:
     drift_freqs_hz: tuple[float, ...] = (0.31, 0.57, 0.83)
     contact_stiffness_n_m: float = 250.0  # hand-handle coupling
     admittance_m_s_n: float = 0.02  # robot velocity per handle force at full pedal
-    pedal_gain: float = 1.0  # foot pedal, 0..1, scales the admittance
-    reaction_time_s: float = 0.18
+    pedal_gain: float = 0.6  # foot pedal, 0..1, scales the admittance (reduced for fine work)
+    reaction_time_s: float = 0.2  # visuomotor delay: the operator acts on what they saw this long ago
     human_gain_1_s: float = 2.0  # proportional gain of the operator's visual correction
     hand_relax_s: float = 0.3  # the hand's push relaxes onto a tool that does not follow (time constant)
     human_max_speed_m_s: float = 0.8e-3
     human_insert_speed_m_s: float = 0.3e-3
-    perception_noise_px: float = 1.0  # operator's tip-localisation noise in either view
-    perception_bias_px: float = 0.0  # per-operator constant error of where they see the microscope tip
-    settle_s: float = 0.0  # the operator moves on once the tip has looked right for this long
+    perception_noise_px: float = 1.0  # operator's tip-localisation noise in either view, per look
+    perception_bias_px: float = 2.0  # per-operator constant error of where they see the microscope tip
     accept_px: float = 3.0  # operator stops correcting XY below this error
     accept_depth_m: float = 10e-6  # ... and depth below this error
     image_rotation_error_rad: float = 0.15  # operator's mental image-to-robot mapping error
     image_scale_px_per_m: float = 1.0 / 13.6e-6  # operator's belief of the microscope scale
-    axis_error_rad: float = 0.03  # operator's pushing direction error during insertion
+    axis_error_rad: float = 0.5  # operator's pushing-direction error during insertion (size 0.5-1.5 x)
     rcm_gain_1_s: float = 5.0  # virtual RCM correction of the cooperative controller
     seed: int = 0
 
