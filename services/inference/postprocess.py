@@ -16,6 +16,7 @@ full-resolution pixels.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -114,11 +115,35 @@ def _column_peaks(p: np.ndarray, window: int, threshold: float) -> tuple[np.ndar
     return np.where(valid, refined, np.nan), valid
 
 
-def extract_layers(logits: np.ndarray, window: int = 6, threshold: float = 0.5) -> LayerRows:
-    """ILM and RPE rows per column from (3, H, W) segmentation logits (classes: background, ILM, RPE)."""
+def reject_outliers(row: np.ndarray, valid: np.ndarray, half_window: int = 12, max_dev: float = 4.0
+                    ) -> np.ndarray:
+    """Validity after dropping columns whose row departs by more than ``max_dev`` from the running median of
+    the valid rows within ``half_window`` columns (layers are continuous across A-lines; isolated jumps are
+    the needle or its shadow taken for a layer)."""
+    w = row.shape[0]
+    r = np.where(valid, row, np.nan)
+    padded = np.pad(r, half_window, constant_values=np.nan)
+    win = np.lib.stride_tricks.sliding_window_view(padded, 2 * half_window + 1)
+    counts = np.isfinite(win).sum(axis=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN windows
+        med = np.nanmedian(win, axis=1)
+    ok = valid & (counts >= half_window // 2) & (np.abs(r - med) <= max_dev)
+    return ok[:w]
+
+
+def extract_layers(logits: np.ndarray, window: int = 6, threshold: float = 0.5, clean: bool = True) -> LayerRows:
+    """ILM and RPE rows per column from (3, H, W) segmentation logits (classes: background, ILM, RPE).
+
+    With ``clean``, columns that break the layer's continuity (``reject_outliers``) are marked invalid.
+    """
     p = _class_probs(logits)
     ilm, ilm_v = _column_peaks(p[1], window, threshold)
     rpe, rpe_v = _column_peaks(p[2], window, threshold)
+    if clean:
+        ilm_v = reject_outliers(ilm, ilm_v)
+        rpe_v = reject_outliers(rpe, rpe_v)
+        ilm, rpe = np.where(ilm_v, ilm, np.nan), np.where(rpe_v, rpe, np.nan)
     return LayerRows(ilm_row=ilm, rpe_row=rpe, ilm_valid=ilm_v, rpe_valid=rpe_v)
 
 

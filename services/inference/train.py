@@ -145,10 +145,11 @@ def evaluate(net: str, model: torch.nn.Module, ds: Dataset, device: str, channel
              amp_dtype: torch.dtype | None, batch_size: int = 8) -> dict[str, float]:
     """Held-out metrics in full-resolution pixels, decoded exactly as the engine decodes them."""
     model.eval()
-    tip_err, base_err, tip_depth_err, conf_tip, vis = [], [], [], [], []
+    tip_err, base_err, tip_depth_err, conf_tip, conf_min, vis = [], [], [], [], [], []
     ilm_err, rpe_err = [], []
     ilm_err_lit, rpe_err_lit = [], []  # A-lines not under the needle's shadow
-    layer_counts = {"gt_cols": 0, "missed": 0, "false_valid": 0, "outlier": 0, "pred_cols": 0}
+    layer_counts = {"gt_cols": 0, "missed": 0, "false_valid": 0, "outlier": 0, "pred_cols": 0,
+                    "lit_cols": 0, "lit_missed": 0, "shadow_cols": 0, "shadow_valid": 0}
     s = ds.scale
     with torch.inference_mode():
         for i0 in range(0, len(ds), batch_size):
@@ -165,6 +166,7 @@ def evaluate(net: str, model: torch.nn.Module, ds: Dataset, device: str, channel
                     base_err.append(float(np.linalg.norm(pred[1] - gt_b)))
                     tip_depth_err.append(float(abs(pred[0, 1] - gt_t[1])))
                     conf_tip.append(float(kp.confidence[0]))
+                    conf_min.append(float(kp.confidence.min()))
                     vis.append(bool(ds.visible[k]))
                 if net in ("layers", "fused"):
                     rows = extract_layers(y[j, -3:])
@@ -188,10 +190,14 @@ def evaluate(net: str, model: torch.nn.Module, ds: Dataset, device: str, channel
                         layer_counts["missed"] += int((g_ok & ~pv).sum())
                         layer_counts["false_valid"] += int((~g_ok & pv).sum())
                         layer_counts["outlier"] += int((e > FAIL_PX).sum())
+                        layer_counts["lit_cols"] += int((g_ok & lit).sum())
+                        layer_counts["lit_missed"] += int((g_ok & lit & ~pv).sum())
+                        layer_counts["shadow_cols"] += int((g_ok & ~lit).sum())
+                        layer_counts["shadow_valid"] += int((g_ok & ~lit & pv).sum())
     m: dict[str, float] = {}
     if tip_err:
         te, be, de = np.array(tip_err), np.array(base_err), np.array(tip_depth_err)
-        c, v = np.array(conf_tip), np.array(vis)
+        c, cm, v = np.array(conf_tip), np.array(conf_min), np.array(vis)
         tv, bv, dv, cv = te[v], be[v], de[v], c[v]
         failed = tv > FAIL_PX
         m.update({
@@ -204,6 +210,9 @@ def evaluate(net: str, model: torch.nn.Module, ds: Dataset, device: str, channel
             "tip_unflagged_fail_rate": float((failed & (cv >= CONF_THRESHOLD)).mean()) if failed.size else float("nan"),
             "good_rejected_rate": float(((~failed) & (cv < CONF_THRESHOLD)).mean()) if failed.size else float("nan"),
             "not_visible_false_alarm": float((c[~v] >= CONF_THRESHOLD).mean()) if (~v).any() else float("nan"),
+            # the same with the engine's overall confidence, min(tip, base)
+            "tip_fail_flagged_min_conf": float((cm[v][failed] < CONF_THRESHOLD).mean()) if failed.any() else float("nan"),
+            "good_rejected_rate_min_conf": float(((~failed) & (cm[v] < CONF_THRESHOLD)).mean()) if failed.size else float("nan"),
         })
     if ilm_err or rpe_err or layer_counts["gt_cols"]:
         ie, re_ = np.array(ilm_err), np.array(rpe_err)
@@ -218,6 +227,8 @@ def evaluate(net: str, model: torch.nn.Module, ds: Dataset, device: str, channel
             "layer_missed_rate": layer_counts["missed"] / g,
             "layer_outlier_rate": layer_counts["outlier"] / max(layer_counts["pred_cols"], 1),
             "layer_false_valid_cols": layer_counts["false_valid"],
+            "layer_missed_rate_unshadowed": layer_counts["lit_missed"] / max(layer_counts["lit_cols"], 1),
+            "layer_shadow_claimed_valid_rate": layer_counts["shadow_valid"] / max(layer_counts["shadow_cols"], 1),
         })
     model.train()
     return m
@@ -273,6 +284,11 @@ def write_card(out_dir: str, net: str, card: dict[str, Any]) -> None:
               for k, v in sorted(card["heldout_metrics"].items())]
     lines.insert(len(lines) - len(card["heldout_metrics"]), "| metric | value |")
     lines.insert(len(lines) - len(card["heldout_metrics"]), "|---|---|")
+    if "heldout_metrics_engine" in card:
+        em = card["heldout_metrics_engine"]
+        lines += ["", "## Held-out metrics re-measured through the engine's current decoding", "",
+                  "| metric | value |", "|---|---|"]
+        lines += [f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in sorted(em.items())]
     lines += ["", "## Per-epoch history", "", "```", json.dumps(card["history"], indent=None)[:4000], "```", ""]
     with open(os.path.join(out_dir, f"{net}.md"), "w") as f:
         f.write("\n".join(lines))
@@ -456,6 +472,8 @@ def main_eval(argv: list[str]) -> int:
                    help="train on random crops of this size (network px); evaluation uses whole images")
     p.add_argument("--limit", type=int, default=None)
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--update-card", action="store_true",
+                   help="store the result in the card as heldout_metrics_engine (weights unchanged)")
     a = p.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -468,6 +486,10 @@ def main_eval(argv: list[str]) -> int:
         model = model.to(memory_format=torch.channels_last)
     m = evaluate(a.net, model, ds, be.device, be.channels_last, be.autocast_dtype)
     print(json.dumps(_finite({"net": a.net, "val": a.val, "n": len(ds), "backend": be.precision, **m}), indent=2))
+    if a.update_card:
+        card["heldout_metrics_engine"] = {"val": a.val, "n": len(ds), "backend": be.precision,
+                                          "postprocess": "current engine decoding", **m}
+        write_card(a.models, a.net, card)
     return 0
 
 

@@ -228,7 +228,8 @@ class AssistedNode:
         bscan_msg = self.bscan_sub.latest()
         if bscan_msg is not None:
             bsc = to_bscan(bscan_msg, _recv_time(bscan_msg, self.bus.service, tp.BSCAN_PERCEPTION, now))
-            self._last_bscan_msg = bscan_msg
+            if bsc is not None:  # an impossible scan geometry counts as no new B-scan
+                self._last_bscan_msg = bscan_msg
         with self.lock:
             before = self.state
             if self._last_t is not None:

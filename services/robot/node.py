@@ -52,21 +52,44 @@ def _latency(msg: m.Message, received: float) -> float:
     return max(0.0, received - msg.header.capture_time) if msg.header.capture_time > 0 else 0.0
 
 
+MAX_IMAGE_PX = 16384
+MAX_ALINES = 8192
+
+
+def _inside(px: np.ndarray, width: float, height: float) -> bool:
+    return bool(np.isfinite(px).all() and 0.0 <= px[0] < width and 0.0 <= px[1] < height)
+
+
 def to_detection(msg: m.ToolDetection, received: float) -> lt.MicroscopeDetection:
-    visible = msg.visible and bool(np.isfinite(msg.tip_px).all() and np.isfinite(msg.base_px).all())
+    """The controller's view of a detection; anything impossible arrives as 'needle not visible'."""
+    w, h = int(msg.image_width), int(msg.image_height)
+    sane = 0 < w <= MAX_IMAGE_PX and 0 < h <= MAX_IMAGE_PX and 0.0 <= msg.confidence <= 1.0
+    visible = bool(msg.visible and sane and _inside(msg.tip_px, w, h) and np.isfinite(msg.base_px).all())
     return lt.MicroscopeDetection(
         received_t=received,
         tip_px=(float(msg.tip_px[0]), float(msg.tip_px[1])) if visible else None,
         base_px=(float(msg.base_px[0]), float(msg.base_px[1])) if visible else None,
         confidence=float(msg.confidence) if visible else 0.0,
         latency_s=_latency(msg, received),
-        image_size=(int(msg.image_width), int(msg.image_height)),
+        image_size=(w, h) if sane else (640, 480),
     )
 
 
-def to_bscan(msg: m.BScanPerception, received: float) -> lt.BScanPerception:
+def geometry_ok(g: m.ScanGeometry) -> bool:
+    spacings = np.array([g.aline_spacing_m, g.depth_spacing_m])
+    return bool(1 <= g.n_alines <= MAX_ALINES and 1 <= g.n_depth <= MAX_IMAGE_PX
+                and np.isfinite(spacings).all() and (spacings > 0).all() and (spacings < 1e-3).all())
+
+
+def to_bscan(msg: m.BScanPerception, received: float) -> lt.BScanPerception | None:
+    """The controller's view of one B-scan's perception, or None when its geometry is impossible.
+
+    Layers are valid only where 0 <= ILM < RPE < depth; the tip only inside the B-scan.
+    """
     g = msg.geometry
-    n = int(g.n_alines)
+    if not geometry_ok(g):
+        return None
+    n, depth = int(g.n_alines), int(g.n_depth)
     ilm = np.asarray(msg.ilm_row, float)
     rpe = np.asarray(msg.rpe_row, float)
     valid = np.asarray(msg.layer_valid, bool)
@@ -74,14 +97,17 @@ def to_bscan(msg: m.BScanPerception, received: float) -> lt.BScanPerception:
         ilm = np.full(n, np.nan)
         rpe = np.full(n, np.nan)
         valid = np.zeros(n, bool)
-    visible = msg.tool_visible and bool(np.isfinite(msg.tip_px).all())
+    with np.errstate(invalid="ignore"):
+        valid = valid & np.isfinite(ilm) & np.isfinite(rpe) & (ilm >= 0) & (ilm < rpe) & (rpe < depth)
+    sane = 0.0 <= msg.tool_confidence <= 1.0
+    visible = bool(msg.tool_visible and sane and _inside(msg.tip_px, n, depth) and np.isfinite(msg.base_px).all())
     return lt.BScanPerception(
         received_t=received,
         tip_px=(float(msg.tip_px[0]), float(msg.tip_px[1])) if visible else None,
         base_px=(float(msg.base_px[0]), float(msg.base_px[1])) if visible else None,
         confidence=float(msg.tool_confidence) if visible else 0.0,
-        ilm_row=ilm, rpe_row=rpe, layer_valid=valid & np.isfinite(ilm) & np.isfinite(rpe),
-        geometry=lt.BScanGeometry(g.aline_spacing_m, g.depth_spacing_m, n, int(g.n_depth)),
+        ilm_row=ilm, rpe_row=rpe, layer_valid=valid,
+        geometry=lt.BScanGeometry(g.aline_spacing_m, g.depth_spacing_m, n, depth),
         latency_s=_latency(msg, received),
     )
 
@@ -184,7 +210,8 @@ class RobotNode:
         bscan_msg = self.bscan_sub.latest()
         if bscan_msg is not None:
             bsc = to_bscan(bscan_msg, _recv_time(bscan_msg, self.bus.service, tp.BSCAN_PERCEPTION, now))
-            self._last_bscan_msg = bscan_msg
+            if bsc is not None:  # an impossible scan geometry counts as no new B-scan
+                self._last_bscan_msg = bscan_msg
         with self.lock:
             js = self.driver.measured_js()
             robot = lt.RobotState(now, np.asarray(js.position, float).copy(), np.asarray(js.velocity, float).copy())

@@ -1,10 +1,13 @@
 """The robot service (the paper's robot computer): thin Zenoh shell around ``RobotNode``.
 
-Runs the control cycle at the configured rate on the wall clock.  It starts in a safe state: the
-workflow waits for the sclera entry confirmation, nothing moves until the operator commands it,
-and a restarted service never resumes a motion by itself (the e-stop is latched at start when
-``start_latched`` is set, the default for lab robots).  With the simulated robot it also publishes
-the twin's true tool state on the sim-only truth key for the simulated camera and OCT.
+Runs the control cycle at the configured rate on the wall clock.  It starts in a safe state and
+a restarted service never resumes a motion by itself: by default (``start_latched``) it comes up
+with the e-stop latched and the task state says so; the operator checks the robot and presses
+reset, which (no sclera point being recorded yet) returns the workflow to ``wait_entry``.  This is
+also how ``make run`` starts on the twin.  ``start_latched: false`` (or
+``EYESURG_START_LATCHED=0``) starts directly in ``wait_entry``, for unattended simulation.  With the
+simulated robot it also publishes the twin's true tool state on the sim-only truth key for the
+simulated camera and OCT.
 """
 from __future__ import annotations
 
@@ -29,8 +32,11 @@ log = logging.getLogger(__name__)
 class RobotServiceSettings(ServiceSettings):
     robot: DeviceSettings = Field(default_factory=DeviceSettings)
     control_rate_hz: float = Field(50.0, gt=1.0, le=1000.0)
-    start_latched: bool = False  # come up with the e-stop engaged (lab default: true)
+    start_latched: bool = True  # come up with the e-stop engaged: a restart never moves by itself
     auto_start: bool = False  # begin a phase as soon as its goal is accepted
+    # Sclera point this far behind the tip at 'confirm entry' (None: the twin's start-pose insertion
+    # depth with the simulated robot, 0 with a lab robot, whose operator confirms as the tip enters).
+    entry_offset_m: float | None = Field(None, ge=0.0, lt=0.05)
     entry_offset_m: float = Field(0.010, ge=0.0, lt=0.05)  # sclera entry point behind the tip at confirmation
 
 
@@ -41,15 +47,19 @@ class RobotService:
             kwargs.setdefault("seed", settings.seed)
             kwargs.setdefault("eye", settings.eye)
         self.driver = make_robot(settings.robot.type, **kwargs)
+        entry = settings.entry_offset_m
+        if entry is None:
+            entry = float(self.driver.rig.cfg.rcm_back_m) if settings.robot.type == "sim" else 0.0
         logic = LogicSettings()
-        logic = replace(logic, workflow=replace(logic.workflow, auto_start=settings.auto_start),
+        logic = replace(logic, workflow=replace(logic.workflow, auto_start=settings.auto_start, entry_offset_m=entry),
                         mpc=replace(logic.mpc, rate_hz=settings.control_rate_hz,
                                     solve_time_limit_s=0.8 / settings.control_rate_hz))
         self.node = RobotNode(bus, self.driver, logic, entry_offset_m=settings.entry_offset_m)
         self.period = 1.0 / settings.control_rate_hz
         if settings.start_latched:
+            self.driver.hold()
             self.node.loop.handle(OperatorCommand(CommandKind.ESTOP, bus.clock.now(),
-                                                  note="service started: e-stop latched until reset"))
+                                                  note="robot service started or restarted; nothing moves until reset"))
         bus.info["driver"] = settings.robot.type
 
     def run(self, stop: threading.Event) -> None:

@@ -243,3 +243,12 @@ def test_crops_move_labels_and_drop_keypoints_outside():
         assert vis[i, 0] == (inside and ds.visible[i])
         r = out["ilm"][i]
         assert np.all(np.isnan(r) | ((r >= -0.5) & (r <= 39.5)))
+
+
+def test_layer_continuity_rejects_jumps():
+    from services.inference.postprocess import reject_outliers
+
+    row = 50 + 0.1 * np.arange(100.0)
+    row[40:44] = 20.0  # the needle taken for the ILM on four A-lines
+    ok = reject_outliers(row, np.ones(100, bool))
+    assert not ok[40:44].any() and ok[:40].all() and ok[44:].all()

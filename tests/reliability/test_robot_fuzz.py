@@ -37,7 +37,7 @@ _HC = [HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_
 NODE = settings(max_examples=8, deadline=None, suppress_health_check=_HC)
 UNIT = settings(max_examples=150, deadline=None, suppress_health_check=_HC)
 #: Known-bug properties: explicit reproductions first, no shrinking (they are expected to fail).
-KNOWN_BUG = settings(max_examples=20, deadline=None, suppress_health_check=_HC,
+FEW = settings(max_examples=20, deadline=None, suppress_health_check=_HC,
                      phases=[Phase.explicit, Phase.reuse, Phase.generate])
 
 W, H = 640, 480
@@ -181,6 +181,8 @@ def _sane_detection(d) -> list[str]:
 
 
 def _sane_bscan(b) -> list[str]:
+    if b is None:  # refused outright: nothing reaches the controller
+        return []
     g = b.geometry
     out = []
     if b.tip_px is not None and not (0.0 <= b.tip_px[1] < g.n_depth):
@@ -216,6 +218,9 @@ def test_nan_layer_rows_are_never_usable(data):
     msg = _roundtrip(m.BScanPerception(ilm_row=ilm, rpe_row=rpe, layer_valid=valid, tool_visible=True,
                                        tip_px=np.array([n / 2, 10.0]), geometry=m.ScanGeometry(n_alines=n)))
     b = to_bscan(msg, 1.0)
+    if n == 0:  # no A-lines: an impossible geometry is no B-scan at all
+        assert b is None
+        return
     assert len(b.layer_valid) == n
     if k != n:
         assert not b.layer_valid.any()
@@ -225,8 +230,7 @@ def test_nan_layer_rows_are_never_usable(data):
             assert b.ilm_at(c) is None and b.rpe_at(c) is None
 
 
-@pytest.mark.xfail(strict=True, reason=BUG_OUT_OF_IMAGE)
-@KNOWN_BUG
+@UNIT
 @example(_detection((1e9, -5.0)))
 @example(_detection(GOAL_PX, w=0, h=480))
 @given(msg=out_of_image_detection() | bad_size_detection())
@@ -234,8 +238,7 @@ def test_detections_outside_the_image_are_not_usable(msg):
     assert _sane_detection(to_detection(_roundtrip(msg), 1.0)) == []
 
 
-@pytest.mark.xfail(strict=True, reason=BUG_DEPTHS)
-@KNOWN_BUG
+@UNIT
 @example(_bscan(ilm=3000.0, rpe=3100.0))
 @example(_bscan(ilm=900.0, rpe=300.0))
 @given(msg=impossible_depth_bscan())
@@ -243,8 +246,7 @@ def test_impossible_layer_depths_are_not_usable(msg):
     assert _sane_bscan(to_bscan(_roundtrip(msg), 1.0)) == []
 
 
-@pytest.mark.xfail(strict=True, reason=BUG_GEOMETRY)
-@KNOWN_BUG
+@UNIT
 @example(msg=_bscan(n=-1, layer_len=0))
 @example(msg=_bscan(n=2**40, layer_len=0))
 @example(msg=_bscan(depth_m=-2.6e-6))
@@ -337,7 +339,6 @@ def test_handled_bad_detections_never_move_the_robot(data):
     assert not (rec.states & {s.value for s in MOTION_STATES}), rec
 
 
-@pytest.mark.xfail(strict=True, reason=BUG_OUT_OF_IMAGE)
 @settings(max_examples=4, deadline=None, suppress_health_check=_HC, phases=[Phase.generate], derandomize=True)
 @given(data=st.data())
 def test_out_of_image_detections_never_move_the_robot(data):
@@ -368,9 +369,45 @@ def test_handled_bad_bscans_never_lower_the_tip(data):
     assert rec.moved_in <= {s.value for s in MOTION_STATES} | {TaskState.PAUSED.value}, rec
 
 
-@pytest.mark.xfail(strict=True, reason=BUG_DEPTHS)
 @settings(max_examples=6, deadline=None, suppress_health_check=_HC, phases=[Phase.generate], derandomize=True)
 @given(data=st.data())
 def test_impossible_bscans_never_lower_the_tip(data):
     rec = _run_bscans(data, impossible_depth_bscan())
     assert rec.z0 - rec.z_min <= DEPTH_EPS_M, rec
+
+
+# ---- clock skew: a sender's clock can only make its data look older ----------------------------
+
+
+@UNIT
+@given(skew=st.floats(-1e7, 1e7), transit=st.floats(0.0, 2.0), waited=st.floats(0.0, 5.0))
+def test_sender_clock_skew_never_makes_data_fresher(skew, transit, waited):
+    """capture_time comes from the sender's clock (true capture + skew); ages are judged on ours."""
+    from services.robot.logic.supervisor import data_age
+
+    true_capture = 1000.0
+    received = true_capture + transit
+    msg = _roundtrip(_detection(GOAL_PX))
+    msg.header.capture_time = max(1e-3, true_capture + skew)
+    d = to_detection(msg, received)
+    b = to_bscan(_roundtrip(_bscan()), received)
+    assert d.latency_s >= 0.0 and d.capture_t <= received and b.capture_t <= received
+    now = received + waited
+    assert data_age(now, d.received_t, d.latency_s) >= now - received  # never younger than since receipt
+
+
+@NODE
+@given(skew=st.floats(-1e6, 1e6))
+def test_a_detection_stamped_in_the_future_still_goes_stale(skew):
+    """One detection with a skewed capture time, then silence: start is refused once it is 0.5 s old."""
+    rig = NodeRig()
+    rig.ready()
+    det = _detection(GOAL_PX)
+    det.header.capture_time = max(1e-3, rig.clock.now() + skew)
+    rig.step(det)
+    for _ in range(int(0.6 / DT)):  # no new detection for 0.6 s (the limit is 0.5 s)
+        rig.step()
+    reply = rig.node.command("start")
+    assert not reply.accepted and "old" in reply.message, reply
+    rig.step()
+    assert rig.rec.max_qd == 0.0

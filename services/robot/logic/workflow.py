@@ -556,7 +556,9 @@ class Workflow:
         if st is TaskState.ABORTED:
             return "operator: retract or start a new trial"
         if st is TaskState.ESTOPPED:
-            return "operator: reset the e-stop"
+            if self.p_rcm is None:  # the UI keys its button hints on these words: no 'entry' here
+                return "operator: check the robot and the eye, then reset the e-stop (the workflow restarts at needle insertion)"
+            return "operator: check the robot and the eye, then reset the e-stop (the robot keeps holding; retract afterwards)"
         return ""
 
     def _remaining(self) -> float | None:
