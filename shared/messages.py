@@ -3,7 +3,9 @@
 Each message is a dataclass with a ``KIND`` and a ``VERSION``; ``encode`` turns it into bytes and
 ``decode`` turns bytes back into the same dataclass, validating everything on the way: kind,
 version, field names and types, array dtype and shape, finiteness of floats.  Any problem raises
-``DecodeError`` (and only that), so a service can count bad input and keep running.
+``DecodeError`` (and only that), so a service can count bad input and keep running.  ``encode``
+refuses, with ``EncodeError``, what ``decode`` would refuse (NaN or infinity where not allowed,
+arrays over the size limit), so a service never publishes a message its receivers drop.
 
 Arrays travel as raw bytes with dtype and shape: the encoder hands msgpack a memoryview of a
 C-contiguous array (one copy, into the packed buffer) and the decoder wraps the received buffer
@@ -35,7 +37,8 @@ class DecodeError(ValueError):
 
 
 class EncodeError(ValueError):
-    """Raised when a message cannot be encoded (wrong field type or shape)."""
+    """Raised when a message cannot be encoded: wrong field type or shape, or a value that ``decode``
+    would refuse (NaN or infinity where not allowed, too large), so nothing undecodable is sent."""
 
 
 @dataclass(frozen=True)
@@ -408,9 +411,22 @@ def _enc(value: Any, tp: Any, f: dataclasses.Field | None, path: str) -> Any:
     if f is not None and "array" in f.metadata:
         spec: ArraySpec = f.metadata["array"]
         a = np.asarray(value)
+        want = np.dtype(spec.dtype)
+        if a.dtype.kind in "fc" and want.kind not in "fc" and not np.isfinite(a).all():
+            raise EncodeError(f"{path}: NaN or infinity cannot become {want}")
         if a.dtype.str != spec.dtype:
-            a = a.astype(np.dtype(spec.dtype))
+            try:
+                a = a.astype(want)
+            except (TypeError, ValueError) as exc:
+                raise EncodeError(f"{path}: cannot convert to {want}: {exc}") from None
         _check_shape(a.shape, spec, path, EncodeError)
+        if a.size > spec.max_elems:
+            raise EncodeError(f"{path}: {a.size} elements exceed the limit {spec.max_elems}")
+        if want.kind == "f":
+            if spec.finite and not np.isfinite(a).all():
+                raise EncodeError(f"{path}: array contains NaN or infinity")
+            if np.isinf(a).any():
+                raise EncodeError(f"{path}: array contains infinity")
         a = np.ascontiguousarray(a)
         return [spec.dtype, list(a.shape), memoryview(a).cast("B") if a.size else b""]
     if dataclasses.is_dataclass(tp):
@@ -426,7 +442,10 @@ def _enc(value: Any, tp: Any, f: dataclasses.Field | None, path: str) -> Any:
         kt, vt = get_args(tp)
         return {str(k): _enc(v, vt, None, f"{path}.{k}") for k, v in value.items()}
     if tp is float:
-        return float(value)
+        x = float(value)
+        if math.isinf(x) or (math.isnan(x) and not (f is not None and f.metadata.get("nan_ok"))):
+            raise EncodeError(f"{path}: non-finite number {x}")
+        return x
     if tp is int:
         return int(value)
     if tp is bool:
@@ -557,8 +576,16 @@ def encode(msg: Message) -> bytes:
     cls = type(msg)
     if cls.KIND not in BY_KIND:
         raise EncodeError(f"{cls.__name__} is not a registered message")
-    body = _enc_dc(msg, cls, cls.__name__)
-    return msgpack.packb({"k": cls.KIND, "v": cls.VERSION, "m": body}, use_bin_type=True)
+    try:
+        body = _enc_dc(msg, cls, cls.__name__)
+    except EncodeError:
+        raise
+    except (TypeError, ValueError, OverflowError) as exc:  # float("x"), int(nan), ...
+        raise EncodeError(f"{cls.__name__}: {exc}") from None
+    data = msgpack.packb({"k": cls.KIND, "v": cls.VERSION, "m": body}, use_bin_type=True)
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise EncodeError(f"{cls.__name__}: {len(data)} bytes exceed {MAX_MESSAGE_BYTES}")
+    return data
 
 
 M = typing.TypeVar("M", bound=Message)

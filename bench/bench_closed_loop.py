@@ -1,0 +1,122 @@
+"""Closed-loop benchmark: the live stack on the twin, one autonomous trial, rates and end-to-end latency.
+
+Starts the router and the robot, OCT and inference services as processes on loopback Zenoh
+(optionally with the paper's 11 Hz B-scan link, ``--profile paper-11hz``), runs one trial with the
+operator script, and reports from the messages' own header stamps:
+
+* B-scan acquisition (``oct:acquired``) -> the robot command that used it (``robot:command``);
+* camera capture (``camera:captured``) -> the scan update that used it (``oct:scan_from_detection``);
+* the B-scan rate along the chain: published by the OCT, delivered to inference, processed, used by
+  control (distinct ``bscan_seq`` in robot commands), from the services' status reports.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from bench.common import emit, pct  # noqa: E402
+from services.launcher import free_port, spawn, stack_env, stop_all  # noqa: E402
+from shared import messages as m  # noqa: E402
+from shared import topics as tp  # noqa: E402
+from shared.bus import ZenohBus, alive_services, collect_status, open_session, zenoh_config  # noqa: E402
+
+
+def run(profile: str | None, seconds: float) -> dict:
+    from shared.runtime.live import LiveRig
+    from shared.trials.harness import TrialProcedure
+
+    port = free_port()
+    extra = {"EYESURG_LOG_LEVEL": "WARNING"}
+    if profile:
+        extra["EYESURG_ZENOH__CONFIG_FILE"] = str(ROOT / "deploy" / "profiles" / f"{profile}.json5")
+    env = stack_env(port, extra)
+    logs = ROOT / "bench" / "results" / "logs"
+    procs = [spawn([sys.executable, "-m", "services.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"], env, logs,
+                   "router")]
+    time.sleep(0.5)
+    for s in ("robot", "oct", "inference"):
+        procs.append(spawn([sys.executable, "-m", "services.cli", s], env, logs, s))
+    session = open_session(zenoh_config("peer", [f"tcp/127.0.0.1:{port}"]))
+    e2e: list[float] = []
+    cam_scan: list[float] = []
+    used: set[int] = set()
+    lock = threading.Lock()
+
+    def on_cmd(c: m.RobotCommand) -> None:
+        acq = c.header.stamp_time("oct:acquired")
+        cmd = c.header.stamp_time("robot:command")
+        with lock:
+            if acq is not None and cmd is not None and c.bscan_seq not in used:
+                used.add(c.bscan_seq)
+                e2e.append(cmd - acq)
+
+    def on_bscan_perc(p: m.BScanPerception) -> None:
+        cap = p.header.stamp_time("camera:captured")
+        upd = p.header.stamp_time("oct:scan_from_detection")
+        if cap is not None and upd is not None:
+            with lock:
+                cam_scan.append(upd - cap)
+
+    try:
+        deadline = time.time() + 180
+        while time.time() < deadline and not {"robot", "oct", "inference"} <= set(alive_services(session)):
+            time.sleep(0.5)
+        bus = ZenohBus(session, "bench", alive=False)
+        bus.subscribe(tp.ROBOT_COMMAND, on_cmd, latest_only=False)
+        bus.subscribe(tp.BSCAN_PERCEPTION, on_bscan_perc, latest_only=False)
+        rig = LiveRig(session, "eye1")
+        t0 = time.time()
+        outcome = TrialProcedure(rig, 0).run()
+        trial_s = time.time() - t0
+        status = collect_status(session, 3.0)
+        oct_s, inf_s, rob_s = status.get("oct"), status.get("inference"), status.get("robot")
+        chain = {
+            "acquired_hz": oct_s.pub_hz.get(tp.BSCAN.id) if oct_s else None,
+            "delivered_to_inference_hz": inf_s.sub_hz.get(tp.BSCAN.id) if inf_s else None,
+            "processed_hz": inf_s.pub_hz.get(tp.BSCAN_PERCEPTION.id) if inf_s else None,
+            "received_by_control_hz": rob_s.sub_hz.get(tp.BSCAN_PERCEPTION.id) if rob_s else None,
+            "camera_hz": oct_s.pub_hz.get(tp.CAMERA_FRAME.id) if oct_s else None,
+            "microscope_net_hz": inf_s.pub_hz.get(tp.TOOL_DETECTION.id) if inf_s else None,
+            "control_hz": rob_s.pub_hz.get(tp.ROBOT_COMMAND.id) if rob_s else None,
+        }
+        with lock:
+            used_rate = len(used) / trial_s if trial_s > 0 else 0.0
+        rig.close()
+        bus.close()
+        return {"profile": profile or "full-rate", "trial": {"success": outcome.success, "failure": outcome.failure,
+                                                               "metrics": outcome.metrics, "wall_s": trial_s},
+                "bscan_to_robot_command_ms": pct(e2e, 1e3), "camera_to_scan_update_ms": pct(cam_scan, 1e3),
+                "bscans_used_by_control_hz": used_rate, "chain_hz": chain}
+    finally:
+        session.close()
+        stop_all(procs)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--only", choices=("full", "paper-11hz"), default=None)
+    args = ap.parse_args()
+    cases = []
+    for prof in ((None, "paper-11hz") if args.only is None else ((None,) if args.only == "full" else ("paper-11hz",))):
+        cases.append(run(prof, args.seconds))
+    out = {"cases": cases}
+    if len(cases) == 2:
+        a, b = cases
+        out["ratio_full_over_11hz_bscans_used"] = (a["bscans_used_by_control_hz"] /
+                                                   max(b["bscans_used_by_control_hz"], 1e-9))
+    emit("closed_loop", out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
