@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import signal
+import struct
 import sys
 import threading
 import time
@@ -17,11 +19,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from shared import messages as m
 from shared import topics as tp
+from shared.settings import SettingsError
 
 PROFILE = "eyesurg"
 ENCODING = "msgpack"
@@ -145,6 +149,35 @@ def record_main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _read_errors() -> tuple[type[BaseException], ...]:
+    errs: list[type[BaseException]] = [McapError, struct.error, EOFError, ValueError, KeyError, IndexError,
+                                       OSError, StopIteration]
+    try:
+        import zstandard
+
+        errs.append(zstandard.ZstdError)
+    except ImportError:
+        pass
+    return tuple(errs)
+
+
+#: What the mcap reader (and its decompressor) raises for bytes that are not, or no longer, MCAP.
+_READ_ERRORS = _read_errors()
+
+
+def check_recording(path: str | Path) -> str | None:
+    """Why ``path`` cannot be replayed (not readable, not an MCAP file), or None when its header reads."""
+    p = Path(path)
+    try:
+        with open(p, "rb") as f:
+            header = make_reader(f).get_header()
+    except _READ_ERRORS as exc:
+        return f"{p} is not an MCAP recording ({type(exc).__name__}: {str(exc) or 'empty or cut short'})"
+    if header.profile not in (PROFILE, ""):
+        return f"{p} is an MCAP file of profile {header.profile!r}, not an eyesurg recording ({PROFILE!r})"
+    return None
+
+
 def replay_main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="eyesurg replay", description="play an MCAP recording back onto the bus")
     ap.add_argument("file", type=Path)
@@ -155,12 +188,26 @@ def replay_main(argv: list[str] | None = None) -> int:
     if not args.file.is_file():
         print(f"eyesurg replay: {args.file} does not exist", file=sys.stderr)
         return 2
-    if args.speed < 0:
-        print("eyesurg replay: --speed must be >= 0", file=sys.stderr)
+    if not (math.isfinite(args.speed) and args.speed >= 0):
+        print("eyesurg replay: --speed must be a number >= 0", file=sys.stderr)
         return 2
-    session, _s = _session_from_settings(args.connect)
-    n = replay(session, args.file, args.speed, args.only)
-    session.close()
+    problem = check_recording(args.file)
+    if problem:  # before any session: a wrong file must not touch the bus
+        print(f"eyesurg replay: {problem}", file=sys.stderr)
+        return 2
+    try:
+        session, _s = _session_from_settings(args.connect)
+    except SettingsError as exc:
+        print(f"eyesurg replay: {exc}", file=sys.stderr)
+        return 2
+    try:
+        n = replay(session, args.file, args.speed, args.only)
+    except _READ_ERRORS as exc:
+        print(f"eyesurg replay: {args.file} is damaged part-way ({type(exc).__name__}: {exc}); "
+              "the messages before the damage were replayed", file=sys.stderr)
+        return 1
+    finally:
+        session.close()
     print(f"replayed {n} messages from {args.file}")
     return 0
 

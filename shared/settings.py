@@ -2,17 +2,22 @@
 
 Precedence: environment over file over defaults.  Nested fields use ``__`` in variable names
 (``EYESURG_ZENOH__CONNECT='["tcp/10.0.0.2:7447"]'``).  Invalid settings raise ``SettingsError``
-whose message names each bad field, and the service exits before touching any device.
+whose message names each bad field, and the service exits before touching any device.  Every
+settings model forbids unknown keys and non-finite floats (``.nan``/``.inf`` in YAML, ``nan`` in
+a variable), so a typo or a NaN never reaches a controller.
 """
 from __future__ import annotations
 
+import logging
 import os
+import re
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import SettingsError as _PydanticSettingsError
 
 from shared import topics as tp
 
@@ -21,8 +26,12 @@ class SettingsError(ValueError):
     """Settings that cannot be used; the message says which field and why."""
 
 
+#: Every settings model: unknown keys and non-finite floats (.nan, .inf) are errors.
+STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
 class ZenohSettings(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
     mode: Literal["peer", "client", "router"] = "peer"
     connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     listen: list[str] = Field(default_factory=list)
@@ -40,7 +49,7 @@ class ZenohSettings(BaseModel):
 
 
 class DeviceSettings(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
     type: str = "sim"  # "sim" or a registered driver name
     options: dict[str, Any] = Field(default_factory=dict)
 
@@ -48,13 +57,14 @@ class DeviceSettings(BaseModel):
 class ServiceSettings(BaseSettings):
     """Fields every service has."""
 
-    model_config = SettingsConfigDict(env_prefix="EYESURG_", env_nested_delimiter="__", extra="forbid")
+    model_config = SettingsConfigDict(env_prefix="EYESURG_", env_nested_delimiter="__", extra="forbid",
+                                      allow_inf_nan=False)
     rig: str = tp.DEFAULT_RIG
     prefix: str = tp.DEFAULT_PREFIX
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
     seed: int = 0
     eye: str = "eye1"
-    log_level: str = "INFO"
+    log_level: str = "INFO"  # a logging level name: DEBUG, INFO, WARNING, ERROR, CRITICAL
     status_period_s: float = Field(1.0, gt=0, le=60)
 
     @field_validator("rig", "prefix")
@@ -62,6 +72,14 @@ class ServiceSettings(BaseSettings):
     def _chunk(cls, v: str) -> str:
         tp.check_chunk(v, "name")
         return v
+
+    @field_validator("log_level")
+    @classmethod
+    def _level(cls, v: str) -> str:
+        names = logging.getLevelNamesMapping()
+        if v.upper() not in names:
+            raise ValueError(f"{v!r} is not a logging level (one of {', '.join(sorted(names))})")
+        return v.upper()
 
 
 S = TypeVar("S", bound=ServiceSettings)
@@ -86,8 +104,15 @@ def load_settings(cls: type[S], path: str | Path | None = None, **overrides: Any
         if not p.is_file():
             raise SettingsError(f"settings file {p} does not exist")
         try:
-            loaded = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as exc:
+            text = p.read_bytes().decode("utf-8")
+        except OSError as exc:
+            raise SettingsError(f"settings file {p} cannot be read: {exc}") from None
+        except UnicodeDecodeError as exc:
+            raise SettingsError(f"settings file {p} is not UTF-8 text (byte {exc.start}): is it a settings file?") \
+                from None
+        try:
+            loaded = yaml.safe_load(text) or {}
+        except (yaml.YAMLError, RecursionError) as exc:
             raise SettingsError(f"settings file {p} is not valid YAML: {exc}") from None
         if not isinstance(loaded, dict):
             raise SettingsError(f"settings file {p} must hold a mapping at the top level")
@@ -102,3 +127,16 @@ def load_settings(cls: type[S], path: str | Path | None = None, **overrides: Any
         return cls(**data)
     except ValidationError as exc:
         raise SettingsError(_format(exc, source)) from None
+    except _PydanticSettingsError as exc:  # an EYESURG_* variable that cannot be parsed (not JSON)
+        raise SettingsError(_env_error(exc)) from None
+
+
+def _env_error(exc: Exception) -> str:
+    m = re.search(r'field "([^"]+)"', str(exc))
+    field = m.group(1) if m else ""
+    prefix = f"EYESURG_{field}".upper()
+    names = sorted(k for k in os.environ if field and (k.upper() == prefix or k.upper().startswith(prefix + "__")))
+    shown = ", ".join(f"{k}={os.environ[k]!r}" for k in names) or "an EYESURG_* variable"
+    cause = f": {exc.__cause__}" if exc.__cause__ else ""
+    return (f"invalid settings (environment): {shown} (field {field or '?'}) cannot be parsed{cause}; "
+            "lists and mappings must be JSON, e.g. EYESURG_ZENOH__CONNECT='[\"tcp/10.0.0.2:7447\"]'")

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from .nets import build_net
-from .postprocess import decode_keypoints, extract_layers, layers_to_full, net_to_full
+from .postprocess import decode_keypoints, extract_layers, layers_to_full, mark_shadowed, net_to_full
 
 DEFAULT_MODELS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
                                   "models")
@@ -177,13 +177,19 @@ class _Runner:
     def full_size(self) -> tuple[int, int]:
         return tuple(self.card.get("full_size", (480, 640) if self.net == "microscope" else (1024, 512)))  # type: ignore[return-value]
 
-    def preprocess(self, image: np.ndarray) -> torch.Tensor:
+    def resize(self, image: np.ndarray) -> np.ndarray:
+        """The full-resolution image checked and reduced to the network's input resolution."""
         h, w = self.full_size
         if image.shape[:2] != (h, w):
             raise ValueError(f"{self.net} expects images of {h}x{w}, got {image.shape[:2]}")
         if self.scale != 1:
             image = cv2.resize(image, (int(round(w / self.scale)), int(round(h / self.scale))),
                                interpolation=cv2.INTER_AREA)
+        return image
+
+    def preprocess(self, image: np.ndarray, resized: bool = False) -> torch.Tensor:
+        if not resized:
+            image = self.resize(image)
         x = torch.from_numpy(np.ascontiguousarray(image))
         x = x.permute(2, 0, 1) if x.ndim == 3 else x[None]
         x = (x[None].float() - PIXEL_MEAN) / PIXEL_STD
@@ -193,8 +199,8 @@ class _Runner:
         return x
 
     @torch.inference_mode()
-    def forward(self, image: np.ndarray) -> np.ndarray:
-        x = self.preprocess(image)
+    def forward(self, image: np.ndarray, resized: bool = False) -> np.ndarray:
+        x = self.preprocess(image, resized)
         dt = self.backend.autocast_dtype
         with torch.autocast(self.backend.device, dtype=dt, enabled=dt is not None):
             y = self.model(x)
@@ -236,8 +242,8 @@ def _keypoints_from_logits(logits: np.ndarray, scale: float) -> KeypointResult:
                           tip_confidence=float(kp.confidence[0]), base_confidence=float(kp.confidence[1]))
 
 
-def _layers_from_logits(logits: np.ndarray, scale: float, full_width: int) -> LayerResult:
-    rows = layers_to_full(extract_layers(logits), scale, full_width)
+def _layers_from_logits(logits: np.ndarray, scale: float, full_width: int, small: np.ndarray) -> LayerResult:
+    rows = layers_to_full(mark_shadowed(extract_layers(logits), small), scale, full_width)
     return LayerResult(ilm_row=rows.ilm_row, rpe_row=rows.rpe_row, ilm_valid=rows.ilm_valid,
                        rpe_valid=rows.rpe_valid)
 
@@ -266,7 +272,8 @@ class LayerSegmenter(_Runner):
 
     def segment(self, bscan: np.ndarray) -> LayerResult:
         """(1024, 512) uint8 B-scan -> ILM and RPE row per A-line in full-resolution pixels."""
-        return _layers_from_logits(self.forward(bscan), self.scale, self.full_size[1])
+        small = self.resize(bscan)
+        return _layers_from_logits(self.forward(small, resized=True), self.scale, self.full_size[1], small)
 
 
 class FusedBScanDetector(_Runner):
@@ -274,9 +281,10 @@ class FusedBScanDetector(_Runner):
         super().__init__("fused", models_dir, backend, **kw)
 
     def process(self, bscan: np.ndarray) -> tuple[KeypointResult, LayerResult]:
-        y = self.forward(bscan)
+        small = self.resize(bscan)
+        y = self.forward(small, resized=True)
         return (_keypoints_from_logits(y[:2], self.scale),
-                _layers_from_logits(y[2:], self.scale, self.full_size[1]))
+                _layers_from_logits(y[2:], self.scale, self.full_size[1], small))
 
 
 class PerceptionEngine:

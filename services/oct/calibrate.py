@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+from pydantic import ValidationError
 
 from services.oct.calibration import CalibrationError, GalvoCalibration, calibrate, find_spot, voltage_grid
 from services.oct.settings import CalibrationSettings, OctSettings
@@ -163,6 +164,11 @@ def open_devices(s: OctSettings, camera_source: str, bus: Any = None) -> tuple[O
     return scanner, _DeviceGrab(camera), closers
 
 
+#: The command-line option that sets each calibration setting, for error messages.
+OPTION_FOR = {"grid_n": "--grid (calibration.grid_n)", "grid_v_min": "--v-min (calibration.grid_v_min)",
+              "grid_v_max": "--v-max (calibration.grid_v_max)", "max_rms_px": "--max-rms (calibration.max_rms_px)"}
+
+
 def main(argv: list[str] | None = None) -> int:
     from shared.settings import SettingsError, load_settings
 
@@ -188,17 +194,16 @@ def main(argv: list[str] | None = None) -> int:
     except SettingsError as exc:
         print(f"eyesurg calibrate: {exc}", file=sys.stderr)
         return 2
-    cs = s.calibration
-    upd: dict[str, Any] = {}
-    if args.grid:
-        upd["grid_n"] = args.grid
-    if args.v_min:
-        upd["grid_v_min"] = tuple(args.v_min)
-    if args.v_max:
-        upd["grid_v_max"] = tuple(args.v_max)
-    if args.max_rms:
-        upd["max_rms_px"] = args.max_rms
-    cs = cs.model_copy(update=upd)
+    options = {"grid_n": args.grid, "grid_v_min": args.v_min, "grid_v_max": args.v_max, "max_rms_px": args.max_rms}
+    upd = {k: (tuple(v) if isinstance(v, list) else v) for k, v in options.items() if v is not None}
+    try:  # through validation, like the settings file (model_copy would skip it)
+        cs = CalibrationSettings.model_validate({**s.calibration.model_dump(), **upd})
+    except ValidationError as exc:
+        for err in exc.errors():
+            field = str(err["loc"][0]) if err["loc"] else ""
+            where = OPTION_FOR.get(field, f"calibration.{field}" if field else "calibration")
+            print(f"eyesurg calibrate: {where}: {err['msg']}", file=sys.stderr)
+        return 2
     out = Path(args.out) if args.out else cs.file_for(s.rig)
     log = (lambda _s: None) if (args.quiet or args.json) else (lambda line: print(line, flush=True))
 
@@ -239,7 +244,11 @@ def main(argv: list[str] | None = None) -> int:
         if session is not None:
             session.close()
     if not args.dry_run:
-        cal.save(out)
+        try:
+            cal.save(out)
+        except (CalibrationError, OSError) as exc:
+            print(f"eyesurg calibrate: cannot save {out}: {exc}", file=sys.stderr)
+            return 3
     if args.json:
         print(json.dumps({"ok": True, "path": None if args.dry_run else str(out), **cal.to_dict()}))
     else:

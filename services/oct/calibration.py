@@ -11,6 +11,8 @@ when the voltage grid is degenerate, when R is near singular (a galvo that does 
 detector locked on a fixed reflection) or when residuals exceed a threshold, each refusal saying
 what to check.  ``GalvoCalibration`` is the accepted result, saved as JSON with rig id, creation
 time and residuals; ``assess`` says whether a loaded one is usable now (ok/stale/missing/invalid).
+A file that is not UTF-8 JSON, holds NaN or infinity anywhere, or whose R, T are absurd is "invalid",
+never an exception: the OCT service reloads the file while it runs.
 
 Everything here is plain numpy with no I/O except ``save``/``load``.
 """
@@ -28,6 +30,12 @@ import numpy as np
 
 FILE_FORMAT = "eyesurg-galvo-calibration"
 FILE_VERSION = 1
+MAX_FILE_BYTES = 4 * 1024 * 1024
+# Bounds on |R| (Frobenius, px per volt) and |T| (px) of any real microscope and galvo pair; outside
+# them a file is corrupt or hand-made, and R⁻¹ would turn a pixel into absurd voltages.
+MIN_R_NORM = 1e-2
+MAX_R_NORM = 1e6
+MAX_T_PX = 1e6
 
 
 class CalibrationError(ValueError):
@@ -163,30 +171,72 @@ class GalvoCalibration:
                 residuals_px=np.array([p["residual_px"] for p in pts], dtype=float),
                 notes=dict(d.get("notes", {})),
             )
-        except (KeyError, TypeError, ValueError, np.linalg.LinAlgError) as exc:
+        except (KeyError, TypeError, ValueError, OverflowError, np.linalg.LinAlgError) as exc:
             raise CalibrationError(f"malformed calibration file: {exc}") from None
-        if not (np.isfinite(cal.R).all() and np.isfinite(cal.T).all()):
-            raise CalibrationError("calibration R or T is not finite")
+        cal.check()
         return cal
 
+    def check(self) -> None:
+        """Raise ``CalibrationError`` unless every number is finite and R, T are physically plausible."""
+        if not (np.isfinite(self.R).all() and np.isfinite(self.T).all()):
+            raise CalibrationError("calibration R or T is not finite")
+        norm = float(np.linalg.norm(self.R))
+        if not MIN_R_NORM <= norm <= MAX_R_NORM:
+            raise CalibrationError(f"calibration R has norm {norm:.3g} px/V, outside [{MIN_R_NORM:g}, "
+                                   f"{MAX_R_NORM:g}]: not a galvo calibration")
+        if float(np.abs(self.T).max()) > MAX_T_PX:
+            raise CalibrationError(f"calibration T = {self.T.tolist()} px is absurd (limit {MAX_T_PX:g} px)")
+        if not np.isfinite(self._R_inv).all():
+            raise CalibrationError("calibration R cannot be inverted")
+        if not math.isfinite(self.created_unix):
+            raise CalibrationError(f"calibration creation time {self.created_unix} is not a time")
+        for name, a in (("voltages", self.voltages), ("spot positions", self.points_px),
+                        ("residuals", self.residuals_px)):
+            if not np.isfinite(a).all():
+                raise CalibrationError(f"calibration {name} contain NaN or infinity")
+        if (self.residuals_px < 0).any():
+            raise CalibrationError("calibration residuals must not be negative")
+
     def save(self, path: str | Path) -> Path:
-        """Write atomically (a crash never leaves half a file)."""
+        """Write atomically (a crash never leaves half a file); refuse what ``load`` would refuse."""
+        self.check()
+        try:
+            text = json.dumps(self.to_dict(), indent=2, allow_nan=False)
+        except (TypeError, ValueError) as exc:  # notes holding NaN or objects JSON cannot hold
+            raise CalibrationError(f"calibration cannot be saved: {exc}") from None
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=p.name, dir=p.parent)
-        with os.fdopen(fd, "w") as f:
-            json.dump(self.to_dict(), f, indent=2)
-        os.replace(tmp, p)
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                f.write(text)
+            os.replace(tmp, p)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
         return p
 
     @classmethod
     def load(cls, path: str | Path) -> "GalvoCalibration":
         p = Path(path)
+        raw = p.read_bytes()
+        if len(raw) > MAX_FILE_BYTES:
+            raise CalibrationError(f"{p} is {len(raw)} bytes, more than a calibration file ({MAX_FILE_BYTES})")
         try:
-            data = json.loads(p.read_text())
-        except json.JSONDecodeError as exc:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise CalibrationError(f"{p} is not UTF-8 text (byte {exc.start}): not a calibration file") from None
+        try:
+            data = json.loads(text, parse_constant=_refuse_constant)
+        except (json.JSONDecodeError, CalibrationError) as exc:
             raise CalibrationError(f"{p} is not valid JSON: {exc}") from None
+        except RecursionError:
+            raise CalibrationError(f"{p} is not valid JSON: nested too deeply") from None
         return cls.from_dict(data)
+
+
+def _refuse_constant(name: str) -> float:
+    raise CalibrationError(f"{name} is not a number a calibration may hold")
 
 
 def calibrate(
@@ -253,6 +303,10 @@ def assess(cal: GalvoCalibration | None, rig_id: str, now_unix: float, max_age_s
     """Whether ``cal`` may drive tool tracking now on ``rig_id``."""
     if cal is None:
         return Assessment("missing", "no galvo calibration: run `eyesurg calibrate galvo`")
+    try:
+        cal.check()
+    except CalibrationError as exc:
+        return Assessment("invalid", str(exc), cal)
     if cal.rig_id != rig_id:
         return Assessment("stale", f"calibration is for rig {cal.rig_id!r}, this is rig {rig_id!r}: recalibrate", cal)
     age = now_unix - cal.created_unix
@@ -277,6 +331,8 @@ def load_and_assess(path: str | Path, rig_id: str, now_unix: float, max_age_s: f
         cal = GalvoCalibration.load(p)
     except (CalibrationError, OSError, np.linalg.LinAlgError) as exc:
         return Assessment("invalid", f"cannot use {p}: {exc}")
+    except Exception as exc:  # a file must never stop the service: anything unforeseen is "invalid" too
+        return Assessment("invalid", f"cannot use {p}: {type(exc).__name__}: {exc}")
     return assess(cal, rig_id, now_unix, max_age_s, limits)
 
 

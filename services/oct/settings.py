@@ -9,17 +9,17 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, Field, ValidationInfo, field_validator
 
 from services.oct.calibration import FitLimits
 from services.oct.scan_planner import DEFAULT_SCAN_LENGTH_M, MICROSCOPE_PX_M, PlannerConfig
-from shared.settings import DeviceSettings, ServiceSettings
+from shared.settings import STRICT, DeviceSettings, ServiceSettings
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 class CameraSettings(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
     device: DeviceSettings = Field(default_factory=DeviceSettings)
     preview_hz: float = Field(12.0, gt=0, le=60)
     jpeg_quality: int = Field(80, ge=10, le=100)
@@ -34,7 +34,7 @@ class ScannerSettings(DeviceSettings):
 
 
 class CalibrationSettings(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
     path: str = ""  # default: calibration/galvo_<rig>.json under the repository
     max_age_s: float = Field(7 * 24 * 3600.0, gt=0)
     publish_period_s: float = Field(1.0, gt=0, le=60)
@@ -49,6 +49,14 @@ class CalibrationSettings(BaseModel):
     max_rms_px: float = Field(1.5, gt=0)
     max_point_px: float = Field(4.0, gt=0)
 
+    @field_validator("grid_v_max")
+    @classmethod
+    def _grid_span(cls, v: tuple[float, float], info: ValidationInfo) -> tuple[float, float]:
+        lo = info.data.get("grid_v_min")
+        if lo is not None and not all(b > a for a, b in zip(lo, v)):
+            raise ValueError(f"grid_v_max {list(v)} must exceed grid_v_min {list(lo)} on both axes")
+        return v
+
     def file_for(self, rig: str) -> Path:
         return Path(self.path) if self.path else REPO_ROOT / "calibration" / f"galvo_{rig}.json"
 
@@ -58,7 +66,7 @@ class CalibrationSettings(BaseModel):
 
 
 class PlannerSettings(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
     mode: Literal["track", "fixed"] = "track"
     scan_length_m: float = Field(DEFAULT_SCAN_LENGTH_M, gt=0, le=0.02)
     microscope_px_m: float = Field(MICROSCOPE_PX_M, gt=0)
@@ -83,7 +91,7 @@ class PlannerSettings(BaseModel):
 
 
 class VolumeSettings(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
     interleave: int = Field(1, ge=0, le=16)  # tracking B-scans between two volume slices
     max_queued: int = Field(4, ge=1, le=64)
 

@@ -18,7 +18,6 @@ queryable; operator actions from ``command`` or the ``OPERATOR`` topic.
 """
 from __future__ import annotations
 
-import logging
 import math
 import threading
 
@@ -34,8 +33,6 @@ from shared import messages as m
 from shared import topics as tp
 from shared.bus import BaseBus
 from shared.devices import RobotDriver
-
-log = logging.getLogger(__name__)
 
 _PHASE_STATE = {
     OperatorPhase.NAVIGATE: "assist_navigate",
@@ -68,7 +65,7 @@ class AssistedNode:
     def __init__(self, bus: BaseBus, driver: RobotDriver, settings: RobotSettings | None = None,
                  kinematics: Kinematics | None = None, *, p_rcm: np.ndarray | None = None,
                  microscope_goal_px: tuple[float, float] | None = None, publish_truth: bool = True,
-                 task_period_s: float = 0.1) -> None:
+                 task_period_s: float = 0.1, entry_offset_m: float | None = None) -> None:
         self.bus = bus
         self.driver = driver
         self.settings = settings or RobotSettings()
@@ -87,6 +84,8 @@ class AssistedNode:
         self.volume_pub = bus.publisher(tp.VOLUME_REQUEST)
         self.truth_pub = bus.publisher(tp.SIM_TRUTH) if publish_truth and hasattr(driver, "truth_now") else None
         self.task_period_s = task_period_s
+        # The sclera point at 'confirm_entry': this far behind the tip (None: the workflow setting).
+        self.entry_offset_m = self.settings.workflow.entry_offset_m if entry_offset_m is None else entry_offset_m
         self.goal_px: np.ndarray | None = None
         self.bscan_goal_px: np.ndarray | None = None
         self.durations_s: dict[str, float] = {}
@@ -179,7 +178,7 @@ class AssistedNode:
                 if self._robot is None:
                     return self._reply(False, "no robot state received yet")
                 pose = self.kin.measured_cp(self._robot.q)
-                self.loop.p_rcm = pose.p - self.settings.workflow.entry_offset_m * pose.d
+                self.loop.p_rcm = pose.p - self.entry_offset_m * pose.d
                 return self._reply(True, "sclera entry point recorded")
             if action == "retract":
                 if st not in ("assist_insert", "assist_hold"):

@@ -127,7 +127,7 @@ def robot_state_message(kin: Kinematics, robot: lt.RobotState, operating_state: 
 class RobotNode:
     def __init__(self, bus: BaseBus, driver: RobotDriver, settings: RobotSettings | None = None,
                  kinematics: Kinematics | None = None, *, publish_truth: bool = True,
-                 task_period_s: float = 0.1, entry_offset_m: float = 0.010) -> None:
+                 task_period_s: float = 0.1, entry_offset_m: float | None = None) -> None:
         self.bus = bus
         self.driver = driver
         self.settings = settings or RobotSettings()
@@ -147,8 +147,8 @@ class RobotNode:
         self.truth_pub = bus.publisher(tp.SIM_TRUTH) if publish_truth and hasattr(driver, "truth_now") else None
         self.task_period_s = task_period_s
         # Where the sclera entry point lies on the shaft, behind the tip, when the operator confirms
-        # entry (the twin's rig puts it 10 mm back; a lab sets its own procedure's value).
-        self.entry_offset_m = entry_offset_m
+        # entry (None: the workflow setting, 10 mm as the twin's rig has it; a lab sets its own).
+        self.entry_offset_m = self.settings.workflow.entry_offset_m if entry_offset_m is None else entry_offset_m
         self._pending: list[lt.OperatorCommand] = []
         self._last_task_t = -math.inf
         self._last_stop: lt.Stop | None = None

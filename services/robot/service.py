@@ -34,9 +34,6 @@ class RobotServiceSettings(ServiceSettings):
     control_rate_hz: float = Field(50.0, gt=1.0, le=1000.0)
     start_latched: bool = True  # come up with the e-stop engaged: a restart never moves by itself
     auto_start: bool = False  # begin a phase as soon as its goal is accepted
-    # Sclera point this far behind the tip at 'confirm entry' (None: the twin's start-pose insertion
-    # depth with the simulated robot, 0 with a lab robot, whose operator confirms as the tip enters).
-    entry_offset_m: float | None = Field(None, ge=0.0, lt=0.05)
     entry_offset_m: float = Field(0.010, ge=0.0, lt=0.05)  # sclera entry point behind the tip at confirmation
 
 
@@ -47,11 +44,9 @@ class RobotService:
             kwargs.setdefault("seed", settings.seed)
             kwargs.setdefault("eye", settings.eye)
         self.driver = make_robot(settings.robot.type, **kwargs)
-        entry = settings.entry_offset_m
-        if entry is None:
-            entry = float(self.driver.rig.cfg.rcm_back_m) if settings.robot.type == "sim" else 0.0
         logic = LogicSettings()
-        logic = replace(logic, workflow=replace(logic.workflow, auto_start=settings.auto_start, entry_offset_m=entry),
+        logic = replace(logic, workflow=replace(logic.workflow, auto_start=settings.auto_start,
+                                                entry_offset_m=settings.entry_offset_m),
                         mpc=replace(logic.mpc, rate_hz=settings.control_rate_hz,
                                     solve_time_limit_s=0.8 / settings.control_rate_hz))
         self.node = RobotNode(bus, self.driver, logic, entry_offset_m=settings.entry_offset_m)

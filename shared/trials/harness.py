@@ -148,6 +148,7 @@ class TrialProcedure:
         self.rng = np.random.default_rng(seed)
         self.cfg = cfg or OperatorConfig()
         self.interventions = 0
+        self._planned_insertion_m = math.nan
 
     # -- helpers ---------------------------------------------------------------------------------
     def _run_phase(self, done_states: tuple[str, ...], timeout: float) -> None:
@@ -182,6 +183,10 @@ class TrialProcedure:
             if not _wait(self.rig, lambda: self.rig.robot_state() is not None and self.rig.perception() is not None
                          and self.rig.detection() is not None, 20.0):
                 raise TrialFailed("no perception or robot state within 20 s")
+            if _state(self.rig) == "estopped":  # a (re)started robot service comes up latched
+                self.rig.command("reset")
+                if not _wait(self.rig, lambda: _state(self.rig) == "wait_entry", 5.0):
+                    raise TrialFailed(f"e-stop reset not accepted (state {_state(self.rig)!r})")
             self.rig.command("confirm_entry")
             if not _wait(self.rig, lambda: _state(self.rig) == "wait_microscope_goal", 5.0):
                 raise TrialFailed(f"sclera entry not accepted (state {_state(self.rig)!r})")
@@ -254,6 +259,10 @@ class TrialProcedure:
                 continue
             reply = self.rig.goal("bscan", g)
             if reply.accepted:
+                self.rig.advance(0.05)
+                t = self.rig.task()
+                self._planned_insertion_m = (float(t.tip_to_goal_m) if t is not None and math.isfinite(t.tip_to_goal_m)
+                                             else math.nan)
                 return g
             self.rig.advance(0.3)
         raise TrialFailed(f"no acceptable subretinal goal: {reply.message if 'reply' in dir() else 'needle not in B-scan'}")
@@ -264,7 +273,12 @@ class TrialProcedure:
         if len(samples) >= 2:
             tips = np.array([s.tip_m for _, _, s in samples])
             d0 = samples[0][2].needle_dir
-            dist = float(np.dot(tips[-1] - tips[0], d0 / np.linalg.norm(d0)))
+            # The intended insertion: along the needle's axis by the planned distance (|goal - tip| in the B-scan).
+            t = self.rig.task()
+            planned = float(t.tip_to_goal_m) if t is not None and math.isfinite(t.tip_to_goal_m) else math.nan
+            dist = self._planned_insertion_m if math.isfinite(self._planned_insertion_m) else planned
+            if not math.isfinite(dist):
+                dist = float(np.dot(tips[-1] - tips[0], d0 / np.linalg.norm(d0)))
             ade, fde = mt.ade_fde_um(tips, tips[0], d0, max(dist, 0.0))
             out["ade_um"], out["fde_um"] = ade, fde
             traj["tip_m"] = tips[:: max(1, len(tips) // 200)].tolist()

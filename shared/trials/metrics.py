@@ -63,18 +63,21 @@ def rcm_errors_um(tips_m: np.ndarray, needle_dirs: np.ndarray, p_rcm_m: np.ndarr
 def ade_fde_um(executed_m: np.ndarray, start_m: np.ndarray, axis: np.ndarray, distance_m: float) -> tuple[float, float]:
     """Average and final displacement of an executed insertion from the intended straight one.
 
-    The intended trajectory runs from ``start_m`` along ``axis`` for ``distance_m``; both are
-    sampled at the same number of points, evenly in progress, and compared point by point.
+    The intended trajectory runs from ``start_m`` along ``axis`` for ``distance_m``.  ADE averages
+    each executed sample's distance from that segment (so speed along the axis does not count,
+    only leaving it); FDE is the distance between the executed and the intended end points.
     """
     ex = np.asarray(executed_m, float).reshape(-1, 3)
     if len(ex) < 2:
         raise ValueError("an insertion trajectory needs at least two samples")
     a = np.asarray(axis, float)
     a = a / np.linalg.norm(a)
-    s = np.linspace(0.0, distance_m, len(ex))
-    ideal = np.asarray(start_m, float)[None, :] + s[:, None] * a[None, :]
-    err = np.linalg.norm(ex - ideal, axis=1) * 1e6
-    return float(err.mean()), float(err[-1])
+    start = np.asarray(start_m, float)
+    s = np.clip((ex - start[None, :]) @ a, 0.0, max(distance_m, 0.0))
+    nearest = start[None, :] + s[:, None] * a[None, :]
+    err = np.linalg.norm(ex - nearest, axis=1) * 1e6
+    fde = float(np.linalg.norm(ex[-1] - (start + distance_m * a)) * 1e6)
+    return float(err.mean()), fde
 
 
 @dataclass

@@ -252,3 +252,17 @@ def test_layer_continuity_rejects_jumps():
     row[40:44] = 20.0  # the needle taken for the ILM on four A-lines
     ok = reject_outliers(row, np.ones(100, bool))
     assert not ok[40:44].any() and ok[:40].all() and ok[44:].all()
+
+
+def test_shadowed_a_lines_are_invalidated():
+    from services.inference.postprocess import mark_shadowed
+
+    w = 60
+    img = np.full((100, w), 10, np.uint8)
+    img[30:55, :] = 120  # retina between ILM (30) and RPE (52)
+    img[30:55, 20:30] = 15  # the needle's shadow
+    rows = LayerRows(ilm_row=np.full(w, 30.0), rpe_row=np.full(w, 52.0), ilm_valid=np.ones(w, bool),
+                     rpe_valid=np.ones(w, bool))
+    out = mark_shadowed(rows, img)
+    assert not out.ilm_valid[20:30].any() and not out.rpe_valid[20:30].any()
+    assert out.ilm_valid[:20].all() and out.ilm_valid[30:].all() and np.isnan(out.ilm_row[25])

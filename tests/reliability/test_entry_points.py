@@ -77,24 +77,17 @@ def test_missing_settings_file(tmp_path):
         load_settings(ServiceSettings, tmp_path / "nope.yaml")
 
 
-@pytest.mark.xfail(strict=True, reason="BUG shared/settings.py load_settings: a settings file that is not UTF-8 "
-                   "(e.g. bytes ff fe 00) raises UnicodeDecodeError instead of SettingsError (p.read_text())")
 def test_binary_settings_file(tmp_path):
     with pytest.raises(SettingsError):
         _load(ServiceSettings, tmp_path, b"\xff\xfe\x00seed: 1")
 
 
-@pytest.mark.xfail(strict=True, reason="BUG shared/settings.py load_settings: an unparsable EYESURG_* variable "
-                   "(EYESURG_ZENOH__CONNECT=notjson) raises pydantic_settings.SettingsError, a different class "
-                   "that the services and CLI do not catch (traceback)")
 def test_bad_environment_variable(tmp_path, monkeypatch):
     monkeypatch.setenv("EYESURG_ZENOH__CONNECT", "notjson")
     with pytest.raises(SettingsError, match="zenoh"):
         _load(ServiceSettings, tmp_path, "seed: 1\n")
 
 
-@pytest.mark.xfail(strict=True, reason="BUG shared/settings.py ServiceSettings.log_level is a free string: "
-                   "'log_level: LOUD' loads, then run_service crashes in logging.basicConfig (ValueError)")
 def test_bad_log_level(tmp_path):
     with pytest.raises(SettingsError, match="log_level"):
         _load(ServiceSettings, tmp_path, "log_level: LOUD\n")
@@ -114,23 +107,10 @@ def _float_leaves(model: type[BaseModel], prefix: tuple[str, ...] = ()) -> list[
     return out
 
 
-#: Float settings that accept NaN or infinity today (pydantic's default allow_inf_nan=True).
-NONFINITE_ACCEPTED = {
-    "OctSettings.scanner.fixed_scan_dv", "OctSettings.calibration.grid_v_min", "OctSettings.calibration.grid_v_max",
-    "OctSettings.planner.fixed_center_px", "OctSettings.planner.fixed_angle_rad",
-    "GatewaySettings.goal_axis_tolerance_m", "GatewaySettings.status_max_age_s",
-    "OctSettings.calibration.max_age_s", "OctSettings.calibration.max_condition", "OctSettings.calibration.max_rms_px",
-    "OctSettings.calibration.max_point_px", "OctSettings.planner.microscope_px_m",
-}
-
-
 def _nonfinite_cases():
     for cls in SETTINGS[1:]:
         for path, pair in _float_leaves(cls):
-            ident = ".".join((cls.__name__, *path))
-            marks = [pytest.mark.xfail(strict=True, reason=f"BUG {ident} accepts NaN/infinity (no allow_inf_nan=False "
-                                                           "or finite bound)")] if ident in NONFINITE_ACCEPTED else []
-            yield pytest.param(cls, path, pair, id=ident, marks=marks)
+            yield pytest.param(cls, path, pair, id=".".join((cls.__name__, *path)))
 
 
 @pytest.mark.parametrize("cls,path,pair", list(_nonfinite_cases()))
@@ -189,17 +169,12 @@ def test_bad_calibration_files_are_not_usable(tmp_path, case):
     assert a.message and not a.usable
 
 
-@pytest.mark.xfail(strict=True, reason="BUG services/oct/calibration.py load_and_assess: a calibration file that "
-                   "is not UTF-8 (bytes ff fe 00) raises UnicodeDecodeError, and '[' * 100000 raises RecursionError")
 @pytest.mark.parametrize("text", [b"\xff\xfe\x00", b"[" * 100_000])
 def test_undecodable_calibration_files_are_not_usable(tmp_path, text):
     p, _ = _good_calibration(tmp_path)
     assert _assess_text(p, text).status == "invalid"
 
 
-@pytest.mark.xfail(strict=True, reason="BUG services/oct/calibration.py: created_unix NaN (JSON NaN) is assessed "
-                   "'ok' ('calibrated nan min ago'), and a NaN residual is 'ok' with rms nan, which then makes the "
-                   "Calibration message undecodable for every receiver (rms_residual_px must be finite)")
 @pytest.mark.parametrize("field", ["created_unix", "residual"])
 def test_nan_in_calibration_metadata_is_not_usable(tmp_path, field):
     p, d = _good_calibration(tmp_path)
@@ -282,17 +257,12 @@ def test_cli_replay_refuses_a_missing_file_or_negative_speed(tmp_path, capsys):
     assert "--speed" in capsys.readouterr().err
 
 
-@pytest.mark.xfail(strict=True, reason="BUG shared/recording.py replay_main: a file that is not MCAP (b'garbage') "
-                   "opens a Zenoh session and dies with struct.error (traceback) instead of a message")
 def test_cli_replay_refuses_a_non_mcap_file(tmp_path):
     f = tmp_path / "garbage.mcap"
     f.write_bytes(b"garbage")
     _refused(_cli("replay", str(f), "--connect", "tcp/127.0.0.1:9"), "MCAP")
 
 
-@pytest.mark.xfail(strict=True, reason="BUG services/oct/calibrate.py main: --grid/--v-min/--v-max/--max-rms go "
-                   "through model_copy(update=...), which skips validation: '--grid -3' dies in np.linspace "
-                   "(traceback), '--grid 1' runs a 1-point sweep, '--grid 0' is silently ignored")
 def test_cli_calibrate_validates_its_options(tmp_path):
     out = tmp_path / "cal.json"
     _refused(_cli("calibrate", "galvo", "--grid", "-3", "--dry-run", "--out", str(out)), "grid")

@@ -112,6 +112,10 @@ def live(stack):
 
 def _navigating(rig: LiveRig) -> None:
     assert _wait(lambda: rig.perception() is not None and rig.detection() is not None, 60)
+    assert _wait(lambda: rig.task() is not None, 10)
+    if rig.task().state == "estopped":  # the robot service comes up latched
+        rig.command("reset")
+        assert _wait(lambda: rig.task().state == "wait_entry", 10), rig.task()
     rig.command("confirm_entry")
     assert _wait(lambda: rig.task() is not None and rig.task().state == "wait_microscope_goal", 10)
     det = rig.detection()

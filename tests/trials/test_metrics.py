@@ -47,6 +47,10 @@ def test_ade_fde():
     assert mt.ade_fde_um(ideal, start, axis, 2e-4) == pytest.approx((0.0, 0.0), abs=1e-9)
     off = ideal + np.array([3e-6, 0, 0])  # 3 µm lateral everywhere
     assert mt.ade_fde_um(off, start, axis, 2e-4) == pytest.approx((3.0, 3.0))
+    # slow then fast along the axis is not a displacement; stopping 4 µm short is one at the end
+    uneven = np.array([[0, 0, 0], [0, 0, -1e-5], [0, 0, -1.96e-4]])
+    ade, fde = mt.ade_fde_um(uneven, start, axis, 2e-4)
+    assert ade == pytest.approx(0.0, abs=1e-9) and fde == pytest.approx(4.0)
     with pytest.raises(ValueError):
         mt.ade_fde_um(ideal[:1], start, axis, 1e-4)
 

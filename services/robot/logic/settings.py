@@ -68,9 +68,9 @@ class WorkflowSettings:
     perception: PerceptionSettings = field(default_factory=PerceptionSettings)
     servo: ServoSettings = field(default_factory=ServoSettings)
     auto_start: bool = False  # start a phase as soon as its goal is accepted (no 'start' needed)
-    # At 'confirm entry' the sclera point is this far behind the tip along the shaft: 0 when the
-    # operator confirms as the tip passes the sclera; the twin's start pose has it rcm_back_m (10 mm) in.
-    entry_offset_m: float = 0.0
+    # At 'confirm entry' the sclera point is this far behind the tip along the shaft (the twin's
+    # start pose has the needle 10 mm through the sclera; a lab sets its own procedure's value).
+    entry_offset_m: float = 0.010
     history_s: float = 2.0  # robot pose history kept to pair detections with the pose at capture
     microscope_size_px: tuple[int, int] = (640, 480)  # (width, height) until a detection says
 
@@ -146,7 +146,8 @@ class AssistSettings:
     The human-model values are tuned on the twin (eye motion on, 15 trials over eye1-3,
     truth-based perception stand-in: ``tests/robot/test_robot_twin.py``) so the baseline lands
     where the paper's robot-assisted trials did: 2D navigation error 59 ± 24 µm (paper 59 ± 19),
-    insertion ADE / FDE 90 ± 26 / 141 ± 51 µm with the harness's metric ("hundreds of µm").  What
+    insertion ADE / FDE 90 ± 26 / 141 ± 51 µm with the harness's metric ("hundreds of µm"); on 15
+    other seeds 52 ± 23 µm and 86 ± 31 / 129 ± 60 µm.  What
     each value stands for: a visuomotor reaction time of 0.2 s; a hand-eye rotation error of
     0.15 rad in the operator's prior image-to-hand mapping (refined from what they see); a
     constant misjudgement of where the glass tip is (2 px per axis) on top of 1 px of
