@@ -17,8 +17,9 @@ they turn into failures (and the marks must go) once the node is fixed.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
+import msgpack
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, Phase, example, given, settings
@@ -99,8 +100,8 @@ def handled_bad_detection(draw) -> m.ToolDetection | bytes:
         return _detection((draw(finite), draw(finite)), visible=False, confidence=draw(conf_ok))
     if kind == "low_confidence":
         return _detection(GOAL_PX, confidence=draw(st.floats(-1e6, 0.49)))
-    if kind == "nan":  # encodes, but every receiver's decoder refuses it
-        return _detection((math.nan, draw(finite)) if draw(st.booleans()) else (draw(finite), math.inf))
+    if kind == "nan":  # encode refuses it; a foreign sender's bytes, which every receiver's decoder refuses
+        return _unchecked(_detection((math.nan, draw(finite)) if draw(st.booleans()) else (draw(finite), math.inf)))
     return draw(st.binary(max_size=64))
 
 
@@ -156,8 +157,17 @@ def handled_bad_bscan(draw) -> m.BScanPerception | bytes:
     if kind == "tip_column_outside":
         return _bscan(tip=(draw(st.floats(-1e6, -1.0) | st.floats(float(N_ALINES), 1e6)), 100.0))
     if kind == "nan_tip":
-        return _bscan(tip=(256.0, math.nan))
+        return _unchecked(_bscan(tip=(256.0, math.nan)))
     return draw(st.binary(max_size=64))
+
+
+def _unchecked(msg: m.ToolDetection | m.BScanPerception) -> bytes:
+    """``msg`` as bytes although ``encode`` refuses its non-finite tip/base (what a faulty sender sends)."""
+    clean = replace(msg, tip_px=np.nan_to_num(msg.tip_px), base_px=np.nan_to_num(msg.base_px))
+    env = msgpack.unpackb(m.encode(clean), raw=False)
+    for name in ("tip_px", "base_px"):
+        env["m"][name][2] = np.asarray(getattr(msg, name), "<f8").tobytes()
+    return msgpack.packb(env, use_bin_type=True)
 
 
 # ---- the converters -----------------------------------------------------------------------------
