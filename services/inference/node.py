@@ -55,9 +55,11 @@ class InferenceNode:
         kp = self.engine.detect_microscope(frame.image)
         header.stamp("inference:microscope:done", clock.now())
         h, w = frame.image.shape[:2]
-        visible = kp.confidence >= self.config.min_confidence and _inside(kp.tip_px, w, h)
+        # Visibility rests on the tip; the base only orients the axis and is reported with it.
+        conf = float(getattr(kp, "tip_confidence", kp.confidence))
+        visible = conf >= self.config.min_confidence and _inside(kp.tip_px, w, h)
         self.tool_pub.put(m.ToolDetection(
-            header=header, tip_px=np.array(kp.tip_px), base_px=np.array(kp.base_px), confidence=float(kp.confidence),
+            header=header, tip_px=np.array(kp.tip_px), base_px=np.array(kp.base_px), confidence=conf,
             visible=bool(visible), frame_seq=frame.header.seq, image_width=w, image_height=h,
             model_version=self.config.model_version))
         self.rates["microscope"].tick()
@@ -73,13 +75,14 @@ class InferenceNode:
         kp, layers = self.engine.process_bscan(bscan.image)
         header.stamp("inference:bscan:done", clock.now())
         rows, cols = bscan.image.shape
-        visible = kp.confidence >= self.config.min_confidence and _inside(kp.tip_px, cols, rows)
+        conf = float(getattr(kp, "tip_confidence", kp.confidence))
+        visible = conf >= self.config.min_confidence and _inside(kp.tip_px, cols, rows)
         valid = np.asarray(layers.valid, bool) & np.isfinite(layers.ilm_row) & np.isfinite(layers.rpe_row)
         # Physically impossible layers (RPE above ILM, outside the image) are never reported valid.
         valid &= (layers.rpe_row > layers.ilm_row) & (layers.ilm_row >= 0) & (layers.rpe_row < rows)
         self.bscan_pub.put(m.BScanPerception(
             header=header, tip_px=np.array(kp.tip_px), base_px=np.array(kp.base_px),
-            tool_confidence=float(kp.confidence), tool_visible=bool(visible),
+            tool_confidence=conf, tool_visible=bool(visible),
             ilm_row=np.asarray(layers.ilm_row, np.float32), rpe_row=np.asarray(layers.rpe_row, np.float32),
             layer_valid=valid, geometry=bscan.geometry, bscan_seq=bscan.header.seq,
             model_version=self.config.model_version))

@@ -263,6 +263,33 @@ def _finite(x: Any) -> Any:
     return x
 
 
+# The accuracy targets on held-out twin eyes: (metric, bound, lower is better).
+TARGETS: dict[str, list[tuple[str, float]]] = {
+    "microscope": [("tip_median_px", 1.0), ("tip_p95_px", 3.0), ("tip_fail_rate", 0.01),
+                   ("tip_unflagged_fail_rate", 0.01)],
+    "bscan": [("tip_depth_median_px", 2.0), ("tip_fail_rate", 0.01), ("tip_unflagged_fail_rate", 0.01)],
+    "layers": [("ilm_mae_px", 1.0), ("rpe_mae_px", 1.0), ("ilm_mae_unshadowed_px", 1.0),
+               ("rpe_mae_unshadowed_px", 1.0)],
+}
+
+
+def _data_line(d: dict[str, Any]) -> str:
+    return f"`{d.get('dir')}`: {d.get('n')} images ({d.get('n_visible')} with the tip visible), twin seed " \
+           f"{d.get('seed')}, eyes {', '.join(d.get('eyes') or [])}"
+
+
+def _target_lines(card: dict[str, Any]) -> list[str]:
+    m = card.get("heldout_metrics_engine") or card["heldout_metrics"]
+    rows = []
+    for key, bound in TARGETS.get(card["net"], []):
+        v = m.get(key)
+        met = "yes" if v is not None and v <= bound else "no"
+        rows.append(f"| {key} | <= {bound:g} | {v if v is None else f'{v:.4g}'} | {met} |")
+    if not rows:
+        return []
+    return ["", "## Against the targets", "", "| metric | target | measured | met |", "|---|---|---|---|"] + rows
+
+
 def write_card(out_dir: str, net: str, card: dict[str, Any]) -> None:
     card = _finite(card)
     with open(os.path.join(out_dir, f"{net}.json"), "w") as f:
@@ -273,8 +300,8 @@ def write_card(out_dir: str, net: str, card: dict[str, Any]) -> None:
              f"- Input: {card['input_size']} (network), full image {card['full_size']}, scale {card['scale']}; "
              f"outputs mapped back to full-resolution pixels",
              f"- Weights: `{net}.pt`, fp16 state dict, {card['size_bytes'] / 1e6:.1f} MB, sha256 `{card['sha256']}`",
-             f"- Training data: {card['train_data']}",
-             f"- Held-out data: {card['val_data']}",
+             f"- Training data: {_data_line(card['train_data'])}",
+             f"- Held-out data: {_data_line(card['val_data'])}",
              f"- Training: {card['epochs_run']} epochs, {card['steps']} steps, batch {card['batch_size']}, "
              f"Adam lr {card['lr']}, seed {card['seed']}, precision {card['train_precision']}, "
              f"best epoch {card['best_epoch']}",
@@ -284,6 +311,7 @@ def write_card(out_dir: str, net: str, card: dict[str, Any]) -> None:
               for k, v in sorted(card["heldout_metrics"].items())]
     lines.insert(len(lines) - len(card["heldout_metrics"]), "| metric | value |")
     lines.insert(len(lines) - len(card["heldout_metrics"]), "|---|---|")
+    lines += _target_lines(card)
     if "heldout_metrics_engine" in card:
         em = card["heldout_metrics_engine"]
         lines += ["", "## Held-out metrics re-measured through the engine's current decoding", "",

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -71,21 +71,36 @@ class BScanPerception:
     def capture_t(self) -> float:
         return self.received_t - max(0.0, self.latency_s)
 
+    # Under the needle the B-scan is shadowed, so the layer right below the tip is often not
+    # segmented.  The retina is smooth over a few tens of µm: a layer row at an unsegmented column
+    # is estimated by a straight-line fit to the segmented columns within ``LAYER_REACH_COLS``.
+    LAYER_REACH_COLS: ClassVar[int] = 24
+    LAYER_MIN_SUPPORT: ClassVar[int] = 6
+
     def column(self, col: float) -> int | None:
         c = int(round(col))
         return c if 0 <= c < len(self.ilm_row) else None
 
-    def ilm_at(self, col: float) -> float | None:
+    def _layer_at(self, rows: np.ndarray, col: float) -> float | None:
         c = self.column(col)
-        if c is None or not bool(self.layer_valid[c]) or not np.isfinite(self.ilm_row[c]):
+        if c is None:
             return None
-        return float(self.ilm_row[c])
+        ok = np.asarray(self.layer_valid, bool) & np.isfinite(rows)
+        if ok[c]:
+            return float(rows[c])
+        lo, hi = max(0, c - self.LAYER_REACH_COLS), min(len(rows), c + self.LAYER_REACH_COLS + 1)
+        cols = np.flatnonzero(ok[lo:hi]) + lo
+        if len(cols) < self.LAYER_MIN_SUPPORT:
+            return None
+        slope, icpt = np.polyfit(cols.astype(float), rows[cols].astype(float), 1)
+        return float(slope * c + icpt)
+
+    def ilm_at(self, col: float) -> float | None:
+        """ILM row at column ``col``: segmented there, or fitted from segmented columns nearby."""
+        return self._layer_at(self.ilm_row, col)
 
     def rpe_at(self, col: float) -> float | None:
-        c = self.column(col)
-        if c is None or not bool(self.layer_valid[c]) or not np.isfinite(self.rpe_row[c]):
-            return None
-        return float(self.rpe_row[c])
+        return self._layer_at(self.rpe_row, col)
 
     def tip_to_ilm_m(self) -> float | None:
         """Depth from the tip down to the ILM below it (positive while the tip is above)."""
