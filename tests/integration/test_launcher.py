@@ -1,0 +1,63 @@
+"""`eyesurg up` (what `make run` runs): the stack comes up, prints the UI address, Ctrl-C leaves no orphans."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from services.launcher import free_port
+from shared.bus import alive_services, open_session, zenoh_config
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for p in Path("/proc").iterdir():
+        if p.name.isdigit():
+            try:
+                fields = (p / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(p.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def test_up_prints_the_ui_address_and_ctrl_c_stops_everything(tmp_path):
+    port, http = free_port(), free_port()
+    env = dict(os.environ, PYTHONPATH=str(ROOT), EYESURG_CALIBRATION__PATH=str(tmp_path / "galvo.json"),
+               EYESURG_LOG_LEVEL="WARNING")
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--port", str(port), "--http-port", str(http),
+                             "--services", "robot,oct,gateway", "--logs", str(tmp_path / "logs")],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    try:
+        line = proc.stdout.readline()
+        assert f"UI at http://127.0.0.1:{http}/" in line
+        session = open_session(zenoh_config("peer", [f"tcp/127.0.0.1:{port}"]))
+        deadline = time.time() + 90
+        while time.time() < deadline and not {"robot", "oct", "gateway"} <= set(alive_services(session, timeout=0.5)):
+            time.sleep(0.5)
+        assert {"robot", "oct", "gateway"} <= set(alive_services(session, timeout=0.5))
+        session.close()
+        kids = _children(proc.pid)
+        assert len(kids) == 4  # router + three services
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+        assert "stopped" in out
+        time.sleep(0.5)
+        assert [k for k in kids if _alive(k)] == []
+    finally:
+        if proc.poll() is None:
+            proc.kill()
