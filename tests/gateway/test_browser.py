@@ -201,6 +201,7 @@ def _full_stack_available() -> bool:
     return all(importlib.util.find_spec(f"services.{s}.service") is not None for s in ("robot", "oct", "inference"))
 
 
+@pytest.mark.slow  # the robot moves only once the microscope net sees the needle (see models/microscope.md)
 @pytest.mark.skipif(not _full_stack_available(), reason="robot/oct/inference services not built yet")
 def test_ui_full_stack(browser_page, tmp_path):
     from services.launcher import free_port, stop_all

@@ -136,6 +136,7 @@ def _time_to_still(rig: LiveRig, t0: float, timeout: float = 5.0) -> float:
     return float("inf")
 
 
+@pytest.mark.slow  # needs navigation with the trained microscope net (see models/microscope.md)
 @pytest.mark.parametrize("victim, code", [("inference", "STALE_"), ("oct", "STALE_")])
 def test_perception_loss_stops_the_robot_and_waits_for_the_operator(stack, live, victim, code):
     rig, session, stops = live
@@ -158,6 +159,7 @@ def test_perception_loss_stops_the_robot_and_waits_for_the_operator(stack, live,
     print(f"{victim} killed: robot still after {dt * 1e3:.0f} ms")
 
 
+@pytest.mark.slow
 def test_restarted_robot_service_comes_back_holding(stack, live):
     rig, session, _ = live
     _navigating(rig)

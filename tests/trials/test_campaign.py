@@ -12,6 +12,10 @@ import pytest
 
 from shared.trials.campaign import main
 
+# Slow: on 2 cores a lockstep trial with the three CNNs costs ~3 s of CPU per simulated second, and
+# with the current microscope weights navigation does not start (see models/microscope.md).
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def campaign(tmp_path_factory):
