@@ -499,12 +499,16 @@ class Workflow:
                 self._arrived_t = self._t
             b = self._bscan
             if new_bscan and self._arrived_t is not None and b.capture_t >= self._arrived_t:
-                remaining = b.tip_to_ilm_m() - nav.hover_m
+                tip_to_ilm = b.tip_to_ilm_m()
+                if tip_to_ilm is None:
+                    self._pause("navigation paused: no ILM segmentation below the needle tip")
+                    return
+                remaining = tip_to_ilm - nav.hover_m
                 if abs(remaining) <= nav.depth_tol_m:
                     if self._err_px is not None and self._err_px <= nav.align_px:
                         self.phase = None
                         self._go(TaskState.WAIT_BSCAN_GOAL,
-                                 f"{b.tip_to_ilm_m() * 1e6:.0f} µm above the ILM; click the subretinal goal in the B-scan")
+                                 f"{tip_to_ilm * 1e6:.0f} µm above the ILM; click the subretinal goal in the B-scan")
                     return
                 z_cap = self.history.at(b.capture_t)[2]
                 dz = float(np.clip(remaining, -nav.lower_step_m, nav.lower_step_m))
