@@ -6,6 +6,12 @@ import sys
 from pathlib import Path
 
 import pytest
+from hypothesis import settings as hypothesis_settings
+
+# Property tests are derandomized in the suite so CI is reproducible; set EYESURG_FUZZ_RANDOM=1 to
+# explore new examples locally.
+hypothesis_settings.register_profile("suite", derandomize=not os.environ.get("EYESURG_FUZZ_RANDOM"), deadline=None)
+hypothesis_settings.load_profile("suite")
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:

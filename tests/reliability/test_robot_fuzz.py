@@ -371,7 +371,7 @@ def _run_bscans(data, bad: st.SearchStrategy) -> Record:
 DEPTH_EPS_M = 2e-6  # encoder noise and the MPC's settling around a held waypoint
 
 
-@NODE
+@settings(max_examples=12, deadline=None, suppress_health_check=_HC, phases=[Phase.explicit, Phase.generate])
 @given(data=st.data())
 def test_handled_bad_bscans_never_lower_the_tip(data):
     rec = _run_bscans(data, handled_bad_bscan())
