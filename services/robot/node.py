@@ -149,7 +149,6 @@ class RobotNode:
         # Where the sclera entry point lies on the shaft, behind the tip, when the operator confirms
         # entry (None: the workflow setting, 10 mm as the twin's rig has it; a lab sets its own).
         self.entry_offset_m = self.settings.workflow.entry_offset_m if entry_offset_m is None else entry_offset_m
-        self._pending: list[lt.OperatorCommand] = []
         self._last_task_t = -math.inf
         self._last_stop: lt.Stop | None = None
         self._last_stop_text = ""

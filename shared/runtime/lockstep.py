@@ -11,7 +11,6 @@ trials on it.
 """
 from __future__ import annotations
 
-import math
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -205,6 +204,3 @@ class LockstepRig:
     def close(self) -> None:
         self.oct.close()
 
-
-def inf_if_none(x: float | None) -> float:
-    return math.inf if x is None else x

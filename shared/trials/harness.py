@@ -321,6 +321,3 @@ def _poll_volume(rig: TrialRig, timeout: float) -> m.CScan | None:
         rig.advance(0.1)
     return None
 
-
-def wall_clock() -> float:
-    return time.perf_counter()
