@@ -101,8 +101,6 @@ class GatewayCore:
         self._state_cache: tuple[float, str] | None = None
         self._started = False
         self._stop = threading.Event()
-        self._bscan_sub: Any = None
-        self._bscan_thread: threading.Thread | None = None
 
     # ------------------------------------------------------------------------------ lifecycle
 
@@ -115,11 +113,6 @@ class GatewayCore:
             b.subscribe(topic, lambda msg, v=view, t=topic: self._on_preview(t, v, msg))
         b.subscribe(tp.TOOL_DETECTION, self._on_detection)
         b.subscribe(tp.BSCAN_PERCEPTION, self._on_perception)
-        # B-scans: only their geometry and size are needed, so a latest-only slot (no decoding on
-        # the transport thread, nothing kept back) polled at the state rate.
-        self._bscan_sub = b.subscribe(tp.BSCAN, latest_only=True)
-        self._bscan_thread = threading.Thread(target=self._bscan_loop, name="gateway-bscan", daemon=True)
-        self._bscan_thread.start()
         b.subscribe(tp.ROBOT_STATE, self._on_robot)
         b.subscribe(tp.ROBOT_COMMAND, self._on_command)
         b.subscribe(tp.TASK_STATE, self._on_task)
@@ -161,10 +154,6 @@ class GatewayCore:
 
     def close(self) -> None:
         self._stop.set()
-        if self._bscan_sub is not None:
-            self._bscan_sub.close()
-        if self._bscan_thread is not None:
-            self._bscan_thread.join(2.0)
         for h in self._zenoh_handles:
             try:
                 h.undeclare()
@@ -201,24 +190,10 @@ class GatewayCore:
             self.perceptions.move_to_end(msg.bscan_seq)
             while len(self.perceptions) > MAX_PERCEPTIONS:
                 self.perceptions.popitem(last=False)
-
-    def _bscan_loop(self) -> None:
-        period = 1.0 / max(self.settings.state_hz, 1.0)
-        while not self._stop.is_set():
-            t0 = time.monotonic()
-            msg = self._bscan_sub.recv(timeout=0.5)
-            if msg is not None:
-                try:
-                    self._on_bscan(msg)
-                except Exception:
-                    log.exception("B-scan geometry update failed")
-            self._stop.wait(max(0.0, period - (time.monotonic() - t0)))
-
-    def _on_bscan(self, msg: m.BScan) -> None:
-        now = self._observe(tp.BSCAN, msg, sampled=True)
-        h, w = (msg.image.shape[0], msg.image.shape[1]) if msg.image.ndim == 2 else (0, 0)
-        with self._lock:
-            self.scan = _ScanInfo(msg.geometry, int(w), int(h), msg.header.seq, now)
+            # The scan line and B-scan size come with each perception (it carries its B-scan's geometry),
+            # so the gateway never takes full B-scans: that would double the B-scan traffic to its host.
+            g = msg.geometry
+            self.scan = _ScanInfo(g, int(g.n_alines), int(g.n_depth), int(msg.bscan_seq), now)
 
     def _on_robot(self, msg: m.RobotState) -> None:
         now = self._observe(tp.ROBOT_STATE, msg)

@@ -127,6 +127,26 @@ def load_dataset(data_dir: str, kind: str, scale: float = 2.0, limit: int | None
     return ds
 
 
+def concat_datasets(parts: list[Dataset]) -> Dataset:
+    """One dataset from several of the same kind and scale (e.g. the default mix plus an approach-pose set)."""
+    if not parts:
+        raise ValueError("no datasets to concatenate")
+    if len({(d.kind, d.scale) for d in parts}) != 1:
+        raise ValueError("datasets differ in kind or scale")
+    if len(parts) == 1:
+        return parts[0]
+
+    def cat(name: str) -> np.ndarray | None:
+        xs = [getattr(d, name) for d in parts]
+        return None if any(x is None for x in xs) else np.concatenate(xs)
+
+    return Dataset(kind=parts[0].kind, scale=parts[0].scale, images=np.concatenate([d.images for d in parts]),
+                   tip=np.concatenate([d.tip for d in parts]), base=np.concatenate([d.base for d in parts]),
+                   visible=np.concatenate([d.visible for d in parts]), ilm_row=cat("ilm_row"),
+                   rpe_row=cat("rpe_row"), ilm_full=cat("ilm_full"), rpe_full=cat("rpe_full"),
+                   shadow_full=cat("shadow_full"), meta={"parts": [d.meta for d in parts]})
+
+
 def layer_mask(ilm_row: np.ndarray, rpe_row: np.ndarray, height: int, scale: float) -> np.ndarray:
     """(N, H, W) int64 class mask (0 background, 1 ILM, 2 RPE) from per-column rows at network resolution.
 

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .data import Dataset, layer_mask, load_dataset
+from .data import Dataset, concat_datasets, layer_mask, load_dataset
 from .engine import PIXEL_MEAN, PIXEL_STD, has_amx, sha256_file
 from .losses import TIP_BASE_SPACING_PX, keypoint_loss, layer_loss
 from .nets import build_net, count_params
@@ -235,13 +235,18 @@ def evaluate(net: str, model: torch.nn.Module, ds: Dataset, device: str, channel
 
 
 def score(net: str, m: dict[str, float]) -> float:
-    """Lower is better: what picks the best epoch."""
+    """Lower is better: what picks the best epoch.
+
+    Keypoints: the median error plus the failure rates (any failure, and those the confidence does not flag,
+    which are the dangerous ones).  The p95 is left out: with a few percent of failures it measures only how
+    far away the wrong peaks happened to land, and it made the picker prefer epochs that failed more often.
+    """
     def g(k: str) -> float:
         v = m.get(k, float("nan"))
         return 1e3 if not np.isfinite(v) else float(v)
     s = 0.0
     if "tip_median_px" in m:
-        s += g("tip_median_px") + 0.2 * g("tip_p95_px") + 50.0 * g("tip_fail_rate")
+        s += g("tip_median_px") + 100.0 * g("tip_fail_rate") + 300.0 * g("tip_unflagged_fail_rate")
     if "ilm_mae_px" in m:
         s += g("ilm_mae_px") + g("rpe_mae_px") + 20.0 * g("layer_missed_rate")
     return s
@@ -324,14 +329,18 @@ def write_card(out_dir: str, net: str, card: dict[str, Any]) -> None:
 
 def _describe(ds: Dataset, path: str) -> dict[str, Any]:
     meta = ds.meta or {}
+    parts = [m or {} for m in meta.get("parts", [meta])]
+    seeds = [m.get("seed") for m in parts]
+    eyes = sorted({e for m in parts for e in (m.get("eyes") or [])}) or None
     return {"dir": path, "n": len(ds), "n_visible": int(ds.visible.sum()),
-            "seed": meta.get("seed"), "eyes": meta.get("eyes"), "meta": meta}
+            "seed": seeds[0] if len(seeds) == 1 else seeds, "eyes": eyes, "meta": meta}
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="eyesurg train", description=__doc__.split("\n")[0])
     p.add_argument("net", choices=["microscope", "bscan", "layers", "fused"])
-    p.add_argument("--data", required=True, help="training shards directory (twin's training eyes)")
+    p.add_argument("--data", required=True, nargs="+",
+                   help="training shards directories (twin's training eyes), concatenated")
     p.add_argument("--val", default=None, help="held-out shards directory (twin's test eyes); "
                                                 "default: last 10%% of --data")
     p.add_argument("--epochs", type=int, default=10)
@@ -374,7 +383,7 @@ def main_train(argv: list[str]) -> int:
     channels_last = amp is not None
     kind = DATA_KIND[a.net]
     t_load = time.perf_counter()
-    train = load_dataset(a.data, kind, a.scale, a.limit)
+    train = concat_datasets([load_dataset(d, kind, a.scale, a.limit) for d in a.data])
     if a.val:
         val = load_dataset(a.val, kind, a.scale, a.val_limit)
     else:
@@ -401,6 +410,8 @@ def main_train(argv: list[str]) -> int:
         opt.load_state_dict(ck["opt"])
         start_epoch, steps, history, best, elapsed0 = ck["epoch"], ck["steps"], ck["history"], ck["best"], ck["elapsed"]
         rng = np.random.default_rng([a.seed, start_epoch])
+        if best is not None:  # the score may have changed since the checkpoint was written
+            best["score"] = score(a.net, best["metrics"])
         print(f"resumed from {ckpt_path} at epoch {start_epoch}", flush=True)
     best_path = os.path.join(ckpt_dir, "best.pt")
     t0 = time.perf_counter() - elapsed0
@@ -474,7 +485,7 @@ def main_train(argv: list[str]) -> int:
                         f"({type(model).__name__}, in_ch={c_in})",
         "params": count_params(model), "input_size": [c_in, int(h), int(w)], "full_size": full,
         "scale": a.scale, "sha256": sha256_file(w_path), "size_bytes": os.path.getsize(w_path),
-        "train_data": _describe(train, a.data), "val_data": _describe(val, a.val or f"{a.data} (last 10%)"),
+        "train_data": _describe(train, ",".join(a.data)), "val_data": _describe(val, a.val or f"{','.join(a.data)} (last 10%)"),
         "epochs_run": len(history), "steps": steps, "best_epoch": best["epoch"], "batch_size": a.batch_size,
         "lr": a.lr, "lr_schedule": a.schedule, "max_minutes": a.max_minutes, "seed": a.seed,
         "sigma_net_px": a.sigma, "spacing_weight": a.spacing_weight, "train_crop_net_px": a.crop,

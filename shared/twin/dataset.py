@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -46,11 +47,27 @@ from shared.twin.truth import bscan_label, microscope_label
 KINDS = ("microscope", "bscan")
 
 
+@dataclass(frozen=True)
+class PoseMix:
+    """How often each needle situation is drawn: above the retina (of which ``high`` are 0.3-``max_height_m``
+    above it, the defocused approach poses), indenting, inserted.  The default is the set the weights shipped
+    with; ``approach`` over-samples the high poses a trial starts from."""
+
+    above: float = 0.45
+    indenting: float = 0.20
+    high: float = 0.5
+    max_height_m: float = 2.0e-3
+
+
+POSE_MIXES = {"default": PoseMix(), "approach": PoseMix(above=0.8, indenting=0.1, high=0.8, max_height_m=2.3e-3)}
+
+
 class _Scene:
     """Rigs and renderers per eye, reused across samples."""
 
-    def __init__(self, eyes: list[str]) -> None:
+    def __init__(self, eyes: list[str], mix: PoseMix = PoseMix()) -> None:
         self.eyes = list(eyes)
+        self.mix = mix
         self.cfg = load_twin_config()
         self.rigs: dict[str, Rig] = {}
         self.micro: dict[tuple[str, int], MicroscopeRenderer] = {}
@@ -73,8 +90,8 @@ class _Scene:
         return self.bscan[eye]
 
 
-def sample_pose(rig: Rig, rng: np.random.Generator, t: float, lateral_m: float = 2.5e-3
-                ) -> tuple[ToolTruth, int, float]:
+def sample_pose(rig: Rig, rng: np.random.Generator, t: float, lateral_m: float = 2.5e-3,
+                mix: PoseMix = PoseMix()) -> tuple[ToolTruth, int, float]:
     """A needle pose and tissue state: (truth, mode, tip height above the undeformed ILM in m)."""
     model, eye = rig.model, rig.eye
     q = rig.cfg.start_q_array().copy()
@@ -89,11 +106,11 @@ def sample_pose(rig: Rig, rng: np.random.Generator, t: float, lateral_m: float =
     res = eye.params.residual_indent_frac * thr
     th = float(eye.thickness(xe[0], xe[1]))
     u = rng.random()
-    if u < 0.45:
+    if u < mix.above:
         mode = 0
-        height = rng.uniform(2e-6, 0.3e-3) if rng.random() < 0.5 else rng.uniform(0.3e-3, 2.0e-3)
+        height = rng.uniform(0.3e-3, mix.max_height_m) if rng.random() >= 1.0 - mix.high else rng.uniform(2e-6, 0.3e-3)
         tissue = TissueState(0.0, False, (float(xe[0]), float(xe[1])))
-    elif u < 0.65:
+    elif u < mix.above + mix.indenting:
         mode = 1
         pen = rng.uniform(0.0, thr * 0.98)
         height = -pen
@@ -146,7 +163,7 @@ def render_microscope_sample(scene: _Scene, seed: int, i: int) -> dict:
     rig = scene.rig(scene.eyes[ei])
     _set_optics(rig, rng)
     t = float(rng.uniform(0.0, 600.0))
-    truth, mode, height = sample_pose(rig, rng, t)
+    truth, mode, height = sample_pose(rig, rng, t, mix=scene.mix)
     ren = scene.micro_renderer(scene.eyes[ei], int(rng.integers(4)))
     img = ren.render(truth, t, rng, _micro_appearance(rng))
     lab = microscope_label(rig, truth)
@@ -192,7 +209,7 @@ def render_bscan_sample(scene: _Scene, seed: int, i: int) -> dict:
     _reset_optics(rig)
     rig.microscope_offset = rng.uniform(-0.5e-3, 0.5e-3, 2)
     t = float(rng.uniform(0.0, 600.0))
-    truth, mode, height = sample_pose(rig, rng, t, lateral_m=1.5e-3)
+    truth, mode, height = sample_pose(rig, rng, t, lateral_m=1.5e-3, mix=scene.mix)
     v0, dv, aligned = sample_scan(rig, truth, rng)
     v0, dv = rig.galvo.clamp_scan(v0, dv)
     ren = scene.bscan_renderer(scene.eyes[ei])
@@ -238,7 +255,7 @@ def _stack(kind: str, samples: list[dict]) -> dict[str, np.ndarray]:
 
 
 def render_dataset(kind: str, n: int, seed: int, eyes: list[str], out_dir: Path, shard_size: int = 100,
-                   half: bool = False, progress: bool = True) -> list[Path]:
+                   half: bool = False, progress: bool = True, mix: str = "default") -> list[Path]:
     """Render ``n`` labelled samples of ``kind`` into npz shards; returns the shard paths."""
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")
@@ -248,7 +265,9 @@ def render_dataset(kind: str, n: int, seed: int, eyes: list[str], out_dir: Path,
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    scene = _Scene(eyes)
+    if mix not in POSE_MIXES:
+        raise ValueError(f"mix must be one of {sorted(POSE_MIXES)}, not {mix!r}")
+    scene = _Scene(eyes, POSE_MIXES[mix])
     fn = render_microscope_sample if kind == "microscope" else render_bscan_sample
     paths: list[Path] = []
     counts = {"n": 0, "visible": 0, "mode": [0, 0, 0]}
@@ -271,7 +290,7 @@ def render_dataset(kind: str, n: int, seed: int, eyes: list[str], out_dir: Path,
     meta_path = out_dir / "meta.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     info = {"kind": kind, "n": n, "seed": seed, "eyes": list(eyes), "shard_size": shard_size, "half": half,
-            "scale": 2 if half else 1, "shards": [p.name for p in paths], "counts": counts,
+            "scale": 2 if half else 1, "mix": mix, "shards": [p.name for p in paths], "counts": counts,
             "mode_names": ["above", "indenting", "inserted"]}
     meta.update({"seed": seed, "eyes": list(eyes), "counts": counts, "half": half})
     meta.setdefault("kinds", {})[kind] = info
@@ -290,6 +309,8 @@ def main_dataset(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--shard-size", type=int, default=100)
     ap.add_argument("--half", action="store_true", help="store at half resolution")
+    ap.add_argument("--mix", choices=sorted(POSE_MIXES), default="default",
+                    help="pose mix: default, or approach (mostly defocused poses 0.3-2.3 mm above the retina)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     eyes = args.eyes.split(",") if args.eyes else (training_eyes() if args.split == "train" else trial_eyes())
@@ -300,7 +321,8 @@ def main_dataset(argv: list[str] | None = None) -> int:
     kinds = KINDS if args.kind == "both" else (args.kind,)
     for kind in kinds:
         n = args.n if args.n is not None else (2000 if kind == "microscope" else 1050)
-        paths = render_dataset(kind, n, seed, eyes, args.out, args.shard_size, args.half, progress=not args.quiet)
+        paths = render_dataset(kind, n, seed, eyes, args.out, args.shard_size, args.half,
+                              progress=not args.quiet, mix=args.mix)
         print(f"{kind}: {n} samples in {len(paths)} shards under {args.out}")
     return 0
 

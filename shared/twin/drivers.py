@@ -232,12 +232,15 @@ class SimOCTScanner(OCTScanner):
         n = self._n
         start = max(self.clock.now(), self._next_start)
         end = start + (n - 1) / rate
-        self.clock.sleep_until(end)
         t_mid = 0.5 * (start + end)
+        # The scene is sampled at mid-scan and rendered while the second half of the sweep "acquires", as a
+        # real OCT's A-lines stream in during the sweep; only what rendering overruns delays the B-scan.
+        self.clock.sleep_until(t_mid)
         truth = self._truth(t_mid)
         fly = (start - self._last_end) if self._last_end is not None else 1.0
         geo = self.renderer.geometry(v0, dv, n, t_mid, truth, v_prev=self._v_last, flyback_s=fly)
         img = self.renderer.render(geo, self.rng)
+        self.clock.sleep_until(end)
         self._v_last = v0 + (1.0 - 1.0 / n) * dv
         self._last_end = end
         self._next_start = end + 1.0 / rate + self.rig.cfg.galvo.flyback_s

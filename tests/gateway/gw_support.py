@@ -75,7 +75,10 @@ class Rig:
             image_width=w, image_height=h, model_version="micro-test-1"))
 
     def bscan(self, w: int = 512, h: int = 1024) -> None:
-        self.oct.publish(tp.BSCAN, m.BScan(image=np.zeros((h, w), np.uint8)))
+        """A B-scan as the operator sees it: its preview (the gateway never takes full B-scans)."""
+        import cv2
+        ok, jpg = cv2.imencode(".jpg", np.zeros((h // 4, w // 4), np.uint8))
+        self.oct.publish(tp.BSCAN_PREVIEW, m.JpegImage(view="bscan", jpeg=jpg.tobytes(), width=w, height=h))
 
 
 def make_client(hub: LocalHub, **settings) -> TestClient:

@@ -1,6 +1,8 @@
 """HTTP API of the gateway on a LocalBus: status, commands, goals (every refusal), security."""
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -87,8 +89,9 @@ def test_estop_is_published(client, rig):
 def _ready(rig, client):
     rig.serve_goals()
     rig.detection()
-    rig.bscan(w=512, h=1000)  # B-scan size comes from the B-scan itself, not the perception's geometry
-    rig.inference.publish(tp.BSCAN_PERCEPTION, perception())
+    p = perception()
+    p.geometry.n_depth = 1000  # the B-scan size comes with the perception's geometry (no full B-scans taken)
+    rig.inference.publish(tp.BSCAN_PERCEPTION, p)
     assert until(lambda: client.app.state.core.image_dims("bscan") == (512, 1000))
 
 
@@ -246,20 +249,24 @@ def test_http_port_from_environment(monkeypatch):
 
 
 def test_metrics_endpoints(client, rig):
-    rig.bscan()
-    rig.inference.publish(tp.BSCAN_PERCEPTION, perception())
-    stage = "oct:bscan:pub -> gateway:bscan:recv"
+    # The gateway takes no full B-scans: the B-scan's stages reach it in the stamps its perception carries.
+    p = perception()
+    t0 = time.time()
+    p.header.stamps = [("oct:acquired", t0 - 0.02), ("oct:bscan:pub", t0 - 0.018), ("inference:bscan:recv", t0 - 0.017)]
+    rig.inference.publish(tp.BSCAN_PERCEPTION, p)
+    stage = "oct:bscan:pub -> inference:bscan:recv"
 
     def sampled():
-        t = client.get("/api/metrics").json()["topics"].get("oct/bscan")
+        t = client.get("/api/metrics").json()["topics"].get("inference/bscan")
         return t if t and any(s["stage"] == stage and s["n"] == 1 for s in t["stages"]) else None
 
     t = until(sampled)
-    assert t["sampled"] and t["count"] == 0  # polled latest-only: latencies, not counts
+    assert t["count"] == 1
+    assert "oct/bscan" not in client.get("/api/metrics").json()["topics"]
     j = client.get("/api/metrics").json()
     assert j["topics"]["inference/bscan"]["count"] == 1
     assert [e["stage"] for e in j["chain"]] == ["acquired", "delivered", "processed", "used"]
     r = client.get("/metrics")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
-    assert f'eyesurg_stage_latency_seconds_count{{topic="oct/bscan",stage="{stage}"}} 1' in r.text
+    assert f'eyesurg_stage_latency_seconds_count{{topic="inference/bscan",stage="{stage}"}} 1' in r.text
     assert "# TYPE eyesurg_e2e_latency_seconds summary" in r.text

@@ -205,20 +205,22 @@ def test_backend_selection():
 def test_train_cli_writes_weights_and_card_the_engine_loads(tmp_path):
     from services.inference.train import main_train
 
-    for split, seed in (("train", 1), ("test", 2)):
+    for split, seed in (("train", 1), ("train_extra", 3), ("test", 2)):
         d = tmp_path / split
         d.mkdir()
-        ds = synthetic_dataset("bscan", 8, seed=seed, scale=1.0, size=(128, 64))
+        ds = synthetic_dataset("bscan", 4 if split == "train_extra" else 8, seed=seed, scale=1.0, size=(128, 64))
         np.savez(d / "bscan_000.npz", images=ds.images[:, 0], tip_px=ds.tip, base_px=ds.base, visible=ds.visible,
                  ilm_row=ds.ilm_row, rpe_row=ds.rpe_row)
     out = tmp_path / "models"
-    rc = main_train(["fused", "--data", str(tmp_path / "train"), "--val", str(tmp_path / "test"), "--epochs", "1",
+    rc = main_train(["fused", "--data", str(tmp_path / "train"), str(tmp_path / "train_extra"),
+                     "--val", str(tmp_path / "test"), "--epochs", "1",
                      "--batch-size", "4", "--out", str(out), "--ckpt-dir", str(tmp_path / "runs"), "--no-progress",
                      "--precision", "fp32"])
     assert rc == 0
     card = json.loads((out / "fused.json").read_text())
     assert card["sha256"] == eng.sha256_file(str(out / "fused.pt"))
-    assert card["steps"] == 2 and card["full_size"] == [128, 64] and card["input_size"] == [1, 64, 32]
+    assert card["train_data"]["n"] == 12  # both training directories
+    assert card["steps"] == 3 and card["full_size"] == [128, 64] and card["input_size"] == [1, 64, 32]
     assert "tip_median_px" in card["heldout_metrics"] and "ilm_mae_px" in card["heldout_metrics"]
     assert (out / "fused.md").read_text().startswith("# Model card: `fused`")
     det = eng.FusedBScanDetector(str(out), eng.Backend("cpu", "fp32", False))
@@ -266,3 +268,13 @@ def test_shadowed_a_lines_are_invalidated():
     out = mark_shadowed(rows, img)
     assert not out.ilm_valid[20:30].any() and not out.rpe_valid[20:30].any()
     assert out.ilm_valid[:20].all() and out.ilm_valid[30:].all() and np.isnan(out.ilm_row[25])
+
+
+def test_epoch_score_prefers_fewer_failures_over_a_smaller_p95():
+    from services.inference.train import score
+
+    few = {"tip_median_px": 2.3, "tip_p95_px": 250.0, "tip_fail_rate": 0.05, "tip_unflagged_fail_rate": 0.005}
+    many = {"tip_median_px": 2.3, "tip_p95_px": 120.0, "tip_fail_rate": 0.12, "tip_unflagged_fail_rate": 0.005}
+    unflagged = {"tip_median_px": 2.0, "tip_p95_px": 120.0, "tip_fail_rate": 0.05, "tip_unflagged_fail_rate": 0.03}
+    assert score("microscope", few) < score("microscope", many)
+    assert score("microscope", few) < score("microscope", unflagged)

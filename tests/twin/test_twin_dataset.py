@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.twin.dataset import main_dataset, render_dataset, sample_pose
+from shared.twin.dataset import POSE_MIXES, main_dataset, render_dataset, sample_pose
 from shared.twin.rig import Rig
 
 
@@ -71,6 +71,18 @@ def test_pose_sampling_covers_the_closed_loop() -> None:
     assert set(modes) == {0, 1, 2}
     assert heights.max() > 1.5e-3 and (heights > 0).mean() > 0.3
     assert max(inserted_frac) > 0.9  # down to the RPE
+
+
+def test_approach_mix_over_samples_high_defocused_poses() -> None:
+    rig = Rig(eye="train4")
+
+    def high_fraction(mix: str) -> float:
+        rng = np.random.default_rng(1)
+        hs = np.array([sample_pose(rig, rng, 0.0, mix=POSE_MIXES[mix])[2] for _ in range(300)])
+        assert hs.max() <= POSE_MIXES[mix].max_height_m + 1e-12
+        return float((hs > 1.0e-3).mean())
+
+    assert high_fraction("approach") > 2.5 * high_fraction("default")
 
 
 def test_cli_refuses_training_eyes_in_a_test_split(tmp_path: Path) -> None:
