@@ -371,10 +371,6 @@ def _run_bscans(data, bad: st.SearchStrategy) -> Record:
 DEPTH_EPS_M = 2e-6  # encoder noise and the MPC's settling around a held waypoint
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "open: during XY alignment (needle 1.5 mm above the retina) the MPC's lateral pivot about the RCM "
-    "dipped the tip 3.1 µm below its start (bound 2 µm) in one derandomized example (Draw 1: 39); "
-    "decide whether the transient is the controller's or the bound's and fix it there"))
 @settings(max_examples=12, deadline=None, suppress_health_check=_HC, phases=[Phase.explicit, Phase.generate])
 @given(data=st.data())
 def test_handled_bad_bscans_never_lower_the_tip(data):

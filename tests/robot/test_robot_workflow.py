@@ -321,6 +321,18 @@ def _navigating(t0=0.0):
     return wf
 
 
+def test_xy_alignment_puts_a_floor_just_below_the_waypoint():
+    """Lateral moves pivot the needle about the RCM; the MPC gets a depth limit so they never lower the tip."""
+    wf = _navigating()
+    out = wf.step(0.04, _robot(0.04), _det(0.04, tip=(300.0, 250.0)))
+    lim = out.target.depth_limit
+    assert out.target.mode is MotionMode.MOVE and lim is not None
+    floor = -lim.offset  # normal -Z: z >= floor
+    np.testing.assert_allclose(lim.normal, [0.0, 0.0, -1.0])
+    assert floor == pytest.approx(out.target.position[2] - wf.s.navigation.align_floor_m)
+    assert lim.violation(out.target.position) < 0 < lim.violation(out.target.position - [0, 0, 2e-6])
+
+
 def test_low_confidence_pauses_navigation_and_resume_needs_good_perception():
     wf = _navigating()
     out = wf.step(0.04, _robot(0.04), _det(0.04, conf=0.2))

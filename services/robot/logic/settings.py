@@ -42,6 +42,9 @@ class NavigationSettings:
     lower_step_m: float = 100e-6  # largest single lowering step along -Z
     reach_tol_m: float = 3e-6  # a waypoint counts as reached within this distance ...
     settle_speed_m_s: float = 20e-6  # ... and below this tip speed
+    # While aligning in XY the tip may not sink more than this below its waypoint's height: the MPC
+    # pivots the needle about the RCM, and without a floor its tracking transient dipped the tip ~3 µm.
+    align_floor_m: float = 1e-6
 
 
 @dataclass(frozen=True)

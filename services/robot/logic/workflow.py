@@ -519,13 +519,19 @@ class Workflow:
 
     def _depth_limit(self) -> HalfSpace | None:
         """While navigating: a plane halfway between the hover height and the ILM (from the
-        latest B-scan, ILM depth ~ along -Z); while inserting: just past the insertion end."""
-        if self.state is TaskState.NAVIGATE and self._bscan is not None:
-            to_ilm = self._bscan.tip_to_ilm_m()
-            p_cap = self.history.at(self._bscan.capture_t)
-            if to_ilm is not None and p_cap is not None:
-                z_ilm = p_cap[2] - to_ilm
-                return HalfSpace(-_Z, -(z_ilm + 0.5 * self.s.navigation.hover_m))
+        latest B-scan, ILM depth ~ along -Z) and, while aligning in XY, one just below the waypoint's
+        height (lateral moves never lower the tip); while inserting: just past the insertion end."""
+        if self.state is TaskState.NAVIGATE:
+            floors: list[float] = []  # lowest allowed tip height (m); the highest one binds
+            if self._bscan is not None:
+                to_ilm = self._bscan.tip_to_ilm_m()
+                p_cap = self.history.at(self._bscan.capture_t)
+                if to_ilm is not None and p_cap is not None:
+                    floors.append(p_cap[2] - to_ilm + 0.5 * self.s.navigation.hover_m)
+            if self.phase is NavPhase.ALIGN and self._wp is not None:
+                floors.append(float(self._wp[2]) - self.s.navigation.align_floor_m)
+            if floors:
+                return HalfSpace(-_Z, -max(floors))
         if self.state is TaskState.INSERT and self._line_o is not None:
             end = self.insertion_distance_m + self.s.insertion.reach_tol_m
             return HalfSpace(self._line_u.copy(), float(self._line_u @ self._line_o) + end)
