@@ -90,8 +90,11 @@ class RateMeter:
             return len(self._t) / span if span > 0 else 0.0
 
 
-class _Slot:
-    """A ring buffer of depth 1 (latest-only) or a bounded FIFO, with blocking receive."""
+class Slot:
+    """A ring buffer of depth 1 (latest-only) or a bounded FIFO, with blocking receive.
+
+    Subscriptions queue into one; services also use it to hand the newest item from a fast producer
+    thread to a slower consumer (``drops`` counts what was overwritten)."""
 
     def __init__(self, latest_only: bool, maxlen: int = 1024) -> None:
         self._q: collections.deque[Any] = collections.deque(maxlen=1 if latest_only else maxlen)
@@ -129,7 +132,7 @@ class Subscription(Generic[M]):
         self.bus = bus
         self.topic = topic
         self.callback = callback
-        self.slot = _Slot(latest_only)
+        self.slot = Slot(latest_only)
         self.rate = RateMeter()
         self.decode_errors = 0
         self.last_recv_time: float | None = None  # local clock, when the last decoded message arrived

@@ -22,7 +22,7 @@ import numpy as np
 
 from shared import messages as m
 from shared import topics as tp
-from shared.bus import BaseBus
+from shared.bus import BaseBus, Slot
 from shared.clock import Clock, RealClock
 from shared.devices import CameraDriver, make_camera
 
@@ -43,29 +43,6 @@ def encode_jpeg(image: np.ndarray, quality: int, max_width: int = 0, rgb: bool =
     return buf.tobytes(), int(img.shape[1]), int(img.shape[0])
 
 
-class LatestSlot:
-    """Hand the newest item from a fast producer to a slow consumer; older items are overwritten."""
-
-    def __init__(self) -> None:
-        self._item: Any = None
-        self._cv = threading.Condition()
-        self.overwritten = 0
-
-    def put(self, item: Any) -> None:
-        with self._cv:
-            if self._item is not None:
-                self.overwritten += 1
-            self._item = item
-            self._cv.notify()
-
-    def take(self, timeout: float) -> Any:
-        with self._cv:
-            if self._item is None:
-                self._cv.wait(timeout)
-            item, self._item = self._item, None
-            return item
-
-
 class PreviewWorker:
     """Encodes at most ``rate_hz`` JPEG previews per second from the latest offered image."""
 
@@ -78,7 +55,7 @@ class PreviewWorker:
         self.quality = quality
         self.max_width = max_width
         self.clock = clock or RealClock()
-        self.slot = LatestSlot()
+        self.slot = Slot(latest_only=True)
         self._next = 0.0
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -89,7 +66,7 @@ class PreviewWorker:
         now = self.clock.now()
         if now >= self._next:
             self._next = now + self.period
-            self.slot.put((image, header))
+            self.slot.push((image, header))
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self._loop, name=f"preview-{self.view}", daemon=True)
@@ -98,7 +75,7 @@ class PreviewWorker:
     def _loop(self) -> None:
         pub = self.bus.publisher(self.topic)
         while not self._stop.is_set():
-            item = self.slot.take(0.2)
+            item = self.slot.pop(0.2)
             if item is None:
                 continue
             image, header = item

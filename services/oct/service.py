@@ -30,13 +30,13 @@ import numpy as np
 
 from services.oct.calibrate import sweep_and_fit
 from services.oct.calibration import Assessment, CalibrationError, GalvoCalibration, load_and_assess
-from services.oct.camera import CameraNode, LatestSlot, PreviewWorker, device_kwargs
+from services.oct.camera import CameraNode, PreviewWorker, device_kwargs
 from services.oct.scan_planner import Detection, ScanPlan, ScanPlanner, geometry_for
 from services.oct.settings import OctSettings
 from services.oct.volume import NextScan, ScanScheduler, VolumeRequestError
 from shared import messages as m
 from shared import topics as tp
-from shared.bus import BaseBus
+from shared.bus import BaseBus, Slot
 from shared.clock import Clock, RealClock
 from shared.devices import CameraDriver, OCTScanner, ScanCommand, make_camera, make_scanner
 from shared.service import run_service
@@ -108,7 +108,7 @@ class OctService:
         self._cal_pub = bus.publisher(tp.CALIBRATION)
         self.preview = PreviewWorker(bus, tp.BSCAN_PREVIEW, "bscan", settings.scanner.bscan_preview_hz,
                                      settings.scanner.jpeg_quality, 0, self.clock)
-        self._out = LatestSlot()
+        self._out = Slot(latest_only=True)
         self._cscan_out: list[m.CScan] = []
         self._cscan_cv = threading.Condition()
         self._det_header: dict[int, m.Header] = {}
@@ -279,7 +279,7 @@ class OctService:
             h.stamp("oct:scan_from_detection", plan.detection_time)
         h.stamp("oct:scan_start", raw.start_time)
         h.stamp("oct:acquired", raw.end_time)
-        self._out.put(msg)
+        self._out.push(msg)
         return msg
 
     def _queue_cscan(self, job: Any) -> None:
@@ -307,7 +307,7 @@ class OctService:
         The Zenoh service calls this from its publish thread; the lockstep runtime after each step.
         """
         n = 0
-        msg = self._out.take(timeout)
+        msg = self._out.pop(timeout)
         if msg is not None:
             self._bscan_pub.put(msg)
             self.counts["published"] += 1
@@ -344,7 +344,7 @@ class OctService:
                 calibration=self.assessment.status,
                 scan="none" if plan is None else ("tracking" if plan.tracking else ("stale" if plan.stale else "fixed")),
                 bscans=str(self.counts["bscans"]), volumes=str(self.counts["volumes"]),
-                bscans_not_published=str(self._out.overwritten), detections=str(self.counts["detections"]),
+                bscans_not_published=str(self._out.drops), detections=str(self.counts["detections"]),
             )
 
     def close(self) -> None:

@@ -19,7 +19,6 @@ queryable; operator actions from ``command`` or the ``OPERATOR`` topic.
 from __future__ import annotations
 
 import math
-import threading
 
 import numpy as np
 
@@ -28,9 +27,8 @@ from services.robot.logic.assisted import OperatorPhase
 from services.robot.logic.kinematics import Kinematics
 from services.robot.logic.loop import AssistedLoop, LoopOutput
 from services.robot.logic.settings import RobotSettings
-from services.robot.node import _recv_time, robot_state_message, to_bscan, to_detection
+from services.robot.node import RobotNodeBase
 from shared import messages as m
-from shared import topics as tp
 from shared.bus import BaseBus
 from shared.devices import RobotDriver
 
@@ -61,50 +59,28 @@ _MESSAGES = {
 }
 
 
-class AssistedNode:
+class AssistedNode(RobotNodeBase):
     def __init__(self, bus: BaseBus, driver: RobotDriver, settings: RobotSettings | None = None,
                  kinematics: Kinematics | None = None, *, p_rcm: np.ndarray | None = None,
                  microscope_goal_px: tuple[float, float] | None = None, publish_truth: bool = True,
                  task_period_s: float = 0.1, entry_offset_m: float | None = None) -> None:
-        self.bus = bus
-        self.driver = driver
-        self.settings = settings or RobotSettings()
-        self.kin = kinematics or Kinematics()
-        self.loop = AssistedLoop(p_rcm, None, self.settings, self.kin)
-        self.lock = threading.RLock()
-        self.tool_sub = bus.subscribe(tp.TOOL_DETECTION)
-        self.bscan_sub = bus.subscribe(tp.BSCAN_PERCEPTION)
-        bus.subscribe(tp.OPERATOR, self._on_operator)
-        bus.subscribe(tp.ESTOP, self._on_estop)
-        bus.queryable(tp.GOAL, self._on_goal)
-        self.state_pub = bus.publisher(tp.ROBOT_STATE)
-        self.cmd_pub = bus.publisher(tp.ROBOT_COMMAND)
-        self.task_pub = bus.publisher(tp.TASK_STATE)
-        self.stop_pub = bus.publisher(tp.SUPERVISOR_STOP)
-        self.volume_pub = bus.publisher(tp.VOLUME_REQUEST)
-        self.truth_pub = bus.publisher(tp.SIM_TRUTH) if publish_truth and hasattr(driver, "truth_now") else None
-        self.task_period_s = task_period_s
-        # The sclera point at 'confirm_entry': this far behind the tip (None: the workflow setting).
-        self.entry_offset_m = self.settings.workflow.entry_offset_m if entry_offset_m is None else entry_offset_m
+        self._p_rcm0 = p_rcm
         self.goal_px: np.ndarray | None = None
         self.bscan_goal_px: np.ndarray | None = None
         self.durations_s: dict[str, float] = {}
         self.message = ""
-        self.last_output: LoopOutput | None = None
         self._robot: lt.RobotState | None = None
         self._det: lt.MicroscopeDetection | None = None
         self._bscan: lt.BScanPerception | None = None
-        self._last_tool_msg: m.ToolDetection | None = None
-        self._last_bscan_msg: m.BScanPerception | None = None
-        self._last_stop: lt.Stop | None = None
-        self._last_stop_text = ""
         self._last_state = ""
         self._last_t: float | None = None
-        self._last_task_t = -math.inf
-        self._volume_seq = 0
-        self.driver.enable()
+        super().__init__(bus, driver, settings, kinematics, publish_truth=publish_truth,
+                         task_period_s=task_period_s, entry_offset_m=entry_offset_m)
         if microscope_goal_px is not None:
             self.set_microscope_goal(microscope_goal_px)
+
+    def _make_loop(self) -> None:
+        self.loop = AssistedLoop(self._p_rcm0, None, self.settings, self.kin)
 
     # ---- state -------------------------------------------------------------------------------
 
@@ -219,23 +195,13 @@ class AssistedNode:
 
     def control_step(self) -> LoopOutput:
         now = self.bus.clock.now()
-        det = bsc = None
-        tool_msg = self.tool_sub.latest()
-        if tool_msg is not None:
-            det = to_detection(tool_msg, _recv_time(tool_msg, self.bus.service, tp.TOOL_DETECTION, now))
-            self._last_tool_msg = tool_msg
-        bscan_msg = self.bscan_sub.latest()
-        if bscan_msg is not None:
-            bsc = to_bscan(bscan_msg, _recv_time(bscan_msg, self.bus.service, tp.BSCAN_PERCEPTION, now))
-            if bsc is not None:  # an impossible scan geometry counts as no new B-scan
-                self._last_bscan_msg = bscan_msg
+        det, bsc = self._read_inputs(now)
         with self.lock:
             before = self.state
             if self._last_t is not None:
                 self.durations_s[before] = self.durations_s.get(before, 0.0) + max(0.0, now - self._last_t)
             self._last_t = now
-            js = self.driver.measured_js()
-            robot = lt.RobotState(now, np.asarray(js.position, float).copy(), np.asarray(js.velocity, float).copy())
+            robot = self._measure(now)
             self._robot = robot
             if det is not None:
                 self._det = det
@@ -251,26 +217,9 @@ class AssistedNode:
     # ---- outputs -----------------------------------------------------------------------------
 
     def _publish(self, out: LoopOutput, robot: lt.RobotState, before: str, after: str) -> None:
-        now = self.bus.clock.now()
-        src = self._last_bscan_msg or self._last_tool_msg
-        header = src.header.derived("robot", 0) if src is not None else m.Header()
-        header.stamp("robot:command", now)
-        self.cmd_pub.put(m.RobotCommand(
-            header=header, qd=np.asarray(out.command.qdot, float), mode="assist",
-            bscan_seq=self._last_bscan_msg.bscan_seq if self._last_bscan_msg else -1,
-            frame_seq=self._last_tool_msg.frame_seq if self._last_tool_msg else -1))
-        self.state_pub.put(robot_state_message(self.kin, robot, out.operating_state.value, "assist", self.loop.p_rcm,
-                                               self.loop.supervisor.latched is not None))
-        if out.stop is not None and (self._last_stop is None or out.stop.code != self._last_stop.code):
-            self._last_stop_text = f"{out.stop.code.value}: {out.stop.message}"
-            self.stop_pub.put(m.SupervisorStop(code=out.stop.code.value, message=out.stop.message,
-                                               latched=out.stop.latched))
-        self._last_stop = out.stop
+        self._publish_motion(out, robot, "assist", self.loop.p_rcm)
         if after == "assist_hold" and before != "assist_hold":
-            self._volume_seq += 1
-            self.volume_pub.put(m.VolumeRequest(request_id=f"assist-v{self._volume_seq}"))
-        if self.truth_pub is not None:
-            self.truth_pub.put(m.SimTruth(payload=self.driver.truth_now().to_dict()))  # type: ignore[attr-defined]
+            self._request_volume("assist-v")
         changed = after != self._last_state
         self._last_state = after
         self._publish_task(force=changed, message=_MESSAGES.get(after) if changed else None)
@@ -292,9 +241,3 @@ class AssistedNode:
                 microscope_goal_px=self.goal_px.copy() if self.goal_px is not None else np.full(2, np.nan),
                 bscan_goal_px=self.bscan_goal_px.copy() if self.bscan_goal_px is not None else np.full(2, np.nan),
                 tip_to_ilm_m=float(to_ilm), durations_s=dict(self.durations_s)))
-
-    def close(self) -> None:
-        try:
-            self.driver.hold()
-        finally:
-            self.driver.close()

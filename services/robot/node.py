@@ -124,7 +124,12 @@ def robot_state_message(kin: Kinematics, robot: lt.RobotState, operating_state: 
         rcm_error_m=kin.rcm_error(robot.q, p_rcm) if p_rcm is not None else math.nan, estop=estop)
 
 
-class RobotNode:
+class RobotNodeBase:
+    """The bus shape every robot-side node shares: what it subscribes to, what it publishes and how it
+    turns the latest perception messages into the logic's types.  ``RobotNode`` (the autonomous
+    workflow) and ``AssistedNode`` (the robot-assisted baseline) differ only in the loop they run and
+    in how they answer operators, so the lockstep runtime and the trials harness can swap them."""
+
     def __init__(self, bus: BaseBus, driver: RobotDriver, settings: RobotSettings | None = None,
                  kinematics: Kinematics | None = None, *, publish_truth: bool = True,
                  task_period_s: float = 0.1, entry_offset_m: float | None = None) -> None:
@@ -132,19 +137,9 @@ class RobotNode:
         self.driver = driver
         self.settings = settings or RobotSettings()
         self.kin = kinematics or Kinematics()
-        self.loop = AutonomyLoop(self.settings, self.kin)
         self.lock = threading.RLock()
-        self.tool_sub = bus.subscribe(tp.TOOL_DETECTION)
-        self.bscan_sub = bus.subscribe(tp.BSCAN_PERCEPTION)
-        bus.subscribe(tp.OPERATOR, self._on_operator)
-        bus.subscribe(tp.ESTOP, self._on_estop)
-        bus.queryable(tp.GOAL, self._on_goal)
-        self.state_pub = bus.publisher(tp.ROBOT_STATE)
-        self.cmd_pub = bus.publisher(tp.ROBOT_COMMAND)
-        self.task_pub = bus.publisher(tp.TASK_STATE)
-        self.stop_pub = bus.publisher(tp.SUPERVISOR_STOP)
-        self.volume_pub = bus.publisher(tp.VOLUME_REQUEST)
-        self.truth_pub = bus.publisher(tp.SIM_TRUTH) if publish_truth and hasattr(driver, "truth_now") else None
+        self.last_output: LoopOutput | None = None
+        self._make_loop()
         self.task_period_s = task_period_s
         # Where the sclera entry point lies on the shaft, behind the tip, when the operator confirms
         # entry (None: the workflow setting, 10 mm as the twin's rig has it; a lab sets its own).
@@ -155,8 +150,93 @@ class RobotNode:
         self._last_bscan_msg: m.BScanPerception | None = None
         self._last_tool_msg: m.ToolDetection | None = None
         self._volume_seq = 0
-        self.last_output: LoopOutput | None = None
+        self.tool_sub = bus.subscribe(tp.TOOL_DETECTION)
+        self.bscan_sub = bus.subscribe(tp.BSCAN_PERCEPTION)
+        self.state_pub = bus.publisher(tp.ROBOT_STATE)
+        self.cmd_pub = bus.publisher(tp.ROBOT_COMMAND)
+        self.task_pub = bus.publisher(tp.TASK_STATE)
+        self.stop_pub = bus.publisher(tp.SUPERVISOR_STOP)
+        self.volume_pub = bus.publisher(tp.VOLUME_REQUEST)
+        self.truth_pub = bus.publisher(tp.SIM_TRUTH) if publish_truth and hasattr(driver, "truth_now") else None
+        bus.subscribe(tp.OPERATOR, self._on_operator)
+        bus.subscribe(tp.ESTOP, self._on_estop)
+        bus.queryable(tp.GOAL, self._on_goal)
         self.driver.enable()
+
+    # ---- what a node defines -----------------------------------------------------------------
+
+    def _make_loop(self) -> None:
+        raise NotImplementedError
+
+    def _on_operator(self, msg: m.OperatorCommand) -> None:
+        raise NotImplementedError
+
+    def _on_estop(self, msg: m.EStop) -> None:
+        raise NotImplementedError
+
+    def _on_goal(self, goal: m.Goal) -> m.GoalReply:
+        raise NotImplementedError
+
+    def _publish_task(self, force: bool = False, message: str | None = None) -> None:
+        raise NotImplementedError
+
+    # ---- shared pieces -----------------------------------------------------------------------
+
+    def _read_inputs(self, now: float) -> tuple[lt.MicroscopeDetection | None, lt.BScanPerception | None]:
+        """The newest detection and B-scan perception since the last cycle, as the logic's types."""
+        det = bsc = None
+        tool_msg = self.tool_sub.latest()
+        if tool_msg is not None:
+            det = to_detection(tool_msg, _recv_time(tool_msg, self.bus.service, tp.TOOL_DETECTION, now))
+            self._last_tool_msg = tool_msg
+        bscan_msg = self.bscan_sub.latest()
+        if bscan_msg is not None:
+            bsc = to_bscan(bscan_msg, _recv_time(bscan_msg, self.bus.service, tp.BSCAN_PERCEPTION, now))
+            if bsc is not None:  # an impossible scan geometry counts as no new B-scan
+                self._last_bscan_msg = bscan_msg
+        return det, bsc
+
+    def _measure(self, now: float) -> lt.RobotState:
+        js = self.driver.measured_js()
+        return lt.RobotState(now, np.asarray(js.position, float).copy(), np.asarray(js.velocity, float).copy())
+
+    def _publish_motion(self, out: LoopOutput, robot: lt.RobotState, mode: str, p_rcm: np.ndarray | None) -> None:
+        """The command (stamped with the perception it used), the robot state and any new supervisor stop."""
+        now = self.bus.clock.now()
+        src = self._last_bscan_msg or self._last_tool_msg
+        header = src.header.derived("robot", 0) if src is not None else m.Header()
+        header.stamp("robot:command", now)
+        self.cmd_pub.put(m.RobotCommand(
+            header=header, qd=np.asarray(out.command.qdot, float), mode=mode,
+            bscan_seq=self._last_bscan_msg.bscan_seq if self._last_bscan_msg else -1,
+            frame_seq=self._last_tool_msg.frame_seq if self._last_tool_msg else -1,
+            solve_time_s=float(out.mpc.solve_time_s) if out.mpc else 0.0))
+        self.state_pub.put(robot_state_message(self.kin, robot, out.operating_state.value, mode, p_rcm,
+                                               self.loop.supervisor.latched is not None))
+        if out.stop is not None and (self._last_stop is None or out.stop.code != self._last_stop.code):
+            self._last_stop_text = f"{out.stop.code.value}: {out.stop.message}"
+            self.stop_pub.put(m.SupervisorStop(code=out.stop.code.value, message=out.stop.message,
+                                               latched=out.stop.latched))
+        self._last_stop = out.stop
+        if self.truth_pub is not None:
+            self.truth_pub.put(m.SimTruth(payload=self.driver.truth_now().to_dict()))  # type: ignore[attr-defined]
+
+    def _request_volume(self, prefix: str = "v") -> None:
+        self._volume_seq += 1
+        self.volume_pub.put(m.VolumeRequest(request_id=f"{prefix}{self._volume_seq}"))
+
+    def close(self) -> None:
+        try:
+            self.driver.hold()
+        finally:
+            self.driver.close()
+
+
+class RobotNode(RobotNodeBase):
+    """The autonomous workflow (``AutonomyLoop``: workflow -> MPC -> supervisor) on the bus."""
+
+    def _make_loop(self) -> None:
+        self.loop = AutonomyLoop(self.settings, self.kin)
 
     # ---- inputs from transport threads -------------------------------------------------------
 
@@ -201,19 +281,9 @@ class RobotNode:
 
     def control_step(self) -> LoopOutput:
         now = self.bus.clock.now()
-        det = bsc = None
-        tool_msg = self.tool_sub.latest()
-        if tool_msg is not None:
-            det = to_detection(tool_msg, _recv_time(tool_msg, self.bus.service, tp.TOOL_DETECTION, now))
-            self._last_tool_msg = tool_msg
-        bscan_msg = self.bscan_sub.latest()
-        if bscan_msg is not None:
-            bsc = to_bscan(bscan_msg, _recv_time(bscan_msg, self.bus.service, tp.BSCAN_PERCEPTION, now))
-            if bsc is not None:  # an impossible scan geometry counts as no new B-scan
-                self._last_bscan_msg = bscan_msg
+        det, bsc = self._read_inputs(now)
         with self.lock:
-            js = self.driver.measured_js()
-            robot = lt.RobotState(now, np.asarray(js.position, float).copy(), np.asarray(js.velocity, float).copy())
+            robot = self._measure(now)
             out = self.loop.step(now, robot, det, bsc)
             self.driver.servo_jv(out.command.qdot)
         self.last_output = out
@@ -223,31 +293,12 @@ class RobotNode:
     # ---- outputs -----------------------------------------------------------------------------
 
     def _publish(self, out: LoopOutput, robot: lt.RobotState) -> None:
-        now = self.bus.clock.now()
-        src = self._last_bscan_msg or self._last_tool_msg
-        header = src.header.derived("robot", 0) if src is not None else m.Header()
-        header.stamp("robot:command", now)
-        self.cmd_pub.put(m.RobotCommand(
-            header=header, qd=np.asarray(out.command.qdot, float), mode=out.workflow.target.mode.value if out.workflow
-            else "hold", bscan_seq=self._last_bscan_msg.bscan_seq if self._last_bscan_msg else -1,
-            frame_seq=self._last_tool_msg.frame_seq if self._last_tool_msg else -1,
-            solve_time_s=float(out.mpc.solve_time_s) if out.mpc else 0.0))
         wf = out.workflow
-        self.state_pub.put(robot_state_message(
-            self.kin, robot, out.operating_state.value, wf.target.mode.value if wf else "hold",
-            wf.p_rcm if wf is not None else None, self.loop.supervisor.latched is not None))
-        if out.stop is not None and (self._last_stop is None or out.stop.code != self._last_stop.code):
-            self._last_stop_text = f"{out.stop.code.value}: {out.stop.message}"
-            self.stop_pub.put(m.SupervisorStop(code=out.stop.code.value, message=out.stop.message,
-                                               latched=out.stop.latched))
-        self._last_stop = out.stop
+        self._publish_motion(out, robot, wf.target.mode.value if wf else "hold", wf.p_rcm if wf is not None else None)
         if wf is not None:
             for ev in wf.events:
                 if ev.kind == "volume_request":
-                    self._volume_seq += 1
-                    self.volume_pub.put(m.VolumeRequest(request_id=f"v{self._volume_seq}"))
-        if self.truth_pub is not None:
-            self.truth_pub.put(m.SimTruth(payload=self.driver.truth_now().to_dict()))  # type: ignore[attr-defined]
+                    self._request_volume()
         changed = wf is not None and any(ev.kind == "state" for ev in wf.events)
         self._publish_task(force=changed)
 
@@ -273,9 +324,3 @@ class RobotNode:
             last_stop=self._last_stop_text, microscope_goal_px=arr2(wf.microscope_goal_px),
             bscan_goal_px=arr2(wf.bscan_goal_px), tip_to_ilm_m=num(wf.tip_to_ilm_m),
             tip_to_goal_m=num(wf.tip_to_goal_m), durations_s={k: float(v) for k, v in wf.durations_s.items()}))
-
-    def close(self) -> None:
-        try:
-            self.driver.hold()
-        finally:
-            self.driver.close()

@@ -140,6 +140,7 @@ def markdown_report(results: list[TrialResult], command: str, extra: dict[str, A
 
 
 def figures(results: list[TrialResult], out: Path) -> list[Path]:
+    """The paper's results figure as PNGs: metric box plots, durations, trajectories, ADE/FDE."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -148,38 +149,36 @@ def figures(results: list[TrialResult], out: Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     auto = [r for r in results if r.mode == "autonomous" and r.success]
     assisted = [r for r in results if r.mode == "robot-assisted" and r.success]
-    paths = []
+    paths: list[Path] = []
 
     def vals(rs: list[TrialResult], k: str) -> list[float]:
-        return [r.metrics[k] for r in rs if k in r.metrics and math.isfinite(r.metrics[k])]
+        v = [r.metrics[k] for r in rs if k in r.metrics and math.isfinite(r.metrics[k])]
+        return v or [math.nan]  # an empty box keeps its place on the axis
+
+    def boxes(ax: Any, series: list[tuple[str, list[TrialResult], str]], title: str, unit: str) -> None:
+        ax.boxplot([vals(rs, k) for _, rs, k in series], tick_labels=[name for name, _, _ in series])
+        ax.set_title(title)
+        ax.set_ylabel(unit)
+
+    def save(fig: Any, name: str) -> None:
+        fig.tight_layout()
+        p = out / name
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
 
     fig, axes = plt.subplots(1, 4, figsize=(14, 3.6))
-    groups = [("A: navigation", ["nav_2d_um", "nav_depth_um", "nav_l2_um"], ["2D", "depth", "L2"]),
-              ("B: insertion", ["insertion_um", "insertion_depth_um"], ["L2", "depth"]),
-              ("C: RCM", ["rcm_mean_um"], ["mean"]),
-              ("E: 2D nav, modes", None, ["autonomous", "assisted"])]
-    for ax, (title, keys, names) in zip(axes, groups):
-        data = [vals(auto, k) for k in keys] if keys else [vals(auto, "nav_2d_um"), vals(assisted, "nav_2d_um")]
-        data = [d if d else [math.nan] for d in data]
-        ax.boxplot(data, tick_labels=names)
-        ax.set_title(title)
-        ax.set_ylabel("µm")
-    fig.tight_layout()
-    p = out / "metrics.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    boxes(axes[0], [("2D", auto, "nav_2d_um"), ("depth", auto, "nav_depth_um"), ("L2", auto, "nav_l2_um")],
+          "A: navigation", "µm")
+    boxes(axes[1], [("L2", auto, "insertion_um"), ("depth", auto, "insertion_depth_um")], "B: insertion", "µm")
+    boxes(axes[2], [("mean", auto, "rcm_mean_um")], "C: RCM", "µm")
+    boxes(axes[3], [("autonomous", auto, "nav_2d_um"), ("assisted", assisted, "nav_2d_um")], "E: 2D nav, modes", "µm")
+    save(fig, "metrics.png")
 
     fig, ax = plt.subplots(figsize=(5, 3.6))
-    ax.boxplot([vals(auto, "navigation_s") or [math.nan], vals(auto, "insertion_s") or [math.nan],
-                vals(auto, "total_s") or [math.nan]], tick_labels=["navigation", "insertion", "total"])
-    ax.set_title("D: duration by task")
-    ax.set_ylabel("s")
-    fig.tight_layout()
-    p = out / "durations.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    boxes(ax, [("navigation", auto, "navigation_s"), ("insertion", auto, "insertion_s"), ("total", auto, "total_s")],
+          "D: duration by task", "s")
+    save(fig, "durations.png")
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for rs, colour, label in ((auto, "tab:blue", "autonomous"), (assisted, "tab:red", "robot-assisted")):
@@ -192,21 +191,10 @@ def figures(results: list[TrialResult], out: Path) -> list[Path]:
     ax.set_ylabel("z from start (mm)")
     ax.set_title("F/G: tip trajectories, side view")
     ax.legend()
-    fig.tight_layout()
-    p = out / "trajectories.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    save(fig, "trajectories.png")
 
     fig, ax = plt.subplots(figsize=(5, 3.6))
-    ax.boxplot([vals(auto, "ade_um") or [math.nan], vals(auto, "fde_um") or [math.nan],
-                vals(assisted, "ade_um") or [math.nan], vals(assisted, "fde_um") or [math.nan]],
-               tick_labels=["ADE auto", "FDE auto", "ADE assist", "FDE assist"])
-    ax.set_title("H: deviation from the insertion axis")
-    ax.set_ylabel("µm")
-    fig.tight_layout()
-    p = out / "ade_fde.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    boxes(ax, [("ADE auto", auto, "ade_um"), ("FDE auto", auto, "fde_um"), ("ADE assist", assisted, "ade_um"),
+               ("FDE assist", assisted, "fde_um")], "H: deviation from the insertion axis", "µm")
+    save(fig, "ade_fde.png")
     return paths

@@ -59,11 +59,11 @@ def test_preview_is_rate_limited_and_jpeg_decodes():
     pw = PreviewWorker(bus, tp.CAMERA_PREVIEW, "microscope", rate_hz=10.0, quality=80, clock=clock)
     offered = 0
     for _ in range(300):  # 10 s of frames at 30 Hz
-        before = pw.slot.overwritten
+        before = pw.slot.drops
         pw.offer(np.zeros((48, 64, 3), np.uint8), m.Header(capture_time=clock.now()))
-        if pw.slot.take(0.0) is not None:
+        if pw.slot.pop(0.0) is not None:
             offered += 1
-        assert pw.slot.overwritten == before
+        assert pw.slot.drops == before
         clock.advance(1 / 30)
     assert 95 <= offered <= 101  # ~10 Hz of a 30 Hz stream reach the encoder
     img = CountingCamera().read().image
