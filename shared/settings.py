@@ -119,11 +119,20 @@ def load_settings(cls: type[S], path: str | Path | None = None, **overrides: Any
         data.update(loaded)
     data.update({k: v for k, v in overrides.items() if v is not None})
     try:
-        # pydantic-settings gives init kwargs precedence over env; we want env over file,
-        # so drop file keys that the environment sets.
-        for name in list(data):
-            if f"EYESURG_{name.upper()}" in os.environ and name not in overrides:
-                data.pop(name)
+        # pydantic-settings gives init kwargs precedence over env (merging nested sections leaf by
+        # leaf); we want env over file, so drop the file's leaves that the environment sets,
+        # nested ones (EYESURG_ZENOH__CONNECT) included.
+        for key in os.environ:
+            if not key.upper().startswith("EYESURG_"):
+                continue
+            path = key[len("EYESURG_"):].lower().split("__")
+            if path[0] in overrides:
+                continue
+            node: Any = data
+            for part in path[:-1]:
+                node = node.get(part) if isinstance(node, dict) else None
+            if isinstance(node, dict):
+                node.pop(path[-1], None)
         return cls(**data)
     except ValidationError as exc:
         raise SettingsError(_format(exc, source)) from None

@@ -60,3 +60,21 @@ def test_zenoh_configs_are_accepted_by_zenoh(path):
 def test_host_settings_files_are_valid_mappings(path):
     data = yaml.safe_load(path.read_text())
     assert isinstance(data, dict) and data["zenoh"]["mode"] == "client"
+
+
+def test_tls_overlay_gives_every_service_its_own_identity_and_the_router_its_certificates():
+    overlay = yaml.safe_load((ROOT / "deploy" / "compose.tls.yml").read_text())["services"]
+    assert set(overlay) <= set(COMPOSE["services"])  # an overlay, not new services
+    router = overlay["zenohd"]["volumes"]
+    assert "./deploy/zenoh/tls/router.json5:/etc/zenoh/router.json5:ro" in router
+    for f in ("ca.pem", "router.pem", "router.key"):
+        assert any(v.endswith(f"/etc/zenoh/tls/{f}:ro") for v in router), f
+    for name in SERVICES:
+        s = overlay[name]
+        cfg = s["environment"]["EYESURG_ZENOH__CONFIG_FILE"]
+        assert cfg == f"deploy/zenoh/tls/{name}.json5" and (ROOT / cfg).is_file()
+        assert "tls/" in s["environment"]["EYESURG_ZENOH__CONNECT"]
+        assert "./deploy/zenoh/tls/certs:/app/deploy/zenoh/tls/certs:ro" in s["volumes"]
+        assert "./calibration:/app/calibration" in s["volumes"]  # the base mounts survive the overlay
+        text = (ROOT / cfg).read_text()
+        assert f"deploy/zenoh/tls/certs/{name}.key" in text and "deploy/zenoh/tls/certs/ca.pem" in text

@@ -29,6 +29,16 @@ def test_settings_from_file_and_env(tmp_path, monkeypatch):
     assert load_settings(ServiceSettings, f).seed == 9
 
 
+def test_nested_env_overrides_one_leaf_of_a_file_section(tmp_path, monkeypatch):
+    """What compose does: the host file names the router, EYESURG_ZENOH__CONNECT points elsewhere."""
+    f = tmp_path / "s.yaml"
+    f.write_text("zenoh:\n  mode: client\n  connect: ['tcp/zenohd:7447']\n  config_file: a.json5\n")
+    monkeypatch.setenv("EYESURG_ZENOH__CONNECT", '["tls/10.0.0.2:7447"]')
+    s = load_settings(ServiceSettings, f)
+    assert s.zenoh.connect == ["tls/10.0.0.2:7447"]
+    assert s.zenoh.mode == "client" and s.zenoh.config_file == "a.json5"  # the file's other leaves stay
+
+
 @pytest.mark.parametrize(
     "text, field",
     [
