@@ -104,6 +104,20 @@ def _crop(batch: dict[str, np.ndarray], crop: tuple[int, int], rng: np.random.Ge
     return out
 
 
+def hide_shadowed_layers(ds: Dataset) -> int:
+    """Mark the layer labels of A-lines under the needle's shadow as absent (in place); returns how many
+    network-resolution columns were hidden.  A merged column counts as shadowed if any of its A-lines is."""
+    if ds.shadow_full is None or ds.ilm_row is None or ds.rpe_row is None:
+        return 0
+    n, w_full = ds.shadow_full.shape
+    w = ds.ilm_row.shape[1]
+    k = w_full // w
+    shadow = ds.shadow_full[:, : w * k].reshape(n, w, k).any(axis=2)
+    ds.ilm_row[shadow] = np.nan
+    ds.rpe_row[shadow] = np.nan
+    return int(shadow.sum())
+
+
 def _keypoint_visibility(batch: dict[str, np.ndarray]) -> np.ndarray:
     """(B, 2) visibility of tip and base: the sample's flag and the keypoint inside the image."""
     h, w = batch["images"].shape[-2:]
@@ -248,7 +262,9 @@ def score(net: str, m: dict[str, float]) -> float:
     if "tip_median_px" in m:
         s += g("tip_median_px") + 100.0 * g("tip_fail_rate") + 300.0 * g("tip_unflagged_fail_rate")
     if "ilm_mae_px" in m:
-        s += g("ilm_mae_px") + g("rpe_mae_px") + 20.0 * g("layer_missed_rate")
+        # Coverage counts only where the layers can be seen: under the needle's shadow "no layer" is right.
+        missed = m.get("layer_missed_rate_unshadowed", m.get("layer_missed_rate", float("nan")))
+        s += g("ilm_mae_px") + g("rpe_mae_px") + 20.0 * (1e3 if not np.isfinite(missed) else float(missed))
     return s
 
 
@@ -274,7 +290,7 @@ TARGETS: dict[str, list[tuple[str, float]]] = {
                    ("tip_unflagged_fail_rate", 0.01)],
     "bscan": [("tip_depth_median_px", 2.0), ("tip_fail_rate", 0.01), ("tip_unflagged_fail_rate", 0.01)],
     "layers": [("ilm_mae_px", 1.0), ("rpe_mae_px", 1.0), ("ilm_mae_unshadowed_px", 1.0),
-               ("rpe_mae_unshadowed_px", 1.0)],
+               ("rpe_mae_unshadowed_px", 1.0), ("layer_missed_rate_unshadowed", 0.02)],
 }
 
 
@@ -364,6 +380,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--val-limit", type=int, default=None)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto")
+    p.add_argument("--layers-in-shadow", choices=["absent", "learn"], default="absent",
+                   help="layer labels on A-lines under the needle's shadow: 'absent' teaches the net to "
+                        "report no layer where nothing can be seen (the controller then uses the lit "
+                        "A-lines around it); 'learn' keeps the twin's true rows there")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 
@@ -391,6 +411,8 @@ def main_train(argv: list[str]) -> int:
         idx = np.arange(len(train))
         val = _subset(train, idx[-n_val:])
         train = _subset(train, idx[:-n_val])
+    if a.net in ("layers", "fused") and a.layers_in_shadow == "absent":
+        hide_shadowed_layers(train)
     print(f"loaded {len(train)} training / {len(val)} held-out {kind} images at 1/{a.scale:g} resolution "
           f"in {time.perf_counter() - t_load:.0f} s; device {device}, precision {amp or 'fp32'}", flush=True)
 
@@ -488,6 +510,7 @@ def main_train(argv: list[str]) -> int:
         "train_data": _describe(train, ",".join(a.data)), "val_data": _describe(val, a.val or f"{','.join(a.data)} (last 10%)"),
         "epochs_run": len(history), "steps": steps, "best_epoch": best["epoch"], "batch_size": a.batch_size,
         "lr": a.lr, "lr_schedule": a.schedule, "max_minutes": a.max_minutes, "seed": a.seed,
+        "layers_in_shadow": a.layers_in_shadow if a.net in ("layers", "fused") else None,
         "sigma_net_px": a.sigma, "spacing_weight": a.spacing_weight, "train_crop_net_px": a.crop,
         "train_precision": str(amp or "fp32"), "train_seconds": round(total, 1),
         "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, {device}",

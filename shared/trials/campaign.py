@@ -34,6 +34,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
                     help="limit the B-scan rate reaching inference (11 reproduces the paper's link)")
     ap.add_argument("--connect", default=None, help="live: router endpoint (default tcp/127.0.0.1:7447)")
     ap.add_argument("--record", action="store_true", help="live: record every trial to MCAP")
+    ap.add_argument("--models", default=None, help="lockstep: weights directory (default models/)")
     args = ap.parse_args(argv)
     if args.n is None:
         args.n = 30 if args.mode == "autonomous" else 10
@@ -85,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.runtime == "lockstep":
         from shared.runtime.lockstep import default_engine
 
-        engine = default_engine()
+        engine = default_engine(args.models)
         cal_dir = str(out / "calibration")
         bar = tqdm(range(args.n), desc=f"{args.mode} trials", unit="trial")
         for i in bar:

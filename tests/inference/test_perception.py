@@ -278,3 +278,18 @@ def test_epoch_score_prefers_fewer_failures_over_a_smaller_p95():
     unflagged = {"tip_median_px": 2.0, "tip_p95_px": 120.0, "tip_fail_rate": 0.05, "tip_unflagged_fail_rate": 0.03}
     assert score("microscope", few) < score("microscope", many)
     assert score("microscope", few) < score("microscope", unflagged)
+
+
+def test_shadowed_a_lines_lose_their_layer_labels_for_training():
+    from services.inference.train import hide_shadowed_layers
+
+    ds = synthetic_dataset("bscan", 2, seed=4, scale=2.0)
+    w_full = ds.ilm_row.shape[1] * 2
+    ds.shadow_full = np.zeros((2, w_full), bool)
+    ds.shadow_full[0, 100:111] = True  # full-res A-lines 100..110 -> network columns 50..55
+    before = ds.ilm_row.copy()
+    assert hide_shadowed_layers(ds) == 6
+    assert np.isnan(ds.ilm_row[0, 50:56]).all() and np.isnan(ds.rpe_row[0, 50:56]).all()
+    keep = np.ones_like(before, bool)
+    keep[0, 50:56] = False
+    np.testing.assert_array_equal(ds.ilm_row[keep], before[keep])
