@@ -171,7 +171,7 @@ def run_live_campaign(args: argparse.Namespace, eyes: list[str], out: Path) -> l
                     rec.join(10)
                 results.append(TrialResult(f"live-{eye}-{seed}", eye, "autonomous", seed, outc.success, outc.failure,
                                            outc.interventions, outc.metrics, outc.goals, outc.trajectory,
-                                           time.perf_counter() - t0))
+                                           time.perf_counter() - t0, outc.notes))
                 print(f"trial {len(results)}/{args.n} {eye} seed {seed}: "
                       f"{'ok' if outc.success else outc.failure}", flush=True)
         finally:

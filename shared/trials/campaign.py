@@ -73,7 +73,7 @@ def run_lockstep_trial(eye: str, seed: int, mode: str, engine: Any, cal_dir: str
     finally:
         rig.close()
     return TrialResult(f"{mode[:4]}-{eye}-{seed}", eye, mode, seed, out.success, out.failure, out.interventions,
-                       out.metrics, out.goals, out.trajectory, time.perf_counter() - t0)
+                       out.metrics, out.goals, out.trajectory, time.perf_counter() - t0, out.notes)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -78,6 +78,7 @@ class TrialOutcome:
     metrics: dict[str, float] = field(default_factory=dict)
     goals: dict[str, list[float]] = field(default_factory=dict)
     trajectory: dict[str, list[list[float]]] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)  # what the operator saw at each intervention
 
 
 def _wait(rig: TrialRig, cond, timeout: float, step: float = 0.05) -> bool:
@@ -148,7 +149,9 @@ class TrialProcedure:
         self.rng = np.random.default_rng(seed)
         self.cfg = cfg or OperatorConfig()
         self.interventions = 0
+        self.notes: list[str] = []
         self._planned_insertion_m = math.nan
+        self._goal_geometry: m.ScanGeometry | None = None
 
     # -- helpers ---------------------------------------------------------------------------------
     def _run_phase(self, done_states: tuple[str, ...], timeout: float) -> None:
@@ -164,6 +167,7 @@ class TrialProcedure:
             if st == "paused":
                 self.interventions += 1
                 t = self.rig.task()
+                self.notes.append(f"t={self.rig.now():.1f}s paused: {t.message if t else ''}")
                 if self.interventions > self.cfg.max_interventions:
                     raise TrialFailed(f"paused {self.interventions} times; last: {t.message if t else ''}")
                 self.rig.advance(self.cfg.think_s)
@@ -222,10 +226,10 @@ class TrialProcedure:
             self.rig.command("retract")
             self._run_phase(("done",), self.cfg.retract_timeout_s)
             metrics.update(self._rcm_metrics())
-            return TrialOutcome(True, "", self.interventions, metrics, goals, traj)
+            return TrialOutcome(True, "", self.interventions, metrics, goals, traj, self.notes)
         except TrialFailed as exc:
             metrics.update(self._rcm_metrics())
-            return TrialOutcome(False, str(exc), self.interventions, metrics, goals, traj)
+            return TrialOutcome(False, str(exc), self.interventions, metrics, goals, traj, self.notes)
 
     def _navigation_metrics(self, goal_px: np.ndarray) -> dict[str, float]:
         truth = self.rig.truth()
@@ -259,6 +263,7 @@ class TrialProcedure:
                 continue
             reply = self.rig.goal("bscan", g)
             if reply.accepted:
+                self._goal_geometry = geo
                 self.rig.advance(0.05)
                 t = self.rig.task()
                 self._planned_insertion_m = (float(t.tip_to_goal_m) if t is not None and math.isfinite(t.tip_to_goal_m)
@@ -297,9 +302,14 @@ class TrialProcedure:
             if best is None or bl.plane_distance_m < best[1].plane_distance_m:
                 best = (i, bl)
         i_act, bl = best
-        gt_slice = (len(vol.geometries) - 1) / 2.0
-        out["insertion_um"] = mt.insertion_error_um(goal, gt_slice, bl.tip_px, i_act)
-        out["insertion_depth_um"] = mt.insertion_depth_error_um(goal[1], bl.tip_px[1])
+        gg = self._goal_geometry
+        if gg is not None:
+            goal_v, gt_slice = mt.goal_in_volume(goal, gg.x0_px, gg.dx_px, gg.n_alines,
+                                                 [(g.x0_px, g.dx_px, g.n_alines) for g in vol.geometries])
+        else:
+            goal_v, gt_slice = np.asarray(goal, float), (len(vol.geometries) - 1) / 2.0
+        out["insertion_um"] = mt.insertion_error_um(goal_v, gt_slice, bl.tip_px, i_act)
+        out["insertion_depth_um"] = mt.insertion_depth_error_um(goal_v[1], bl.tip_px[1])
         out["below_rpe"] = float(truth.below_rpe)
         out["punctured"] = float(truth.punctured)
         return out

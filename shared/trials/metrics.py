@@ -46,6 +46,37 @@ def insertion_error_um(goal_px: np.ndarray, gt_slice: float, true_tip_px: np.nda
     return float(np.linalg.norm(d))
 
 
+def goal_in_volume(goal_px: np.ndarray, goal_x0_px: np.ndarray, goal_dx_px: np.ndarray, goal_n_alines: int,
+                   slices: list[tuple[np.ndarray, np.ndarray, int]]) -> tuple[np.ndarray, float]:
+    """The clicked B-scan goal in the C-scan's frame: (its [column, row] in the slices, the expected slice).
+
+    The paper acquired the volume where the goal was clicked; the tracking OCT re-centres its scans on
+    the tip as the needle advances, so the goal's column must be carried over.  A B-scan column c lies
+    at ``x0 + t dx`` in the microscope image with ``t = -1 + (2c + 1) / n`` (``ScanGeometry``); each
+    slice is given as (x0_px, dx_px, n_alines).  Depth rows share the OCT's zero-delay plane.  The
+    expected slice is where the goal's point lies across the (parallel) slices, fractional.
+    """
+    goal_px = np.asarray(goal_px, float)
+    x0g, dxg = np.asarray(goal_x0_px, float), np.asarray(goal_dx_px, float)
+    p = x0g + (-1.0 + (2.0 * goal_px[0] + 1.0) / goal_n_alines) * dxg
+    offsets, cols = [], []
+    for x0, dx, n in slices:
+        x0, dx = np.asarray(x0, float), np.asarray(dx, float)
+        d2 = float(dx @ dx)
+        t = float((p - x0) @ dx) / d2
+        cols.append(((t + 1.0) * n - 1.0) / 2.0)
+        u = dx / np.sqrt(d2)
+        offsets.append(float(u[0] * (p - x0)[1] - u[1] * (p - x0)[0]))  # signed distance across the slice
+    idx = np.arange(len(slices), dtype=float)
+    if len(slices) >= 2 and np.ptp(offsets) > 1e-9:
+        b, a = np.polyfit(idx, offsets, 1)
+        expected = float(-a / b)
+    else:
+        expected = (len(slices) - 1) / 2.0
+    k = int(np.clip(round(expected), 0, len(slices) - 1))
+    return np.array([cols[k], goal_px[1]]), expected
+
+
 def insertion_depth_error_um(goal_row: float, true_tip_row: float) -> float:
     return float(abs(goal_row - true_tip_row) * BSCAN_HEIGHT_UM_PER_PX)
 

@@ -56,11 +56,12 @@ class TrialResult:
     goals: dict[str, list[float]] = field(default_factory=dict)
     trajectory: dict[str, list[list[float]]] = field(default_factory=dict)  # insertion path, for figures
     wall_s: float = 0.0
+    notes: list[str] = field(default_factory=list)  # intervention reasons
 
     def row(self) -> dict[str, Any]:
         r = {"trial_id": self.trial_id, "eye": self.eye, "mode": self.mode, "seed": self.seed,
              "success": self.success, "failure": self.failure, "interventions": self.interventions,
-             "wall_s": round(self.wall_s, 2)}
+             "wall_s": round(self.wall_s, 2), "notes": " | ".join(self.notes)}
         r.update({k: (round(v, 3) if isinstance(v, float) and math.isfinite(v) else v) for k, v in self.metrics.items()})
         return r
 

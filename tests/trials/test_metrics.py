@@ -63,3 +63,21 @@ def test_ttest_distinguishes_and_handles_tiny_samples():
     assert r.p < 1e-4 and r.t < 0
     assert math.isnan(mt.two_sided_ttest([1.0], [2.0, 3.0]).p)
     assert mt.mean_std([1.0, 3.0, float("nan")]) == pytest.approx((2.0, math.sqrt(2)))
+
+
+def test_goal_is_carried_into_the_recentred_volume():
+    """The goal was clicked in a scan centred at x=300 px; the volume is centred 10 px further along the
+    axis (the tip moved) and its 5 slices are 1 px apart across it.  Hand-worked: a 512-A-line scan
+    with dx = (100, 0) spans x0 +- 100 px, so column c sits at x0 + (-1 + (2c + 1)/512) * 100."""
+    goal = np.array([383.5, 600.0])  # t = -1 + 768/512 = 0.5 -> x = 350 in the microscope image
+    slices = [(np.array([310.0, 200.0 + k - 2.0]), np.array([100.0, 0.0]), 512) for k in range(5)]
+    g, expected = mt.goal_in_volume(goal, np.array([300.0, 200.0]), np.array([100.0, 0.0]), 512, slices)
+    # x = 350 in the volume's frame: t = 0.4 -> c = (1.4 * 512 - 1) / 2 = 357.9; the row is unchanged
+    assert g[0] == pytest.approx(357.9) and g[1] == 600.0
+    assert expected == pytest.approx(2.0)  # the goal's line is the middle slice
+    off = mt.goal_in_volume(goal, np.array([300.0, 200.5]), np.array([100.0, 0.0]), 512, slices)[1]
+    assert off == pytest.approx(2.5)  # half a slice spacing across
+    # the paper's case: the volume centred where the goal was clicked gives the goal back unchanged
+    same = [(np.array([300.0, 200.0 + k - 2.0]), np.array([100.0, 0.0]), 512) for k in range(5)]
+    g2, e2 = mt.goal_in_volume(goal, np.array([300.0, 200.0]), np.array([100.0, 0.0]), 512, same)
+    assert g2[0] == pytest.approx(goal[0]) and e2 == pytest.approx(2.0)
