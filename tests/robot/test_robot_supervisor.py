@@ -148,6 +148,28 @@ def test_deeper_motion_needs_a_fresh_bscan():
     assert sup.check(_cmd(-deeper), _ctx(bscan=stale))[1] is None
 
 
+def test_a_bscan_that_lost_the_tip_falls_back_to_the_newest_that_showed_it_while_fresh():
+    """Tracking can lag a fast lateral move: the newest B-scan misses the tip, the one before saw it."""
+    sup = _sup(bscan_stale_s=0.5)
+    deeper = _along_axis(0.2e-3)
+    good = _bscan(300e-6, received_t=T - 0.2)
+    assert sup.check(_cmd(-deeper), _ctx(bscan=good))[1] is None  # seen (any motion)
+    lost = type(good)(**{**good.__dict__, "tip_px": None, "base_px": None, "received_t": T})
+    assert sup.check(_cmd(deeper), _ctx(bscan=lost))[1] is None  # judged on the good one, 200 ms old
+    later = T + 0.4  # the good one is now 600 ms old
+    stop = sup.check(_cmd(deeper, t=later), _ctx(t=later, bscan=lost))[1]
+    assert stop.code is StopCode.STALE_BSCAN and "600 ms" in stop.message
+    fresh_sup = _sup(bscan_stale_s=0.5)  # never saw the tip: nothing to fall back to
+    stop = fresh_sup.check(_cmd(deeper), _ctx(bscan=lost))[1]
+    assert stop.code is StopCode.STALE_BSCAN and "without the tip" in stop.message
+    # the depth margins still hold on the fallback: a tip 3 µm above the ILM may not go deeper
+    near = _sup(bscan_stale_s=0.5)
+    close = _bscan(3e-6, received_t=T - 0.1)
+    near.check(_cmd(-deeper), _ctx(bscan=close))
+    lost_close = type(close)(**{**close.__dict__, "tip_px": None, "base_px": None, "received_t": T})
+    assert near.check(_cmd(deeper), _ctx(bscan=lost_close))[1].code is StopCode.DEPTH_ILM
+
+
 def test_staleness_uses_the_receivers_clock():
     """A sender whose clock runs ahead reports a negative latency; the B-scan is still old."""
     sup = _sup(bscan_stale_s=0.5)

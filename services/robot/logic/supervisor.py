@@ -17,7 +17,8 @@ Rules, in order:
 5. RCM: the sclera point's distance from the needle axis may not exceed ``rcm_error_max_m``
    after this command (commands that reduce an existing excess are allowed).
 6. Depth guard (only for motion deeper along the OCT beam): needs a fresh B-scan with the tip and
-   layers at its column; the tip's depth is the B-scan's, carried forward by the robot's own
+   layers at its column (if the newest lost the tip, the newest that showed it, still within the
+   staleness limit); the tip's depth is the B-scan's, carried forward by the robot's own
    motion since that B-scan's capture and by this command over two cycles; the tip must stay
    ``rpe_margin_m`` above the RPE, no more than ``goal_margin_m`` below the subretinal goal, and
    ``ilm_margin_m`` above the ILM unless the workflow is inserting.
@@ -113,6 +114,7 @@ class Supervisor:
         self._estop: Stop | None = None
         self._last_out = np.zeros(5)
         self.last_stop: Stop | None = None
+        self._last_seen: BScanPerception | None = None  # newest B-scan that showed the tip and the RPE
 
     # ---- e-stop ------------------------------------------------------------------------------
 
@@ -138,6 +140,9 @@ class Supervisor:
               ctx: SupervisorContext) -> tuple[JointVelocityCommand, Stop | None]:
         q = np.asarray(ctx.robot.q, float)
         self.history.add(ctx.robot.t, self.kin.tip(q))
+        b = ctx.bscan
+        if b is not None and b is not self._last_seen and b.tip_to_rpe_m() is not None:
+            self._last_seen = b
         verdict = self._rules(command, ctx, q)
         if isinstance(verdict, Stop):
             self._last_out = np.zeros(5)
@@ -222,6 +227,10 @@ class Supervisor:
         s, t, b = self.s, ctx.t, ctx.bscan
         if b is None:
             return self._stop(StopCode.STALE_BSCAN, "moving deeper without any B-scan", t)
+        if b.tip_to_rpe_m() is None and self._last_seen is not None:
+            # The newest B-scan lost the tip (e.g. the needle moved out of the scan plane faster than
+            # tracking followed): judge depth from the newest one that showed it, if that is fresh.
+            b = self._last_seen
         age = data_age(t, b.received_t, b.latency_s)
         if age > s.bscan_stale_s:
             return self._stop(StopCode.STALE_BSCAN,
