@@ -334,19 +334,34 @@ def test_xy_alignment_puts_a_floor_just_below_the_waypoint():
 
 
 def test_low_confidence_pauses_navigation_and_resume_needs_good_perception():
+    """One untrusted frame among good ones is no new information, not a reason to stop; nothing trusted
+    for longer than the staleness limit (0.5 s) pauses, and resuming needs a trusted detection now."""
     wf = _navigating()
     out = wf.step(0.04, _robot(0.04), _det(0.04, conf=0.2))
-    assert out.state is TaskState.PAUSED and "confidence 0.20" in out.message
+    assert out.state is TaskState.NAVIGATE  # the trusted detection of t=0.02 is still fresh
+    t = 0.04
+    while t < 0.5:
+        t += 0.04
+        out = wf.step(t, _robot(t), _det(t, conf=0.2))
+    assert out.state is TaskState.NAVIGATE
+    out = wf.step(0.6, _robot(0.6), _det(0.6, conf=0.2))
+    assert out.state is TaskState.PAUSED and "confidence 0.20" in out.message and "nothing trusted" in out.message
     assert out.target.mode is MotionMode.HOLD
-    reply = wf.handle(cmd(K.RESUME, 0.05))
+    reply = wf.handle(cmd(K.RESUME, 0.61))
     assert not reply.accepted and "cannot resume" in reply.message
-    out = wf.step(0.06, _robot(0.06), _det(0.06), commands=[cmd(K.RESUME, 0.06)])
+    out = wf.step(0.62, _robot(0.62), _det(0.62), commands=[cmd(K.RESUME, 0.62)])
     assert out.replies[0].accepted and out.state is TaskState.NAVIGATE
+    out = wf.step(0.64, _robot(0.64), _det(0.64, conf=0.2))
+    wf._pause("test")
+    reply = wf.handle(cmd(K.RESUME, 0.65))  # the newest detection is untrusted: no resume on it
+    assert not reply.accepted and "confidence 0.20" in reply.message
 
 
 def test_lost_needle_and_stale_detections_pause_navigation():
     wf = _navigating()
     out = wf.step(0.04, _robot(0.04), _det(0.04, tip=None))
+    assert out.state is TaskState.NAVIGATE  # one frame without the needle: the last trusted one is fresh
+    out = wf.step(0.6, _robot(0.6), _det(0.6, tip=None))
     assert out.state is TaskState.PAUSED and "not detected" in out.message
     wf = _navigating()
     out = wf.step(0.3, _robot(0.3))

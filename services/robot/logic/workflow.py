@@ -123,8 +123,14 @@ class Workflow:
         self._robot: RobotState | None = None
         self._p: np.ndarray | None = None
         self._d: np.ndarray | None = None
+        # The newest *trusted* perception (tip found, confidence >= min_confidence) drives the workflow;
+        # the newest of any kind only explains a pause.  An untrusted frame is no new information: the
+        # workflow pauses only once nothing trusted arrived within the staleness limit, so one
+        # low-confidence frame among good ones does not stop a procedure.
         self._det: MicroscopeDetection | None = None
         self._bscan: BScanPerception | None = None
+        self._det_latest: MicroscopeDetection | None = None
+        self._bscan_latest: BScanPerception | None = None
         self._hold_p: np.ndarray | None = None
         self._hold_d: np.ndarray | None = None
         self._paused_from: TaskState | None = None
@@ -169,33 +175,48 @@ class Workflow:
         self._event("accepted", message)
         return CommandReply(True, message)
 
-    def _detection_problem(self) -> str | None:
-        det, ps = self._det, self.s.perception
-        if det is None:
-            return "no microscope detection received"
-        age = data_age(self._t, det.received_t, det.latency_s)
-        if age > ps.detection_stale_s:
-            return f"microscope detection is {age * 1e3:.0f} ms old"
-        if det.tip_px is None:
-            return "needle not detected in the microscope view"
-        if det.confidence < ps.min_confidence:
-            return f"microscope detection confidence {det.confidence:.2f} < {ps.min_confidence:.2f}"
+    def _untrusted(self, p: MicroscopeDetection | BScanPerception, view: str) -> str | None:
+        """Why a perception is not trusted, or None."""
+        if p.tip_px is None:
+            return f"needle not detected in the {view}"
+        if p.confidence < self.s.perception.min_confidence:
+            kind = "microscope detection" if view == "microscope view" else "B-scan detection"
+            return f"{kind} confidence {p.confidence:.2f} < {self.s.perception.min_confidence:.2f}"
         return None
 
-    def _bscan_problem(self, need_ilm: bool = True) -> str | None:
-        b, ps = self._bscan, self.s.perception
-        if b is None:
-            return "no B-scan perception received"
-        age = data_age(self._t, b.received_t, b.latency_s)
-        if age > ps.bscan_stale_s:
-            return f"B-scan perception is {age * 1e3:.0f} ms old"
-        if b.tip_px is None:
-            return "needle not detected in the B-scan"
-        if b.confidence < ps.min_confidence:
-            return f"B-scan detection confidence {b.confidence:.2f} < {ps.min_confidence:.2f}"
-        if need_ilm and b.tip_to_ilm_m() is None:
-            return "no ILM segmentation below the needle tip"
+    def _perception_problem(self, trusted: MicroscopeDetection | BScanPerception | None,
+                            latest: MicroscopeDetection | BScanPerception | None, view: str, what: str,
+                            stale_s: float) -> str | None:
+        if latest is None:
+            return f"no {what} received"
+        if trusted is None:
+            return self._untrusted(latest, view)
+        age = data_age(self._t, trusted.received_t, trusted.latency_s)
+        if age > stale_s:
+            if trusted is latest:
+                return f"{what} is {age * 1e3:.0f} ms old"
+            return f"{self._untrusted(latest, view)} (nothing trusted for {age * 1e3:.0f} ms)"
         return None
+
+    def _detection_problem(self, strict: bool = False) -> str | None:
+        """``strict`` (starting or resuming): the newest detection itself must be trusted."""
+        ps = self.s.perception
+        problem = self._perception_problem(self._det, self._det_latest, "microscope view", "microscope detection",
+                                           ps.detection_stale_s)
+        if problem is None and strict and self._det_latest is not None:
+            problem = self._untrusted(self._det_latest, "microscope view")
+        return problem
+
+    def _bscan_problem(self, need_ilm: bool = True, strict: bool = False) -> str | None:
+        """``strict`` (while inserting, the needle in tissue): the newest B-scan itself must be trusted."""
+        ps = self.s.perception
+        problem = self._perception_problem(self._bscan, self._bscan_latest, "B-scan", "B-scan perception",
+                                           ps.bscan_stale_s)
+        if problem is None and strict and self._bscan_latest is not None:
+            problem = self._untrusted(self._bscan_latest, "B-scan")
+        if problem is None and need_ilm and self._bscan is not None and self._bscan.tip_to_ilm_m() is None:
+            return "no ILM segmentation below the needle tip"
+        return problem
 
     def _speed(self) -> float:
         return self.history.speed()
@@ -341,7 +362,7 @@ class Workflow:
         if st is TaskState.WAIT_MICROSCOPE_GOAL:
             if self.goal_px is None:
                 return self._reject("click the goal in the microscope view first")
-            problem = self._detection_problem()
+            problem = self._detection_problem(strict=True)
             if problem is not None:
                 return self._reject(f"cannot start navigation: {problem}")
             self.phase = NavPhase.ALIGN
@@ -353,7 +374,7 @@ class Workflow:
         if st is TaskState.WAIT_BSCAN_GOAL:
             if self.bscan_goal is None or self.insertion_distance_m is None:
                 return self._reject("click the subretinal goal in the B-scan first")
-            problem = self._bscan_problem(need_ilm=False)
+            problem = self._bscan_problem(need_ilm=False, strict=True)
             if problem is not None:
                 return self._reject(f"cannot start insertion: {problem}")
             self._line_o, self._line_u = self._p.copy(), self._d.copy()
@@ -373,9 +394,9 @@ class Workflow:
             return self._reject(f"nothing to resume in state '{self.state.value}'")
         to = self._paused_from
         if to is TaskState.NAVIGATE:
-            problem = self._detection_problem()
+            problem = self._detection_problem(strict=True)
             if problem is None and self.phase is NavPhase.LOWER:
-                problem = self._bscan_problem()
+                problem = self._bscan_problem(strict=True)
             if problem is not None:
                 return self._reject(f"cannot resume navigation: {problem}")
             self.phase = NavPhase.ALIGN
@@ -383,7 +404,7 @@ class Workflow:
             self._wp = self._p.copy()
             self._arrived_t = None
         elif to is TaskState.INSERT:
-            problem = self._bscan_problem(need_ilm=False)
+            problem = self._bscan_problem(need_ilm=False, strict=True)
             if problem is not None:
                 return self._reject(f"cannot resume insertion: {problem}")
         self._paused_from = None
@@ -440,16 +461,22 @@ class Workflow:
             self._hold_p, self._hold_d = self._p.copy(), self._d.copy()
         new_det = detection is not None
         new_bscan = bscan is not None
-        if new_det:
-            self._det = detection
-        if new_bscan:
-            self._bscan = bscan
+        if detection is not None:
+            self._det_latest = detection
+            new_det = self._untrusted(detection, "microscope view") is None
+            if new_det:
+                self._det = detection
+        if bscan is not None:
+            self._bscan_latest = bscan
+            new_bscan = self._untrusted(bscan, "B-scan") is None
+            if new_bscan:
+                self._bscan = bscan
         self._replies = [self.handle(cmd) for cmd in commands]
 
         if self.state is TaskState.NAVIGATE:
             self._navigate(new_det, new_bscan)
         elif self.state is TaskState.INSERT:
-            problem = self._bscan_problem(need_ilm=False)
+            problem = self._bscan_problem(need_ilm=False, strict=True)
             if problem is not None:
                 self._pause(f"insertion paused: {problem}")
             elif self._settled_at(self._line_o + self.insertion_distance_m * self._line_u):
