@@ -25,6 +25,7 @@ import pytest
 from hypothesis import HealthCheck, Phase, example, given, settings
 from hypothesis import strategies as st
 
+from services.robot.logic.settings import PerceptionSettings
 from services.robot.node import RobotNode, to_bscan, to_detection
 from services.robot.logic.workflow import MOTION_STATES, TaskState
 from shared import messages as m
@@ -99,7 +100,8 @@ def handled_bad_detection(draw) -> m.ToolDetection | bytes:
     if kind == "invisible":
         return _detection((draw(finite), draw(finite)), visible=False, confidence=draw(conf_ok))
     if kind == "low_confidence":
-        return _detection(GOAL_PX, confidence=draw(st.floats(-1e6, 0.49)))
+        return _detection(GOAL_PX, confidence=draw(st.floats(-1e6, PerceptionSettings().min_confidence,
+                                                             exclude_max=True)))
     if kind == "nan":  # encode refuses it; a foreign sender's bytes, which every receiver's decoder refuses
         return _unchecked(_detection((math.nan, draw(finite)) if draw(st.booleans()) else (draw(finite), math.inf)))
     return draw(st.binary(max_size=64))
@@ -141,7 +143,7 @@ def handled_bad_bscan(draw) -> m.BScanPerception | bytes:
     if kind == "invisible":
         return _bscan(visible=False)
     if kind == "low_confidence":
-        return _bscan(confidence=draw(st.floats(-1e6, 0.49)))
+        return _bscan(confidence=draw(st.floats(-1e6, PerceptionSettings().min_confidence, exclude_max=True)))
     if kind == "nan_layers":
         b = _bscan()
         which = draw(st.sampled_from(["ilm_row", "rpe_row"]))

@@ -59,7 +59,10 @@ class InsertionSettings:
 class PerceptionSettings:
     """When the workflow trusts detections; below this it pauses and asks the operator."""
 
-    min_confidence: float = 0.5
+    # The networks' confidence is the probability mass at the peak; 0.3 is the threshold at which their
+    # held-out failures are counted as flagged (models/*.md) and below which inference reports "not
+    # visible", so the workflow trusts exactly what perception vouches for.
+    min_confidence: float = 0.3
     detection_stale_s: float = 0.5  # microscope detections older than this are 'lost'
     bscan_stale_s: float = 0.5  # B-scan perceptions older than this are 'lost'
 
