@@ -17,7 +17,7 @@ from typing import Any
 from tqdm import tqdm
 
 from shared.trials.harness import ASSISTED, AUTONOMOUS, OperatorConfig, TrialProcedure
-from shared.trials.report import TrialResult, figures, markdown_report, write_records
+from shared.trials.report import TrialResult, figures, load_records, markdown_report, write_records
 
 PAPER_EYES = ("eye1", "eye2", "eye3")
 
@@ -35,6 +35,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--connect", default=None, help="live: router endpoint (default tcp/127.0.0.1:7447)")
     ap.add_argument("--record", action="store_true", help="live: record every trial to MCAP")
     ap.add_argument("--models", default=None, help="lockstep: weights directory (default models/)")
+    ap.add_argument("--combine", type=Path, nargs="+", default=None, metavar="DIR",
+                    help="run nothing: one report (tables, t-test, figures) from these campaigns' trials.json")
     args = ap.parse_args(argv)
     if args.n is None:
         args.n = 30 if args.mode == "autonomous" else 10
@@ -76,12 +78,31 @@ def run_lockstep_trial(eye: str, seed: int, mode: str, engine: Any, cal_dir: str
                        out.metrics, out.goals, out.trajectory, time.perf_counter() - t0, out.notes)
 
 
+def combine(dirs: list[Path], out: Path, command: str) -> int:
+    """One report over several campaigns (e.g. autonomous and robot-assisted), from their records."""
+    results: list[TrialResult] = []
+    commands = []
+    for d in dirs:
+        results += load_records(d / "trials.json")
+        md = (d / "report.md")
+        if md.is_file():
+            commands += [ln.split("`")[1] for ln in md.read_text().splitlines() if ln.startswith("Command: `")]
+    out.mkdir(parents=True, exist_ok=True)
+    write_records(results, out)
+    (out / "report.md").write_text(markdown_report(results, command, {"campaigns": "; ".join(f"`{c}`" for c in commands)}))
+    figures(results, out)
+    print((out / "report.md").read_text())
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
-    eyes = eye_names(args.eyes)
     out = args.out or Path("results") / time.strftime("trials-%Y%m%d-%H%M%S")
-    out.mkdir(parents=True, exist_ok=True)
     command = "eyesurg trials " + " ".join(sys.argv[2:] if argv is None else argv)
+    if args.combine:
+        return combine(args.combine, out, command)
+    eyes = eye_names(args.eyes)
+    out.mkdir(parents=True, exist_ok=True)
     results: list[TrialResult] = []
     if args.runtime == "lockstep":
         from shared.runtime.lockstep import default_engine

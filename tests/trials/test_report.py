@@ -1,6 +1,8 @@
 """Campaign outputs: records keep failures, the report has the paper's table, figures are written."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 from shared.trials.report import TrialResult, figures, load_records, markdown_report, write_records
@@ -42,3 +44,22 @@ def test_figures_are_pngs(tmp_path):
     assert len(paths) == 4
     for p in paths:
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_combine_builds_one_report_from_campaign_folders(tmp_path):
+    from shared.trials.campaign import main
+    from shared.trials.report import TrialResult, write_records
+
+    def res(mode, i, nav):
+        return TrialResult(f"{mode[:4]}-{i}", "eye1", mode, i, True, metrics={"nav_2d_um": nav, "total_s": 30.0})
+
+    a, b = tmp_path / "auto", tmp_path / "assist"
+    write_records([res("autonomous", i, 15.0 + i) for i in range(4)], a)
+    write_records([res("robot-assisted", i, 60.0 + 3 * i) for i in range(3)], b)
+    (a / "report.md").write_text("# x\n\nCommand: `eyesurg trials --n 4`\n")
+    out = tmp_path / "both"
+    assert main(["--combine", str(a), str(b), "--out", str(out)]) == 0
+    md = (out / "report.md").read_text()
+    assert "Autonomous trials: 4" in md and "Robot-assisted trials: 3" in md and "t-test" in md
+    assert "`eyesurg trials --n 4`" in md
+    assert len(json.loads((out / "trials.json").read_text())) == 7 and (out / "metrics.png").is_file()
