@@ -43,8 +43,14 @@ class WeightsError(RuntimeError):
 
 
 def retrain_command(net: str) -> str:
-    data = "bscan" if net in ("bscan", "layers", "fused") else "microscope"
-    return f"eyesurg train {net} --data data/{data}_train --val data/{data}_test"
+    """How the shipped weights were made (datasets from ``eyesurg dataset``, see README "Perception")."""
+    if net == "microscope":
+        return ("eyesurg dataset --kind microscope --out data/microscope_train && "
+                "eyesurg dataset --kind microscope --split test --out data/microscope_test && "
+                "eyesurg dataset --kind microscope --n 1200 --seed 7 --mix approach --out data/microscope_approach && "
+                "eyesurg train microscope --data data/microscope_train data/microscope_approach "
+                "--val data/microscope_test --epochs 40 --max-minutes 100 --crop 176 240")
+    return f"eyesurg train {net} --data data/bscan_train --val data/bscan_test"
 
 
 def sha256_file(path: str) -> str:
