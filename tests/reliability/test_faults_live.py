@@ -6,12 +6,17 @@ does, how fast, and that it says why.  Bounds (also in README "Reliability"):
 * perception lost (inference or OCT killed) -> robot stopped within ``STOP_BOUND_S`` of the kill:
   the supervisor's staleness limit (0.5 s) plus one control period plus deceleration;
 * a restarted robot service comes back holding, never resuming a motion by itself;
-* a restarted router: the services reconnect by themselves and data flows again.
+* a restarted router: the services reconnect by themselves and data flows again;
+* the gateway killed mid-navigation: the robot finishes the phase the operator started (it needs no
+  gateway to be safe), then holds waiting for the next click; a restarted gateway shows the true state;
+* stale or out-of-order B-scans injected on the bus: never a motion deeper on them.
 """
 from __future__ import annotations
 
+import json
 import os
 import signal
+import urllib.request
 import subprocess
 import sys
 import time
@@ -183,3 +188,79 @@ def test_router_restart_sessions_reconnect(stack, live):
     assert _wait(lambda: {"robot", "oct", "inference"} <= set(alive_services(session, timeout=0.5)), 30)
     for name in ("robot", "oct", "inference"):
         assert stack.procs[name].poll() is None, f"{name} had to restart"
+
+
+@pytest.fixture()
+def stack_gw(tmp_path):
+    st = Stack(tmp_path, ("robot", "oct", "inference", "gateway"))
+    yield st
+    st.close()
+
+
+def _gateway_state(stack: Stack) -> dict | None:
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{stack.env['EYESURG_HTTP_PORT']}/api/state", timeout=2) as r:
+            return json.loads(r.read())
+    except OSError:
+        return None
+
+
+def test_gateway_death_leaves_the_robot_safe_and_a_new_gateway_shows_the_truth(stack_gw):
+    stack = stack_gw
+    session = open_session(zenoh_config("peer", [stack.endpoint]))
+    rig = LiveRig(session, "eye1")
+    try:
+        assert _wait(lambda: {"robot", "oct", "inference", "gateway"} <= set(alive_services(session, timeout=0.5)), 90)
+        _navigating(rig)
+        stack.kill("gateway")
+        # Navigation was started by the operator and is safe to finish without a UI; then it holds.
+        assert _wait(lambda: rig.task().state in ("wait_bscan_goal", "paused"), 120), rig.task()
+        time.sleep(1.0)
+        assert _speed(rig.robot_state()) < STILL_M_S and rig.task().state in ("wait_bscan_goal", "paused")
+        truth = rig.task().state
+        stack.start("gateway")
+        assert _wait(lambda: (_gateway_state(stack) or {}).get("task", {}) is not None
+                     and ((_gateway_state(stack) or {}).get("task") or {}).get("state") == truth, 60), \
+            (_gateway_state(stack) or {}).get("task")
+    finally:
+        rig.close()
+        session.close()
+
+
+def _deeper_speed(s: m.RobotState) -> float:
+    return float(-s.twist[2])  # along the OCT beam (-Z)
+
+
+def test_stale_and_out_of_order_bscans_never_start_an_insertion(stack, live):
+    """Navigation ends 30 µm above the ILM; then perception dies and a rogue publisher replays B-scan
+    perceptions that go back in time (each captured earlier than the last, all older than the 0.5 s
+    limit) and claim a good needle and layers.  The operator clicks a goal and presses start: the
+    insertion is refused and the needle never goes deeper."""
+    rig, session, stops = live
+    _navigating(rig)
+    assert _wait(lambda: rig.task().state == "wait_bscan_goal", 120), rig.task()
+    good = rig.perception()
+    stack.kill("inference")
+    bus = ZenohBus(session, "inference", alive=False)
+    try:
+        z0 = rig.robot_state().tip_m[2]
+        t0 = time.time()
+        k = 0
+        replies = []
+        while time.time() - t0 < 4.0:
+            b = m.BScanPerception(tip_px=good.tip_px, base_px=good.base_px, tool_confidence=0.95, tool_visible=True,
+                                  ilm_row=good.ilm_row, rpe_row=good.rpe_row, layer_valid=good.layer_valid,
+                                  geometry=good.geometry, bscan_seq=good.bscan_seq - k)
+            b.header.capture_time = time.time() - 0.6 - 0.05 * k  # older and older
+            bus.publish(tp.BSCAN_PERCEPTION, b)
+            if k % 10 == 5:
+                col = float(good.tip_px[0]) + 20.0
+                replies.append(rig.goal("bscan", np.array([col, float(good.rpe_row[int(col)]) - 10.0])))
+                rig.command("start")
+            k += 1
+            time.sleep(0.03)
+        s = rig.robot_state()
+        assert z0 - s.tip_m[2] < 2e-6, f"tip went {(z0 - s.tip_m[2]) * 1e6:.1f} µm deeper on stale B-scans"
+        assert rig.task().state not in ("insert", "inject"), rig.task()
+    finally:
+        bus.close()

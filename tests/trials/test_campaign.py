@@ -12,9 +12,7 @@ import pytest
 
 from shared.trials.campaign import main
 
-# Slow: on 2 cores a lockstep trial with the three CNNs costs ~3 s of CPU per simulated second, and
-# with the current microscope weights navigation does not start (see models/microscope.md).
-pytestmark = pytest.mark.slow
+# Two lockstep trials with the three CNNs cost about two minutes of CPU on 2 cores.
 
 
 @pytest.fixture(scope="module")
