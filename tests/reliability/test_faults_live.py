@@ -129,7 +129,7 @@ def _navigating(rig: LiveRig) -> None:
     assert reply.accepted, reply.message
     rig.command("start")
     assert _wait(lambda: rig.task().state == "navigate" and rig.robot_state() is not None
-                 and _speed(rig.robot_state()) > MOVING_M_S, 30), rig.task()
+                 and _speed(rig.robot_state()) > MOVING_M_S, 30), rig.task().message
 
 
 def _time_to_still(rig: LiveRig, t0: float, timeout: float = 5.0) -> float:
