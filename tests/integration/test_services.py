@@ -74,8 +74,8 @@ def test_services_come_alive_publish_and_are_reported_dead_when_killed(robot_and
     deadline = time.time() + 20
     while time.time() < deadline and "oct" in alive_services(observer, timeout=0.5):
         time.sleep(0.2)
-    alive = set(alive_services(observer, timeout=0.5))
-    assert "oct" not in alive and "robot" in alive
+    alive = set(alive_services(observer, timeout=2.0))  # a loaded CI machine answers slowly
+    assert "oct" not in alive and "robot" in alive, alive
     bus.close()
 
 

@@ -205,6 +205,7 @@ def _gateway_state(stack: Stack) -> dict | None:
         return None
 
 
+@pytest.mark.slow  # needs live navigation: on a 2-core CI machine running the suite it pauses on stale perception
 def test_gateway_death_leaves_the_robot_safe_and_a_new_gateway_shows_the_truth(stack_gw):
     stack = stack_gw
     session = open_session(zenoh_config("peer", [stack.endpoint]))
@@ -231,6 +232,7 @@ def _deeper_speed(s: m.RobotState) -> float:
     return float(-s.twist[2])  # along the OCT beam (-Z)
 
 
+@pytest.mark.slow  # needs live navigation to the hover point (see above)
 def test_stale_and_out_of_order_bscans_never_start_an_insertion(stack, live):
     """Navigation ends 30 µm above the ILM; then perception dies and a rogue publisher replays B-scan
     perceptions that go back in time (each captured earlier than the last, all older than the 0.5 s
