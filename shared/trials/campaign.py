@@ -46,6 +46,9 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         ap.error("--eyes must be between 1 and 9")
     if args.bscan_hz is not None and not 0 < args.bscan_hz <= 1000:
         ap.error("--bscan-hz must be in (0, 1000]")
+    for d in args.combine or []:
+        if not (d / "trials.json").is_file():
+            ap.error(f"--combine: {d} holds no trials.json (is it a campaign's results folder?)")
     return args
 
 

@@ -63,3 +63,14 @@ def test_combine_builds_one_report_from_campaign_folders(tmp_path):
     assert "Autonomous trials: 4" in md and "Robot-assisted trials: 3" in md and "t-test" in md
     assert "`eyesurg trials --n 4`" in md
     assert len(json.loads((out / "trials.json").read_text())) == 7 and (out / "metrics.png").is_file()
+
+
+def test_combine_refuses_a_folder_without_records(tmp_path, capsys):
+    import pytest
+
+    from shared.trials.campaign import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--combine", str(tmp_path / "nope"), "--out", str(tmp_path / "x")])
+    assert e.value.code == 2 and "holds no trials.json" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
