@@ -18,44 +18,14 @@ from shared import messages as m
 from shared import topics as tp
 from shared.bus import LocalBus, LocalHub
 from shared.clock import SimClock
-from shared.devices import JointState, OperatingState, RobotDriver
+
+from robot_fakes import FakeDriver
 
 KIN = Kinematics()
 Q0 = np.zeros(5)
 P0 = KIN.tip(Q0)
 DT = 0.02
 GOAL = (372.0, 205.0)
-
-
-class FakeDriver(RobotDriver):
-    def __init__(self, clock: SimClock) -> None:
-        self.clock, self.q, self.qdot, self.t, self.holds = clock, Q0.copy(), np.zeros(5), clock.now(), 0
-
-    def _advance(self) -> None:
-        self.q = self.q + (self.clock.now() - self.t) * self.qdot
-        self.t = self.clock.now()
-
-    def enable(self) -> None:
-        pass
-
-    def disable(self) -> None:
-        pass
-
-    def operating_state(self) -> OperatingState:
-        return OperatingState.ENABLED
-
-    def measured_js(self) -> JointState:
-        self._advance()
-        return JointState(position=self.q.copy(), velocity=self.qdot.copy(), time=self.t)
-
-    def servo_jv(self, qdot: np.ndarray) -> None:
-        self._advance()
-        self.qdot = np.asarray(qdot, float).copy()
-
-    def hold(self) -> None:
-        self._advance()
-        self.qdot = np.zeros(5)
-        self.holds += 1
 
 
 class World:
