@@ -115,6 +115,7 @@ class Supervisor:
         self._last_out = np.zeros(5)
         self.last_stop: Stop | None = None
         self._last_seen: BScanPerception | None = None  # newest B-scan that showed the tip and the RPE
+        self._last_checked: BScanPerception | None = None
 
     # ---- e-stop ------------------------------------------------------------------------------
 
@@ -141,8 +142,10 @@ class Supervisor:
         q = np.asarray(ctx.robot.q, float)
         self.history.add(ctx.robot.t, self.kin.tip(q))
         b = ctx.bscan
-        if b is not None and b is not self._last_seen and b.tip_to_rpe_m() is not None:
-            self._last_seen = b
+        if b is not None and b is not self._last_checked:  # once per B-scan, not once per cycle
+            self._last_checked = b
+            if b.tip_to_rpe_m() is not None:
+                self._last_seen = b
         verdict = self._rules(command, ctx, q)
         if isinstance(verdict, Stop):
             self._last_out = np.zeros(5)
