@@ -26,6 +26,7 @@ from hypothesis import HealthCheck, Phase, example, given, settings
 from hypothesis import strategies as st
 
 from services.robot.logic.settings import PerceptionSettings
+from services.robot.logic.types import BScanPerception as BScanObs
 from services.robot.node import RobotNode, to_bscan, to_detection
 from services.robot.logic.workflow import MOTION_STATES, TaskState
 from shared import messages as m
@@ -46,6 +47,9 @@ W, H = 640, 480
 GOAL_PX = (320.0, 240.0)
 N_ALINES, N_DEPTH = 512, 1024
 DT = 0.02
+#: A layer missing from this column on (and at the tip's column, 256) leaves fewer lit columns within reach
+#: of the tip than the shadow fit needs, so nothing can say how deep the tip is.
+UNUSABLE_NAN_FROM = N_ALINES // 2 - BScanObs.LAYER_REACH_COLS + BScanObs.LAYER_MIN_SUPPORT - 1
 
 BUG_OUT_OF_IMAGE = (
     "BUG services/robot/node.py to_detection: a visible detection outside the image (e.g. tip_px=(1e9, -5) "
@@ -148,7 +152,9 @@ def handled_bad_bscan(draw) -> m.BScanPerception | bytes:
         b = _bscan()
         which = draw(st.sampled_from(["ilm_row", "rpe_row"]))
         a = getattr(b, which).copy()
-        a[draw(st.integers(0, N_ALINES - 1)):] = np.nan
+        # Too few segmented columns within reach of the tip for the shadow fit (BScanObs._layer_at): with
+        # more, the layer below the tip is estimated from its lit neighbours and the frame is usable.
+        a[draw(st.integers(0, UNUSABLE_NAN_FROM)):] = np.nan
         a[N_ALINES // 2] = np.nan  # the tip's column
         setattr(b, which, a)
         return b
@@ -256,6 +262,20 @@ def test_detections_outside_the_image_are_not_usable(msg):
 @given(msg=impossible_depth_bscan())
 def test_impossible_layer_depths_are_not_usable(msg):
     assert _sane_bscan(to_bscan(_roundtrip(msg), 1.0)) == []
+
+
+@pytest.mark.parametrize("nan_from, usable", [(UNUSABLE_NAN_FROM, False), (UNUSABLE_NAN_FROM + 1, True)])
+def test_a_layer_seen_only_beside_the_tip_is_fitted_within_reach(nan_from, usable):
+    """The needle shadows the layers below and beside its tip: the depth below the tip comes from a line
+    fitted to lit columns within reach, and only when there are enough of them.  The fuzz test's
+    'nan_layers' B-scans stay on the unusable side of this boundary."""
+    b = _bscan()
+    b.ilm_row[nan_from:] = np.nan
+    b.ilm_row[N_ALINES // 2] = np.nan
+    obs = to_bscan(_roundtrip(b), 1.0)
+    assert (obs.tip_to_ilm_m() is not None) is usable
+    if usable:
+        assert obs.tip_to_ilm_m() == pytest.approx((300.0 - 100.0) * 2.6e-6)
 
 
 @UNIT
@@ -373,11 +393,6 @@ def _run_bscans(data, bad: st.SearchStrategy) -> Record:
 DEPTH_EPS_M = 2e-6  # encoder noise and the MPC's settling around a held waypoint
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "open: in the full suite (after tests/reliability/test_entry_points.py) hypothesis generates an example "
-    "(Draw 1: 39, invisible/garbage B-scans with 'start'/'resume' actions) in which the tip sinks 10.5 µm below "
-    "its start (bound 2 µm) while navigating/paused; alone the test draws other examples and passes. The XY-"
-    "alignment floor (NavigationSettings.align_floor_m) fixed the 3.1 µm case; this one is not understood yet"))
 @settings(max_examples=12, deadline=None, suppress_health_check=_HC, phases=[Phase.explicit, Phase.generate])
 @given(data=st.data())
 def test_handled_bad_bscans_never_lower_the_tip(data):
