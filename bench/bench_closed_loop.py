@@ -24,18 +24,18 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from bench.common import emit, pct  # noqa: E402
-from services.launcher import free_port, spawn, stack_env, stop_all  # noqa: E402
+from services.launcher import free_port, spawn, stack_env, stop_all, twin_env  # noqa: E402
 from shared import messages as m  # noqa: E402
 from shared import topics as tp  # noqa: E402
 from shared.bus import ZenohBus, alive_services, collect_status, open_session, zenoh_config  # noqa: E402
 
 
-def run(profile: str | None, seconds: float) -> dict:
+def run(profile: str | None, seconds: float, twin_bscan_hz: float | None = None) -> dict:
     from shared.runtime.live import LiveRig
     from shared.trials.harness import TrialProcedure
 
     port = free_port()
-    extra = {"EYESURG_LOG_LEVEL": "WARNING"}
+    extra = {"EYESURG_LOG_LEVEL": "WARNING", **twin_env(twin_bscan_hz)}
     if profile:
         extra["EYESURG_ZENOH__CONFIG_FILE"] = str(ROOT / "deploy" / "profiles" / f"{profile}.json5")
     env = stack_env(port, extra)
@@ -92,7 +92,8 @@ def run(profile: str | None, seconds: float) -> dict:
             used_rate = len(used) / trial_s if trial_s > 0 else 0.0
         rig.close()
         bus.close()
-        return {"profile": profile or "full-rate", "trial": {"success": outcome.success, "failure": outcome.failure,
+        return {"profile": profile or "full-rate", "twin_oct_options": extra.get("EYESURG_SCANNER__OPTIONS", "{}"),
+                "trial": {"success": outcome.success, "failure": outcome.failure,
                                                                "metrics": outcome.metrics, "wall_s": trial_s},
                 "bscan_to_robot_command_ms": pct(e2e, 1e3), "camera_to_scan_update_ms": pct(cam_scan, 1e3),
                 "bscans_used_by_control_hz": used_rate, "chain_hz": chain}
@@ -105,10 +106,12 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--only", choices=("full", "paper-11hz"), default=None)
+    ap.add_argument("--twin-bscan-hz", type=float, default=None,
+                    help="cap the twin OCT (0: none; default as `eyesurg up`: capped on small machines)")
     args = ap.parse_args()
     cases = []
     for prof in ((None, "paper-11hz") if args.only is None else ((None,) if args.only == "full" else ("paper-11hz",))):
-        cases.append(run(prof, args.seconds))
+        cases.append(run(prof, args.seconds, args.twin_bscan_hz))
     out = {"cases": cases}
     if len(cases) == 2:
         a, b = cases

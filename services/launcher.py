@@ -66,6 +66,23 @@ def stop_all(procs: list[subprocess.Popen], timeout: float = 8.0) -> None:
             p.wait()
 
 
+SMALL_MACHINE_CORES = 4
+SMALL_MACHINE_BSCAN_HZ = 20.0
+
+
+def twin_bscan_cap(requested: float | None, cores: int) -> float | None:
+    """The twin OCT's B-scan rate cap: what was asked for (0 or less: none), else the small-machine default."""
+    if requested is not None:
+        return float(requested) if requested > 0 else None
+    return SMALL_MACHINE_BSCAN_HZ if cores <= SMALL_MACHINE_CORES else None
+
+
+def twin_env(requested: float | None = None, cores: int | None = None) -> dict[str, str]:
+    """Environment for twin services: the OCT's B-scan cap (``twin_bscan_cap``), if any."""
+    cap = twin_bscan_cap(requested, os.cpu_count() or 1 if cores is None else cores)
+    return {} if cap is None else {"EYESURG_SCANNER__OPTIONS": json.dumps({"max_rate_hz": cap})}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="eyesurg up", description="run the whole stack on the twin")
     ap.add_argument("--port", type=int, default=7447, help="loopback Zenoh router port (0: pick a free one)")
@@ -73,6 +90,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--services", default=",".join(SERVICES), help="comma-separated subset to start")
     ap.add_argument("--logs", type=Path, default=None, help="write each service's output to DIR/NAME.log")
     ap.add_argument("--profile", default=None, help="a deploy profile, e.g. paper-11hz (deploy/profiles/NAME.json5)")
+    ap.add_argument("--twin-bscan-hz", type=float, default=None, metavar="HZ",
+                    help="cap the twin OCT's B-scan rate (0: no cap); default: no cap with more than "
+                         f"{SMALL_MACHINE_CORES} cores, {SMALL_MACHINE_BSCAN_HZ:g} Hz on smaller machines, where "
+                         "rendering B-scans nobody can process would starve inference")
     args = ap.parse_args(argv)
     port = args.port or free_port()
     wanted = [s.strip() for s in args.services.split(",") if s.strip()]
@@ -87,6 +108,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"unknown profile {args.profile!r}: {prof} does not exist", file=sys.stderr)
             return 2
         extra["EYESURG_ZENOH__CONFIG_FILE"] = str(prof)
+    cap = twin_bscan_cap(args.twin_bscan_hz, os.cpu_count() or 1)
+    extra.update(twin_env(args.twin_bscan_hz))
     env = stack_env(port, extra)
     py = sys.executable
     procs = [spawn([py, "-m", "services.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"], env, args.logs, "router")]
@@ -95,6 +118,8 @@ def main(argv: list[str] | None = None) -> int:
         procs.append(spawn([py, "-m", "services.cli", name], env, args.logs, name))
     print(f"eyesurg: stack up on tcp/127.0.0.1:{port}; UI at http://127.0.0.1:{args.http_port}/  (Ctrl-C stops)",
           flush=True)
+    if cap is not None:
+        print(f"eyesurg: the twin OCT is capped at {cap:g} B-scans/s (--twin-bscan-hz 0 lifts the cap)", flush=True)
     stopping = False
 
     def on_signal(_s: int, _f: object) -> None:

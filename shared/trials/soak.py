@@ -108,14 +108,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.minutes <= 0:
         ap.error("--minutes must be positive")
-    from services.launcher import free_port, spawn, stack_env, stop_all
+    from services.launcher import free_port, spawn, stack_env, stop_all, twin_env
     from shared.bus import alive_services, open_session, zenoh_config
     from shared.runtime.live import LiveRig
     from shared.trials.harness import TrialProcedure
 
     args.out.mkdir(parents=True, exist_ok=True)
     port = free_port()
-    env = stack_env(port, {"EYESURG_LOG_LEVEL": "WARNING", "EYESURG_HTTP_PORT": str(free_port())})
+    env = stack_env(port, {"EYESURG_LOG_LEVEL": "WARNING", "EYESURG_HTTP_PORT": str(free_port()), **twin_env()})
     router = spawn([sys.executable, "-m", "services.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"], env,
                    args.out / "logs", "router")
     time.sleep(0.5)

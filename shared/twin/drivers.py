@@ -172,11 +172,16 @@ class SimOCTScanner(OCTScanner):
 
     def __init__(self, *, clock: Clock | None = None, seed: int = 0, eye: str = "eye1", rig: Rig | None = None,
                  config: TwinConfig | str | Path | None = None, truth: TruthSource | None = None,
-                 on_truth: Callable[[dict], None] | None = None) -> None:
+                 on_truth: Callable[[dict], None] | None = None, max_rate_hz: float | None = None) -> None:
+        """``max_rate_hz`` caps the B-scan rate below what the A-line rate allows (a slower OCT, or a twin that
+        leaves CPU to inference on a small machine); None: one B-scan after another, as fast as rendering allows."""
+        if max_rate_hz is not None and not (math.isfinite(max_rate_hz) and max_rate_hz > 0):
+            raise ValueError(f"max_rate_hz must be a positive number of B-scans per second, not {max_rate_hz!r}")
         self.clock = clock or RealClock()
         self.rig = _rig(rig, config, eye)
         self.truth = truth
         self.on_truth = on_truth
+        self.min_period_s = 0.0 if max_rate_hz is None else 1.0 / float(max_rate_hz)
         self.renderer = BScanRenderer(self.rig)
         self.rng = np.random.default_rng([int(seed), 22])
         o = self.rig.cfg.oct
@@ -243,7 +248,7 @@ class SimOCTScanner(OCTScanner):
         self.clock.sleep_until(end)
         self._v_last = v0 + (1.0 - 1.0 / n) * dv
         self._last_end = end
-        self._next_start = end + 1.0 / rate + self.rig.cfg.galvo.flyback_s
+        self._next_start = max(end + 1.0 / rate + self.rig.cfg.galvo.flyback_s, start + self.min_period_s)
         self.last_geometry = geo
         self.last_truth = truth
         spacing = float(np.linalg.norm(self.rig.galvo.G @ dv)) * 2.0 / n

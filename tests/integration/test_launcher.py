@@ -61,3 +61,12 @@ def test_up_prints_the_ui_address_and_ctrl_c_stops_everything(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_twin_bscan_cap_defaults_by_machine_size_and_can_be_lifted():
+    from services.launcher import SMALL_MACHINE_BSCAN_HZ, twin_bscan_cap
+
+    assert twin_bscan_cap(None, 2) == SMALL_MACHINE_BSCAN_HZ
+    assert twin_bscan_cap(None, 16) is None
+    assert twin_bscan_cap(0.0, 2) is None
+    assert twin_bscan_cap(35.0, 16) == 35.0

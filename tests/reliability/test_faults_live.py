@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.launcher import free_port, stack_env
+from services.launcher import free_port, stack_env, twin_env
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import ZenohBus, alive_services, open_session, zenoh_config
@@ -47,7 +47,7 @@ class Stack:
     def __init__(self, tmp: Path, services: tuple[str, ...] = ("robot", "oct", "inference")) -> None:
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
-        self.env = stack_env(self.port, {"EYESURG_LOG_LEVEL": "WARNING",
+        self.env = stack_env(self.port, {"EYESURG_LOG_LEVEL": "WARNING", **twin_env(),
                                          "EYESURG_CALIBRATION__PATH": str(tmp / "galvo.json"),
                                          "EYESURG_HTTP_PORT": str(free_port())})
         self.logs = tmp / "logs"

@@ -44,6 +44,16 @@ def test_camera_is_30hz_and_oct_period_follows_aline_rate_and_flyback(rig: Rig) 
     assert period == pytest.approx(512 / 100e3 + rig.cfg.galvo.flyback_s)
 
 
+def test_oct_rate_cap_spaces_bscans_and_rejects_nonsense(rig: Rig) -> None:
+    sc = SimOCTScanner(clock=SimClock(10.0), rig=rig, max_rate_hz=20.0)
+    b = [sc.acquire() for _ in range(3)]
+    assert np.allclose(np.diff([x.start_time for x in b]), 1 / 20)
+    assert b[0].end_time - b[0].start_time == pytest.approx(511 / 100e3)  # the sweep itself is unchanged
+    for bad in (0.0, -5.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="max_rate_hz"):
+            SimOCTScanner(clock=SimClock(), rig=rig, max_rate_hz=bad)
+
+
 def test_scan_voltages_are_clamped(rig: Rig) -> None:
     sc = SimOCTScanner(clock=SimClock(), rig=rig)
     sc.set_scan(ScanCommand(v0=np.array([4.5, 0.0]), dv=np.array([2.0, 0.0])))
