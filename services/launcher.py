@@ -34,13 +34,27 @@ def _die_with_parent() -> None:
         pass
 
 
-def spawn(args: list[str], env: dict[str, str], log_dir: Path | None = None, name: str = "") -> subprocess.Popen:
+#: On one machine the services share its cores.  Robot control is cheap but late control is what fails
+#: a procedure (the MPC has a real-time limit), so the heavy services (CNNs, twin rendering) yield to it,
+#: as a lab's real-time controller would run at a higher priority than its perception hosts.
+NICENESS = {"robot": 0, "gateway": 2, "oct": 5, "inference": 5}
+
+
+def spawn(args: list[str], env: dict[str, str], log_dir: Path | None = None, name: str = "",
+          nice: int | None = None) -> subprocess.Popen:
+    """Start ``args`` as a child that dies with us; ``nice`` defaults to ``NICENESS`` for a service name."""
     out = None
     if log_dir is not None:
         log_dir.mkdir(parents=True, exist_ok=True)
         out = open(log_dir / f"{name}.log", "ab")
-    return subprocess.Popen(args, env=env, stdout=out, stderr=subprocess.STDOUT if out else None,
-                            preexec_fn=_die_with_parent)
+    increment = NICENESS.get(name, 0) if nice is None else nice
+
+    def setup() -> None:
+        _die_with_parent()
+        if increment > 0:
+            os.nice(increment)
+
+    return subprocess.Popen(args, env=env, stdout=out, stderr=subprocess.STDOUT if out else None, preexec_fn=setup)
 
 
 def stack_env(port: int, extra: dict[str, str] | None = None) -> dict[str, str]:

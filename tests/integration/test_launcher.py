@@ -70,3 +70,15 @@ def test_twin_bscan_cap_defaults_by_machine_size_and_can_be_lifted():
     assert twin_bscan_cap(None, 16) is None
     assert twin_bscan_cap(0.0, 2) is None
     assert twin_bscan_cap(35.0, 16) == 35.0
+
+
+def test_heavy_services_yield_the_cpu_to_robot_control(tmp_path):
+    from services.launcher import NICENESS, spawn
+
+    probe = [sys.executable, "-c", "import os; print(os.nice(0))"]
+    base = os.nice(0)
+    for name in ("robot", "inference"):
+        p = spawn(probe, dict(os.environ), tmp_path, name)
+        assert p.wait(10) == 0
+        assert int((tmp_path / f"{name}.log").read_text().split()[-1]) == base + NICENESS[name]
+    assert NICENESS["robot"] < NICENESS["inference"]
