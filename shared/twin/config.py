@@ -93,6 +93,7 @@ class OCTConfig:
     falloff_db_per_mm: float = 2.5  # sensitivity roll-off with depth
     focus_db_per_mm2: float = 1.5  # confocal gating around the focal plane
     in_plane_tol_m: float = 25e-6  # tip counts as in the B-scan plane within this distance
+    tip_visible_gap_m: float = 25e-6  # ... and when the drawn needle reaches within this of its column
     cscan_spacing_m: float = 13.6e-6
     beam_sigma_m: float = 6e-6  # lateral beam profile
 

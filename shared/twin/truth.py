@@ -8,8 +8,11 @@ Label conventions (also those of the datasets):
 * B-scan: ``tip_px = [col, row]`` of the tip in the scan geometry (column from the scan parameter
   ``t = -1 + (2 col + 1)/n``, row = depth below the zero-delay plane / depth spacing); ``base_px =
   tip_px + 100 px`` along the needle's image line towards the handle, in pixel units (pixels are
-  anisotropic); ``visible`` when the tip is within ``in_plane_tol_m`` of the scan plane and inside
-  the image; ``needle_alines`` counts the A-lines that hit the needle at all.  ``ilm_row`` /
+  anisotropic); ``visible`` when the tip is within ``in_plane_tol_m`` of the scan plane, inside
+  the image, and the needle as drawn reaches within ``tip_visible_gap_m`` of the tip's column
+  (``tip_gap_m``): a plane that grazes the tapered tip shows a needle ending short of it, and nobody,
+  annotator or network, can place the tip there; ``needle_alines`` counts the A-lines that hit the
+  needle at all.  ``ilm_row`` /
   ``rpe_row`` per A-line are the true (indented) ILM and RPE-top rows, including under the
   needle's shadow (``shadow`` marks those A-lines); NaN where the layer is outside the image or
   there is no retina (viewing card).
@@ -49,6 +52,7 @@ class BScanLabel:
     rpe_row: np.ndarray  # (n,) float32
     shadow: np.ndarray  # (n,) bool, A-lines under the needle
     needle_alines: int = 0  # A-lines whose beam hits the needle (0: the scan misses the tool)
+    tip_gap_m: float = float("inf")  # lateral distance from the tip's column to the nearest needle A-line
 
 
 def microscope_label(rig: Rig, truth: ToolTruth) -> MicroscopeLabel:
@@ -101,8 +105,14 @@ def bscan_label(rig: Rig, truth: ToolTruth, v0: np.ndarray, dv: np.ndarray, n: i
     nd = float(np.linalg.norm(d)) if np.all(np.isfinite(d)) else 0.0
     tip_px = np.array([col, row])
     base_px = tip_px + BSCAN_BASE_PX * d / nd if nd > 1e-6 else np.full(2, np.nan)
-    vis = bool(dist <= o.in_plane_tol_m and np.isfinite(col) and -0.5 <= col <= n - 0.5 and 0 <= row <= o.n_depth - 1)
     geo = geometry or bscan_geometry(rig, v0, dv, n, truth.time if t is None else t, truth, with_vessels=False)
+    hits = np.flatnonzero(np.isfinite(geo.needle_row))
+    gap = float("inf")
+    if hits.size and np.isfinite(col) and n > 1:
+        spacing = float(np.linalg.norm(geo.origins[-1] - geo.origins[0])) / (n - 1)
+        gap = float(np.min(np.abs(hits - col))) * spacing
+    vis = bool(dist <= o.in_plane_tol_m and np.isfinite(col) and -0.5 <= col <= n - 0.5 and 0 <= row <= o.n_depth - 1
+               and gap <= o.tip_visible_gap_m)
     ilm = geo.ilm_row.astype(np.float32).copy()
     rpe = geo.rpe_row.astype(np.float32).copy()
     shadow = np.isfinite(geo.needle_row) & (geo.needle_row < geo.rpe_row)
@@ -112,7 +122,7 @@ def bscan_label(rig: Rig, truth: ToolTruth, v0: np.ndarray, dv: np.ndarray, n: i
     for r in (ilm, rpe):
         r[(r < 0) | (r > o.n_depth - 1)] = np.nan
     return BScanLabel(tip_px=tip_px, base_px=base_px, visible=vis, plane_distance_m=dist, ilm_row=ilm, rpe_row=rpe,
-                      shadow=shadow, needle_alines=int(np.isfinite(geo.needle_row).sum()))
+                      shadow=shadow, needle_alines=int(hits.size), tip_gap_m=gap)
 
 
 def galvo_RT(rig: Rig) -> tuple[np.ndarray, np.ndarray]:

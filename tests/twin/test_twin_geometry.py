@@ -91,6 +91,24 @@ def test_bscan_tip_label_matches_scan_geometry_and_image(rig: Rig) -> None:
     assert lab.base_px[1] < lab.tip_px[1]
 
 
+def test_a_plane_grazing_the_tip_does_not_count_as_seeing_it(rig: Rig) -> None:
+    """Within the in-plane tolerance of the tip but beside its axis, the plane cuts the tapered needle only
+    behind the tip: the drawn needle ends short of the tip's column and the label says not visible."""
+    truth = rig.static_truth(q_at_height(rig, 0.4e-3))
+    v0, dv = aligned_scan(rig, truth)
+    pose = rig.camera_pose()
+    px = rig.cfg.camera.pixel_size_m / pose.mag
+    R, _ = rig.galvo_RT()
+    d = R @ dv
+    side = np.array([-d[1], d[0]]) / np.linalg.norm(d)
+    tol, gap_tol = rig.cfg.oct.in_plane_tol_m, rig.cfg.oct.tip_visible_gap_m
+    on = bscan_label(rig, truth, v0, dv, 512, 0.0)
+    assert on.visible and on.tip_gap_m <= 6e-6
+    graze = bscan_label(rig, truth, v0 + np.linalg.solve(R, side * 20e-6 / px), dv, 512, 0.0)
+    assert graze.plane_distance_m <= tol  # the old criterion alone called this visible
+    assert graze.tip_gap_m > gap_tol and not graze.visible
+
+
 def test_layer_rows_are_depth_over_spacing(rig: Rig) -> None:
     truth = rig.static_truth(q_at_height(rig, 1.5e-3, dx=2e-3))  # needle away from the scan
     v0 = np.array([0.3, -0.2])

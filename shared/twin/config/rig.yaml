@@ -53,6 +53,7 @@ oct:
   zero_delay_above_focus_m: 1.8e-3
   falloff_db_per_mm: 2.5
   in_plane_tol_m: 25.0e-6
+  tip_visible_gap_m: 25.0e-6
   cscan_spacing_m: 13.6e-6
 needle:
   tip_radius_m: 15.0e-6
