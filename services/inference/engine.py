@@ -50,7 +50,12 @@ def retrain_command(net: str) -> str:
                 "eyesurg dataset --kind microscope --n 1200 --seed 7 --mix approach --out data/microscope_approach && "
                 "eyesurg train microscope --data data/microscope_train data/microscope_approach "
                 "--val data/microscope_test --epochs 40 --max-minutes 100 --crop 176 240")
-    return f"eyesurg train {net} --data data/bscan_train --val data/bscan_test"
+    data = ("eyesurg dataset --kind bscan --out data/bscan_train && "
+            "eyesurg dataset --kind bscan --split test --n 300 --out data/bscan_test && "
+            "eyesurg dataset --kind bscan --n 600 --seed 17 --mix approach --out data/bscan_approach && ")
+    minutes = {"bscan": 76, "layers": 48}.get(net, 60)
+    return (data + f"eyesurg train {net} --data data/bscan_train data/bscan_approach --val data/bscan_test "
+            f"--epochs 60 --max-minutes {minutes} --crop 256 256")
 
 
 def sha256_file(path: str) -> str:

@@ -338,6 +338,8 @@ def write_card(out_dir: str, net: str, card: dict[str, Any]) -> None:
         lines += ["", "## Held-out metrics re-measured through the engine's current decoding", "",
                   "| metric | value |", "|---|---|"]
         lines += [f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in sorted(em.items())]
+    if card.get("notes"):
+        lines += ["", "## Notes", ""] + [f"- {n}" for n in card["notes"]]
     lines += ["", "## Per-epoch history", "", "```", json.dumps(card["history"], indent=None)[:4000], "```", ""]
     with open(os.path.join(out_dir, f"{net}.md"), "w") as f:
         f.write("\n".join(lines))
