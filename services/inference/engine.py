@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from .nets import build_net
-from .postprocess import decode_keypoints, extract_layers, layers_to_full, mark_shadowed, net_to_full
+from .postprocess import clean_layers, decode_keypoints, extract_layers, layers_to_full, net_to_full
 
 DEFAULT_MODELS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
                                   "models")
@@ -254,7 +254,7 @@ def _keypoints_from_logits(logits: np.ndarray, scale: float) -> KeypointResult:
 
 
 def _layers_from_logits(logits: np.ndarray, scale: float, full_width: int, small: np.ndarray) -> LayerResult:
-    rows = layers_to_full(mark_shadowed(extract_layers(logits), small), scale, full_width)
+    rows = layers_to_full(clean_layers(extract_layers(logits), small), scale, full_width)
     return LayerResult(ilm_row=rows.ilm_row, rpe_row=rows.rpe_row, ilm_valid=rows.ilm_valid,
                        rpe_valid=rows.rpe_valid)
 

@@ -173,6 +173,22 @@ def mark_shadowed(rows: LayerRows, image: np.ndarray, ratio: float = 0.55) -> La
                      ilm_valid=ilm_v, rpe_valid=rpe_v)
 
 
+def clean_layers(rows: LayerRows, image: np.ndarray, half_window: int = 24, max_dev: float = 20.0) -> LayerRows:
+    """What the controller may use: layers outside the needle's shadow that follow the retina's course.
+
+    Once the shadow is cut out, what the layer net placed inside it stands alone, and a second, wider
+    continuity check (``reject_outliers`` over +-``half_window`` columns, needing half of them valid, ``max_dev``
+    px = 104 µm at half resolution, far beyond the retina's slope) removes it.  On held-out twin scans these
+    were short runs (5-15 columns) of ILM put on the needle, ~500 px above the retina, in 52 of 300 B-scans:
+    they made the ILM's mean error 3.2 px where the median was 0.2 px.
+    """
+    rows = mark_shadowed(rows, image)
+    ilm_v = reject_outliers(rows.ilm_row, rows.ilm_valid, half_window, max_dev)
+    rpe_v = reject_outliers(rows.rpe_row, rows.rpe_valid, half_window, max_dev)
+    return LayerRows(ilm_row=np.where(ilm_v, rows.ilm_row, np.nan), rpe_row=np.where(rpe_v, rows.rpe_row, np.nan),
+                     ilm_valid=ilm_v, rpe_valid=rpe_v)
+
+
 def layers_to_full(rows: LayerRows, scale: float, full_width: int) -> LayerRows:
     """Layer rows at map resolution to full resolution: rows rescaled, columns linearly resampled.
 

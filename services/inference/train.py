@@ -28,7 +28,7 @@ from .data import Dataset, concat_datasets, layer_mask, load_dataset
 from .engine import PIXEL_MEAN, PIXEL_STD, has_amx, sha256_file
 from .losses import TIP_BASE_SPACING_PX, keypoint_loss, layer_loss
 from .nets import build_net, count_params
-from .postprocess import decode_keypoints, extract_layers, layers_to_full, mark_shadowed, net_to_full
+from .postprocess import clean_layers, decode_keypoints, extract_layers, layers_to_full, net_to_full
 
 DATA_KIND = {"microscope": "microscope", "bscan": "bscan", "layers": "bscan", "fused": "bscan"}
 FAIL_PX = 10.0
@@ -183,7 +183,7 @@ def evaluate(net: str, model: torch.nn.Module, ds: Dataset, device: str, channel
                     conf_min.append(float(kp.confidence.min()))
                     vis.append(bool(ds.visible[k]))
                 if net in ("layers", "fused"):
-                    rows = mark_shadowed(extract_layers(y[j, -3:]), ds.images[k, 0])
+                    rows = clean_layers(extract_layers(y[j, -3:]), ds.images[k, 0])
                     if ds.ilm_full is not None and ds.rpe_full is not None:
                         rows = layers_to_full(rows, s, ds.ilm_full.shape[1])
                         gts = (ds.ilm_full[k], ds.rpe_full[k])

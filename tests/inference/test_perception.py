@@ -270,6 +270,23 @@ def test_shadowed_a_lines_are_invalidated():
     assert out.ilm_valid[:20].all() and out.ilm_valid[30:].all() and np.isnan(out.ilm_row[25])
 
 
+def test_a_layer_drawn_on_the_needle_inside_its_shadow_is_dropped():
+    from services.inference.postprocess import clean_layers
+
+    w = 256
+    img = np.full((200, w), 10, np.uint8)
+    img[100:125, :] = 120  # retina: ILM 100, RPE 122
+    img[100:125, 60:200] = 15  # the needle's shadow
+    ilm = 100.0 + 0.05 * np.arange(w)  # a gentle slope stays
+    ilm[120:130] = 20.0  # ILM put on the needle, in the shadow
+    ilm[248:] = 20.0  # and an isolated run at the edge
+    rows = LayerRows(ilm_row=ilm, rpe_row=np.full(w, 122.0), ilm_valid=np.ones(w, bool), rpe_valid=np.ones(w, bool))
+    out = clean_layers(rows, img)
+    assert not out.ilm_valid[120:130].any() and not out.ilm_valid[248:].any()
+    assert out.ilm_valid[:60].all() and out.ilm_valid[200:240].all()
+    assert np.allclose(out.ilm_row[:60], ilm[:60])
+
+
 def test_epoch_score_prefers_fewer_failures_over_a_smaller_p95():
     from services.inference.train import score
 
