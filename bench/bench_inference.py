@@ -11,9 +11,7 @@ weights from models/ are used when present (speed does not depend on them; ``wei
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import sys
 import time
 
@@ -22,6 +20,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from bench.common import emit  # noqa: E402
 from services.inference import engine as eng  # noqa: E402
 from services.inference.nets import build_net  # noqa: E402
 
@@ -69,7 +68,7 @@ def main() -> int:
     torch.set_num_threads(a.threads)
     auto = eng.select_backend("auto", "auto", a.threads)
     rng = np.random.default_rng(0)
-    out: dict = {"machine": platform.processor() or platform.machine(), "threads": a.threads,
+    out: dict = {"threads": a.threads,
                  "amx": eng.has_amx(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
                  "auto_backend": {"device": auto.device, "precision": auto.precision,
                                   "channels_last": auto.channels_last}, "nets": {}}
@@ -100,7 +99,7 @@ def main() -> int:
             res["fp32_over_bf16"] = round(res["forward_fp32"]["median_ms"] / res["forward_bf16"]["median_ms"], 2)
         res["meets_20hz"] = res["engine"]["hz"] >= 20.0
         out["nets"][net] = res
-    print(json.dumps(out, indent=2))
+    emit("inference", out)
     return 0
 
 

@@ -9,8 +9,6 @@ insertion, at each horizon.  ``solve`` is Clarabel's own solve time; ``cycle`` i
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import sys
 import time
 from pathlib import Path
@@ -19,6 +17,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from bench.common import emit  # noqa: E402
 from services.robot.logic.kinematics import Kinematics  # noqa: E402
 from services.robot.logic.mpc import MPCController  # noqa: E402
 from services.robot.logic.settings import MPCSettings  # noqa: E402
@@ -68,8 +67,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=250)
     args = ap.parse_args()
     results = [run(n, sc, args.steps) for n in args.horizons for sc in ("move_2mm", "insert_200um")]
-    print(json.dumps({"benchmark": "mpc", "rate_hz": MPCSettings().rate_hz, "python": platform.python_version(),
-                      "machine": platform.machine(), "results": results}, indent=2))
+    emit("mpc", {"rate_hz": MPCSettings().rate_hz, "results": results})
 
 
 if __name__ == "__main__":

@@ -10,12 +10,15 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import json  # noqa: E402
-import platform  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from bench.common import emit  # noqa: E402
 
 
 def _median_ms(fn, n: int) -> tuple[float, float, float]:
@@ -61,15 +64,14 @@ def main() -> int:
     micro_start = _median_ms(lambda: m.render(start, 0.0, rng), n)
     label = _median_ms(lambda: microscope_label(rig, truth), n)
     r = lambda v: round(v, 3)  # noqa: E731
-    print(json.dumps({
+    emit("twin", {
         "bscan_ms_median": r(bscan[0]), "bscan_ms_p90": r(bscan[1]), "bscan_cpu_ms_median": r(bscan[2]),
         "bscan_target_ms": 5.0,
         "microscope_ms_median": r(micro[0]), "microscope_ms_p90": r(micro[1]), "microscope_cpu_ms_median": r(micro[2]),
         "microscope_start_pose_ms_median": r(micro_start[0]), "microscope_start_pose_cpu_ms_median": r(micro_start[2]),
         "microscope_target_ms": 10.0, "microscope_label_ms_median": r(label[0]),
         "n": n, "threads": 1, "load_average_1min": round(os.getloadavg()[0], 2),
-        "cpu": platform.processor() or platform.machine(), "python": platform.python_version(),
-    }, indent=2))
+    })
     return 0
 
 

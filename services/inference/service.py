@@ -7,7 +7,13 @@ the microscope camera (``camera_enabled``), as in the paper's wiring.
 from __future__ import annotations
 
 import logging
+import os
 import threading
+
+# Before torch loads libgomp: idle OpenMP workers sleep instead of spinning.  With the other services on the
+# same cores, spinning workers wait on descheduled ones at every barrier; measured here with one other busy
+# process on 2 cores, a B-scan forward pass took 1730 ms with 2 spinning threads, 105 ms passive, 76 ms with 1.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 from typing import Any
 
 from pydantic import Field
@@ -23,12 +29,20 @@ log = logging.getLogger(__name__)
 class InferenceSettings(ServiceSettings):
     device: str = "auto"  # auto | cuda | cpu
     precision: str = "auto"  # auto | fp32 | bf16 | fp16 | measure
-    threads: int | None = Field(None, ge=1, le=256)
+    threads: int | None = Field(None, ge=1, le=256)  # torch threads per loop; default: cores / 2 loops
     fused: bool = False  # one B-scan network for keypoints and layers instead of two
     models_dir: str | None = None
     min_confidence: float = Field(0.3, ge=0.0, le=1.0)
     camera_enabled: bool = False  # host the microscope camera here instead of on the OCT host
     camera: CameraSettings = Field(default_factory=CameraSettings)
+
+
+N_LOOPS = 2  # camera frames and B-scans, each in its own thread
+
+
+def default_threads(cores: int) -> int:
+    """Torch threads per inference loop: the loops run side by side, so they share the cores."""
+    return max(1, cores // N_LOOPS)
 
 
 class InferenceService:
@@ -38,7 +52,7 @@ class InferenceService:
 
         self.bus = bus
         engine = PerceptionEngine(settings.models_dir or DEFAULT_MODELS_DIR, settings.device, settings.precision,
-                                  settings.threads, settings.fused)
+                                  settings.threads or default_threads(os.cpu_count() or 1), settings.fused)
         version = getattr(engine, "version", "") or ("fused" if settings.fused else "three-nets")
         self.node = InferenceNode(bus, engine, InferenceConfig(settings.min_confidence, str(version)))
         bus.info["backend"] = str(getattr(engine, "backend", ""))
