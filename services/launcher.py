@@ -59,6 +59,7 @@ def spawn(args: list[str], env: dict[str, str], log_dir: Path | None = None, nam
 
 def stack_env(port: int, extra: dict[str, str] | None = None) -> dict[str, str]:
     env = dict(os.environ)
+    env.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # services share the cores: idle OpenMP workers must not spin
     env["EYESURG_ZENOH__CONNECT"] = json.dumps([f"tcp/127.0.0.1:{port}"])
     env["EYESURG_ZENOH__MODE"] = "peer"
     root = str(Path(__file__).resolve().parent.parent)
