@@ -71,10 +71,11 @@ def test_services_come_alive_publish_and_are_reported_dead_when_killed(robot_and
 
     procs["oct"].kill()
     procs["oct"].wait(10)
-    deadline = time.time() + 20
-    while time.time() < deadline and "oct" in alive_services(observer, timeout=0.5):
+    deadline = time.time() + 30
+    alive = set(alive_services(observer, timeout=2.0))
+    while time.time() < deadline and not ("oct" not in alive and "robot" in alive):
         time.sleep(0.2)
-    alive = set(alive_services(observer, timeout=2.0))  # a loaded CI machine answers slowly
+        alive = set(alive_services(observer, timeout=2.0))  # a loaded machine can miss one liveliness reply
     assert "oct" not in alive and "robot" in alive, alive
     bus.close()
 
