@@ -78,7 +78,9 @@ def test_zenoh_query_and_liveliness(peer_factory):
     assert alive_services(observer) == ["gateway", "robot"]
     robot.close()
     deadline = time.time() + 5
-    while time.time() < deadline and "robot" in alive_services(observer):
+    alive = alive_services(observer)
+    while time.time() < deadline and alive != ["gateway"]:  # an empty answer is a missed reply, not a result
         time.sleep(0.1)
-    assert alive_services(observer) == ["gateway"]
+        alive = alive_services(observer)
+    assert alive == ["gateway"]
     gw.close()
