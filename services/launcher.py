@@ -94,7 +94,7 @@ def twin_bscan_cap(requested: float | None, cores: int) -> float | None:
 
 def twin_env(requested: float | None = None, cores: int | None = None) -> dict[str, str]:
     """Environment for twin services: the OCT's B-scan cap (``twin_bscan_cap``), if any."""
-    cap = twin_bscan_cap(requested, os.cpu_count() or 1 if cores is None else cores)
+    cap = twin_bscan_cap(requested, (os.cpu_count() or 1) if cores is None else cores)
     return {} if cap is None else {"EYESURG_SCANNER__OPTIONS": json.dumps({"max_rate_hz": cap})}
 
 

@@ -9,12 +9,12 @@ from __future__ import annotations
 import logging
 import os
 import threading
+from typing import Any
 
 # Before torch loads libgomp: idle OpenMP workers sleep instead of spinning.  With the other services on the
 # same cores, spinning workers wait on descheduled ones at every barrier; measured here with one other busy
 # process on 2 cores, a B-scan forward pass took 1730 ms with 2 spinning threads, 105 ms passive, 76 ms with 1.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-from typing import Any
 
 from pydantic import Field
 

@@ -70,6 +70,10 @@ def test_twin_bscan_cap_defaults_by_machine_size_and_can_be_lifted():
     assert twin_bscan_cap(None, 16) is None
     assert twin_bscan_cap(0.0, 2) is None
     assert twin_bscan_cap(35.0, 16) == 35.0
+    from services.launcher import twin_env
+
+    assert twin_env(None, cores=16) == {}
+    assert twin_env(None, cores=2) == {"EYESURG_SCANNER__OPTIONS": '{"max_rate_hz": 20.0}'}
 
 
 def test_heavy_services_yield_the_cpu_to_robot_control(tmp_path):
