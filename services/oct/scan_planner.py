@@ -15,7 +15,16 @@ makes that usable on a live stream:
 * low-confidence / invisible detections and a gap longer than ``detection_timeout_s`` (judged on
   the receiver's clock) hold the last good scan, flagged stale;
 * the scan segment is clipped to the galvo voltage limits along its own line, so the line still
-  passes through the tip whenever the tip is within reach.
+  passes through the tip whenever the tip is within reach;
+* plane search: the line through the detected tip misses the needle by a few tens of µm (tip
+  detection error, the linear calibration's residual, and the camera's parallax: the OCT beam is
+  telecentric, the camera is not, so a tip 1.5 mm above focus and 1.3 mm off-axis appears ~13 µm
+  off).  A plane that far off the tapered tip shows a needle ending short of the tip, which a
+  B-scan net rightly calls "no tip".  ``observe`` takes each B-scan's verdict back: misses
+  (``plane_misses_to_step`` in a row, since a net also misses a well-placed needle now and then) step
+  the line sideways (perpendicular to the axis) through ``0, +s, -s, +2s, -2s`` around the offset
+  that last showed the tip, and a hit keeps that offset.  Only B-scans acquired after the last
+  step count, so the search waits for the evidence of its own move.
 
 ``ScanPlan`` carries both the image-frame line (x0_px, dx_px) and the voltages; ``geometry_for``
 turns the voltages a scanner actually applied back into a ``ScanGeometry`` for publishing.
@@ -53,6 +62,12 @@ class PlannerConfig:
     predict: bool = True  # extrapolate the tip to the B-scan's time (latency compensation)
     predict_window_s: float = 0.25
     max_predict_s: float = 0.15
+    plane_search: bool = True
+    plane_step_m: float = 12e-6  # sideways step of the plane search (about half the visible band)
+    plane_search_steps: int = 2  # search out to +- this many steps around the last good offset
+    plane_max_offset_m: float = 48e-6  # the offset never leaves +- this
+    plane_min_confidence: float = 0.3  # a B-scan tip at least this confident counts as a hit
+    plane_misses_to_step: int = 2  # consecutive misses at one offset before stepping (nets miss now and then)
 
     @property
     def scan_length_px(self) -> float:
@@ -85,6 +100,7 @@ class ScanPlan:
     detection_time: float = math.nan
     tip_px: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
     reason: str = ""
+    plane_offset_m: float = 0.0  # sideways offset of the line from the detected tip (plane search)
 
     def slice_offset(self, offset_m: float, cal: GalvoCalibration, limits: tuple[np.ndarray, np.ndarray],
                      microscope_px_m: float = MICROSCOPE_PX_M) -> "ScanPlan":
@@ -153,6 +169,12 @@ class ScanPlanner:
         self._history: collections.deque[tuple[float, np.ndarray]] = collections.deque(maxlen=64)
         self.n_updates = 0
         self.n_rejected = 0
+        self._offset_m = 0.0  # plane-search offset in use
+        self._locked_m = 0.0  # the offset that last showed the tip
+        self._search_i = 0
+        self._changed_at = -math.inf  # B-scans started before this used an older offset
+        self._misses = 0  # consecutive misses at the current offset
+        self.n_plane_steps = 0
         if config.mode == "fixed" and config.fixed_center_px is not None:
             a = config.fixed_angle_rad
             self._good = self._make(np.asarray(config.fixed_center_px, float), np.array([math.cos(a), math.sin(a)]),
@@ -170,6 +192,9 @@ class ScanPlanner:
               det: Detection | None, centre_is_tip: bool, reason: str) -> ScanPlan:
         half = 0.5 * self.config.scan_length_px
         centre = point_px + self.config.center_offset * 2.0 * half * axis if centre_is_tip else point_px
+        offset_m = self._offset_m if centre_is_tip and self.config.mode == "track" else 0.0
+        if offset_m:
+            centre = centre + (offset_m / self.config.microscope_px_m) * np.array([-axis[1], axis[0]])
         dx = half * axis
         v0, dv, clamped = clip_scan(self.cal.voltage_for(centre), self.cal.delta_voltage_for(dx),
                                     self.v_min, self.v_max)
@@ -179,6 +204,7 @@ class ScanPlanner:
             x0_px=centre, dx_px=dx, v0=v0, dv=dv, tracking=tracking, stale=stale, clamped=clamped,
             detection_seq=det.seq if det else -1, detection_time=det.time if det else math.nan,
             tip_px=np.asarray(det.tip_px, float) if det else np.full(2, np.nan), reason=reason,
+            plane_offset_m=offset_m,
         )
 
     def _usable(self, det: Detection) -> str:
@@ -232,6 +258,38 @@ class ScanPlanner:
             return self._good
         self._good = replace(self._good, tracking=False, stale=True, reason=f"held: {reason}")
         return self._good
+
+    def observe(self, scan_start: float, tip_found: bool, confidence: float, tracking: bool, now: float) -> None:
+        """One B-scan's verdict (from its perception): did the scan acquired at ``scan_start`` show the tip?"""
+        c = self.config
+        if not c.plane_search or c.mode != "track" or not tracking or scan_start < self._changed_at:
+            return
+        if self._good is None or not self._good.tracking:
+            return  # no fresh microscope detection: a miss says nothing about the plane
+        if tip_found and confidence >= c.plane_min_confidence:
+            self._locked_m = self._offset_m
+            self._search_i = 0
+            self._misses = 0
+            return
+        self._misses += 1
+        if self._misses < c.plane_misses_to_step:
+            return
+        self._misses = 0
+        self._search_i += 1
+        k = (self._search_i + 1) // 2 * (1 if self._search_i % 2 else -1)  # 0, +1, -1, +2, -2, ...
+        if abs(k) > c.plane_search_steps:
+            self._search_i, k = 0, 0
+        self._offset_m = float(np.clip(self._locked_m + k * c.plane_step_m, -c.plane_max_offset_m,
+                                       c.plane_max_offset_m))
+        self._changed_at = now
+        self.n_plane_steps += 1
+        if self._last_good is not None and self._axis is not None:
+            self._good = self._make(np.asarray(self._last_good.tip_px, float), self._axis, tracking=True, stale=False,
+                                    det=self._last_good, centre_is_tip=True, reason="tracking (plane search)")
+
+    @property
+    def plane_offset_m(self) -> float:
+        return self._offset_m
 
     def predicted_tip(self, t_target: float) -> np.ndarray | None:
         """Tip position (px) extrapolated to ``t_target`` by a linear fit over recent detections."""

@@ -9,7 +9,8 @@ Threads:
   JPEG preview;
 * bus callbacks: every ``ToolDetection`` updates the scan planner (V0 = R⁻¹(X0 - T),
   ΔV = R⁻¹ ΔX), and each B-scan's scan is planned with the tip predicted to that B-scan's middle;
-  every ``VolumeRequest`` queues a C-scan, interleaved with tracking;
+  every ``VolumeRequest`` queues a C-scan, interleaved with tracking; every ``BScanPerception``
+  tells the planner whether its B-scan showed the tip (the plane search);
 * status: the ``Calibration`` state (ok/missing/stale/invalid) every ``publish_period_s``, and the
   calibration file is reloaded when it changes.
 
@@ -116,6 +117,7 @@ class OctService:
                        "acquire_errors": 0}
         self.det_sub = bus.subscribe(tp.TOOL_DETECTION, self._on_detection)
         self.vol_sub = bus.subscribe(tp.VOLUME_REQUEST, self._on_volume_request)
+        self.perc_sub = bus.subscribe(tp.BSCAN_PERCEPTION, self._on_perception)
         self._threads: list[threading.Thread] = []
         self.last_plan: ScanPlan | None = None
         self._bscan_half_s = 0.0  # half the duration of the last B-scan: where its middle will be
@@ -215,6 +217,13 @@ class OctService:
             self.planner.update(Detection(np.asarray(det.tip_px, float), np.asarray(det.base_px, float),
                                           float(det.confidence), bool(det.visible), now, int(det.header.seq),
                                           capture_time=float(det.header.capture_time) or math.nan))
+
+    def _on_perception(self, p: m.BScanPerception) -> None:
+        with self._lock:
+            if self.planner is None:
+                return
+            self.planner.observe(float(p.geometry.start_time), bool(p.tool_visible), float(p.tool_confidence),
+                                 bool(p.geometry.tracking), self.clock.now())
 
     def _on_volume_request(self, req: m.VolumeRequest) -> None:
         with self._lock:
@@ -345,6 +354,7 @@ class OctService:
                 scan="none" if plan is None else ("tracking" if plan.tracking else ("stale" if plan.stale else "fixed")),
                 bscans=str(self.counts["bscans"]), volumes=str(self.counts["volumes"]),
                 bscans_not_published=str(self._out.drops), detections=str(self.counts["detections"]),
+                plane_offset_um=f"{plan.plane_offset_m * 1e6:.0f}" if plan is not None else "0",
             )
 
     def close(self) -> None:

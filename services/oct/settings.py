@@ -79,6 +79,12 @@ class PlannerSettings(BaseModel):
     predict: bool = True
     predict_window_s: float = Field(0.25, gt=0, le=2)
     max_predict_s: float = Field(0.15, ge=0, le=1)
+    plane_search: bool = True  # step the line sideways when B-scans stop showing the tip
+    plane_step_m: float = Field(12e-6, gt=0, le=1e-4)
+    plane_search_steps: int = Field(2, ge=0, le=8)
+    plane_max_offset_m: float = Field(48e-6, ge=0, le=5e-4)
+    plane_min_confidence: float = Field(0.3, ge=0, le=1)
+    plane_misses_to_step: int = Field(2, ge=1, le=20)
 
     def config(self, image_size: tuple[int, int] = (640, 480)) -> PlannerConfig:
         return PlannerConfig(
@@ -87,6 +93,9 @@ class PlannerSettings(BaseModel):
             detection_timeout_s=self.detection_timeout_s, mode=self.mode, fixed_center_px=self.fixed_center_px,
             fixed_angle_rad=self.fixed_angle_rad, default_center_px=(image_size[0] / 2.0, image_size[1] / 2.0),
             predict=self.predict, predict_window_s=self.predict_window_s, max_predict_s=self.max_predict_s,
+            plane_search=self.plane_search, plane_step_m=self.plane_step_m, plane_search_steps=self.plane_search_steps,
+            plane_max_offset_m=self.plane_max_offset_m, plane_min_confidence=self.plane_min_confidence,
+            plane_misses_to_step=self.plane_misses_to_step,
         )
 
 

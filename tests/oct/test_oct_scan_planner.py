@@ -160,3 +160,92 @@ def test_prediction_compensates_latency_and_holds_without_extrapolating():
     no_pred.update(Detection(np.array([300.0, 200.0]), np.array([250.0, 200.0]), 0.9, True, time=0.0, capture_time=0.0))
     no_pred.update(Detection(np.array([300.0, 210.0]), np.array([250.0, 210.0]), 0.9, True, time=0.1, capture_time=0.1))
     assert np.allclose(no_pred.plan(0.12, 0.2).v0, no_pred._good.v0)
+
+
+def _perp_offset_m(planner, plan, tip):
+    """Signed sideways distance (m) of the scan line from ``tip``, along the planner's normal."""
+    u = plan.dx_px / np.linalg.norm(plan.dx_px)
+    n = np.array([-u[1], u[0]])
+    return float((plan.x0_px - tip) @ n) * planner.config.microscope_px_m
+
+
+def test_plane_search_steps_sideways_on_misses_and_keeps_the_offset_that_hits():
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=1)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])
+    t = 0.0
+    planner.update(_det(tip, base, t))
+    assert _perp_offset_m(planner, planner.plan(t), tip) == pytest.approx(0.0, abs=1e-12)
+    seen = []
+    for k in range(5):  # every B-scan misses: 0 -> +s -> -s -> +2s -> -2s -> 0
+        t += 0.01
+        planner.update(_det(tip, base, t))
+        planner.observe(scan_start=t, tip_found=False, confidence=0.0, tracking=True, now=t)
+        seen.append(round(_perp_offset_m(planner, planner.plan(t), tip) / cfg.plane_step_m, 6))
+    assert seen == [1.0, -1.0, 2.0, -2.0, 0.0]
+    # A verdict on a B-scan acquired before the last step is not evidence about the new offset.
+    planner.observe(scan_start=t - 0.005, tip_found=False, confidence=0.0, tracking=True, now=t)
+    assert planner.plane_offset_m == 0.0
+    t += 0.01
+    planner.observe(scan_start=t, tip_found=False, confidence=0.0, tracking=True, now=t)  # -> +s
+    t += 0.01
+    planner.observe(scan_start=t, tip_found=True, confidence=0.9, tracking=True, now=t)  # hit: lock +s
+    assert planner.plane_offset_m == pytest.approx(cfg.plane_step_m)
+    t += 0.01
+    planner.observe(scan_start=t, tip_found=False, confidence=0.0, tracking=True, now=t)
+    assert planner.plane_offset_m == pytest.approx(2 * cfg.plane_step_m)  # the search is around the lock
+    t += 0.01
+    planner.observe(scan_start=t, tip_found=True, confidence=0.1, tracking=True, now=t)  # unconfident: a miss
+    assert planner.plane_offset_m == pytest.approx(0.0)
+
+
+def test_plane_search_needs_a_fresh_detection_and_a_tracking_bscan():
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, detection_timeout_s=0.3)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    planner.observe(scan_start=0.0, tip_found=False, confidence=0.0, tracking=True, now=0.0)  # nothing yet
+    assert planner.plane_offset_m == 0.0
+    tip, base = np.array([300.0, 200.0]), np.array([260.0, 230.0])
+    planner.update(_det(tip, base, 0.0))
+    planner.observe(scan_start=0.01, tip_found=False, confidence=0.0, tracking=False, now=0.01)  # held scan
+    assert planner.plane_offset_m == 0.0
+    planner.plan(1.0)  # the detection timed out: the scan is held
+    planner.observe(scan_start=1.0, tip_found=False, confidence=0.0, tracking=True, now=1.0)
+    assert planner.plane_offset_m == 0.0
+    assert PlannerConfig(plane_search=False).plane_search is False
+    off = ScanPlanner(CAL, V_MIN, V_MAX, PlannerConfig(plane_search=False, predict=False))
+    off.update(_det(tip, base, 0.0))
+    off.observe(scan_start=0.01, tip_found=False, confidence=0.0, tracking=True, now=0.01)
+    assert off.plane_offset_m == 0.0
+
+
+@pytest.mark.parametrize("bias_um", [-30.0, -20.0, 0.0, 17.0, 30.0])
+def test_plane_search_finds_a_biased_needle_within_a_few_bscans(bias_um):
+    """The needle sits ``bias_um`` beside the line through its detected tip (calibration residual,
+    parallax); a B-scan shows the tip within +-15 um of it.  The search must find it within one
+    sweep and then stay on it."""
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    tip, base = np.array([350.0, 260.0]), np.array([310.0, 290.0])
+    hits, t = [], 0.0
+    for k in range(20):
+        t += 1 / 30
+        planner.update(_det(tip, base, t))
+        plan = planner.plan(t)
+        found = abs(_perp_offset_m(planner, plan, tip) - bias_um * 1e-6) <= 15e-6
+        hits.append(found)
+        planner.observe(scan_start=t, tip_found=found, confidence=0.9 if found else 0.0, tracking=True, now=t + 0.001)
+    first = hits.index(True)
+    assert first <= cfg.plane_misses_to_step * 2 * cfg.plane_search_steps
+    assert all(hits[first:])
+
+
+def test_one_miss_at_a_good_offset_does_not_move_the_plane():
+    """Nets miss a well-placed needle now and then; only ``plane_misses_to_step`` misses in a row step."""
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=2)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    planner.update(_det([320.0, 240.0], [270.0, 240.0], 0.0))
+    for k, found in enumerate([False, True, False, True, False]):
+        planner.observe(scan_start=0.01 * k, tip_found=found, confidence=0.9, tracking=True, now=0.01 * k)
+        assert planner.plane_offset_m == 0.0
+    planner.observe(scan_start=0.06, tip_found=False, confidence=0.0, tracking=True, now=0.06)
+    assert planner.plane_offset_m == pytest.approx(cfg.plane_step_m)

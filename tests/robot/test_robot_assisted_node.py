@@ -12,7 +12,7 @@ import numpy as np
 
 from services.robot.assisted_node import AssistedNode
 from services.robot.logic.kinematics import Kinematics
-from services.robot.logic.settings import RobotSettings
+from services.robot.logic.settings import RobotSettings, SupervisorSettings
 from services.robot.logic.simplant import PlanarRetina, SyntheticCamera
 from shared import messages as m
 from shared import topics as tp
@@ -171,7 +171,9 @@ def test_estop_holds_at_once_latches_and_reset_regrips():
 
 
 def test_the_operator_cannot_push_deeper_without_a_fresh_bscan():
-    """Every command passes the supervisor: with the B-scans gone, no motion along the beam."""
+    """Every command passes the supervisor: with the B-scans gone, motion along the beam stops once the
+    last B-scan is older than the far-from-tissue allowance, and never comes within the far clearance
+    (300 µm) of the retina it showed."""
     w = World(p_rcm=P0 - 0.012 * KIN.needle_direction(Q0))
     w.node.set_microscope_goal(GOAL)
     for _ in range(50):
@@ -179,15 +181,16 @@ def test_the_operator_cannot_push_deeper_without_a_fresh_bscan():
     w.bscans = False
     while w.cmd_sub.recv(timeout=None) is not None:
         pass
-    z0 = w.tip[2]
     codes = set()
     for _ in range(100):
         w.step()
         while (s := w.stop_sub.recv(timeout=None)) is not None:
             codes.add(s.code)
     assert "STALE_BSCAN" in codes
-    assert w.tip[2] > z0 - 20e-6  # at most what was in flight when the B-scans stopped
+    sup = SupervisorSettings()
+    assert w.tip[2] - w.retina.z_ilm(w.tip[:2]) > sup.far_clearance_m - 20e-6
     deeper = []
     while (c := w.cmd_sub.recv(timeout=None)) is not None:
         deeper.append(float(KIN.tip_velocity(w.driver.q, c.qd)[2]))
-    assert min(deeper[30:]) > -1e-6
+    late = int((sup.far_stale_s + 0.2) / DT)
+    assert min(deeper[late:]) > -1e-6

@@ -148,6 +148,24 @@ def test_deeper_motion_needs_a_fresh_bscan():
     assert sup.check(_cmd(-deeper), _ctx(bscan=stale))[1] is None
 
 
+def test_far_from_tissue_an_older_bscan_still_licenses_deeper_motion():
+    """With the tip >= far_clearance_m above the ILM (carried forward by the kinematics), a B-scan up to
+    far_stale_s old still bounds the depth; near tissue, or older, or without the motion since, it does not."""
+    deeper = _along_axis(0.2e-3)
+    for gap, age, ok in ((1.0e-3, 0.8, True), (1.0e-3, 1.6, False), (0.31e-3, 0.8, True), (0.29e-3, 0.8, False)):
+        sup = _sup(bscan_stale_s=0.5, far_clearance_m=300e-6, far_stale_s=1.5)
+        t0 = T - age
+        old = _bscan(gap, received_t=t0)
+        sup.check(_cmd(-deeper, t=t0), _ctx(t=t0, bscan=old))  # the pose at the B-scan's capture is known
+        stop = sup.check(_cmd(deeper), _ctx(bscan=old))[1]
+        assert (stop is None) is ok, (gap, age, stop)
+        if not ok:
+            assert stop.code is StopCode.STALE_BSCAN and f"{age * 1e3:.0f} ms" in stop.message
+    # Without the pose at capture time the motion since is unknown: strict limit.
+    sup = _sup(bscan_stale_s=0.5)
+    assert sup.check(_cmd(deeper), _ctx(bscan=_bscan(1.0e-3, received_t=T - 0.8)))[1].code is StopCode.STALE_BSCAN
+
+
 def test_a_bscan_that_lost_the_tip_falls_back_to_the_newest_that_showed_it_while_fresh():
     """Tracking can lag a fast lateral move: the newest B-scan misses the tip, the one before saw it."""
     sup = _sup(bscan_stale_s=0.5)

@@ -259,10 +259,17 @@ def test_bscan_loss_during_insertion_pauses(trial):
     gm = tip + ((b.tip_to_ilm_m() + 60e-6) / ax[1]) * ax
     _goal_reply(wf, robot, (gm[0] / 5.3e-6, gm[1] / 2.6e-6))
     wf.step(robot.t, robot, None, b, [cmd(K.START, robot.t)])
-    lost = replace(b, tip_px=None, received_t=robot.t + 0.02)
-    out = wf.step(robot.t + 0.02, replace(robot, t=robot.t + 0.02), None, lost)
+    # One B-scan in which the net missed the needle is not a reason to stop (the supervisor judges
+    # each deeper step); nothing trusted for insert_stale_s is.
+    grace = wf.s.perception.insert_stale_s
+    t0 = robot.t
+    lost = replace(b, tip_px=None, received_t=t0 + 0.02)
+    out = wf.step(t0 + 0.02, replace(robot, t=t0 + 0.02), None, lost)
+    assert out.state is TaskState.INSERT
+    t = t0 + grace + 0.02
+    out = wf.step(t, replace(robot, t=t), None, replace(lost, received_t=t))
     assert out.state is TaskState.PAUSED and "not detected in the B-scan" in out.message
-    out = wf.step(robot.t + 0.04, replace(robot, t=robot.t + 0.04), commands=[cmd(K.RESUME, robot.t + 0.04)])
+    out = wf.step(t + 0.02, replace(robot, t=t + 0.02), commands=[cmd(K.RESUME, t + 0.02)])
     assert out.state is TaskState.PAUSED and not out.replies[0].accepted
 
 
@@ -368,6 +375,28 @@ def test_lost_needle_and_stale_detections_pause_navigation():
     assert out.state is TaskState.NAVIGATE
     out = wf.step(0.6, _robot(0.6))  # last detection at 0.02: 580 ms old
     assert out.state is TaskState.PAUSED and "ms old" in out.message
+
+
+@pytest.mark.parametrize("gap_m, pauses_after_s", [(1.0e-3, 1.5), (0.2e-3, 0.5)])
+def test_lowering_far_from_the_retina_tolerates_an_older_bscan(gap_m, pauses_after_s):
+    """While lowering, a plane that lags the needle gives B-scans without the tip.  Far from the
+    retina (>= far_clearance_m by the last trusted B-scan) the workflow waits up to
+    bscan_far_stale_s for the plane to catch up; near it, the 0.5 s limit holds."""
+    wf = _navigating()
+    retina = PlanarRetina(z_ilm0=P0[2] - gap_m, slope=np.zeros(2))
+    d = KIN.needle_direction(Q0)
+    good = retina.perceive(P0, d, 0.04)
+    out = wf.step(0.04, _robot(0.04), _det(0.04, tip=(400.0, 300.0)), good)
+    assert out.state is TaskState.NAVIGATE
+    lost = replace(good, tip_px=None, base_px=None)
+    t, paused_at = 0.04, None
+    while t < 2.0 and paused_at is None:
+        t = round(t + 0.04, 6)
+        out = wf.step(t, _robot(t), _det(t, tip=(400.0, 300.0)), replace(lost, received_t=t))
+        if out.state is TaskState.PAUSED:
+            paused_at = t
+            assert "needle not detected in the B-scan" in out.message
+    assert paused_at is not None and pauses_after_s < paused_at - 0.04 <= pauses_after_s + 0.05
 
 
 def test_pause_resume_abort_and_new_trial():

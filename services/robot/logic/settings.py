@@ -65,6 +65,13 @@ class PerceptionSettings:
     min_confidence: float = 0.3
     detection_stale_s: float = 0.5  # microscope detections older than this are 'lost'
     bscan_stale_s: float = 0.5  # B-scan perceptions older than this are 'lost'
+    # ... unless the tip is still far from the retina: then the last trusted B-scan, carried forward by
+    # the robot's own motion, bounds the depth for longer (the plane lags a fast lateral move).
+    far_clearance_m: float = 300e-6
+    bscan_far_stale_s: float = 1.5
+    # While inserting, one B-scan in which the net missed the needle is no reason to stop; nothing
+    # trusted for this long is (the supervisor's depth guard judges every deeper step regardless).
+    insert_stale_s: float = 0.25
 
 
 @dataclass(frozen=True)
@@ -135,6 +142,11 @@ class SupervisorSettings:
     deeper_speed_eps_m_s: float = 1e-6  # slower than this along the beam is 'not deeper'
     detection_stale_s: float = 0.5
     bscan_stale_s: float = 0.5
+    # Far from tissue (clearance, carried forward by the kinematics, of at least far_clearance_m) a
+    # B-scan up to far_stale_s old still licenses moving deeper: the retina does not rise hundreds
+    # of µm in a second.  Must stay below history_s (the motion since the B-scan must be known).
+    far_clearance_m: float = 300e-6
+    far_stale_s: float = 1.5
     command_timeout_s: float = 0.1
     robot_state_timeout_s: float = 0.1
     max_fallback_steps: int = 3  # plans older than this many cycles stop the robot

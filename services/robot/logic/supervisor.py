@@ -18,7 +18,8 @@ Rules, in order:
    after this command (commands that reduce an existing excess are allowed).
 6. Depth guard (only for motion deeper along the OCT beam): needs a fresh B-scan with the tip and
    layers at its column (if the newest lost the tip, the newest that showed it, still within the
-   staleness limit); the tip's depth is the B-scan's, carried forward by the robot's own
+   staleness limit, or ``far_stale_s`` while the tip is ``far_clearance_m`` or more above the
+   tissue); the tip's depth is the B-scan's, carried forward by the robot's own
    motion since that B-scan's capture and by this command over two cycles; the tip must stay
    ``rpe_margin_m`` above the RPE, no more than ``goal_margin_m`` below the subretinal goal, and
    ``ilm_margin_m`` above the ILM unless the workflow is inserting.
@@ -76,6 +77,10 @@ class PoseHistory:
         while len(self._t) > 2 and self._t[0] < t - self.horizon_s:
             self._t.popleft()
             self._p.popleft()
+
+    def covers(self, t: float) -> bool:
+        """Whether ``t`` lies within the recorded samples (``at`` clamps outside them)."""
+        return bool(self._t) and self._t[0] <= t
 
     def at(self, t: float) -> np.ndarray | None:
         if not self._t:
@@ -235,16 +240,21 @@ class Supervisor:
             # tracking followed): judge depth from the newest one that showed it, if that is fresh.
             b = self._last_seen
         age = data_age(t, b.received_t, b.latency_s)
-        if age > s.bscan_stale_s:
-            return self._stop(StopCode.STALE_BSCAN,
-                              f"moving deeper on a B-scan {age * 1e3:.0f} ms old (limit {s.bscan_stale_s * 1e3:.0f} ms)", t)
         to_rpe = b.tip_to_rpe_m()
-        if to_rpe is None:
-            return self._stop(StopCode.STALE_BSCAN, "moving deeper without the tip and the RPE in the latest B-scan", t)
         p_now = self.kin.tip(q)
         p_cap = self.history.at(b.capture_t)
         moved = float(np.dot(p_now - p_cap, self.beam)) if p_cap is not None else 0.0
         ahead = moved + deeper * 2.0 * s.dt
+        if age > s.bscan_stale_s:
+            to_ilm = b.tip_to_ilm_m()
+            nearest = [d for d in (to_rpe, None if ctx.allow_below_ilm else to_ilm) if d is not None]
+            far = (self.history.covers(b.capture_t) and bool(nearest) and age <= min(s.far_stale_s, s.history_s)
+                   and min(nearest) - ahead >= s.far_clearance_m)
+            if not far:
+                return self._stop(StopCode.STALE_BSCAN,
+                                  f"moving deeper on a B-scan {age * 1e3:.0f} ms old (limit {s.bscan_stale_s * 1e3:.0f} ms)", t)
+        if to_rpe is None:
+            return self._stop(StopCode.STALE_BSCAN, "moving deeper without the tip and the RPE in the latest B-scan", t)
         if to_rpe - ahead < s.rpe_margin_m:
             return self._stop(StopCode.DEPTH_RPE,
                               f"tip would be {(to_rpe - ahead) * 1e6:.0f} µm above the RPE (minimum {s.rpe_margin_m * 1e6:.0f} µm)", t)

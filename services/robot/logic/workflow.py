@@ -207,11 +207,24 @@ class Workflow:
             problem = self._untrusted(self._det_latest, "microscope view")
         return problem
 
-    def _bscan_problem(self, need_ilm: bool = True, strict: bool = False) -> str | None:
-        """``strict`` (while inserting, the needle in tissue): the newest B-scan itself must be trusted."""
+    def _far_from_tissue(self, b: BScanPerception | None) -> bool:
+        """The trusted B-scan ``b``'s ILM clearance, carried forward by the motion since, is still large."""
+        to_ilm = b.tip_to_ilm_m() if b is not None else None
+        p_cap = self.history.at(b.capture_t) if b is not None and self.history.covers(b.capture_t) else None
+        if to_ilm is None or p_cap is None or self._p is None:
+            return False
+        return to_ilm - float(p_cap[2] - self._p[2]) >= self.s.perception.far_clearance_m
+
+    def _bscan_problem(self, need_ilm: bool = True, strict: bool = False, stale_s: float | None = None) -> str | None:
+        """``strict`` (starting or resuming an insertion or a descent): the newest B-scan itself must be
+        trusted.  ``stale_s``: this limit instead of the navigation one (insertion: ``insert_stale_s``).
+        Otherwise, far from the retina, a trusted B-scan stays good for ``bscan_far_stale_s``."""
         ps = self.s.perception
-        problem = self._perception_problem(self._bscan, self._bscan_latest, "B-scan", "B-scan perception",
-                                           ps.bscan_stale_s)
+        if stale_s is None:
+            stale_s = ps.bscan_stale_s
+            if not strict and self._far_from_tissue(self._bscan):
+                stale_s = max(stale_s, ps.bscan_far_stale_s)
+        problem = self._perception_problem(self._bscan, self._bscan_latest, "B-scan", "B-scan perception", stale_s)
         if problem is None and strict and self._bscan_latest is not None:
             problem = self._untrusted(self._bscan_latest, "B-scan")
         if problem is None and need_ilm and self._bscan is not None and self._bscan.tip_to_ilm_m() is None:
@@ -476,7 +489,7 @@ class Workflow:
         if self.state is TaskState.NAVIGATE:
             self._navigate(new_det, new_bscan)
         elif self.state is TaskState.INSERT:
-            problem = self._bscan_problem(need_ilm=False, strict=True)
+            problem = self._bscan_problem(need_ilm=False, stale_s=self.s.perception.insert_stale_s)
             if problem is not None:
                 self._pause(f"insertion paused: {problem}")
             elif self._settled_at(self._line_o + self.insertion_distance_m * self._line_u):
