@@ -3,8 +3,10 @@
 Each test kills or restarts a real process while the needle is moving and checks what the robot
 does, how fast, and that it says why.  Bounds (also in README "Reliability"):
 
-* perception lost (inference or OCT killed) -> robot stopped within ``STOP_BOUND_S`` of the kill:
-  the supervisor's staleness limit (0.5 s) plus one control period plus deceleration;
+* perception lost -> robot stopped within ``STOP_BOUND_S`` of the kill: inference killed (no
+  microscope detections): the 0.5 s staleness limit plus one control period plus deceleration; OCT
+  killed (detections go on): the workflow pauses once no B-scan arrived for 1.5 s
+  (``bscan_far_stale_s``; far from the retina an older B-scan still bounds the depth), plus the same;
 * a restarted robot service comes back holding, never resuming a motion by itself;
 * a restarted router: the services reconnect by themselves and data flows again;
 * the gateway killed mid-navigation: the robot finishes the phase the operator started (it needs no
@@ -33,7 +35,7 @@ from shared.runtime.live import LiveRig
 
 ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
-STOP_BOUND_S = 1.0
+STOP_BOUND_S = {"inference": 1.0, "oct": 2.0}
 MOVING_M_S = 20e-6
 STILL_M_S = 2e-6
 
@@ -149,7 +151,7 @@ def test_perception_loss_stops_the_robot_and_waits_for_the_operator(stack, live,
     t_kill = time.time()
     stack.kill(victim)
     dt = _time_to_still(rig, t_kill)
-    assert dt <= STOP_BOUND_S, f"robot still moving {dt:.2f} s after {victim} died"
+    assert dt <= STOP_BOUND_S[victim], f"robot still moving {dt:.2f} s after {victim} died"
     assert _wait(lambda: rig.task().state == "paused", 3.0), rig.task()
     assert any(s.code.startswith(code) for s in stops), [s.code for s in stops]
     rig.command("resume")  # refused while perception is gone

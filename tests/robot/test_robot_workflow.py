@@ -399,6 +399,22 @@ def test_lowering_far_from_the_retina_tolerates_an_older_bscan(gap_m, pauses_aft
     assert paused_at is not None and pauses_after_s < paused_at - 0.04 <= pauses_after_s + 0.05
 
 
+def test_a_lost_bscan_stream_pauses_navigation_in_any_phase():
+    """The OCT stopped: aligning needs no B-scan tip, but no B-scan at all for bscan_far_stale_s pauses."""
+    wf = _navigating()
+    retina = PlanarRetina(z_ilm0=P0[2] - 1.0e-3, slope=np.zeros(2))
+    wf.step(0.04, _robot(0.04), _det(0.04, tip=(300.0, 250.0)), retina.perceive(P0, KIN.needle_direction(Q0), 0.04))
+    t = 0.04
+    limit = wf.s.perception.bscan_far_stale_s
+    while t < limit:
+        t = round(t + 0.04, 6)
+        out = wf.step(t, _robot(t), _det(t, tip=(300.0, 250.0)))
+        assert out.state is TaskState.NAVIGATE
+    t = 0.04 + limit + 0.04
+    out = wf.step(t, _robot(t), _det(t, tip=(300.0, 250.0)))
+    assert out.state is TaskState.PAUSED and "no B-scan perception for" in out.message
+
+
 def test_pause_resume_abort_and_new_trial():
     wf = _navigating()
     assert not wf.handle(cmd(K.RESUME, 0.03)).accepted
