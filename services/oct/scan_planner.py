@@ -22,9 +22,10 @@ makes that usable on a live stream:
   off).  A plane that far off the tapered tip shows a needle ending short of the tip, which a
   B-scan net rightly calls "no tip".  ``observe`` takes each B-scan's verdict back: misses
   (``plane_misses_to_step`` in a row, since a net also misses a well-placed needle now and then) step
-  the line sideways (perpendicular to the axis) through ``0, +s, -s, +2s, -2s`` around the offset
-  that last showed the tip, and a hit keeps that offset.  Only B-scans acquired after the last
-  step count, so the search waits for the evidence of its own move.
+  the line sideways (perpendicular to the axis) to the next of ``0, +s, -s, +2s, -2s``, and a hit
+  keeps the offset.  The offsets are absolute (around the detected tip, not around the last hit), so
+  a moving needle and false hits cannot walk the plane away, and a new track starts at 0.  Only
+  B-scans acquired after the last step count, so the search waits for the evidence of its own move.
 
 ``ScanPlan`` carries both the image-frame line (x0_px, dx_px) and the voltages; ``geometry_for``
 turns the voltages a scanner actually applied back into a ``ScanGeometry`` for publishing.
@@ -64,7 +65,7 @@ class PlannerConfig:
     max_predict_s: float = 0.15
     plane_search: bool = True
     plane_step_m: float = 12e-6  # sideways step of the plane search (about half the visible band)
-    plane_search_steps: int = 2  # search out to +- this many steps around the last good offset
+    plane_search_steps: int = 2  # search out to +- this many steps beside the detected tip
     plane_max_offset_m: float = 48e-6  # the offset never leaves +- this
     plane_min_confidence: float = 0.3  # a B-scan tip at least this confident counts as a hit
     plane_misses_to_step: int = 2  # consecutive misses at one offset before stepping (nets miss now and then)
@@ -170,7 +171,6 @@ class ScanPlanner:
         self.n_updates = 0
         self.n_rejected = 0
         self._offset_m = 0.0  # plane-search offset in use
-        self._locked_m = 0.0  # the offset that last showed the tip
         self._search_i = 0
         self._changed_at = -math.inf  # B-scans started before this used an older offset
         self._misses = 0  # consecutive misses at the current offset
@@ -242,6 +242,7 @@ class ScanPlanner:
             return self._held(f"tip and base only {length:.1f} px apart")
         if fresh_start:
             self._history.clear()
+            self._offset_m, self._search_i, self._misses = 0.0, 0, 0  # a new track: the old offset means nothing
         t_cap = det.capture_time if math.isfinite(det.capture_time) else det.time
         self._history.append((t_cap, tip))
         self._last_good = det
@@ -267,20 +268,15 @@ class ScanPlanner:
         if self._good is None or not self._good.tracking:
             return  # no fresh microscope detection: a miss says nothing about the plane
         if tip_found and confidence >= c.plane_min_confidence:
-            self._locked_m = self._offset_m
-            self._search_i = 0
-            self._misses = 0
+            self._misses = 0  # keep the offset that shows the tip
             return
         self._misses += 1
         if self._misses < c.plane_misses_to_step:
             return
         self._misses = 0
-        self._search_i += 1
-        k = (self._search_i + 1) // 2 * (1 if self._search_i % 2 else -1)  # 0, +1, -1, +2, -2, ...
-        if abs(k) > c.plane_search_steps:
-            self._search_i, k = 0, 0
-        self._offset_m = float(np.clip(self._locked_m + k * c.plane_step_m, -c.plane_max_offset_m,
-                                       c.plane_max_offset_m))
+        self._search_i = (self._search_i + 1) % (2 * c.plane_search_steps + 1)
+        k = (self._search_i + 1) // 2 * (1 if self._search_i % 2 else -1)  # 0, +1, -1, +2, -2, 0, ...
+        self._offset_m = float(np.clip(k * c.plane_step_m, -c.plane_max_offset_m, c.plane_max_offset_m))
         self._changed_at = now
         self.n_plane_steps += 1
         if self._last_good is not None and self._axis is not None:

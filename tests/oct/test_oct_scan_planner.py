@@ -189,14 +189,34 @@ def test_plane_search_steps_sideways_on_misses_and_keeps_the_offset_that_hits():
     t += 0.01
     planner.observe(scan_start=t, tip_found=False, confidence=0.0, tracking=True, now=t)  # -> +s
     t += 0.01
-    planner.observe(scan_start=t, tip_found=True, confidence=0.9, tracking=True, now=t)  # hit: lock +s
+    planner.observe(scan_start=t, tip_found=True, confidence=0.9, tracking=True, now=t)  # hit: keep +s
     assert planner.plane_offset_m == pytest.approx(cfg.plane_step_m)
     t += 0.01
     planner.observe(scan_start=t, tip_found=False, confidence=0.0, tracking=True, now=t)
-    assert planner.plane_offset_m == pytest.approx(2 * cfg.plane_step_m)  # the search is around the lock
+    assert planner.plane_offset_m == pytest.approx(-cfg.plane_step_m)  # absolute offsets: never beyond +-2s
     t += 0.01
     planner.observe(scan_start=t, tip_found=True, confidence=0.1, tracking=True, now=t)  # unconfident: a miss
-    assert planner.plane_offset_m == pytest.approx(0.0)
+    assert planner.plane_offset_m == pytest.approx(2 * cfg.plane_step_m)
+
+
+def test_plane_search_cannot_walk_away_and_restarts_with_a_new_track():
+    """False hits and a moving needle must not ratchet the plane outwards; a new track starts at 0."""
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=1, detection_timeout_s=0.3)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])
+    rng = np.random.default_rng(3)
+    t = 0.0
+    for _ in range(500):
+        t += 0.01
+        planner.update(_det(tip, base, t))
+        found = bool(rng.random() < 0.4)
+        planner.observe(scan_start=t, tip_found=found, confidence=0.9, tracking=True, now=t)
+        assert abs(planner.plane_offset_m) <= cfg.plane_search_steps * cfg.plane_step_m + 1e-12
+    while planner.plane_offset_m == 0.0:
+        t += 0.01
+        planner.observe(scan_start=t, tip_found=False, confidence=0.0, tracking=True, now=t)
+    planner.update(_det(tip, base, t + 1.0))  # after a gap longer than the detection timeout
+    assert planner.plane_offset_m == 0.0
 
 
 def test_plane_search_needs_a_fresh_detection_and_a_tracking_bscan():
