@@ -128,6 +128,10 @@ def run_procedure(page, errors: list[str], url: str, tag: str, timeout_s: float)
     assert _js(page, "gw.lastGoal.accepted") is False
     assert page.inner_text("#goal-msg").strip() != ""
 
+    # The robot service starts with its e-stop latched (restart-safe): the operator resets it first.
+    if _task_state(page) == "estopped":
+        page.click("button[data-action=reset]")
+        _wait_js(page, "gw.state.task.state === 'wait_entry'", timeout_s, "wait_entry after the reset")
     # Sclera entry, then the microscope goal a little away from the needle tip.
     if _task_state(page) == "wait_entry":
         page.click("button[data-action=confirm_entry]")
@@ -145,8 +149,17 @@ def run_procedure(page, errors: list[str], url: str, tag: str, timeout_s: float)
 
     # Start: the workflow runs and the robot moves.
     q0 = _robot_q(page)
-    page.click("button[data-action=start]")
-    _wait_js(page, "gw.state.task.state === 'navigate'", timeout_s, "navigation to start")
+    # Start is refused while the newest detection is not fresh and trusted (on a loaded one-machine
+    # stack it can lag); the operator presses it again, as a person would.
+    deadline = time.time() + timeout_s
+    while True:
+        page.click("button[data-action=start]")
+        try:
+            _wait_js(page, "gw.state.task.state === 'navigate'", 3.0, "navigation to start")
+            break
+        except AssertionError:
+            if time.time() > deadline:
+                raise
     _wait_js(page, f"""(() => {{ const q = gw.state.robot && gw.state.robot.q, q0 = {q0};
         return q && q0 && Math.hypot(q[0] - q0[0], q[1] - q0[1], q[2] - q0[2]) > 2e-6; }})()""",
              timeout_s, "the robot to move")

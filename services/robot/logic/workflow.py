@@ -507,9 +507,9 @@ class Workflow:
         if problem is None and self.phase is NavPhase.LOWER:
             problem = self._bscan_problem()
         if problem is None and self._bscan_latest is not None:  # the B-scan stream itself is gone
-            age = data_age(self._t, self._bscan_latest.received_t, self._bscan_latest.latency_s)
-            if age > self.s.perception.bscan_far_stale_s:
-                problem = f"no B-scan perception for {age * 1e3:.0f} ms"
+            silent = self._t - self._bscan_latest.received_t  # since arrival: a slow stream is not a dead one
+            if silent > self.s.perception.bscan_far_stale_s:
+                problem = f"no B-scan perception for {silent * 1e3:.0f} ms"
         if problem is not None:
             self._pause(f"navigation paused: {problem}")
             return
