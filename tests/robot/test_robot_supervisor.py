@@ -161,6 +161,13 @@ def test_far_from_tissue_an_older_bscan_still_licenses_deeper_motion():
         assert (stop is None) is ok, (gap, age, stop)
         if not ok:
             assert stop.code is StopCode.STALE_BSCAN and f"{age * 1e3:.0f} ms" in stop.message
+    # Not inserting, the ILM is the nearest tissue: without it (only the RPE), the strict limit.
+    sup = _sup(bscan_stale_s=0.5, far_clearance_m=300e-6, far_stale_s=1.5)
+    old = _bscan(1.0e-3, received_t=T - 0.8)
+    no_ilm = type(old)(**{**old.__dict__, "ilm_row": np.full_like(old.ilm_row, np.nan)})
+    assert no_ilm.tip_to_ilm_m() is None and no_ilm.tip_to_rpe_m() is not None
+    sup.check(_cmd(-deeper, t=T - 0.8), _ctx(t=T - 0.8, bscan=no_ilm))
+    assert sup.check(_cmd(deeper), _ctx(bscan=no_ilm))[1].code is StopCode.STALE_BSCAN
     # Without the pose at capture time the motion since is unknown: strict limit.
     sup = _sup(bscan_stale_s=0.5)
     assert sup.check(_cmd(deeper), _ctx(bscan=_bscan(1.0e-3, received_t=T - 0.8)))[1].code is StopCode.STALE_BSCAN

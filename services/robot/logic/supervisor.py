@@ -246,10 +246,10 @@ class Supervisor:
         moved = float(np.dot(p_now - p_cap, self.beam)) if p_cap is not None else 0.0
         ahead = moved + deeper * 2.0 * s.dt
         if age > s.bscan_stale_s:
-            to_ilm = b.tip_to_ilm_m()
-            nearest = [d for d in (to_rpe, None if ctx.allow_below_ilm else to_ilm) if d is not None]
-            far = (self.history.covers(b.capture_t) and bool(nearest) and age <= min(s.far_stale_s, s.history_s)
-                   and min(nearest) - ahead >= s.far_clearance_m)
+            # The nearest tissue: the RPE while inserting, else the ILM (without it, not far).
+            nearest = to_rpe if ctx.allow_below_ilm else b.tip_to_ilm_m()
+            far = (nearest is not None and self.history.covers(b.capture_t)
+                   and age <= min(s.far_stale_s, s.history_s) and nearest - ahead >= s.far_clearance_m)
             if not far:
                 return self._stop(StopCode.STALE_BSCAN,
                                   f"moving deeper on a B-scan {age * 1e3:.0f} ms old (limit {s.bscan_stale_s * 1e3:.0f} ms)", t)
