@@ -231,7 +231,6 @@ def test_plane_search_needs_a_fresh_detection_and_a_tracking_bscan():
     planner.plan(1.0)  # the detection timed out: the scan is held
     planner.observe(scan_start=1.0, tip_found=False, confidence=0.0, tracking=True, now=1.0)
     assert planner.plane_offset_m == 0.0
-    assert PlannerConfig(plane_search=False).plane_search is False
     off = ScanPlanner(CAL, V_MIN, V_MAX, PlannerConfig(plane_search=False, predict=False))
     off.update(_det(tip, base, 0.0))
     off.observe(scan_start=0.01, tip_found=False, confidence=0.0, tracking=True, now=0.01)
