@@ -184,6 +184,7 @@ def test_bscan_goal_rejections_change_nothing(trial):
         "outside": (b.geometry.n_alines + 5.0, row),
         "above the ILM": (col, ilm - 3.0),
         "below the RPE": (col, rpe + 3.0),
+        "too close to the RPE": (col, rpe - 4.0),  # 10.4 µm above it
         "off the needle axis": (col + 40.0, 0.5 * (ilm + rpe)),
     }
     for what, px in cases.items():

@@ -50,6 +50,10 @@ class NavigationSettings:
 @dataclass(frozen=True)
 class InsertionSettings:
     goal_axis_tol_m: float = 30e-6  # a B-scan goal must lie this close to the needle's axis
+    # ... and at least this far above the segmented RPE: the supervisor keeps the tip rpe_margin_m
+    # (10 µm) above it, looking ahead by the motion since the B-scan, and tip and RPE rows each err
+    # by up to ~2 px (5 µm) near the RPE, so a goal any closer is stopped short by the depth guard.
+    goal_min_above_rpe_m: float = 18e-6
     reach_tol_m: float = 3e-6  # insertion counts as done within this distance of the end point
     retract_clearance_m: float = 500e-6  # retract this much beyond the insertion start point
     min_retract_m: float = 500e-6  # shortest retraction when nothing was inserted

@@ -346,6 +346,10 @@ class Workflow:
             return self._reject(f"B-scan goal is above the ILM (row {row:.1f} <= ILM row {ilm:.1f})")
         if row >= rpe:
             return self._reject(f"B-scan goal is below the RPE (row {row:.1f} >= RPE row {rpe:.1f})")
+        above_rpe = (rpe - row) * g.depth_spacing_m
+        if above_rpe < self.s.insertion.goal_min_above_rpe_m:
+            return self._reject(f"B-scan goal is too close to the RPE ({above_rpe * 1e6:.0f} µm above it; "
+                                f"the depth guard needs at least {self.s.insertion.goal_min_above_rpe_m * 1e6:.0f} µm)")
         if b.base_px is None:
             return self._reject("the needle's base is not detected in the B-scan, so its axis is unknown")
         tip, base, goal = b.to_metric(b.tip_px), b.to_metric(b.base_px), b.to_metric((col, row))
