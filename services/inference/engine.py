@@ -215,7 +215,9 @@ class _Runner:
         dt = self.backend.autocast_dtype
         with torch.autocast(self.backend.device, dtype=dt, enabled=dt is not None):
             y = self.model(x)
-        return y[0].float().cpu().numpy()
+        # Row-major before numpy: a channels_last output viewed as (C, H, W) is strided, and the numpy
+        # post-processing ran 3-15x slower on it (measured: layers 10.8 -> 3.3 ms, B-scan keypoints 5.6 -> 0.4).
+        return y[0].float().contiguous().cpu().numpy()
 
 
 @dataclass

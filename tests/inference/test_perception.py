@@ -195,6 +195,14 @@ def test_segmenter_returns_full_resolution_rows(tmp_path):
         seg.segment(np.zeros((512, 256), np.uint8))
 
 
+def test_runner_output_is_row_major_with_channels_last(tmp_path):
+    # Post-processing on a strided (channels_last) view ran 3-15x slower; the runner hands out row-major.
+    _tiny_weights(tmp_path)
+    seg = eng.LayerSegmenter(str(tmp_path), eng.Backend("cpu", "fp32", True))
+    y = seg.forward(np.zeros((1024, 512), np.uint8))
+    assert y.shape[0] == 3 and y.flags["C_CONTIGUOUS"]
+
+
 def test_backend_selection():
     be = eng.select_backend("cpu", "auto")
     assert be.precision == ("bf16" if eng.has_amx() else "fp32")
