@@ -1,8 +1,10 @@
 """Benchmark of the perception networks at deployment resolution and precision; prints JSON.
 
 For each network (microscope, bscan, layers, fused) it times the whole engine call (resize, forward pass,
-decoding to full-resolution pixels) on the automatically chosen backend, and the bare forward pass in fp32
-and in bf16 + channels_last, all in the same run, so the ratio is measured on this machine now.  Trained
+decoding to full-resolution pixels) on the automatically chosen backend, eager (the lockstep runtime's path)
+and frozen into a TorchScript graph (the inference service's path, with the largest logit difference between
+the two), and the bare forward pass in fp32 and in bf16 + channels_last, all in the same run, so the ratios
+are measured on this machine now.  Trained
 weights from models/ are used when present (speed does not depend on them; ``weights`` says which).
 
     python bench/bench_inference.py [--threads 2] [--iters 20] [--nets microscope,bscan,layers,fused]
@@ -11,6 +13,7 @@ weights from models/ are used when present (speed does not depend on them; ``wei
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -77,8 +80,15 @@ def main() -> int:
         r, weights = _runner(net, auto)
         res: dict = {"weights": weights, "input_px": list(r.preprocess(img).shape[-2:]),
                      "full_px": list(FULL[net][:2]), "engine": _time(_call(r, img), a.iters)}
+        # The inference service's path: the same network frozen into a TorchScript graph.
+        g = CLASSES[net](eng.DEFAULT_MODELS_DIR, dataclasses.replace(auto, graph=True), model=r.eager, card=r.card)
+        res["engine_graph"] = _time(_call(g, img), a.iters)
+        res["graph_speedup"] = round(res["engine"]["median_ms"] / res["engine_graph"]["median_ms"], 2)
+        ye, yg = r.forward(img), g.forward(img)
+        res["graph_max_logit_diff"] = round(float(np.abs(ye - yg).max()), 4)
+        res["graph_logit_range"] = round(float(np.abs(ye).max()), 2)
         x = r.preprocess(img)
-        model = r.model
+        model = r.eager
         for prec in ("fp32", "bf16"):
             if auto.device != "cpu" and prec == "bf16":
                 continue
@@ -97,7 +107,7 @@ def main() -> int:
                                                         5, warmup=1)
         if "forward_bf16" in res:
             res["fp32_over_bf16"] = round(res["forward_fp32"]["median_ms"] / res["forward_bf16"]["median_ms"], 2)
-        res["meets_20hz"] = res["engine"]["hz"] >= 20.0
+        res["meets_20hz"] = max(res["engine"]["hz"], res["engine_graph"]["hz"]) >= 20.0
         out["nets"][net] = res
     emit("inference", out)
     return 0

@@ -120,13 +120,17 @@ class Backend:
     precision: str  # "fp16", "bf16" or "fp32"
     channels_last: bool
     threads: int | None = None
+    # Run a frozen TorchScript graph (conv+BN folded, oneDNN-fused) instead of the eager module: ~20 % faster
+    # on this CPU; outputs differ from eager only by bf16 rounding (see ``freeze_for_inference``).
+    graph: bool = False
 
     @property
     def autocast_dtype(self) -> torch.dtype | None:
         return {"fp16": torch.float16, "bf16": torch.bfloat16}.get(self.precision)
 
 
-def select_backend(device: str = "auto", precision: str = "auto", threads: int | None = None) -> Backend:
+def select_backend(device: str = "auto", precision: str = "auto", threads: int | None = None,
+                   graph: bool = False) -> Backend:
     """Choose device and precision.  ``precision="measure"`` is resolved later by ``_Runner`` timing both."""
     if threads is not None:
         torch.set_num_threads(threads)
@@ -134,10 +138,23 @@ def select_backend(device: str = "auto", precision: str = "auto", threads: int |
         device = "cuda" if torch.cuda.is_available() else "cpu"
     if device == "cuda":
         prec = "fp16" if precision in ("auto", "measure") else precision
-        return Backend("cuda", prec, True, threads)
+        return Backend("cuda", prec, True, threads, graph)
     if precision == "auto":
         precision = "bf16" if has_amx() else "fp32"
-    return Backend("cpu", precision, precision != "fp32", threads)
+    return Backend("cpu", precision, precision != "fp32", threads, graph)
+
+
+def freeze_for_inference(model: torch.nn.Module, example: torch.Tensor, backend: Backend) -> torch.nn.Module:
+    """``model`` traced on ``example`` (the deployment input size) and frozen: batch norms folded into the
+    convolutions, constants inlined, oneDNN fusions applied.  Only valid for inputs of ``example``'s shape,
+    which the runner guarantees (it checks and resizes every image)."""
+    dt = backend.autocast_dtype
+    with torch.inference_mode(False), torch.no_grad(), \
+            torch.autocast(backend.device, dtype=dt, enabled=dt is not None, cache_enabled=False):
+        traced = torch.jit.trace(model.eval(), example, check_trace=False)
+        frozen = torch.jit.optimize_for_inference(torch.jit.freeze(traced))
+    frozen.in_ch = getattr(model, "in_ch", example.shape[1])  # type: ignore[attr-defined]
+    return frozen
 
 
 class _Runner:
@@ -151,21 +168,24 @@ class _Runner:
         self.card = card or {}
         self.scale = float(self.card.get("scale", 2.0))
         self.backend = backend or select_backend()
-        self.model = model.eval()
+        self.eager = self.model = model.eval()
         if self.backend.precision == "measure":
             self.backend = self._measure_precision()
         self._place()
 
     def _place(self) -> None:
-        self.model = self.model.to(self.backend.device)
+        self.eager = self.eager.to(self.backend.device)
         if self.backend.channels_last:
-            self.model = self.model.to(memory_format=torch.channels_last)
+            self.eager = self.eager.to(memory_format=torch.channels_last)
+        self.model = self.eager
+        if self.backend.graph:
+            self.model = freeze_for_inference(self.eager, self.preprocess(self._dummy_input()), self.backend)
 
     def _measure_precision(self) -> Backend:
         x = self._dummy_input()
         best: tuple[float, Backend] | None = None
         for prec in ("fp32", "bf16"):
-            be = Backend("cpu", prec, prec != "fp32", self.backend.threads)
+            be = Backend("cpu", prec, prec != "fp32", self.backend.threads, self.backend.graph)
             self.backend = be
             self._place()
             times = []
@@ -181,7 +201,7 @@ class _Runner:
 
     def _dummy_input(self) -> np.ndarray:
         h, w = self.full_size
-        c = self.model.in_ch  # type: ignore[attr-defined]
+        c = self.eager.in_ch  # type: ignore[attr-defined]
         return np.zeros((h, w, 3) if c == 3 else (h, w), np.uint8)
 
     @property
@@ -304,8 +324,8 @@ class PerceptionEngine:
     """All perception networks on one backend; ``fused=True`` uses the fused B-scan network."""
 
     def __init__(self, models_dir: str = DEFAULT_MODELS_DIR, device: str = "auto", precision: str = "auto",
-                 threads: int | None = None, fused: bool = False) -> None:
-        self.backend = select_backend(device, precision, threads)
+                 threads: int | None = None, fused: bool = False, graph: bool = False) -> None:
+        self.backend = select_backend(device, precision, threads, graph)
         self.microscope = MicroscopeDetector(models_dir, self.backend)
         self.fused: FusedBScanDetector | None = None
         self.bscan: BScanDetector | None = None

@@ -31,6 +31,9 @@ class InferenceSettings(ServiceSettings):
     precision: str = "auto"  # auto | fp32 | bf16 | fp16 | measure
     threads: int | None = Field(None, ge=1, le=256)  # torch threads per loop; default: cores / 2 loops
     fused: bool = False  # one B-scan network for keypoints and layers instead of two
+    # Frozen TorchScript graphs (bench/bench_inference.py measures both paths and their agreement). The
+    # lockstep runtime keeps the eager path, so campaigns stay reproducible across torch's graph fusions.
+    graph: bool = True
     models_dir: str | None = None
     min_confidence: float = Field(0.3, ge=0.0, le=1.0)
     camera_enabled: bool = False  # host the microscope camera here instead of on the OCT host
@@ -52,7 +55,8 @@ class InferenceService:
 
         self.bus = bus
         engine = PerceptionEngine(settings.models_dir or DEFAULT_MODELS_DIR, settings.device, settings.precision,
-                                  settings.threads or default_threads(os.cpu_count() or 1), settings.fused)
+                                  settings.threads or default_threads(os.cpu_count() or 1), settings.fused,
+                                  settings.graph)
         version = getattr(engine, "version", "") or ("fused" if settings.fused else "three-nets")
         self.node = InferenceNode(bus, engine, InferenceConfig(settings.min_confidence, str(version)))
         bus.info["backend"] = str(getattr(engine, "backend", ""))

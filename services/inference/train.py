@@ -536,6 +536,8 @@ def main_eval(argv: list[str]) -> int:
                    help="train on random crops of this size (network px); evaluation uses whole images")
     p.add_argument("--limit", type=int, default=None)
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--graph", action="store_true",
+                   help="evaluate the frozen TorchScript graph the inference service runs (batch 1)")
     p.add_argument("--update-card", action="store_true",
                    help="store the result in the card as heldout_metrics_engine (weights unchanged)")
     a = p.parse_args(argv)
@@ -548,11 +550,19 @@ def main_eval(argv: list[str]) -> int:
     model = model.to(be.device)
     if be.channels_last:
         model = model.to(memory_format=torch.channels_last)
-    m = evaluate(a.net, model, ds, be.device, be.channels_last, be.autocast_dtype)
-    print(json.dumps(_finite({"net": a.net, "val": a.val, "n": len(ds), "backend": be.precision, **m}), indent=2))
+    batch = 8
+    if a.graph:
+        from .engine import freeze_for_inference  # noqa: PLC0415
+        be.graph, batch = True, 1
+        model = freeze_for_inference(model, _to_input(ds.images[:1], be.device, be.channels_last), be)
+    m = evaluate(a.net, model, ds, be.device, be.channels_last, be.autocast_dtype, batch_size=batch)
+    path = "graph" if a.graph else "eager"
+    print(json.dumps(_finite({"net": a.net, "val": a.val, "n": len(ds), "backend": be.precision, "path": path, **m}),
+                     indent=2))
     if a.update_card:
-        card["heldout_metrics_engine"] = {"val": a.val, "n": len(ds), "backend": be.precision,
-                                          "postprocess": "current engine decoding", **m}
+        key = "heldout_metrics_graph" if a.graph else "heldout_metrics_engine"
+        card[key] = {"val": a.val, "n": len(ds), "backend": be.precision, "path": path,
+                     "postprocess": "current engine decoding", **m}
         write_card(a.models, a.net, card)
     return 0
 

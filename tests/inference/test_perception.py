@@ -203,6 +203,17 @@ def test_runner_output_is_row_major_with_channels_last(tmp_path):
     assert y.shape[0] == 3 and y.flags["C_CONTIGUOUS"]
 
 
+def test_graph_path_matches_the_eager_network(tmp_path):
+    _tiny_weights(tmp_path)
+    img = np.random.default_rng(0).integers(0, 255, (1024, 512), dtype=np.uint8)
+    eager = eng.LayerSegmenter(str(tmp_path), eng.Backend("cpu", "fp32", False))
+    graph = eng.LayerSegmenter(str(tmp_path), eng.Backend("cpu", "fp32", False, graph=True))
+    assert isinstance(graph.model, torch.jit.ScriptModule) and not isinstance(eager.model, torch.jit.ScriptModule)
+    np.testing.assert_allclose(graph.forward(img), eager.forward(img), atol=1e-3)
+    with pytest.raises(ValueError, match="1024x512"):  # the graph is only valid at the size it was traced at
+        graph.segment(np.zeros((512, 256), np.uint8))
+
+
 def test_backend_selection():
     be = eng.select_backend("cpu", "auto")
     assert be.precision == ("bf16" if eng.has_amx() else "fp32")
