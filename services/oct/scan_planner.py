@@ -52,7 +52,10 @@ class PlannerConfig:
     microscope_px_m: float = MICROSCOPE_PX_M
     center_offset: float = 0.25  # scan centre = tip + center_offset * length along the axis (tip -> ahead)
     angle_tau_s: float = 0.08  # axis-angle smoothing time constant; 0 disables smoothing
-    min_confidence: float = 0.5
+    # Steer on any detection the microscope net vouches for (its 'visible' threshold, as the workflow): at a
+    # defocused start pose its confidence sits at 0.3-0.4, and a stricter planner kept the scan off the
+    # needle there while the workflow navigated, so no B-scan could ever license a step deeper.
+    min_confidence: float = 0.3
     detection_timeout_s: float = 0.3
     min_axis_px: float = 3.0  # tip-base distances below this give no usable direction
     mode: str = "track"  # "track": follow detections; "fixed": never move after the first placement

@@ -72,7 +72,7 @@ class PlannerSettings(BaseModel):
     microscope_px_m: float = Field(MICROSCOPE_PX_M, gt=0)
     center_offset: float = Field(0.25, ge=-0.5, le=0.5)
     angle_tau_s: float = Field(0.08, ge=0, le=5)
-    min_confidence: float = Field(0.5, ge=0, le=1)
+    min_confidence: float = Field(0.3, ge=0, le=1)
     detection_timeout_s: float = Field(0.3, gt=0, le=10)
     fixed_center_px: tuple[float, float] | None = None
     fixed_angle_rad: float = 0.0

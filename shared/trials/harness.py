@@ -108,13 +108,14 @@ def choose_microscope_goal(rng: np.random.Generator, tip_px: np.ndarray, cfg: Op
 
 
 def choose_bscan_goal(rng: np.random.Generator, tip: np.ndarray, base: np.ndarray, rpe_row: np.ndarray,
-                      depth_spacing_m: float, cfg: OperatorConfig) -> np.ndarray | None:
-    """A point on the needle's axis (extended beyond the tip) a little above the RPE."""
+                      depth_spacing_m: float, cfg: OperatorConfig, raise_um: float = 0.0) -> np.ndarray | None:
+    """A point on the needle's axis (extended beyond the tip) a little above the RPE (``raise_um`` higher
+    after the workflow said a click was too close to it)."""
     u = tip - base
     if not np.all(np.isfinite(u)) or np.linalg.norm(u) < 1e-6:
         return None
     u = u / np.linalg.norm(u)
-    above_px = rng.uniform(*cfg.goal_above_rpe_um) * 1e-6 / depth_spacing_m
+    above_px = (rng.uniform(*cfg.goal_above_rpe_um) + raise_um) * 1e-6 / depth_spacing_m
     n = len(rpe_row)
     for s in np.arange(1.0, 600.0, 0.5):
         p = tip + s * u
@@ -248,6 +249,7 @@ class TrialProcedure:
         return out
 
     def _click_bscan_goal(self) -> np.ndarray:
+        raise_um = 0.0
         for _ in range(5):
             truth = self.rig.truth()
             geo = self.rig.last_bscan_geometry()
@@ -257,11 +259,13 @@ class TrialProcedure:
             if not bl.visible:
                 self.rig.advance(0.2)
                 continue
-            g = choose_bscan_goal(self.rng, bl.tip_px, bl.base_px, bl.rpe_row, geo.depth_spacing_m, self.cfg)
+            g = choose_bscan_goal(self.rng, bl.tip_px, bl.base_px, bl.rpe_row, geo.depth_spacing_m, self.cfg, raise_um)
             if g is None:
                 self.rig.advance(0.2)
                 continue
             reply = self.rig.goal("bscan", g)
+            if not reply.accepted and "too close to the RPE" in reply.message:
+                raise_um += 8.0  # as a person reading the refusal: click a little higher
             if reply.accepted:
                 self._goal_geometry = geo
                 self.rig.advance(0.05)
