@@ -21,6 +21,7 @@ import hashlib
 import json
 import os
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -151,7 +152,9 @@ def freeze_for_inference(model: torch.nn.Module, example: torch.Tensor, backend:
     dt = backend.autocast_dtype
     with torch.inference_mode(False), torch.no_grad(), \
             torch.autocast(backend.device, dtype=dt, enabled=dt is not None, cache_enabled=False):
-        traced = torch.jit.trace(model.eval(), example, check_trace=False)
+        with warnings.catch_warnings():  # shape checks become constants: exactly what is wanted here
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
+            traced = torch.jit.trace(model.eval(), example, check_trace=False)
         frozen = torch.jit.optimize_for_inference(torch.jit.freeze(traced))
     frozen.in_ch = getattr(model, "in_ch", example.shape[1])  # type: ignore[attr-defined]
     return frozen
