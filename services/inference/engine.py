@@ -182,7 +182,12 @@ class _Runner:
             self.eager = self.eager.to(memory_format=torch.channels_last)
         self.model = self.eager
         if self.backend.graph:
-            self.model = freeze_for_inference(self.eager, self.preprocess(self._dummy_input()), self.backend)
+            x = self.preprocess(self._dummy_input())
+            self.model = freeze_for_inference(self.eager, x, self.backend)
+            # TorchScript optimises on its first calls (0.8 and 0.5 s here against 0.3 s warm): pay that now,
+            # not on the first live frames, whose detections would arrive stale.
+            for _ in range(3):
+                self.forward(self._dummy_input())
 
     def _measure_precision(self) -> Backend:
         x = self._dummy_input()
