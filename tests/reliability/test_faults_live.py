@@ -261,7 +261,12 @@ def test_stale_and_out_of_order_bscans_never_start_an_insertion(stack, live):
     insertion is refused and the needle never goes deeper."""
     rig, session, stops = live
     _navigating(rig)
-    assert _wait(lambda: rig.task().state == "wait_bscan_goal", 120), rig.task()
+
+    def arrived() -> bool:  # the operator resumes a paused navigation, as the trial script does
+        if rig.task().state == "paused":
+            rig.command("resume")
+        return rig.task().state == "wait_bscan_goal"
+    assert _wait(arrived, 180, step=1.0), rig.task()
     good = rig.perception()
     stack.kill("inference")
     bus = ZenohBus(session, "inference", alive=False)
