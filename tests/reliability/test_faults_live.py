@@ -163,6 +163,15 @@ WHY = {"inference": re.compile(r"STALE_|microscope detection|no B-scan perceptio
 def test_perception_loss_stops_the_robot_and_waits_for_the_operator(stack, live, victim):
     rig, session, stops = live
     _navigating(rig)
+
+    def lowering() -> bool:  # the issue's fault: perception lost while the needle is being lowered
+        t = rig.task()
+        if t.state == "paused":
+            rig.command("resume")
+        return (t.state == "navigate" and "lowering" in t.message and rig.robot_state() is not None
+                and _speed(rig.robot_state()) > MOVING_M_S)
+    assert _wait(lowering, 120, step=0.1), rig.task()
+    stops.clear()
     t_kill = time.time()
     stack.kill(victim)
     dt = _time_to_still(rig, t_kill)
