@@ -19,10 +19,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cv2
@@ -32,6 +33,7 @@ import torch
 from .nets import build_net
 from .postprocess import clean_layers, decode_keypoints, extract_layers, layers_to_full, net_to_full
 
+log = logging.getLogger(__name__)
 DEFAULT_MODELS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
                                   "models")
 # Image normalisation used in training and inference (uint8 -> roughly zero mean, unit spread).
@@ -183,7 +185,13 @@ class _Runner:
         self.model = self.eager
         if self.backend.graph:
             x = self.preprocess(self._dummy_input())
-            self.model = freeze_for_inference(self.eager, x, self.backend)
+            try:
+                self.model = freeze_for_inference(self.eager, x, self.backend)
+            except Exception as e:  # e.g. a device/precision TorchScript cannot freeze: the eager net still runs
+                log.warning("%s: frozen graph unavailable on %s/%s (%s); running eager", self.net,
+                            self.backend.device, self.backend.precision, e)
+                self.backend = replace(self.backend, graph=False)
+                return
             # TorchScript optimises on its first calls (0.8 and 0.5 s here against 0.3 s warm): pay that now,
             # not on the first live frames, whose detections would arrive stale.
             for _ in range(3):

@@ -214,6 +214,17 @@ def test_graph_path_matches_the_eager_network(tmp_path):
         graph.segment(np.zeros((512, 256), np.uint8))
 
 
+def test_graph_that_cannot_freeze_falls_back_to_eager(tmp_path, monkeypatch):
+    _tiny_weights(tmp_path)
+
+    def refuse(*a, **k):
+        raise RuntimeError("no TorchScript here")
+    monkeypatch.setattr(eng, "freeze_for_inference", refuse)
+    seg = eng.LayerSegmenter(str(tmp_path), eng.Backend("cpu", "fp32", False, graph=True))
+    assert not seg.backend.graph and not isinstance(seg.model, torch.jit.ScriptModule)
+    assert seg.segment(np.zeros((1024, 512), np.uint8)).ilm_row.shape == (512,)
+
+
 def test_backend_selection():
     be = eng.select_backend("cpu", "auto")
     assert be.precision == ("bf16" if eng.has_amx() else "fp32")
