@@ -1,0 +1,31 @@
+"""The scripted operator's B-scan click: on the needle axis, the drawn height above the RPE, and higher
+by ``raise_um`` after the workflow refused a click as too close to the RPE."""
+from __future__ import annotations
+
+import numpy as np
+
+from shared.trials.harness import OperatorConfig, choose_bscan_goal
+
+SPACING_M = 2.6e-6
+
+
+def _goal(raise_um: float) -> np.ndarray:
+    tip, base = np.array([100.0, 300.0]), np.array([60.0, 200.0])  # needle heading down and right
+    rpe = np.full(512, 700.0)
+    g = choose_bscan_goal(np.random.default_rng(3), tip, base, rpe, SPACING_M, OperatorConfig(), raise_um)
+    assert g is not None
+    return g
+
+
+def test_click_lies_on_the_axis_within_the_drawn_height_above_the_rpe():
+    g = _goal(0.0)
+    lo, hi = OperatorConfig().goal_above_rpe_um
+    above_um = (700.0 - g[1]) * SPACING_M * 1e6
+    assert lo - 1.5 <= above_um <= hi  # 0.5 px steps along the axis
+    d = g - np.array([100.0, 300.0])
+    assert abs(d[0] * 100.0 - d[1] * 40.0) < 1e-6  # collinear with the base -> tip direction
+
+
+def test_a_refused_click_is_repeated_higher():
+    above = [(700.0 - _goal(r)[1]) * SPACING_M * 1e6 for r in (0.0, 8.0)]
+    assert above[1] - above[0] > 6.0  # same draw, 8 um higher (to the 0.5 px step along the axis)
