@@ -34,6 +34,8 @@ from .nets import build_net
 from .postprocess import clean_layers, decode_keypoints, extract_layers, layers_to_full, net_to_full
 
 log = logging.getLogger(__name__)
+
+DEFAULT_WINDOW_ROWS = 512  # B-scan row window (full-res rows; half the B-scan): see window.py
 DEFAULT_MODELS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
                                   "models")
 # Image normalisation used in training and inference (uint8 -> roughly zero mean, unit spread).
@@ -56,9 +58,10 @@ def retrain_command(net: str) -> str:
     data = ("eyesurg dataset --kind bscan --out data/bscan_train && "
             "eyesurg dataset --kind bscan --split test --n 300 --out data/bscan_test && "
             "eyesurg dataset --kind bscan --n 600 --seed 17 --mix approach --out data/bscan_approach && ")
-    minutes = {"bscan": 76, "layers": 48}.get(net, 60)
+    minutes = {"bscan": 76, "layers": 48, "fused": 45}.get(net, 60)
+    warm = " --init-from models --lr 1e-4" if net == "fused" else ""  # from the shipped bscan + layers nets
     return (data + f"eyesurg train {net} --data data/bscan_train data/bscan_approach --val data/bscan_test "
-            f"--epochs 60 --max-minutes {minutes} --crop 256 256")
+            f"--epochs 60 --max-minutes {minutes} --crop 256 256{warm}")
 
 
 def sha256_file(path: str) -> str:
@@ -166,14 +169,17 @@ class _Runner:
     """One network on one backend: preprocessing, forward pass, logits back as float32 numpy."""
 
     def __init__(self, net: str, models_dir: str = DEFAULT_MODELS_DIR, backend: Backend | None = None,
-                 model: torch.nn.Module | None = None, card: dict[str, Any] | None = None) -> None:
+                 model: torch.nn.Module | None = None, card: dict[str, Any] | None = None,
+                 window_rows: int = 0) -> None:
         if model is None:
             model, card = load_weights(net, models_dir)
         self.net = net
         self.card = card or {}
         self.scale = float(self.card.get("scale", 2.0))
         self.backend = backend or select_backend()
+        self.window_rows = int(window_rows)  # full-res height of the row window also run (0: none)
         self.eager = self.model = model.eval()
+        self._graphs: dict[tuple[int, int], torch.nn.Module] = {}  # frozen graph per network input size
         if self.backend.precision == "measure":
             self.backend = self._measure_precision()
         self._place()
@@ -183,19 +189,26 @@ class _Runner:
         if self.backend.channels_last:
             self.eager = self.eager.to(memory_format=torch.channels_last)
         self.model = self.eager
+        self._graphs = {}
         if self.backend.graph:
-            x = self.preprocess(self._dummy_input())
+            inputs = [self._dummy_input()] + ([self._dummy_input()[: self.window_rows]] if self.window_rows else [])
             try:
-                self.model = freeze_for_inference(self.eager, x, self.backend)
+                for img in inputs:
+                    small = self.resize(img, allow_rows=True)
+                    self._graphs[small.shape[:2]] = freeze_for_inference(self.eager, self.preprocess(small, True),
+                                                                         self.backend)
             except Exception as e:  # e.g. a device/precision TorchScript cannot freeze: the eager net still runs
                 log.warning("%s: frozen graph unavailable on %s/%s (%s); running eager", self.net,
                             self.backend.device, self.backend.precision, e)
                 self.backend = replace(self.backend, graph=False)
+                self._graphs = {}
                 return
+            self.model = self._graphs[next(iter(self._graphs))]
             # TorchScript optimises on its first calls (0.8 and 0.5 s here against 0.3 s warm): pay that now,
             # not on the first live frames, whose detections would arrive stale.
-            for _ in range(3):
-                self.forward(self._dummy_input())
+            for img in inputs:
+                for _ in range(3):
+                    self.forward(self.resize(img, allow_rows=True), resized=True)
 
     def _measure_precision(self) -> Backend:
         x = self._dummy_input()
@@ -224,9 +237,12 @@ class _Runner:
     def full_size(self) -> tuple[int, int]:
         return tuple(self.card.get("full_size", (480, 640) if self.net == "microscope" else (1024, 512)))  # type: ignore[return-value]
 
-    def resize(self, image: np.ndarray) -> np.ndarray:
-        """The full-resolution image checked and reduced to the network's input resolution."""
+    def resize(self, image: np.ndarray, allow_rows: bool = False) -> np.ndarray:
+        """The full-resolution image checked and reduced to the network's input resolution.  With
+        ``allow_rows`` a band of whole rows (a row window of a B-scan) is accepted too."""
         h, w = self.full_size
+        if allow_rows:
+            h = image.shape[0] if image.shape[0] in (h, self.window_rows) else h
         if image.shape[:2] != (h, w):
             raise ValueError(f"{self.net} expects images of {h}x{w}, got {image.shape[:2]}")
         if self.scale != 1:
@@ -249,8 +265,9 @@ class _Runner:
     def forward(self, image: np.ndarray, resized: bool = False) -> np.ndarray:
         x = self.preprocess(image, resized)
         dt = self.backend.autocast_dtype
+        model = self._graphs.get(tuple(x.shape[-2:]), self.eager) if self._graphs else self.model
         with torch.autocast(self.backend.device, dtype=dt, enabled=dt is not None):
-            y = self.model(x)
+            y = model(x)
         # Row-major before numpy: a channels_last output viewed as (C, H, W) is strided, and the numpy
         # post-processing ran 3-15x slower on it (measured: layers 10.8 -> 3.3 ms, B-scan keypoints 5.6 -> 0.4).
         return y[0].float().contiguous().cpu().numpy()
@@ -284,16 +301,19 @@ class LayerResult:
         self.valid = self.ilm_valid & self.rpe_valid
 
 
-def _keypoints_from_logits(logits: np.ndarray, scale: float) -> KeypointResult:
+def _keypoints_from_logits(logits: np.ndarray, scale: float, row0: int = 0) -> KeypointResult:
+    """``row0``: the full-resolution row the logits' first row starts at (a row window)."""
     kp = decode_keypoints(logits[:2])
     xy = net_to_full(kp.xy, scale)
+    xy[:, 1] += row0
     return KeypointResult(tip_px=(float(xy[0, 0]), float(xy[0, 1])), base_px=(float(xy[1, 0]), float(xy[1, 1])),
                           tip_confidence=float(kp.confidence[0]), base_confidence=float(kp.confidence[1]))
 
 
-def _layers_from_logits(logits: np.ndarray, scale: float, full_width: int, small: np.ndarray) -> LayerResult:
+def _layers_from_logits(logits: np.ndarray, scale: float, full_width: int, small: np.ndarray,
+                        row0: int = 0) -> LayerResult:
     rows = layers_to_full(clean_layers(extract_layers(logits), small), scale, full_width)
-    return LayerResult(ilm_row=rows.ilm_row, rpe_row=rows.rpe_row, ilm_valid=rows.ilm_valid,
+    return LayerResult(ilm_row=rows.ilm_row + row0, rpe_row=rows.rpe_row + row0, ilm_valid=rows.ilm_valid,
                        rpe_valid=rows.rpe_valid)
 
 
@@ -306,58 +326,77 @@ class MicroscopeDetector(_Runner):
         return _keypoints_from_logits(self.forward(image), self.scale)
 
 
+def _band(bscan: np.ndarray, rows: tuple[int, int] | None) -> tuple[np.ndarray, int]:
+    """The rows ``[r0, r1)`` of a B-scan (the whole B-scan for ``None``) and ``r0``."""
+    if rows is None:
+        return bscan, 0
+    return bscan[rows[0]:rows[1]], int(rows[0])
+
+
 class BScanDetector(_Runner):
     def __init__(self, models_dir: str = DEFAULT_MODELS_DIR, backend: Backend | None = None, **kw: Any) -> None:
         super().__init__("bscan", models_dir, backend, **kw)
 
-    def detect(self, bscan: np.ndarray) -> KeypointResult:
-        """(1024, 512) uint8 B-scan -> tip and base (col, row) in full-resolution pixels."""
-        return _keypoints_from_logits(self.forward(bscan), self.scale)
+    def detect(self, bscan: np.ndarray, rows: tuple[int, int] | None = None) -> KeypointResult:
+        """(1024, 512) uint8 B-scan -> tip and base (col, row) in full-resolution pixels; ``rows``: look only
+        in that row window (``window_rows`` high), results still in the whole B-scan's rows."""
+        band, r0 = _band(bscan, rows)
+        return _keypoints_from_logits(self.forward(self.resize(band, allow_rows=True), resized=True), self.scale, r0)
 
 
 class LayerSegmenter(_Runner):
     def __init__(self, models_dir: str = DEFAULT_MODELS_DIR, backend: Backend | None = None, **kw: Any) -> None:
         super().__init__("layers", models_dir, backend, **kw)
 
-    def segment(self, bscan: np.ndarray) -> LayerResult:
-        """(1024, 512) uint8 B-scan -> ILM and RPE row per A-line in full-resolution pixels."""
-        small = self.resize(bscan)
-        return _layers_from_logits(self.forward(small, resized=True), self.scale, self.full_size[1], small)
+    def segment(self, bscan: np.ndarray, rows: tuple[int, int] | None = None) -> LayerResult:
+        """(1024, 512) uint8 B-scan -> ILM and RPE row per A-line in full-resolution pixels (``rows``: as
+        ``BScanDetector.detect``)."""
+        band, r0 = _band(bscan, rows)
+        small = self.resize(band, allow_rows=True)
+        return _layers_from_logits(self.forward(small, resized=True), self.scale, self.full_size[1], small, r0)
 
 
 class FusedBScanDetector(_Runner):
     def __init__(self, models_dir: str = DEFAULT_MODELS_DIR, backend: Backend | None = None, **kw: Any) -> None:
         super().__init__("fused", models_dir, backend, **kw)
 
-    def process(self, bscan: np.ndarray) -> tuple[KeypointResult, LayerResult]:
-        small = self.resize(bscan)
+    def process(self, bscan: np.ndarray, rows: tuple[int, int] | None = None) -> tuple[KeypointResult, LayerResult]:
+        band, r0 = _band(bscan, rows)
+        small = self.resize(band, allow_rows=True)
         y = self.forward(small, resized=True)
-        return (_keypoints_from_logits(y[:2], self.scale),
-                _layers_from_logits(y[2:], self.scale, self.full_size[1], small))
+        return (_keypoints_from_logits(y[:2], self.scale, r0),
+                _layers_from_logits(y[2:], self.scale, self.full_size[1], small, r0))
 
 
 class PerceptionEngine:
     """All perception networks on one backend; ``fused=True`` uses the fused B-scan network."""
 
     def __init__(self, models_dir: str = DEFAULT_MODELS_DIR, device: str = "auto", precision: str = "auto",
-                 threads: int | None = None, fused: bool = False, graph: bool = False) -> None:
+                 threads: int | None = None, fused: bool = False, graph: bool = False,
+                 bscan_window_rows: int = DEFAULT_WINDOW_ROWS) -> None:
         self.backend = select_backend(device, precision, threads, graph)
+        self.bscan_window_rows = int(bscan_window_rows)  # see services/inference/window.py (0: whole B-scans)
         self.microscope = MicroscopeDetector(models_dir, self.backend)
         self.fused: FusedBScanDetector | None = None
         self.bscan: BScanDetector | None = None
         self.layers: LayerSegmenter | None = None
+        kw = {"window_rows": self.bscan_window_rows}
         if fused:
-            self.fused = FusedBScanDetector(models_dir, self.backend)
+            self.fused = FusedBScanDetector(models_dir, self.backend, **kw)
         else:
-            self.bscan = BScanDetector(models_dir, self.backend)
-            self.layers = LayerSegmenter(models_dir, self.backend)
+            self.bscan = BScanDetector(models_dir, self.backend, **kw)
+            self.layers = LayerSegmenter(models_dir, self.backend, **kw)
 
     def detect_microscope(self, image: np.ndarray) -> KeypointResult:
         return self.microscope.detect(image)
 
-    def process_bscan(self, bscan: np.ndarray) -> tuple[KeypointResult, LayerResult]:
-        """Needle keypoints and retinal layers of one B-scan."""
+    def process_bscan(self, bscan: np.ndarray, rows: tuple[int, int] | None = None
+                      ) -> tuple[KeypointResult, LayerResult]:
+        """Needle keypoints and retinal layers of one B-scan, looking only in the row window ``rows``
+        (``bscan_window_rows`` high) when given; results are in the whole B-scan's rows either way."""
+        if rows is not None and rows[1] - rows[0] != self.bscan_window_rows:
+            raise ValueError(f"row window {rows} is not {self.bscan_window_rows} rows high")
         if self.fused is not None:
-            return self.fused.process(bscan)
+            return self.fused.process(bscan, rows)
         assert self.bscan is not None and self.layers is not None
-        return self.bscan.detect(bscan), self.layers.segment(bscan)
+        return self.bscan.detect(bscan, rows), self.layers.segment(bscan, rows)

@@ -16,11 +16,13 @@ from shared import messages as m
 from shared import topics as tp
 from shared.bus import BaseBus, RateMeter
 
+from .window import RowWindow, WindowConfig
+
 
 class Engine(Protocol):
     def detect_microscope(self, image: np.ndarray) -> Any: ...
 
-    def process_bscan(self, bscan: np.ndarray) -> tuple[Any, Any]: ...
+    def process_bscan(self, bscan: np.ndarray, rows: tuple[int, int] | None = None) -> tuple[Any, Any]: ...
 
 
 @dataclass
@@ -42,6 +44,8 @@ class InferenceNode:
         self.bscans = bus.subscribe(tp.BSCAN)
         self.tool_pub = bus.publisher(tp.TOOL_DETECTION)
         self.bscan_pub = bus.publisher(tp.BSCAN_PERCEPTION)
+        # The engine's B-scan row window (window.py); engines without one look at whole B-scans.
+        self.window = RowWindow(WindowConfig(height=int(getattr(engine, "bscan_window_rows", 0) or 0)))
         self.rates = {"microscope": RateMeter(), "bscan": RateMeter()}
         self._seq = {"microscope": 0, "bscan": 0}
 
@@ -72,7 +76,13 @@ class InferenceNode:
         clock = self.bus.clock
         header = bscan.header.derived("inference", bscan.header.seq)
         header.stamp("inference:bscan:start", clock.now())
-        kp, layers = self.engine.process_bscan(bscan.image)
+        g = bscan.geometry
+        window = self.window.choose(bscan.image.shape[0], tracking=bool(getattr(g, "tracking", True)),
+                                    stale=bool(getattr(g, "stale", False)))
+        if window is None:
+            kp, layers = self.engine.process_bscan(bscan.image)
+        else:
+            kp, layers = self.engine.process_bscan(bscan.image, window)
         header.stamp("inference:bscan:done", clock.now())
         rows, cols = bscan.image.shape
         conf = float(getattr(kp, "tip_confidence", kp.confidence))
@@ -80,6 +90,7 @@ class InferenceNode:
         valid = np.asarray(layers.valid, bool) & np.isfinite(layers.ilm_row) & np.isfinite(layers.rpe_row)
         # Physically impossible layers (RPE above ILM, outside the image) are never reported valid.
         valid &= (layers.rpe_row > layers.ilm_row) & (layers.ilm_row >= 0) & (layers.rpe_row < rows)
+        self.window.update(kp.tip_px, kp.base_px, conf, layers.ilm_row, layers.rpe_row, valid)
         self.bscan_pub.put(m.BScanPerception(
             header=header, tip_px=np.array(kp.tip_px), base_px=np.array(kp.base_px),
             tool_confidence=conf, tool_visible=bool(visible),
@@ -90,4 +101,8 @@ class InferenceNode:
         return True
 
     def rate_info(self) -> dict[str, str]:
-        return {f"rate.{k}_hz": f"{r.hz():.1f}" for k, r in self.rates.items()}
+        info = {f"rate.{k}_hz": f"{r.hz():.1f}" for k, r in self.rates.items()}
+        seen = self.window.n_window + self.window.n_full
+        if self.window.enabled and seen:
+            info["bscan.windowed_fraction"] = f"{self.window.n_window / seen:.2f}"
+        return info

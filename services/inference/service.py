@@ -34,6 +34,8 @@ class InferenceSettings(ServiceSettings):
     # Frozen TorchScript graphs (bench/bench_inference.py measures both paths and their agreement). The
     # lockstep runtime keeps the eager path, so campaigns stay reproducible across torch's graph fusions.
     graph: bool = True
+    # Row window of the B-scan nets (full-res rows, a multiple of 64; 0: whole B-scans): services/inference/window.py
+    bscan_window_rows: int = Field(512, ge=0, le=1024, multiple_of=64)
     models_dir: str | None = None
     min_confidence: float = Field(0.3, ge=0.0, le=1.0)
     camera_enabled: bool = False  # host the microscope camera here instead of on the OCT host
@@ -56,7 +58,7 @@ class InferenceService:
         self.bus = bus
         engine = PerceptionEngine(settings.models_dir or DEFAULT_MODELS_DIR, settings.device, settings.precision,
                                   settings.threads or default_threads(os.cpu_count() or 1), settings.fused,
-                                  settings.graph)
+                                  settings.graph, settings.bscan_window_rows)
         version = getattr(engine, "version", "") or ("fused" if settings.fused else "three-nets")
         self.node = InferenceNode(bus, engine, InferenceConfig(settings.min_confidence, str(version)))
         bus.info["backend"] = str(getattr(engine, "backend", ""))

@@ -386,8 +386,29 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                    help="layer labels on A-lines under the needle's shadow: 'absent' teaches the net to "
                         "report no layer where nothing can be seen (the controller then uses the lit "
                         "A-lines around it); 'learn' keeps the twin's true rows there")
+    p.add_argument("--init-from", default=None, metavar="MODELS_DIR",
+                   help="fused only: start from the shipped B-scan keypoint net (encoder, keypoint decoders) and "
+                        "layer net (layer decoder) in this folder instead of from random weights")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
+
+
+def warm_start_fused(model: torch.nn.Module, models_dir: str) -> dict[str, int]:
+    """Copy the shipped ``bscan`` net's encoder and keypoint decoders and the ``layers`` net's decoder into a
+    ``FusedBScanNet``; the layer decoder then only has to learn to read the keypoint encoder's features.
+    Returns how many tensors came from each net."""
+    from .engine import load_weights  # noqa: PLC0415  (engine imports train-free modules only)
+    kp, _ = load_weights("bscan", models_dir)
+    layers, _ = load_weights("layers", models_dir)
+    state = {}
+    for k, v in kp.state_dict().items():
+        state[k.replace("decoders.", "kp_decoders.", 1) if k.startswith("decoders.") else k] = v
+    n_kp = len(state)
+    for k, v in layers.state_dict().items():
+        if k.startswith("decoder."):
+            state["layer_decoder." + k[len("decoder."):]] = v
+    model.load_state_dict(state, strict=True)
+    return {"bscan": n_kp, "layers": len(state) - n_kp}
 
 
 def main_train(argv: list[str]) -> int:
@@ -418,7 +439,12 @@ def main_train(argv: list[str]) -> int:
     print(f"loaded {len(train)} training / {len(val)} held-out {kind} images at 1/{a.scale:g} resolution "
           f"in {time.perf_counter() - t_load:.0f} s; device {device}, precision {amp or 'fp32'}", flush=True)
 
-    model = build_net(a.net).to(device)
+    model = build_net(a.net)
+    if a.init_from:
+        if a.net != "fused":
+            raise SystemExit("--init-from applies to the fused net only")
+        print(f"warm start from {a.init_from}: {warm_start_fused(model, a.init_from)} tensors", flush=True)
+    model = model.to(device)
     if channels_last:
         model = model.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=a.lr)
@@ -513,6 +539,7 @@ def main_train(argv: list[str]) -> int:
         "epochs_run": len(history), "steps": steps, "best_epoch": best["epoch"], "batch_size": a.batch_size,
         "lr": a.lr, "lr_schedule": a.schedule, "max_minutes": a.max_minutes, "seed": a.seed,
         "layers_in_shadow": a.layers_in_shadow if a.net in ("layers", "fused") else None,
+        "init_from": a.init_from,
         "sigma_net_px": a.sigma, "spacing_weight": a.spacing_weight, "train_crop_net_px": a.crop,
         "train_precision": str(amp or "fp32"), "train_seconds": round(total, 1),
         "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, {device}",

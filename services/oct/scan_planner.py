@@ -22,10 +22,15 @@ makes that usable on a live stream:
   off).  A plane that far off the tapered tip shows a needle ending short of the tip, which a
   B-scan net rightly calls "no tip".  ``observe`` takes each B-scan's verdict back: misses
   (``plane_misses_to_step`` in a row, since a net also misses a well-placed needle now and then) step
-  the line sideways (perpendicular to the axis) to the next of ``0, +s, -s, +2s, -2s``, and a hit
-  keeps the offset.  The offsets are absolute (around the detected tip, not around the last hit), so
-  a moving needle and false hits cannot walk the plane away, and a new track starts at 0.  Only
-  B-scans acquired after the last step count, so the search waits for the evidence of its own move.
+  the line sideways (perpendicular to the axis), and a hit keeps the offset and locks the search on
+  it.  The offsets lie on a grid beside the detected tip (``0, +-s, +-2s``, never further), visited
+  nearest the locked offset first (from ``0``: ``+s, -s, +2s, -2s``; from ``+s``: ``0, +2s, -s, -2s``),
+  so a tip that drifts off the plane (the parallax shrinks as the needle is lowered) is found again at
+  the neighbouring offset within one or two steps.  The grid bounds the offset, so a moving needle and
+  false hits cannot walk the plane away; the lock is dropped once the detected tip has moved
+  ``plane_lock_move_px`` from where the plane last hit (the error it absorbed belonged to that place), and a
+  new track starts at 0.  Only B-scans acquired after the last step count, so the search waits for the
+  evidence of its own move.
 
 ``ScanPlan`` carries both the image-frame line (x0_px, dx_px) and the voltages; ``geometry_for``
 turns the voltages a scanner actually applied back into a ``ScanGeometry`` for publishing.
@@ -72,6 +77,7 @@ class PlannerConfig:
     plane_max_offset_m: float = 48e-6  # the offset never leaves +- this
     plane_min_confidence: float = 0.3  # a B-scan tip at least this confident counts as a hit
     plane_misses_to_step: int = 2  # consecutive misses at one offset before stepping (nets miss now and then)
+    plane_lock_move_px: float = 10.0  # the lock is dropped once the detected tip moves this far from its last hit
 
     @property
     def scan_length_px(self) -> float:
@@ -174,7 +180,9 @@ class ScanPlanner:
         self.n_updates = 0
         self.n_rejected = 0
         self._offset_m = 0.0  # plane-search offset in use
-        self._search_i = 0
+        self._locked_m = 0.0  # the offset that last showed the tip: the search visits its neighbours first
+        self._lock_tip: np.ndarray | None = None  # the detected tip when the lock was set
+        self._search_i = 0  # index into _candidates() of the offset in use
         self._changed_at = -math.inf  # B-scans started before this used an older offset
         self._misses = 0  # consecutive misses at the current offset
         self.n_plane_steps = 0
@@ -246,6 +254,11 @@ class ScanPlanner:
         if fresh_start:
             self._history.clear()
             self._offset_m, self._search_i, self._misses = 0.0, 0, 0  # a new track: the old offset means nothing
+            self._locked_m, self._lock_tip = 0.0, None
+        elif self._lock_tip is not None and float(np.linalg.norm(tip - self._lock_tip)) > self.config.plane_lock_move_px:
+            self._locked_m, self._lock_tip = 0.0, None  # search around the detected tip again
+            cands = self._candidates()
+            self._search_i = cands.index(self._offset_m) if self._offset_m in cands else 0
         t_cap = det.capture_time if math.isfinite(det.capture_time) else det.time
         self._history.append((t_cap, tip))
         self._last_good = det
@@ -271,20 +284,30 @@ class ScanPlanner:
         if self._good is None or not self._good.tracking:
             return  # no fresh microscope detection: a miss says nothing about the plane
         if tip_found and confidence >= c.plane_min_confidence:
-            self._misses = 0  # keep the offset that shows the tip
+            self._misses = 0  # keep the offset that shows the tip, and search around it next time
+            self._locked_m, self._search_i = self._offset_m, 0
+            self._lock_tip = np.asarray(self._last_good.tip_px, float) if self._last_good is not None else None
             return
         self._misses += 1
         if self._misses < c.plane_misses_to_step:
             return
         self._misses = 0
-        self._search_i = (self._search_i + 1) % (2 * c.plane_search_steps + 1)
-        k = (self._search_i + 1) // 2 * (1 if self._search_i % 2 else -1)  # 0, +1, -1, +2, -2, 0, ...
-        self._offset_m = float(np.clip(k * c.plane_step_m, -c.plane_max_offset_m, c.plane_max_offset_m))
+        cands = self._candidates()
+        self._search_i = (self._search_i + 1) % len(cands)
+        self._offset_m = cands[self._search_i]
         self._changed_at = now
         self.n_plane_steps += 1
         if self._last_good is not None and self._axis is not None:
             self._good = self._make(np.asarray(self._last_good.tip_px, float), self._axis, tracking=True, stale=False,
                                     det=self._last_good, centre_is_tip=True, reason="tracking (plane search)")
+
+    def _candidates(self) -> list[float]:
+        """The offsets the search visits, nearest the locked one first (ties: nearer the detected tip)."""
+        c = self.config
+        grid = [float(np.clip(k * c.plane_step_m, -c.plane_max_offset_m, c.plane_max_offset_m))
+                for k in range(-c.plane_search_steps, c.plane_search_steps + 1)]
+        grid = list(dict.fromkeys(grid))  # the cap may merge grid points
+        return sorted(grid, key=lambda o: (round(abs(o - self._locked_m), 12), abs(o), -o))
 
     @property
     def plane_offset_m(self) -> float:

@@ -85,6 +85,7 @@ class PlannerSettings(BaseModel):
     plane_max_offset_m: float = Field(48e-6, ge=0, le=5e-4)
     plane_min_confidence: float = Field(0.3, ge=0, le=1)
     plane_misses_to_step: int = Field(2, ge=1, le=20)
+    plane_lock_move_px: float = Field(10.0, gt=0, le=640)
 
     def config(self, image_size: tuple[int, int] = (640, 480)) -> PlannerConfig:
         return PlannerConfig(
@@ -95,7 +96,7 @@ class PlannerSettings(BaseModel):
             predict=self.predict, predict_window_s=self.predict_window_s, max_predict_s=self.max_predict_s,
             plane_search=self.plane_search, plane_step_m=self.plane_step_m, plane_search_steps=self.plane_search_steps,
             plane_max_offset_m=self.plane_max_offset_m, plane_min_confidence=self.plane_min_confidence,
-            plane_misses_to_step=self.plane_misses_to_step,
+            plane_misses_to_step=self.plane_misses_to_step, plane_lock_move_px=self.plane_lock_move_px,
         )
 
 

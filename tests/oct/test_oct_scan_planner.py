@@ -191,11 +191,48 @@ def test_plane_search_steps_sideways_on_misses_and_keeps_the_offset_that_hits():
     t += 0.01
     planner.observe(scan_start=t, tip_found=True, confidence=0.9, tracking=True, now=t)  # hit: keep +s
     assert planner.plane_offset_m == pytest.approx(cfg.plane_step_m)
-    t += 0.01
-    planner.observe(scan_start=t, tip_found=False, confidence=0.0, tracking=True, now=t)
-    assert planner.plane_offset_m == pytest.approx(-cfg.plane_step_m)  # absolute offsets: never beyond +-2s
+    seen = []
+    for _ in range(5):  # lost again: the neighbours of +s first (the one nearer the detected tip first)
+        t += 0.01
+        planner.observe(scan_start=t, tip_found=False, confidence=0.0, tracking=True, now=t)
+        seen.append(round(planner.plane_offset_m / cfg.plane_step_m, 6))
+    assert seen == [0.0, 2.0, -1.0, -2.0, 1.0]  # the grid bounds it: never beyond +-2s
     t += 0.01
     planner.observe(scan_start=t, tip_found=True, confidence=0.1, tracking=True, now=t)  # unconfident: a miss
+    assert planner.plane_offset_m == pytest.approx(0.0)
+
+
+def test_plane_search_follows_a_tip_drifting_off_the_plane():
+    """As the needle is lowered the parallax shrinks: the needle drifts from +2s towards 0 beside the line
+    through its detected tip.  Searching around the last hit finds it at the neighbouring offset after
+    ``plane_misses_to_step`` misses each time (a search around the detected tip would sweep through the
+    far side first)."""
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=2)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])
+    t, misses = 0.0, 0
+    for k in range(300):
+        t += 0.01
+        true_off = 2 * cfg.plane_step_m * (1.0 - k / 300)  # 24 um -> 0 um
+        planner.update(_det(tip, base, t))
+        found = abs(_perp_offset_m(planner, planner.plan(t), tip) - true_off) <= 6e-6
+        misses += not found
+        planner.observe(scan_start=t, tip_found=found, confidence=0.9 if found else 0.0, tracking=True, now=t + 0.001)
+    assert misses <= 2 * 3 + 2 * 2 + 2  # a sweep of 0, +s, -s to find it at +2s, then two misses at each of +s and 0
+    assert planner.plane_offset_m == pytest.approx(0.0)
+
+
+def test_plane_search_lock_is_dropped_when_the_tip_moves_away():
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=1)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])
+    planner.update(_det(tip, base, 0.0))
+    planner.observe(scan_start=0.01, tip_found=False, confidence=0.0, tracking=True, now=0.01)  # -> +s
+    planner.observe(scan_start=0.02, tip_found=False, confidence=0.0, tracking=True, now=0.02)  # -> -s
+    planner.observe(scan_start=0.03, tip_found=True, confidence=0.9, tracking=True, now=0.03)  # lock -s
+    planner.update(_det(tip + [cfg.plane_lock_move_px + 1.0, 0.0], base + [cfg.plane_lock_move_px + 1.0, 0.0], 0.04))
+    planner.observe(scan_start=0.05, tip_found=False, confidence=0.0, tracking=True, now=0.05)
+    # Around the detected tip again: from -s the order of the 0-centred sweep goes on (+2s), not back to 0.
     assert planner.plane_offset_m == pytest.approx(2 * cfg.plane_step_m)
 
 
