@@ -3,7 +3,8 @@
 For each network (microscope, bscan, layers, fused) it times the whole engine call (resize, forward pass,
 decoding to full-resolution pixels) on the automatically chosen backend, eager (the lockstep runtime's path)
 and frozen into a TorchScript graph (the inference service's path, with the largest logit difference between
-the two), and the bare forward pass in fp32 and in bf16 + channels_last, all in the same run, so the ratios
+the two), the B-scan nets also inside the 512-row window the service uses near the retina (``bscan_path``
+sums one B-scan's cost: three nets' pair against the fused net, whole and windowed), and the bare forward pass in fp32 and in bf16 + channels_last, all in the same run, so the ratios
 are measured on this machine now.  Trained
 weights from models/ are used when present (speed does not depend on them; ``weights`` says which).
 
@@ -53,12 +54,17 @@ def _runner(net: str, backend: eng.Backend) -> tuple[eng._Runner, str]:
         return CLASSES[net](eng.DEFAULT_MODELS_DIR, backend, model=build_net(net), card=card), "random-init"
 
 
-def _call(r: eng._Runner, img: np.ndarray):
-    if isinstance(r, (eng.MicroscopeDetector, eng.BScanDetector)):
+def _call(r: eng._Runner, img: np.ndarray, rows: tuple[int, int] | None = None):
+    if isinstance(r, eng.MicroscopeDetector):
         return lambda: r.detect(img)
+    if isinstance(r, eng.BScanDetector):
+        return lambda: r.detect(img, rows)
     if isinstance(r, eng.LayerSegmenter):
-        return lambda: r.segment(img)
-    return lambda: r.process(img)  # type: ignore[attr-defined]
+        return lambda: r.segment(img, rows)
+    return lambda: r.process(img, rows)  # type: ignore[attr-defined]
+
+
+WINDOW = (256, 256 + eng.DEFAULT_WINDOW_ROWS)  # the B-scan row window (services/inference/window.py)
 
 
 def main() -> int:
@@ -81,8 +87,13 @@ def main() -> int:
         res: dict = {"weights": weights, "input_px": list(r.preprocess(img).shape[-2:]),
                      "full_px": list(FULL[net][:2]), "engine": _time(_call(r, img), a.iters)}
         # The inference service's path: the same network frozen into a TorchScript graph.
-        g = CLASSES[net](eng.DEFAULT_MODELS_DIR, dataclasses.replace(auto, graph=True), model=r.eager, card=r.card)
+        windowed = net != "microscope"
+        g = CLASSES[net](eng.DEFAULT_MODELS_DIR, dataclasses.replace(auto, graph=True), model=r.eager, card=r.card,
+                         window_rows=eng.DEFAULT_WINDOW_ROWS if windowed else 0)
         res["engine_graph"] = _time(_call(g, img), a.iters)
+        if windowed:  # the service's path inside a row window (half the B-scan)
+            res["engine_graph_window"] = _time(_call(g, img, WINDOW), a.iters)
+            res["window_speedup"] = round(res["engine_graph"]["median_ms"] / res["engine_graph_window"]["median_ms"], 2)
         res["graph_speedup"] = round(res["engine"]["median_ms"] / res["engine_graph"]["median_ms"], 2)
         ye, yg = r.forward(img), g.forward(img)
         res["graph_max_logit_diff"] = round(float(np.abs(ye - yg).max()), 4)
@@ -109,6 +120,15 @@ def main() -> int:
             res["fp32_over_bf16"] = round(res["forward_fp32"]["median_ms"] / res["forward_bf16"]["median_ms"], 2)
         res["meets_20hz"] = max(res["engine"]["hz"], res["engine_graph"]["hz"]) >= 20.0
         out["nets"][net] = res
+    nets = out["nets"]
+    path: dict = {}  # one B-scan through the service's B-scan loop (graph path), whole and windowed
+    for key in ("engine_graph", "engine_graph_window"):
+        if "bscan" in nets and "layers" in nets:
+            path[f"three_nets_{key}_ms"] = round(nets["bscan"][key]["median_ms"] + nets["layers"][key]["median_ms"], 2)
+        if "fused" in nets:
+            path[f"fused_{key}_ms"] = nets["fused"][key]["median_ms"]
+    if path:
+        out["bscan_path"] = path
     emit("inference", out)
     return 0
 

@@ -288,7 +288,8 @@ class GatewayCore:
             return check_microscope_goal(px, w, h), None
         if view == "bscan":
             p = self.perception_for(bscan_seq)
-            return check_bscan_goal(px, p, w, h, self.settings.goal_axis_tolerance_m), p
+            return check_bscan_goal(px, p, w, h, self.settings.goal_axis_tolerance_m,
+                                    self.settings.goal_min_above_rpe_m), p
         return GoalVerdict(False, "bad_view", f"view must be one of {', '.join(m.GOAL_VIEWS)}"), None
 
     def submit_goal(self, view: str, px: list[float], bscan_seq: int | None = None) -> GoalResult:

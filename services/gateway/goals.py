@@ -1,7 +1,8 @@
 """What the gateway can check about an operator's goal click before asking the robot (no I/O).
 
 Microscope goal: inside the image.  Subretinal goal in the B-scan: inside the image, below the ILM
-and above the RPE at its column (from the B-scan perception the operator was looking at), and on
+and at least ``min_above_rpe_m`` above the RPE at its column (the robot's depth guard keeps a margin
+above the RPE, so a goal closer than the workflow's floor would only stop short) (from the B-scan perception the operator was looking at), and on
 the needle axis ahead of the tip: the needle is inserted along its own axis, so a goal off that
 line cannot be reached.  The robot's workflow still has the final word (e.g. whether it is
 waiting for that goal at all).
@@ -20,7 +21,8 @@ from shared import messages as m
 @dataclass(frozen=True)
 class GoalVerdict:
     ok: bool
-    code: str  # "ok" or why not: outside_image, no_perception, no_layers, above_ilm, below_rpe, no_tool, off_axis
+    code: str  # "ok" or why not: outside_image, no_perception, no_layers, above_ilm, below_rpe, near_rpe, no_tool,
+    # off_axis
     message: str
 
 
@@ -82,7 +84,7 @@ def axis_offset_m(perception: m.BScanPerception, px: Sequence[float]) -> tuple[f
 
 
 def check_bscan_goal(px: Sequence[float], perception: m.BScanPerception | None, width: int, height: int,
-                     axis_tolerance_m: float) -> GoalVerdict:
+                     axis_tolerance_m: float, min_above_rpe_m: float = 0.0) -> GoalVerdict:
     inside = check_inside(px, width, height, "B-scan")
     if not inside.ok:
         return inside
@@ -99,6 +101,11 @@ def check_bscan_goal(px: Sequence[float], perception: m.BScanPerception | None, 
     if row >= rpe:
         return GoalVerdict(False, "below_rpe",
                            f"goal is below the RPE (row {row:.0f} vs RPE at {rpe:.0f}): it must be above the RPE")
+    above_rpe = (rpe - row) * perception.geometry.depth_spacing_m
+    if above_rpe < min_above_rpe_m:
+        return GoalVerdict(False, "near_rpe",
+                           f"goal is {above_rpe * 1e6:.0f} µm above the RPE: too close to the RPE (the depth guard "
+                           f"needs at least {min_above_rpe_m * 1e6:.0f} µm)")
     off = axis_offset_m(perception, px)
     if off is None:
         return GoalVerdict(False, "no_tool", "the needle is not detected in this B-scan: cannot check its axis")

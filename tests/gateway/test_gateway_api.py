@@ -121,6 +121,7 @@ def test_bscan_goal_on_axis_between_layers_accepted(client, rig):
         ({"view": "bscan", "px": [600.0, 400.0]}, "outside_image"),
         ({"view": "bscan", "px": [240.0, 290.0]}, "above_ilm"),   # on the axis, but above the ILM (row 300)
         ({"view": "bscan", "px": [350.0, 510.0]}, "below_rpe"),
+        ({"view": "bscan", "px": [445.0, 495.0]}, "near_rpe"),  # on the axis, 13 µm above the RPE (floor 18)
         ({"view": "bscan", "px": [400.0, 350.0]}, "off_axis"),
     ],
 )

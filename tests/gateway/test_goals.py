@@ -38,6 +38,11 @@ def test_bscan_goal_rules():
     assert check_bscan_goal([240.0, 290.0], p, 512, 1024, 40e-6).code == "above_ilm"
     assert check_bscan_goal([240.0, 300.0], p, 512, 1024, 40e-6).code == "above_ilm"  # on the ILM is not under it
     assert check_bscan_goal([350.0, 500.0], p, 512, 1024, 40e-6).code == "below_rpe"
+    # On the axis 5 px (13 µm) above the RPE: fine without a floor, refused with the robot's 18 µm floor.
+    assert check_bscan_goal([445.0, 495.0], p, 512, 1024, 40e-6).ok
+    v = check_bscan_goal([445.0, 495.0], p, 512, 1024, 40e-6, min_above_rpe_m=18e-6)
+    assert v.code == "near_rpe" and "13 µm above the RPE" in v.message
+    assert check_bscan_goal([440.0, 490.0], p, 512, 1024, 40e-6, min_above_rpe_m=18e-6).ok  # 26 µm
     assert check_bscan_goal([400.0, 350.0], p, 512, 1024, 40e-6).code == "off_axis"
     # 10 px (26 µm) off the axis passes with a 40 µm tolerance and fails with 20 µm.
     off = [260.0 + 5 * 2 ** 0.5, 310.0 - 5 * 2 ** 0.5]
