@@ -131,3 +131,18 @@ def test_inference_node_follows_with_a_window_and_looks_whole_at_held_scans():
     assert engine.windows[0] is None and engine.windows[3] is None
     assert engine.windows[1] == engine.windows[2] == engine.windows[4] is not None
     assert node.rate_info()["bscan.windowed_fraction"] == "0.60"
+
+
+def test_eval_window_compares_window_and_whole_on_labelled_bscans(tmp_path, capsys):
+    """On twin B-scans (held-out eyes) with the shipped weights, the windowed look is as accurate as the whole."""
+    from services.inference.eval_window import main
+    from shared.twin.dataset import main_dataset as dataset_main
+
+    assert dataset_main(["--kind", "bscan", "--split", "test", "--n", "8", "--out", str(tmp_path), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["--val", str(tmp_path), "--threads", "2"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["n"] == 8 and out["rows"] == 512
+    assert out["n_windowed"] >= 2, out  # the twin's default pose mix is mostly near the retina
+    for k in ("ilm_mae_px", "rpe_mae_px"):
+        assert out["window"][k] < 1.0 and abs(out["window"][k] - out["whole"][k]) < 0.3, out
