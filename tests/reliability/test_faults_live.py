@@ -6,7 +6,7 @@ does, how fast, and that it says why.  Bounds (also in README "Reliability"):
 * perception lost -> robot stopped within ``STOP_BOUND_S`` of the kill: inference killed (no
   microscope detections): the 0.5 s staleness limit plus one control period plus deceleration; OCT
   killed (detections go on): the workflow pauses once no B-scan arrived for 1.5 s
-  (``bscan_far_stale_s``; far from the retina an older B-scan still bounds the depth), plus the same;
+  (``bscan_stream_lost_s``; far from the retina an older B-scan still bounds the depth), plus the same;
 * a restarted robot service comes back holding, never resuming a motion by itself;
 * a restarted router: the services reconnect by themselves and data flows again;
 * the gateway killed mid-navigation: the robot finishes the phase the operator started (it needs no

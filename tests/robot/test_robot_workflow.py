@@ -401,12 +401,12 @@ def test_lowering_far_from_the_retina_tolerates_an_older_bscan(gap_m, pauses_aft
 
 
 def test_a_lost_bscan_stream_pauses_navigation_in_any_phase():
-    """The OCT stopped: aligning needs no B-scan tip, but no B-scan at all for bscan_far_stale_s pauses."""
+    """The OCT stopped: aligning needs no B-scan tip, but no B-scan at all for bscan_stream_lost_s pauses."""
     wf = _navigating()
     retina = PlanarRetina(z_ilm0=P0[2] - 1.0e-3, slope=np.zeros(2))
     wf.step(0.04, _robot(0.04), _det(0.04, tip=(300.0, 250.0)), retina.perceive(P0, KIN.needle_direction(Q0), 0.04))
     t = 0.04
-    limit = wf.s.perception.bscan_far_stale_s
+    limit = wf.s.perception.bscan_stream_lost_s
     while t < limit:
         t = round(t + 0.04, 6)
         out = wf.step(t, _robot(t), _det(t, tip=(300.0, 250.0)))

@@ -73,6 +73,8 @@ class PerceptionSettings:
     # the robot's own motion, bounds the depth for longer (the plane lags a fast lateral move).
     far_clearance_m: float = 300e-6
     bscan_far_stale_s: float = 1.5
+    # No B-scan perception at all (trusted or not) for this long: the stream is gone, navigation pauses.
+    bscan_stream_lost_s: float = 1.5
     # While inserting, one B-scan in which the net missed the needle is no reason to stop; nothing
     # trusted for this long is (the supervisor's depth guard judges every deeper step regardless).
     insert_stale_s: float = 0.25

@@ -512,7 +512,7 @@ class Workflow:
             problem = self._bscan_problem()
         if problem is None and self._bscan_latest is not None:  # the B-scan stream itself is gone
             silent = self._t - self._bscan_latest.received_t  # since arrival: a slow stream is not a dead one
-            if silent > self.s.perception.bscan_far_stale_s:
+            if silent > self.s.perception.bscan_stream_lost_s:
                 problem = f"no B-scan perception for {silent * 1e3:.0f} ms"
         if problem is not None:
             self._pause(f"navigation paused: {problem}")
