@@ -30,7 +30,8 @@ from shared import topics as tp  # noqa: E402
 from shared.bus import ZenohBus, alive_services, collect_status, open_session, zenoh_config  # noqa: E402
 
 
-def run(profile: str | None, seconds: float, twin_bscan_hz: float | None = None) -> dict:
+def run(profile: str | None, seconds: float, twin_bscan_hz: float | None = None,
+        window_rows: int | None = None) -> dict:
     from shared.runtime.live import LiveRig
     from shared.trials.harness import TrialProcedure
 
@@ -38,6 +39,8 @@ def run(profile: str | None, seconds: float, twin_bscan_hz: float | None = None)
     extra = {"EYESURG_LOG_LEVEL": "WARNING", **twin_env(twin_bscan_hz)}
     if profile:
         extra["EYESURG_ZENOH__CONFIG_FILE"] = str(ROOT / "deploy" / "profiles" / f"{profile}.json5")
+    if window_rows is not None:
+        extra["EYESURG_BSCAN_WINDOW_ROWS"] = str(window_rows)
     env = stack_env(port, extra)
     logs = ROOT / "bench" / "results" / "logs"
     procs = [spawn([sys.executable, "-m", "services.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"], env, logs,
@@ -92,7 +95,9 @@ def run(profile: str | None, seconds: float, twin_bscan_hz: float | None = None)
             used_rate = len(used) / trial_s if trial_s > 0 else 0.0
         rig.close()
         bus.close()
-        return {"profile": profile or "full-rate", "twin_oct_options": extra.get("EYESURG_SCANNER__OPTIONS", "{}"),
+        windowed = inf_s.info.get("bscan.windowed_fraction") if inf_s else None
+        return {"profile": profile or "full-rate", "bscan_window_rows": 512 if window_rows is None else window_rows,
+                "bscan_windowed_fraction": windowed, "twin_oct_options": extra.get("EYESURG_SCANNER__OPTIONS", "{}"),
                 "trial": {"success": outcome.success, "failure": outcome.failure,
                                                                "metrics": outcome.metrics, "wall_s": trial_s},
                 "bscan_to_robot_command_ms": pct(e2e, 1e3), "camera_to_scan_update_ms": pct(cam_scan, 1e3),
@@ -108,11 +113,18 @@ def main() -> int:
     ap.add_argument("--only", choices=("full", "paper-11hz"), default=None)
     ap.add_argument("--twin-bscan-hz", type=float, default=None,
                     help="cap the twin OCT (0: none; default as `eyesurg up`: capped on small machines)")
+    ap.add_argument("--compare-window", action="store_true",
+                    help="also run the full-rate case with the B-scan nets on whole B-scans (no row window)")
     args = ap.parse_args()
     cases = []
     for prof in ((None, "paper-11hz") if args.only is None else ((None,) if args.only == "full" else ("paper-11hz",))):
         cases.append(run(prof, args.seconds, args.twin_bscan_hz))
-    out = {"cases": cases}
+    out: dict = {"cases": cases}
+    if args.compare_window:
+        whole = run(None, args.seconds, args.twin_bscan_hz, window_rows=0)
+        out["whole_bscans"] = whole
+        out["ratio_window_over_whole_processed_hz"] = (
+            (cases[0]["chain_hz"]["processed_hz"] or 0.0) / max(whole["chain_hz"]["processed_hz"] or 0.0, 1e-9))
     if len(cases) == 2:
         a, b = cases
         out["ratio_full_over_11hz_bscans_used"] = (a["bscans_used_by_control_hz"] /

@@ -59,7 +59,8 @@ def retrain_command(net: str) -> str:
             "eyesurg dataset --kind bscan --split test --n 300 --out data/bscan_test && "
             "eyesurg dataset --kind bscan --n 600 --seed 17 --mix approach --out data/bscan_approach && ")
     minutes = {"bscan": 76, "layers": 48, "fused": 45}.get(net, 60)
-    warm = " --init-from models --lr 1e-4" if net == "fused" else ""  # from the shipped bscan + layers nets
+    # From the shipped bscan + layers nets; int8 weights keep all four files under 100 MB.
+    warm = " --init-from models --lr 1e-4 --int8-weights" if net == "fused" else ""
     return (data + f"eyesurg train {net} --data data/bscan_train data/bscan_approach --val data/bscan_test "
             f"--epochs 60 --max-minutes {minutes} --crop 256 256{warm}")
 
@@ -90,13 +91,32 @@ def load_weights(net: str, models_dir: str = DEFAULT_MODELS_DIR) -> tuple[torch.
     if digest != card.get("sha256"):
         raise WeightsError(f"weights {path} are corrupt (sha256 {digest[:12]}... but its card {net}.json says "
                            f"{str(card.get('sha256'))[:12]}...); retrain the network with `{retrain_command(net)}`")
-    model = build_net(card.get("arch_kind", net))
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        model.load_state_dict({k: v.float() for k, v in state.items()})
+        model, _ = load_state_into(build_net(card.get("arch_kind", net)), path)
     except Exception as e:  # a file whose hash matches but does not fit the architecture
         raise WeightsError(f"weights {path} do not load ({e}); retrain the network with `{retrain_command(net)}`")
     return model.eval(), card
+
+
+INT8_SCALE_SUFFIX = ".__int8_scale"  # a weight stored as int8 has its per-output-channel scale under this key
+
+
+def load_state_into(model: torch.nn.Module, path: str) -> tuple[torch.nn.Module, int]:
+    """Load a state dict saved by ``train.save_weights`` (fp16, or int8 weights with per-channel scales)
+    into ``model`` as float32; returns the model and how many tensors were stored as int8."""
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    out, n_int8 = {}, 0
+    for k, v in state.items():
+        if k.endswith(INT8_SCALE_SUFFIX):
+            continue
+        scale = state.get(k + INT8_SCALE_SUFFIX)
+        if scale is not None:
+            out[k] = v.float() * scale.float()
+            n_int8 += 1
+        else:
+            out[k] = v.float() if v.is_floating_point() else v
+    model.load_state_dict(out)
+    return model, n_int8
 
 
 def has_amx() -> bool:

@@ -25,7 +25,7 @@ import torch
 from tqdm import tqdm
 
 from .data import Dataset, concat_datasets, layer_mask, load_dataset
-from .engine import PIXEL_MEAN, PIXEL_STD, has_amx, sha256_file
+from .engine import INT8_SCALE_SUFFIX, PIXEL_MEAN, PIXEL_STD, has_amx, load_state_into, load_weights, sha256_file
 from .losses import TIP_BASE_SPACING_PX, keypoint_loss, layer_loss
 from .nets import build_net, count_params
 from .postprocess import clean_layers, decode_keypoints, extract_layers, layers_to_full, net_to_full
@@ -268,8 +268,17 @@ def score(net: str, m: dict[str, float]) -> float:
     return s
 
 
-def save_weights(model: torch.nn.Module, path: str) -> None:
-    state = {k: (v.half() if v.is_floating_point() else v) for k, v in model.state_dict().items()}
+def save_weights(model: torch.nn.Module, path: str, int8: bool = False) -> None:
+    """fp16 state dict; with ``int8`` the convolution weights are stored as int8 with one fp16 scale per
+    output channel (half the size; ``engine.load_weights`` restores them), everything else as fp16."""
+    state: dict[str, torch.Tensor] = {}
+    for k, v in model.state_dict().items():
+        if int8 and v.is_floating_point() and v.ndim >= 2:
+            scale = v.abs().amax(dim=tuple(range(1, v.ndim)), keepdim=True).clamp_min(1e-12) / 127.0
+            state[k] = torch.round(v / scale).clamp(-127, 127).to(torch.int8)
+            state[k + INT8_SCALE_SUFFIX] = scale.half()
+        else:
+            state[k] = v.half() if v.is_floating_point() else v
     torch.save(state, path)
 
 
@@ -389,6 +398,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--init-from", default=None, metavar="MODELS_DIR",
                    help="fused only: start from the shipped B-scan keypoint net (encoder, keypoint decoders) and "
                         "layer net (layer decoder) in this folder instead of from random weights")
+    p.add_argument("--int8-weights", action="store_true",
+                   help="store convolution weights as int8 with a per-channel scale (half the file; the card's "
+                        "held-out metrics are re-measured on the stored weights)")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 
@@ -397,7 +409,6 @@ def warm_start_fused(model: torch.nn.Module, models_dir: str) -> dict[str, int]:
     """Copy the shipped ``bscan`` net's encoder and keypoint decoders and the ``layers`` net's decoder into a
     ``FusedBScanNet``; the layer decoder then only has to learn to read the keypoint encoder's features.
     Returns how many tensors came from each net."""
-    from .engine import load_weights  # noqa: PLC0415  (engine imports train-free modules only)
     kp, _ = load_weights("bscan", models_dir)
     layers, _ = load_weights("layers", models_dir)
     state = {}
@@ -524,7 +535,13 @@ def main_train(argv: list[str]) -> int:
     assert best is not None
     model.load_state_dict(torch.load(best_path, map_location=device, weights_only=True))
     w_path = os.path.join(a.out, f"{a.net}.pt")
-    save_weights(model.cpu().to(memory_format=torch.contiguous_format), w_path)
+    save_weights(model.cpu().to(memory_format=torch.contiguous_format), w_path, int8=a.int8_weights)
+    if a.int8_weights:  # the held-out figures must be those of the weights as stored
+        model, _ = load_state_into(build_net(a.net), w_path)
+        model = model.to(device)
+        if channels_last:
+            model = model.to(memory_format=torch.channels_last)
+        best["metrics"] = evaluate(a.net, model, val, device, channels_last, amp)
     c_in = 3 if kind == "microscope" else 1
     h, w = train.images.shape[-2:]
     full = [int(round(h * a.scale)), int(round(w * a.scale))]
@@ -539,7 +556,7 @@ def main_train(argv: list[str]) -> int:
         "epochs_run": len(history), "steps": steps, "best_epoch": best["epoch"], "batch_size": a.batch_size,
         "lr": a.lr, "lr_schedule": a.schedule, "max_minutes": a.max_minutes, "seed": a.seed,
         "layers_in_shadow": a.layers_in_shadow if a.net in ("layers", "fused") else None,
-        "init_from": a.init_from,
+        "init_from": a.init_from, "weight_storage": "int8 per output channel" if a.int8_weights else "fp16",
         "sigma_net_px": a.sigma, "spacing_weight": a.spacing_weight, "train_crop_net_px": a.crop,
         "train_precision": str(amp or "fp32"), "train_seconds": round(total, 1),
         "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, {device}",

@@ -245,9 +245,10 @@ def test_train_cli_writes_weights_and_card_the_engine_loads(tmp_path):
     rc = main_train(["fused", "--data", str(tmp_path / "train"), str(tmp_path / "train_extra"),
                      "--val", str(tmp_path / "test"), "--epochs", "1",
                      "--batch-size", "4", "--out", str(out), "--ckpt-dir", str(tmp_path / "runs"), "--no-progress",
-                     "--precision", "fp32"])
+                     "--precision", "fp32", "--int8-weights"])
     assert rc == 0
     card = json.loads((out / "fused.json").read_text())
+    assert card["weight_storage"] == "int8 per output channel"
     assert card["sha256"] == eng.sha256_file(str(out / "fused.pt"))
     assert card["train_data"]["n"] == 12  # both training directories
     assert card["steps"] == 3 and card["full_size"] == [128, 64] and card["input_size"] == [1, 64, 32]
@@ -340,3 +341,19 @@ def test_shadowed_a_lines_lose_their_layer_labels_for_training():
     keep = np.ones_like(before, bool)
     keep[0, 50:56] = False
     np.testing.assert_array_equal(ds.ilm_row[keep], before[keep])
+
+
+def test_int8_weight_storage_halves_the_file_and_loads_close_to_the_original(tmp_path):
+    from services.inference.train import save_weights
+
+    torch.manual_seed(0)
+    model = LayerNet(1).eval()
+    save_weights(model, str(tmp_path / "fp16.pt"))
+    save_weights(model, str(tmp_path / "int8.pt"), int8=True)
+    assert os.path.getsize(tmp_path / "int8.pt") < 0.6 * os.path.getsize(tmp_path / "fp16.pt")
+    back, n_int8 = eng.load_state_into(LayerNet(1).eval(), str(tmp_path / "int8.pt"))
+    assert n_int8 > 20  # every convolution
+    x = torch.randn(1, 1, 64, 64)
+    with torch.inference_mode():
+        ref, got = model(x), back(x)
+    assert float((got - ref).abs().max()) < 0.05 * float(ref.abs().max())
