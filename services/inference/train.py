@@ -268,6 +268,12 @@ def score(net: str, m: dict[str, float]) -> float:
     return s
 
 
+def _storage_line(card: dict[str, Any]) -> str:
+    if card.get("weight_storage", "fp16") == "fp16":
+        return "fp16 state dict"
+    return "state dict with int8 convolution weights (one fp16 scale per output channel), the rest fp16"
+
+
 def save_weights(model: torch.nn.Module, path: str, int8: bool = False) -> None:
     """fp16 state dict; with ``int8`` the convolution weights are stored as int8 with one fp16 scale per
     output channel (half the size; ``engine.load_weights`` restores them), everything else as fp16."""
@@ -329,12 +335,13 @@ def write_card(out_dir: str, net: str, card: dict[str, Any]) -> None:
              f"- Parameters: {card['params']:,}",
              f"- Input: {card['input_size']} (network), full image {card['full_size']}, scale {card['scale']}; "
              f"outputs mapped back to full-resolution pixels",
-             f"- Weights: `{net}.pt`, fp16 state dict, {card['size_bytes'] / 1e6:.1f} MB, sha256 `{card['sha256']}`",
+             f"- Weights: `{net}.pt`, {_storage_line(card)}, {card['size_bytes'] / 1e6:.1f} MB, sha256 `{card['sha256']}`",
              f"- Training data: {_data_line(card['train_data'])}",
              f"- Held-out data: {_data_line(card['val_data'])}",
              f"- Training: {card['epochs_run']} epochs, {card['steps']} steps, batch {card['batch_size']}, "
              f"Adam lr {card['lr']}, seed {card['seed']}, precision {card['train_precision']}, "
-             f"best epoch {card['best_epoch']}",
+             f"best epoch {card['best_epoch']}"
+             + (f"; warm start from the `bscan` and `layers` nets in `{card['init_from']}`" if card.get("init_from") else ""),
              f"- Training time: {card['train_seconds'] / 60:.1f} min on {card['machine']}",
              f"- Retrain: `{card['retrain']}`", "", "## Held-out metrics (best epoch, full-resolution px)", ""]
     lines += [f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |"
