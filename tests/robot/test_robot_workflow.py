@@ -274,6 +274,27 @@ def test_bscan_loss_during_insertion_pauses(trial):
     assert out.state is TaskState.PAUSED and not out.replies[0].accepted
 
 
+def test_insertion_rides_out_pipeline_latency_but_not_stale_bscans(trial):
+    """A live pipeline delivers trusted B-scans ~300 ms after capture at 8 Hz: insertion goes on (the
+    0.5 s staleness limit bounds latency; insert_stale_s bounds only a run of missed B-scans); a trusted
+    B-scan older than 0.5 s pauses it."""
+    wf, robot, b = _at_goal(trial)
+    tip, base = b.to_metric(b.tip_px), b.to_metric(b.base_px)
+    ax = (tip - base) / np.linalg.norm(tip - base)
+    gm = tip + ((b.tip_to_ilm_m() + 60e-6) / ax[1]) * ax
+    _goal_reply(wf, robot, (gm[0] / 5.3e-6, gm[1] / 2.6e-6))
+    wf.step(robot.t, robot, None, b, [cmd(K.START, robot.t)])
+    t = robot.t
+    for _ in range(8):
+        t += 0.125
+        late = replace(b, received_t=t, latency_s=0.3)
+        out = wf.step(t, replace(robot, t=t), None, late)
+        assert out.state is TaskState.INSERT, out.message
+    t += wf.s.perception.bscan_stale_s - 0.3 + 0.05  # nothing new: the last one is now 0.55 s old
+    out = wf.step(t, replace(robot, t=t), None, None)
+    assert out.state is TaskState.PAUSED and "B-scan perception is 550 ms old" in out.message
+
+
 def test_supervisor_stop_pauses_the_motion(trial):
     wf, robot, b = _at_goal(trial)
     wf.handle(cmd(K.RETRACT, robot.t))

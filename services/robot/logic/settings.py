@@ -75,8 +75,9 @@ class PerceptionSettings:
     bscan_far_stale_s: float = 1.5
     # No B-scan perception at all (trusted or not) for this long: the stream is gone, navigation pauses.
     bscan_stream_lost_s: float = 1.5
-    # While inserting, one B-scan in which the net missed the needle is no reason to stop; nothing
-    # trusted for this long is (the supervisor's depth guard judges every deeper step regardless).
+    # While inserting, one B-scan in which the net missed the needle is no reason to stop; missed
+    # B-scans spanning this long after the last trusted one are (by capture time, so the pipeline's
+    # latency is bounded by bscan_stale_s alone; the supervisor's depth guard judges every deeper step).
     insert_stale_s: float = 0.25
 
 

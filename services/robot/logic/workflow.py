@@ -186,7 +186,9 @@ class Workflow:
 
     def _perception_problem(self, trusted: MicroscopeDetection | BScanPerception | None,
                             latest: MicroscopeDetection | BScanPerception | None, view: str, what: str,
-                            stale_s: float) -> str | None:
+                            stale_s: float, untrusted_span_s: float | None = None) -> str | None:
+        """``stale_s`` bounds the trusted perception's age (since capture); ``untrusted_span_s``, when given,
+        also bounds the capture-time span of newer, untrusted ones (a run of missed frames)."""
         if latest is None:
             return f"no {what} received"
         if trusted is None:
@@ -196,6 +198,10 @@ class Workflow:
             if trusted is latest:
                 return f"{what} is {age * 1e3:.0f} ms old"
             return f"{self._untrusted(latest, view)} (nothing trusted for {age * 1e3:.0f} ms)"
+        if untrusted_span_s is not None and latest is not trusted:
+            span = latest.capture_t - trusted.capture_t
+            if span > untrusted_span_s:
+                return f"{self._untrusted(latest, view)} (nothing trusted in {span * 1e3:.0f} ms of B-scans)"
         return None
 
     def _detection_problem(self, strict: bool = False) -> str | None:
@@ -215,16 +221,17 @@ class Workflow:
             return False
         return to_ilm - float(p_cap[2] - self._p[2]) >= self.s.perception.far_clearance_m
 
-    def _bscan_problem(self, need_ilm: bool = True, strict: bool = False, stale_s: float | None = None) -> str | None:
+    def _bscan_problem(self, need_ilm: bool = True, strict: bool = False, inserting: bool = False) -> str | None:
         """``strict`` (starting or resuming an insertion or a descent): the newest B-scan itself must be
-        trusted.  ``stale_s``: this limit instead of the navigation one (insertion: ``insert_stale_s``).
-        Otherwise, far from the retina, a trusted B-scan stays good for ``bscan_far_stale_s``."""
+        trusted.  ``inserting``: the trusted B-scan may be ``bscan_stale_s`` old, but B-scans that missed
+        the needle may span at most ``insert_stale_s`` after it.  Otherwise, far from the retina, a trusted
+        B-scan stays good for ``bscan_far_stale_s``."""
         ps = self.s.perception
-        if stale_s is None:
-            stale_s = ps.bscan_stale_s
-            if not strict and self._far_from_tissue(self._bscan):
-                stale_s = max(stale_s, ps.bscan_far_stale_s)
-        problem = self._perception_problem(self._bscan, self._bscan_latest, "B-scan", "B-scan perception", stale_s)
+        stale_s, span_s = ps.bscan_stale_s, (ps.insert_stale_s if inserting else None)
+        if not inserting and not strict and self._far_from_tissue(self._bscan):
+            stale_s = max(stale_s, ps.bscan_far_stale_s)
+        problem = self._perception_problem(self._bscan, self._bscan_latest, "B-scan", "B-scan perception", stale_s,
+                                           span_s)
         if problem is None and strict and self._bscan_latest is not None:
             problem = self._untrusted(self._bscan_latest, "B-scan")
         if problem is None and need_ilm and self._bscan is not None and self._bscan.tip_to_ilm_m() is None:
@@ -493,7 +500,7 @@ class Workflow:
         if self.state is TaskState.NAVIGATE:
             self._navigate(new_det, new_bscan)
         elif self.state is TaskState.INSERT:
-            problem = self._bscan_problem(need_ilm=False, stale_s=self.s.perception.insert_stale_s)
+            problem = self._bscan_problem(need_ilm=False, inserting=True)
             if problem is not None:
                 self._pause(f"insertion paused: {problem}")
             elif self._settled_at(self._line_o + self.insertion_distance_m * self._line_u):
