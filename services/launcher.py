@@ -37,7 +37,7 @@ def _die_with_parent() -> None:
 #: On one machine the services share its cores.  Robot control is cheap but late control is what fails
 #: a procedure (the MPC has a real-time limit), so the heavy services (CNNs, twin rendering) yield to it,
 #: as a lab's real-time controller would run at a higher priority than its perception hosts.
-NICENESS = {"robot": 0, "gateway": 2, "oct": 5, "inference": 5}
+NICENESS = {"robot": 0, "gateway": 2, "oct": 10, "inference": 10}
 
 
 def spawn(args: list[str], env: dict[str, str], log_dir: Path | None = None, name: str = "",
