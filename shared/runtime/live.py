@@ -109,6 +109,25 @@ class LiveRig:
         self.bus.close()
 
 
+def ready_for_next_trial(rig: "LiveRig", timeout_s: float = 60.0) -> None:
+    """As an operator between trials on one stack: abort what is left of the last one, retract the needle
+    if it is still in, then start a new trial."""
+    def state() -> str:
+        t = rig.task()
+        return t.state if t is not None else ""
+    if state() not in ("done", "aborted", "wait_entry", "wait_microscope_goal"):
+        rig.command("abort")
+        rig.advance(0.5)
+    if state() == "aborted":
+        rig.command("retract")
+        deadline = time.time() + timeout_s
+        while time.time() < deadline and state() not in ("done", "aborted"):
+            rig.advance(0.2)
+    if state() in ("done", "aborted"):
+        rig.command("new_trial")
+        rig.advance(1.0)
+
+
 def bscan_limit_profile(hz: float, out: Path) -> Path:
     """A Zenoh config limiting B-scans to ``hz`` on ingress (deploy/profiles/paper-11hz.json5 is the 11 Hz one)."""
     import json
@@ -123,57 +142,53 @@ def bscan_limit_profile(hz: float, out: Path) -> Path:
 
 
 def run_live_campaign(args: argparse.Namespace, eyes: list[str], out: Path) -> list[TrialResult]:
-    """Trials against running services; with several eyes, the stack is restarted per eye."""
+    """Trials against running services.  Without ``--connect`` each trial gets a fresh stack whose twin is
+    seeded with the trial's seed, so trial i starts where lockstep trial i starts; against an external
+    stack (``--connect``) the trials follow one another, each from where the last one left the needle."""
     from services.launcher import free_port, spawn, stack_env, stop_all
 
     results: list[TrialResult] = []
-    per_eye = [[i for i in range(args.n) if i % len(eyes) == k] for k in range(len(eyes))]
-    for eye, idx in zip(eyes, per_eye):
-        if not idx:
-            continue
+    for i in range(args.n):
+        eye, seed = eyes[i % len(eyes)], args.seed + i
         procs = []
         connect = args.connect
         if connect is None:
             port = free_port()
-            env = stack_env(port, {"EYESURG_EYE": eye, "EYESURG_SEED": str(args.seed), "EYESURG_LOG_LEVEL": "WARNING"})
+            env = stack_env(port, {"EYESURG_EYE": eye, "EYESURG_SEED": str(seed), "EYESURG_LOG_LEVEL": "WARNING"})
             if args.bscan_hz:
                 # Zenoh downsampling on the sessions' ingress, as in the paper-11hz deploy profile.
                 env["EYESURG_ZENOH__CONFIG_FILE"] = str(bscan_limit_profile(args.bscan_hz, out))
             import sys
 
             procs.append(spawn([sys.executable, "-m", "services.cli", "up", "--port", str(port), "--services",
-                                "robot,oct,inference", "--http-port", "0"], env, out / "logs", f"stack-{eye}"))
+                                "robot,oct,inference", "--http-port", "0"], env, out / "logs", f"stack-{eye}-{seed}"))
             connect = f"tcp/127.0.0.1:{port}"
             time.sleep(2.0)
         session = open_session(zenoh_config("peer", [connect]))
         rig = LiveRig(session, eye)
-        recorder_stop = None
         try:
-            for n, i in enumerate(idx):
-                seed = args.seed + i
-                rig.reset_samples()
-                if n > 0:
-                    rig.command("new_trial")
-                    time.sleep(1.0)
-                rec = None
-                if args.record:
-                    from shared.recording import record_session
+            if args.connect is not None and i > 0:
+                ready_for_next_trial(rig)
+            rig.reset_samples()
+            recorder_stop, rec = None, None
+            if args.record:
+                from shared.recording import record_session
 
-                    recorder_stop = threading.Event()
-                    rec = threading.Thread(target=record_session, args=(session, out / f"trial-{eye}-{seed}.mcap",
-                                                                        tp.DEFAULT_PREFIX, tp.DEFAULT_RIG, recorder_stop),
-                                           daemon=True)
-                    rec.start()
-                t0 = time.perf_counter()
-                outc = TrialProcedure(rig, seed, OperatorConfig()).run()
-                if rec is not None and recorder_stop is not None:
-                    recorder_stop.set()
-                    rec.join(10)
-                results.append(TrialResult(f"live-{eye}-{seed}", eye, "autonomous", seed, outc.success, outc.failure,
-                                           outc.interventions, outc.metrics, outc.goals, outc.trajectory,
-                                           time.perf_counter() - t0, outc.notes))
-                print(f"trial {len(results)}/{args.n} {eye} seed {seed}: "
-                      f"{'ok' if outc.success else outc.failure}", flush=True)
+                recorder_stop = threading.Event()
+                rec = threading.Thread(target=record_session, args=(session, out / f"trial-{eye}-{seed}.mcap",
+                                                                    tp.DEFAULT_PREFIX, tp.DEFAULT_RIG, recorder_stop),
+                                       daemon=True)
+                rec.start()
+            t0 = time.perf_counter()
+            outc = TrialProcedure(rig, seed, OperatorConfig()).run()
+            if rec is not None and recorder_stop is not None:
+                recorder_stop.set()
+                rec.join(10)
+            results.append(TrialResult(f"live-{eye}-{seed}", eye, "autonomous", seed, outc.success, outc.failure,
+                                       outc.interventions, outc.metrics, outc.goals, outc.trajectory,
+                                       time.perf_counter() - t0, outc.notes))
+            print(f"trial {len(results)}/{args.n} {eye} seed {seed}: {'ok' if outc.success else outc.failure}",
+                  flush=True)
         finally:
             rig.close()
             session.close()

@@ -153,6 +153,7 @@ class TrialProcedure:
         self.notes: list[str] = []
         self._planned_insertion_m = math.nan
         self._goal_geometry: m.ScanGeometry | None = None
+        self._t0 = rig.now()  # notes give times since the trial started (the live clock is the wall clock)
 
     # -- helpers ---------------------------------------------------------------------------------
     def _run_phase(self, done_states: tuple[str, ...], timeout: float) -> None:
@@ -168,7 +169,7 @@ class TrialProcedure:
             if st == "paused":
                 self.interventions += 1
                 t = self.rig.task()
-                self.notes.append(f"t={self.rig.now():.1f}s paused: {t.message if t else ''}")
+                self.notes.append(f"t={self.rig.now() - self._t0:.1f}s paused: {t.message if t else ''}")
                 if self.interventions > self.cfg.max_interventions:
                     raise TrialFailed(f"paused {self.interventions} times; last: {t.message if t else ''}")
                 self.rig.advance(self.cfg.think_s)

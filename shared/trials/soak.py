@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--minutes must be positive")
     from services.launcher import free_port, spawn, stack_env, stop_all, twin_env
     from shared.bus import alive_services, open_session, zenoh_config
-    from shared.runtime.live import LiveRig
+    from shared.runtime.live import LiveRig, ready_for_next_trial
     from shared.trials.harness import TrialProcedure
 
     args.out.mkdir(parents=True, exist_ok=True)
@@ -142,17 +142,12 @@ def main(argv: list[str] | None = None) -> int:
         i = 0
         while time.time() - t_start < args.minutes * 60:
             if i > 0:
-                rig.command("new_trial")
-                time.sleep(1.0)
+                ready_for_next_trial(rig)
             rig.reset_samples()
             out = TrialProcedure(rig, args.seed + i).run()
             results.append({"trial": i, "success": out.success, "failure": out.failure})
             print(f"soak trial {i}: {'ok' if out.success else out.failure}", flush=True)
             i += 1
-            if not out.success:
-                rig.command("abort")
-                rig.command("retract")
-                time.sleep(5.0)
         stop.set()
         th.join(3)
         sampler.stop()
