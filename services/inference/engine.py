@@ -395,28 +395,31 @@ class PerceptionEngine:
                  threads: int | None = None, fused: bool = False, graph: bool = False,
                  bscan_window_rows: int = DEFAULT_WINDOW_ROWS) -> None:
         self.backend = select_backend(device, precision, threads, graph)
-        self.bscan_window_rows = int(bscan_window_rows)  # see services/inference/window.py (0: whole B-scans)
+        # The layer net's row window (services/inference/window.py; 0: whole B-scans); none for the fused net.
+        self.bscan_window_rows = 0 if fused else int(bscan_window_rows)
         self.microscope = MicroscopeDetector(models_dir, self.backend)
         self.fused: FusedBScanDetector | None = None
         self.bscan: BScanDetector | None = None
         self.layers: LayerSegmenter | None = None
-        kw = {"window_rows": self.bscan_window_rows}
-        if fused:
-            self.fused = FusedBScanDetector(models_dir, self.backend, **kw)
+        if fused:  # one forward pass for keypoints and layers: always the whole B-scan (see process_bscan)
+            self.fused = FusedBScanDetector(models_dir, self.backend)
         else:
-            self.bscan = BScanDetector(models_dir, self.backend, **kw)
-            self.layers = LayerSegmenter(models_dir, self.backend, **kw)
+            self.bscan = BScanDetector(models_dir, self.backend)
+            self.layers = LayerSegmenter(models_dir, self.backend, window_rows=self.bscan_window_rows)
 
     def detect_microscope(self, image: np.ndarray) -> KeypointResult:
         return self.microscope.detect(image)
 
     def process_bscan(self, bscan: np.ndarray, rows: tuple[int, int] | None = None
                       ) -> tuple[KeypointResult, LayerResult]:
-        """Needle keypoints and retinal layers of one B-scan, looking only in the row window ``rows``
-        (``bscan_window_rows`` high) when given; results are in the whole B-scan's rows either way."""
+        """Needle keypoints and retinal layers of one B-scan; the layers only in the row window ``rows``
+        (``bscan_window_rows`` high) when given.  The keypoint net always sees the whole B-scan: in a
+        window it found the tip as well but put the base straight above it (80 px off, the needle's
+        shaft cut at the window's top edge; ``eval_window`` measures it), and the base gives the axis
+        a B-scan goal is checked against.  Results are in the whole B-scan's rows either way."""
         if rows is not None and rows[1] - rows[0] != self.bscan_window_rows:
             raise ValueError(f"row window {rows} is not {self.bscan_window_rows} rows high")
         if self.fused is not None:
-            return self.fused.process(bscan, rows)
+            return self.fused.process(bscan)
         assert self.bscan is not None and self.layers is not None
-        return self.bscan.detect(bscan, rows), self.layers.segment(bscan, rows)
+        return self.bscan.detect(bscan), self.layers.segment(bscan, rows)

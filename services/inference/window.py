@@ -1,11 +1,10 @@
-"""Where in the next B-scan the B-scan networks look: a row window that follows the needle and the retina.
+"""Where in the next B-scan the layer network looks: a row window that follows the needle and the retina.
 
 A tracking B-scan is 1024 rows deep (2.7 mm) but near the retina everything the controller needs -- the
-needle tip and base, ILM and RPE -- lies within a few hundred rows.  Running both B-scan networks on a
-band of ``height`` rows (half the B-scan by default) halves their cost; on held-out twin B-scans the
-errors were the same as on whole B-scans (tip median 0.81 vs 0.88 px, ILM/RPE MAE 0.31/0.42 vs
-0.30/0.42 px; see README "Perception").  The networks are fully convolutional and were trained on crops,
-so a band is an input they know.
+needle tip and base, ILM and RPE -- lies within a few hundred rows.  Running the layer network on a band
+of ``height`` rows (half the B-scan by default) halves its cost; on held-out twin B-scans its errors were
+the same as on whole B-scans (ILM/RPE MAE 0.31/0.39 px both; see README "Perception").  The keypoint
+network found the tip as well in a window but not the base (the engine keeps it on whole B-scans).
 
 The window is placed from the previous B-scan's result: it must contain the tip, the base and every
 valid ILM and RPE row with ``margin`` rows to spare (the tip moves at most ~40 rows between B-scans at
