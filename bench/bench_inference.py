@@ -3,8 +3,9 @@
 For each network (microscope, bscan, layers, fused) it times the whole engine call (resize, forward pass,
 decoding to full-resolution pixels) on the automatically chosen backend, eager (the lockstep runtime's path)
 and frozen into a TorchScript graph (the inference service's path, with the largest logit difference between
-the two), the B-scan nets also inside the 512-row window the service uses near the retina (``bscan_path``
-sums one B-scan's cost: three nets' pair against the fused net, whole and windowed), and the bare forward pass in fp32 and in bf16 + channels_last, all in the same run, so the ratios
+the two), the B-scan nets also inside the 512-row window (the service runs the layer net in it near the retina;
+``bscan_path`` sums one B-scan's cost as the engine runs it: the pair, whole or with the layers windowed,
+against the fused net), and the bare forward pass in fp32 and in bf16 + channels_last, all in the same run, so the ratios
 are measured on this machine now.  Trained
 weights from models/ are used when present (speed does not depend on them; ``weights`` says which).
 
@@ -120,17 +121,25 @@ def main() -> int:
             res["fp32_over_bf16"] = round(res["forward_fp32"]["median_ms"] / res["forward_bf16"]["median_ms"], 2)
         res["meets_20hz"] = max(res["engine"]["hz"], res["engine_graph"]["hz"]) >= 20.0
         out["nets"][net] = res
-    nets = out["nets"]
-    path: dict = {}  # one B-scan through the service's B-scan loop (graph path), whole and windowed
-    for key in ("engine_graph", "engine_graph_window"):
-        if "bscan" in nets and "layers" in nets:
-            path[f"three_nets_{key}_ms"] = round(nets["bscan"][key]["median_ms"] + nets["layers"][key]["median_ms"], 2)
-        if "fused" in nets:
-            path[f"fused_{key}_ms"] = nets["fused"][key]["median_ms"]
-    if path:
-        out["bscan_path"] = path
+    out_path = bscan_path(out["nets"])
+    if out_path:
+        out["bscan_path"] = out_path
     emit("inference", out)
     return 0
+
+
+def bscan_path(nets: dict) -> dict:
+    """One B-scan through the service's B-scan loop (graph path): the keypoint net always on the whole
+    B-scan, the layer net whole or in the row window (the engine's choice); the fused net whole."""
+    path: dict = {}
+    if "bscan" in nets and "layers" in nets:
+        kp = nets["bscan"]["engine_graph"]["median_ms"]
+        path["three_nets_whole_ms"] = round(kp + nets["layers"]["engine_graph"]["median_ms"], 2)
+        if "engine_graph_window" in nets["layers"]:
+            path["three_nets_layers_windowed_ms"] = round(kp + nets["layers"]["engine_graph_window"]["median_ms"], 2)
+    if "fused" in nets:
+        path["fused_whole_ms"] = nets["fused"]["engine_graph"]["median_ms"]
+    return path
 
 
 def _fwd(m: torch.nn.Module, x: torch.Tensor, prec: str, device: str) -> None:
