@@ -156,13 +156,19 @@ class TrialProcedure:
         self._t0 = rig.now()  # notes give times since the trial started (the live clock is the wall clock)
 
     # -- helpers ---------------------------------------------------------------------------------
-    def _run_phase(self, done_states: tuple[str, ...], timeout: float) -> None:
-        """Advance until the workflow reaches one of ``done_states``; handle perception pauses."""
+    def _run_phase(self, done_states: tuple[str, ...], timeout: float, waiting_state: str | None = None) -> None:
+        """Advance until the workflow reaches one of ``done_states``; handle perception pauses.  While it
+        still sits in ``waiting_state`` (the start was refused, e.g. on an untrusted B-scan), press start
+        again once a second, as a person would."""
         t_end = self.rig.now() + timeout
+        last_press = self.rig.now()
         while self.rig.now() < t_end:
             st = _state(self.rig)
             if st in done_states:
                 return
+            if waiting_state is not None and st == waiting_state and self.rig.now() - last_press >= 1.0:
+                self.rig.command("start")
+                last_press = self.rig.now()
             if st in ("aborted", "estopped"):
                 t = self.rig.task()
                 raise TrialFailed(f"workflow {st}: {t.message if t else ''} {t.last_stop if t else ''}".strip())
@@ -209,7 +215,8 @@ class TrialProcedure:
             goals["microscope_px"] = [float(g[0]), float(g[1])]
             if self.states.needs_start:
                 self.rig.command("start")
-            self._run_phase(self.states.nav_done, self.cfg.nav_timeout_s)
+            self._run_phase(self.states.nav_done, self.cfg.nav_timeout_s,
+                            "wait_microscope_goal" if self.states.needs_start else None)
             self.rig.advance(0.3)  # let the latest B-scan come through
             metrics.update(self._navigation_metrics(g))
             self.rig.advance(self.cfg.think_s)
@@ -218,7 +225,8 @@ class TrialProcedure:
             if self.states.needs_start:
                 self.rig.command("start")
             insert_t0 = self.rig.now()
-            self._run_phase(self.states.insert_done, self.cfg.insert_timeout_s)
+            self._run_phase(self.states.insert_done, self.cfg.insert_timeout_s,
+                            self.states.nav_done[0] if self.states.needs_start else None)
             metrics.update(self._insertion_metrics(bgoal, insert_t0, traj))
             t = self.rig.task()
             if t is not None:

@@ -29,3 +29,34 @@ def test_click_lies_on_the_axis_within_the_drawn_height_above_the_rpe():
 def test_a_refused_click_is_repeated_higher():
     above = [(700.0 - _goal(r)[1]) * SPACING_M * 1e6 for r in (0.0, 8.0)]
     assert above[1] - above[0] > 6.0  # same draw, 8 um higher (to the 0.5 px step along the axis)
+
+
+class _StubbornRig:
+    """Sits in 'wait_bscan_goal' until start has been pressed twice (the first start was refused)."""
+
+    def __init__(self) -> None:
+        self.t, self.presses, self.state = 0.0, 0, "wait_bscan_goal"
+
+    def now(self) -> float:
+        return self.t
+
+    def advance(self, dt: float) -> None:
+        self.t += dt
+
+    def task(self):
+        from types import SimpleNamespace
+        return SimpleNamespace(state=self.state, message="subretinal goal set; press start to insert")
+
+    def command(self, action: str) -> None:
+        if action == "start":
+            self.presses += 1
+            if self.presses >= 2:
+                self.state = "inject"
+
+
+def test_the_operator_presses_start_again_when_the_workflow_still_waits():
+    from shared.trials.harness import TrialProcedure
+
+    rig = _StubbornRig()
+    TrialProcedure(rig, 0)._run_phase(("inject", "done"), 10.0, "wait_bscan_goal")
+    assert rig.presses == 2 and rig.t < 3.0 and rig.state == "inject"
