@@ -5,9 +5,10 @@ reading the weights.  ``services/inference/service.py`` wraps this in the bus.
 * ``BScanDetector.detect(bscan)`` -- (1024, 512) uint8 B-scan (rows = depth) -> tip/base as (col, row) px.
 * ``LayerSegmenter.segment(bscan)`` -- ILM and RPE row per A-line (512,), with validity flags.
 * ``FusedBScanDetector`` -- the option beside the paper: one network for B-scan keypoints and layers.
-* ``PerceptionEngine`` -- the three (or microscope + fused) together on one backend.
+* ``PerceptionEngine`` -- the three (or microscope + fused) together on one backend; the layer net can look
+  at a row window of the B-scan only (``window.py`` places it, ``eval_window.py`` measures it).
 
-Weights live in ``models/<net>.pt`` (fp16 state dict) with a card ``models/<net>.json`` that records the
+Weights live in ``models/<net>.pt`` (fp16 state dict; the fused net's convolutions int8 per channel) with a card ``models/<net>.json`` that records the
 input resolution and the file's sha256; loading refuses a missing or corrupt file with a ``WeightsError``
 naming the file and the command that retrains it.
 
