@@ -253,13 +253,19 @@ def test_insert_pause_resume_abort_retract(trial):
     assert out.state is TaskState.RETRACT and out.target.mode is MotionMode.RETRACT
 
 
-def test_bscan_loss_during_insertion_pauses(trial):
+def _inserting(trial):
+    """The workflow inserting towards a goal on the needle axis 60 µm below the ILM."""
     wf, robot, b = _at_goal(trial)
     tip, base = b.to_metric(b.tip_px), b.to_metric(b.base_px)
     ax = (tip - base) / np.linalg.norm(tip - base)
     gm = tip + ((b.tip_to_ilm_m() + 60e-6) / ax[1]) * ax
     _goal_reply(wf, robot, (gm[0] / 5.3e-6, gm[1] / 2.6e-6))
     wf.step(robot.t, robot, None, b, [cmd(K.START, robot.t)])
+    return wf, robot, b
+
+
+def test_bscan_loss_during_insertion_pauses(trial):
+    wf, robot, b = _inserting(trial)
     # One B-scan in which the net missed the needle is not a reason to stop (the supervisor judges
     # each deeper step); nothing trusted for insert_stale_s is.
     grace = wf.s.perception.insert_stale_s
@@ -278,12 +284,7 @@ def test_insertion_rides_out_pipeline_latency_but_not_stale_bscans(trial):
     """A live pipeline delivers trusted B-scans ~300 ms after capture at 8 Hz: insertion goes on (the
     0.5 s staleness limit bounds latency; insert_stale_s bounds only a run of missed B-scans); a trusted
     B-scan older than 0.5 s pauses it."""
-    wf, robot, b = _at_goal(trial)
-    tip, base = b.to_metric(b.tip_px), b.to_metric(b.base_px)
-    ax = (tip - base) / np.linalg.norm(tip - base)
-    gm = tip + ((b.tip_to_ilm_m() + 60e-6) / ax[1]) * ax
-    _goal_reply(wf, robot, (gm[0] / 5.3e-6, gm[1] / 2.6e-6))
-    wf.step(robot.t, robot, None, b, [cmd(K.START, robot.t)])
+    wf, robot, b = _inserting(trial)
     t = robot.t
     for _ in range(8):
         t += 0.125
