@@ -341,7 +341,7 @@ def write_card(out_dir: str, net: str, card: dict[str, Any]) -> None:
              f"- Training: {card['epochs_run']} epochs, {card['steps']} steps, batch {card['batch_size']}, "
              f"Adam lr {card['lr']}, seed {card['seed']}, precision {card['train_precision']}, "
              f"best epoch {card['best_epoch']}"
-             + (f"; warm start from the `bscan` and `layers` nets in `{card['init_from']}`" if card.get("init_from") else ""),
+             + (_warm_line(net, card["init_from"]) if card.get("init_from") else ""),
              f"- Training time: {card['train_seconds'] / 60:.1f} min on {card['machine']}",
              f"- Retrain: `{card['retrain']}`", "", "## Held-out metrics (best epoch, full-resolution px)", ""]
     lines += [f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |"
@@ -403,13 +403,20 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                         "report no layer where nothing can be seen (the controller then uses the lit "
                         "A-lines around it); 'learn' keeps the twin's true rows there")
     p.add_argument("--init-from", default=None, metavar="MODELS_DIR",
-                   help="fused only: start from the shipped B-scan keypoint net (encoder, keypoint decoders) and "
-                        "layer net (layer decoder) in this folder instead of from random weights")
+                   help="start from shipped weights in this folder instead of random ones: the same net's "
+                        "(fine-tuning), or for the fused net the B-scan keypoint net (encoder, keypoint decoders) "
+                        "and the layer net (layer decoder)")
     p.add_argument("--int8-weights", action="store_true",
                    help="store convolution weights as int8 with a per-channel scale (half the file; the card's "
                         "held-out metrics are re-measured on the stored weights)")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
+
+
+def _warm_line(net: str, init_from: str) -> str:
+    if net == "fused":
+        return f"; warm start from the `bscan` and `layers` nets in `{init_from}`"
+    return f"; fine-tuned from the previous `{net}` weights in `{init_from}`"
 
 
 def warm_start_fused(model: torch.nn.Module, models_dir: str) -> dict[str, int]:
@@ -427,6 +434,17 @@ def warm_start_fused(model: torch.nn.Module, models_dir: str) -> dict[str, int]:
             state["layer_decoder." + k[len("decoder."):]] = v
     model.load_state_dict(state, strict=True)
     return {"bscan": n_kp, "layers": len(state) - n_kp}
+
+
+def warm_start(net: str, model: torch.nn.Module, models_dir: str) -> dict[str, int]:
+    """Load shipped weights into ``model`` before training: the same net's (fine-tuning on new data keeps
+    what it learned), or for ``fused`` the two nets it merges (``warm_start_fused``)."""
+    if net == "fused":
+        return warm_start_fused(model, models_dir)
+    shipped, _ = load_weights(net, models_dir)
+    state = shipped.state_dict()
+    model.load_state_dict(state, strict=True)
+    return {net: len(state)}
 
 
 def main_train(argv: list[str]) -> int:
@@ -459,9 +477,7 @@ def main_train(argv: list[str]) -> int:
 
     model = build_net(a.net)
     if a.init_from:
-        if a.net != "fused":
-            raise SystemExit("--init-from applies to the fused net only")
-        print(f"warm start from {a.init_from}: {warm_start_fused(model, a.init_from)} tensors", flush=True)
+        print(f"warm start from {a.init_from}: {warm_start(a.net, model, a.init_from)} tensors", flush=True)
     model = model.to(device)
     if channels_last:
         model = model.to(memory_format=torch.channels_last)

@@ -5,7 +5,9 @@ the microscope's magnification, rotation, position and optics (closed eye), a ne
 what the closed loop sees (0-2 mm above the retina, touching and indenting, inserted down to the
 RPE) and an appearance (brightness, colour, gamma, noise, blur, vignetting, reflections, needle
 shading, OCT gain/noise/contrast/layer reflectivities/axial blur/fall-off).  B-scans are mostly
-aligned with the needle with small lateral/angular/centring errors; about a fifth are misaligned.
+aligned with the needle with small lateral/angular/centring errors; about a fifth are misaligned
+(``--scans tracking``: the tip anywhere along the central 60 % of the line and grazing planes, as the
+live tracker produces them).
 
 Format: ``{out_dir}/{kind}_{i:03d}.npz`` (``np.savez_compressed``) and ``meta.json``.
 
@@ -62,12 +64,32 @@ class PoseMix:
 POSE_MIXES = {"default": PoseMix(), "approach": PoseMix(above=0.8, indenting=0.1, high=0.8, max_height_m=2.3e-3)}
 
 
+@dataclass(frozen=True)
+class ScanMix:
+    """How B-scan lines are drawn against the needle.  ``default`` is the set the weights first shipped with:
+    the tip within ~60 µm of the scan centre and aligned lines within ~8 µm of the needle.  ``tracking`` is
+    what the live tracker produces: the tip anywhere in the central ``2 * centre_spread`` of the line (the
+    planner's centre offset, prediction error) and a share of the aligned lines ``grazing_min_m`` to
+    ``grazing_max_m`` beside the needle (parallax, calibration residual) - grazing planes that show a needle
+    ending short of its tip, which the label calls not visible once the gap exceeds the twin's tolerance."""
+
+    misaligned: float = 0.2
+    centre_spread: float = 0.0  # 0: tip at the centre +- N(0, 60 µm); else uniform +- this fraction of the length
+    grazing: float = 0.0  # share of the aligned lines offset sideways into the grazing band
+    grazing_min_m: float = 8e-6
+    grazing_max_m: float = 40e-6
+
+
+SCAN_MIXES = {"default": ScanMix(), "tracking": ScanMix(misaligned=0.1, centre_spread=0.3, grazing=0.4)}
+
+
 class _Scene:
     """Rigs and renderers per eye, reused across samples."""
 
-    def __init__(self, eyes: list[str], mix: PoseMix = PoseMix()) -> None:
+    def __init__(self, eyes: list[str], mix: PoseMix = PoseMix(), scans: ScanMix = ScanMix()) -> None:
         self.eyes = list(eyes)
         self.mix = mix
+        self.scans = scans
         self.cfg = load_twin_config()
         self.rigs: dict[str, Rig] = {}
         self.micro: dict[tuple[str, int], MicroscopeRenderer] = {}
@@ -172,8 +194,9 @@ def render_microscope_sample(scene: _Scene, seed: int, i: int) -> dict:
             "eye_index": ei, "mode": mode, "height_um": height * 1e6}
 
 
-def sample_scan(rig: Rig, truth: ToolTruth, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, bool]:
-    """(v0, dv, aligned): a scan like the tracking system's, or (about 1 in 5) a misaligned one."""
+def sample_scan(rig: Rig, truth: ToolTruth, rng: np.random.Generator,
+                mix: ScanMix = ScanMix()) -> tuple[np.ndarray, np.ndarray, bool]:
+    """(v0, dv, aligned): a scan like the tracking system's, or (``mix.misaligned``) a misaligned one."""
     R, T = rig.galvo_RT()
     pose = rig.camera_pose()
     px = rig.cfg.camera.pixel_size_m / pose.mag
@@ -181,11 +204,15 @@ def sample_scan(rig: Rig, truth: ToolTruth, rng: np.random.Generator) -> tuple[n
     Xb = pose.project(truth.tip_array - 3e-4 * truth.direction_array)
     along = (Xb - X0) / max(np.linalg.norm(Xb - X0), 1e-9)
     half_px = rig.cfg.oct.default_scan_length_m / 2 / px * rng.uniform(0.9, 1.1)
-    aligned = rng.random() >= 0.2
+    aligned = rng.random() >= mix.misaligned
     if aligned:
         ang = np.deg2rad(rng.normal(0.0, 3.0))
         lat = rng.normal(0.0, 8e-6) / px
         cen = rng.normal(0.0, 60e-6) / px
+        if mix.centre_spread > 0:
+            cen = rng.uniform(-mix.centre_spread, mix.centre_spread) * 2.0 * half_px
+        if mix.grazing > 0 and rng.random() < mix.grazing:
+            lat = rng.choice([-1, 1]) * rng.uniform(mix.grazing_min_m, mix.grazing_max_m) / px
     elif rng.random() < 0.5:
         ang = np.deg2rad(rng.normal(0.0, 3.0))
         lat = rng.choice([-1, 1]) * rng.uniform(50e-6, 800e-6) / px
@@ -210,7 +237,7 @@ def render_bscan_sample(scene: _Scene, seed: int, i: int) -> dict:
     rig.microscope_offset = rng.uniform(-0.5e-3, 0.5e-3, 2)
     t = float(rng.uniform(0.0, 600.0))
     truth, mode, height = sample_pose(rig, rng, t, lateral_m=1.5e-3, mix=scene.mix)
-    v0, dv, aligned = sample_scan(rig, truth, rng)
+    v0, dv, aligned = sample_scan(rig, truth, rng, scene.scans)
     v0, dv = rig.galvo.clamp_scan(v0, dv)
     ren = scene.bscan_renderer(scene.eyes[ei])
     geo = ren.geometry(v0, dv, rig.cfg.oct.n_alines, t, truth)
@@ -255,7 +282,8 @@ def _stack(kind: str, samples: list[dict]) -> dict[str, np.ndarray]:
 
 
 def render_dataset(kind: str, n: int, seed: int, eyes: list[str], out_dir: Path, shard_size: int = 100,
-                   half: bool = False, progress: bool = True, mix: str = "default") -> list[Path]:
+                   half: bool = False, progress: bool = True, mix: str = "default",
+                   scans: str = "default") -> list[Path]:
     """Render ``n`` labelled samples of ``kind`` into npz shards; returns the shard paths."""
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")
@@ -267,7 +295,9 @@ def render_dataset(kind: str, n: int, seed: int, eyes: list[str], out_dir: Path,
     out_dir.mkdir(parents=True, exist_ok=True)
     if mix not in POSE_MIXES:
         raise ValueError(f"mix must be one of {sorted(POSE_MIXES)}, not {mix!r}")
-    scene = _Scene(eyes, POSE_MIXES[mix])
+    if scans not in SCAN_MIXES:
+        raise ValueError(f"scans must be one of {sorted(SCAN_MIXES)}, not {scans!r}")
+    scene = _Scene(eyes, POSE_MIXES[mix], SCAN_MIXES[scans])
     fn = render_microscope_sample if kind == "microscope" else render_bscan_sample
     paths: list[Path] = []
     counts = {"n": 0, "visible": 0, "mode": [0, 0, 0]}
@@ -290,7 +320,7 @@ def render_dataset(kind: str, n: int, seed: int, eyes: list[str], out_dir: Path,
     meta_path = out_dir / "meta.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     info = {"kind": kind, "n": n, "seed": seed, "eyes": list(eyes), "shard_size": shard_size, "half": half,
-            "scale": 2 if half else 1, "mix": mix, "shards": [p.name for p in paths], "counts": counts,
+            "scale": 2 if half else 1, "mix": mix, "scans": scans, "shards": [p.name for p in paths], "counts": counts,
             "mode_names": ["above", "indenting", "inserted"]}
     meta.update({"seed": seed, "eyes": list(eyes), "counts": counts, "half": half})
     meta.setdefault("kinds", {})[kind] = info
@@ -311,6 +341,9 @@ def main_dataset(argv: list[str] | None = None) -> int:
     ap.add_argument("--half", action="store_true", help="store at half resolution")
     ap.add_argument("--mix", choices=sorted(POSE_MIXES), default="default",
                     help="pose mix: default, or approach (mostly defocused poses 0.3-2.3 mm above the retina)")
+    ap.add_argument("--scans", choices=sorted(SCAN_MIXES), default="default",
+                    help="B-scan lines: default (tip near the centre), or tracking (tip anywhere in the central 60 %%, "
+                         "grazing planes beside the needle)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     eyes = args.eyes.split(",") if args.eyes else (training_eyes() if args.split == "train" else trial_eyes())
@@ -322,7 +355,7 @@ def main_dataset(argv: list[str] | None = None) -> int:
     for kind in kinds:
         n = args.n if args.n is not None else (2000 if kind == "microscope" else 1050)
         paths = render_dataset(kind, n, seed, eyes, args.out, args.shard_size, args.half,
-                              progress=not args.quiet, mix=args.mix)
+                              progress=not args.quiet, mix=args.mix, scans=args.scans)
         print(f"{kind}: {n} samples in {len(paths)} shards under {args.out}")
     return 0
 

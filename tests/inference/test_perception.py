@@ -259,6 +259,20 @@ def test_train_cli_writes_weights_and_card_the_engine_loads(tmp_path):
     assert layers.ilm_row.shape == (64,) and 0.0 <= kp.confidence <= 1.0
 
 
+def test_fine_tuning_starts_from_the_shipped_weights():
+    import torch
+
+    from services.inference.nets import build_net
+    from services.inference.train import _warm_line, warm_start
+
+    model = build_net("bscan")
+    assert warm_start("bscan", model, eng.DEFAULT_MODELS_DIR) == {"bscan": len(model.state_dict())}
+    shipped, _ = eng.load_weights("bscan", eng.DEFAULT_MODELS_DIR)
+    for k, v in shipped.state_dict().items():
+        assert torch.equal(model.state_dict()[k], v), k
+    assert "fine-tuned" in _warm_line("bscan", "models") and "`layers`" in _warm_line("fused", "models")
+
+
 def test_crops_move_labels_and_drop_keypoints_outside():
     from services.inference.train import _crop, _keypoint_visibility
 

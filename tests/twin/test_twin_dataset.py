@@ -6,8 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.twin.dataset import POSE_MIXES, main_dataset, render_dataset, sample_pose
+from shared.twin.dataset import POSE_MIXES, SCAN_MIXES, main_dataset, render_dataset, sample_pose, sample_scan
 from shared.twin.rig import Rig
+from shared.twin.truth import bscan_label
 
 
 def test_microscope_and_bscan_shards(tmp_path: Path) -> None:
@@ -83,6 +84,35 @@ def test_approach_mix_over_samples_high_defocused_poses() -> None:
         return float((hs > 1.0e-3).mean())
 
     assert high_fraction("approach") > 2.5 * high_fraction("default")
+
+
+def test_tracking_scans_move_the_tip_along_the_line_and_graze_the_needle() -> None:
+    """The live tracker puts the tip anywhere along the central part of the line and, through parallax and
+    calibration error, 10-40 µm beside the needle; the default set keeps the tip at the centre."""
+    rig = Rig(eye="train2")
+
+    def draw(mix: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        rng = np.random.default_rng(3)
+        cols, dists, vis = [], [], []
+        for _ in range(120):
+            tr, _, _ = sample_pose(rig, rng, 0.0, mix=POSE_MIXES["approach"])
+            v0, dv, aligned = sample_scan(rig, tr, rng, SCAN_MIXES[mix])
+            if not aligned:
+                continue
+            v0, dv = rig.galvo.clamp_scan(v0, dv)
+            lab = bscan_label(rig, tr, v0, dv, rig.cfg.oct.n_alines, 0.0)
+            cols.append(lab.tip_px[0])
+            dists.append(lab.plane_distance_m)
+            vis.append(lab.visible)
+        return np.array(cols), np.array(dists), np.array(vis)
+
+    cols, dists, vis = draw("default")
+    n = rig.cfg.oct.n_alines
+    assert np.median(np.abs(cols - n / 2)) < 0.05 * n and np.median(dists) < 10e-6
+    cols, dists, vis = draw("tracking")
+    assert np.mean(np.abs(cols - n / 2) > 0.15 * n) > 0.3  # e.g. the planner's quarter-length offset
+    grazing = (dists > 10e-6) & (dists < 45e-6)
+    assert grazing.mean() > 0.25 and (~vis[grazing]).mean() > 0.3  # planes that miss the tip itself
 
 
 def test_cli_refuses_training_eyes_in_a_test_split(tmp_path: Path) -> None:

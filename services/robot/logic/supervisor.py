@@ -231,6 +231,21 @@ class Supervisor:
         return JointVelocityCommand(cmd.t, qdot, cmd.source, cmd.fallback_steps, self.kin.twist(q, qdot),
                                     tuple(clamps))
 
+    def _why_not_far(self, b: BScanPerception, nearest: float | None, ahead: float, age: float,
+                     inserting: bool) -> str | None:
+        """Why a stale B-scan does not license moving deeper far from tissue, or None if it does."""
+        s = self.s
+        if nearest is None:
+            return f"no {'RPE' if inserting else 'ILM'} under the tip in it"
+        if not self.history.covers(b.capture_t):
+            return "the motion since its capture is not known"
+        if age > min(s.far_stale_s, s.history_s):
+            return f"older than the far-from-tissue limit {min(s.far_stale_s, s.history_s) * 1e3:.0f} ms"
+        if nearest - ahead < s.far_clearance_m:
+            return (f"tip {(nearest - ahead) * 1e6:.0f} µm above the {'RPE' if inserting else 'ILM'}, "
+                    f"closer than {s.far_clearance_m * 1e6:.0f} µm")
+        return None
+
     def _depth_guard(self, ctx: SupervisorContext, q: np.ndarray, deeper: float) -> Stop | None:
         s, t, b = self.s, ctx.t, ctx.bscan
         if b is None:
@@ -248,11 +263,11 @@ class Supervisor:
         if age > s.bscan_stale_s:
             # The nearest tissue: the RPE while inserting, else the ILM (without it, not far).
             nearest = to_rpe if ctx.allow_below_ilm else b.tip_to_ilm_m()
-            far = (nearest is not None and self.history.covers(b.capture_t)
-                   and age <= min(s.far_stale_s, s.history_s) and nearest - ahead >= s.far_clearance_m)
-            if not far:
+            why_near = self._why_not_far(b, nearest, ahead, age, ctx.allow_below_ilm)
+            if why_near is not None:
                 return self._stop(StopCode.STALE_BSCAN,
-                                  f"moving deeper on a B-scan {age * 1e3:.0f} ms old (limit {s.bscan_stale_s * 1e3:.0f} ms)", t)
+                                  f"moving deeper on a B-scan {age * 1e3:.0f} ms old (limit {s.bscan_stale_s * 1e3:.0f} ms; "
+                                  f"{why_near})", t)
         if to_rpe is None:
             return self._stop(StopCode.STALE_BSCAN, "moving deeper without the tip and the RPE in the latest B-scan", t)
         if to_rpe - ahead < s.rpe_margin_m:
