@@ -62,8 +62,20 @@ def retrain_command(net: str) -> str:
     minutes = {"bscan": 76, "layers": 48, "fused": 45}.get(net, 60)
     # From the shipped bscan + layers nets; int8 weights keep all four files under 100 MB.
     warm = " --init-from models --lr 1e-4 --int8-weights" if net == "fused" else ""
-    return (data + f"eyesurg train {net} --data data/bscan_train data/bscan_approach --val data/bscan_test "
-            f"--epochs 60 --max-minutes {minutes} --crop 256 256{warm}")
+    first = (f"eyesurg train {net} --data data/bscan_train data/bscan_approach --val data/bscan_test "
+             f"--epochs 60 --max-minutes {minutes} --crop 256 256{warm}")
+    if net != "bscan":
+        return data + first
+    # Then fine-tuned on B-scans lined up as the live tracker lines them up (tip anywhere along the central
+    # part of the line, grazing planes): on those the first weights rejected 15 % of visible tips.
+    tracking = ("eyesurg dataset --kind bscan --n 700 --seed 23 --scans tracking --out data/bscan_tracking && "
+                "eyesurg dataset --kind bscan --n 500 --seed 29 --mix approach --scans tracking "
+                "--out data/bscan_tracking_approach && "
+                "eyesurg dataset --kind bscan --split test --n 300 --mix approach --scans tracking "
+                "--out data/bscan_tracking_test && ")
+    return (data + tracking + first + " && eyesurg train bscan --data data/bscan_train data/bscan_approach "
+            "data/bscan_tracking data/bscan_tracking_approach --val data/bscan_tracking_test --epochs 60 "
+            "--max-minutes 30 --crop 256 256 --init-from models --lr 1e-4")
 
 
 def sha256_file(path: str) -> str:

@@ -254,13 +254,20 @@ def score(net: str, m: dict[str, float]) -> float:
     Keypoints: the median error plus the failure rates (any failure, and those the confidence does not flag,
     which are the dangerous ones).  The p95 is left out: with a few percent of failures it measures only how
     far away the wrong peaks happened to land, and it made the picker prefer epochs that failed more often.
+    The visibility verdict counts too: visible tips rejected and confident tips on planes that miss the tip
+    (grazing planes show a needle ending short of it, so such a tip is too shallow).  Without it, fine-tuning
+    on tracking B-scans picked an epoch that vouched for 42 % of those planes.
     """
+    def rate(k: str) -> float:
+        v = m.get(k, float("nan"))
+        return float(v) if v is not None and np.isfinite(v) else 0.0
     def g(k: str) -> float:
         v = m.get(k, float("nan"))
         return 1e3 if not np.isfinite(v) else float(v)
     s = 0.0
     if "tip_median_px" in m:
         s += g("tip_median_px") + 100.0 * g("tip_fail_rate") + 300.0 * g("tip_unflagged_fail_rate")
+        s += 5.0 * (rate("good_rejected_rate") + rate("not_visible_false_alarm"))
     if "ilm_mae_px" in m:
         # Coverage counts only where the layers can be seen: under the needle's shadow "no layer" is right.
         missed = m.get("layer_missed_rate_unshadowed", m.get("layer_missed_rate", float("nan")))
@@ -494,8 +501,16 @@ def main_train(argv: list[str]) -> int:
         opt.load_state_dict(ck["opt"])
         start_epoch, steps, history, best, elapsed0 = ck["epoch"], ck["steps"], ck["history"], ck["best"], ck["elapsed"]
         rng = np.random.default_rng([a.seed, start_epoch])
+        best_path = os.path.join(ckpt_dir, "best.pt")
         if best is not None:  # the score may have changed since the checkpoint was written
             best["score"] = score(a.net, best["metrics"])
+            last = history[-1] if history else None
+            metrics = {k: v for k, v in (last or {}).items() if k not in ("epoch", "steps", "minutes", "train_loss", "score")}
+            if last is not None and last["epoch"] != best["epoch"] and score(a.net, metrics) < best["score"]:
+                # Under today's score the checkpoint's own (last) epoch is the best one: its weights are at hand.
+                best = {"score": score(a.net, metrics), "epoch": last["epoch"], "metrics": metrics, "steps": last["steps"]}
+                torch.save(model.state_dict(), best_path)
+                print(f"rescored: epoch {last['epoch']} is now the best", flush=True)
         print(f"resumed from {ckpt_path} at epoch {start_epoch}", flush=True)
     best_path = os.path.join(ckpt_dir, "best.pt")
     t0 = time.perf_counter() - elapsed0

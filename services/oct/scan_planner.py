@@ -55,7 +55,10 @@ MICROSCOPE_PX_M = 13.6e-6  # the paper's microscope conversion factor (µm/px, T
 class PlannerConfig:
     scan_length_m: float = DEFAULT_SCAN_LENGTH_M
     microscope_px_m: float = MICROSCOPE_PX_M
-    center_offset: float = 0.25  # scan centre = tip + center_offset * length along the axis (tip -> ahead)
+    # Scan centre = tip + center_offset * length along the axis (tip -> ahead).  0 centres the B-scan on the
+    # tip, as the paper does and as the B-scan net was trained: with the tip a quarter of the way along
+    # (0.25) its confidence on a clear, in-plane tip dropped below the 0.3 threshold 1 time in 5 live.
+    center_offset: float = 0.0
     angle_tau_s: float = 0.08  # axis-angle smoothing time constant; 0 disables smoothing
     # Steer on any detection the microscope net vouches for (its 'visible' threshold, as the workflow): at a
     # defocused start pose its confidence sits at 0.3-0.4, and a stricter planner kept the scan off the

@@ -70,7 +70,7 @@ class PlannerSettings(BaseModel):
     mode: Literal["track", "fixed"] = "track"
     scan_length_m: float = Field(DEFAULT_SCAN_LENGTH_M, gt=0, le=0.02)
     microscope_px_m: float = Field(MICROSCOPE_PX_M, gt=0)
-    center_offset: float = Field(0.25, ge=-0.5, le=0.5)
+    center_offset: float = Field(0.0, ge=-0.5, le=0.5)
     angle_tau_s: float = Field(0.08, ge=0, le=5)
     min_confidence: float = Field(0.3, ge=0, le=1)
     detection_timeout_s: float = Field(0.3, gt=0, le=10)

@@ -342,6 +342,18 @@ def test_epoch_score_prefers_fewer_failures_over_a_smaller_p95():
     assert score("microscope", few) < score("microscope", unflagged)
 
 
+def test_epoch_score_counts_confident_tips_on_planes_that_miss_the_tip():
+    from services.inference.train import score
+
+    # The two first epochs of the tracking fine-tune: a slightly smaller median does not buy 42 % false alarms.
+    epoch1 = {"tip_median_px": 0.834, "tip_fail_rate": 0.0, "tip_unflagged_fail_rate": 0.0,
+              "good_rejected_rate": 0.0097, "not_visible_false_alarm": 0.4213}
+    epoch4 = {"tip_median_px": 0.878, "tip_fail_rate": 0.0, "tip_unflagged_fail_rate": 0.0,
+              "good_rejected_rate": 0.0097, "not_visible_false_alarm": 0.1726}
+    assert score("bscan", epoch4) < score("bscan", epoch1)
+    assert score("bscan", {**epoch4, "not_visible_false_alarm": float("nan")}) < score("bscan", epoch4)
+
+
 def test_shadowed_a_lines_lose_their_layer_labels_for_training():
     from services.inference.train import hide_shadowed_layers
 

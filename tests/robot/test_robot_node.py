@@ -132,10 +132,13 @@ def test_estop_holds_the_driver_at_once_latches_and_reset_returns_to_wait_entry(
     assert not r.state_sub.latest().estop
 
 
-def test_stale_detections_pause_navigation_on_the_receivers_clock():
+def test_stale_detections_hold_then_pause_navigation_on_the_receivers_clock():
     r = Rig()
     r.navigating()
-    for _ in range(30):  # 0.6 s without a detection
+    for _ in range(30):  # 0.6 s without a detection: a slow pipeline, so hold still and wait
+        r.step(None)
+    assert r.task.state == "navigate" and "holding for a fresh microscope detection" in r.task.message
+    for _ in range(50):  # 1.6 s: pause for the operator
         r.step(None)
     assert r.task.state == "paused" and "old" in r.task.message
     assert "resume" in r.task.waiting_for

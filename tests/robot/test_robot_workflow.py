@@ -283,17 +283,27 @@ def test_bscan_loss_during_insertion_pauses(trial):
 def test_insertion_rides_out_pipeline_latency_but_not_stale_bscans(trial):
     """A live pipeline delivers trusted B-scans ~300 ms after capture at 8 Hz: insertion goes on (the
     0.5 s staleness limit bounds latency; insert_stale_s bounds only a run of missed B-scans); a trusted
-    B-scan older than 0.5 s pauses it."""
+    B-scan older than hold_late_s (0.4 s) holds the needle still until a fresh one comes, and one older
+    than late_pause_s (1.5 s) pauses it."""
     wf, robot, b = _inserting(trial)
     t = robot.t
     for _ in range(8):
         t += 0.125
         late = replace(b, received_t=t, latency_s=0.3)
         out = wf.step(t, replace(robot, t=t), None, late)
-        assert out.state is TaskState.INSERT, out.message
-    t += wf.s.perception.bscan_stale_s - 0.3 + 0.05  # nothing new: the last one is now 0.55 s old
+        assert out.state is TaskState.INSERT and out.target.mode is MotionMode.INSERT, out.message
+    t += 0.25  # nothing new: the last one is now 0.55 s old
     out = wf.step(t, replace(robot, t=t), None, None)
-    assert out.state is TaskState.PAUSED and "B-scan perception is 550 ms old" in out.message
+    assert out.state is TaskState.INSERT and out.target.mode is MotionMode.HOLD
+    assert "holding for a fresh B-scan perception (the last is 550 ms old)" in out.message
+    assert not out.requires_microscope and wf.waits == 1
+    t += 0.05
+    out = wf.step(t, replace(robot, t=t), None, replace(b, received_t=t, latency_s=0.3))  # a fresh one
+    assert out.state is TaskState.INSERT and out.target.mode is MotionMode.INSERT
+    t += wf.s.perception.late_pause_s - 0.3 + 0.05  # then nothing for 1.55 s since its capture
+    out = wf.step(t, replace(robot, t=t), None, None)
+    assert out.state is TaskState.PAUSED and "B-scan perception is 1550 ms old" in out.message
+    assert wf.waits == 1  # still one hold: the pause ended it, it did not start another
 
 
 def test_supervisor_stop_pauses_the_motion(trial):
@@ -396,7 +406,9 @@ def test_lost_needle_and_stale_detections_pause_navigation():
     wf = _navigating()
     out = wf.step(0.3, _robot(0.3))
     assert out.state is TaskState.NAVIGATE
-    out = wf.step(0.6, _robot(0.6))  # last detection at 0.02: 580 ms old
+    out = wf.step(0.6, _robot(0.6))  # last detection at 0.02: 580 ms old, nothing newer - a slow pipeline
+    assert out.state is TaskState.NAVIGATE and out.target.mode is MotionMode.HOLD
+    out = wf.step(1.6, _robot(1.6))  # 1580 ms old
     assert out.state is TaskState.PAUSED and "ms old" in out.message
 
 

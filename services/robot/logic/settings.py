@@ -79,6 +79,12 @@ class PerceptionSettings:
     # B-scans spanning this long after the last trusted one are (by capture time, so the pipeline's
     # latency is bounded by bscan_stale_s alone; the supervisor's depth guard judges every deeper step).
     insert_stale_s: float = 0.25
+    # A slow pipeline is not a lost needle: when the newest perception is trusted but older than
+    # hold_late_s (nothing newer arrived at all), the motion holds still where it is and waits for a fresh
+    # one - before the supervisor's 0.5 s limits, so it never has to stop a motion - and pauses for the
+    # operator only once that perception is late_pause_s old.
+    hold_late_s: float = 0.4
+    late_pause_s: float = 1.5
 
 
 @dataclass(frozen=True)

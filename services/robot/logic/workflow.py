@@ -135,6 +135,8 @@ class Workflow:
         self._hold_d: np.ndarray | None = None
         self._paused_from: TaskState | None = None
         self._pause_reason = ""
+        self._waiting: str | None = None  # holding still for a late perception (not a pause)
+        self.waits = 0  # how often this trial held for a late perception
         self.durations_s: dict[str, float] = {}
         self._new_trial()
 
@@ -153,6 +155,8 @@ class Workflow:
         self._retract_dist = 0.0
         self._inserted = False
         self.durations_s = {}
+        self._waiting = None
+        self.waits = 0
 
     # ---- helpers -----------------------------------------------------------------------------
 
@@ -163,6 +167,7 @@ class Workflow:
         prev = self.state
         self.state = state
         self.message = message
+        self._waiting = None
         if state not in MOTION_STATES and self._p is not None:
             self._hold_p, self._hold_d = self._p.copy(), self._d.copy()
         self._event("state", message, previous=prev.value, state=state.value)
@@ -237,6 +242,34 @@ class Workflow:
         if problem is None and need_ilm and self._bscan is not None and self._bscan.tip_to_ilm_m() is None:
             return "no ILM segmentation below the needle tip"
         return problem
+
+    def _late(self, trusted: MicroscopeDetection | BScanPerception | None,
+              latest: MicroscopeDetection | BScanPerception | None, what: str) -> str | None:
+        """Why to hold still for a fresh perception: the newest one is trusted (nothing newer came at all, so
+        the pipeline is slow rather than the needle lost) and between ``hold_late_s`` and ``late_pause_s`` old."""
+        if trusted is None or latest is not trusted:
+            return None
+        ps = self.s.perception
+        age = data_age(self._t, trusted.received_t, trusted.latency_s)
+        if ps.hold_late_s < age <= ps.late_pause_s:
+            return f"holding for a fresh {what} (the last is {age * 1e3:.0f} ms old)"
+        return None
+
+    def _hold_for_late(self, reason: str | None) -> bool:
+        """Hold (or stop holding) for a late perception; True while holding."""
+        if reason is None:
+            if self._waiting is not None:
+                self._waiting = None
+                self.message = "fresh perception; moving on"
+                self._event("info", self.message)
+            return False
+        if self._waiting is None:
+            self.waits += 1
+            self._hold_p, self._hold_d = self._p.copy(), self._d.copy()
+            self._event("wait", reason)
+        self._waiting = reason
+        self.message = reason
+        return True
 
     def _speed(self) -> float:
         return self.history.speed()
@@ -500,6 +533,8 @@ class Workflow:
         if self.state is TaskState.NAVIGATE:
             self._navigate(new_det, new_bscan)
         elif self.state is TaskState.INSERT:
+            if self._hold_for_late(self._late(self._bscan, self._bscan_latest, "B-scan perception")):
+                return self.output(mark_delivered=True)
             problem = self._bscan_problem(need_ilm=False, inserting=True)
             if problem is not None:
                 self._pause(f"insertion paused: {problem}")
@@ -514,6 +549,11 @@ class Workflow:
 
     def _navigate(self, new_det: bool, new_bscan: bool) -> None:
         nav = self.s.navigation
+        late = self._late(self._det, self._det_latest, "microscope detection")
+        if late is None and self.phase is NavPhase.LOWER and not self._far_from_tissue(self._bscan):
+            late = self._late(self._bscan, self._bscan_latest, "B-scan perception")
+        if self._hold_for_late(late):
+            return
         problem = self._detection_problem()
         if problem is None and self.phase is NavPhase.LOWER:
             problem = self._bscan_problem()
@@ -594,6 +634,8 @@ class Workflow:
 
     def _target(self) -> MotionTarget:
         st = self.state
+        if self._waiting is not None:
+            return MotionTarget.hold(self._hold_p, self.p_rcm, direction=self._hold_d)
         if st is TaskState.NAVIGATE:
             return MotionTarget(MotionMode.MOVE, self._wp.copy(), self.p_rcm, depth_limit=self._depth_limit())
         if st is TaskState.INSERT:
@@ -650,7 +692,7 @@ class Workflow:
             message=self.message,
             target=self._target(),
             events=tuple(self._events),
-            requires_microscope=st is TaskState.NAVIGATE,
+            requires_microscope=st is TaskState.NAVIGATE and self._waiting is None,
             allow_below_ilm=bool(inside),
             p_rcm=None if self.p_rcm is None else self.p_rcm.copy(),
             microscope_goal_px=None if self.goal_px is None else self.goal_px.copy(),
