@@ -306,6 +306,43 @@ def test_insertion_rides_out_pipeline_latency_but_not_stale_bscans(trial):
     assert wf.waits == 1  # still one hold: the pause ended it, it did not start another
 
 
+class SlowBScans(World):
+    """B-scans every 0.3 s that arrive 0.3 s after capture (a 2-core live pipeline): ages 0.3-0.6 s."""
+
+    def __init__(self, seed=0):
+        super().__init__(seed)
+        self.captured = []
+
+    def sense(self):
+        t = self.plant.t
+        det = self.cam.detect(self.plant.tip, t, 0.2, self.rng) if self.k % 2 == 0 else None
+        self.captured.append((t, self.plant.tip.copy(), KIN.needle_direction(self.plant.q)))
+        b = None
+        if self.k % 15 == 0:
+            tc, p, d = self.captured[max(0, len(self.captured) - 16)]
+            b = replace(self.retina.perceive(p, d, t, 0.3, self.rng), latency_s=t - tc)
+        return det, b
+
+
+def test_navigation_holds_for_late_bscans_instead_of_being_stopped():
+    """Near the retina the supervisor stops any deeper step on a B-scan over 0.5 s old; the workflow holds
+    still from 0.4 s until a fresh one comes, so a slow pipeline costs time, not a stop and a pause."""
+    w = SlowBScans(seed=3)
+    t = lambda: w.plant.t  # noqa: E731
+    w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
+    w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
+    w.step([cmd(K.START, t())])
+    holding = 0
+    for _ in range(1500):
+        out = w.step()
+        holding += out.workflow.target.mode is MotionMode.HOLD and out.workflow.state is TaskState.NAVIGATE
+        assert out.workflow.state is not TaskState.PAUSED, out.workflow.message
+        if out.workflow.state is TaskState.WAIT_BSCAN_GOAL:
+            break
+    assert out.workflow.state is TaskState.WAIT_BSCAN_GOAL
+    assert not w.stops and w.loop.workflow.waits > 5 and holding > 50
+
+
 def test_supervisor_stop_pauses_the_motion(trial):
     wf, robot, b = _at_goal(trial)
     wf.handle(cmd(K.RETRACT, robot.t))
@@ -424,14 +461,19 @@ def test_lowering_far_from_the_retina_tolerates_an_older_bscan(gap_m, pauses_aft
     out = wf.step(0.04, _robot(0.04), _det(0.04, tip=(400.0, 300.0)), good)
     assert out.state is TaskState.NAVIGATE
     lost = replace(good, tip_px=None, base_px=None)
-    t, paused_at = 0.04, None
+    t, paused_at, held_from = 0.04, None, None
     while t < 2.0 and paused_at is None:
         t = round(t + 0.04, 6)
         out = wf.step(t, _robot(t), _det(t, tip=(400.0, 300.0)), replace(lost, received_t=t))
         if out.state is TaskState.PAUSED:
             paused_at = t
             assert "needle not detected in the B-scan" in out.message
+        elif out.target.mode is MotionMode.HOLD and held_from is None:
+            held_from = t  # standing still first, so the plane can catch up before the supervisor's limit
+            assert "holding for a fresh B-scan that shows the needle" in out.message
     assert paused_at is not None and pauses_after_s < paused_at - 0.04 <= pauses_after_s + 0.05
+    hold_s = wf.s.perception.far_hold_s if gap_m > 0.5e-3 else wf.s.perception.hold_late_s
+    assert held_from is not None and hold_s < held_from - 0.04 <= hold_s + 0.05
 
 
 def test_a_lost_bscan_stream_pauses_navigation_in_any_phase():

@@ -85,6 +85,9 @@ class PerceptionSettings:
     # operator only once that perception is late_pause_s old.
     hold_late_s: float = 0.4
     late_pause_s: float = 1.5
+    # Far from the retina a B-scan that lost the needle (the plane lags a fast lateral move) is judged
+    # against bscan_far_stale_s; the motion holds still from far_hold_s so the plane can catch up first.
+    far_hold_s: float = 1.0
 
 
 @dataclass(frozen=True)

@@ -255,6 +255,30 @@ class Workflow:
             return f"holding for a fresh {what} (the last is {age * 1e3:.0f} ms old)"
         return None
 
+    def _bscan_hold(self, inserting: bool = False) -> str | None:
+        """Why to hold still for a B-scan: before the supervisor's staleness limit would stop a deeper step.
+
+        The trusted B-scan is older than ``hold_late_s`` (``far_hold_s`` far from tissue) but not yet past
+        the point where the workflow pauses: ``late_pause_s`` if nothing newer came at all (a slow
+        pipeline), else ``bscan_stale_s`` (``bscan_far_stale_s`` far from tissue; the needle is lost in
+        the B-scan, and standing still lets the plane catch up with it)."""
+        b, latest = self._bscan, self._bscan_latest
+        if b is None:
+            return None
+        ps = self.s.perception
+        far = not inserting and self._far_from_tissue(b)
+        age = data_age(self._t, b.received_t, b.latency_s)
+        start = ps.far_hold_s if far else ps.hold_late_s
+        if latest is b:
+            end = max(ps.late_pause_s, ps.bscan_far_stale_s if far else 0.0)
+            what = "B-scan perception"
+        else:
+            end = ps.bscan_far_stale_s if far else ps.bscan_stale_s
+            what = "B-scan that shows the needle"
+        if start < age <= end:
+            return f"holding for a fresh {what} (the last is {age * 1e3:.0f} ms old)"
+        return None
+
     def _hold_for_late(self, reason: str | None) -> bool:
         """Hold (or stop holding) for a late perception; True while holding."""
         if reason is None:
@@ -533,7 +557,7 @@ class Workflow:
         if self.state is TaskState.NAVIGATE:
             self._navigate(new_det, new_bscan)
         elif self.state is TaskState.INSERT:
-            if self._hold_for_late(self._late(self._bscan, self._bscan_latest, "B-scan perception")):
+            if self._hold_for_late(self._bscan_hold(inserting=True)):
                 return self.output(mark_delivered=True)
             problem = self._bscan_problem(need_ilm=False, inserting=True)
             if problem is not None:
@@ -550,8 +574,8 @@ class Workflow:
     def _navigate(self, new_det: bool, new_bscan: bool) -> None:
         nav = self.s.navigation
         late = self._late(self._det, self._det_latest, "microscope detection")
-        if late is None and self.phase is NavPhase.LOWER and not self._far_from_tissue(self._bscan):
-            late = self._late(self._bscan, self._bscan_latest, "B-scan perception")
+        if late is None:  # in either phase: the supervisor judges every deeper step, aligning ones too
+            late = self._bscan_hold()
         if self._hold_for_late(late):
             return
         problem = self._detection_problem()
