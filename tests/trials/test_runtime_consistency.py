@@ -18,7 +18,7 @@ from scipy import stats
 
 from shared.trials.campaign import main
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]  # 3 lockstep + 3 live trials in one fixture
 
 N = 3
 SEED = 21
