@@ -343,6 +343,28 @@ def test_navigation_holds_for_late_bscans_instead_of_being_stopped():
     assert not w.stops and w.loop.workflow.waits > 5 and holding > 50
 
 
+def test_lowering_re_aims_when_the_retina_comes_up_under_the_waypoint():
+    """Eye motion lifts the retina 40 µm while the needle is lowered onto its last waypoint: the depth floor
+    from the new B-scans stops the tip above that waypoint, so the workflow re-aims at the new hover
+    height instead of waiting forever to arrive (a campaign trial timed out that way)."""
+    w = World(seed=3)
+    t = lambda: w.plant.t  # noqa: E731
+    w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
+    w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
+    w.step([cmd(K.START, t())])
+    hover = w.settings.workflow.navigation.hover_m
+    for _ in range(3000):
+        w.step()
+        if w.plant.tip[2] - w.retina.z_ilm(w.plant.tip[:2]) < hover + 20e-6:
+            break
+    wp_before = w.loop.workflow._wp.copy()
+    w.retina.z_ilm0 += 40e-6
+    out = w.run_until(TaskState.WAIT_BSCAN_GOAL, 1500)
+    gap = float(w.plant.tip[2] - w.retina.z_ilm(w.plant.tip[:2]))
+    assert abs(gap - hover) < 10e-6, gap
+    assert out.workflow.state is TaskState.WAIT_BSCAN_GOAL and wp_before[2] < w.plant.tip[2]
+
+
 def test_supervisor_stop_pauses_the_motion(trial):
     wf, robot, b = _at_goal(trial)
     wf.handle(cmd(K.RETRACT, robot.t))

@@ -614,6 +614,15 @@ class Workflow:
                 self.message = f"pixel error {err:.2f} px; realigning"
                 self._event("info", self.message)
         if self.phase is NavPhase.LOWER:
+            b = self._bscan
+            to_ilm = b.tip_to_ilm_m() if new_bscan and b is not None else None
+            if to_ilm is not None and self.history.covers(b.capture_t):
+                # The retina came up (eye motion) under a waypoint set from an older B-scan: the depth floor
+                # now keeps the tip from reaching it, so it would never count as reached.  Raising is safe.
+                z_hover = float(self.history.at(b.capture_t)[2]) - (to_ilm - nav.hover_m)
+                if self._wp[2] < z_hover - nav.depth_tol_m:
+                    self._wp = np.array([self._wp[0], self._wp[1], z_hover])
+                    self._arrived_t = None
             if self._arrived_t is None and self._settled_at(self._wp):
                 self._arrived_t = self._t
             b = self._bscan
