@@ -243,17 +243,23 @@ class Workflow:
             return "no ILM segmentation below the needle tip"
         return problem
 
-    def _late(self, trusted: MicroscopeDetection | BScanPerception | None,
-              latest: MicroscopeDetection | BScanPerception | None, what: str) -> str | None:
-        """Why to hold still for a fresh perception: the newest one is trusted (nothing newer came at all, so
-        the pipeline is slow rather than the needle lost) and between ``hold_late_s`` and ``late_pause_s`` old."""
-        if trusted is None or latest is not trusted:
+    def _hold_reason(self, trusted: MicroscopeDetection | BScanPerception | None, what: str, start_s: float,
+                     end_s: float) -> str | None:
+        """Hold still while the trusted perception's age lies in (``start_s``, ``end_s``]."""
+        if trusted is None:
             return None
-        ps = self.s.perception
         age = data_age(self._t, trusted.received_t, trusted.latency_s)
-        if ps.hold_late_s < age <= ps.late_pause_s:
+        if start_s < age <= end_s:
             return f"holding for a fresh {what} (the last is {age * 1e3:.0f} ms old)"
         return None
+
+    def _detection_hold(self) -> str | None:
+        """Why to hold still for a microscope detection: the newest one is trusted (nothing newer came at all,
+        so the pipeline is slow rather than the needle lost) and between ``hold_late_s`` and ``late_pause_s`` old."""
+        if self._det_latest is not self._det:
+            return None
+        ps = self.s.perception
+        return self._hold_reason(self._det, "microscope detection", ps.hold_late_s, ps.late_pause_s)
 
     def _bscan_hold(self, inserting: bool = False) -> str | None:
         """Why to hold still for a B-scan: before the supervisor's staleness limit would stop a deeper step.
@@ -262,22 +268,16 @@ class Workflow:
         the point where the workflow pauses: ``late_pause_s`` if nothing newer came at all (a slow
         pipeline), else ``bscan_stale_s`` (``bscan_far_stale_s`` far from tissue; the needle is lost in
         the B-scan, and standing still lets the plane catch up with it)."""
-        b, latest = self._bscan, self._bscan_latest
-        if b is None:
-            return None
+        b = self._bscan
         ps = self.s.perception
-        far = not inserting and self._far_from_tissue(b)
-        age = data_age(self._t, b.received_t, b.latency_s)
-        start = ps.far_hold_s if far else ps.hold_late_s
-        if latest is b:
-            end = max(ps.late_pause_s, ps.bscan_far_stale_s if far else 0.0)
+        far = not inserting and b is not None and self._far_from_tissue(b)
+        if self._bscan_latest is b:
+            end = max(ps.late_pause_s, ps.bscan_far_stale_s) if far else ps.late_pause_s
             what = "B-scan perception"
         else:
             end = ps.bscan_far_stale_s if far else ps.bscan_stale_s
             what = "B-scan that shows the needle"
-        if start < age <= end:
-            return f"holding for a fresh {what} (the last is {age * 1e3:.0f} ms old)"
-        return None
+        return self._hold_reason(b, what, ps.far_hold_s if far else ps.hold_late_s, end)
 
     def _hold_for_late(self, reason: str | None) -> bool:
         """Hold (or stop holding) for a late perception; True while holding."""
@@ -573,7 +573,7 @@ class Workflow:
 
     def _navigate(self, new_det: bool, new_bscan: bool) -> None:
         nav = self.s.navigation
-        late = self._late(self._det, self._det_latest, "microscope detection")
+        late = self._detection_hold()
         if late is None:  # in either phase: the supervisor judges every deeper step, aligning ones too
             late = self._bscan_hold()
         if self._hold_for_late(late):
@@ -625,7 +625,6 @@ class Workflow:
                     self._arrived_t = None
             if self._arrived_t is None and self._settled_at(self._wp):
                 self._arrived_t = self._t
-            b = self._bscan
             if new_bscan and self._arrived_t is not None and b.capture_t >= self._arrived_t:
                 tip_to_ilm = b.tip_to_ilm_m()
                 if tip_to_ilm is None:
