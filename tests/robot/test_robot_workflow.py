@@ -343,6 +343,51 @@ def test_navigation_holds_for_late_bscans_instead_of_being_stopped():
     assert not w.stops and w.loop.workflow.waits > 5 and holding > 50
 
 
+class LostWhileAligning(World):
+    """The B-scan loses the needle 0.2 s into the alignment, for good; the ILM is 200 µm below the tip."""
+
+    def __init__(self, seed=0):
+        super().__init__(seed)
+        self.retina.z_ilm0 += 0.4e-3
+        self.lost_from = None
+
+    def sense(self):
+        det, b = super().sense()
+        if b is not None and self.lost_from is not None and self.plant.t >= self.lost_from:
+            b = replace(b, tip_px=None, base_px=None, confidence=0.0)
+        return det, b
+
+
+def test_aligning_holds_then_pauses_when_the_bscan_loses_the_needle():
+    """Aligning moves are not all level, so near the retina the supervisor would stop the first deeper one
+    on a B-scan over 0.5 s old.  The workflow holds still from hold_late_s and pauses itself at late_pause_s;
+    it never moves on in between (it used to, from 0.5 s, into a supervisor stop)."""
+    w = LostWhileAligning(seed=4)
+    t = lambda: w.plant.t  # noqa: E731
+    w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
+    w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
+    out = w.step([cmd(K.START, t())])
+    w.lost_from = t() + 0.2
+    held_from, paused_at = None, None
+    for _ in range(200):
+        out = w.step()
+        wf = out.workflow
+        if wf.state is TaskState.PAUSED:
+            paused_at = t()
+            break
+        assert wf.state is TaskState.NAVIGATE and w.loop.workflow.phase.value == "align", wf.message
+        if wf.target.mode is MotionMode.HOLD and held_from is None:
+            held_from = t()
+        if held_from is not None:
+            assert wf.target.mode is MotionMode.HOLD, f"moved on at {t() - w.lost_from:.2f} s: {wf.message}"
+    ps = w.settings.workflow.perception
+    assert held_from is not None and paused_at is not None, out.workflow.message
+    assert "needle not detected in the B-scan" in out.workflow.message
+    assert ps.hold_late_s - 0.1 < held_from - w.lost_from <= ps.hold_late_s + 0.1
+    assert ps.late_pause_s - 0.15 < paused_at - w.lost_from <= ps.late_pause_s + 0.1
+    assert not w.stops
+
+
 def test_lowering_re_aims_when_the_retina_comes_up_under_the_waypoint():
     """Eye motion lifts the retina 40 µm while the needle is lowered onto its last waypoint: the depth floor
     from the new B-scans stops the tip above that waypoint, so the workflow re-aims at the new hover
@@ -471,11 +516,12 @@ def test_lost_needle_and_stale_detections_pause_navigation():
     assert out.state is TaskState.PAUSED and "ms old" in out.message
 
 
-@pytest.mark.parametrize("gap_m, pauses_after_s", [(1.0e-3, 1.5), (0.2e-3, 0.5)])
+@pytest.mark.parametrize("gap_m, pauses_after_s", [(1.0e-3, 1.5), (0.2e-3, 1.5)])
 def test_lowering_far_from_the_retina_tolerates_an_older_bscan(gap_m, pauses_after_s):
     """While lowering, a plane that lags the needle gives B-scans without the tip.  Far from the
-    retina (>= far_clearance_m by the last trusted B-scan) the workflow waits up to
-    bscan_far_stale_s for the plane to catch up; near it, the 0.5 s limit holds."""
+    retina (>= far_clearance_m by the last trusted B-scan) the motion goes on until far_hold_s; near it,
+    it holds still from hold_late_s, before the supervisor's 0.5 s limit.  Either way the workflow pauses
+    once the last B-scan that showed the needle is late_pause_s old."""
     wf = _navigating()
     retina = PlanarRetina(z_ilm0=P0[2] - gap_m, slope=np.zeros(2))
     d = KIN.needle_direction(Q0)

@@ -79,14 +79,15 @@ class PerceptionSettings:
     # B-scans spanning this long after the last trusted one are (by capture time, so the pipeline's
     # latency is bounded by bscan_stale_s alone; the supervisor's depth guard judges every deeper step).
     insert_stale_s: float = 0.25
-    # A slow pipeline is not a lost needle: when the newest perception is trusted but older than
-    # hold_late_s (nothing newer arrived at all), the motion holds still where it is and waits for a fresh
-    # one - before the supervisor's 0.5 s limits, so it never has to stop a motion - and pauses for the
-    # operator only once that perception is late_pause_s old.
+    # A late perception is not yet a reason to ask the operator: once the trusted one is older than
+    # hold_late_s the motion holds still where it is (before the supervisor's 0.5 s limits, so it never has
+    # to stop a motion) and waits for a fresh one; it pauses for the operator once that perception is
+    # late_pause_s old.  For microscope detections only when nothing newer came at all (a slow pipeline);
+    # for B-scans also when newer ones lost the needle (standing still lets the plane catch up with it).
     hold_late_s: float = 0.4
     late_pause_s: float = 1.5
-    # Far from the retina a B-scan that lost the needle (the plane lags a fast lateral move) is judged
-    # against bscan_far_stale_s; the motion holds still from far_hold_s so the plane can catch up first.
+    # Far from the retina a B-scan that lost the needle (the plane lags a fast lateral move) is good for
+    # bscan_far_stale_s; the motion keeps going until far_hold_s and then holds still.
     far_hold_s: float = 1.0
 
 

@@ -264,19 +264,20 @@ class Workflow:
     def _bscan_hold(self, inserting: bool = False) -> str | None:
         """Why to hold still for a B-scan: before the supervisor's staleness limit would stop a deeper step.
 
-        The trusted B-scan is older than ``hold_late_s`` (``far_hold_s`` far from tissue) but not yet past
-        the point where the workflow pauses: ``late_pause_s`` if nothing newer came at all (a slow
-        pipeline), else ``bscan_stale_s`` (``bscan_far_stale_s`` far from tissue; the needle is lost in
-        the B-scan, and standing still lets the plane catch up with it)."""
+        The trusted B-scan is older than ``hold_late_s`` (``far_hold_s`` far from tissue) but not yet
+        ``late_pause_s`` old, when the workflow pauses.  That holds whether nothing newer came at all (a
+        slow pipeline) or newer B-scans lost the needle: standing still is as safe as a pause and lets the
+        plane catch up with the needle.  While inserting, B-scans that lost the needle pause sooner
+        (``insert_stale_s`` of them, or a trusted one ``bscan_stale_s`` old)."""
         b = self._bscan
         ps = self.s.perception
         far = not inserting and b is not None and self._far_from_tissue(b)
-        if self._bscan_latest is b:
-            end = max(ps.late_pause_s, ps.bscan_far_stale_s) if far else ps.late_pause_s
-            what = "B-scan perception"
-        else:
-            end = ps.bscan_far_stale_s if far else ps.bscan_stale_s
+        end = max(ps.late_pause_s, ps.bscan_far_stale_s) if far else ps.late_pause_s
+        what = "B-scan perception"
+        if self._bscan_latest is not b:
             what = "B-scan that shows the needle"
+            if inserting:
+                end = ps.bscan_stale_s
         return self._hold_reason(b, what, ps.far_hold_s if far else ps.hold_late_s, end)
 
     def _hold_for_late(self, reason: str | None) -> bool:
@@ -579,12 +580,16 @@ class Workflow:
         if self._hold_for_late(late):
             return
         problem = self._detection_problem()
-        if problem is None and self.phase is NavPhase.LOWER:
-            problem = self._bscan_problem()
         if problem is None and self._bscan_latest is not None:  # the B-scan stream itself is gone
             silent = self._t - self._bscan_latest.received_t  # since arrival: a slow stream is not a dead one
             if silent > self.s.perception.bscan_stream_lost_s:
                 problem = f"no B-scan perception for {silent * 1e3:.0f} ms"
+        if problem is None and self.phase is NavPhase.LOWER:
+            problem = self._bscan_problem()
+        elif problem is None and self._bscan is not None:
+            # Aligning needs no B-scan, but its moves are not all level: once the trusted one is past what
+            # the hold covers, the supervisor would stop the next slightly deeper step; pause instead.
+            problem = self._bscan_problem(need_ilm=False)
         if problem is not None:
             self._pause(f"navigation paused: {problem}")
             return
