@@ -9,7 +9,7 @@ import pytest
 
 from services.robot.logic.kinematics import Kinematics
 from services.robot.logic.loop import AutonomyLoop
-from services.robot.logic.settings import RobotSettings
+from services.robot.logic.settings import PerceptionSettings, RobotSettings, WorkflowSettings
 from services.robot.logic.simplant import KinematicPlant, PlanarRetina, SyntheticCamera
 from services.robot.logic.types import CommandKind as K
 from services.robot.logic.types import MotionMode, OperatorCommand, RobotState, Stop, StopCode
@@ -516,7 +516,8 @@ def test_lost_needle_and_stale_detections_pause_navigation():
     assert out.state is TaskState.PAUSED and "ms old" in out.message
 
 
-@pytest.mark.parametrize("gap_m, pauses_after_s", [(1.0e-3, 1.5), (0.2e-3, 1.5)])
+# 320 µm: far for the supervisor (300 µm, less two cycles of motion) but near for the workflow (350 µm).
+@pytest.mark.parametrize("gap_m, pauses_after_s", [(1.0e-3, 1.5), (0.32e-3, 1.5), (0.2e-3, 1.5)])
 def test_lowering_far_from_the_retina_tolerates_an_older_bscan(gap_m, pauses_after_s):
     """While lowering, a plane that lags the needle gives B-scans without the tip.  Far from the
     retina (>= far_clearance_m by the last trusted B-scan) the motion goes on until far_hold_s; near it,
@@ -542,6 +543,11 @@ def test_lowering_far_from_the_retina_tolerates_an_older_bscan(gap_m, pauses_aft
     assert paused_at is not None and pauses_after_s < paused_at - 0.04 <= pauses_after_s + 0.05
     hold_s = wf.s.perception.far_hold_s if gap_m > 0.5e-3 else wf.s.perception.hold_late_s
     assert held_from is not None and hold_s < held_from - 0.04 <= hold_s + 0.05
+
+
+def test_settings_refuse_a_workflow_far_clearance_below_the_supervisors():
+    with pytest.raises(ValueError, match="far_clearance_m"):
+        RobotSettings(workflow=WorkflowSettings(perception=PerceptionSettings(far_clearance_m=250e-6)))
 
 
 def test_a_lost_bscan_stream_pauses_navigation_in_any_phase():

@@ -71,7 +71,10 @@ class PerceptionSettings:
     bscan_stale_s: float = 0.5  # B-scan perceptions older than this are 'lost'
     # ... unless the tip is still far from the retina: then the last trusted B-scan, carried forward by
     # the robot's own motion, bounds the depth for longer (the plane lags a fast lateral move).
-    far_clearance_m: float = 300e-6
+    # More than the supervisor's far_clearance_m (300 µm), whose clearance also counts two cycles of the
+    # commanded motion: between the two the workflow already holds as near the retina, so the supervisor
+    # never has to stop a step the workflow took for a far one (a live trial stopped at 291 µm that way).
+    far_clearance_m: float = 350e-6
     bscan_far_stale_s: float = 1.5
     # No B-scan perception at all (trusted or not) for this long: the stream is gone, navigation pauses.
     bscan_stream_lost_s: float = 1.5
@@ -224,3 +227,10 @@ class RobotSettings:
     mpc: MPCSettings = field(default_factory=MPCSettings)
     supervisor: SupervisorSettings = field(default_factory=SupervisorSettings)
     assist: AssistSettings = field(default_factory=AssistSettings)
+
+    def __post_init__(self) -> None:
+        wf, sup = self.workflow.perception.far_clearance_m, self.supervisor.far_clearance_m
+        if wf < sup:
+            raise ValueError(f"workflow.perception.far_clearance_m ({wf * 1e6:.0f} µm) must not be below "
+                             f"supervisor.far_clearance_m ({sup * 1e6:.0f} µm): the workflow would move on "
+                             "where the supervisor stops it")
