@@ -214,9 +214,10 @@ def _full_stack_available() -> bool:
     return all(importlib.util.find_spec(f"services.{s}.service") is not None for s in ("robot", "oct", "inference"))
 
 
-@pytest.mark.slow  # the robot moves only once the microscope net sees the needle (see models/microscope.md)
 @pytest.mark.skipif(not _full_stack_available(), reason="robot/oct/inference services not built yet")
 def test_ui_full_stack(browser_page, tmp_path):
+    """The whole stack on the twin (``eyesurg up``): the robot moves only once the microscope net sees the
+    needle and the workflow trusts its perception, so this is the UI's end-to-end check (about 25 s)."""
     from services.launcher import free_port, stop_all
 
     page, errors = browser_page
