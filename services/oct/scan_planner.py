@@ -16,10 +16,15 @@ makes that usable on a live stream:
   the receiver's clock) hold the last good scan, flagged stale;
 * the scan segment is clipped to the galvo voltage limits along its own line, so the line still
   passes through the tip whenever the tip is within reach;
-* plane search: the line through the detected tip misses the needle by a few tens of µm (tip
-  detection error, the linear calibration's residual, and the camera's parallax: the OCT beam is
-  telecentric, the camera is not, so a tip 1.5 mm above focus and 1.3 mm off-axis appears ~13 µm
-  off).  A plane that far off the tapered tip shows a needle ending short of the tip, which a
+* parallax: the OCT beam is telecentric, the camera is not, so a tip ``h`` above the focal plane
+  (where the galvo calibration was fitted) appears at ``pp + (X - pp) D / (D - h)``, pushed away from
+  the principal point ``pp`` (D: the camera's centre of projection above the focal plane).  A tip
+  1.5 mm above focus and 1.3 mm off-axis appears ~13 µm off the beam position below it.  With
+  ``camera_distance_m`` set, the scan is centred on ``pp + (X - pp)(1 - h / D)``, ``h`` being the
+  tip's height above the ILM in the latest B-scan that showed it (``observe``); on the twin this
+  leaves < 1 µm (the ILM lies within ~0.1 mm of focus, which moves the point by < 0.1 µm);
+* plane search: the line through the detected tip still misses the needle by ten or twenty µm (tip
+  detection error, the linear calibration's residual).  A plane that far off the tapered tip shows a needle ending short of the tip, which a
   B-scan net rightly calls "no tip".  ``observe`` takes each B-scan's verdict back: misses
   (``plane_misses_to_step`` in a row, since a net also misses a well-placed needle now and then) step
   the line sideways (perpendicular to the axis), and a hit keeps the offset and locks the search on
@@ -49,6 +54,7 @@ from shared.messages import ScanGeometry
 
 DEFAULT_SCAN_LENGTH_M = 512 * 5.3e-6  # 512 A-lines at the paper's 5.3 µm A-line spacing
 MICROSCOPE_PX_M = 13.6e-6  # the paper's microscope conversion factor (µm/px, Table I), in m/px
+MAX_TIP_HEIGHT_M = 5e-3  # heights from a B-scan are clipped to this (it is 2.7 mm deep)
 
 
 @dataclass(frozen=True)
@@ -81,6 +87,10 @@ class PlannerConfig:
     plane_min_confidence: float = 0.3  # a B-scan tip at least this confident counts as a hit
     plane_misses_to_step: int = 2  # consecutive misses at one offset before stepping (nets miss now and then)
     plane_lock_move_px: float = 10.0  # the lock is dropped once the detected tip moves this far from its last hit
+    # Parallax correction (see the module docstring): the camera's centre of projection above the focal
+    # plane, and its principal point (None: the image centre).  None turns the correction off.
+    camera_distance_m: float | None = None
+    camera_principal_px: tuple[float, float] | None = None
 
     @property
     def scan_length_px(self) -> float:
@@ -189,6 +199,9 @@ class ScanPlanner:
         self._changed_at = -math.inf  # B-scans started before this used an older offset
         self._misses = 0  # consecutive misses at the current offset
         self.n_plane_steps = 0
+        self._tip_height_m: float | None = None  # tip above the ILM, from the latest B-scan that showed it
+        pp = config.camera_principal_px if config.camera_principal_px is not None else config.default_center_px
+        self._pp = np.asarray(pp, dtype=float)
         if config.mode == "fixed" and config.fixed_center_px is not None:
             a = config.fixed_angle_rad
             self._good = self._make(np.asarray(config.fixed_center_px, float), np.array([math.cos(a), math.sin(a)]),
@@ -205,6 +218,8 @@ class ScanPlanner:
     def _make(self, point_px: np.ndarray, axis: np.ndarray, *, tracking: bool, stale: bool,
               det: Detection | None, centre_is_tip: bool, reason: str) -> ScanPlan:
         half = 0.5 * self.config.scan_length_px
+        if centre_is_tip:
+            point_px = self.beam_point(point_px)
         centre = point_px + self.config.center_offset * 2.0 * half * axis if centre_is_tip else point_px
         offset_m = self._offset_m if centre_is_tip and self.config.mode == "track" else 0.0
         if offset_m:
@@ -220,6 +235,13 @@ class ScanPlanner:
             tip_px=np.asarray(det.tip_px, float) if det else np.full(2, np.nan), reason=reason,
             plane_offset_m=offset_m,
         )
+
+    def beam_point(self, tip_px: np.ndarray) -> np.ndarray:
+        """Where in the image the beam must land to pass through a tip seen at ``tip_px`` (parallax)."""
+        D, h = self.config.camera_distance_m, self._tip_height_m
+        if D is None or h is None:
+            return np.asarray(tip_px, dtype=float)
+        return self._pp + (np.asarray(tip_px, dtype=float) - self._pp) * (1.0 - h / D)
 
     def _usable(self, det: Detection) -> str:
         if not det.visible:
@@ -258,6 +280,7 @@ class ScanPlanner:
             self._history.clear()
             self._offset_m, self._search_i, self._misses = 0.0, 0, 0  # a new track: the old offset means nothing
             self._locked_m, self._lock_tip = 0.0, None
+            self._tip_height_m = None  # until a B-scan of this track shows the tip
         elif self._lock_tip is not None and float(np.linalg.norm(tip - self._lock_tip)) > self.config.plane_lock_move_px:
             self._locked_m, self._lock_tip = 0.0, None  # search around the detected tip again
             cands = self._candidates()
@@ -279,9 +302,15 @@ class ScanPlanner:
         self._good = replace(self._good, tracking=False, stale=True, reason=f"held: {reason}")
         return self._good
 
-    def observe(self, scan_start: float, tip_found: bool, confidence: float, tracking: bool, now: float) -> None:
-        """One B-scan's verdict (from its perception): did the scan acquired at ``scan_start`` show the tip?"""
+    def observe(self, scan_start: float, tip_found: bool, confidence: float, tracking: bool, now: float,
+                tip_height_m: float | None = None) -> None:
+        """One B-scan's verdict (from its perception): did the scan acquired at ``scan_start`` show the tip?
+        ``tip_height_m``: the tip's height above the ILM in it, if found (for the parallax correction)."""
         c = self.config
+        if tip_found and confidence >= c.plane_min_confidence and tip_height_m is not None \
+                and math.isfinite(tip_height_m):
+            # A grazing plane's tip may be ~0.1 mm off in height: < 1 µm of parallax, so any confident one does.
+            self._tip_height_m = float(np.clip(tip_height_m, -MAX_TIP_HEIGHT_M, MAX_TIP_HEIGHT_M))
         if not c.plane_search or c.mode != "track" or not tracking or scan_start < self._changed_at:
             return
         if self._good is None or not self._good.tracking:

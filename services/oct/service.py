@@ -40,6 +40,7 @@ from shared import topics as tp
 from shared.bus import BaseBus, Slot
 from shared.clock import Clock, RealClock
 from shared.devices import CameraDriver, OCTScanner, ScanCommand, make_camera, make_scanner
+from shared.layers import layer_row_at
 from shared.service import run_service
 
 log = logging.getLogger(__name__)
@@ -53,6 +54,14 @@ def to_uint8(image: np.ndarray) -> np.ndarray:
     if a.size and float(np.nanmax(a)) <= 1.0 + 1e-6:
         a = a * 255.0
     return np.clip(np.nan_to_num(a), 0, 255).astype(np.uint8)
+
+
+def _tip_height_m(p: m.BScanPerception) -> float | None:
+    """The tip's height above the ILM in a B-scan perception (m), or None without tip or ILM under it."""
+    if not p.tool_visible or len(p.ilm_row) != len(p.layer_valid) or not np.isfinite(p.tip_px).all():
+        return None
+    ilm = layer_row_at(p.ilm_row, p.layer_valid, float(p.tip_px[0]))
+    return None if ilm is None else (ilm - float(p.tip_px[1])) * float(p.geometry.depth_spacing_m)
 
 
 class OctService:
@@ -223,7 +232,7 @@ class OctService:
             if self.planner is None:
                 return
             self.planner.observe(float(p.geometry.start_time), bool(p.tool_visible), float(p.tool_confidence),
-                                 bool(p.geometry.tracking), self.clock.now())
+                                 bool(p.geometry.tracking), self.clock.now(), tip_height_m=_tip_height_m(p))
 
     def _on_volume_request(self, req: m.VolumeRequest) -> None:
         with self._lock:

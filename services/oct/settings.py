@@ -86,6 +86,11 @@ class PlannerSettings(BaseModel):
     plane_min_confidence: float = Field(0.3, ge=0, le=1)
     plane_misses_to_step: int = Field(2, ge=1, le=20)
     plane_lock_move_px: float = Field(10.0, gt=0, le=640)
+    # Parallax correction: the microscope camera's centre of projection above the focal plane (about the
+    # objective's working distance; 0.15 m is the twin's) and its principal point (None: the image centre).
+    # A lab sets its own; null turns the correction off.
+    camera_distance_m: float | None = Field(0.15, gt=0.01, le=2.0)
+    camera_principal_px: tuple[float, float] | None = None
 
     def config(self, image_size: tuple[int, int] = (640, 480)) -> PlannerConfig:
         return PlannerConfig(
@@ -97,6 +102,7 @@ class PlannerSettings(BaseModel):
             plane_search=self.plane_search, plane_step_m=self.plane_step_m, plane_search_steps=self.plane_search_steps,
             plane_max_offset_m=self.plane_max_offset_m, plane_min_confidence=self.plane_min_confidence,
             plane_misses_to_step=self.plane_misses_to_step, plane_lock_move_px=self.plane_lock_move_px,
+            camera_distance_m=self.camera_distance_m, camera_principal_px=self.camera_principal_px,
         )
 
 

@@ -305,3 +305,42 @@ def test_one_miss_at_a_good_offset_does_not_move_the_plane():
         assert planner.plane_offset_m == 0.0
     planner.observe(scan_start=0.06, tip_found=False, confidence=0.0, tracking=True, now=0.06)
     assert planner.plane_offset_m == pytest.approx(cfg.plane_step_m)
+
+
+def test_parallax_correction_centres_the_scan_below_a_raised_tip():
+    """The scan goes through pp + (tip - pp)(1 - h/D) once a B-scan gave the tip's height h; not before,
+    not with the correction off, and a new track forgets the height."""
+    pp = np.array([320.0, 240.0])
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_search=False, camera_distance_m=0.15,
+                        camera_principal_px=tuple(pp))
+    tip, base = np.array([420.0, 190.0]), np.array([380.0, 170.0])
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    assert np.allclose(planner.update(_det(tip, base, 0.0)).x0_px, tip)  # no height yet: no correction
+    planner.observe(0.0, True, 0.9, True, 0.01, tip_height_m=1.5e-3)
+    want = pp + (tip - pp) * (1.0 - 1.5e-3 / 0.15)
+    plan = planner.update(_det(tip, base, 0.02))
+    assert np.allclose(plan.x0_px, want) and np.linalg.norm(plan.x0_px - tip) > 1.0
+    assert np.allclose(CAL.pixel_for(plan.v0), want)
+    planner.observe(0.02, True, 0.1, True, 0.03, tip_height_m=0.0)  # not confident: the height stays
+    assert np.allclose(planner.update(_det(tip, base, 0.04)).x0_px, want)
+    assert np.allclose(planner.update(_det(tip, base, 5.0)).x0_px, tip)  # a new track (timed out)
+    off = ScanPlanner(CAL, V_MIN, V_MAX, PlannerConfig(angle_tau_s=0.0, predict=False, plane_search=False))
+    off.observe(0.0, True, 0.9, True, 0.01, tip_height_m=1.5e-3)
+    assert np.allclose(off.update(_det(tip, base, 0.02)).x0_px, tip)
+
+
+def test_parallax_correction_puts_the_beam_below_the_tip_on_the_twin():
+    """On the twin's camera (pinhole 150 mm above focus, principal point a few px off centre, distortion)
+    a tip 1.5 mm above focus appears 10-22 µm off the beam position below it; corrected, < 1.5 µm."""
+    from shared.twin.rig import Rig
+
+    pose = Rig(None, "eye1").camera_pose()
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, PlannerConfig(camera_distance_m=0.15))  # principal point: centre
+    planner.observe(0.0, True, 0.9, True, 0.0, tip_height_m=1.5e-3)
+    for ab in ([1.3e-3, 0.0], [0.5e-3, -0.9e-3], [-1.8e-3, 1.2e-3]):
+        below = pose.focal_plane_point(np.array(ab))
+        seen = pose.project(below - 1.5e-3 * pose.Rwc[:, 2])
+        beam = pose.project(below)
+        px_um = 13.6
+        assert 10.0 < np.linalg.norm(seen - beam) * px_um < 22.0
+        assert np.linalg.norm(planner.beam_point(seen) - beam) * px_um < 1.5

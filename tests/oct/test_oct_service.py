@@ -198,3 +198,19 @@ def test_volume_is_published_while_tracking_continues(tmp_path, running):
     d = v.geometries[5].x0_px - centre.x0_px
     assert np.linalg.norm(d) == pytest.approx(1.0) and abs(np.dot(d, centre.dx_px)) < 1e-6
     assert len(got) - n_before >= 9  # tracking B-scans kept coming while the volume was acquired
+
+
+def test_tip_height_for_the_parallax_correction_comes_from_the_ilm_under_the_tip():
+    from services.oct.service import _tip_height_m
+
+    ilm = np.full(512, 700.0, np.float32)
+    valid = np.ones(512, bool)
+    valid[250:400] = False  # shadowed from the tip back: fitted from the columns before it
+    p = m.BScanPerception(tip_px=np.array([256.0, 100.0]), base_px=np.array([300.0, 60.0]), tool_confidence=0.9,
+                          tool_visible=True, ilm_row=ilm, rpe_row=ilm + 80, layer_valid=valid)
+    assert _tip_height_m(p) == pytest.approx(600 * p.geometry.depth_spacing_m)
+    assert _tip_height_m(m.BScanPerception(tip_px=np.array([256.0, 100.0]), tool_visible=False, ilm_row=ilm,
+                                           rpe_row=ilm + 80, layer_valid=valid)) is None
+    valid[:] = False
+    assert _tip_height_m(m.BScanPerception(tip_px=np.array([256.0, 100.0]), tool_visible=True, ilm_row=ilm,
+                                           rpe_row=ilm + 80, layer_valid=valid)) is None

@@ -15,6 +15,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from shared.layers import LAYER_MIN_SUPPORT, LAYER_REACH_COLS, layer_row_at
+
 # --------------------------------------------------------------------------------------------
 # Inputs
 # --------------------------------------------------------------------------------------------
@@ -71,29 +73,13 @@ class BScanPerception:
     def capture_t(self) -> float:
         return self.received_t - max(0.0, self.latency_s)
 
-    # Under the needle the B-scan is shadowed, so the layer right below the tip is often not
-    # segmented.  The retina is smooth over a few tens of µm: a layer row at an unsegmented column
-    # is estimated by a straight-line fit to the segmented columns within ``LAYER_REACH_COLS``.
-    LAYER_REACH_COLS: ClassVar[int] = 24
-    LAYER_MIN_SUPPORT: ClassVar[int] = 6
-
-    def column(self, col: float) -> int | None:
-        c = int(round(col))
-        return c if 0 <= c < len(self.ilm_row) else None
+    # Under the needle the B-scan is shadowed: rows at unsegmented columns are fitted from nearby ones
+    # (shared.layers).
+    LAYER_REACH_COLS: ClassVar[int] = LAYER_REACH_COLS
+    LAYER_MIN_SUPPORT: ClassVar[int] = LAYER_MIN_SUPPORT
 
     def _layer_at(self, rows: np.ndarray, col: float) -> float | None:
-        c = self.column(col)
-        if c is None:
-            return None
-        ok = np.asarray(self.layer_valid, bool) & np.isfinite(rows)
-        if ok[c]:
-            return float(rows[c])
-        lo, hi = max(0, c - self.LAYER_REACH_COLS), min(len(rows), c + self.LAYER_REACH_COLS + 1)
-        cols = np.flatnonzero(ok[lo:hi]) + lo
-        if len(cols) < self.LAYER_MIN_SUPPORT:
-            return None
-        slope, icpt = np.polyfit(cols.astype(float), rows[cols].astype(float), 1)
-        return float(slope * c + icpt)
+        return layer_row_at(rows, self.layer_valid, col, self.LAYER_REACH_COLS, self.LAYER_MIN_SUPPORT)
 
     def ilm_at(self, col: float) -> float | None:
         """ILM row at column ``col``: segmented there, or fitted from segmented columns nearby."""
