@@ -133,6 +133,29 @@ def test_failed_solves_fall_back_to_the_shifted_plan_then_stop():
     assert out.command.source == "mpc" and out.command.fallback_steps == 0
 
 
+def test_a_failed_first_solve_after_a_hold_stands_still_before_it_stops():
+    """After a hold there is no plan to replay: a late first solve (a loaded CPU) used to be an immediate
+    "stop" and so a supervisor SOLVER_FAILED; it is a zero-velocity fallback, counted like the others."""
+    p0, d0, rcm = _setup()
+    s = MPCSettings(max_fallback_steps=3)
+    mpc = MPCController(s, KIN)
+    target = MotionTarget(MotionMode.MOVE, p0 + np.array([1e-3, 0.0, 0.0]), rcm)
+    q = Q0.copy()
+    for k in range(5):
+        q = q + s.dt * mpc.step(k * s.dt, q, target).command.qdot
+    mpc.idle(np.zeros(5))  # a held cycle drops the plan
+    real_solve = mpc._solve
+    mpc._solve = lambda *a, **k: (None, ("SolveTimeLimitReached (late)", 0.02, 5))
+    outs = [mpc.step((6 + k) * s.dt, q, target) for k in range(4)]
+    assert [(o.command.source, o.command.fallback_steps) for o in outs[:3]] == [
+        ("fallback", 1), ("fallback", 2), ("fallback", 3)]
+    assert all(np.all(o.command.qdot == 0) for o in outs)
+    assert outs[3].command.source == "stop"
+    mpc._solve = real_solve
+    out = mpc.step(10 * s.dt, q, target)
+    assert out.command.source == "mpc" and np.any(out.command.qdot != 0)
+
+
 def test_mpc_is_deterministic():
     p0, d0, rcm = _setup()
     target = MotionTarget(MotionMode.MOVE, p0 + np.array([0.5e-3, 0.2e-3, -0.1e-3]), rcm)
@@ -181,6 +204,10 @@ def test_insertion_started_off_its_line_converges_onto_it():
 def test_a_late_solve_counts_as_failed():
     p0, d0, rcm = _setup()
     mpc = MPCController(MPCSettings(solve_time_limit_s=1e-9), KIN)  # no solve can be this fast
-    out = mpc.step(0.0, Q0, MotionTarget(MotionMode.MOVE, p0 + np.array([1e-3, 0.0, 0.0]), rcm))
-    assert out.command.source == "stop" and "MaxTime" in out.status
+    target = MotionTarget(MotionMode.MOVE, p0 + np.array([1e-3, 0.0, 0.0]), rcm)
+    out = mpc.step(0.0, Q0, target)
+    assert out.command.source == "fallback" and "MaxTime" in out.status  # nothing planned yet: stand still
     assert np.all(out.command.qdot == 0)
+    for k in range(1, mpc.s.max_fallback_steps + 1):
+        out = mpc.step(k * mpc.s.dt, Q0, target)
+    assert out.command.source == "stop" and np.all(out.command.qdot == 0)

@@ -31,8 +31,9 @@ Formulation (one sparse QP per control cycle, horizon N, step dt):
   independent supervisor holds the hard depth guard).
 * Delay: the state is predicted over the commands still in flight (``delay_steps``) before
   planning, so the first planned input is the one that will actually take effect next.
-* Failure: an infeasible, failed or late solve replays the shifted previous plan for at most
-  ``max_fallback_steps`` cycles, then commands zero velocity (source ``"stop"``).
+* Failure: an infeasible, failed or late solve replays the shifted previous plan (zero velocity when
+  there is none yet: the first cycle, or the first after a hold) for at most ``max_fallback_steps``
+  cycles, then commands zero velocity (source ``"stop"``).
 
 Internally lengths are in mm (velocities mm/s) to keep the QP well scaled; inputs and outputs
 are SI.  Matrices are CSC with a fixed sparsity pattern per constraint structure, P is its upper
@@ -192,9 +193,11 @@ class MPCController:
             self._plan_u, self._plan_age = U.copy(), 0
             u0, source, age = U[0], "mpc", 0
             plan = X[:, :3] / MM
-        elif self._plan_u is not None and self._plan_age < s.max_fallback_steps:
+        elif self._plan_age < s.max_fallback_steps:
             self._plan_age += 1
-            u0, source, age = self._plan_u[min(self._plan_age, N - 1)], "fallback", self._plan_age
+            # Nothing planned yet (the first cycle, or the first after a hold): stand still, as the hold did.
+            u0 = self._plan_u[min(self._plan_age, N - 1)] if self._plan_u is not None else np.zeros(NU)
+            source, age = "fallback", self._plan_age
             plan = np.repeat(pose0.p[None], N, axis=0)
             status = f"{status}; fallback {age}/{s.max_fallback_steps}"
         else:

@@ -90,8 +90,10 @@ class PerceptionSettings:
     hold_late_s: float = 0.4
     late_pause_s: float = 1.5
     # Far from the retina a B-scan that lost the needle (the plane lags a fast lateral move) is good for
-    # bscan_far_stale_s; the motion keeps going until far_hold_s and then holds still.
-    far_hold_s: float = 1.0
+    # bscan_far_stale_s; the motion keeps going until far_hold_s and then holds still.  Once the needle
+    # stands still the plane needs ~0.6 s to show it again live (detection ~0.2 s, a B-scan, its
+    # inference ~0.3 s): from 1.0 s it had 0.5 s before the pause and live trials paused.
+    far_hold_s: float = 0.6
 
 
 @dataclass(frozen=True)
