@@ -84,7 +84,11 @@ class PlannerConfig:
     plane_step_m: float = 12e-6  # sideways step of the plane search (about half the visible band)
     plane_search_steps: int = 2  # search out to +- this many steps beside the detected tip
     plane_max_offset_m: float = 48e-6  # the offset never leaves +- this
-    plane_min_confidence: float = 0.3  # a B-scan tip at least this confident counts as a hit
+    plane_min_confidence: float = 0.3  # a B-scan tip at least this confident counts as a hit ...
+    # ... unless it lies more than this behind where the scan put the tip: a plane beside the needle shows
+    # a shaft ending short of the tip, which the B-scan net may still report.  On live twin trials real
+    # hits lay within 2 A-lines behind (95 %), grazing planes' a median 7.8 A-lines (41 µm) behind.
+    plane_max_behind_m: float = 26e-6
     plane_misses_to_step: int = 2  # consecutive misses at one offset before stepping (nets miss now and then)
     plane_lock_move_px: float = 10.0  # the lock is dropped once the detected tip moves this far from its last hit
     # Parallax correction (see the module docstring): the camera's centre of projection above the focal
@@ -303,14 +307,19 @@ class ScanPlanner:
         return self._good
 
     def observe(self, scan_start: float, tip_found: bool, confidence: float, tracking: bool, now: float,
-                tip_height_m: float | None = None) -> None:
+                tip_height_m: float | None = None, tip_along_m: float | None = None) -> None:
         """One B-scan's verdict (from its perception): did the scan acquired at ``scan_start`` show the tip?
-        ``tip_height_m``: the tip's height above the ILM in it, if found (for the parallax correction)."""
+        ``tip_height_m``: the tip's height above the ILM in it, if found (for the parallax correction);
+        ``tip_along_m``: where along the line it found the tip, from the scan centre towards the tip's
+        side (m), so a tip far behind where the scan put it (a grazing plane) is no hit."""
         c = self.config
         if tip_found and confidence >= c.plane_min_confidence and tip_height_m is not None \
                 and math.isfinite(tip_height_m):
             # A grazing plane's tip may be ~0.1 mm off in height: < 1 µm of parallax, so any confident one does.
             self._tip_height_m = float(np.clip(tip_height_m, -MAX_TIP_HEIGHT_M, MAX_TIP_HEIGHT_M))
+        if tip_found and tip_along_m is not None and math.isfinite(tip_along_m):
+            placed_m = -c.center_offset * c.scan_length_m  # where the scan put the tip, from its centre
+            tip_found = placed_m - tip_along_m <= c.plane_max_behind_m
         if not c.plane_search or c.mode != "track" or not tracking or scan_start < self._changed_at:
             return
         if self._good is None or not self._good.tracking:

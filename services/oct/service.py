@@ -64,6 +64,14 @@ def _tip_height_m(p: m.BScanPerception) -> float | None:
     return None if ilm is None else (ilm - float(p.tip_px[1])) * float(p.geometry.depth_spacing_m)
 
 
+def _tip_along_m(p: m.BScanPerception) -> float | None:
+    """Where along the B-scan line its tip lies, from the line's centre towards its end (m), or None."""
+    g = p.geometry
+    if not p.tool_visible or not np.isfinite(p.tip_px).all() or g.n_alines <= 0:
+        return None
+    return (float(p.tip_px[0]) - (g.n_alines - 1) / 2.0) * float(g.aline_spacing_m)
+
+
 class OctService:
     def __init__(self, bus: BaseBus, settings: OctSettings, *, clock: Clock | None = None,
                  scanner: OCTScanner | None = None, camera_driver: CameraDriver | None = None,
@@ -232,7 +240,8 @@ class OctService:
             if self.planner is None:
                 return
             self.planner.observe(float(p.geometry.start_time), bool(p.tool_visible), float(p.tool_confidence),
-                                 bool(p.geometry.tracking), self.clock.now(), tip_height_m=_tip_height_m(p))
+                                 bool(p.geometry.tracking), self.clock.now(), tip_height_m=_tip_height_m(p),
+                                 tip_along_m=_tip_along_m(p))
 
     def _on_volume_request(self, req: m.VolumeRequest) -> None:
         with self._lock:

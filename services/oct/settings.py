@@ -84,6 +84,7 @@ class PlannerSettings(BaseModel):
     plane_search_steps: int = Field(2, ge=0, le=8)
     plane_max_offset_m: float = Field(48e-6, ge=0, le=5e-4)
     plane_min_confidence: float = Field(0.3, ge=0, le=1)
+    plane_max_behind_m: float = Field(26e-6, gt=0, le=1e-3)  # a tip further behind than this is no hit
     plane_misses_to_step: int = Field(2, ge=1, le=20)
     plane_lock_move_px: float = Field(10.0, gt=0, le=640)
     # Parallax correction: the microscope camera's centre of projection above the focal plane (about the
@@ -101,6 +102,7 @@ class PlannerSettings(BaseModel):
             predict=self.predict, predict_window_s=self.predict_window_s, max_predict_s=self.max_predict_s,
             plane_search=self.plane_search, plane_step_m=self.plane_step_m, plane_search_steps=self.plane_search_steps,
             plane_max_offset_m=self.plane_max_offset_m, plane_min_confidence=self.plane_min_confidence,
+            plane_max_behind_m=self.plane_max_behind_m,
             plane_misses_to_step=self.plane_misses_to_step, plane_lock_move_px=self.plane_lock_move_px,
             camera_distance_m=self.camera_distance_m, camera_principal_px=self.camera_principal_px,
         )

@@ -344,3 +344,25 @@ def test_parallax_correction_puts_the_beam_below_the_tip_on_the_twin():
         px_um = 13.6
         assert 10.0 < np.linalg.norm(seen - beam) * px_um < 22.0
         assert np.linalg.norm(planner.beam_point(seen) - beam) * px_um < 1.5
+
+
+def test_plane_search_does_not_lock_onto_a_grazing_plane():
+    """A confident tip far behind where the scan put it (a plane beside the needle shows the shaft ending
+    short of the tip) is a miss: the search moves on, and locks where the tip shows where it was put."""
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=1)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    planner.update(_det([320.0, 240.0], [270.0, 240.0], 0.0))
+    behind = -(cfg.plane_max_behind_m + 15e-6)
+    planner.observe(scan_start=0.01, tip_found=True, confidence=0.9, tracking=True, now=0.01, tip_along_m=behind)
+    assert planner.plane_offset_m == pytest.approx(cfg.plane_step_m)  # grazing: stepped on
+    planner.observe(scan_start=0.02, tip_found=True, confidence=0.9, tracking=True, now=0.02, tip_along_m=8e-6)
+    assert planner.plane_offset_m == pytest.approx(cfg.plane_step_m)  # at the placed tip (+8 µm ahead): kept
+    planner.observe(scan_start=0.03, tip_found=True, confidence=0.9, tracking=True, now=0.03,
+                    tip_along_m=-(cfg.plane_max_behind_m - 5e-6))  # a little behind: still a hit
+    assert planner.plane_offset_m == pytest.approx(cfg.plane_step_m)
+    shifted = ScanPlanner(CAL, V_MIN, V_MAX, PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=1,
+                                                           center_offset=0.25))
+    shifted.update(_det([320.0, 240.0], [270.0, 240.0], 0.0))
+    placed = -0.25 * shifted.config.scan_length_m  # the tip sits a quarter of the line behind the centre
+    shifted.observe(scan_start=0.01, tip_found=True, confidence=0.9, tracking=True, now=0.01, tip_along_m=placed)
+    assert shifted.plane_offset_m == 0.0

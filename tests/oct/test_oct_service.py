@@ -214,3 +214,12 @@ def test_tip_height_for_the_parallax_correction_comes_from_the_ilm_under_the_tip
     valid[:] = False
     assert _tip_height_m(m.BScanPerception(tip_px=np.array([256.0, 100.0]), tool_visible=True, ilm_row=ilm,
                                            rpe_row=ilm + 80, layer_valid=valid)) is None
+
+
+def test_tip_position_along_the_line_for_the_plane_search():
+    from services.oct.service import _tip_along_m
+
+    g = m.ScanGeometry(n_alines=512, aline_spacing_m=5.3e-6)
+    p = m.BScanPerception(tip_px=np.array([245.5, 300.0]), tool_visible=True, geometry=g)
+    assert _tip_along_m(p) == pytest.approx(-10 * 5.3e-6)  # 10 A-lines before the centre (255.5)
+    assert _tip_along_m(m.BScanPerception(tip_px=np.array([245.5, 300.0]), tool_visible=False, geometry=g)) is None
