@@ -9,7 +9,7 @@ import pytest
 
 from services.robot.logic.kinematics import Kinematics
 from services.robot.logic.loop import AutonomyLoop
-from services.robot.logic.settings import PerceptionSettings, RobotSettings, WorkflowSettings
+from services.robot.logic.settings import InsertionSettings, PerceptionSettings, RobotSettings, WorkflowSettings
 from services.robot.logic.simplant import KinematicPlant, PlanarRetina, SyntheticCamera
 from services.robot.logic.types import CommandKind as K
 from services.robot.logic.types import MotionMode, OperatorCommand, RobotState, Stop, StopCode
@@ -278,6 +278,51 @@ def test_bscan_loss_during_insertion_pauses(trial):
     assert out.state is TaskState.PAUSED and "not detected in the B-scan" in out.message
     out = wf.step(t + 0.02, replace(robot, t=t + 0.02), commands=[cmd(K.RESUME, t + 0.02)])
     assert out.state is TaskState.PAUSED and not out.replies[0].accepted
+
+
+def test_insertion_holds_while_breathing_lifts_the_retina_to_the_tip(trial):
+    """The retina rises to within rpe_hold_m of the tip: the insertion holds still (the supervisor would stop
+    the next deeper step) and goes on once it is rpe_hold_hysteresis_m further away; held rpe_hold_max_s
+    it pauses for the operator."""
+    wf, robot, b = _inserting(trial)
+    ins = wf.s.insertion
+    t = robot.t
+
+    def seen(to_rpe_m, at):
+        rows = b.rpe_row - (b.tip_to_rpe_m() - to_rpe_m) / b.geometry.depth_spacing_m
+        return replace(b, rpe_row=rows, received_t=at)
+
+    def step(to_rpe_m):
+        nonlocal t
+        t = round(t + 0.04, 6)
+        return wf.step(t, replace(robot, t=t), None, seen(to_rpe_m, t))
+
+    out = step(40e-6)
+    assert out.state is TaskState.INSERT and out.target.mode is MotionMode.INSERT
+    out = step(ins.rpe_hold_m - 2e-6)
+    assert out.state is TaskState.INSERT and out.target.mode is MotionMode.HOLD
+    assert "above the RPE (the retina came up)" in out.message
+    out = step(ins.rpe_hold_m + ins.rpe_hold_hysteresis_m - 1e-6)  # within the hysteresis: still holding
+    assert out.target.mode is MotionMode.HOLD
+    out = step(ins.rpe_hold_m + ins.rpe_hold_hysteresis_m + 1e-6)
+    assert out.state is TaskState.INSERT and out.target.mode is MotionMode.INSERT
+    waits = wf.waits
+    out = step(ins.rpe_hold_m - 4e-6)
+    assert out.target.mode is MotionMode.HOLD and wf.waits == waits + 1
+    t_hold = t
+    while t - t_hold <= ins.rpe_hold_max_s:
+        out = step(ins.rpe_hold_m - 4e-6)
+        if out.state is TaskState.PAUSED:
+            break
+        assert out.target.mode is MotionMode.HOLD
+    assert out.state is TaskState.PAUSED and "above the RPE" in out.message
+    assert ins.rpe_hold_max_s < t - t_hold <= ins.rpe_hold_max_s + 0.1
+    assert wf.waits == waits + 1  # one hold, not one per cycle
+
+
+def test_settings_refuse_an_rpe_hold_inside_the_supervisors_margin():
+    with pytest.raises(ValueError, match="rpe_hold_m"):
+        RobotSettings(workflow=WorkflowSettings(insertion=InsertionSettings(rpe_hold_m=10e-6)))
 
 
 def test_insertion_rides_out_pipeline_latency_but_not_stale_bscans(trial):

@@ -55,6 +55,14 @@ class InsertionSettings:
     # by up to ~2 px (5 µm) near the RPE, so a goal any closer is stopped short by the depth guard.
     goal_min_above_rpe_m: float = 18e-6
     reach_tol_m: float = 3e-6  # insertion counts as done within this distance of the end point
+    # Breathing lifts the retina by tens of µm under an inserting needle.  While the tip (by the latest
+    # trusted B-scan, carried forward by the motion since) is within rpe_hold_m of the RPE, the insertion
+    # holds still - before the supervisor's depth guard (rpe_margin_m plus two cycles of motion) stops it
+    # - and goes on once the tip is rpe_hold_hysteresis_m further away; held rpe_hold_max_s (longer than
+    # a breath), it pauses for the operator.
+    rpe_hold_m: float = 14e-6
+    rpe_hold_hysteresis_m: float = 4e-6
+    rpe_hold_max_s: float = 6.0
     retract_clearance_m: float = 500e-6  # retract this much beyond the insertion start point
     min_retract_m: float = 500e-6  # shortest retraction when nothing was inserted
 
@@ -236,3 +244,7 @@ class RobotSettings:
             raise ValueError(f"workflow.perception.far_clearance_m ({wf * 1e6:.0f} µm) must not be below "
                              f"supervisor.far_clearance_m ({sup * 1e6:.0f} µm): the workflow would move on "
                              "where the supervisor stops it")
+        hold, margin = self.workflow.insertion.rpe_hold_m, self.supervisor.rpe_margin_m
+        if hold <= margin:
+            raise ValueError(f"workflow.insertion.rpe_hold_m ({hold * 1e6:.0f} µm) must exceed supervisor.rpe_margin_m "
+                             f"({margin * 1e6:.0f} µm): the insertion would hold only after the supervisor stopped it")

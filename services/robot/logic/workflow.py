@@ -136,6 +136,7 @@ class Workflow:
         self._paused_from: TaskState | None = None
         self._pause_reason = ""
         self._waiting: str | None = None  # holding still for a late perception (not a pause)
+        self._rpe_hold_since: float | None = None  # inserting: holding since then for the retina to move back
         self.waits = 0  # how often this trial held for a late perception
         self.durations_s: dict[str, float] = {}
         self._new_trial()
@@ -168,6 +169,7 @@ class Workflow:
         self.state = state
         self.message = message
         self._waiting = None
+        self._rpe_hold_since = None
         if state not in MOTION_STATES and self._p is not None:
             self._hold_p, self._hold_d = self._p.copy(), self._d.copy()
         self._event("state", message, previous=prev.value, state=state.value)
@@ -279,6 +281,26 @@ class Workflow:
             if inserting:
                 end = ps.bscan_stale_s
         return self._hold_reason(b, what, ps.far_hold_s if far else ps.hold_late_s, end)
+
+    def _rpe_hold(self) -> str | None:
+        """Why to hold the insertion for the retina to move back: the tip is within ``rpe_hold_m`` of the
+        RPE in the latest trusted B-scan (fresh, and carried forward by the motion since), short of the end."""
+        ins = self.s.insertion
+        b = self._bscan
+        to_rpe = b.tip_to_rpe_m() if b is not None else None
+        if to_rpe is None or not self.history.covers(b.capture_t) \
+                or self._bscan_problem(need_ilm=False, inserting=True) is not None \
+                or self._settled_at(self._line_o + self.insertion_distance_m * self._line_u):
+            self._rpe_hold_since = None
+            return None
+        to_rpe_now = to_rpe - float(self.history.at(b.capture_t)[2] - self._p[2])
+        band = ins.rpe_hold_m + (ins.rpe_hold_hysteresis_m if self._rpe_hold_since is not None else 0.0)
+        if to_rpe_now >= band:
+            self._rpe_hold_since = None
+            return None
+        if self._rpe_hold_since is None:
+            self._rpe_hold_since = self._t
+        return f"holding: the tip is {to_rpe_now * 1e6:.0f} µm above the RPE (the retina came up)"
 
     def _hold_for_late(self, reason: str | None) -> bool:
         """Hold (or stop holding) for a late perception; True while holding."""
@@ -558,7 +580,12 @@ class Workflow:
         if self.state is TaskState.NAVIGATE:
             self._navigate(new_det, new_bscan)
         elif self.state is TaskState.INSERT:
-            if self._hold_for_late(self._bscan_hold(inserting=True)):
+            hold = self._bscan_hold(inserting=True) or self._rpe_hold()
+            if hold is not None and self._rpe_hold_since is not None \
+                    and self._t - self._rpe_hold_since > self.s.insertion.rpe_hold_max_s:
+                self._pause(f"insertion paused: {hold} for {self._t - self._rpe_hold_since:.1f} s")
+                return self.output(mark_delivered=True)
+            if self._hold_for_late(hold):
                 return self.output(mark_delivered=True)
             problem = self._bscan_problem(need_ilm=False, inserting=True)
             if problem is not None:
