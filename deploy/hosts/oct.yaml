@@ -3,3 +3,7 @@
 rig: rig0
 zenoh: {mode: client, connect: ["tcp/zenohd:7447"], config_file: deploy/zenoh/oct-host.json5}
 camera_enabled: true
+# Parallax correction of the tool-tracking scan: the microscope camera's centre of projection above the
+# focal plane (about the objective's working distance; 0.15 m is the twin's camera) and, if it is not
+# the image centre, its principal point in px.  Null turns the correction off.
+planner: {camera_distance_m: 0.15, camera_principal_px: null}

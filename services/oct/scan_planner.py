@@ -24,10 +24,11 @@ makes that usable on a live stream:
   tip's height above the ILM in the latest B-scan that showed it (``observe``); on the twin this
   leaves < 1 µm (the ILM lies within ~0.1 mm of focus, which moves the point by < 0.1 µm);
 * plane search: the line through the detected tip still misses the needle by ten or twenty µm (tip
-  detection error, the linear calibration's residual).  A plane that far off the tapered tip shows a needle ending short of the tip, which a
-  B-scan net rightly calls "no tip".  ``observe`` takes each B-scan's verdict back: misses
-  (``plane_misses_to_step`` in a row, since a net also misses a well-placed needle now and then) step
-  the line sideways (perpendicular to the axis), and a hit keeps the offset and locks the search on
+  detection error, the linear calibration's residual).  A plane that far off the tapered tip shows a
+  needle ending short of the tip, which a B-scan net rightly calls "no tip" (or reports as a tip
+  further back along the line than the scan put it: no hit either, ``plane_max_behind_m``).
+  ``observe`` takes each B-scan's verdict back: misses (``plane_misses_to_step`` in a row, since a net
+  also misses a well-placed needle now and then) step the line sideways (perpendicular to the axis), and a hit keeps the offset and locks the search on
   it.  The offsets lie on a grid beside the detected tip (``0, +-s, +-2s``, never further), visited
   nearest the locked offset first (from ``0``: ``+s, -s, +2s, -2s``; from ``+s``: ``0, +2s, -s, -2s``),
   so a tip that drifts off the plane (the parallax shrinks as the needle is lowered) is found again at
