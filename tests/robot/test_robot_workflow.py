@@ -590,6 +590,42 @@ def test_lowering_far_from_the_retina_tolerates_an_older_bscan(gap_m, pauses_aft
     assert held_from is not None and hold_s < held_from - 0.04 <= hold_s + 0.05
 
 
+def test_resuming_on_an_old_bscan_holds_for_a_fresh_one_instead_of_pausing_again():
+    """Paused while aligning because the B-scan lost the needle, the operator resumes (the microscope sees it): the trusted
+    B-scan is still old, so the workflow holds up to late_pause_s for the plane to show the needle again,
+    moves on once it does, and pauses only if it does not (it used to pause again on the first cycle)."""
+    ps = PerceptionSettings()
+    for comes_back in (True, False):
+        wf = _navigating()
+        retina = PlanarRetina(z_ilm0=P0[2] - 0.2e-3, slope=np.zeros(2))
+        good = retina.perceive(P0, KIN.needle_direction(Q0), 0.04)
+        wf.step(0.04, _robot(0.04), _det(0.04, tip=(300.0, 250.0)), good)
+        lost = replace(good, tip_px=None, base_px=None)
+        t = 0.04
+        while wf.state is TaskState.NAVIGATE:
+            t = round(t + 0.04, 6)
+            wf.step(t, _robot(t), _det(t, tip=(300.0, 250.0)), replace(lost, received_t=t))
+        assert wf.state is TaskState.PAUSED and "needle not detected in the B-scan" in wf.message
+        t = round(t + 0.04, 6)
+        out = wf.step(t, _robot(t), _det(t, tip=(300.0, 250.0)), commands=[cmd(K.RESUME, t)])
+        assert out.replies[0].accepted and out.state is TaskState.NAVIGATE
+        t_resume, paused_at = t, None
+        while t - t_resume < ps.late_pause_s + 0.3:
+            t = round(t + 0.04, 6)
+            fresh = comes_back and t - t_resume > 0.8
+            out = wf.step(t, _robot(t), _det(t, tip=(300.0, 250.0)),
+                          replace(good if fresh else lost, received_t=t))
+            if out.state is TaskState.PAUSED:
+                paused_at = t
+                break
+            if not fresh:
+                assert out.target.mode is MotionMode.HOLD, out.message
+        if comes_back:
+            assert paused_at is None and out.state is TaskState.NAVIGATE and out.target.mode is not MotionMode.HOLD
+        else:
+            assert paused_at is not None and ps.late_pause_s < paused_at - t_resume <= ps.late_pause_s + 0.1
+
+
 def test_settings_refuse_a_workflow_far_clearance_below_the_supervisors():
     with pytest.raises(ValueError, match="far_clearance_m"):
         RobotSettings(workflow=WorkflowSettings(perception=PerceptionSettings(far_clearance_m=250e-6)))

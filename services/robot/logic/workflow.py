@@ -33,6 +33,7 @@ clock), outputs are the MPC's motion target, the state, what it waits for and ev
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -137,6 +138,7 @@ class Workflow:
         self._pause_reason = ""
         self._waiting: str | None = None  # holding still for a late perception (not a pause)
         self._rpe_hold_since: float | None = None  # inserting: holding since then for the retina to move back
+        self._moving_since = -math.inf  # when navigation last started or resumed
         self.waits = 0  # how often this trial held for a late perception
         self.durations_s: dict[str, float] = {}
         self._new_trial()
@@ -280,6 +282,8 @@ class Workflow:
             what = "B-scan that shows the needle"
             if inserting:
                 end = ps.bscan_stale_s
+        if not inserting and self._t - self._moving_since <= ps.late_pause_s:
+            end = math.inf  # just started or resumed on an older B-scan: the plane gets late_pause_s to show it
         return self._hold_reason(b, what, ps.far_hold_s if far else ps.hold_late_s, end)
 
     def _rpe_hold(self) -> str | None:
@@ -473,6 +477,7 @@ class Workflow:
             self._realigning = False
             self._wp = self._p.copy()
             self._arrived_t = None
+            self._moving_since = self._t
             self._go(TaskState.NAVIGATE, "navigating: aligning with the microscope goal")
             return self._accept("navigation started")
         if st is TaskState.WAIT_BSCAN_GOAL:
@@ -507,6 +512,7 @@ class Workflow:
             self._realigning = False
             self._wp = self._p.copy()
             self._arrived_t = None
+            self._moving_since = self._t
         elif to is TaskState.INSERT:
             problem = self._bscan_problem(need_ilm=False, strict=True)
             if problem is not None:
@@ -613,7 +619,8 @@ class Workflow:
                 problem = f"no B-scan perception for {silent * 1e3:.0f} ms"
         if problem is None and self.phase is NavPhase.LOWER:
             problem = self._bscan_problem()
-        elif problem is None and self._bscan is not None:
+        elif problem is None and self._bscan is not None \
+                and self._t - self._moving_since > self.s.perception.late_pause_s:
             # Aligning needs no B-scan, but its moves are not all level: once the trusted one is past what
             # the hold covers, the supervisor would stop the next slightly deeper step; pause instead.
             problem = self._bscan_problem(need_ilm=False)
