@@ -5,5 +5,6 @@ zenoh: {mode: client, connect: ["tcp/zenohd:7447"], config_file: deploy/zenoh/oc
 camera_enabled: true
 # Parallax correction of the tool-tracking scan: the microscope camera's centre of projection above the
 # focal plane (about the objective's working distance; 0.15 m is the twin's camera) and, if it is not
-# the image centre, its principal point in px.  Null turns the correction off.
-planner: {camera_distance_m: 0.15, camera_principal_px: null}
+# the image centre, its principal point in px.  Null (the default) leaves it off; see
+# services/oct/settings.py for why it is not on yet.
+planner: {camera_distance_m: null, camera_principal_px: null}

@@ -89,8 +89,9 @@ class PlannerSettings(BaseModel):
     plane_lock_move_px: float = Field(10.0, gt=0, le=640)
     # Parallax correction: the microscope camera's centre of projection above the focal plane (about the
     # objective's working distance; 0.15 m is the twin's) and its principal point (None: the image centre).
-    # A lab sets its own; null turns the correction off.
-    camera_distance_m: float | None = Field(0.15, gt=0.01, le=2.0)
+    # Off (None) by default: with 0.15 m on the twin, the live closed-loop benchmark trial (eye1, seed 0)
+    # lost the needle in the B-scan for 9 s at the start, twice, and succeeded with it off; not yet explained.
+    camera_distance_m: float | None = Field(None, gt=0.01, le=2.0)
     camera_principal_px: tuple[float, float] | None = None
 
     def config(self, image_size: tuple[int, int] = (640, 480)) -> PlannerConfig:
