@@ -222,13 +222,16 @@ class Workflow:
             problem = self._untrusted(self._det_latest, "microscope view")
         return problem
 
+    def _carried_forward(self, b: BScanPerception | None, to_layer_m: float | None) -> float | None:
+        """A tip-to-layer depth from B-scan ``b``, less how far the tip has moved down since its capture."""
+        if b is None or to_layer_m is None or self._p is None or not self.history.covers(b.capture_t):
+            return None
+        return to_layer_m - float(self.history.at(b.capture_t)[2] - self._p[2])
+
     def _far_from_tissue(self, b: BScanPerception | None) -> bool:
         """The trusted B-scan ``b``'s ILM clearance, carried forward by the motion since, is still large."""
-        to_ilm = b.tip_to_ilm_m() if b is not None else None
-        p_cap = self.history.at(b.capture_t) if b is not None and self.history.covers(b.capture_t) else None
-        if to_ilm is None or p_cap is None or self._p is None:
-            return False
-        return to_ilm - float(p_cap[2] - self._p[2]) >= self.s.perception.far_clearance_m
+        clearance = self._carried_forward(b, b.tip_to_ilm_m() if b is not None else None)
+        return clearance is not None and clearance >= self.s.perception.far_clearance_m
 
     def _bscan_problem(self, need_ilm: bool = True, strict: bool = False, inserting: bool = False) -> str | None:
         """``strict`` (starting or resuming an insertion or a descent): the newest B-scan itself must be
@@ -291,13 +294,11 @@ class Workflow:
         RPE in the latest trusted B-scan (fresh, and carried forward by the motion since), short of the end."""
         ins = self.s.insertion
         b = self._bscan
-        to_rpe = b.tip_to_rpe_m() if b is not None else None
-        if to_rpe is None or not self.history.covers(b.capture_t) \
-                or self._bscan_problem(need_ilm=False, inserting=True) is not None \
+        to_rpe_now = self._carried_forward(b, b.tip_to_rpe_m() if b is not None else None)
+        if to_rpe_now is None or self._bscan_problem(need_ilm=False, inserting=True) is not None \
                 or self._settled_at(self._line_o + self.insertion_distance_m * self._line_u):
             self._rpe_hold_since = None
             return None
-        to_rpe_now = to_rpe - float(self.history.at(b.capture_t)[2] - self._p[2])
         band = ins.rpe_hold_m + (ins.rpe_hold_hysteresis_m if self._rpe_hold_since is not None else 0.0)
         if to_rpe_now >= band:
             self._rpe_hold_since = None
