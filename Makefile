@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 # This machine keeps a CPU build of torch in /opt/wheels; elsewhere pip uses the index as usual.
 FIND_LINKS := $(if $(wildcard /opt/wheels),--find-links /opt/wheels,)
 
-.PHONY: run test test-all setup browser bench trials clean
+.PHONY: run test test-all check lint setup browser bench trials clean
 
 $(STAMP): requirements.txt pyproject.toml
 	test -d $(VENV) || $(PY) -m venv $(VENV)
@@ -27,8 +27,16 @@ browser:
 run: setup
 	$(BIN)/eyesurg up
 
+# The suite (15 slowest tests printed), then lint, format, type and layer checks.
 test: setup browser
-	$(BIN)/python -m pytest -m "not slow"
+	$(BIN)/python -m pytest -m "not slow" --durations=15
+	$(MAKE) check
+
+check: setup
+	$(BIN)/ruff check shared services eyesurg bench tests
+	$(BIN)/ruff format --check shared services eyesurg bench tests
+	$(BIN)/mypy
+	$(BIN)/lint-imports
 
 test-all: setup browser
 	$(BIN)/python -m pytest

@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from bench.common import emit, pct  # noqa: E402
-from services.launcher import free_port, spawn, stack_env, stop_all, twin_env  # noqa: E402
+from eyesurg.launcher import free_port, spawn, stack_env, stop_all, twin_env  # noqa: E402
 from shared import messages as m  # noqa: E402
 from shared import topics as tp  # noqa: E402
 from shared.bus import ZenohBus, alive_services, collect_status, open_session, zenoh_config  # noqa: E402
@@ -32,8 +32,8 @@ from shared.bus import ZenohBus, alive_services, collect_status, open_session, z
 
 def run(profile: str | None, seconds: float, twin_bscan_hz: float | None = None,
         window_rows: int | None = None) -> dict:
-    from shared.runtime.live import LiveRig
-    from shared.trials.harness import TrialProcedure
+    from eyesurg.runtime.live import LiveRig
+    from eyesurg.trials.harness import TrialProcedure
 
     port = free_port()
     extra = {"EYESURG_LOG_LEVEL": "WARNING", **twin_env(twin_bscan_hz)}
@@ -43,11 +43,11 @@ def run(profile: str | None, seconds: float, twin_bscan_hz: float | None = None,
         extra["EYESURG_BSCAN_WINDOW_ROWS"] = str(window_rows)
     env = stack_env(port, extra)
     logs = ROOT / "bench" / "results" / "logs"
-    procs = [spawn([sys.executable, "-m", "services.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"], env, logs,
+    procs = [spawn([sys.executable, "-m", "eyesurg.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"], env, logs,
                    "router")]
     time.sleep(0.5)
-    for s in ("robot", "oct", "inference"):
-        procs.append(spawn([sys.executable, "-m", "services.cli", s], env, logs, s))
+    for s in ("robot", "oct", "camera", "inference"):
+        procs.append(spawn([sys.executable, "-m", "eyesurg.cli", s], env, logs, s))
     session = open_session(zenoh_config("peer", [f"tcp/127.0.0.1:{port}"]))
     e2e: list[float] = []
     cam_scan: list[float] = []
@@ -71,7 +71,7 @@ def run(profile: str | None, seconds: float, twin_bscan_hz: float | None = None,
 
     try:
         deadline = time.time() + 180
-        while time.time() < deadline and not {"robot", "oct", "inference"} <= set(alive_services(session)):
+        while time.time() < deadline and not {"robot", "oct", "camera", "inference"} <= set(alive_services(session)):
             time.sleep(0.5)
         bus = ZenohBus(session, "bench", alive=False)
         bus.subscribe(tp.ROBOT_COMMAND, on_cmd, latest_only=False)

@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from bench.common import emit, pct  # noqa: E402
-from services.launcher import free_port  # noqa: E402
+from eyesurg.launcher import free_port  # noqa: E402
 from shared import messages as m  # noqa: E402
 from shared import topics as tp  # noqa: E402
 from shared.bus import ZenohBus, open_session, zenoh_config  # noqa: E402
@@ -148,7 +148,7 @@ def teardown_three_hosts() -> None:
 def run_three_hosts(count: int, rate_hz: float | None) -> dict:
     """B-scans from the OCT host to a subscriber on the GPU host through the router on the GPU host."""
     ep = f"tcp/{HOSTS['gpu']}:7447"
-    router = subprocess.Popen(["ip", "netns", "exec", "eyes-gpu", sys.executable, "-m", "services.cli", "router",
+    router = subprocess.Popen(["ip", "netns", "exec", "eyes-gpu", sys.executable, "-m", "eyesurg.cli", "router",
                                "--listen", ep], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     time.sleep(1.5)
     try:

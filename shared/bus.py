@@ -8,6 +8,10 @@ network and run in the lockstep runtime:
   measures the rate of every topic it publishes or receives.
 * ``LocalBus`` delivers in-process, synchronously, through the same encode/decode path.
 
+Besides typed topics, a bus watches the rig as a whole: ``watch_status`` hears every service's
+periodic ``ServiceStatus`` and ``watch_liveliness`` every liveliness token coming and going
+(both Zenoh only: ``LocalBus`` endpoints have neither, so their watches stay silent).
+
 QoS kinds (see ``shared.topics`` for which topic has which):
 
 =========  ============  ==========  =======  ===========================================
@@ -187,6 +191,51 @@ class Subscription(Generic[M]):
             self._undeclare = None
 
 
+class Watch:
+    """A bus-wide watch (every service's status, or liveliness tokens) with a callback.
+
+    Like a callback ``Subscription``: payloads that do not decode are counted (here and on the
+    bus) and skipped, and a failing callback is logged without reaching the transport thread."""
+
+    def __init__(self, bus: "BaseBus", what: str) -> None:
+        self.bus = bus
+        self.what = what
+        self.count = 0
+        self.decode_errors = 0
+        self._undeclare: Callable[[], None] | None = None
+
+    def _call(self, callback: Callable[..., None], *args: Any) -> None:
+        self.count += 1
+        try:
+            callback(*args)
+        except Exception:  # a bad handler must not kill the transport thread
+            log.exception("handler for %s failed", self.what)
+
+    def _deliver(self, payload: bytes | memoryview, msg_type: type[M], callback: Callable[[M], None]) -> None:
+        try:
+            msg = m.decode(payload, msg_type)
+        except m.DecodeError as exc:
+            self.decode_errors += 1
+            self.bus.decode_errors += 1
+            log.warning("dropped a bad %s message: %s", self.what, exc)
+            return
+        self._call(callback, msg)
+
+    def close(self) -> None:
+        undeclare, self._undeclare = self._undeclare, None
+        if undeclare is not None:
+            try:
+                undeclare()
+            except Exception:
+                pass
+
+
+def service_of_key(key: Any) -> str | None:
+    """The service chunk of a per-service key (``<prefix>/<rig>/<service>/<leaf>``), else None."""
+    parts = str(key).split("/")
+    return parts[2] if len(parts) == 4 else None
+
+
 class Publisher(Generic[M]):
     def __init__(self, bus: "BaseBus", topic: tp.Topic, send: Callable[[bytes], None], matching: Callable[[], bool],
                  close: Callable[[], None] | None = None) -> None:
@@ -249,6 +298,7 @@ class BaseBus:
         self.decode_errors = 0
         self.publishers: dict[str, Publisher[Any]] = {}
         self.subscriptions: list[Subscription[Any]] = []
+        self.watches: list[Watch] = []
         self.info: dict[str, str] = {}
         self.started_unix = time.time()
         self._status_pub: Any = None
@@ -274,6 +324,21 @@ class BaseBus:
         self._attach(sub)
         self.subscriptions.append(sub)
         return sub
+
+    def watch_status(self, callback: Callable[[m.ServiceStatus], None]) -> Watch:
+        """Call ``callback`` with every service's periodic ``ServiceStatus`` on this rig."""
+        w = Watch(self, "service status")
+        self._watch_status(w, callback)
+        self.watches.append(w)
+        return w
+
+    def watch_liveliness(self, callback: Callable[[str, bool], None], *, history: bool = True) -> Watch:
+        """Call ``callback(service, alive)`` as liveliness tokens on this rig appear and go;
+        with ``history`` the tokens already there are reported at once."""
+        w = Watch(self, "liveliness")
+        self._watch_liveliness(w, callback, history)
+        self.watches.append(w)
+        return w
 
     def status(self) -> m.ServiceStatus:
         return m.ServiceStatus(
@@ -311,6 +376,12 @@ class BaseBus:
     def _attach(self, sub: Subscription[Any]) -> None:
         raise NotImplementedError
 
+    def _watch_status(self, watch: Watch, callback: Callable[[m.ServiceStatus], None]) -> None:
+        raise NotImplementedError
+
+    def _watch_liveliness(self, watch: Watch, callback: Callable[[str, bool], None], history: bool) -> None:
+        raise NotImplementedError
+
     def queryable(self, topic: tp.Topic, handler: Callable[[Any], m.Message]) -> None:
         raise NotImplementedError
 
@@ -321,6 +392,8 @@ class BaseBus:
         self._stop.set()
         for s in self.subscriptions:
             s.close()
+        for w in self.watches:
+            w.close()
 
 
 # --------------------------------------------------------------------------------------------
@@ -358,6 +431,12 @@ class LocalBus(BaseBus):
         key = self.key(sub.topic)
         self.hub.subs[key].append(sub)
         sub._undeclare = lambda: self.hub.subs[key].remove(sub) if sub in self.hub.subs[key] else None
+
+    def _watch_status(self, watch: Watch, callback: Callable[[m.ServiceStatus], None]) -> None:
+        pass  # LocalBus endpoints publish no periodic status
+
+    def _watch_liveliness(self, watch: Watch, callback: Callable[[str, bool], None], history: bool) -> None:
+        pass  # nor declare liveliness tokens
 
     def queryable(self, topic: tp.Topic, handler: Callable[[Any], m.Message]) -> None:
         self.hub.queryables[self.key(topic)] = handler
@@ -453,6 +532,25 @@ class ZenohBus(BaseBus):
 
         zs = self.session.declare_subscriber(self.key(sub.topic), on_sample)
         sub._undeclare = zs.undeclare
+
+    def _watch_status(self, watch: Watch, callback: Callable[[m.ServiceStatus], None]) -> None:
+        def on_sample(sample: Any) -> None:
+            watch._deliver(sample.payload.to_bytes(), m.ServiceStatus, callback)
+
+        zs = self.session.declare_subscriber(tp.status_pattern(self.prefix, self.rig), on_sample)
+        watch._undeclare = zs.undeclare
+
+    def _watch_liveliness(self, watch: Watch, callback: Callable[[str, bool], None], history: bool) -> None:
+        import zenoh
+
+        def on_sample(sample: Any) -> None:
+            name = service_of_key(sample.key_expr)
+            if name is not None:
+                watch._call(callback, name, sample.kind != zenoh.SampleKind.DELETE)
+
+        zs = self.session.liveliness().declare_subscriber(
+            tp.liveliness_pattern(self.prefix, self.rig), on_sample, history=history)
+        watch._undeclare = zs.undeclare
 
     def queryable(self, topic: tp.Topic, handler: Callable[[Any], m.Message]) -> None:
         key = self.key(topic)

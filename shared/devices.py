@@ -1,8 +1,12 @@
 """Device interfaces: one per device kind, each with a registry of backends chosen by configuration.
 
 A lab adds its real driver by subclassing the interface and registering it under a name
-(``@register_robot("sher2")``); the twin's simulated backends register themselves under ``"sim"``
-exactly the same way, so every script runs end to end against either.
+(``@register_robot("sher2")``) in a module named by an ``eyesurg.devices`` entry point of its
+package; the twin's simulated backends register themselves under ``"sim"`` exactly the same way
+(``shared.twin.drivers``, named by this project's own entry point), so every script runs end to end
+against either.  ``make_robot(name, context, **options)`` builds one: ``options`` are the backend's
+own settings (the ``options`` mapping of a device's settings), ``context`` what the process gives
+every backend (its clock, its bus, a seed; see ``DeviceContext``).
 
 Method names follow the CRTK convention used by surgical robot stacks (``measured_js``,
 ``measured_cp``, ``setpoint_js``, ``servo_jv``, ``move_jp``, ``operating_state``).
@@ -13,6 +17,7 @@ from __future__ import annotations
 import abc
 import enum
 from dataclasses import dataclass, field
+from importlib.metadata import entry_points
 from typing import Any, Callable, TypeVar
 
 import numpy as np
@@ -62,6 +67,26 @@ class RawBScan:
     extras: dict[str, Any] = field(default_factory=dict)
 
 
+@dataclass(eq=False)
+class DeviceContext:
+    """What a process hands every device backend it builds, beside the backend's own options.
+
+    ``clock``: the process's clock (a ``RealClock`` live, the ``SimClock`` in lockstep).  ``bus``: the
+    process's bus, for backends that exchange data with other processes (the twin's devices receive
+    the simulated robot's pose over it).  ``seed`` and ``eye``: for simulated backends (the twin's
+    noise, and which of its eyes it simulates); real drivers ignore them.  ``links``:
+    in-process connections between backends of one process, by name (the lockstep runtime gives the
+    twin's camera and scanner the simulated robot's ``truth`` and one shared ``rig``).  Backends built
+    with the same context belong to one process and may share state through it.
+    """
+
+    clock: Any = None
+    bus: Any = None
+    seed: int = 0
+    eye: str = "eye1"
+    links: dict[str, Any] = field(default_factory=dict)
+
+
 class RobotDriver(abc.ABC):
     """A 5-DOF robot that holds the needle (the Steady-Hand Eye Robot or a lab's own)."""
 
@@ -106,6 +131,9 @@ class CameraDriver(abc.ABC):
 
 class OCTScanner(abc.ABC):
     """A galvo-steered OCT engine producing B-scans along the commanded line."""
+
+    #: A simulated scanner (the twin's): the OCT service may calibrate it by itself at start.
+    simulated: bool = False
 
     @abc.abstractmethod
     def set_scan(self, scan: ScanCommand) -> None:
@@ -156,22 +184,40 @@ def register_scanner(name: str):
     return _register(_SCANNERS, name)
 
 
-def _make(table: dict[str, Callable[..., Any]], kind: str, name: str, **kwargs: Any) -> Any:
-    if name == "sim":
-        import shared.twin.drivers  # noqa: F401  (registers the simulated backends)
+ENTRY_POINT_GROUP = "eyesurg.devices"
+_loaded_plugins = False
+
+
+def load_backends() -> None:
+    """Import every module named by an ``eyesurg.devices`` entry point (each registers its backends)."""
+    global _loaded_plugins
+    if _loaded_plugins:
+        return
+    _loaded_plugins = True
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        ep.load()
+
+
+def _make(table: dict[str, Callable[..., Any]], kind: str, name: str, context: DeviceContext | None,
+          options: dict[str, Any]) -> Any:
+    if name not in table:
+        load_backends()
     if name not in table:
         known = ", ".join(sorted(table)) or "none"
-        raise KeyError(f"no {kind} backend named {name!r} (known: {known})")
-    return table[name](**kwargs)
+        raise KeyError(f"no {kind} backend named {name!r} (known: {known}; a backend registers itself in a module "
+                       f"named by an {ENTRY_POINT_GROUP!r} entry point: is its package installed?)")
+    if context is not None:
+        options = {**options, "context": context}
+    return table[name](**options)
 
 
-def make_robot(name: str, **kwargs: Any) -> RobotDriver:
-    return _make(_ROBOTS, "robot", name, **kwargs)
+def make_robot(name: str, context: DeviceContext | None = None, **options: Any) -> RobotDriver:
+    return _make(_ROBOTS, "robot", name, context, options)
 
 
-def make_camera(name: str, **kwargs: Any) -> CameraDriver:
-    return _make(_CAMERAS, "camera", name, **kwargs)
+def make_camera(name: str, context: DeviceContext | None = None, **options: Any) -> CameraDriver:
+    return _make(_CAMERAS, "camera", name, context, options)
 
 
-def make_scanner(name: str, **kwargs: Any) -> OCTScanner:
-    return _make(_SCANNERS, "OCT scanner", name, **kwargs)
+def make_scanner(name: str, context: DeviceContext | None = None, **options: Any) -> OCTScanner:
+    return _make(_SCANNERS, "OCT scanner", name, context, options)

@@ -16,6 +16,7 @@ from typing import Any, Callable, Protocol
 
 from shared.bus import ZenohBus, open_session, zenoh_config
 from shared.settings import ServiceSettings, SettingsError, load_settings
+from shared.threads import configure
 
 log = logging.getLogger(__name__)
 
@@ -34,6 +35,7 @@ def session_for(settings: ServiceSettings) -> Any:
 
 def run_service(name: str, settings_cls: type[ServiceSettings], factory: Callable[[ZenohBus, Any], Service],
                 argv: list[str] | None = None) -> int:
+    configure()
     ap = argparse.ArgumentParser(prog=f"eyesurg-{name}", description=f"the {name} service")
     ap.add_argument("--config", help="YAML settings file (default: $EYESURG_CONFIG, then built-in defaults)")
     args = ap.parse_args(argv)

@@ -1,5 +1,12 @@
 """Settings objects: one per service, from a YAML file and ``EYESURG_*`` environment variables.
 
+One path: every service's settings class derives from ``ServiceSettings``, a pydantic-settings class
+whose sources (``settings_customise_sources``) are explicit keyword overrides, then the environment,
+then the YAML file, then the defaults; pydantic-settings merges them leaf by leaf, so
+``EYESURG_PLANNER__MIN_CONFIDENCE`` overrides one field of the file's ``planner`` section and leaves
+the others.  ``load_settings`` is how a service reads them; ``explicit_settings`` builds them from
+given values and the defaults alone (the lockstep runtime and campaigns).
+
 Precedence: environment over file over defaults.  Nested fields use ``__`` in variable names
 (``EYESURG_ZENOH__CONNECT='["tcp/10.0.0.2:7447"]'``).  Invalid settings raise ``SettingsError``
 whose message names each bad field, and the service exits before touching any device.  Every
@@ -11,12 +18,14 @@ from __future__ import annotations
 import logging
 import os
 import re
+from contextlib import contextmanager
+from contextvars import ContextVar
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Any, Iterator, Literal, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, InitSettingsSource, PydanticBaseSettingsSource, SettingsConfigDict
 from pydantic_settings import SettingsError as _PydanticSettingsError
 
 from shared import topics as tp
@@ -67,6 +76,20 @@ class ServiceSettings(BaseSettings):
     log_level: str = "INFO"  # a logging level name: DEBUG, INFO, WARNING, ERROR, CRITICAL
     status_period_s: float = Field(1.0, gt=0, le=60)
 
+    @classmethod
+    def settings_customise_sources(cls, settings_cls: type[BaseSettings], init_settings: PydanticBaseSettingsSource,
+                                   env_settings: PydanticBaseSettingsSource,
+                                   dotenv_settings: PydanticBaseSettingsSource,
+                                   file_secret_settings: PydanticBaseSettingsSource
+                                   ) -> tuple[PydanticBaseSettingsSource, ...]:
+        explicit, file_data = _SOURCES.get()
+        if explicit:
+            return (init_settings,)
+        sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
+        if file_data:
+            sources.append(InitSettingsSource(settings_cls, init_kwargs=file_data))
+        return tuple(sources)
+
     @field_validator("rig", "prefix")
     @classmethod
     def _chunk(cls, v: str) -> str:
@@ -84,6 +107,19 @@ class ServiceSettings(BaseSettings):
 
 S = TypeVar("S", bound=ServiceSettings)
 
+#: What the next ``ServiceSettings`` built in this context reads: (explicit only, the YAML file's data).
+_SOURCES: ContextVar[tuple[bool, dict[str, Any] | None]] = ContextVar("eyesurg_settings_sources",
+                                                                      default=(False, None))
+
+
+@contextmanager
+def _sources(explicit: bool, file_data: dict[str, Any] | None) -> Iterator[None]:
+    token = _SOURCES.set((explicit, file_data))
+    try:
+        yield
+    finally:
+        _SOURCES.reset(token)
+
 
 def _format(exc: ValidationError, source: str) -> str:
     lines = [f"invalid settings ({source}):"]
@@ -93,47 +129,35 @@ def _format(exc: ValidationError, source: str) -> str:
     return "\n".join(lines)
 
 
-def load_settings(cls: type[S], path: str | Path | None = None, **overrides: Any) -> S:
-    """Build ``cls`` from ``path`` (YAML) or ``$EYESURG_CONFIG``, environment and ``overrides``."""
-    path = path or os.environ.get("EYESURG_CONFIG")
-    data: dict[str, Any] = {}
-    source = "defaults and environment"
-    if path:
-        p = Path(path)
-        source = str(p)
-        if not p.is_file():
-            raise SettingsError(f"settings file {p} does not exist")
-        try:
-            text = p.read_bytes().decode("utf-8")
-        except OSError as exc:
-            raise SettingsError(f"settings file {p} cannot be read: {exc}") from None
-        except UnicodeDecodeError as exc:
-            raise SettingsError(f"settings file {p} is not UTF-8 text (byte {exc.start}): is it a settings file?") \
-                from None
-        try:
-            loaded = yaml.safe_load(text) or {}
-        except (yaml.YAMLError, RecursionError) as exc:
-            raise SettingsError(f"settings file {p} is not valid YAML: {exc}") from None
-        if not isinstance(loaded, dict):
-            raise SettingsError(f"settings file {p} must hold a mapping at the top level")
-        data.update(loaded)
-    data.update({k: v for k, v in overrides.items() if v is not None})
+def read_yaml_settings(path: str | Path) -> dict[str, Any]:
+    """The mapping in a YAML settings file; ``SettingsError`` saying what is wrong with the file."""
+    p = Path(path)
+    if not p.is_file():
+        raise SettingsError(f"settings file {p} does not exist")
     try:
-        # pydantic-settings gives init kwargs precedence over env (merging nested sections leaf by
-        # leaf); we want env over file, so drop the file's leaves that the environment sets,
-        # nested ones (EYESURG_ZENOH__CONNECT) included.
-        for key in os.environ:
-            if not key.upper().startswith("EYESURG_"):
-                continue
-            path = key[len("EYESURG_"):].lower().split("__")
-            if path[0] in overrides:
-                continue
-            node: Any = data
-            for part in path[:-1]:
-                node = node.get(part) if isinstance(node, dict) else None
-            if isinstance(node, dict):
-                node.pop(path[-1], None)
-        return cls(**data)
+        text = p.read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise SettingsError(f"settings file {p} cannot be read: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise SettingsError(f"settings file {p} is not UTF-8 text (byte {exc.start}): is it a settings file?") \
+            from None
+    try:
+        loaded = yaml.safe_load(text) or {}
+    except (yaml.YAMLError, RecursionError) as exc:
+        raise SettingsError(f"settings file {p} is not valid YAML: {exc}") from None
+    if not isinstance(loaded, dict):
+        raise SettingsError(f"settings file {p} must hold a mapping at the top level")
+    return loaded
+
+
+def load_settings(cls: type[S], path: str | Path | None = None, **overrides: Any) -> S:
+    """Build ``cls`` from ``overrides``, the environment, ``path`` (YAML) or ``$EYESURG_CONFIG``, and defaults."""
+    path = path or os.environ.get("EYESURG_CONFIG")
+    file_data = read_yaml_settings(path) if path else None
+    source = str(path) if path else "defaults and environment"
+    try:
+        with _sources(False, file_data):
+            return cls(**{k: v for k, v in overrides.items() if v is not None})
     except ValidationError as exc:
         raise SettingsError(_format(exc, source)) from None
     except _PydanticSettingsError as exc:  # an EYESURG_* variable that cannot be parsed (not JSON)
@@ -149,3 +173,15 @@ def _env_error(exc: Exception) -> str:
     cause = f": {exc.__cause__}" if exc.__cause__ else ""
     return (f"invalid settings (environment): {shown} (field {field or '?'}) cannot be parsed{cause}; "
             "lists and mappings must be JSON, e.g. EYESURG_ZENOH__CONNECT='[\"tcp/10.0.0.2:7447\"]'")
+
+
+def explicit_settings(cls: type[S], **data: Any) -> S:
+    """``cls`` from ``data`` and the defaults alone: no settings file, no environment variable.
+
+    For the lockstep runtime and campaigns, whose results must not change with the shell they run in.
+    """
+    try:
+        with _sources(True, None):
+            return cls(**data)
+    except ValidationError as exc:
+        raise SettingsError(_format(exc, "explicit settings")) from None

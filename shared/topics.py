@@ -17,8 +17,8 @@ DEFAULT_PREFIX = "eyesurg"
 DEFAULT_RIG = "rig0"
 _CHUNK = re.compile(r"^[A-Za-z0-9_\-]+$")
 
-SERVICES = ("robot", "oct", "inference", "gateway")
-COMPONENTS = SERVICES + ("camera", "sim", "trials")
+SERVICES = ("robot", "oct", "camera", "inference", "gateway")
+COMPONENTS = SERVICES + ("sim", "trials")
 
 
 def check_chunk(name: str, what: str) -> str:

@@ -8,6 +8,10 @@ from pathlib import Path
 import pytest
 from hypothesis import settings as hypothesis_settings
 
+from shared.threads import configure
+
+configure()  # the test process and every service it spawns: passive OpenMP waits, capped pools
+
 # Property tests are derandomized in the suite so CI is reproducible; set EYESURG_FUZZ_RANDOM=1 to
 # explore new examples locally.
 hypothesis_settings.register_profile("suite", derandomize=not os.environ.get("EYESURG_FUZZ_RANDOM"), deadline=None)
@@ -20,7 +24,7 @@ if str(ROOT) not in sys.path:
 
 @pytest.fixture()
 def zenoh_port() -> int:
-    from services.launcher import free_port
+    from eyesurg.launcher import free_port
 
     return free_port()
 
@@ -56,7 +60,7 @@ def peer_factory(zenoh_router):
 @pytest.fixture()
 def stack_env(zenoh_router):
     """Environment for service processes connected to the test router."""
-    from services.launcher import stack_env as make_env
+    from eyesurg.launcher import stack_env as make_env
 
     port = int(zenoh_router.rsplit(":", 1)[1])
     return make_env(port, {"EYESURG_LOG_LEVEL": "WARNING"})

@@ -8,13 +8,14 @@ from __future__ import annotations
 import math
 from typing import Any, Literal
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Depends
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field, field_validator
 
 from shared import messages as m
 
+from .deps import Core
 from .security import require_operator
 
 router = APIRouter(prefix="/api")
@@ -42,23 +43,23 @@ class EStopIn(BaseModel):
 
 
 @router.post("/goal", dependencies=[Depends(require_operator)])
-async def goal(request: Request, body: GoalIn) -> JSONResponse:
+async def goal(core: Core, body: GoalIn) -> JSONResponse:
     """Set the microscope goal or the subretinal B-scan goal; refusals say why and change nothing."""
-    res = await run_in_threadpool(request.app.state.core.submit_goal, body.view, body.px, body.bscan_seq)
+    res = await run_in_threadpool(core.submit_goal, body.view, body.px, body.bscan_seq)
     return JSONResponse(res.body(), status_code=res.status)
 
 
 @router.post("/command/{action}", dependencies=[Depends(require_operator)])
-async def command(request: Request, action: str, body: CommandIn | None = None) -> JSONResponse:
+async def command(core: Core, action: str, body: CommandIn | None = None) -> JSONResponse:
     if action not in m.OPERATOR_ACTIONS:
         return JSONResponse({"ok": False, "message": f"unknown action {action!r}; one of {', '.join(m.OPERATOR_ACTIONS)}"},
                             status_code=404)
-    await run_in_threadpool(request.app.state.core.operator, action, body.note if body else "")
+    await run_in_threadpool(core.operator, action, body.note if body else "")
     return JSONResponse({"ok": True, "action": action, "message": f"{action} sent"})
 
 
 @router.post("/estop")
-async def estop(request: Request, body: EStopIn | None = None) -> dict[str, Any]:
+async def estop(core: Core, body: EStopIn | None = None) -> dict[str, Any]:
     """Engage the e-stop.  Never needs the token; releasing it (``reset``) does."""
-    await run_in_threadpool(request.app.state.core.estop, body.reason if body else "operator")
+    await run_in_threadpool(core.estop, body.reason if body else "operator")
     return {"ok": True, "message": "e-stop engaged"}

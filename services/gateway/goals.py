@@ -1,21 +1,26 @@
 """What the gateway can check about an operator's goal click before asking the robot (no I/O).
 
-Microscope goal: inside the image.  Subretinal goal in the B-scan: inside the image, below the ILM
-and at least ``min_above_rpe_m`` above the RPE at its column (the robot's depth guard keeps a margin
-above the RPE, so a goal closer than the workflow's floor would only stop short) (from the B-scan perception the operator was looking at), and on
-the needle axis ahead of the tip: the needle is inserted along its own axis, so a goal off that
-line cannot be reached.  The robot's workflow still has the final word (e.g. whether it is
-waiting for that goal at all).
+Microscope goal: inside the image.  Subretinal goal in the B-scan: inside the image, then the
+robot's own rules (``shared.goals``: layers known at its column, fitted across the needle's
+shadow where unsegmented; under the ILM; at least ``GOAL_MIN_ABOVE_RPE_M`` above the RPE; ahead of
+the tip within ``GOAL_AXIS_TOL_M`` of the needle axis) on the B-scan perception the operator was
+looking at, read the way the robot reads it: only its usable layers, and the needle only where
+it is seen with at least ``shared.trust.MIN_CONFIDENCE``.  So the gateway refuses exactly what the
+robot would refuse on that B-scan, and says why in the operator's terms.  The robot's workflow still
+has the final word (e.g. whether it is waiting for that goal at all, and on its newest trusted
+B-scan).
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
-
-import numpy as np
+from typing import Any, Sequence
 
 from shared import messages as m
+from shared.goals import GOAL_AXIS_TOL_M, GOAL_MIN_ABOVE_RPE_M, BScanGoalCheck, axis_offset, tool_points, usable_layers
+from shared.goals import check_bscan_goal as check_goal_rules
+from shared.layers import layer_row_at
+from shared.trust import MIN_CONFIDENCE
 
 
 @dataclass(frozen=True)
@@ -49,70 +54,89 @@ def check_microscope_goal(px: Sequence[float], width: int, height: int) -> GoalV
     return check_inside(px, width, height, "microscope")
 
 
+def robot_view(perception: m.BScanPerception) -> dict[str, Any]:
+    """A B-scan perception as the robot judges a goal on it: usable layers, and the needle's tip and
+    base only where it is seen and trusted (None otherwise); the keywords of ``shared.goals.check_bscan_goal``."""
+    g = perception.geometry
+    n, depth = max(0, int(g.n_alines)), max(0, int(g.n_depth))
+    ilm, rpe, valid = usable_layers(perception.ilm_row, perception.rpe_row, perception.layer_valid, n, depth)
+    points = tool_points(perception.tip_px, perception.base_px, perception.tool_visible,
+                         perception.tool_confidence, n, depth)
+    if points is not None and perception.tool_confidence < MIN_CONFIDENCE:
+        points = None
+    tip, base = points if points is not None else (None, None)
+    return {"tip_px": tip, "base_px": base, "ilm_row": ilm, "rpe_row": rpe, "layer_valid": valid,
+            "aline_spacing_m": g.aline_spacing_m, "depth_spacing_m": g.depth_spacing_m, "n_alines": n,
+            "n_depth": depth}
+
+
 def layer_rows(perception: m.BScanPerception, col: float) -> tuple[float, float] | None:
-    """(ILM row, RPE row) at a B-scan column, or None where the layers were not found."""
-    n = len(perception.ilm_row)
-    if n == 0 or len(perception.rpe_row) != n:
-        return None
-    c = int(min(max(math.floor(col), 0), n - 1))
-    if len(perception.layer_valid) == n and not bool(perception.layer_valid[c]):
-        return None
-    ilm, rpe = float(perception.ilm_row[c]), float(perception.rpe_row[c])
-    if not (math.isfinite(ilm) and math.isfinite(rpe)):
-        return None
-    return ilm, rpe
+    """(ILM row, RPE row) at a B-scan column as the robot reads them (segmented there, or fitted across
+    the needle's shadow from segmented columns nearby), or None where neither is possible."""
+    view = robot_view(perception)
+    ilm = layer_row_at(view["ilm_row"], view["layer_valid"], col)
+    rpe = layer_row_at(view["rpe_row"], view["layer_valid"], col)
+    return None if ilm is None or rpe is None else (ilm, rpe)
 
 
 def axis_offset_m(perception: m.BScanPerception, px: Sequence[float]) -> tuple[float, float] | None:
-    """(distance from the needle axis, distance ahead of the tip along it) in metres, or None
-    if the needle is not seen.  B-scan pixels are anisotropic, so both are computed in metres."""
-    if not perception.tool_visible:
+    """(distance from the needle axis, distance ahead of the tip along it) in metres, or None if the
+    needle is not seen (or not trusted).  B-scan pixels are anisotropic, so both are computed in metres."""
+    view = robot_view(perception)
+    if view["tip_px"] is None:
         return None
-    g = perception.geometry
-    scale = np.array([g.aline_spacing_m, g.depth_spacing_m])
-    tip = np.asarray(perception.tip_px, float) * scale
-    base = np.asarray(perception.base_px, float) * scale
-    axis = tip - base
-    length = float(np.hypot(*axis))
-    if not math.isfinite(length) or length < 1e-9:
-        return None
-    u = axis / length
-    d = np.asarray(px, float) * scale - tip
-    along = float(d @ u)
-    perp = abs(float(d[0] * u[1] - d[1] * u[0]))
-    return perp, along
+    off = axis_offset(view["tip_px"], view["base_px"], px, view["aline_spacing_m"], view["depth_spacing_m"])
+    return None if off is None else (off[0], off[1])
 
 
-def check_bscan_goal(px: Sequence[float], perception: m.BScanPerception | None, width: int, height: int,
-                     axis_tolerance_m: float, min_above_rpe_m: float = 0.0) -> GoalVerdict:
+def _no_tool_message(perception: m.BScanPerception) -> str:
+    c = perception.tool_confidence
+    if perception.tool_visible and math.isfinite(c) and 0.0 <= c < MIN_CONFIDENCE:
+        return (f"the needle detection in this B-scan is not trusted (confidence {c:.2f} < {MIN_CONFIDENCE:.2f}): "
+                "cannot check its axis")
+    return "the needle is not detected in this B-scan: cannot check its axis"
+
+
+def _operator_verdict(check: BScanGoalCheck, px: Sequence[float], perception: m.BScanPerception,
+                      axis_tolerance_m: float, min_above_rpe_m: float) -> GoalVerdict:
+    """A refusal by the shared rules, in the gateway's codes and words."""
+    col, row, g = float(px[0]), float(px[1]), perception.geometry
+    c = check.code
+    if c == "outside_image":
+        return GoalVerdict(False, c, f"B-scan goal ({col:.0f}, {row:.0f}) px is outside the {g.n_alines}x{g.n_depth} "
+                                     "B-scan")
+    if c == "no_layers":
+        return GoalVerdict(False, c, f"retinal layers were not found at column {col:.0f}: choose another point")
+    if c == "above_ilm":
+        return GoalVerdict(False, c, f"goal is above the ILM (row {row:.0f} vs ILM at {check.ilm_row:.0f}): it must "
+                                     "be under the retinal surface")
+    if c == "below_rpe":
+        return GoalVerdict(False, c, f"goal is below the RPE (row {row:.0f} vs RPE at {check.rpe_row:.0f}): it must "
+                                     "be above the RPE")
+    if c == "near_rpe":
+        return GoalVerdict(False, c, f"goal is {check.above_rpe_m * 1e6:.0f} µm above the RPE: too close to the RPE "
+                                     f"(the depth guard needs at least {min_above_rpe_m * 1e6:.0f} µm)")
+    if c in ("no_tool", "no_axis"):
+        return GoalVerdict(False, "no_tool", _no_tool_message(perception))
+    if c == "behind_tip":
+        return GoalVerdict(False, "off_axis",
+                           "goal is behind the needle tip: it must lie ahead of the tip on the needle axis")
+    return GoalVerdict(False, "off_axis", f"goal is {check.off_axis_m * 1e6:.0f} µm off the needle axis "
+                                          f"(at most {axis_tolerance_m * 1e6:.0f} µm)")
+
+
+def check_bscan_goal(px: Sequence[float], perception: m.BScanPerception | None, width: int, height: int, *,
+                     axis_tolerance_m: float = GOAL_AXIS_TOL_M,
+                     min_above_rpe_m: float = GOAL_MIN_ABOVE_RPE_M) -> GoalVerdict:
+    """The goal ``px`` (column, row) in the ``width`` x ``height`` B-scan the operator sees, by the robot's
+    rules and thresholds (``shared.goals``; the keywords exist for tests of the rules themselves)."""
     inside = check_inside(px, width, height, "B-scan")
     if not inside.ok:
         return inside
     if perception is None:
         return GoalVerdict(False, "no_perception", "no B-scan perception yet: cannot check the goal against the retina")
-    col, row = float(px[0]), float(px[1])
-    layers = layer_rows(perception, col)
-    if layers is None:
-        return GoalVerdict(False, "no_layers", f"retinal layers were not found at column {col:.0f}: choose another point")
-    ilm, rpe = layers
-    if row <= ilm:
-        return GoalVerdict(False, "above_ilm",
-                           f"goal is above the ILM (row {row:.0f} vs ILM at {ilm:.0f}): it must be under the retinal surface")
-    if row >= rpe:
-        return GoalVerdict(False, "below_rpe",
-                           f"goal is below the RPE (row {row:.0f} vs RPE at {rpe:.0f}): it must be above the RPE")
-    above_rpe = (rpe - row) * perception.geometry.depth_spacing_m
-    if above_rpe < min_above_rpe_m:
-        return GoalVerdict(False, "near_rpe",
-                           f"goal is {above_rpe * 1e6:.0f} µm above the RPE: too close to the RPE (the depth guard "
-                           f"needs at least {min_above_rpe_m * 1e6:.0f} µm)")
-    off = axis_offset_m(perception, px)
-    if off is None:
-        return GoalVerdict(False, "no_tool", "the needle is not detected in this B-scan: cannot check its axis")
-    perp, along = off
-    if along <= 0:
-        return GoalVerdict(False, "off_axis", "goal is behind the needle tip: it must lie ahead of the tip on the needle axis")
-    if perp > axis_tolerance_m:
-        return GoalVerdict(False, "off_axis", f"goal is {perp * 1e6:.0f} µm off the needle axis "
-                                              f"(at most {axis_tolerance_m * 1e6:.0f} µm)")
-    return OK
+    check = check_goal_rules(float(px[0]), float(px[1]), **robot_view(perception), axis_tol_m=axis_tolerance_m,
+                             min_above_rpe_m=min_above_rpe_m)
+    if check.ok:
+        return OK
+    return _operator_verdict(check, px, perception, axis_tolerance_m, min_above_rpe_m)

@@ -3,8 +3,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter
 from fastapi.responses import PlainTextResponse
+
+from .deps import Core
 
 router = APIRouter()
 
@@ -12,12 +14,12 @@ PROMETHEUS_CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 
 
 @router.get("/metrics", response_class=PlainTextResponse)
-def metrics(request: Request) -> PlainTextResponse:
-    return PlainTextResponse(request.app.state.core.prometheus(), media_type=PROMETHEUS_CONTENT_TYPE)
+def metrics(core: Core) -> PlainTextResponse:
+    return PlainTextResponse(core.prometheus(), media_type=PROMETHEUS_CONTENT_TYPE)
 
 
 @router.get("/api/metrics")
-def metrics_json(request: Request) -> dict[str, Any]:
+def metrics_json(core: Core) -> dict[str, Any]:
     """Rates per topic (publisher, each subscriber, gateway), stage latency percentiles, drops,
     end-to-end latencies and the B-scan rate along the chain with its bottleneck."""
-    return request.app.state.core.metrics()
+    return core.metrics()

@@ -36,10 +36,7 @@ class GatewaySettings(ServiceSettings):
     state_hz: float = Field(15.0, gt=0, le=60)
     preview_max_fps: float = Field(30.0, gt=0, le=120)
     goal_timeout_s: float = Field(2.0, gt=0, le=30)
-    # A B-scan goal farther than this from the needle axis (through base and tip) is refused.
-    goal_axis_tolerance_m: float = Field(40e-6, gt=0)
-    # A B-scan goal closer than this to the RPE is refused (the robot's InsertionSettings.goal_min_above_rpe_m).
-    goal_min_above_rpe_m: float = Field(18e-6, ge=0)
+    # B-scan goals are checked by the robot's rules and thresholds (shared.goals), so there is no setting here.
     latency_window_s: float = Field(10.0, gt=0, le=600)
     rate_window_s: float = Field(2.0, gt=0, le=60)
     status_max_age_s: float = Field(5.0, gt=0)

@@ -4,7 +4,7 @@
 encoded it.  Every client has its own latest-only slot and sender task, capped at
 ``preview_max_fps``; a slow client skips frames and nobody else notices.
 
-``/ws/state``: the server pushes ``{"type": "state", ...}`` (see ``GatewayCore.state``) at
+``/ws/state``: the server pushes ``{"type": "state", ...}`` (see ``ui_state.ui_state``) at
 ``state_hz``.  The client may send ``{"type": "estop", "reason": ...}`` (no token: the e-stop is
 always allowed) or ``{"type": "ping"}``; the server answers ``{"type": "ack"|"pong"|"error"}``.
 """
@@ -19,15 +19,17 @@ from typing import Any
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 
+from .core import GatewayCore
+from .deps import Core, Settings
 from .previews import ClientSlot
 from .security import host_allowed, ws_origin_allowed
+from .settings import GatewaySettings
 
 log = logging.getLogger(__name__)
 router = APIRouter()
 
 
-async def _admit(ws: WebSocket) -> bool:
-    settings = ws.app.state.settings
+async def _admit(ws: WebSocket, settings: GatewaySettings) -> bool:
     if not host_allowed(settings, ws.headers.get("host")) or not ws_origin_allowed(settings, ws.headers):
         await ws.close(code=1008)  # policy violation; before accept this refuses the handshake
         return False
@@ -58,10 +60,9 @@ async def _race(*coros: Any) -> None:
                 await t
 
 
-async def _preview(ws: WebSocket, view: str) -> None:
-    if not await _admit(ws):
+async def _preview(ws: WebSocket, view: str, core: GatewayCore, settings: GatewaySettings) -> None:
+    if not await _admit(ws, settings):
         return
-    core, settings = ws.app.state.core, ws.app.state.settings
     loop = asyncio.get_running_loop()
     slot = ClientSlot(loop)
     channel = core.previews[view]
@@ -87,20 +88,19 @@ async def _preview(ws: WebSocket, view: str) -> None:
 
 
 @router.websocket("/ws/microscope")
-async def ws_microscope(ws: WebSocket) -> None:
-    await _preview(ws, "microscope")
+async def ws_microscope(ws: WebSocket, core: Core, settings: Settings) -> None:
+    await _preview(ws, "microscope", core, settings)
 
 
 @router.websocket("/ws/bscan")
-async def ws_bscan(ws: WebSocket) -> None:
-    await _preview(ws, "bscan")
+async def ws_bscan(ws: WebSocket, core: Core, settings: Settings) -> None:
+    await _preview(ws, "bscan", core, settings)
 
 
 @router.websocket("/ws/state")
-async def ws_state(ws: WebSocket) -> None:
-    if not await _admit(ws):
+async def ws_state(ws: WebSocket, core: Core, settings: Settings) -> None:
+    if not await _admit(ws, settings):
         return
-    core, settings = ws.app.state.core, ws.app.state.settings
     period = 1.0 / settings.state_hz
     send_lock = asyncio.Lock()
 

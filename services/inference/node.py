@@ -15,6 +15,7 @@ import numpy as np
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import BaseBus, RateMeter
+from shared.trust import MIN_CONFIDENCE
 
 from .window import RowWindow, WindowConfig
 
@@ -27,7 +28,7 @@ class Engine(Protocol):
 
 @dataclass
 class InferenceConfig:
-    min_confidence: float = 0.3  # below this a keypoint is reported as not visible
+    min_confidence: float = MIN_CONFIDENCE  # below this a keypoint is reported as not visible
     model_version: str = ""
 
 

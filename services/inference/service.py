@@ -1,8 +1,7 @@
 """The inference service (the paper's GPU workstation): thin Zenoh shell around ``InferenceNode``.
 
 Two loops, one per input kind, each taking the latest message only.  Missing or corrupt weights
-stop start-up with a message naming the file and the command that retrains it.  Optionally hosts
-the microscope camera (``camera_enabled``), as in the paper's wiring.
+stop start-up with a message naming the file and the command that retrains it.
 """
 from __future__ import annotations
 
@@ -11,17 +10,12 @@ import os
 import threading
 from typing import Any
 
-# Before torch loads libgomp: idle OpenMP workers sleep instead of spinning.  With the other services on the
-# same cores, spinning workers wait on descheduled ones at every barrier; measured here with one other busy
-# process on 2 cores, a B-scan forward pass took 1730 ms with 2 spinning threads, 105 ms passive, 76 ms with 1.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
 from pydantic import Field
 
 from shared.bus import ZenohBus
 from shared.service import run_service
-from services.oct.settings import CameraSettings
 from shared.settings import ServiceSettings
+from shared.trust import MIN_CONFIDENCE
 
 log = logging.getLogger(__name__)
 
@@ -37,9 +31,7 @@ class InferenceSettings(ServiceSettings):
     # Row window of the B-scan nets (full-res rows, a multiple of 64; 0: whole B-scans): services/inference/window.py
     bscan_window_rows: int = Field(512, ge=0, le=1024, multiple_of=64)
     models_dir: str | None = None
-    min_confidence: float = Field(0.3, ge=0.0, le=1.0)
-    camera_enabled: bool = False  # host the microscope camera here instead of on the OCT host
-    camera: CameraSettings = Field(default_factory=CameraSettings)
+    min_confidence: float = Field(MIN_CONFIDENCE, ge=0.0, le=1.0)
 
 
 N_LOOPS = 2  # camera frames and B-scans, each in its own thread
@@ -62,11 +54,6 @@ class InferenceService:
         version = getattr(engine, "version", "") or ("fused" if settings.fused else "three-nets")
         self.node = InferenceNode(bus, engine, InferenceConfig(settings.min_confidence, str(version)))
         bus.info["backend"] = str(getattr(engine, "backend", ""))
-        self.camera: Any = None
-        if settings.camera_enabled:
-            from services.oct.camera import CameraNode
-
-            self.camera = CameraNode(bus, settings)
 
     def _loop(self, fn: Any, stop: threading.Event) -> None:
         while not stop.is_set():
@@ -80,8 +67,6 @@ class InferenceService:
     def run(self, stop: threading.Event) -> None:
         threads = [threading.Thread(target=self._loop, args=(f, stop), daemon=True, name=n)
                    for n, f in (("microscope", self.node.process_frame), ("bscan", self.node.process_bscan))]
-        if self.camera is not None:
-            self.camera.start(stop)
         for t in threads:
             t.start()
         stop.wait()

@@ -18,11 +18,14 @@ import os
 import platform
 import sys
 import time
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
 from tqdm import tqdm
+
+from shared.trust import MIN_CONFIDENCE
 
 from .data import Dataset, concat_datasets, layer_mask, load_dataset
 from .engine import INT8_SCALE_SUFFIX, PIXEL_MEAN, PIXEL_STD, has_amx, load_state_into, load_weights, sha256_file
@@ -32,7 +35,7 @@ from .postprocess import clean_layers, decode_keypoints, extract_layers, layers_
 
 DATA_KIND = {"microscope": "microscope", "bscan": "bscan", "layers": "bscan", "fused": "bscan"}
 FAIL_PX = 10.0
-CONF_THRESHOLD = 0.3  # below this the detection is reported as not trustworthy
+CONF_THRESHOLD = MIN_CONFIDENCE  # below this the detection is reported as not trustworthy
 
 
 def _augment(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -454,20 +457,47 @@ def warm_start(net: str, model: torch.nn.Module, models_dir: str) -> dict[str, i
     return {net: len(state)}
 
 
-def main_train(argv: list[str]) -> int:
-    a = parse_args(argv)
-    if a.threads:
-        torch.set_num_threads(a.threads)
-    torch.manual_seed(a.seed)
-    rng = np.random.default_rng(a.seed)
-    device = "cuda" if torch.cuda.is_available() else "cpu"
+@dataclass
+class _Run:
+    """One training run: the model and optimizer on their device, where it writes, and how far it got."""
+
+    a: argparse.Namespace
+    device: str
+    amp: torch.dtype | None  # autocast dtype, None for fp32
+    model: torch.nn.Module
+    opt: torch.optim.Optimizer
+    scaler: Any
+    rng: np.random.Generator
+    ckpt_dir: str
+    start_epoch: int = 0
+    steps: int = 0
+    history: list[dict[str, Any]] = field(default_factory=list)
+    best: dict[str, Any] | None = None
+    elapsed0: float = 0.0
+
+    @property
+    def channels_last(self) -> bool:
+        return self.amp is not None
+
+    @property
+    def ckpt_path(self) -> str:
+        return os.path.join(self.ckpt_dir, "ckpt.pt")
+
+    @property
+    def best_path(self) -> str:
+        return os.path.join(self.ckpt_dir, "best.pt")
+
+
+def _precision(a: argparse.Namespace, device: str) -> torch.dtype | None:
+    """The autocast dtype: fp16 on CUDA; on CPU bf16 where asked for (``auto``: with AMX), else None (fp32)."""
     if device == "cuda":
-        amp: torch.dtype | None = torch.float16
-    else:
-        prec = a.precision if a.precision != "auto" else ("bf16" if has_amx() else "fp32")
-        amp = torch.bfloat16 if prec == "bf16" else None
-    channels_last = amp is not None
-    kind = DATA_KIND[a.net]
+        return torch.float16
+    prec = a.precision if a.precision != "auto" else ("bf16" if has_amx() else "fp32")
+    return torch.bfloat16 if prec == "bf16" else None
+
+
+def _load_data(a: argparse.Namespace, kind: str, device: str, amp: torch.dtype | None) -> tuple[Dataset, Dataset]:
+    """(training, held-out) sets; without ``--val`` the last 10% of the training data is held out."""
     t_load = time.perf_counter()
     train = concat_datasets([load_dataset(d, kind, a.scale, a.limit) for d in a.data])
     if a.val:
@@ -481,127 +511,186 @@ def main_train(argv: list[str]) -> int:
         hide_shadowed_layers(train)
     print(f"loaded {len(train)} training / {len(val)} held-out {kind} images at 1/{a.scale:g} resolution "
           f"in {time.perf_counter() - t_load:.0f} s; device {device}, precision {amp or 'fp32'}", flush=True)
+    return train, val
 
+
+def _start_run(a: argparse.Namespace, device: str, amp: torch.dtype | None, rng: np.random.Generator) -> _Run:
+    """The network (warm-started with ``--init-from``), its optimizer, and the output folders."""
     model = build_net(a.net)
     if a.init_from:
         print(f"warm start from {a.init_from}: {warm_start(a.net, model, a.init_from)} tensors", flush=True)
     model = model.to(device)
-    if channels_last:
+    if amp is not None:
         model = model.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=a.lr)
     scaler = torch.amp.GradScaler("cuda") if device == "cuda" else None
     ckpt_dir = a.ckpt_dir or os.path.join("runs", a.net)
     os.makedirs(ckpt_dir, exist_ok=True)
     os.makedirs(a.out, exist_ok=True)
-    ckpt_path = os.path.join(ckpt_dir, "ckpt.pt")
-    start_epoch, steps, history, best, elapsed0 = 0, 0, [], None, 0.0
-    if a.resume and os.path.exists(ckpt_path):
-        ck = torch.load(ckpt_path, map_location=device, weights_only=False)
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["opt"])
-        start_epoch, steps, history, best, elapsed0 = ck["epoch"], ck["steps"], ck["history"], ck["best"], ck["elapsed"]
-        rng = np.random.default_rng([a.seed, start_epoch])
-        best_path = os.path.join(ckpt_dir, "best.pt")
-        if best is not None:  # the score may have changed since the checkpoint was written
-            best["score"] = score(a.net, best["metrics"])
-            last = history[-1] if history else None
-            metrics = {k: v for k, v in (last or {}).items() if k not in ("epoch", "steps", "minutes", "train_loss", "score")}
-            if last is not None and last["epoch"] != best["epoch"] and score(a.net, metrics) < best["score"]:
-                # Under today's score the checkpoint's own (last) epoch is the best one: its weights are at hand.
-                best = {"score": score(a.net, metrics), "epoch": last["epoch"], "metrics": metrics, "steps": last["steps"]}
-                torch.save(model.state_dict(), best_path)
-                print(f"rescored: epoch {last['epoch']} is now the best", flush=True)
-        print(f"resumed from {ckpt_path} at epoch {start_epoch}", flush=True)
-    best_path = os.path.join(ckpt_dir, "best.pt")
-    t0 = time.perf_counter() - elapsed0
-    model.train()
-    for epoch in range(start_epoch, a.epochs):
-        order = rng.permutation(len(train))
-        n_batches = len(order) // a.batch_size
-        bar = tqdm(range(n_batches), desc=f"{a.net} epoch {epoch + 1}/{a.epochs}", disable=a.no_progress,
-                   file=sys.stdout, mininterval=5.0)
-        run_loss = 0.0
-        out_of_time = False
-        for bi in bar:
-            progress = (epoch * n_batches + bi) / max(a.epochs * n_batches, 1)
-            if a.max_minutes is not None:
-                t_frac = (time.perf_counter() - t0) / (60 * a.max_minutes)
-                if t_frac >= 1.0:
-                    out_of_time = True
-                    break
-                progress = max(progress, t_frac)
-            if a.schedule == "cosine":
-                for group in opt.param_groups:
-                    group["lr"] = a.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
-            idx = np.sort(order[bi * a.batch_size:(bi + 1) * a.batch_size])
-            batch = _flip(train, idx, rng.random(len(idx)) < 0.5)
-            if a.crop:
-                batch = _crop(batch, (a.crop[0], a.crop[1]), rng)
-            x = _to_input(_augment(batch["images"], rng), device, channels_last)
-            with torch.autocast(device, dtype=amp, enabled=amp is not None):
-                out = model(x)
-            loss, parts = compute_loss(a.net, out, batch, a.scale, a.sigma, a.spacing_weight)
-            opt.zero_grad(set_to_none=True)
-            if scaler is not None:
-                scaler.scale(loss).backward()
-                scaler.step(opt)
-                scaler.update()
-            else:
-                loss.backward()
-                opt.step()
-            steps += 1
-            lv = float(loss.detach())
-            run_loss = 0.9 * run_loss + 0.1 * lv if bi else lv
-            bar.set_postfix(loss=f"{run_loss:.4f}", **{k: f"{v:.3f}" for k, v in parts.items()})
-        bar.close()
-        m = evaluate(a.net, model, val, device, channels_last, amp)
-        elapsed = time.perf_counter() - t0
-        sc = score(a.net, m)
-        history.append({"epoch": epoch + 1, "steps": steps, "minutes": round(elapsed / 60, 2),
+    return _Run(a, device, amp, model, opt, scaler, rng, ckpt_dir)
+
+
+def _resume(run: _Run) -> None:
+    """Continue from the checkpoint (``--resume``), rescoring its best epoch under today's score."""
+    a = run.a
+    if not (a.resume and os.path.exists(run.ckpt_path)):
+        return
+    ck = torch.load(run.ckpt_path, map_location=run.device, weights_only=False)
+    run.model.load_state_dict(ck["model"])
+    run.opt.load_state_dict(ck["opt"])
+    run.start_epoch, run.steps, run.history, run.best, run.elapsed0 = (
+        ck["epoch"], ck["steps"], ck["history"], ck["best"], ck["elapsed"])
+    run.rng = np.random.default_rng([a.seed, run.start_epoch])
+    best, history = run.best, run.history
+    if best is not None:  # the score may have changed since the checkpoint was written
+        best["score"] = score(a.net, best["metrics"])
+        last = history[-1] if history else None
+        metrics = {k: v for k, v in (last or {}).items() if k not in ("epoch", "steps", "minutes", "train_loss", "score")}
+        if last is not None and last["epoch"] != best["epoch"] and score(a.net, metrics) < best["score"]:
+            # Under today's score the checkpoint's own (last) epoch is the best one: its weights are at hand.
+            run.best = {"score": score(a.net, metrics), "epoch": last["epoch"], "metrics": metrics, "steps": last["steps"]}
+            torch.save(run.model.state_dict(), run.best_path)
+            print(f"rescored: epoch {last['epoch']} is now the best", flush=True)
+    print(f"resumed from {run.ckpt_path} at epoch {run.start_epoch}", flush=True)
+
+
+def _train_step(run: _Run, train: Dataset, idx: np.ndarray) -> tuple[float, dict[str, float]]:
+    """One optimizer step on the batch ``idx`` (flipped, cropped, augmented): (loss, its parts)."""
+    a, rng = run.a, run.rng
+    batch = _flip(train, idx, rng.random(len(idx)) < 0.5)
+    if a.crop:
+        batch = _crop(batch, (a.crop[0], a.crop[1]), rng)
+    x = _to_input(_augment(batch["images"], rng), run.device, run.channels_last)
+    with torch.autocast(run.device, dtype=run.amp, enabled=run.amp is not None):
+        out = run.model(x)
+    loss, parts = compute_loss(a.net, out, batch, a.scale, a.sigma, a.spacing_weight)
+    run.opt.zero_grad(set_to_none=True)
+    if run.scaler is not None:
+        run.scaler.scale(loss).backward()
+        run.scaler.step(run.opt)
+        run.scaler.update()
+    else:
+        loss.backward()
+        run.opt.step()
+    run.steps += 1
+    return float(loss.detach()), parts
+
+
+def _train_epoch(run: _Run, train: Dataset, epoch: int, t0: float) -> tuple[float, bool]:
+    """One pass over the shuffled training set: (smoothed training loss, whether the time budget ran out)."""
+    a = run.a
+    order = run.rng.permutation(len(train))
+    n_batches = len(order) // a.batch_size
+    bar = tqdm(range(n_batches), desc=f"{a.net} epoch {epoch + 1}/{a.epochs}", disable=a.no_progress,
+               file=sys.stdout, mininterval=5.0)
+    run_loss = 0.0
+    out_of_time = False
+    for bi in bar:
+        progress = (epoch * n_batches + bi) / max(a.epochs * n_batches, 1)
+        if a.max_minutes is not None:
+            t_frac = (time.perf_counter() - t0) / (60 * a.max_minutes)
+            if t_frac >= 1.0:
+                out_of_time = True
+                break
+            progress = max(progress, t_frac)
+        if a.schedule == "cosine":
+            for group in run.opt.param_groups:
+                group["lr"] = a.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
+        idx = np.sort(order[bi * a.batch_size:(bi + 1) * a.batch_size])
+        lv, parts = _train_step(run, train, idx)
+        run_loss = 0.9 * run_loss + 0.1 * lv if bi else lv
+        bar.set_postfix(loss=f"{run_loss:.4f}", **{k: f"{v:.3f}" for k, v in parts.items()})
+    bar.close()
+    return run_loss, out_of_time
+
+
+def _end_epoch(run: _Run, val: Dataset, epoch: int, t0: float, run_loss: float) -> None:
+    """Evaluate on the held-out set, log the epoch, keep the best weights and write the checkpoint."""
+    a = run.a
+    m = evaluate(a.net, run.model, val, run.device, run.channels_last, run.amp)
+    elapsed = time.perf_counter() - t0
+    sc = score(a.net, m)
+    run.history.append({"epoch": epoch + 1, "steps": run.steps, "minutes": round(elapsed / 60, 2),
                         "train_loss": round(run_loss, 5), "score": round(sc, 4),
                         **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in m.items()}})
-        print(json.dumps(history[-1]), flush=True)
-        if best is None or sc < best["score"]:
-            best = {"score": sc, "epoch": epoch + 1, "metrics": m, "steps": steps}
-            torch.save(model.state_dict(), best_path)
-        torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "epoch": epoch + 1, "steps": steps,
-                    "history": history, "best": best, "elapsed": elapsed}, ckpt_path)
-        if out_of_time:
-            print(f"stopping in epoch {epoch + 1}: the --max-minutes {a.max_minutes} budget is spent", flush=True)
-            break
-    total = time.perf_counter() - t0
+    print(json.dumps(run.history[-1]), flush=True)
+    if run.best is None or sc < run.best["score"]:
+        run.best = {"score": sc, "epoch": epoch + 1, "metrics": m, "steps": run.steps}
+        torch.save(run.model.state_dict(), run.best_path)
+    torch.save({"model": run.model.state_dict(), "opt": run.opt.state_dict(), "epoch": epoch + 1, "steps": run.steps,
+                "history": run.history, "best": run.best, "elapsed": elapsed}, run.ckpt_path)
+
+
+def _write_best_weights(run: _Run, val: Dataset) -> str:
+    """Store the best epoch's weights as ``<out>/<net>.pt``; with int8 storage its held-out metrics are
+    re-measured on the weights as stored.  Returns the path."""
+    a, best = run.a, run.best
     assert best is not None
-    model.load_state_dict(torch.load(best_path, map_location=device, weights_only=True))
+    run.model.load_state_dict(torch.load(run.best_path, map_location=run.device, weights_only=True))
     w_path = os.path.join(a.out, f"{a.net}.pt")
-    save_weights(model.cpu().to(memory_format=torch.contiguous_format), w_path, int8=a.int8_weights)
-    if a.int8_weights:  # the held-out figures must be those of the weights as stored
+    save_weights(run.model.cpu().to(memory_format=torch.contiguous_format), w_path, int8=a.int8_weights)
+    if a.int8_weights:
         model, _ = load_state_into(build_net(a.net), w_path)
-        model = model.to(device)
-        if channels_last:
+        model = model.to(run.device)
+        if run.channels_last:
             model = model.to(memory_format=torch.channels_last)
-        best["metrics"] = evaluate(a.net, model, val, device, channels_last, amp)
+        run.model = model
+        best["metrics"] = evaluate(a.net, model, val, run.device, run.channels_last, run.amp)
+    return w_path
+
+
+def _model_card(run: _Run, train: Dataset, val: Dataset, kind: str, w_path: str, total: float) -> dict[str, Any]:
+    from .engine import retrain_command  # noqa: PLC0415  (engine imports nets only)
+
+    a, best, model, amp = run.a, run.best, run.model, run.amp
+    assert best is not None
     c_in = 3 if kind == "microscope" else 1
     h, w = train.images.shape[-2:]
     full = [int(round(h * a.scale)), int(round(w * a.scale))]
-    from .engine import retrain_command  # noqa: PLC0415  (engine imports nets only)
-    card = {
+    return {
         "net": a.net, "arch_kind": a.net,
         "architecture": f"ResNet-18 encoder (BasicBlock [2,2,2,2]) + U-Net decoder(s) "
                         f"({type(model).__name__}, in_ch={c_in})",
         "params": count_params(model), "input_size": [c_in, int(h), int(w)], "full_size": full,
         "scale": a.scale, "sha256": sha256_file(w_path), "size_bytes": os.path.getsize(w_path),
         "train_data": _describe(train, ",".join(a.data)), "val_data": _describe(val, a.val or f"{','.join(a.data)} (last 10%)"),
-        "epochs_run": len(history), "steps": steps, "best_epoch": best["epoch"], "batch_size": a.batch_size,
+        "epochs_run": len(run.history), "steps": run.steps, "best_epoch": best["epoch"], "batch_size": a.batch_size,
         "lr": a.lr, "lr_schedule": a.schedule, "max_minutes": a.max_minutes, "seed": a.seed,
         "layers_in_shadow": a.layers_in_shadow if a.net in ("layers", "fused") else None,
         "init_from": a.init_from, "weight_storage": "int8 per output channel" if a.int8_weights else "fp16",
         "sigma_net_px": a.sigma, "spacing_weight": a.spacing_weight, "train_crop_net_px": a.crop,
         "train_precision": str(amp or "fp32"), "train_seconds": round(total, 1),
-        "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, {device}",
-        "conf_threshold": CONF_THRESHOLD, "heldout_metrics": best["metrics"], "history": history,
+        "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, {run.device}",
+        "conf_threshold": CONF_THRESHOLD, "heldout_metrics": best["metrics"], "history": run.history,
         "retrain": retrain_command(a.net),
     }
-    write_card(a.out, a.net, card)
+
+
+def main_train(argv: list[str]) -> int:
+    a = parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    torch.manual_seed(a.seed)
+    rng = np.random.default_rng(a.seed)
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    amp = _precision(a, device)
+    kind = DATA_KIND[a.net]
+    train, val = _load_data(a, kind, device, amp)
+    run = _start_run(a, device, amp, rng)
+    _resume(run)
+    t0 = time.perf_counter() - run.elapsed0
+    run.model.train()
+    for epoch in range(run.start_epoch, a.epochs):
+        run_loss, out_of_time = _train_epoch(run, train, epoch, t0)
+        _end_epoch(run, val, epoch, t0, run_loss)
+        if out_of_time:
+            print(f"stopping in epoch {epoch + 1}: the --max-minutes {a.max_minutes} budget is spent", flush=True)
+            break
+    total = time.perf_counter() - t0
+    assert run.best is not None
+    w_path = _write_best_weights(run, val)
+    write_card(a.out, a.net, _model_card(run, train, val, kind, w_path, total))
+    best, steps = run.best, run.steps
     print(f"trained {a.net} in {total / 60:.1f} min on this machine ({steps} steps); best epoch {best['epoch']}: "
           f"{json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in best['metrics'].items()})}")
     print(f"wrote {w_path} ({os.path.getsize(w_path) / 1e6:.1f} MB) and its card {a.out}/{a.net}.json/.md")

@@ -20,13 +20,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.trust import MIN_CONFIDENCE
+
 
 @dataclass(frozen=True)
 class WindowConfig:
     height: int = 512  # rows (full resolution); 0 turns windows off.  The engine must support it
     margin: int = 48  # rows kept free above the highest and below the lowest feature
     full_every: int = 10  # every n-th B-scan is looked at whole
-    min_tip_confidence: float = 0.3
+    min_tip_confidence: float = MIN_CONFIDENCE
     min_layer_fraction: float = 0.2  # of A-lines with both layers, to trust the layers' extent
     align: int = 2  # window start rounded to this (the networks' input scale)
 

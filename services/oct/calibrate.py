@@ -140,26 +140,17 @@ class _BusGrab:
 
 
 def open_devices(s: OctSettings, camera_source: str, bus: Any = None) -> tuple[OCTScanner, Grab, list[Any]]:
-    """The scanner and a frame source as configured (on the twin: sharing one simulated rig)."""
-    from services.oct.camera import device_kwargs
+    """The scanner and a frame source as configured (the twin's camera and scanner share one rig)."""
     from shared.clock import RealClock
-    from shared.devices import make_camera, make_scanner
+    from shared.devices import DeviceContext, make_camera, make_scanner
 
-    clock = RealClock()
-    rig = None
-    if s.scanner.type == "sim":
-        from shared.twin.rig import Rig
-
-        rig = Rig(eye=s.eye)
-    scanner = make_scanner(s.scanner.type, **device_kwargs(s.scanner.type, s.scanner.options, clock=clock,
-                                                           seed=s.seed, eye=s.eye, truth=None, rig=rig))
+    context = DeviceContext(clock=RealClock(), seed=s.seed, eye=s.eye)
+    scanner = make_scanner(s.scanner.type, context, **s.scanner.options)
     closers: list[Any] = [scanner]
     if camera_source == "bus":
         return scanner, _BusGrab(bus), closers
-    cam_rig = rig if s.camera.device.type == "sim" else None
-    camera = make_camera(s.camera.device.type, **device_kwargs(s.camera.device.type, s.camera.device.options,
-                                                               clock=clock, seed=s.seed, eye=s.eye, truth=None,
-                                                               rig=cam_rig))
+    dev = s.calibration.camera
+    camera = make_camera(dev.type, context, **dev.options)
     closers.append(camera)
     return scanner, _DeviceGrab(camera), closers
 

@@ -52,6 +52,7 @@ import numpy as np
 
 from services.oct.calibration import GalvoCalibration
 from shared.messages import ScanGeometry
+from shared.trust import MIN_CONFIDENCE
 
 DEFAULT_SCAN_LENGTH_M = 512 * 5.3e-6  # 512 A-lines at the paper's 5.3 µm A-line spacing
 MICROSCOPE_PX_M = 13.6e-6  # the paper's microscope conversion factor (µm/px, Table I), in m/px
@@ -70,7 +71,7 @@ class PlannerConfig:
     # Steer on any detection the microscope net vouches for (its 'visible' threshold, as the workflow): at a
     # defocused start pose its confidence sits at 0.3-0.4, and a stricter planner kept the scan off the
     # needle there while the workflow navigated, so no B-scan could ever license a step deeper.
-    min_confidence: float = 0.3
+    min_confidence: float = MIN_CONFIDENCE
     detection_timeout_s: float = 0.3
     min_axis_px: float = 3.0  # tip-base distances below this give no usable direction
     mode: str = "track"  # "track": follow detections; "fixed": never move after the first placement
@@ -85,7 +86,7 @@ class PlannerConfig:
     plane_step_m: float = 12e-6  # sideways step of the plane search (about half the visible band)
     plane_search_steps: int = 2  # search out to +- this many steps beside the detected tip
     plane_max_offset_m: float = 48e-6  # the offset never leaves +- this
-    plane_min_confidence: float = 0.3  # a B-scan tip at least this confident counts as a hit ...
+    plane_min_confidence: float = MIN_CONFIDENCE  # a B-scan tip at least this confident counts as a hit ...
     # ... unless it lies more than this behind where the scan put the tip: a plane beside the needle shows
     # a shaft ending short of the tip, which the B-scan net may still report.  On live twin trials real
     # hits lay within 2 A-lines behind (95 %), grazing planes' a median 7.8 A-lines (41 µm) behind.

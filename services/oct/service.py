@@ -1,8 +1,7 @@
-"""The OCT service: camera, galvo calibration, tool-tracking B-scans and C-scan volumes, on the bus.
+"""The OCT service: galvo calibration, tool-tracking B-scans and C-scan volumes, on the bus.
 
 Threads:
 
-* camera (``CameraNode``, when ``camera_enabled``): frames at the camera's rate, JPEG preview;
 * scanner: ``set_scan`` -> ``acquire`` back to back, at the OCT's own rate (A-line rate, A-lines
   per B-scan, flyback), never waiting for the camera or for consumers; each B-scan goes to a
   publish thread (latest-only hand-off) with the geometry that produced it, plus a reduced-rate
@@ -16,8 +15,10 @@ Threads:
 
 Without a usable calibration the scanner keeps imaging a fixed scan (``tracking`` false,
 ``x0_px``/``dx_px`` zero: the image mapping is unknown), tool detections are ignored and volume
-requests refused.  On the twin (``scanner.type: sim``) a missing calibration is produced at start
-by the same sweep as ``eyesurg calibrate galvo`` when ``calibration.auto_calibrate`` is "sim".
+requests refused.  With a simulated scanner (the twin's) a missing calibration is produced at start
+by the same sweep as ``eyesurg calibrate galvo`` when ``calibration.auto_calibrate`` is "sim", with
+the camera ``calibration.camera`` built in this process (the twin's camera and scanner of one
+process share the viewing card and the aiming beam).
 """
 from __future__ import annotations
 
@@ -31,7 +32,6 @@ import numpy as np
 
 from services.oct.calibrate import sweep_and_fit
 from services.oct.calibration import Assessment, CalibrationError, GalvoCalibration, load_and_assess
-from services.oct.camera import CameraNode, PreviewWorker, device_kwargs
 from services.oct.scan_planner import Detection, ScanPlan, ScanPlanner, geometry_for
 from services.oct.settings import OctSettings
 from services.oct.volume import NextScan, ScanScheduler, VolumeRequestError
@@ -39,8 +39,9 @@ from shared import messages as m
 from shared import topics as tp
 from shared.bus import BaseBus, Slot
 from shared.clock import Clock, RealClock
-from shared.devices import CameraDriver, OCTScanner, ScanCommand, make_camera, make_scanner
+from shared.devices import DeviceContext, OCTScanner, ScanCommand, make_camera, make_scanner
 from shared.layers import layer_row_at
+from shared.preview import PreviewWorker
 from shared.service import run_service
 
 log = logging.getLogger(__name__)
@@ -74,39 +75,17 @@ def _tip_along_m(p: m.BScanPerception) -> float | None:
 
 class OctService:
     def __init__(self, bus: BaseBus, settings: OctSettings, *, clock: Clock | None = None,
-                 scanner: OCTScanner | None = None, camera_driver: CameraDriver | None = None,
-                 truth: Callable[[float], Any] | None = None) -> None:
+                 scanner: OCTScanner | None = None, context: DeviceContext | None = None) -> None:
         self.bus = bus
         self.s = settings
         self.clock = clock or RealClock()
-        self.feed = None
-        self.rig = None
-        sim_scanner = scanner is None and settings.scanner.type == "sim"
-        sim_camera = camera_driver is None and settings.camera_enabled and settings.camera.device.type == "sim"
-        if sim_scanner or sim_camera:
-            from shared.twin.rig import Rig
-
-            self.rig = Rig(eye=settings.eye)  # one simulated rig: the camera sees the scanner's beam
-            if truth is None:
-                from shared.twin.feed import SimTruthFeed
-
-                rig = self.rig
-                self.feed = SimTruthFeed(bus, extrapolate=settings.sim_extrapolate,
-                                         fallback=lambda t: rig.static_truth(None, t))
-                truth = self.feed.truth
-        self.truth = truth
-        self._sim_camera = sim_camera
+        self.context = context or DeviceContext(clock=self.clock, bus=bus, seed=settings.seed, eye=settings.eye)
         if scanner is None:
             st = settings.scanner
-            scanner = make_scanner(st.type, **device_kwargs(st.type, st.options, clock=self.clock, seed=settings.seed,
-                                                            eye=settings.eye, truth=truth, rig=self.rig))
+            scanner = make_scanner(st.type, self.context, **st.options)
         self.scanner = scanner
         lo, hi = scanner.voltage_limits()
         self.v_min, self.v_max = np.asarray(lo, float), np.asarray(hi, float)
-        self.camera: CameraNode | None = None
-        if settings.camera_enabled:
-            self.camera = CameraNode(bus, settings, clock=self.clock, truth=truth, driver=camera_driver,
-                                     rig=self.rig if sim_camera else None)
 
         self._lock = threading.RLock()
         self.cal_path = settings.calibration.file_for(settings.rig)
@@ -115,8 +94,7 @@ class OctService:
         self.assessment = Assessment("missing", "not loaded yet")
         self.planner: ScanPlanner | None = None
         self._load_calibration()
-        if not self.assessment.usable and settings.calibration.auto_calibrate == "sim" \
-                and settings.scanner.type == "sim":
+        if not self.assessment.usable and settings.calibration.auto_calibrate == "sim" and scanner.simulated:
             self._auto_calibrate()
         self.scheduler = ScanScheduler(settings.volume.interleave, settings.volume.max_queued,
                                        settings.planner.microscope_px_m)
@@ -140,16 +118,12 @@ class OctService:
         self._bscan_half_s = 0.0  # half the duration of the last B-scan: where its middle will be
 
     # ------------------------------------------------------------------ calibration
-    def _image_size(self) -> tuple[int, int]:
-        d = self.camera.driver if self.camera is not None else None
-        return (int(getattr(d, "width", 640)), int(getattr(d, "height", 480)))
-
     def _set_calibration(self, a: Assessment) -> None:
         with self._lock:
             self.assessment = a
             self.cal = a.calibration if a.usable else None
             self.planner = (ScanPlanner(a.calibration, self.v_min, self.v_max,  # type: ignore[arg-type]
-                                        self.s.planner.config(self._image_size())) if a.usable else None)
+                                        self.s.planner.config()) if a.usable else None)
         self.bus.info["calibration"] = a.status
         (log.info if a.usable else log.warning)("galvo calibration %s: %s", a.status, a.message)
 
@@ -162,13 +136,10 @@ class OctService:
                                               self.s.calibration.limits()))
 
     def _auto_calibrate(self) -> None:
-        """Twin only: run the galvo sweep with a camera on the shared simulated rig."""
+        """Simulated scanner only: run the galvo sweep with the calibration camera of this process."""
         log.info("no usable galvo calibration (%s): calibrating the simulated rig", self.assessment.status)
-        cam = self.camera.driver if self.camera is not None and self._sim_camera else None
-        own = None
-        if cam is None:
-            own = cam = make_camera("sim", **device_kwargs("sim", {}, clock=self.clock, seed=self.s.seed,
-                                                           eye=self.s.eye, truth=self.truth, rig=self.rig))
+        dev = self.s.calibration.camera
+        cam = make_camera(dev.type, self.context, **dev.options)
 
         def grab(after: float) -> np.ndarray:
             for _ in range(100):
@@ -185,8 +156,7 @@ class OctService:
         except (CalibrationError, RuntimeError, OSError) as exc:
             self._set_calibration(Assessment("invalid", f"self-calibration failed: {exc}"))
         finally:
-            if own is not None:
-                own.close()
+            cam.close()
 
     def calibration_message(self) -> m.Calibration:
         with self._lock:
@@ -354,8 +324,6 @@ class OctService:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, stop: threading.Event) -> None:
-        if self.camera is not None:
-            self.camera.start(stop)
         self.preview.start()
         for name, target in (("oct-scan", self._scan_loop), ("oct-publish", self._publish_loop),
                              ("oct-calibration", self._calibration_loop)):
@@ -379,10 +347,6 @@ class OctService:
         for t in self._threads:
             t.join(timeout=3.0)
         self.preview.stop()
-        if self.camera is not None:
-            self.camera.close()
-        if self.feed is not None:
-            self.feed.close()
         self.scanner.close()
 
 

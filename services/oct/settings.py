@@ -1,11 +1,11 @@
-"""Settings of the OCT service and of the camera node (which the inference service may host instead).
+"""Settings of the OCT service.
 
-Environment examples: ``EYESURG_CAMERA_ENABLED=false`` (the camera runs on the GPU host),
-``EYESURG_SCANNER__TYPE=mylab_oct``, ``EYESURG_CALIBRATION__PATH=/var/lib/eyesurg/galvo.json``,
+Environment examples: ``EYESURG_SCANNER__TYPE=mylab_oct``, ``EYESURG_CALIBRATION__PATH=/var/lib/eyesurg/galvo.json``,
 ``EYESURG_PLANNER__CENTER_OFFSET=0.3``.
 """
 from __future__ import annotations
 
+from dataclasses import fields
 from pathlib import Path
 from typing import Literal
 
@@ -14,16 +14,9 @@ from pydantic import BaseModel, Field, ValidationInfo, field_validator
 from services.oct.calibration import FitLimits
 from services.oct.scan_planner import DEFAULT_SCAN_LENGTH_M, MICROSCOPE_PX_M, PlannerConfig
 from shared.settings import STRICT, DeviceSettings, ServiceSettings
+from shared.trust import MIN_CONFIDENCE
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-
-
-class CameraSettings(BaseModel):
-    model_config = STRICT
-    device: DeviceSettings = Field(default_factory=DeviceSettings)
-    preview_hz: float = Field(12.0, gt=0, le=60)
-    jpeg_quality: int = Field(80, ge=10, le=100)
-    preview_max_width: int = Field(640, ge=64)
 
 
 class ScannerSettings(DeviceSettings):
@@ -36,6 +29,7 @@ class ScannerSettings(DeviceSettings):
 class CalibrationSettings(BaseModel):
     model_config = STRICT
     path: str = ""  # default: calibration/galvo_<rig>.json under the repository
+    camera: DeviceSettings = Field(default_factory=DeviceSettings)  # the camera that sees the aiming beam
     max_age_s: float = Field(7 * 24 * 3600.0, gt=0)
     publish_period_s: float = Field(1.0, gt=0, le=60)
     # "sim": calibrate at start when the scanner is the twin's and no usable calibration exists.
@@ -72,7 +66,7 @@ class PlannerSettings(BaseModel):
     microscope_px_m: float = Field(MICROSCOPE_PX_M, gt=0)
     center_offset: float = Field(0.0, ge=-0.5, le=0.5)
     angle_tau_s: float = Field(0.08, ge=0, le=5)
-    min_confidence: float = Field(0.3, ge=0, le=1)
+    min_confidence: float = Field(MIN_CONFIDENCE, ge=0, le=1)
     detection_timeout_s: float = Field(0.3, gt=0, le=10)
     fixed_center_px: tuple[float, float] | None = None
     fixed_angle_rad: float = 0.0
@@ -83,7 +77,7 @@ class PlannerSettings(BaseModel):
     plane_step_m: float = Field(12e-6, gt=0, le=1e-4)
     plane_search_steps: int = Field(2, ge=0, le=8)
     plane_max_offset_m: float = Field(48e-6, ge=0, le=5e-4)
-    plane_min_confidence: float = Field(0.3, ge=0, le=1)
+    plane_min_confidence: float = Field(MIN_CONFIDENCE, ge=0, le=1)
     plane_max_behind_m: float = Field(26e-6, gt=0, le=1e-3)  # a tip further behind than this is no hit
     plane_misses_to_step: int = Field(2, ge=1, le=20)
     plane_lock_move_px: float = Field(10.0, gt=0, le=640)
@@ -94,19 +88,13 @@ class PlannerSettings(BaseModel):
     camera_distance_m: float | None = Field(None, gt=0.01, le=2.0)
     camera_principal_px: tuple[float, float] | None = None
 
-    def config(self, image_size: tuple[int, int] = (640, 480)) -> PlannerConfig:
-        return PlannerConfig(
-            scan_length_m=self.scan_length_m, microscope_px_m=self.microscope_px_m,
-            center_offset=self.center_offset, angle_tau_s=self.angle_tau_s, min_confidence=self.min_confidence,
-            detection_timeout_s=self.detection_timeout_s, mode=self.mode, fixed_center_px=self.fixed_center_px,
-            fixed_angle_rad=self.fixed_angle_rad, default_center_px=(image_size[0] / 2.0, image_size[1] / 2.0),
-            predict=self.predict, predict_window_s=self.predict_window_s, max_predict_s=self.max_predict_s,
-            plane_search=self.plane_search, plane_step_m=self.plane_step_m, plane_search_steps=self.plane_search_steps,
-            plane_max_offset_m=self.plane_max_offset_m, plane_min_confidence=self.plane_min_confidence,
-            plane_max_behind_m=self.plane_max_behind_m,
-            plane_misses_to_step=self.plane_misses_to_step, plane_lock_move_px=self.plane_lock_move_px,
-            camera_distance_m=self.camera_distance_m, camera_principal_px=self.camera_principal_px,
-        )
+    image_size_px: tuple[int, int] = (640, 480)  # the microscope camera's image: the scan starts at its centre
+
+    def config(self) -> PlannerConfig:
+        """The planner's configuration: every field of ``PlannerConfig`` that these settings name."""
+        mine = type(self).model_fields
+        kw = {f.name: getattr(self, f.name) for f in fields(PlannerConfig) if f.name in mine}
+        return PlannerConfig(**kw, default_center_px=(self.image_size_px[0] / 2.0, self.image_size_px[1] / 2.0))
 
 
 class VolumeSettings(BaseModel):
@@ -116,13 +104,10 @@ class VolumeSettings(BaseModel):
 
 
 class OctSettings(ServiceSettings):
-    camera_enabled: bool = True  # false when the camera node runs in the inference service
-    camera: CameraSettings = Field(default_factory=CameraSettings)
     scanner: ScannerSettings = Field(default_factory=ScannerSettings)
     calibration: CalibrationSettings = Field(default_factory=CalibrationSettings)
     planner: PlannerSettings = Field(default_factory=PlannerSettings)
     volume: VolumeSettings = Field(default_factory=VolumeSettings)
-    sim_extrapolate: bool = True  # twin backends: extrapolate the latest SIM_TRUTH to the render time
 
     @field_validator("scanner")
     @classmethod

@@ -4,7 +4,8 @@ The paper compares its autonomous workflow with a person performing the same tas
 robot-assisted (cooperative, "steady-hand") mode.  ``AssistedNode`` runs that baseline with the
 same bus shape as ``RobotNode``, so the lockstep runtime and the trials harness can swap one for
 the other: it takes the latest ``TOOL_DETECTION`` / ``BSCAN_PERCEPTION`` (what the operator sees
-on the screens), runs ``AssistedLoop`` (simulated operator -> cooperative admittance controller
+on the screens), runs ``AssistedLoop`` (the surgeon's hand, given as ``hand``:
+in the trials the simulated surgeon of ``eyesurg.sim.surgeon`` -> cooperative admittance controller
 -> the same safety supervisor) and sends the supervised joint velocities to the driver.  It
 publishes ``ROBOT_STATE``, ``ROBOT_COMMAND``, ``TASK_STATE``, ``SUPERVISOR_STOP`` and, when the
 operator holds at the subretinal goal, a ``VOLUME_REQUEST`` (the insertion error is scored on a
@@ -19,11 +20,12 @@ queryable; operator actions from ``command`` or the ``OPERATOR`` topic.
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import numpy as np
 
 from services.robot.logic import types as lt
-from services.robot.logic.assisted import OperatorPhase
+from services.robot.logic.assisted import HandInput, OperatorPhase
 from services.robot.logic.kinematics import Kinematics
 from services.robot.logic.loop import AssistedLoop, LoopOutput
 from services.robot.logic.settings import RobotSettings
@@ -61,10 +63,12 @@ _MESSAGES = {
 
 class AssistedNode(RobotNodeBase):
     def __init__(self, bus: BaseBus, driver: RobotDriver, settings: RobotSettings | None = None,
-                 kinematics: Kinematics | None = None, *, p_rcm: np.ndarray | None = None,
-                 microscope_goal_px: tuple[float, float] | None = None, publish_truth: bool = True,
+                 kinematics: Kinematics | None = None, *, hand: Callable[[RobotSettings, Kinematics], HandInput],
+                 p_rcm: np.ndarray | None = None,
+                 microscope_goal_px: tuple[float, float] | None = None,
                  task_period_s: float = 0.1, entry_offset_m: float | None = None) -> None:
         self._p_rcm0 = p_rcm
+        self._hand = hand
         self.goal_px: np.ndarray | None = None
         self.bscan_goal_px: np.ndarray | None = None
         self.durations_s: dict[str, float] = {}
@@ -74,13 +78,13 @@ class AssistedNode(RobotNodeBase):
         self._bscan: lt.BScanPerception | None = None
         self._last_state = ""
         self._last_t: float | None = None
-        super().__init__(bus, driver, settings, kinematics, publish_truth=publish_truth,
+        super().__init__(bus, driver, settings, kinematics,
                          task_period_s=task_period_s, entry_offset_m=entry_offset_m)
         if microscope_goal_px is not None:
             self.set_microscope_goal(microscope_goal_px)
 
     def _make_loop(self) -> None:
-        self.loop = AssistedLoop(self._p_rcm0, None, self.settings, self.kin)
+        self.loop = AssistedLoop(self._hand(self.settings, self.kin), self._p_rcm0, self.settings, self.kin)
 
     # ---- state -------------------------------------------------------------------------------
 

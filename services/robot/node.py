@@ -27,6 +27,7 @@ from shared import messages as m
 from shared import topics as tp
 from shared.bus import BaseBus
 from shared.devices import RobotDriver
+from shared.goals import tool_points, usable_layers
 
 log = logging.getLogger(__name__)
 
@@ -84,28 +85,20 @@ def geometry_ok(g: m.ScanGeometry) -> bool:
 def to_bscan(msg: m.BScanPerception, received: float) -> lt.BScanPerception | None:
     """The controller's view of one B-scan's perception, or None when its geometry is impossible.
 
-    Layers are valid only where 0 <= ILM < RPE < depth; the tip only inside the B-scan.
+    Layers are valid only where 0 <= ILM < RPE < depth; the tip only inside the B-scan (``shared.goals``:
+    the gateway reads a perception the same way when it checks a goal).
     """
     g = msg.geometry
     if not geometry_ok(g):
         return None
     n, depth = int(g.n_alines), int(g.n_depth)
-    ilm = np.asarray(msg.ilm_row, float)
-    rpe = np.asarray(msg.rpe_row, float)
-    valid = np.asarray(msg.layer_valid, bool)
-    if not (len(ilm) == len(rpe) == len(valid) == n):
-        ilm = np.full(n, np.nan)
-        rpe = np.full(n, np.nan)
-        valid = np.zeros(n, bool)
-    with np.errstate(invalid="ignore"):
-        valid = valid & np.isfinite(ilm) & np.isfinite(rpe) & (ilm >= 0) & (ilm < rpe) & (rpe < depth)
-    sane = 0.0 <= msg.tool_confidence <= 1.0
-    visible = bool(msg.tool_visible and sane and _inside(msg.tip_px, n, depth) and np.isfinite(msg.base_px).all())
+    ilm, rpe, valid = usable_layers(msg.ilm_row, msg.rpe_row, msg.layer_valid, n, depth)
+    points = tool_points(msg.tip_px, msg.base_px, msg.tool_visible, msg.tool_confidence, n, depth)
     return lt.BScanPerception(
         received_t=received,
-        tip_px=(float(msg.tip_px[0]), float(msg.tip_px[1])) if visible else None,
-        base_px=(float(msg.base_px[0]), float(msg.base_px[1])) if visible else None,
-        confidence=float(msg.tool_confidence) if visible else 0.0,
+        tip_px=points[0] if points is not None else None,
+        base_px=points[1] if points is not None else None,
+        confidence=float(msg.tool_confidence) if points is not None else 0.0,
         ilm_row=ilm, rpe_row=rpe, layer_valid=valid,
         geometry=lt.BScanGeometry(g.aline_spacing_m, g.depth_spacing_m, n, depth),
         latency_s=_latency(msg, received),
@@ -131,7 +124,7 @@ class RobotNodeBase:
     in how they answer operators, so the lockstep runtime and the trials harness can swap them."""
 
     def __init__(self, bus: BaseBus, driver: RobotDriver, settings: RobotSettings | None = None,
-                 kinematics: Kinematics | None = None, *, publish_truth: bool = True,
+                 kinematics: Kinematics | None = None, *,
                  task_period_s: float = 0.1, entry_offset_m: float | None = None) -> None:
         self.bus = bus
         self.driver = driver
@@ -157,7 +150,6 @@ class RobotNodeBase:
         self.task_pub = bus.publisher(tp.TASK_STATE)
         self.stop_pub = bus.publisher(tp.SUPERVISOR_STOP)
         self.volume_pub = bus.publisher(tp.VOLUME_REQUEST)
-        self.truth_pub = bus.publisher(tp.SIM_TRUTH) if publish_truth and hasattr(driver, "truth_now") else None
         bus.subscribe(tp.OPERATOR, self._on_operator)
         bus.subscribe(tp.ESTOP, self._on_estop)
         bus.queryable(tp.GOAL, self._on_goal)
@@ -218,8 +210,6 @@ class RobotNodeBase:
             self.stop_pub.put(m.SupervisorStop(code=out.stop.code.value, message=out.stop.message,
                                                latched=out.stop.latched))
         self._last_stop = out.stop
-        if self.truth_pub is not None:
-            self.truth_pub.put(m.SimTruth(payload=self.driver.truth_now().to_dict()))  # type: ignore[attr-defined]
 
     def _request_volume(self, prefix: str = "v") -> None:
         self._volume_seq += 1

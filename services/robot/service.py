@@ -5,9 +5,9 @@ a restarted service never resumes a motion by itself: by default (``start_latche
 with the e-stop latched and the task state says so; the operator checks the robot and presses
 reset, which (no sclera point being recorded yet) returns the workflow to ``wait_entry``.  This is
 also how ``make run`` starts on the twin.  ``start_latched: false`` (or
-``EYESURG_START_LATCHED=0``) starts directly in ``wait_entry``, for unattended simulation.  With the
-simulated robot it also publishes the twin's true tool state on the sim-only truth key for the
-simulated camera and OCT.
+``EYESURG_START_LATCHED=0``) starts directly in ``wait_entry``, for unattended simulation.  The twin's
+simulated robot publishes its true tool state on the sim-only truth key itself, for the simulated
+camera and OCT in the other services.
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from services.robot.logic.settings import RobotSettings as LogicSettings
 from services.robot.logic.types import CommandKind, OperatorCommand
 from services.robot.node import RobotNode
 from shared.bus import ZenohBus
-from shared.devices import make_robot
+from shared.devices import DeviceContext, make_robot
 from shared.service import run_service
 from shared.settings import DeviceSettings, ServiceSettings
 
@@ -30,27 +30,24 @@ log = logging.getLogger(__name__)
 
 
 class RobotServiceSettings(ServiceSettings):
+    """The robot service: its driver, its safe start, and every tunable of the robot logic (``logic``:
+    workflow, MPC, supervisor; e.g. ``EYESURG_LOGIC__MPC__RATE_HZ=100`` or ``logic: {workflow:
+    {auto_start: true}}`` in the host YAML)."""
+
     robot: DeviceSettings = Field(default_factory=DeviceSettings)
-    control_rate_hz: float = Field(50.0, gt=1.0, le=1000.0)
     start_latched: bool = True  # come up with the e-stop engaged: a restart never moves by itself
-    auto_start: bool = False  # begin a phase as soon as its goal is accepted
-    entry_offset_m: float = Field(0.010, ge=0.0, lt=0.05)  # sclera entry point behind the tip at confirmation
+    logic: LogicSettings = Field(default_factory=LogicSettings)
 
 
 class RobotService:
     def __init__(self, bus: ZenohBus, settings: RobotServiceSettings) -> None:
-        kwargs = dict(settings.robot.options)
-        if settings.robot.type == "sim":
-            kwargs.setdefault("seed", settings.seed)
-            kwargs.setdefault("eye", settings.eye)
-        self.driver = make_robot(settings.robot.type, **kwargs)
-        logic = LogicSettings()
-        logic = replace(logic, workflow=replace(logic.workflow, auto_start=settings.auto_start,
-                                                entry_offset_m=settings.entry_offset_m),
-                        mpc=replace(logic.mpc, rate_hz=settings.control_rate_hz,
-                                    solve_time_limit_s=0.8 / settings.control_rate_hz))
-        self.node = RobotNode(bus, self.driver, logic, entry_offset_m=settings.entry_offset_m)
-        self.period = 1.0 / settings.control_rate_hz
+        context = DeviceContext(clock=bus.clock, bus=bus, seed=settings.seed, eye=settings.eye)
+        self.driver = make_robot(settings.robot.type, context, **settings.robot.options)
+        logic = settings.logic
+        if logic.mpc.solve_time_limit_s is None:  # a solve may take most of a cycle, never more
+            logic = replace(logic, mpc=replace(logic.mpc, solve_time_limit_s=0.8 / logic.mpc.rate_hz))
+        self.node = RobotNode(bus, self.driver, logic)
+        self.period = 1.0 / logic.mpc.rate_hz
         if settings.start_latched:
             self.driver.hold()
             self.node.loop.handle(OperatorCommand(CommandKind.ESTOP, bus.clock.now(),

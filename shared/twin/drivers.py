@@ -4,29 +4,37 @@ They implement ``shared.devices`` exactly, so steering code cannot tell them fro
 by image content and timing.  Time comes from the ``clock`` they are given: with ``RealClock`` they
 block in real time, with ``SimClock`` (lockstep) ``read()`` / ``acquire()`` advance it.
 
-Wiring: the camera and the scanner need the true tool state, a ``truth: Callable[[float], ToolTruth]``
-(time -> state).  In one process pass ``robot.truth_at``; across processes feed the latest
-``ToolTruth.from_dict(payload)`` received on the sim-only truth key.  Camera and scanner built on
-the same ``rig`` share the viewing card and the aiming beam; each builds its own ``Rig`` if none is
-given.  ``on_truth`` (optional) receives the labels of every frame / B-scan, for evaluation.
+Built through the registry (``make_camera("sim", context, **options)``) they take what they need from
+the ``DeviceContext``: its clock and seed, and the twin's world of that context (``_World``): one
+``Rig`` that the camera and scanner of one process share (the viewing card and the aiming beam), and
+the true tool state.  In one process the context's ``links`` give them the simulated robot's
+``truth`` (its ``truth_at``) and the ``rig``; across processes the world subscribes to the sim-only
+truth topic on the context's bus (``SimTruthFeed``), which the simulated robot publishes after every
+command when its context has a bus.  ``on_truth`` (optional) receives the labels of every frame /
+B-scan, for evaluation.
 
-Constructor keywords (all optional): ``clock``, ``seed``, ``eye`` (name), ``rig`` (a ``Rig``),
-``config`` (a ``TwinConfig`` or a rig YAML path), ``truth``, ``on_truth``; the robot also takes
-``q0`` and ``enabled``.
+Options and keywords (all optional): ``eye`` (name), ``config`` (a ``TwinConfig`` or a rig YAML
+path), and, for in-process use without a context, ``clock``, ``seed``, ``rig``, ``truth``; the robot
+also takes ``q0`` and ``enabled``, the scanner ``max_rate_hz``, camera and scanner ``extrapolate``
+(carry the latest truth forward to the render time).
 """
 from __future__ import annotations
 
 import math
+import weakref
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
+from shared import topics as tp
 from shared.clock import Clock, RealClock
-from shared.devices import (CameraDriver, Frame, JointState, OCTScanner, OperatingState, RawBScan, RobotDriver,
-                            ScanCommand, register_camera, register_robot, register_scanner)
+from shared.devices import (CameraDriver, DeviceContext, Frame, JointState, OCTScanner, OperatingState, RawBScan,
+                            RobotDriver, ScanCommand, register_camera, register_robot, register_scanner)
 from shared.twin.bscan import BScanRenderer
 from shared.twin.config import TwinConfig
+from shared.twin.feed import SimTruthFeed, truth_message
 from shared.twin.microscope import MicroscopeRenderer
 from shared.twin.rig import Rig
 from shared.twin.robot_sim import RobotSim
@@ -42,16 +50,77 @@ def _rig(rig: Rig | None, config: TwinConfig | str | Path | None, eye: str) -> R
     return Rig(config, eye)
 
 
+@dataclass(eq=False)
+class _World:
+    """The twin as the backends of one ``DeviceContext`` see it: one rig, one source of truth."""
+
+    rig: Rig
+    truth: TruthSource | None
+    feed: SimTruthFeed | None
+    users: int = 0
+
+
+_WORLDS: weakref.WeakKeyDictionary[DeviceContext, _World] = weakref.WeakKeyDictionary()
+
+
+def _world(context: DeviceContext, eye: str, config: TwinConfig | str | Path | None,
+           extrapolate: bool = True, wants_truth: bool = True) -> _World:
+    w = _WORLDS.get(context)
+    if w is None:
+        w = _World(context.links.get("rig") or Rig(config, eye), context.links.get("truth"), None)
+        _WORLDS[context] = w
+    if wants_truth and w.truth is None and context.bus is not None:
+        rig = w.rig
+        w.feed = SimTruthFeed(context.bus, extrapolate=extrapolate, fallback=lambda t: rig.static_truth(None, t))
+        w.truth = w.feed.truth
+    w.users += 1
+    return w
+
+
+def _release(context: DeviceContext | None) -> None:
+    w = _WORLDS.get(context) if context is not None else None
+    if w is None:
+        return
+    w.users -= 1
+    if w.users <= 0:
+        if w.feed is not None:
+            w.feed.close()
+        del _WORLDS[context]  # type: ignore[arg-type]
+
+
+class _Wired:
+    """Clock, seed, rig and truth of one simulated backend: given explicitly or taken from its context."""
+
+    def __init__(self, context: DeviceContext | None, clock: Clock | None, seed: int | None, rig: Rig | None,
+                 config: TwinConfig | str | Path | None, eye: str | None, truth: TruthSource | None,
+                 extrapolate: bool = True, wants_truth: bool = True) -> None:
+        self.context = context
+        if context is not None and eye is None:
+            eye = context.eye
+        eye = eye or "eye1"
+        world = _world(context, eye, config, extrapolate, wants_truth) if context is not None else None
+        self.clock = clock or (context.clock if context is not None and context.clock is not None else RealClock())
+        self.seed = int(seed if seed is not None else (context.seed if context is not None else 0))
+        self.rig = rig or (world.rig if world is not None else Rig(config, eye))
+        self.truth = truth if truth is not None else (world.truth if world is not None and wants_truth else None)
+
+
 @register_robot("sim")
 class SimRobot(RobotDriver):
     """The Steady-Hand Eye Robot holding the pipette, with latency, servo lag, limits and encoders."""
 
-    def __init__(self, *, clock: Clock | None = None, seed: int = 0, eye: str = "eye1", rig: Rig | None = None,
-                 config: TwinConfig | str | Path | None = None, q0: np.ndarray | None = None, enabled: bool = False,
-                 truth: Any = None, on_truth: Callable[[dict], None] | None = None) -> None:
-        self.clock = clock or RealClock()
-        self.rig = _rig(rig, config, eye)
-        self.seed = seed
+    def __init__(self, *, clock: Clock | None = None, seed: int | None = None, eye: str | None = None,
+                 rig: Rig | None = None, config: TwinConfig | str | Path | None = None, q0: np.ndarray | None = None,
+                 enabled: bool = False, truth: Any = None, on_truth: Callable[[dict], None] | None = None,
+                 context: DeviceContext | None = None) -> None:
+        w = _Wired(context, clock, seed, rig, config, eye, None, wants_truth=False)
+        self.context = context
+        self.clock = w.clock
+        self.rig = w.rig
+        self.seed = w.seed
+        # Across processes the twin's camera and OCT see the needle where this robot puts it.
+        bus = context.bus if context is not None else None
+        self._truth_pub = bus.publisher(tp.SIM_TRUTH) if bus is not None else None
         cfg = self.rig.cfg
         q_start = cfg.start_q_array() if q0 is None else np.asarray(q0, dtype=float)
         self.sim = RobotSim(self.rig.model, cfg.robot, self.rig.eye, q_start, t0=self.clock.now())
@@ -109,20 +178,33 @@ class SimRobot(RobotDriver):
 
     def servo_jv(self, qdot: np.ndarray) -> None:
         self.sim.command(np.asarray(qdot, dtype=float), self.clock.now())
+        self._publish_truth()
 
     def hold(self) -> None:
         self.sim.halt(self.clock.now())
+        self._publish_truth()
+
+    def _publish_truth(self) -> None:
+        if self._truth_pub is not None:
+            self._truth_pub.put(truth_message(self.truth_now()))
+
+    def close(self) -> None:
+        _release(self.context)
 
 
 @register_camera("sim")
 class SimCamera(CameraDriver):
     """The microscope camera: 640x480 RGB at 30 Hz, exposure midpoint stamps."""
 
-    def __init__(self, *, clock: Clock | None = None, seed: int = 0, eye: str = "eye1", rig: Rig | None = None,
-                 config: TwinConfig | str | Path | None = None, truth: TruthSource | None = None,
-                 on_truth: Callable[[dict], None] | None = None) -> None:
-        self.clock = clock or RealClock()
-        self.rig = _rig(rig, config, eye)
+    def __init__(self, *, clock: Clock | None = None, seed: int | None = None, eye: str | None = None,
+                 rig: Rig | None = None, config: TwinConfig | str | Path | None = None,
+                 truth: TruthSource | None = None, on_truth: Callable[[dict], None] | None = None,
+                 extrapolate: bool = True, context: DeviceContext | None = None) -> None:
+        w = _Wired(context, clock, seed, rig, config, eye, truth, extrapolate)
+        self.context = context
+        self.clock = w.clock
+        self.rig = w.rig
+        truth, seed = w.truth, w.seed
         c = self.rig.cfg.camera
         self.width, self.height, self.rate_hz = int(c.width), int(c.height), float(c.rate_hz)
         self.truth = truth
@@ -165,21 +247,31 @@ class SimCamera(CameraDriver):
                            "base_px": lab.base_px.tolist(), "visible": lab.visible, "truth": truth.to_dict()})
         return Frame(image=img, capture_time=t_cap, exposure_s=exp)
 
+    def close(self) -> None:
+        _release(self.context)
+
 
 @register_scanner("sim")
 class SimOCTScanner(OCTScanner):
     """Galvo-steered 100 kHz OCT: B-scans of 512 A-lines x 1024 depth pixels along the commanded line."""
 
-    def __init__(self, *, clock: Clock | None = None, seed: int = 0, eye: str = "eye1", rig: Rig | None = None,
-                 config: TwinConfig | str | Path | None = None, truth: TruthSource | None = None,
-                 on_truth: Callable[[dict], None] | None = None, max_rate_hz: float | None = None) -> None:
+    simulated = True
+
+    def __init__(self, *, clock: Clock | None = None, seed: int | None = None, eye: str | None = None,
+                 rig: Rig | None = None, config: TwinConfig | str | Path | None = None,
+                 truth: TruthSource | None = None, on_truth: Callable[[dict], None] | None = None,
+                 max_rate_hz: float | None = None, extrapolate: bool = True,
+                 context: DeviceContext | None = None) -> None:
         """``max_rate_hz`` caps the B-scan rate below what the A-line rate allows (a slower OCT, or a twin that
         leaves CPU to inference on a small machine); None: one B-scan after another, as fast as rendering allows."""
         if max_rate_hz is not None and not (math.isfinite(max_rate_hz) and max_rate_hz > 0):
             raise ValueError(f"max_rate_hz must be a positive number of B-scans per second, not {max_rate_hz!r}")
-        self.clock = clock or RealClock()
-        self.rig = _rig(rig, config, eye)
-        self.truth = truth
+        w = _Wired(context, clock, seed, rig, config, eye, truth, extrapolate)
+        self.context = context
+        self.clock = w.clock
+        self.rig = w.rig
+        self.truth = w.truth
+        seed = w.seed
         self.on_truth = on_truth
         self.min_period_s = 0.0 if max_rate_hz is None else 1.0 / float(max_rate_hz)
         self.renderer = BScanRenderer(self.rig)
@@ -260,6 +352,9 @@ class SimOCTScanner(OCTScanner):
                            "base_px": lab.base_px.tolist(), "visible": lab.visible,
                            "ilm_row": lab.ilm_row.tolist(), "rpe_row": lab.rpe_row.tolist(), "truth": truth.to_dict()})
         return raw
+
+    def close(self) -> None:
+        _release(self.context)
 
 
 def acquire_volume(scanner: OCTScanner, v0: np.ndarray, dv: np.ndarray, n_slices: int, spacing_m: float = 13.6e-6,

@@ -62,116 +62,145 @@ def _overlay_bscan(img: np.ndarray, lab) -> np.ndarray:
     return out
 
 
-def write_gallery(out: Path, eye: str = "eye1", seed: int = 0) -> list[Path]:
-    out.mkdir(parents=True, exist_ok=True)
-    written: list[Path] = []
-    clk = SimClock(0.0)
-    rig = Rig(eye=eye)
-    robot = SimRobot(clock=clk, rig=rig)
-    cam = SimCamera(clock=clk, rig=rig, seed=seed, truth=robot.truth_at)
-    sc = SimOCTScanner(clock=clk, rig=rig, seed=seed, truth=robot.truth_at)
+class _Gallery:
+    """The simulated rig on a simulated clock, and the PNGs written so far."""
 
-    def frame(name: str, label: bool = False) -> None:
-        f = cam.read()
+    def __init__(self, out: Path, eye: str, seed: int) -> None:
+        self.out = out
+        self.seed = seed
+        self.written: list[Path] = []
+        self.clk = SimClock(0.0)
+        self.rig = Rig(eye=eye)
+        self.robot = SimRobot(clock=self.clk, rig=self.rig)
+        self.cam = SimCamera(clock=self.clk, rig=self.rig, seed=seed, truth=self.robot.truth_at)
+        self.sc = SimOCTScanner(clock=self.clk, rig=self.rig, seed=seed, truth=self.robot.truth_at)
+
+    def frame(self, name: str, label: bool = False) -> None:
+        f = self.cam.read()
         img = f.image
         if label:
             img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-            lab = microscope_label(rig, cam.last_truth)
+            lab = microscope_label(self.rig, self.cam.last_truth)
             cv2.circle(img, tuple(int(round(v)) for v in lab.tip_px), 6, (0, 255, 0), 1)
             cv2.circle(img, tuple(int(round(v)) for v in lab.base_px), 6, (255, 0, 255), 1)
             img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-        p = out / f"{name}.png"
+        p = self.out / f"{name}.png"
         _save_rgb(p, img)
-        written.append(p)
+        self.written.append(p)
 
-    def bscan(name: str, lateral_m: float = 0.0, angle_deg: float = 0.0) -> None:
-        tr = robot.truth_at(clk.now())
+    def bscan(self, name: str, lateral_m: float = 0.0, angle_deg: float = 0.0) -> None:
+        rig, sc = self.rig, self.sc
+        tr = self.robot.truth_at(self.clk.now())
         v0, dv = _aligned(rig, tr, lateral_m=lateral_m, angle_deg=angle_deg)
         sc.set_scan(ScanCommand(v0=v0, dv=dv))
         sc.acquire()
         b = sc.acquire()
-        p = out / f"{name}.png"
+        p = self.out / f"{name}.png"
         cv2.imwrite(str(p), b.image)
         lab = bscan_label(rig, sc.last_truth, b.v0, b.dv, b.image.shape[1], 0.5 * (b.start_time + b.end_time),
                           geometry=sc.last_geometry)
-        q = out / f"{name}_labels.png"
+        q = self.out / f"{name}_labels.png"
         cv2.imwrite(str(q), _overlay_bscan(b.image, lab))
-        written.extend([p, q])
+        self.written.extend([p, q])
 
-    frame("microscope_start")
-    frame("microscope_start_labels", label=True)
-    robot.reset(_q_at(rig, 0.3e-3, clk.now()))
-    frame("microscope_300um")
-    bscan("bscan_aligned_300um")
-    bscan("bscan_misaligned_lateral150um", lateral_m=150e-6)
-    bscan("bscan_misaligned_angle35deg", angle_deg=35.0)
-    robot.reset(_q_at(rig, 0.02e-3, clk.now()))
-    frame("microscope_20um")
-    bscan("bscan_aligned_20um")
-    # indentation: push just below the puncture threshold
-    thr = rig.eye.params.puncture_threshold_m
-    robot.reset(_q_at(rig, -0.8 * thr, clk.now()))
-    frame("microscope_indenting")
-    bscan("bscan_indenting")
-    # after puncture: inserted half way to the RPE
-    q = robot.sim.q.copy()
-    robot.enable()
-    d = rig.model.needle_direction(q)
-    while not robot.truth_at(clk.now()).punctured:
-        robot.servo_jv(rig.model.joint_velocities(0.2e-3 * d, np.zeros(3), robot.measured_js().position))
-        clk.advance(0.005)
-    tr = robot.truth_at(clk.now())
-    while tr.depth_in_tissue < 0.5 * tr.retina_thickness:
-        robot.servo_jv(rig.model.joint_velocities(0.1e-3 * d, np.zeros(3), robot.measured_js().position))
-        clk.advance(0.005)
+    def approach(self) -> None:
+        """The start pose, 300 and 20 µm above the retina, then indenting just short of puncture."""
+        rig, robot, clk = self.rig, self.robot, self.clk
+        self.frame("microscope_start")
+        self.frame("microscope_start_labels", label=True)
+        robot.reset(_q_at(rig, 0.3e-3, clk.now()))
+        self.frame("microscope_300um")
+        self.bscan("bscan_aligned_300um")
+        self.bscan("bscan_misaligned_lateral150um", lateral_m=150e-6)
+        self.bscan("bscan_misaligned_angle35deg", angle_deg=35.0)
+        robot.reset(_q_at(rig, 0.02e-3, clk.now()))
+        self.frame("microscope_20um")
+        self.bscan("bscan_aligned_20um")
+        thr = rig.eye.params.puncture_threshold_m
+        robot.reset(_q_at(rig, -0.8 * thr, clk.now()))
+        self.frame("microscope_indenting")
+        self.bscan("bscan_indenting")
+
+    def puncture(self) -> None:
+        """Through the ILM along the needle, then inserted half way to the RPE."""
+        rig, robot, clk = self.rig, self.robot, self.clk
+        q = robot.sim.q.copy()
+        robot.enable()
+        d = rig.model.needle_direction(q)
+        while not robot.truth_at(clk.now()).punctured:
+            robot.servo_jv(rig.model.joint_velocities(0.2e-3 * d, np.zeros(3), robot.measured_js().position))
+            clk.advance(0.005)
         tr = robot.truth_at(clk.now())
-    robot.hold()
-    clk.advance(0.05)
-    frame("microscope_punctured")
-    bscan("bscan_punctured")
-    # C-scan around the tip
-    v0, dv = _aligned(rig, robot.truth_at(clk.now()))
-    vol = acquire_volume(sc, v0, dv, 41, rig.cfg.oct.cscan_spacing_m)
-    p = out / "cscan_slice.png"
-    cv2.imwrite(str(p), vol[28].image)
-    written.append(p)
-    stack = np.stack([b.image for b in vol]).astype(np.float32)  # (slices, depth, alines)
-    enface = stack[:, 500:900, :].mean(axis=1)
-    enface = cv2.resize(enface, (512, int(round(41 * 13.6 / 5.3))), interpolation=cv2.INTER_LINEAR)
-    enface = cv2.normalize(enface, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
-    p = out / "cscan_enface.png"
-    cv2.imwrite(str(p), enface)
-    written.append(p)
-    robot.disable()
-    # optics: magnification, microscope offset, closed eye, viewing card
-    robot.reset(_q_at(rig, 0.3e-3, clk.now()))
-    cam.set_magnification(1.6)
-    frame("microscope_mag1.6")
-    cam.set_magnification(1.0)
-    cam.set_microscope_offset(1.0e-3, 0.5e-3)
-    frame("microscope_moved")
-    cam.set_microscope_offset(0.0, 0.0)
-    cam.set_closed_eye(True)
-    frame("microscope_closed_eye")
-    cam.set_closed_eye(False)
-    sc.set_viewing_card(True)
-    sc.point_beam(np.array([1.0, -0.5]))
-    frame("viewing_card_spot")
-    sc.set_scan(ScanCommand(v0=np.array([0.0, 0.0]), dv=np.array([1.3, 0.4])))
-    frame("viewing_card_scanline")
-    b = sc.acquire()
-    p = out / "bscan_viewing_card.png"
-    cv2.imwrite(str(p), b.image)
-    written.append(p)
-    sc.set_viewing_card(False)
-    for other in ("eye2", "eye3"):
-        r2 = Rig(eye=other)
-        rob2 = SimRobot(clock=clk, rig=r2, q0=_q_at(r2, 0.2e-3, clk.now()))
-        cam2 = SimCamera(clock=clk, rig=r2, seed=seed, truth=rob2.truth_at)
-        p = out / f"microscope_{other}.png"
-        _save_rgb(p, cam2.read().image)
-        written.append(p)
-    return written
+        while tr.depth_in_tissue < 0.5 * tr.retina_thickness:
+            robot.servo_jv(rig.model.joint_velocities(0.1e-3 * d, np.zeros(3), robot.measured_js().position))
+            clk.advance(0.005)
+            tr = robot.truth_at(clk.now())
+        robot.hold()
+        clk.advance(0.05)
+        self.frame("microscope_punctured")
+        self.bscan("bscan_punctured")
+
+    def cscan(self) -> None:
+        """A C-scan around the tip: one slice and the en-face projection."""
+        rig = self.rig
+        v0, dv = _aligned(rig, self.robot.truth_at(self.clk.now()))
+        vol = acquire_volume(self.sc, v0, dv, 41, rig.cfg.oct.cscan_spacing_m)
+        p = self.out / "cscan_slice.png"
+        cv2.imwrite(str(p), vol[28].image)
+        self.written.append(p)
+        stack = np.stack([b.image for b in vol]).astype(np.float32)  # (slices, depth, alines)
+        enface = stack[:, 500:900, :].mean(axis=1)
+        enface = cv2.resize(enface, (512, int(round(41 * 13.6 / 5.3))), interpolation=cv2.INTER_LINEAR)
+        enface = cv2.normalize(enface, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+        p = self.out / "cscan_enface.png"
+        cv2.imwrite(str(p), enface)
+        self.written.append(p)
+
+    def optics(self) -> None:
+        """Magnification, microscope offset, closed eye, and the laser viewing card."""
+        cam, sc = self.cam, self.sc
+        self.robot.reset(_q_at(self.rig, 0.3e-3, self.clk.now()))
+        cam.set_magnification(1.6)
+        self.frame("microscope_mag1.6")
+        cam.set_magnification(1.0)
+        cam.set_microscope_offset(1.0e-3, 0.5e-3)
+        self.frame("microscope_moved")
+        cam.set_microscope_offset(0.0, 0.0)
+        cam.set_closed_eye(True)
+        self.frame("microscope_closed_eye")
+        cam.set_closed_eye(False)
+        sc.set_viewing_card(True)
+        sc.point_beam(np.array([1.0, -0.5]))
+        self.frame("viewing_card_spot")
+        sc.set_scan(ScanCommand(v0=np.array([0.0, 0.0]), dv=np.array([1.3, 0.4])))
+        self.frame("viewing_card_scanline")
+        b = sc.acquire()
+        p = self.out / "bscan_viewing_card.png"
+        cv2.imwrite(str(p), b.image)
+        self.written.append(p)
+        sc.set_viewing_card(False)
+
+    def other_eyes(self) -> None:
+        clk = self.clk
+        for other in ("eye2", "eye3"):
+            r2 = Rig(eye=other)
+            rob2 = SimRobot(clock=clk, rig=r2, q0=_q_at(r2, 0.2e-3, clk.now()))
+            cam2 = SimCamera(clock=clk, rig=r2, seed=self.seed, truth=rob2.truth_at)
+            p = self.out / f"microscope_{other}.png"
+            _save_rgb(p, cam2.read().image)
+            self.written.append(p)
+
+
+def write_gallery(out: Path, eye: str = "eye1", seed: int = 0) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    g = _Gallery(out, eye, seed)
+    g.approach()
+    g.puncture()
+    g.cscan()
+    g.robot.disable()
+    g.optics()
+    g.other_eyes()
+    return g.written
 
 
 def main_gallery(argv: list[str] | None = None) -> int:

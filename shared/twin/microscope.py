@@ -22,6 +22,7 @@ import numpy as np
 from shared.twin.tool import ToolTruth
 
 GRID_W, GRID_H = 41, 31
+_Layer = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # flat pixel index, coverage, w, blur/radius
 
 
 @dataclass
@@ -44,6 +45,73 @@ class MicroscopeAppearance:
 def _erf(x: np.ndarray) -> np.ndarray:
     # max abs error ~4e-4, much cheaper than scipy on float32
     return np.tanh(x * (1.1283791 + 0.1009 * x * x))
+
+
+@dataclass
+class _RodTables:
+    """1 px tables along a rod's projected axis (index 0 at ``lam_lo`` px along ``e`` from ``u0``)."""
+
+    u0: np.ndarray
+    e: np.ndarray  # unit axis direction (image px)
+    nrm: np.ndarray  # unit normal
+    lam_lo: float
+    grid: np.ndarray  # lambda of each table entry
+    mu: np.ndarray  # axis offset along the normal
+    rho: np.ndarray  # radius (px), the tip cap included
+    sig: np.ndarray  # blur (px)
+    reach: np.ndarray  # how far from the axis the rod's coverage reaches
+    gx: np.ndarray  # image position of each entry
+    gy: np.ndarray
+    ex: np.float32 = field(init=False)  # e and nrm in float32, for the pixel grids
+    ey: np.float32 = field(init=False)
+    nx: np.float32 = field(init=False)
+    ny: np.float32 = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.ex, self.ey, self.nx, self.ny = (np.float32(v) for v in (self.e[0], self.e[1], self.nrm[0], self.nrm[1]))
+
+
+@dataclass
+class _RodChunk:
+    """A stretch of the axis, lambda in [a, b), evaluated on a ``st`` px grid over the box [x0, x1) x [y0, y1)."""
+
+    st: int
+    x0: int
+    x1: int
+    y0: int
+    y1: int
+    a: np.float32
+    b: np.float32
+
+    @property
+    def off(self) -> np.float32:
+        return np.float32((self.st - 1) / 2.0)
+
+
+def _rod_tables(uv: np.ndarray, rho: np.ndarray, sig: np.ndarray, lam_cap: float, rho_cap: float) -> _RodTables:
+    u0 = uv[0]
+    e = uv[min(len(uv) - 1, 8)] - u0
+    if np.linalg.norm(e) < 1e-6:
+        e = uv[-1] - u0
+    if np.linalg.norm(e) < 1e-6:
+        e = np.array([1.0, 0.0])
+    e = e / np.linalg.norm(e)
+    nrm = np.array([-e[1], e[0]])
+    lam = np.maximum.accumulate((uv - u0) @ e)
+    mu = (uv - u0) @ nrm
+    # uniform 1 px tables along the axis
+    lam_lo = float(lam[0] - rho_cap - 4 * sig[0] - 2)
+    lam_hi = float(lam[-1])
+    grid = np.arange(lam_lo, lam_hi + 1.0, 1.0)
+    t_mu = np.interp(grid, lam, mu).astype(np.float32)
+    t_rho = np.interp(grid, lam, rho)
+    capd = grid - lam_cap
+    t_rho = np.where(capd < 0, np.sqrt(np.maximum(rho_cap ** 2 - capd ** 2, 0.0)), t_rho).astype(np.float32)
+    t_sig = np.interp(grid, lam, sig).astype(np.float32)
+    t_reach = t_rho + 2.5 * t_sig + 1.0
+    gx = u0[0] + grid * e[0] + t_mu * nrm[0]
+    gy = u0[1] + grid * e[1] + t_mu * nrm[1]
+    return _RodTables(u0, e, nrm, lam_lo, grid, t_mu, t_rho, t_sig, t_reach, gx, gy)
 
 
 class MicroscopeRenderer:
@@ -134,8 +202,7 @@ class MicroscopeRenderer:
         return {"s": s, "P": P, "uv": uv, "depth": depth, "r": nd.radius(s)}
 
     def _rod_layers(self, uv: np.ndarray, rho: np.ndarray, sig: np.ndarray, lam_cap: float, rho_cap: float,
-                    exact: bool = True, min_stride: int = 1
-                    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+                    exact: bool = True, min_stride: int = 1) -> list[_Layer]:
         """Pixels covered by a blurred tapered rod: (flat pixel index, coverage, cross-section w, blur/radius).
 
         ``uv`` (K, 2) projected axis samples from the tip; ``rho`` radius (px); ``sig`` blur (px); the tip
@@ -143,110 +210,109 @@ class MicroscopeRenderer:
         chunks along the axis so that only a band around the rod is visited; blurred parts are
         evaluated on a 2-4 px grid, per pixel when ``exact`` (else each block takes its centre's value).
         """
-        u0 = uv[0]
-        e = uv[min(len(uv) - 1, 8)] - u0
-        if np.linalg.norm(e) < 1e-6:
-            e = uv[-1] - u0
-        if np.linalg.norm(e) < 1e-6:
-            e = np.array([1.0, 0.0])
-        e = e / np.linalg.norm(e)
-        nrm = np.array([-e[1], e[0]])
-        lam = np.maximum.accumulate((uv - u0) @ e)
-        mu = (uv - u0) @ nrm
-        # uniform 1 px tables along the axis
-        lam_lo = float(lam[0] - rho_cap - 4 * sig[0] - 2)
-        lam_hi = float(lam[-1])
-        grid = np.arange(lam_lo, lam_hi + 1.0, 1.0)
-        t_mu = np.interp(grid, lam, mu).astype(np.float32)
-        t_rho = np.interp(grid, lam, rho)
-        capd = grid - lam_cap
-        t_rho = np.where(capd < 0, np.sqrt(np.maximum(rho_cap ** 2 - capd ** 2, 0.0)), t_rho).astype(np.float32)
-        t_sig = np.interp(grid, lam, sig).astype(np.float32)
-        t_reach = t_rho + 2.5 * t_sig + 1.0
+        t = _rod_tables(uv, rho, sig, lam_cap, rho_cap)
         # visible extent: the part of the axis whose band touches the image
-        gx = u0[0] + grid * e[0] + t_mu * nrm[0]
-        gy = u0[1] + grid * e[1] + t_mu * nrm[1]
-        vis = (gx > -t_reach) & (gx < self.W + t_reach) & (gy > -t_reach) & (gy < self.H + t_reach)
+        vis = (t.gx > -t.reach) & (t.gx < self.W + t.reach) & (t.gy > -t.reach) & (t.gy < self.H + t.reach)
         if not vis.any():
             return []
         i_end = int(np.nonzero(vis)[0][-1]) + 1
         out = []
         i = int(np.nonzero(vis)[0][0])
-        ex, ey, nx, ny = (np.float32(v) for v in (e[0], e[1], nrm[0], nrm[1]))
         while i < i_end:
-            smin = float(t_sig[i])
+            smin = float(t.sig[i])
             st = max(min_stride, 1 if smin < 2.0 else (2 if smin < 5.0 else (3 if smin < 9.0 else 4)))
             j = min(i + (40 if st == 1 else 90), i_end)
-            reach = float(t_reach[i:j].max())
-            xs_, ys_ = gx[i:j], gy[i:j]
+            reach = float(t.reach[i:j].max())
+            xs_, ys_ = t.gx[i:j], t.gy[i:j]
             x0 = int(max(np.floor(xs_.min() - reach), 0))
             x1 = int(min(np.ceil(xs_.max() + reach) + 1, self.W))
             y0 = int(max(np.floor(ys_.min() - reach), 0))
             y1 = int(min(np.ceil(ys_.max() + reach) + 1, self.H))
-            a_, b_ = np.float32(grid[i]), np.float32(grid[i] + (j - i))
+            a_, b_ = np.float32(t.grid[i]), np.float32(t.grid[i] + (j - i))
             i = j
             if x1 <= x0 or y1 <= y0:
                 continue
-            off = np.float32((st - 1) / 2.0)
-            xs = np.arange(x0, x1, st, dtype=np.float32) + off - np.float32(u0[0])
-            ys = np.arange(y0, y1, st, dtype=np.float32) + off - np.float32(u0[1])
-            L = ys[:, None] * ey + xs[None, :] * ex
-            M = ys[:, None] * ny + xs[None, :] * nx
-            k = np.clip(L - np.float32(lam_lo), 0, len(grid) - 1).astype(np.int32)
-            dm = np.abs(M - t_mu[k])
-            lim = t_reach[k] + np.float32(st)
-            sel = (L >= a_ - st) & (L < b_ + st) & (dm < lim)
-            yy, xx = np.nonzero(sel)
-            if len(yy) == 0:
-                continue
-            ks = k[yy, xx]
-            d = dm[yy, xx]
-            w = (M[yy, xx] - t_mu[ks])
-            Ls = L[yy, xx]
-            px_y = yy * st + y0
-            px_x = xx * st + x0
-            if st > 1 and not exact:  # each block takes its centre's value (pixels kept by their own lambda)
-                rr = t_rho[ks]
-                ss = t_sig[ks]
-                kk = np.float32(1.0 / np.sqrt(2.0)) / ss
-                cov = 0.5 * (_erf((rr - d) * kk) + _erf((rr + d) * kk))
-                ok = cov > 0.008
-                oy, ox = np.divmod(np.arange(st * st), st)
-                py = (px_y[ok][:, None] + oy[None, :]).ravel()
-                pxx = (px_x[ok][:, None] + ox[None, :]).ravel()
-                dl = (oy.astype(np.float32) - off) * ey + (ox.astype(np.float32) - off) * ex
-                Lp = (Ls[ok][:, None] + dl[None, :]).ravel()
-                keep = (py < y1) & (pxx < x1) & (Lp >= a_) & (Lp < b_)
-                rr_ = np.maximum(rr[ok], 0.3)
-                rep = lambda v: np.repeat(v, st * st)[keep]  # noqa: E731
-                out.append(((py[keep] * self.W + pxx[keep]), rep(cov[ok].astype(np.float32)),
-                            rep(np.clip(w[ok] / rr_, -1.5, 1.5).astype(np.float32)), rep(ss[ok] / rr_)))
-                continue
-            if st > 1:  # expand blocks into their pixels, keeping those whose own lambda is in this chunk
-                oy, ox = np.divmod(np.arange(st * st), st)
-                px_y = (px_y[:, None] + oy[None, :]).ravel()
-                px_x = (px_x[:, None] + ox[None, :]).ravel()
-                dly = (oy.astype(np.float32) - off)
-                dlx = (ox.astype(np.float32) - off)
-                Ls = (Ls[:, None] + (dly * ey + dlx * ex)[None, :]).ravel()
-                w = (w[:, None] + (dly * ny + dlx * nx)[None, :]).ravel()
-                ks = np.repeat(ks, st * st)
-                keep = (px_y < y1) & (px_x < x1)
-                d = np.abs(w)
-            else:
-                keep = np.ones(len(px_y), bool)
-            keep &= (Ls >= a_) & (Ls < b_)
-            if not keep.all():
-                px_y, px_x, ks, d, w = px_y[keep], px_x[keep], ks[keep], d[keep], w[keep]
-            rr = t_rho[ks]
-            ss = t_sig[ks]
-            kk = np.float32(1.0 / np.sqrt(2.0)) / ss
-            cov = 0.5 * (_erf((rr - d) * kk) + _erf((rr + d) * kk))
-            ok = cov > 0.008
-            rr_ = np.maximum(rr[ok], 0.3)
-            out.append(((px_y[ok] * self.W + px_x[ok]), cov[ok].astype(np.float32),
-                        np.clip(w[ok] / rr_, -1.5, 1.5).astype(np.float32), ss[ok] / rr_))
+            c = _RodChunk(st, x0, x1, y0, y1, a_, b_)
+            layer = self._chunk_layer(t, c) if exact or st == 1 else self._chunk_blocks_layer(t, c)
+            if layer is not None:
+                out.append(layer)
         return out
+
+    def _chunk_candidates(self, t: _RodTables, c: _RodChunk) -> tuple[np.ndarray, ...] | None:
+        """The chunk's grid points near the rod: (rows, cols, table index, |w|, w, lambda), or None."""
+        st = c.st
+        xs = np.arange(c.x0, c.x1, st, dtype=np.float32) + c.off - np.float32(t.u0[0])
+        ys = np.arange(c.y0, c.y1, st, dtype=np.float32) + c.off - np.float32(t.u0[1])
+        L = ys[:, None] * t.ey + xs[None, :] * t.ex
+        M = ys[:, None] * t.ny + xs[None, :] * t.nx
+        k = np.clip(L - np.float32(t.lam_lo), 0, len(t.grid) - 1).astype(np.int32)
+        dm = np.abs(M - t.mu[k])
+        lim = t.reach[k] + np.float32(st)
+        sel = (L >= c.a - st) & (L < c.b + st) & (dm < lim)
+        yy, xx = np.nonzero(sel)
+        if len(yy) == 0:
+            return None
+        ks = k[yy, xx]
+        d = dm[yy, xx]
+        w = (M[yy, xx] - t.mu[ks])
+        Ls = L[yy, xx]
+        return yy * st + c.y0, xx * st + c.x0, ks, d, w, Ls
+
+    def _chunk_blocks_layer(self, t: _RodTables, c: _RodChunk) -> _Layer | None:
+        """A chunk on its ``st`` px grid, each block taking its centre's value (pixels kept by their own lambda)."""
+        cand = self._chunk_candidates(t, c)
+        if cand is None:
+            return None
+        px_y, px_x, ks, d, w, Ls = cand
+        st, off = c.st, c.off
+        rr = t.rho[ks]
+        ss = t.sig[ks]
+        kk = np.float32(1.0 / np.sqrt(2.0)) / ss
+        cov = 0.5 * (_erf((rr - d) * kk) + _erf((rr + d) * kk))
+        ok = cov > 0.008
+        oy, ox = np.divmod(np.arange(st * st), st)
+        py = (px_y[ok][:, None] + oy[None, :]).ravel()
+        pxx = (px_x[ok][:, None] + ox[None, :]).ravel()
+        dl = (oy.astype(np.float32) - off) * t.ey + (ox.astype(np.float32) - off) * t.ex
+        Lp = (Ls[ok][:, None] + dl[None, :]).ravel()
+        keep = (py < c.y1) & (pxx < c.x1) & (Lp >= c.a) & (Lp < c.b)
+        rr_ = np.maximum(rr[ok], 0.3)
+        rep = lambda v: np.repeat(v, st * st)[keep]  # noqa: E731
+        return ((py[keep] * self.W + pxx[keep]), rep(cov[ok].astype(np.float32)),
+                rep(np.clip(w[ok] / rr_, -1.5, 1.5).astype(np.float32)), rep(ss[ok] / rr_))
+
+    def _chunk_layer(self, t: _RodTables, c: _RodChunk) -> _Layer | None:
+        """A chunk per pixel: blocks of the ``st`` px grid are expanded into their pixels, keeping those
+        whose own lambda is in this chunk."""
+        cand = self._chunk_candidates(t, c)
+        if cand is None:
+            return None
+        px_y, px_x, ks, d, w, Ls = cand
+        st, off = c.st, c.off
+        if st > 1:
+            oy, ox = np.divmod(np.arange(st * st), st)
+            px_y = (px_y[:, None] + oy[None, :]).ravel()
+            px_x = (px_x[:, None] + ox[None, :]).ravel()
+            dly = (oy.astype(np.float32) - off)
+            dlx = (ox.astype(np.float32) - off)
+            Ls = (Ls[:, None] + (dly * t.ey + dlx * t.ex)[None, :]).ravel()
+            w = (w[:, None] + (dly * t.ny + dlx * t.nx)[None, :]).ravel()
+            ks = np.repeat(ks, st * st)
+            keep = (px_y < c.y1) & (px_x < c.x1)
+            d = np.abs(w)
+        else:
+            keep = np.ones(len(px_y), bool)
+        keep &= (Ls >= c.a) & (Ls < c.b)
+        if not keep.all():
+            px_y, px_x, ks, d, w = px_y[keep], px_x[keep], ks[keep], d[keep], w[keep]
+        rr = t.rho[ks]
+        ss = t.sig[ks]
+        kk = np.float32(1.0 / np.sqrt(2.0)) / ss
+        cov = 0.5 * (_erf((rr - d) * kk) + _erf((rr + d) * kk))
+        ok = cov > 0.008
+        rr_ = np.maximum(rr[ok], 0.3)
+        return ((px_y[ok] * self.W + px_x[ok]), cov[ok].astype(np.float32),
+                np.clip(w[ok] / rr_, -1.5, 1.5).astype(np.float32), ss[ok] / rr_)
 
     def _draw_needle(self, img: np.ndarray, pose, truth: ToolTruth, origin: np.ndarray,
                      app: MicroscopeAppearance) -> None:

@@ -84,3 +84,71 @@ def test_zenoh_query_and_liveliness(peer_factory):
         alive = alive_services(observer)
     assert alive == ["gateway"]
     gw.close()
+
+
+def _wait_for(fn, timeout=5.0):
+    deadline = time.time() + timeout
+    while time.time() < deadline and not fn():
+        time.sleep(0.05)
+    return fn()
+
+
+def test_zenoh_status_and_liveliness_watches(peer_factory):
+    robot = ZenohBus(peer_factory(), "robot")
+    robot.info["version"] = "v1"
+    gw = ZenohBus(peer_factory(), "gateway")
+    statuses, tokens = [], []
+    sw = gw.watch_status(statuses.append)
+    lw = gw.watch_liveliness(lambda name, alive: tokens.append((name, alive)))
+    failing = gw.watch_status(lambda st: 1 / 0)  # a bad handler is logged, the transport goes on
+    assert _wait_for(lambda: {("robot", True), ("gateway", True)} <= set(tokens))  # tokens already there
+    robot.start_status(0.1)
+    assert _wait_for(lambda: any(s.service == "robot" and s.info == {"version": "v1"} for s in statuses))
+    assert _wait_for(lambda: failing.count >= 1) and sw.decode_errors == 0
+
+    raw = peer_factory().declare_publisher(tp.status_key("oct"))
+    assert _wait_for(lambda: raw.matching_status.matching)
+    raw.put(b"\x00garbage")
+    assert _wait_for(lambda: sw.decode_errors == 1 and failing.decode_errors == 1)
+    assert gw.decode_errors == 2 and gw.status().decode_errors == 2
+    assert not any(s.service == "oct" for s in statuses)
+
+    robot.close()
+    assert _wait_for(lambda: ("robot", False) in tokens)
+    sw.close()
+    n, heard = len(statuses), failing.count
+    raw.put(m.encode(m.ServiceStatus(service="oct")))
+    assert _wait_for(lambda: failing.count > heard)  # delivered to the watch still open
+    assert len(statuses) == n  # a closed watch hears nothing more
+    assert lw in gw.watches
+    gw.close()
+
+
+def test_zenoh_liveliness_watch_without_history(peer_factory):
+    robot = ZenohBus(peer_factory(), "robot")
+    gw = ZenohBus(peer_factory(), "gateway", alive=False)
+    assert _wait_for(lambda: alive_services(gw.session, timeout=0.5) == ["robot"])
+    tokens = []
+    gw.watch_liveliness(lambda name, alive: tokens.append((name, alive)), history=False)
+    time.sleep(0.5)
+    assert tokens == []  # the robot's token predates the watch: not reported
+    inference = ZenohBus(peer_factory(), "inference")
+    assert _wait_for(lambda: ("inference", True) in tokens)
+    assert ("robot", True) not in tokens
+    inference.close()
+    assert _wait_for(lambda: ("inference", False) in tokens)
+    robot.close()
+    gw.close()
+
+
+def test_local_bus_watches_are_silent_and_closed_with_the_bus():
+    hub = LocalHub()
+    gw, robot = LocalBus("gateway", hub), LocalBus("robot", hub)
+    seen = []
+    sw = gw.watch_status(seen.append)
+    lw = gw.watch_liveliness(lambda name, alive: seen.append((name, alive)))
+    robot.publish(tp.ROBOT_STATE, m.RobotState())
+    assert seen == [] and gw.watches == [sw, lw]
+    gw.close()
+    sw.close()  # closing twice is harmless
+    assert seen == []

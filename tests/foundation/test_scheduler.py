@@ -1,5 +1,5 @@
 from shared.clock import SimClock
-from shared.runtime.scheduler import Scheduler
+from shared.scheduler import Scheduler
 
 
 def test_periodic_tasks_interleave_in_time_order_deterministically():

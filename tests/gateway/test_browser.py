@@ -5,7 +5,7 @@ bad goal and sees the message, confirms sclera entry, clicks a microscope goal, 
 workflow run and the robot move, presses the e-stop and sees the motion stop.  Screenshots go to
 out/screenshots/ for a person to look at.
 
-* ``test_ui_full_stack``: the whole stack, ``python -m services.cli up --port 0 --http-port P``.
+* ``test_ui_full_stack``: the whole stack, ``python -m eyesurg.cli up --port 0 --http-port P``.
 * ``test_ui_with_stand_in_rig``: the gateway process alone, with test-side publishers
   (tests/gateway/fake_rig.py) standing in for the other services over real Zenoh.
 """
@@ -190,12 +190,12 @@ def run_procedure(page, errors: list[str], url: str, tag: str, timeout_s: float)
 def test_ui_with_stand_in_rig(browser_page, zenoh_router, peer_factory, stack_env):
     from fake_rig import FakeRig
 
-    from services.launcher import free_port, stop_all
+    from eyesurg.launcher import free_port, stop_all
 
     page, errors = browser_page
     http = free_port()
     env = dict(stack_env, EYESURG_HTTP_PORT=str(http))
-    gw = subprocess.Popen([sys.executable, "-m", "services.cli", "gateway"], env=env, cwd=ROOT)
+    gw = subprocess.Popen([sys.executable, "-m", "eyesurg.cli", "gateway"], env=env, cwd=ROOT)
     _SERVER[:] = [gw]
     rig = None
     try:
@@ -211,25 +211,25 @@ def test_ui_with_stand_in_rig(browser_page, zenoh_router, peer_factory, stack_en
 
 
 def _full_stack_available() -> bool:
-    return all(importlib.util.find_spec(f"services.{s}.service") is not None for s in ("robot", "oct", "inference"))
+    return all(importlib.util.find_spec(f"services.{s}.service") is not None for s in ("robot", "oct", "camera", "inference"))
 
 
 @pytest.mark.skipif(not _full_stack_available(), reason="robot/oct/inference services not built yet")
 def test_ui_full_stack(browser_page, tmp_path):
     """The whole stack on the twin (``eyesurg up``): the robot moves only once the microscope net sees the
     needle and the workflow trusts its perception, so this is the UI's end-to-end check (about 25 s)."""
-    from services.launcher import free_port, stop_all
+    from eyesurg.launcher import free_port, stop_all
 
     page, errors = browser_page
     http = free_port()
     env = dict(os.environ, PYTHONPATH=str(ROOT), EYESURG_LOG_LEVEL="WARNING")
-    stack = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--port", "0", "--http-port", str(http),
+    stack = subprocess.Popen([sys.executable, "-m", "eyesurg.cli", "up", "--port", "0", "--http-port", str(http),
                               "--logs", str(tmp_path / "logs")], env=env, cwd=ROOT)
     _SERVER[:] = [stack]
     try:
         url = f"http://127.0.0.1:{http}/"
         _wait_http(url + "healthz", 120, stack)
-        _wait_services(url, ("robot", "oct", "inference", "gateway"), 180, stack)
+        _wait_services(url, ("robot", "oct", "camera", "inference", "gateway"), 180, stack)
         run_procedure(page, errors, url, "full-stack", timeout_s=180)
     except BaseException:
         for log in sorted((tmp_path / "logs").glob("*.log")):

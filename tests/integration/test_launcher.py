@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from services.launcher import free_port
+from eyesurg.launcher import free_port
 from shared.bus import alive_services, open_session, zenoh_config
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -39,7 +39,7 @@ def test_up_prints_the_ui_address_and_ctrl_c_stops_everything(tmp_path):
     port, http = free_port(), free_port()
     env = dict(os.environ, PYTHONPATH=str(ROOT), EYESURG_CALIBRATION__PATH=str(tmp_path / "galvo.json"),
                EYESURG_LOG_LEVEL="WARNING")
-    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--port", str(port), "--http-port", str(http),
+    proc = subprocess.Popen([sys.executable, "-m", "eyesurg.cli", "up", "--port", str(port), "--http-port", str(http),
                              "--services", "robot,oct,gateway", "--logs", str(tmp_path / "logs")],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
     try:
@@ -64,20 +64,20 @@ def test_up_prints_the_ui_address_and_ctrl_c_stops_everything(tmp_path):
 
 
 def test_twin_bscan_cap_defaults_by_machine_size_and_can_be_lifted():
-    from services.launcher import SMALL_MACHINE_BSCAN_HZ, twin_bscan_cap
+    from eyesurg.launcher import SMALL_MACHINE_BSCAN_HZ, twin_bscan_cap
 
     assert twin_bscan_cap(None, 2) == SMALL_MACHINE_BSCAN_HZ
     assert twin_bscan_cap(None, 16) is None
     assert twin_bscan_cap(0.0, 2) is None
     assert twin_bscan_cap(35.0, 16) == 35.0
-    from services.launcher import twin_env
+    from eyesurg.launcher import twin_env
 
     assert twin_env(None, cores=16) == {}
     assert twin_env(None, cores=2) == {"EYESURG_SCANNER__OPTIONS": '{"max_rate_hz": 20.0}'}
 
 
 def test_heavy_services_yield_the_cpu_to_robot_control(tmp_path):
-    from services.launcher import NICENESS, spawn
+    from eyesurg.launcher import NICENESS, spawn
 
     probe = [sys.executable, "-c", "import os; print(os.nice(0))"]
     base = os.nice(0)

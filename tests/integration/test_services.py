@@ -17,7 +17,7 @@ PY = sys.executable
 
 
 def _spawn(name: str, env: dict[str, str], *args: str) -> subprocess.Popen:
-    return subprocess.Popen([PY, "-m", "services.cli", name, *args], env=env, stdout=subprocess.PIPE,
+    return subprocess.Popen([PY, "-m", "eyesurg.cli", name, *args], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
 
 
@@ -62,7 +62,7 @@ def test_services_come_alive_publish_and_are_reported_dead_when_killed(robot_and
     assert bs is not None and bs.image.shape == (1024, 512)
     assert [s for s, _ in bs.header.stamps][-2:] == ["oct:bscan:pub", "test:bscan:recv"]
 
-    out = subprocess.run([PY, "-m", "services.cli", "status", "--json", "--seconds", "2", "--connect", zenoh_router],
+    out = subprocess.run([PY, "-m", "eyesurg.cli", "status", "--json", "--seconds", "2", "--connect", zenoh_router],
                          env=env, capture_output=True, text=True, timeout=60)
     report = json.loads(out.stdout)
     assert {"robot", "oct"} <= set(report["alive"])
@@ -82,11 +82,11 @@ def test_services_come_alive_publish_and_are_reported_dead_when_killed(robot_and
 
 def test_invalid_settings_stop_startup_naming_the_field(stack_env, tmp_path):
     cfg = tmp_path / "robot.yaml"
-    cfg.write_text("control_rate_hz: -5\n")
-    r = subprocess.run([PY, "-m", "services.cli", "robot", "--config", str(cfg)], env=stack_env,
+    cfg.write_text("logic: {mpc: {rate_hz: -5}}\n")
+    r = subprocess.run([PY, "-m", "eyesurg.cli", "robot", "--config", str(cfg)], env=stack_env,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
-    assert "control_rate_hz" in r.stderr
+    assert "logic.mpc" in r.stderr and "rate_hz" in r.stderr
 
 
 def test_host_settings_files_load_with_their_service_settings(monkeypatch):

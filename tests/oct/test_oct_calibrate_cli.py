@@ -5,7 +5,7 @@ import json
 
 import numpy as np
 
-from services.cli import main as eyesurg
+from eyesurg.cli import main as eyesurg
 from shared.twin.rig import Rig
 
 

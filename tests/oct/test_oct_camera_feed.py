@@ -6,8 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from services.oct.camera import CameraNode, PreviewWorker, encode_jpeg
-from services.oct.settings import OctSettings
+from services.camera.node import CameraNode
+from services.camera.settings import CameraSettings
+from shared.preview import PreviewWorker, encode_jpeg
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import LocalBus, LocalHub
@@ -38,7 +39,7 @@ def test_camera_node_publishes_frames_with_capture_time():
     bus, other = LocalBus("inference", hub), LocalBus("gateway", hub)  # hostable by any service
     frames = other.subscribe(tp.CAMERA_FRAME, latest_only=False)
     cam = CountingCamera()
-    node = CameraNode(bus, OctSettings(), driver=cam)
+    node = CameraNode(bus, CameraSettings(), cam)
     for _ in range(3):
         node.step()
     got = [frames.recv(0.1) for _ in range(3)]

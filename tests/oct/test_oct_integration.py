@@ -19,7 +19,7 @@ import time
 import numpy as np
 import pytest
 
-from services.launcher import spawn, stop_all
+from eyesurg.launcher import spawn, stop_all
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import ZenohBus, open_session, zenoh_config
@@ -185,7 +185,7 @@ def _run(zenoh_router, stack_env, tmp_path, track_s: float, fixed_s: float) -> N
     stand.start()
     procs = []
     try:
-        proc = spawn([sys.executable, "-m", "services.cli", "oct"], env, tmp_path, "oct-track")
+        proc = spawn([sys.executable, "-m", "eyesurg.cli", "oct"], env, tmp_path, "oct-track")
         procs.append(proc)
         cal = stand.wait_calibrated(proc, 90.0)  # self-calibration of the twin at first start
         assert cal.n_points >= 20 and cal.rms_residual_px < 1.0
@@ -197,7 +197,7 @@ def _run(zenoh_router, stack_env, tmp_path, track_s: float, fixed_s: float) -> N
         stop_all([proc])
 
         env["EYESURG_PLANNER__MODE"] = "fixed"
-        proc = spawn([sys.executable, "-m", "services.cli", "oct"], env, tmp_path, "oct-fixed")
+        proc = spawn([sys.executable, "-m", "eyesurg.cli", "oct"], env, tmp_path, "oct-fixed")
         procs.append(proc)
         stand.wait_calibrated(proc, 60.0)  # loads the saved calibration
         stand.run_motion(fixed_s)

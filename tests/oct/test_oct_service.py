@@ -58,7 +58,7 @@ def test_sweep_refuses_when_spot_is_not_visible():
 
 
 def _settings(tmp_path, **kw) -> OctSettings:
-    return OctSettings(camera_enabled=False, calibration={"path": str(tmp_path / "galvo.json"),
+    return OctSettings(calibration={"path": str(tmp_path / "galvo.json"),
                                                          "auto_calibrate": "never", "publish_period_s": 0.05}, **kw)
 
 

@@ -26,7 +26,7 @@ from typing import Any, Callable
 import pytest
 import zenoh
 
-from services.launcher import free_port
+from eyesurg.launcher import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 ACL = ROOT / "deploy" / "zenoh" / "acl"

@@ -210,7 +210,7 @@ def test_mutated_calibration_files_never_raise_and_ok_means_sane(tmp_path, data)
 
 def _cli(*args: str, timeout: float = 120, cwd: Path = ROOT) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if not k.startswith("EYESURG_")}
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=cwd, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "eyesurg.cli", *args], cwd=cwd, capture_output=True, text=True,
                           timeout=timeout, env=env)
 
 
@@ -221,22 +221,22 @@ def _refused(r: subprocess.CompletedProcess, needle: str) -> None:
 
 
 def test_cli_unknown_command():
-    from services.cli import main
+    from eyesurg.cli import main
 
     assert main(["fly"]) == 2
 
 
 def test_cli_service_with_bad_settings_exits_2_naming_the_field(tmp_path):
     bad = tmp_path / "robot.yaml"
-    bad.write_text("control_rate_hz: 5000\nrobot: {type: sim, colour: red}\n")
+    bad.write_text("logic: {mpc: {rate_hz: 5000}}\nrobot: {type: sim, colour: red}\n")
     r = _cli("robot", "--config", str(bad))
-    _refused(r, "control_rate_hz")
+    _refused(r, "rate_hz")
     assert "robot.colour" in r.stderr and r.returncode == 2
     _refused(_cli("robot", "--config", str(tmp_path / "missing.yaml")), "does not exist")
 
 
 def test_cli_argument_errors_are_usage_errors(tmp_path):
-    from services.cli import main
+    from eyesurg.cli import main
 
     with pytest.raises(SystemExit) as e:
         main(["status", "--seconds", "soon"])

@@ -28,11 +28,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.launcher import free_port, spawn, stack_env, twin_env
+from eyesurg.launcher import free_port, spawn, stack_env, twin_env
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import ZenohBus, alive_services, open_session, zenoh_config
-from shared.runtime.live import LiveRig
+from eyesurg.runtime.live import LiveRig
 
 ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
@@ -47,7 +47,7 @@ pytestmark = pytest.mark.skipif(not (ROOT / "models" / "microscope.json").is_fil
 class Stack:
     """Router + services as separate processes, each restartable."""
 
-    def __init__(self, tmp: Path, services: tuple[str, ...] = ("robot", "oct", "inference")) -> None:
+    def __init__(self, tmp: Path, services: tuple[str, ...] = ("robot", "oct", "camera", "inference")) -> None:
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.env = stack_env(self.port, {"EYESURG_LOG_LEVEL": "WARNING", **twin_env(),
@@ -66,7 +66,7 @@ class Stack:
         # CNNs and twin rendering yield to robot control; without that the MPC missed its real-time limit
         # four cycles running on this 2-core machine and the supervisor stopped with SOLVER_FAILED).
         args = ["router", "--listen", self.endpoint] if name == "router" else [name]
-        self.procs[name] = spawn([PY, "-m", "services.cli", *args], self.env,
+        self.procs[name] = spawn([PY, "-m", "eyesurg.cli", *args], self.env,
                                  self.logs, name)
 
     def kill(self, name: str) -> None:
@@ -108,7 +108,7 @@ def stack(tmp_path):
 @pytest.fixture()
 def live(stack):
     session = open_session(zenoh_config("peer", [stack.endpoint]))
-    assert _wait(lambda: {"robot", "oct", "inference"} <= set(alive_services(session, timeout=0.5)), 90), \
+    assert _wait(lambda: {"robot", "oct", "camera", "inference"} <= set(alive_services(session, timeout=0.5)), 90), \
         (stack.logs / "inference.log").read_text()[-2000:] if (stack.logs / "inference.log").exists() else ""
     rig = LiveRig(session, "eye1")
     stops: list[m.SupervisorStop] = []
@@ -222,7 +222,7 @@ def test_router_restart_sessions_reconnect(stack, live):
 
 @pytest.fixture()
 def stack_gw(tmp_path):
-    st = Stack(tmp_path, ("robot", "oct", "inference", "gateway"))
+    st = Stack(tmp_path, ("robot", "oct", "camera", "inference", "gateway"))
     yield st
     st.close()
 
@@ -241,7 +241,7 @@ def test_gateway_death_leaves_the_robot_safe_and_a_new_gateway_shows_the_truth(s
     session = open_session(zenoh_config("peer", [stack.endpoint]))
     rig = LiveRig(session, "eye1")
     try:
-        assert _wait(lambda: {"robot", "oct", "inference", "gateway"} <= set(alive_services(session, timeout=0.5)), 90)
+        assert _wait(lambda: {"robot", "oct", "camera", "inference", "gateway"} <= set(alive_services(session, timeout=0.5)), 90)
         _navigating(rig)
         stack.kill("gateway")
         # Navigation was started by the operator and is safe to finish without a UI; then it holds.

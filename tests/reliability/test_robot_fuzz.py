@@ -307,7 +307,7 @@ class NodeRig:
         self.clock = SimClock(0.0)
         hub = LocalHub()
         self.driver = make_robot("sim", clock=self.clock, seed=0, rig=Rig(eye="eye1"))
-        self.node = RobotNode(LocalBus("robot", hub, clock=self.clock), self.driver, publish_truth=False)
+        self.node = RobotNode(LocalBus("robot", hub, clock=self.clock), self.driver)
         self.inference = LocalBus("inference", hub, clock=self.clock)
         self.gateway = LocalBus("gateway", hub, clock=self.clock)
         self.rec = Record()

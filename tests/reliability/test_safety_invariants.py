@@ -1,7 +1,7 @@
 """Safety invariants of the autonomy loop, as properties over random goals, noise and timings.
 
 Closed loop in lockstep: ``AutonomyLoop`` (workflow -> MPC -> supervisor, production settings)
-drives ``simplant.KinematicPlant``; a synthetic microscope and a planar retina stand in for the
+drives ``eyesurg.sim.plant.KinematicPlant``; a synthetic microscope and a planar retina stand in for the
 perception networks.  Hypothesis draws the goal pixel, the retina's depth and tilt, detection
 and B-scan noise, sensor rates, perception latency, command delay, actuation noise, B-scan
 drop-outs and an e-stop at a random cycle.  A scripted operator runs the whole trial (entry,
@@ -33,7 +33,7 @@ from hypothesis import strategies as st
 from services.robot.logic.kinematics import Kinematics
 from services.robot.logic.loop import AutonomyLoop
 from services.robot.logic.settings import RobotSettings
-from services.robot.logic.simplant import KinematicPlant, PlanarRetina, SyntheticCamera
+from eyesurg.sim.plant import KinematicPlant, PlanarRetina, SyntheticCamera
 from services.robot.logic.types import CommandKind as K
 from services.robot.logic.types import OperatorCommand, StopCode
 from services.robot.logic.workflow import TaskState

@@ -21,14 +21,14 @@ pytestmark = pytest.mark.skipif(not (ROOT / "models" / "microscope.json").is_fil
 
 def test_short_soak_runs_trials_and_keeps_its_bounds(tmp_path):
     out = tmp_path / "soak"
-    proc = subprocess.run([sys.executable, "-m", "services.cli", "soak", "--minutes", "1.2", "--out", str(out)],
+    proc = subprocess.run([sys.executable, "-m", "eyesurg.cli", "soak", "--minutes", "1.2", "--out", str(out)],
                           cwd=ROOT, capture_output=True, text=True, timeout=600)
     report_path = out / "soak.json"
     assert report_path.is_file(), proc.stdout[-3000:] + proc.stderr[-3000:]
     report = json.loads(report_path.read_text())
     figures = report["figures"]
     assert figures["samples"] >= 40, figures
-    for name in ("robot", "oct", "inference", "gateway"):
+    for name in ("robot", "oct", "camera", "inference", "gateway"):
         assert f"{name}.rss_mb" in figures, sorted(figures)
     assert report["trials"], "no trial ran"
     assert report["broken_bounds"] == [], report["broken_bounds"]

@@ -4,11 +4,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.robot.logic.assisted import CooperativeController, PhysiologicalTremor
+from eyesurg.sim.surgeon import PhysiologicalTremor, simulated_surgeon
+from services.robot.logic.assisted import CooperativeController
 from services.robot.logic.kinematics import Kinematics
 from services.robot.logic.loop import AssistedLoop
 from services.robot.logic.settings import AssistSettings, RobotSettings
-from services.robot.logic.simplant import KinematicPlant, PlanarRetina, SyntheticCamera
+from eyesurg.sim.plant import KinematicPlant, PlanarRetina, SyntheticCamera
 from services.robot.logic.types import RobotState
 
 KIN = Kinematics()
@@ -73,7 +74,7 @@ def _world(seed=0):
     cam = SyntheticCamera(centre_m=P0[:2].copy())
     retina = PlanarRetina(z_ilm0=P0[2] - 0.6e-3, slope=np.zeros(2))
     goal = (372.0, 205.0)
-    return settings, plant, cam, retina, goal, AssistedLoop(RCM, goal, settings, KIN), np.random.default_rng(seed)
+    return settings, plant, cam, retina, goal, AssistedLoop(simulated_surgeon(settings, KIN, goal), RCM, settings, KIN), np.random.default_rng(seed)
 
 
 def test_simulated_operator_navigates_and_inserts_through_the_supervisor():

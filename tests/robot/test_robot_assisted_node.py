@@ -1,6 +1,6 @@
 """The robot-assisted baseline node on an in-process bus: its states, goals, e-stop and supervisor.
 
-The world is the logic's synthetic one (``services.robot.logic.simplant``: a camera with an unknown
+The world is the logic's synthetic one (``eyesurg.sim.plant``: a camera with an unknown
 rotation and a planar retina), turned into bus messages; the twin-based trials are in
 ``test_robot_twin.py``.
 """
@@ -10,10 +10,11 @@ from dataclasses import replace
 
 import numpy as np
 
+from eyesurg.sim.surgeon import simulated_surgeon
 from services.robot.assisted_node import AssistedNode
 from services.robot.logic.kinematics import Kinematics
 from services.robot.logic.settings import RobotSettings, SupervisorSettings
-from services.robot.logic.simplant import PlanarRetina, SyntheticCamera
+from eyesurg.sim.plant import PlanarRetina, SyntheticCamera
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import LocalBus, LocalHub
@@ -36,7 +37,7 @@ class World:
         settings = RobotSettings()  # the needle is 12 mm through the sclera when entry is confirmed
         settings = replace(settings, workflow=replace(settings.workflow, entry_offset_m=0.012))
         self.node = AssistedNode(LocalBus("robot", self.hub, clock=self.clock), self.driver, settings, KIN,
-                                 p_rcm=p_rcm, publish_truth=False)
+                                 hand=simulated_surgeon, p_rcm=p_rcm)
         self.ui = LocalBus("ui", self.hub, clock=self.clock)
         self.perc = LocalBus("inference", self.hub, clock=self.clock)
         self.state_sub = self.ui.subscribe(tp.ROBOT_STATE)

@@ -7,7 +7,7 @@ import pytest
 from services.robot.logic.kinematics import Kinematics, axis_offset
 from services.robot.logic.mpc import MPCController
 from services.robot.logic.settings import MPCSettings
-from services.robot.logic.simplant import KinematicPlant
+from eyesurg.sim.plant import KinematicPlant
 from services.robot.logic.types import HalfSpace, MotionMode, MotionTarget
 
 KIN = Kinematics()

@@ -30,7 +30,7 @@ class Rig:
         self.hub = LocalHub()
         self.driver = FakeDriver(self.clock)
         self.node = RobotNode(LocalBus("robot", self.hub, clock=self.clock), self.driver, settings or RobotSettings(),
-                              KIN, publish_truth=False)
+                              KIN)
         self.ui = LocalBus("ui", self.hub, clock=self.clock)
         self.perc = LocalBus("inference", self.hub, clock=self.clock)
         self.state_sub = self.ui.subscribe(tp.ROBOT_STATE)

@@ -6,7 +6,7 @@ import pytest
 
 from services.robot.logic.servo import BroydenJacobian, VisualServo2D
 from services.robot.logic.settings import ServoSettings
-from services.robot.logic.simplant import SyntheticCamera
+from eyesurg.sim.plant import SyntheticCamera
 
 Z0 = -0.03
 

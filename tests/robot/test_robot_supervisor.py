@@ -6,7 +6,7 @@ import pytest
 
 from services.robot.logic.kinematics import Kinematics
 from services.robot.logic.settings import SupervisorSettings
-from services.robot.logic.simplant import PlanarRetina
+from eyesurg.sim.plant import PlanarRetina
 from services.robot.logic.supervisor import Supervisor, SupervisorContext
 from services.robot.logic.types import JointVelocityCommand, MicroscopeDetection, RobotState, StopCode
 

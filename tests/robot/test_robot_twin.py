@@ -21,6 +21,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from eyesurg.sim.surgeon import simulated_surgeon
 from services.robot.assisted_node import AssistedNode
 from services.robot.logic.settings import RobotSettings
 from services.robot.node import RobotNode
@@ -29,7 +30,7 @@ from shared import topics as tp
 from shared.bus import LocalBus, LocalHub
 from shared.clock import SimClock
 from shared.devices import make_robot
-from shared.trials import metrics as mt
+from eyesurg.trials import metrics as mt
 from shared.twin.config import load_twin_config
 from shared.twin.rig import Rig
 from shared.twin.truth import bscan_label, microscope_label
@@ -56,8 +57,8 @@ class TwinStandIn:
         # The twin starts with the needle already rcm_back_m through the sclera.
         settings = replace(settings, workflow=replace(settings.workflow, entry_offset_m=self.rig.cfg.rcm_back_m))
         bus = LocalBus("robot", self.hub, clock=self.clock)
-        self.node: RobotNode | AssistedNode = (AssistedNode(bus, self.robot, settings, publish_truth=False) if assisted
-                                               else RobotNode(bus, self.robot, settings, publish_truth=False))
+        self.node: RobotNode | AssistedNode = (AssistedNode(bus, self.robot, settings, hand=simulated_surgeon) if assisted
+                                               else RobotNode(bus, self.robot, settings))
         self.samples: list[tuple[float, str, np.ndarray, np.ndarray]] = []  # (t, task state, tip, needle dir)
         self.perc = LocalBus("inference", self.hub, clock=self.clock)
         self.ui = LocalBus("ui", self.hub, clock=self.clock)

@@ -10,7 +10,7 @@ import pytest
 from services.robot.logic.kinematics import Kinematics
 from services.robot.logic.loop import AutonomyLoop
 from services.robot.logic.settings import InsertionSettings, PerceptionSettings, RobotSettings, WorkflowSettings
-from services.robot.logic.simplant import KinematicPlant, PlanarRetina, SyntheticCamera
+from eyesurg.sim.plant import KinematicPlant, PlanarRetina, SyntheticCamera
 from services.robot.logic.types import CommandKind as K
 from services.robot.logic.types import MotionMode, OperatorCommand, RobotState, Stop, StopCode
 from services.robot.logic.workflow import TaskState, Workflow
@@ -447,7 +447,7 @@ def test_lowering_re_aims_when_the_retina_comes_up_under_the_waypoint():
         w.step()
         if w.plant.tip[2] - w.retina.z_ilm(w.plant.tip[:2]) < hover + 20e-6:
             break
-    wp_before = w.loop.workflow._wp.copy()
+    wp_before = w.loop.workflow.nav.wp.copy()
     w.retina.z_ilm0 += 40e-6
     out = w.run_until(TaskState.WAIT_BSCAN_GOAL, 1500)
     gap = float(w.plant.tip[2] - w.retina.z_ilm(w.plant.tip[:2]))
@@ -541,7 +541,7 @@ def test_low_confidence_pauses_navigation_and_resume_needs_good_perception():
     out = wf.step(0.62, _robot(0.62), _det(0.62), commands=[cmd(K.RESUME, 0.62)])
     assert out.replies[0].accepted and out.state is TaskState.NAVIGATE
     out = wf.step(0.64, _robot(0.64), _det(0.64, conf=0.2))
-    wf._pause("test")
+    wf.core.pause("test")
     reply = wf.handle(cmd(K.RESUME, 0.65))  # the newest detection is untrusted: no resume on it
     assert not reply.accepted and "confidence 0.20" in reply.message
 

@@ -10,7 +10,7 @@ import math
 
 import pytest
 
-from shared.trials.campaign import main
+from eyesurg.trials.campaign import main
 
 # Two lockstep trials with the three CNNs cost about two minutes of CPU on 2 cores.
 

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from shared.trials import metrics as mt
+from eyesurg.trials import metrics as mt
 
 
 def test_nav_error_2d():

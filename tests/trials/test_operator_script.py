@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared.trials.harness import OperatorConfig, choose_bscan_goal
+from eyesurg.trials.harness import OperatorConfig, choose_bscan_goal
 
 SPACING_M = 2.6e-6
 
@@ -55,7 +55,7 @@ class _StubbornRig:
 
 
 def test_the_operator_presses_start_again_when_the_workflow_still_waits():
-    from shared.trials.harness import TrialProcedure
+    from eyesurg.trials.harness import TrialProcedure
 
     rig = _StubbornRig()
     TrialProcedure(rig, 0)._run_phase(("inject", "done"), 10.0, "wait_bscan_goal")

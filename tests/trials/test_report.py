@@ -5,7 +5,7 @@ import json
 
 import numpy as np
 
-from shared.trials.report import TrialResult, figures, load_records, markdown_report, write_records
+from eyesurg.trials.report import TrialResult, figures, load_records, markdown_report, write_records
 
 
 def _results():
@@ -47,8 +47,8 @@ def test_figures_are_pngs(tmp_path):
 
 
 def test_combine_builds_one_report_from_campaign_folders(tmp_path):
-    from shared.trials.campaign import main
-    from shared.trials.report import TrialResult, write_records
+    from eyesurg.trials.campaign import main
+    from eyesurg.trials.report import TrialResult, write_records
 
     def res(mode, i, nav):
         return TrialResult(f"{mode[:4]}-{i}", "eye1", mode, i, True, metrics={"nav_2d_um": nav, "total_s": 30.0})
@@ -68,7 +68,7 @@ def test_combine_builds_one_report_from_campaign_folders(tmp_path):
 def test_combine_refuses_a_folder_without_records(tmp_path, capsys):
     import pytest
 
-    from shared.trials.campaign import main
+    from eyesurg.trials.campaign import main
 
     with pytest.raises(SystemExit) as e:
         main(["--combine", str(tmp_path / "nope"), "--out", str(tmp_path / "x")])

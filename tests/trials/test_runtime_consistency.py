@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from shared.trials.campaign import main
+from eyesurg.trials.campaign import main
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]  # 3 lockstep + 3 live trials in one fixture
 

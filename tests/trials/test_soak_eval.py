@@ -1,5 +1,5 @@
 """The soak's bound checks on hand-made samples."""
-from shared.trials.soak import Bounds, evaluate
+from eyesurg.trials.soak import Bounds, evaluate
 
 
 def _samples(rss_end: float, rate_end: float, drops_end: int = 0):

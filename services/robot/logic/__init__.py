@@ -1,11 +1,11 @@
 """Robot control logic, without I/O: kinematics helpers, Broyden visual servoing, the LTV MPC with
 the remote centre of motion, the safety supervisor, the workflow state machine, the
-robot-assisted operator model, and the cycle that wires them (``loop``).
+robot-assisted cooperative controller, and the cycle that wires them (``loop``).
 
 Every class is driven by explicit, time-stamped inputs (``t`` from a clock the caller owns) and is
 deterministic, so the real-time Zenoh shell and the lockstep simulation run the same objects.
 """
-from services.robot.logic.assisted import CooperativeController, PhysiologicalTremor, SimulatedOperator
+from services.robot.logic.assisted import CooperativeController, HandInput
 from services.robot.logic.kinematics import Kinematics, ToolPose
 from services.robot.logic.loop import AssistedLoop, AutonomyLoop, LoopOutput
 from services.robot.logic.mpc import MPCController, MPCOutput
@@ -45,7 +45,7 @@ __all__ = [
     "CommandKind", "CommandReply", "CooperativeController", "Event", "HalfSpace", "InsertionSettings",
     "JointVelocityCommand", "Kinematics", "LoopOutput", "MPCController", "MPCOutput", "MPCSettings",
     "MicroscopeDetection", "MotionMode", "MotionTarget", "NavPhase", "NavigationSettings", "OperatorCommand",
-    "PerceptionSettings", "PhysiologicalTremor", "RobotSettings", "RobotState", "ServoSettings",
-    "SimulatedOperator", "Stop", "StopCode", "Supervisor", "SupervisorContext", "SupervisorSettings",
+    "HandInput", "PerceptionSettings", "RobotSettings", "RobotState", "ServoSettings",
+    "Stop", "StopCode", "Supervisor", "SupervisorContext", "SupervisorSettings",
     "TaskState", "ToolPose", "VisualServo2D", "Workflow", "WorkflowOutput", "WorkflowSettings",
 ]

@@ -5,7 +5,7 @@
 supervisor's acceleration clamp, and the MPC idles.  Supervisor stops pause the
 workflow (an e-stop marks it e-stopped), the MPC is told what was actually sent, and e-stop and
 reset reach both the workflow and the supervisor.  ``AssistedLoop``: the robot-assisted baseline,
-simulated operator -> cooperative controller -> the same supervisor.
+the surgeon's hand (a ``HandInput``) -> cooperative controller -> the same supervisor.
 
 The shell calls ``step`` at the control rate with whatever arrived since the last cycle (``None``
 when nothing new) and sends ``LoopOutput.command.qdot`` to the driver's ``servo_jv``.
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.robot.logic.assisted import CooperativeController, OperatorOutput, SimulatedOperator
+from services.robot.logic.assisted import CooperativeController, HandInput, OperatorOutput
 from services.robot.logic.kinematics import Kinematics
 from services.robot.logic.mpc import MPCController, MPCOutput
 from services.robot.logic.settings import RobotSettings
@@ -127,13 +127,12 @@ class AssistedLoop:
     may be given later; until the sclera point is known the robot holds.
     """
 
-    def __init__(self, p_rcm: np.ndarray | None = None, microscope_goal_px: tuple[float, float] | None = None,
+    def __init__(self, operator: HandInput, p_rcm: np.ndarray | None = None,
                  settings: RobotSettings | None = None, kinematics: Kinematics | None = None) -> None:
         self.settings = settings or RobotSettings()
         self.kin = kinematics or Kinematics()
         self.p_rcm = None if p_rcm is None else np.asarray(p_rcm, float).copy()
-        self.operator = SimulatedOperator(self.settings.assist, self.kin, microscope_goal_px,
-                                          self.settings.workflow.navigation.hover_m)
+        self.operator = operator
         self.controller = CooperativeController(self.settings.assist, self.kin, self.settings.mpc.dt)
         self.supervisor = Supervisor(self.settings.supervisor, self.kin)
         self._seen = _Perception()

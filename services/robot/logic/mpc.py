@@ -50,7 +50,7 @@ import scipy.sparse as sp
 
 from services.robot.logic.kinematics import Kinematics, axis_offset, perpendicular_basis, rodrigues
 from services.robot.logic.settings import MPCSettings
-from services.robot.logic.types import JointVelocityCommand, MotionTarget
+from services.robot.logic.types import HalfSpace, JointVelocityCommand, MotionTarget
 
 MM = 1e3  # m -> internal mm
 NX, NU = 6, 5
@@ -122,6 +122,131 @@ class _Blocks:
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return (np.concatenate(self.rows), np.concatenate(self.cols), np.concatenate(self.vals))
+
+
+# ---- QP assembly: one block of constraint rows each, written into A and b from ``row`` on -----------
+
+
+def _rollout(pose0, nominal: np.ndarray, N: int, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nominal rollout (exact integration of the shifted previous plan): orientations ``Rb``, tip
+    positions ``pb`` (mm) and needle directions ``db``, for steps 0..N."""
+    Rb = np.empty((N + 1, 3, 3))
+    pb = np.empty((N + 1, 3))
+    Rb[0], pb[0] = pose0.R, pose0.p * MM
+    for k in range(N):
+        nu, om = nominal[k, :3], nominal[k, 3:]
+        pb[k + 1] = pb[k] + dt * Rb[k] @ nu
+        Rb[k + 1] = rodrigues(dt * (Rb[k][:, :2] @ om)) @ Rb[k]
+    db = -Rb[:, :, 2]
+    return Rb, pb, db
+
+
+def _dynamics_rows(A: _Blocks, bvec: np.ndarray, Rb: np.ndarray, pb: np.ndarray, db: np.ndarray,
+                   nominal: np.ndarray, N: int, dt: float) -> int:
+    """Dynamics: x_{k+1} - x_k - B_k u_k = c_k, from row 0; returns the next free row."""
+    x0 = np.concatenate([pb[0], db[0]])
+    row = 0
+    I6 = np.eye(6)
+    for k in range(N):
+        R = Rb[k]
+        xo = k * NX
+        uo = NX * N + NU * k
+        A.add(row, xo, I6)
+        if k >= 1:
+            A.add(row, xo - NX, -I6)
+        A.add(row, uo, -dt * R)  # p rows, nu columns
+        Bw = dt * np.column_stack([R[:, 1], -R[:, 0]])
+        A.add(row + 3, uo + 3, -Bw)  # d rows, omega columns
+        c = np.zeros(6)
+        c[3:] = db[k + 1] - db[k] - Bw @ nominal[k, 3:]
+        bvec[row: row + 6] = c + (x0 if k == 0 else 0.0)
+        row += 6
+    return row
+
+
+def _rcm_rows(A: _Blocks, bvec: np.ndarray, row: int, elastic: int, c_mm: np.ndarray, Rb: np.ndarray,
+              pb: np.ndarray, db: np.ndarray, N: int, rho: float) -> tuple[int, int]:
+    """RCM at ``c_mm``: G^T (e_bar + Ep dp + Ed dd) = rho^k G^T e0, each row with an elastic variable;
+    returns the next free row and elastic variable."""
+    e0 = axis_offset(c_mm, pb[0], db[0])
+    I3 = np.eye(3)
+    for k in range(1, N + 1):
+        d, p = db[k], pb[k]
+        r = c_mm - p
+        e_bar = r - np.dot(r, d) * d
+        Ep = -(I3 - np.outer(d, d))
+        Ed = -(np.outer(d, r) + np.dot(r, d) * I3)
+        G = Rb[k][:, :2]
+        xo = (k - 1) * NX
+        A.add(row, xo, G.T @ Ep)
+        A.add(row, xo + 3, G.T @ Ed)
+        A.diag(row, elastic, -np.ones(2))
+        elastic += 2
+        bvec[row: row + 2] = rho**k * (G.T @ e0) - G.T @ (e_bar - Ep @ p - Ed @ d)
+        row += 2
+    return row, elastic
+
+
+def _line_rows(A: _Blocks, bvec: np.ndarray, row: int, elastic: int, origin: np.ndarray, direction: np.ndarray,
+               pb: np.ndarray, N: int, rho: float) -> tuple[int, int]:
+    """Insertion line: F^T (p_k - o) = rho^k F^T (p_0 - o), each row with an elastic variable; returns the
+    next free row and elastic variable."""
+    o = np.asarray(origin, float) * MM
+    F = perpendicular_basis(np.asarray(direction, float))
+    f0 = F.T @ (pb[0] - o)
+    for k in range(1, N + 1):
+        A.add(row, (k - 1) * NX, F.T)
+        A.diag(row, elastic, -np.ones(2))
+        elastic += 2
+        bvec[row: row + 2] = F.T @ o + rho**k * f0
+        row += 2
+    return row, elastic
+
+
+def _input_rows(A: _Blocks, bvec: np.ndarray, row: int, N: int, nj: int, M_qp: np.ndarray, u_prev: np.ndarray,
+                umax: np.ndarray, dumax: np.ndarray, qd_max: np.ndarray) -> int:
+    """Tool-frame velocity and acceleration boxes per step (the first against ``u_prev``), joint velocity
+    limits over the first ``nj`` steps; returns the next free row."""
+    for k in range(N):
+        uo = NX * N + NU * k
+        A.diag(row, uo, np.ones(NU))
+        A.diag(row + NU, uo, -np.ones(NU))
+        bvec[row: row + 2 * NU] = np.concatenate([umax, umax])
+        row += 2 * NU
+        A.diag(row, uo, np.ones(NU))
+        A.diag(row + NU, uo, -np.ones(NU))
+        if k == 0:
+            bvec[row: row + 2 * NU] = np.concatenate([dumax + u_prev, dumax - u_prev])
+        else:
+            A.diag(row, uo - NU, -np.ones(NU))
+            A.diag(row + NU, uo - NU, np.ones(NU))
+            bvec[row: row + 2 * NU] = np.concatenate([dumax, dumax])
+        row += 2 * NU
+        if k < nj:
+            A.add(row, uo, M_qp)
+            A.add(row + NU, uo, -M_qp)
+            bvec[row: row + 2 * NU] = np.concatenate([qd_max, qd_max])
+            row += 2 * NU
+    return row
+
+
+def _depth_rows(A: _Blocks, bvec: np.ndarray, row: int, N: int, depth_limit: HalfSpace | None) -> int:
+    """Depth half-space n . p_k <= c with a non-negative slack per step (far away when there is no limit);
+    returns the next free row."""
+    if depth_limit is not None:
+        n_vec = np.asarray(depth_limit.normal, float)
+        c_lim = depth_limit.offset * MM
+    else:
+        n_vec, c_lim = np.array([0.0, 0.0, -1.0]), _FAR_MM
+    for k in range(1, N + 1):
+        so = 11 * N + (k - 1)
+        A.add(row, (k - 1) * NX, n_vec[None, :])
+        A.add(row, so, np.array([[-1.0]]))
+        bvec[row] = c_lim
+        A.add(row + 1, so, np.array([[-1.0]]))
+        bvec[row + 1] = 0.0
+        row += 2
+    return row
 
 
 class MPCController:
@@ -267,21 +392,13 @@ class MPCController:
         return sp.csc_matrix((vals, (rows, cols)), shape=(nz, nz))
 
     def _solve(self, q0, pose0, M_qp, u_prev, nominal, target: MotionTarget):
+        """Build this cycle's QP (equalities, then inequalities, then the linear cost) and solve it:
+        ``(z, (status, solve_time_s, iterations))`` with ``z`` None when there is no usable solution."""
         s, N, dt = self.s, self.N, self.dt
         rcm_on = target.rcm is not None
         line_on = target.on_line
-        use_dir = not rcm_on
         key = (rcm_on, line_on)
-
-        # Nominal rollout (exact integration of the shifted previous plan).
-        Rb = np.empty((N + 1, 3, 3))
-        pb = np.empty((N + 1, 3))
-        Rb[0], pb[0] = pose0.R, pose0.p * MM
-        for k in range(N):
-            nu, om = nominal[k, :3], nominal[k, 3:]
-            pb[k + 1] = pb[k] + dt * Rb[k] @ nu
-            Rb[k + 1] = rodrigues(dt * (Rb[k][:, :2] @ om)) @ Rb[k]
-        db = -Rb[:, :, 2]
+        Rb, pb, db = _rollout(pose0, nominal, N, dt)
 
         nz = self._n_vars(rcm_on, line_on)
         elastic = 12 * N  # next free elastic variable (one per RCM / line equality row)
@@ -291,94 +408,32 @@ class MPCController:
         rebuild = key != self._key or self._solver is None
         A = _Blocks(index=rebuild)
         bvec = np.zeros(n_eq + n_in)
-        x0 = np.concatenate([pb[0], db[0]])
-        row = 0
-        # Dynamics: x_{k+1} - x_k - B_k u_k = c_k
-        I6 = np.eye(6)
-        for k in range(N):
-            R = Rb[k]
-            xo = k * NX
-            uo = NX * N + NU * k
-            A.add(row, xo, I6)
-            if k >= 1:
-                A.add(row, xo - NX, -I6)
-            A.add(row, uo, -dt * R)  # p rows, nu columns
-            Bw = dt * np.column_stack([R[:, 1], -R[:, 0]])
-            A.add(row + 3, uo + 3, -Bw)  # d rows, omega columns
-            c = np.zeros(6)
-            c[3:] = db[k + 1] - db[k] - Bw @ nominal[k, 3:]
-            bvec[row: row + 6] = c + (x0 if k == 0 else 0.0)
-            row += 6
-        # RCM: G^T (e_bar + Ep dp + Ed dd) = rho^k G^T e0
+        row = _dynamics_rows(A, bvec, Rb, pb, db, nominal, N, dt)
         if rcm_on:
-            c_mm = np.asarray(target.rcm, float) * MM
-            e0 = axis_offset(c_mm, pb[0], db[0])
-            I3 = np.eye(3)
-            for k in range(1, N + 1):
-                d, p = db[k], pb[k]
-                r = c_mm - p
-                e_bar = r - np.dot(r, d) * d
-                Ep = -(I3 - np.outer(d, d))
-                Ed = -(np.outer(d, r) + np.dot(r, d) * I3)
-                G = Rb[k][:, :2]
-                xo = (k - 1) * NX
-                A.add(row, xo, G.T @ Ep)
-                A.add(row, xo + 3, G.T @ Ed)
-                A.diag(row, elastic, -np.ones(2))
-                elastic += 2
-                bvec[row: row + 2] = s.rcm_contraction**k * (G.T @ e0) - G.T @ (e_bar - Ep @ p - Ed @ d)
-                row += 2
-        # Insertion line: F^T (p_k - o) = rho^k F^T (p_0 - o)
+            row, elastic = _rcm_rows(A, bvec, row, elastic, np.asarray(target.rcm, float) * MM, Rb, pb, db, N,
+                                     s.rcm_contraction)
         if line_on:
-            o = np.asarray(target.line_origin, float) * MM
-            F = perpendicular_basis(np.asarray(target.line_direction, float))
-            f0 = F.T @ (pb[0] - o)
-            for k in range(1, N + 1):
-                A.add(row, (k - 1) * NX, F.T)
-                A.diag(row, elastic, -np.ones(2))
-                elastic += 2
-                bvec[row: row + 2] = F.T @ o + s.line_contraction**k * f0
-                row += 2
+            row, elastic = _line_rows(A, bvec, row, elastic, target.line_origin, target.line_direction, pb, N,
+                                      s.line_contraction)
         assert row == n_eq
         # Inequalities (A z <= b).
         umax, dumax = self._bounds(line_on)
-        I5 = np.eye(NU)
-        qd_max = self.kin.qd_max
-        if target.depth_limit is not None:
-            n_vec = np.asarray(target.depth_limit.normal, float)
-            c_lim = target.depth_limit.offset * MM
-        else:
-            n_vec, c_lim = np.array([0.0, 0.0, -1.0]), _FAR_MM
-        for k in range(N):
-            uo = NX * N + NU * k
-            A.diag(row, uo, np.ones(NU))
-            A.diag(row + NU, uo, -np.ones(NU))
-            bvec[row: row + 2 * NU] = np.concatenate([umax, umax])
-            row += 2 * NU
-            A.diag(row, uo, np.ones(NU))
-            A.diag(row + NU, uo, -np.ones(NU))
-            if k == 0:
-                bvec[row: row + 2 * NU] = np.concatenate([dumax + u_prev, dumax - u_prev])
-            else:
-                A.diag(row, uo - NU, -np.ones(NU))
-                A.diag(row + NU, uo - NU, np.ones(NU))
-                bvec[row: row + 2 * NU] = np.concatenate([dumax, dumax])
-            row += 2 * NU
-            if k < nj:
-                A.add(row, uo, M_qp)
-                A.add(row + NU, uo, -M_qp)
-                bvec[row: row + 2 * NU] = np.concatenate([qd_max, qd_max])
-                row += 2 * NU
-        for k in range(1, N + 1):
-            so = 11 * N + (k - 1)
-            A.add(row, (k - 1) * NX, n_vec[None, :])
-            A.add(row, so, np.array([[-1.0]]))
-            bvec[row] = c_lim
-            A.add(row + 1, so, np.array([[-1.0]]))
-            bvec[row + 1] = 0.0
-            row += 2
+        row = _input_rows(A, bvec, row, N, nj, M_qp, u_prev, umax, dumax, self.kin.qd_max)
+        row = _depth_rows(A, bvec, row, N, target.depth_limit)
         assert row == n_eq + n_in
 
+        qvec = self._linear_cost(nz, target, db, u_prev, use_dir=not rcm_on)
+        if rebuild:
+            self._build_solver(key, A, bvec, qvec, n_eq, n_in, nz)
+        else:
+            self._solver.update(q=qvec, A=self._pattern.values(A.values()), b=bvec)
+        return self._run_solver()
+
+    def _linear_cost(self, nz: int, target: MotionTarget, db: np.ndarray, u_prev: np.ndarray,
+                     use_dir: bool) -> np.ndarray:
+        """The QP's linear cost: goal tracking, direction tracking (without an RCM), effort rate from the
+        last command sent, and the depth slack's linear penalty."""
+        s, N = self.s, self.N
         qvec = np.zeros(nz)
         g = np.asarray(target.position, float) * MM
         for k in range(1, N + 1):
@@ -390,23 +445,30 @@ class MPCController:
         wd = np.array([s.w_dv] * 3 + [s.w_dw] * 2)
         qvec[NX * N: NX * N + NU] = -2 * wd * u_prev
         qvec[11 * N: 12 * N] = s.w_slack_linear
+        return qvec
 
-        if rebuild:
-            rows, cols, vals = A.arrays()
-            pat = _Pattern(rows, cols, (n_eq + n_in, nz))
-            P = self._cost(rcm_on, line_on)
-            settings = clarabel.DefaultSettings()
-            settings.verbose = False
-            settings.static_regularization_constant = s.static_regularization
-            settings.max_iter = s.max_iter
-            if s.solve_time_limit_s is not None:
-                settings.time_limit = s.solve_time_limit_s
-            self._cones = [clarabel.ZeroConeT(n_eq), clarabel.NonnegativeConeT(n_in)]
-            self._solver = clarabel.DefaultSolver(sp.triu(P).tocsc(), qvec, pat.csc(vals), bvec, self._cones, settings)
-            self._pattern = pat
-            self._key = key
-        else:
-            self._solver.update(q=qvec, A=self._pattern.values(A.values()), b=bvec)
+    def _build_solver(self, key: tuple, A: _Blocks, bvec: np.ndarray, qvec: np.ndarray, n_eq: int, n_in: int,
+                      nz: int) -> None:
+        """A new Clarabel solver for a new constraint structure (its sparsity pattern is cached)."""
+        s = self.s
+        rcm_on, line_on = key
+        rows, cols, vals = A.arrays()
+        pat = _Pattern(rows, cols, (n_eq + n_in, nz))
+        P = self._cost(rcm_on, line_on)
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        settings.static_regularization_constant = s.static_regularization
+        settings.max_iter = s.max_iter
+        if s.solve_time_limit_s is not None:
+            settings.time_limit = s.solve_time_limit_s
+        self._cones = [clarabel.ZeroConeT(n_eq), clarabel.NonnegativeConeT(n_in)]
+        self._solver = clarabel.DefaultSolver(sp.triu(P).tocsc(), qvec, pat.csc(vals), bvec, self._cones, settings)
+        self._pattern = pat
+        self._key = key
+
+    def _run_solver(self):
+        """Solve; ``(z, info)`` with ``z`` None when the solve failed, was late or is not finite."""
+        s = self.s
         sol = self._solver.solve()
         status = str(sol.status)
         late = s.solve_time_limit_s is not None and sol.solve_time > s.solve_time_limit_s

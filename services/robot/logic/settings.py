@@ -5,11 +5,14 @@ the simulation from its campaign files.  SI units throughout; the few pixel quan
 ``px`` in their names.  Paper values: Broyden step ``beta = 0.5``, Jacobian updates only after
 more than 8 px of tip motion in the image and 20 µm of robot motion, realignment above 1 px of
 pixel error, a 30 µm safety offset above the ILM.  The rest are this project's choices, tuned on
-the kinematic plant in ``simplant`` (50 Hz, horizon 20, Clarabel).
+the kinematic plant in ``eyesurg.sim.plant`` (50 Hz, horizon 20, Clarabel).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
+from shared.goals import GOAL_AXIS_TOL_M, GOAL_MIN_ABOVE_RPE_M
+from shared.trust import MIN_CONFIDENCE
 
 
 @dataclass(frozen=True)
@@ -49,11 +52,10 @@ class NavigationSettings:
 
 @dataclass(frozen=True)
 class InsertionSettings:
-    goal_axis_tol_m: float = 30e-6  # a B-scan goal must lie this close to the needle's axis
-    # ... and at least this far above the segmented RPE: the supervisor keeps the tip rpe_margin_m
-    # (10 µm) above it, looking ahead by the motion since the B-scan, and tip and RPE rows each err
-    # by up to ~2 px (5 µm) near the RPE, so a goal any closer is stopped short by the depth guard.
-    goal_min_above_rpe_m: float = 18e-6
+    # A B-scan goal must lie this close to the needle's axis and at least this far above the segmented
+    # RPE (shared.goals: the rules the gateway checks too, and why).
+    goal_axis_tol_m: float = GOAL_AXIS_TOL_M
+    goal_min_above_rpe_m: float = GOAL_MIN_ABOVE_RPE_M
     reach_tol_m: float = 3e-6  # insertion counts as done within this distance of the end point
     # Breathing lifts the retina by tens of µm under an inserting needle.  While the tip (by the latest
     # trusted B-scan, carried forward by the motion since) is within rpe_hold_m of the RPE, the insertion
@@ -71,10 +73,9 @@ class InsertionSettings:
 class PerceptionSettings:
     """When the workflow trusts detections; below this it pauses and asks the operator."""
 
-    # The networks' confidence is the probability mass at the peak; 0.3 is the threshold at which their
-    # held-out failures are counted as flagged (models/*.md) and below which inference reports "not
-    # visible", so the workflow trusts exactly what perception vouches for.
-    min_confidence: float = 0.3
+    # The networks' confidence is the probability mass at the peak (shared.trust): below it inference
+    # reports "not visible", so the workflow trusts exactly what perception vouches for.
+    min_confidence: float = MIN_CONFIDENCE
     detection_stale_s: float = 0.5  # microscope detections older than this are 'lost'
     bscan_stale_s: float = 0.5  # B-scan perceptions older than this are 'lost'
     # ... unless the tip is still far from the retina: then the last trusted B-scan, carried forward by
@@ -150,6 +151,12 @@ class MPCSettings:
     solve_time_limit_s: float | None = None  # Clarabel time limit (real-time shells set ~0.8/rate)
     static_regularization: float = 1e-7
     max_iter: int = 60
+
+    def __post_init__(self) -> None:
+        if not 1.0 < self.rate_hz <= 1000.0:
+            raise ValueError(f"rate_hz must be in (1, 1000] Hz, not {self.rate_hz}")
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be at least 1 step, not {self.horizon}")
 
     @property
     def dt(self) -> float:

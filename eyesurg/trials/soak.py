@@ -108,19 +108,19 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.minutes <= 0:
         ap.error("--minutes must be positive")
-    from services.launcher import free_port, spawn, stack_env, stop_all, twin_env
+    from eyesurg.launcher import free_port, spawn, stack_env, stop_all, twin_env
     from shared.bus import alive_services, open_session, zenoh_config
-    from shared.runtime.live import LiveRig, ready_for_next_trial
-    from shared.trials.harness import TrialProcedure
+    from eyesurg.runtime.live import LiveRig, ready_for_next_trial
+    from eyesurg.trials.harness import TrialProcedure
 
     args.out.mkdir(parents=True, exist_ok=True)
     port = free_port()
     env = stack_env(port, {"EYESURG_LOG_LEVEL": "WARNING", "EYESURG_HTTP_PORT": str(free_port()), **twin_env()})
-    router = spawn([sys.executable, "-m", "services.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"], env,
+    router = spawn([sys.executable, "-m", "eyesurg.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"], env,
                    args.out / "logs", "router")
     time.sleep(0.5)
-    names = ("robot", "oct", "inference", "gateway")
-    procs = {n: spawn([sys.executable, "-m", "services.cli", n], env, args.out / "logs", n) for n in names}
+    names = ("robot", "oct", "camera", "inference", "gateway")
+    procs = {n: spawn([sys.executable, "-m", "eyesurg.cli", n], env, args.out / "logs", n) for n in names}
     session = open_session(zenoh_config("peer", [f"tcp/127.0.0.1:{port}"]))
     try:
         deadline = time.time() + 120

@@ -18,8 +18,8 @@ import numpy as np
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import ZenohBus, open_session, zenoh_config
-from shared.trials.harness import OperatorConfig, TrialProcedure
-from shared.trials.report import TrialResult
+from eyesurg.trials.harness import OperatorConfig, TrialProcedure
+from eyesurg.trials.report import TrialResult
 
 
 class LiveRig:
@@ -145,7 +145,7 @@ def run_live_campaign(args: argparse.Namespace, eyes: list[str], out: Path) -> l
     """Trials against running services.  Without ``--connect`` each trial gets a fresh stack whose twin is
     seeded with the trial's seed, so trial i starts where lockstep trial i starts; against an external
     stack (``--connect``) the trials follow one another, each from where the last one left the needle."""
-    from services.launcher import free_port, spawn, stack_env, stop_all
+    from eyesurg.launcher import free_port, spawn, stack_env, stop_all
 
     results: list[TrialResult] = []
     for i in range(args.n):
@@ -160,8 +160,8 @@ def run_live_campaign(args: argparse.Namespace, eyes: list[str], out: Path) -> l
                 env["EYESURG_ZENOH__CONFIG_FILE"] = str(bscan_limit_profile(args.bscan_hz, out))
             import sys
 
-            procs.append(spawn([sys.executable, "-m", "services.cli", "up", "--port", str(port), "--services",
-                                "robot,oct,inference", "--http-port", "0"], env, out / "logs", f"stack-{eye}-{seed}"))
+            procs.append(spawn([sys.executable, "-m", "eyesurg.cli", "up", "--port", str(port), "--services",
+                                "robot,oct,camera,inference", "--http-port", "0"], env, out / "logs", f"stack-{eye}-{seed}"))
             connect = f"tcp/127.0.0.1:{port}"
             time.sleep(2.0)
         session = open_session(zenoh_config("peer", [connect]))

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -16,8 +17,8 @@ from typing import Any
 
 from tqdm import tqdm
 
-from shared.trials.harness import ASSISTED, AUTONOMOUS, OperatorConfig, TrialProcedure
-from shared.trials.report import TrialResult, figures, load_records, markdown_report, write_records
+from eyesurg.trials.harness import ASSISTED, AUTONOMOUS, OperatorConfig, TrialProcedure
+from eyesurg.trials.report import TrialResult, figures, load_records, markdown_report, write_records
 
 PAPER_EYES = ("eye1", "eye2", "eye3")
 
@@ -64,7 +65,7 @@ def eye_names(m: int) -> list[str]:
 
 
 def run_lockstep_trial(eye: str, seed: int, mode: str, engine: Any, cal_dir: str, bscan_hz: float | None) -> TrialResult:
-    from shared.runtime.lockstep import LockstepConfig, LockstepRig
+    from eyesurg.runtime.lockstep import LockstepConfig, LockstepRig
 
     cfg = LockstepConfig(eye=eye, seed=seed, engine=engine, calibration_dir=cal_dir, mode=mode)
     if bscan_hz is not None:
@@ -108,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     results: list[TrialResult] = []
     if args.runtime == "lockstep":
-        from shared.runtime.lockstep import default_engine
+        from eyesurg.runtime.lockstep import default_engine
 
         engine = default_engine(args.models)
         cal_dir = str(out / "calibration")
@@ -120,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
             bar.set_postfix(ok=sum(x.success for x in results), last=("ok" if r.success else r.failure[:30]))
             write_records(results, out)
     else:
-        from shared.runtime.live import run_live_campaign
+        from eyesurg.runtime.live import run_live_campaign
 
         results = run_live_campaign(args, eyes, out)
     write_records(results, out)
@@ -131,8 +132,42 @@ def main(argv: list[str] | None = None) -> int:
     print(md)
     print(f"results in {out}")
     ok = sum(r.success for r in results)
-    (out / "summary.json").write_text(json.dumps({"n": len(results), "successful": ok}, indent=1))
+    summary = {"n": len(results), "successful": ok, "runtime": args.runtime, "mode": args.mode,
+               "command": command, **provenance()}
+    if args.runtime == "lockstep":
+        from eyesurg.runtime.lockstep import LockstepConfig, resolved_settings
+
+        cfg = LockstepConfig(calibration_dir=str(out / "calibration"), mode=args.mode, models_dir=args.models)
+        if args.bscan_hz is not None:
+            cfg.infer_bscan_hz = min(cfg.infer_bscan_hz, args.bscan_hz)
+            cfg.bscan_hz = min(cfg.bscan_hz, args.bscan_hz)
+        summary["settings"] = resolved_settings(cfg)
+        summary["inference_backend"] = str(getattr(engine, "backend", ""))
+    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     return 0
+
+
+def provenance() -> dict[str, Any]:
+    """The code a campaign ran (commit, and whether the tree had changes) and the machine it ran on."""
+    import platform
+    import subprocess
+
+    root = Path(__file__).resolve().parents[2]
+
+    def git(*a: str) -> str:
+        try:
+            return subprocess.run(["git", *a], cwd=root, capture_output=True, text=True, timeout=10).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    cpu = ""
+    try:
+        cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                    if ln.startswith("model name")), "")
+    except OSError:
+        pass
+    return {"commit": git("rev-parse", "HEAD"), "tree_modified": bool(git("status", "--porcelain", "--untracked-files=no")),
+            "cpu": cpu or platform.processor(), "threads": os.environ.get("OMP_NUM_THREADS", "")}
 
 
 if __name__ == "__main__":

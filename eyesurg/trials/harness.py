@@ -17,7 +17,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from shared import messages as m
-from shared.trials import metrics as mt
+from eyesurg.trials import metrics as mt
 from shared.twin.tool import ToolTruth
 from shared.twin.truth import bscan_label, microscope_label
 
@@ -25,7 +25,7 @@ NAV_STANDOFF_UM = 30.0
 
 
 class TrialRig(Protocol):
-    """What the operator script needs from a runtime (see ``shared.runtime.lockstep`` and ``live``)."""
+    """What the operator script needs from a runtime (see ``eyesurg.runtime.lockstep`` and ``live``)."""
 
     rig: Any  # the twin's Rig, for labels
 

@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-SERVICES = ("robot", "oct", "inference", "gateway")
+from eyesurg.hosts import NICENESS, SERVICES, thread_env
 
 
 def free_port() -> int:
@@ -32,12 +32,6 @@ def _die_with_parent() -> None:
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except OSError:
         pass
-
-
-#: On one machine the services share its cores.  Robot control is cheap but late control is what fails
-#: a procedure (the MPC has a real-time limit), so the heavy services (CNNs, twin rendering) yield to it,
-#: as a lab's real-time controller would run at a higher priority than its perception hosts.
-NICENESS = {"robot": 0, "gateway": 2, "oct": 10, "inference": 10}
 
 
 def spawn(args: list[str], env: dict[str, str], log_dir: Path | None = None, name: str = "",
@@ -127,10 +121,10 @@ def main(argv: list[str] | None = None) -> int:
     extra.update(twin_env(args.twin_bscan_hz))
     env = stack_env(port, extra)
     py = sys.executable
-    procs = [spawn([py, "-m", "services.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"], env, args.logs, "router")]
+    procs = [spawn([py, "-m", "eyesurg.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"], env, args.logs, "router")]
     time.sleep(0.5)
     for name in wanted:
-        procs.append(spawn([py, "-m", "services.cli", name], env, args.logs, name))
+        procs.append(spawn([py, "-m", "eyesurg.cli", name], {**env, **thread_env(name, wanted)}, args.logs, name))
     print(f"eyesurg: stack up on tcp/127.0.0.1:{port}; UI at http://127.0.0.1:{args.http_port}/  (Ctrl-C stops)",
           flush=True)
     if cap is not None:

@@ -1,12 +1,13 @@
 """The lockstep runtime: the whole system in one process on a simulated clock, deterministic by seed.
 
 The same node classes the services run (``CameraNode``, ``OctService``, ``InferenceNode``,
-``RobotNode``) are wired to one in-process ``LocalHub`` and driven by a ``Scheduler`` at their
+``RobotNode``; ``AssistedNode`` with the simulated surgeon for the robot-assisted baseline) are wired
+to one in-process ``LocalHub`` and driven by a ``Scheduler`` at their
 configured rates; the twin's simulated drivers share one ``Rig`` and read the simulated robot's
 true state directly.  Only rates stand in for the live system's compute latency: inference runs at
 ``infer_*_hz`` on the latest input, as a real service that keeps up at that rate would.
 
-``LockstepRig`` also implements ``shared.trials.harness.TrialRig`` so the operator script can run
+``LockstepRig`` also implements ``eyesurg.trials.harness.TrialRig`` so the operator script can run
 trials on it.
 """
 from __future__ import annotations
@@ -22,7 +23,7 @@ from shared import messages as m
 from shared import topics as tp
 from shared.bus import LocalBus, LocalHub
 from shared.clock import SimClock
-from shared.runtime.scheduler import Scheduler
+from shared.scheduler import Scheduler
 
 
 @dataclass
@@ -47,17 +48,51 @@ def default_engine(models_dir: str | None = None) -> Any:
     return PerceptionEngine(models_dir or DEFAULT_MODELS_DIR)
 
 
+#: A simulated rig does not drift, so a campaign's galvo calibration is pinned by the campaign, not by
+#: the wall clock: a rerun from a clone years later loads the committed calibration as it was.
+PINNED_CALIBRATION_AGE_S = 100 * 365 * 24 * 3600.0
+
+
+def oct_settings_for(cfg: LockstepConfig, cal_dir: Path) -> Any:
+    from services.oct.settings import OctSettings
+    from shared.settings import explicit_settings
+
+    return explicit_settings(OctSettings, seed=cfg.seed, eye=cfg.eye,
+                             calibration={"path": str(cal_dir / "galvo_rig0.json"),
+                                          "max_age_s": PINNED_CALIBRATION_AGE_S})
+
+
+def robot_settings_for(cfg: LockstepConfig) -> Any:
+    from dataclasses import replace
+
+    from services.robot.logic.settings import RobotSettings
+
+    rs = RobotSettings()
+    return replace(rs, workflow=replace(rs.workflow, auto_start=cfg.auto_start),
+                   mpc=replace(rs.mpc, rate_hz=cfg.control_hz))
+
+
+def resolved_settings(cfg: LockstepConfig) -> dict[str, Any]:
+    """Every setting a lockstep trial with ``cfg`` runs with, as plain data (for a campaign's records)."""
+    from dataclasses import asdict, fields
+
+    from services.camera.settings import CameraSettings
+
+    run = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in ("engine", "seed", "eye")}
+    return {"lockstep": run,
+            "oct": oct_settings_for(cfg, Path(cfg.calibration_dir or "calibration")).model_dump(mode="json"),
+            "camera": CameraSettings().model_dump(mode="json"),
+            "robot": asdict(robot_settings_for(cfg))}
+
+
 class LockstepRig:
     def __init__(self, cfg: LockstepConfig) -> None:
-        from dataclasses import replace
-
+        from services.camera.node import CameraNode
+        from services.camera.settings import CameraSettings
         from services.inference.node import InferenceNode
-        from services.oct.camera import CameraNode
         from services.oct.service import OctService
-        from services.oct.settings import OctSettings
-        from services.robot.logic.settings import RobotSettings
         from services.robot.node import RobotNode
-        from shared.devices import make_camera, make_robot, make_scanner
+        from shared.devices import DeviceContext, make_camera, make_robot, make_scanner
         from shared.twin.rig import Rig
 
         self.cfg = cfg
@@ -74,24 +109,24 @@ class LockstepRig:
             return LocalBus(name, self.hub, clock=self.clock)
 
         cal_dir = Path(cfg.calibration_dir or tempfile.mkdtemp(prefix="eyesurg-cal-"))
-        oct_settings = OctSettings(seed=cfg.seed, eye=cfg.eye, camera_enabled=False,
-                                   calibration={"path": str(cal_dir / "galvo_rig0.json")})
+        oct_settings = oct_settings_for(cfg, cal_dir)
         cal_path = oct_settings.calibration.file_for(oct_settings.rig)
         if not cal_path.is_file():
             self._calibrate(oct_settings, cal_path)
-        self.camera = CameraNode(bus("camera"), oct_settings, clock=self.clock, driver=self.camera_driver)
-        self.oct = OctService(bus("oct"), oct_settings, clock=self.clock, scanner=self.scanner, truth=truth)
+        self.camera = CameraNode(bus("camera"), CameraSettings(), self.camera_driver, clock=self.clock)
+        links = {"rig": self.rig, "truth": truth}
+        self.oct = OctService(bus("oct"), oct_settings, clock=self.clock, scanner=self.scanner,
+                              context=DeviceContext(clock=self.clock, seed=cfg.seed, eye=cfg.eye, links=links))
         self.engine = cfg.engine or default_engine(cfg.models_dir)
         self.inference = InferenceNode(bus("inference"), self.engine)
-        rs = RobotSettings()
-        rs = replace(rs, workflow=replace(rs.workflow, auto_start=cfg.auto_start),
-                     mpc=replace(rs.mpc, rate_hz=cfg.control_hz))
+        rs = robot_settings_for(cfg)
         if cfg.mode == "robot-assisted":
+            from eyesurg.sim.surgeon import simulated_surgeon
             from services.robot.assisted_node import AssistedNode
 
-            self.robot = AssistedNode(bus("robot"), self.robot_driver, rs, publish_truth=False)
+            self.robot = AssistedNode(bus("robot"), self.robot_driver, rs, hand=simulated_surgeon)
         else:
-            self.robot = RobotNode(bus("robot"), self.robot_driver, rs, publish_truth=False)
+            self.robot = RobotNode(bus("robot"), self.robot_driver, rs)
 
         # The operator's / evaluator's view of the bus, like the gateway's.
         self.obs = bus("trials")

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from shared.trials.metrics import mean_std, two_sided_ttest
+from eyesurg.trials.metrics import mean_std, two_sided_ttest
 
 # The paper's results (mean ± std) for the side-by-side table.
 PAPER = {

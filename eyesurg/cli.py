@@ -11,22 +11,23 @@ import sys
 import time
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "up": ("services.launcher:main", "run the whole stack on the twin (what `make run` does)"),
-    "router": ("services.cli:router_main", "a Zenoh router on this machine (stand-in for zenohd)"),
-    "status": ("services.cli:status_main", "which services are alive, and the rate of each topic"),
-    "health": ("services.cli:health_main", "exit 0 if the named service is alive (container healthcheck)"),
+    "up": ("eyesurg.launcher:main", "run the whole stack on the twin (what `make run` does)"),
+    "router": ("eyesurg.cli:router_main", "a Zenoh router on this machine (stand-in for zenohd)"),
+    "status": ("eyesurg.cli:status_main", "which services are alive, and the rate of each topic"),
+    "health": ("eyesurg.cli:health_main", "exit 0 if the named service is alive (container healthcheck)"),
     "robot": ("services.robot.service:main", "the robot control service"),
-    "oct": ("services.oct.service:main", "the OCT and camera acquisition service"),
+    "oct": ("services.oct.service:main", "the OCT acquisition service (tool-tracking B-scans, volumes)"),
+    "camera": ("services.camera.service:main", "the microscope camera service"),
     "inference": ("services.inference.service:main", "the CNN inference service"),
     "gateway": ("services.gateway.app:main", "the operator UI and latency monitor"),
     "dataset": ("shared.twin.dataset:main_dataset", "render labelled training/test sets from the twin"),
     "gallery": ("shared.twin.gallery:main_gallery", "write representative twin images as PNGs"),
     "train": ("services.inference.train:main_train", "train one network (microscope, bscan, layers)"),
     "calibrate": ("services.oct.calibrate:main", "calibrate the galvo scanner (`eyesurg calibrate galvo`)"),
-    "trials": ("shared.trials.campaign:main", "run the paper's trial campaign on the twin"),
+    "trials": ("eyesurg.trials.campaign:main", "run the paper's trial campaign on the twin"),
     "record": ("shared.recording:record_main", "record all topics to an MCAP file"),
     "replay": ("shared.recording:replay_main", "play an MCAP recording back onto the bus"),
-    "soak": ("shared.trials.soak:main", "repeated live trials, with memory/backlog/rate figures"),
+    "soak": ("eyesurg.trials.soak:main", "repeated live trials, with memory/backlog/rate figures"),
 }
 
 
@@ -83,7 +84,7 @@ def status_main(argv: list[str] | None = None) -> int:
                           "decode_errors": v.decode_errors, "drops": v.drops, "info": v.info}
                           for k, v in statuses.items()}}, indent=2))
         return 0
-    from services.launcher import SERVICES
+    from eyesurg.launcher import SERVICES
 
     for name in SERVICES:
         print(f"{name:10s} {'alive' if name in alive else 'DEAD'}")
@@ -128,6 +129,9 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"eyesurg: unknown command {name!r}; try `eyesurg --help`", file=sys.stderr)
         return 2
+    from shared.threads import configure
+
+    configure()  # before any subcommand loads torch
     return int(_resolve(COMMANDS[name][0])(rest) or 0)
 
 

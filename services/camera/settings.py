@@ -1,0 +1,21 @@
+"""Settings of the camera node: its driver and the preview it encodes for the UI.
+
+Environment examples: ``EYESURG_DEVICE__TYPE=mylab_camera``, ``EYESURG_PREVIEW_HZ=10``.
+"""
+from __future__ import annotations
+
+from pydantic import BaseModel, Field
+
+from shared.settings import STRICT, DeviceSettings, ServiceSettings
+
+
+class CameraSettings(BaseModel):
+    model_config = STRICT
+    device: DeviceSettings = Field(default_factory=DeviceSettings)
+    preview_hz: float = Field(12.0, gt=0, le=60)
+    jpeg_quality: int = Field(80, ge=10, le=100)
+    preview_max_width: int = Field(640, ge=64)
+
+
+class CameraServiceSettings(ServiceSettings, CameraSettings):
+    """The camera service: the camera node's settings plus what every service has."""

@@ -1,0 +1,132 @@
+"""Insertion along the needle axis to the subretinal goal, and retraction back out.
+
+``insert``   from where the tip is at ``start``, along the needle's own axis by the tip-goal distance
+             measured in the B-scan (MPC insertion mode); the goal is reached once the tip has settled
+             at the line's end point, and the workflow holds for the injection.  The MPC's depth limit
+             sits just past that end point.
+``retract``  back along the axis: past the insertion start point by ``retract_clearance_m`` (at least
+             ``min_retract_m``), or ``min_retract_m`` along the needle when nothing was inserted.
+
+While inserting, B-scans that miss the needle are tolerated for ``insert_stale_s`` and a late one
+makes the motion hold (perception trust).  Breathing lifts the retina under an inserting needle:
+while the tip, by the latest trusted B-scan carried forward by the motion since, is within
+``rpe_hold_m`` of the RPE, the insertion holds still, before the supervisor's depth guard would stop
+it, and goes on once the tip is ``rpe_hold_hysteresis_m`` further away; held longer than
+``rpe_hold_max_s``, it pauses for the operator.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from services.robot.logic.types import HalfSpace, MotionMode, MotionTarget
+from services.robot.logic.workflow_core import TaskState, WorkflowCore
+from services.robot.logic.workflow_trust import PerceptionTrust
+
+
+class Insertion:
+    """The B-scan goal, the insertion line and the retraction line."""
+
+    def __init__(self, core: WorkflowCore, trust: PerceptionTrust) -> None:
+        self.core = core
+        self.trust = trust
+        self.new_trial()
+
+    def new_trial(self) -> None:
+        self.bscan_goal: np.ndarray | None = None  # (column, row) in the B-scan
+        self.distance_m: float | None = None  # how far to insert along the axis
+        self.line_o: np.ndarray | None = None  # insertion start point and direction
+        self.line_u: np.ndarray | None = None
+        self.retract_o: np.ndarray | None = None
+        self.retract_u: np.ndarray | None = None
+        self.retract_dist = 0.0
+        self.inserted = False  # the needle went in along the insertion line and is not yet retracted
+
+    def set_goal(self, col: float, row: float, distance_m: float) -> None:
+        self.bscan_goal = np.array([col, row])
+        self.distance_m = distance_m
+
+    def begin(self) -> None:
+        """Start inserting from where the tip is now, along the needle's current direction."""
+        self.line_o, self.line_u = self.core.p.copy(), self.core.d.copy()
+        self.inserted = True
+
+    def _end(self) -> np.ndarray:
+        return self.line_o + self.distance_m * self.line_u
+
+    # ---- the cycle ---------------------------------------------------------------------------
+
+    def step(self) -> None:
+        """One insertion cycle: hold, pause, or arrive at the goal and hold for the injection."""
+        core, trust = self.core, self.trust
+        hold = trust.bscan_hold(inserting=True) or self._rpe_hold()
+        if hold is not None and core.rpe_hold_since is not None \
+                and core.t - core.rpe_hold_since > core.s.insertion.rpe_hold_max_s:
+            core.pause(f"insertion paused: {hold} for {core.t - core.rpe_hold_since:.1f} s")
+            return
+        if core.hold_for_late(hold):
+            return
+        problem = trust.bscan_problem(need_ilm=False, inserting=True)
+        if problem is not None:
+            core.pause(f"insertion paused: {problem}")
+        elif core.settled_at(self._end()):
+            core.go(TaskState.INJECT, "subretinal goal reached; holding for injection")
+            core.event("volume_request", "volume scan for the insertion error")
+
+    def _rpe_hold(self) -> str | None:
+        """Why to hold the insertion for the retina to move back: the tip is within ``rpe_hold_m`` of the
+        RPE in the latest trusted B-scan (fresh, and carried forward by the motion since), short of the end."""
+        core, trust, ins = self.core, self.trust, self.core.s.insertion
+        b = trust.bscan
+        to_rpe_now = trust.carried_forward(b, b.tip_to_rpe_m() if b is not None else None)
+        if to_rpe_now is None or trust.bscan_problem(need_ilm=False, inserting=True) is not None \
+                or core.settled_at(self._end()):
+            core.rpe_hold_since = None
+            return None
+        band = ins.rpe_hold_m + (ins.rpe_hold_hysteresis_m if core.rpe_hold_since is not None else 0.0)
+        if to_rpe_now >= band:
+            core.rpe_hold_since = None
+            return None
+        if core.rpe_hold_since is None:
+            core.rpe_hold_since = core.t
+        return f"holding: the tip is {to_rpe_now * 1e6:.0f} µm above the RPE (the retina came up)"
+
+    def plan_retract(self) -> float:
+        """Set the retraction line from where the tip is now; how far it retracts."""
+        core, ins = self.core, self.core.s.insertion
+        if self.line_o is not None and self.inserted:
+            u = self.line_u
+            inserted = max(0.0, float((core.p - self.line_o) @ u))
+            dist = max(inserted + ins.retract_clearance_m, ins.min_retract_m)
+        else:
+            u = core.d.copy()
+            dist = ins.min_retract_m
+        self.retract_o, self.retract_u, self.retract_dist = core.p.copy(), -u, dist
+        return dist
+
+    def retract_step(self) -> None:
+        if self.core.settled_at(self.retract_o + self.retract_dist * self.retract_u):
+            self.inserted = False
+            self.core.go(TaskState.DONE, "retracted; trial done")
+
+    # ---- outputs -----------------------------------------------------------------------------
+
+    def depth_limit(self) -> HalfSpace | None:
+        """Just past the insertion end point, along the insertion line."""
+        if self.line_o is None:
+            return None
+        end = self.distance_m + self.core.s.insertion.reach_tol_m
+        return HalfSpace(self.line_u.copy(), float(self.line_u @ self.line_o) + end)
+
+    def remaining(self) -> float | None:
+        """Remaining insertion distance along the axis."""
+        if self.line_o is None:
+            return None
+        return float(self.distance_m - (self.core.p - self.line_o) @ self.line_u)
+
+    def insert_target(self) -> MotionTarget:
+        return MotionTarget.along_line(MotionMode.INSERT, self.line_o, self.line_u, self.distance_m,
+                                       self.core.p_rcm, self.depth_limit())
+
+    def retract_target(self) -> MotionTarget:
+        return MotionTarget.along_line(MotionMode.RETRACT, self.retract_o, self.retract_u, self.retract_dist,
+                                       self.core.p_rcm)

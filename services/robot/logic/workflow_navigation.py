@@ -1,0 +1,179 @@
+"""Navigation above the retina: align the tip with the microscope goal, then lower it to hover.
+
+Two phases (paper, Sec. III):
+
+``align``  2D visual servoing in the robot's XY plane with the Broyden image Jacobian
+           (``servo.VisualServo2D``): each trusted microscope detection, paired with the robot pose
+           at its capture, moves the XY waypoint; aligned at ``align_px`` of pixel error.
+``lower``  steps along -Z, each one sized from a trusted B-scan captured after the previous step
+           settled, until the tip is ``hover_m`` (30 µm) above the ILM point below it; a pixel error
+           above ``realign_px`` goes back to aligning, until it is back under
+           ``realign_px - realign_hysteresis_px``.
+
+Each cycle first asks perception trust whether to hold for a late perception or pause; aligning
+needs no B-scan, but once its trusted B-scan is past what the hold covers, the next slightly
+deeper step would be stopped by the supervisor, so navigation pauses instead.  The depth limit
+handed to the MPC keeps the tip above the hover height's midpoint to the ILM and, while aligning,
+from sinking below the waypoint's height.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from services.robot.logic.servo import VisualServo2D
+from services.robot.logic.types import HalfSpace, MicroscopeDetection, MotionMode, MotionTarget
+from services.robot.logic.workflow_core import NavPhase, TaskState, WorkflowCore
+from services.robot.logic.workflow_trust import PerceptionTrust
+
+_Z = np.array([0.0, 0.0, 1.0])
+
+
+class Navigation:
+    """The microscope goal, the navigation phase and the waypoint the MPC moves the tip to."""
+
+    def __init__(self, core: WorkflowCore, trust: PerceptionTrust) -> None:
+        self.core = core
+        self.trust = trust
+        self.servo = VisualServo2D(core.s.servo)
+        self.phase: NavPhase | None = None
+        self.moving_since = -math.inf  # when navigation last started or resumed
+        self.new_trial()
+
+    def new_trial(self) -> None:
+        self.goal_px: np.ndarray | None = None
+        self.wp: np.ndarray | None = None
+        self.arrived_t: float | None = None  # when the tip settled at the current lowering waypoint
+        self.err_px: float | None = None
+        self.realigning = False  # aligning again after the error passed realign_px while lowering
+
+    def set_goal(self, u: float, v: float) -> None:
+        self.goal_px = np.array([u, v])
+        self.servo.set_goal(self.goal_px)
+
+    def realign(self) -> None:
+        self.phase = NavPhase.ALIGN
+        self.realigning = False
+
+    def begin(self) -> None:
+        """Start (or resume) navigation: align from where the tip is now."""
+        self.realign()
+        self.wp = self.core.p.copy()
+        self.arrived_t = None
+        self.moving_since = self.core.t
+
+    # ---- the cycle ---------------------------------------------------------------------------
+
+    def step(self, new_det: bool, new_bscan: bool) -> None:
+        """One navigation cycle; ``new_det``/``new_bscan``: a trusted perception arrived this cycle."""
+        trust = self.trust
+        late = trust.detection_hold()
+        if late is None:  # in either phase: the supervisor judges every deeper step, aligning ones too
+            late = trust.bscan_hold(moving_since=self.moving_since)
+        if self.core.hold_for_late(late):
+            return
+        problem = self._problem()
+        if problem is not None:
+            self.core.pause(f"navigation paused: {problem}")
+            return
+        if new_det:
+            self._servo(trust.det)
+        if self.phase is NavPhase.LOWER:
+            self._lower(new_bscan)
+
+    def _problem(self) -> str | None:
+        """Why navigation cannot go on with the perception it has, or None."""
+        core, trust, ps = self.core, self.trust, self.core.s.perception
+        problem = trust.detection_problem()
+        if problem is None and trust.bscan_latest is not None:  # the B-scan stream itself is gone
+            silent = core.t - trust.bscan_latest.received_t  # since arrival: a slow stream is not a dead one
+            if silent > ps.bscan_stream_lost_s:
+                problem = f"no B-scan perception for {silent * 1e3:.0f} ms"
+        if problem is None and self.phase is NavPhase.LOWER:
+            problem = trust.bscan_problem()
+        elif problem is None and trust.bscan is not None and core.t - self.moving_since > ps.late_pause_s:
+            # Aligning needs no B-scan, but its moves are not all level: once the trusted one is past what
+            # the hold covers, the supervisor would stop the next slightly deeper step; pause instead.
+            problem = trust.bscan_problem(need_ilm=False)
+        return problem
+
+    def _servo(self, det: MicroscopeDetection) -> None:
+        """A trusted detection: update the image Jacobian and the XY waypoint, switch phase on the error."""
+        nav, core = self.core.s.navigation, self.core
+        p_cap = core.history.at(det.capture_t)
+        step = self.servo.update(np.asarray(det.tip_px, float), p_cap)
+        if step.jacobian_updated:
+            core.event("jacobian", "image Jacobian updated", J=self.servo.jacobian.J.tolist())
+        err = float(np.linalg.norm(step.error_px))
+        self.err_px = err
+        if self.phase is NavPhase.ALIGN:
+            done_px = max(0.0, nav.realign_px - nav.realign_hysteresis_px) if self.realigning else nav.align_px
+            if err <= done_px:
+                self.wp = np.array([p_cap[0], p_cap[1], self.wp[2]])
+                self.phase = NavPhase.LOWER
+                self.realigning = False
+                self.arrived_t = None
+                core.message = f"aligned ({err:.2f} px); lowering towards the retina"
+                core.event("info", core.message)
+            else:
+                self.wp = np.array([step.waypoint_xy[0], step.waypoint_xy[1], self.wp[2]])
+        elif err > nav.realign_px:
+            self.phase = NavPhase.ALIGN
+            self.realigning = True
+            self.wp = np.array([step.waypoint_xy[0], step.waypoint_xy[1], self.wp[2]])
+            core.message = f"pixel error {err:.2f} px; realigning"
+            core.event("info", core.message)
+
+    def _lower(self, new_bscan: bool) -> None:
+        """Lowering: size the next step along -Z from a B-scan captured after the tip settled."""
+        nav, core = self.core.s.navigation, self.core
+        b = self.trust.bscan
+        to_ilm = b.tip_to_ilm_m() if new_bscan and b is not None else None
+        if to_ilm is not None and core.history.covers(b.capture_t):
+            # The retina came up (eye motion) under a waypoint set from an older B-scan: the depth floor
+            # now keeps the tip from reaching it, so it would never count as reached.  Raising is safe.
+            z_hover = float(core.history.at(b.capture_t)[2]) - (to_ilm - nav.hover_m)
+            if self.wp[2] < z_hover - nav.depth_tol_m:
+                self.wp = np.array([self.wp[0], self.wp[1], z_hover])
+                self.arrived_t = None
+        if self.arrived_t is None and core.settled_at(self.wp):
+            self.arrived_t = core.t
+        if new_bscan and self.arrived_t is not None and b.capture_t >= self.arrived_t:
+            tip_to_ilm = b.tip_to_ilm_m()
+            if tip_to_ilm is None:
+                core.pause("navigation paused: no ILM segmentation below the needle tip")
+                return
+            remaining = tip_to_ilm - nav.hover_m
+            if abs(remaining) <= nav.depth_tol_m:
+                if self.err_px is not None and self.err_px <= nav.align_px:
+                    self.phase = None
+                    core.go(TaskState.WAIT_BSCAN_GOAL,
+                            f"{tip_to_ilm * 1e6:.0f} µm above the ILM; click the subretinal goal in the B-scan")
+                return
+            z_cap = core.history.at(b.capture_t)[2]
+            dz = float(np.clip(remaining, -nav.lower_step_m, nav.lower_step_m))
+            self.wp = np.array([self.wp[0], self.wp[1], z_cap - dz])
+            self.arrived_t = None
+
+    # ---- outputs -----------------------------------------------------------------------------
+
+    def depth_limit(self) -> HalfSpace | None:
+        """A plane halfway between the hover height and the ILM (from the trusted B-scan, ILM depth ~ along
+        -Z) and, while aligning in XY, one just below the waypoint's height (lateral moves never lower the
+        tip); the highest one binds."""
+        nav, trust = self.core.s.navigation, self.trust
+        floors: list[float] = []  # lowest allowed tip height (m)
+        if trust.bscan is not None:
+            to_ilm = trust.bscan.tip_to_ilm_m()
+            p_cap = self.core.history.at(trust.bscan.capture_t)
+            if to_ilm is not None and p_cap is not None:
+                floors.append(p_cap[2] - to_ilm + 0.5 * nav.hover_m)
+        if self.phase is NavPhase.ALIGN and self.wp is not None:
+            floors.append(float(self.wp[2]) - nav.align_floor_m)
+        if floors:
+            return HalfSpace(-_Z, -max(floors))
+        return None
+
+    def target(self) -> MotionTarget:
+        return MotionTarget(MotionMode.MOVE, self.wp.copy(), self.core.p_rcm, depth_limit=self.depth_limit())

@@ -1,0 +1,167 @@
+"""Which perception the workflow acts on, and when it holds or pauses for a late one.
+
+A perception is *trusted* when the network found the tip with a confidence of at least
+``min_confidence`` (``shared.trust``).  The newest trusted microscope detection and B-scan drive the
+workflow; the newest of any kind only explains a pause.  An untrusted frame is no new information:
+the workflow pauses only once nothing trusted arrived within the staleness limit, so one
+low-confidence frame among good ones does not stop a procedure.
+
+Ages are judged on the control clock from receipt and the estimated capture latency
+(``supervisor.data_age``).  Two windows per stream:
+
+* *problems* (``detection_problem``, ``bscan_problem``): the reason to pause and ask the operator,
+  or to refuse a start or resume (``strict``: the newest perception itself must be trusted);
+* *holds* (``detection_hold``, ``bscan_hold``): a perception a little late is no reason to ask the
+  operator yet; the motion stands still where it is, before the supervisor's staleness limits would
+  stop it, until a fresh one arrives or it is ``late_pause_s`` old.
+
+Far from the retina (the trusted B-scan's ILM clearance, carried forward by the robot's own motion
+since its capture, is at least ``far_clearance_m``) a B-scan stays good for longer: the scan plane
+lags a fast lateral move.
+"""
+from __future__ import annotations
+
+import math
+
+from services.robot.logic.supervisor import data_age
+from services.robot.logic.types import BScanPerception, MicroscopeDetection
+from services.robot.logic.workflow_core import WorkflowCore
+
+Perception = MicroscopeDetection | BScanPerception
+
+
+class PerceptionTrust:
+    """The newest trusted and the newest received perception per stream, and their age windows."""
+
+    def __init__(self, core: WorkflowCore) -> None:
+        self.core = core
+        self.det: MicroscopeDetection | None = None  # newest trusted
+        self.bscan: BScanPerception | None = None
+        self.det_latest: MicroscopeDetection | None = None  # newest of any kind
+        self.bscan_latest: BScanPerception | None = None
+
+    def take(self, detection: MicroscopeDetection | None, bscan: BScanPerception | None) -> tuple[bool, bool]:
+        """Take this cycle's new perceptions (``None``: nothing new); whether each brought a trusted one."""
+        new_det = detection is not None
+        new_bscan = bscan is not None
+        if detection is not None:
+            self.det_latest = detection
+            new_det = self.untrusted(detection, "microscope view") is None
+            if new_det:
+                self.det = detection
+        if bscan is not None:
+            self.bscan_latest = bscan
+            new_bscan = self.untrusted(bscan, "B-scan") is None
+            if new_bscan:
+                self.bscan = bscan
+        return new_det, new_bscan
+
+    def untrusted(self, p: Perception, view: str) -> str | None:
+        """Why a perception is not trusted, or None."""
+        min_confidence = self.core.s.perception.min_confidence
+        if p.tip_px is None:
+            return f"needle not detected in the {view}"
+        if p.confidence < min_confidence:
+            kind = "microscope detection" if view == "microscope view" else "B-scan detection"
+            return f"{kind} confidence {p.confidence:.2f} < {min_confidence:.2f}"
+        return None
+
+    def _age(self, p: Perception) -> float:
+        return data_age(self.core.t, p.received_t, p.latency_s)
+
+    def perception_problem(self, trusted: Perception | None, latest: Perception | None, view: str, what: str,
+                           stale_s: float, untrusted_span_s: float | None = None) -> str | None:
+        """``stale_s`` bounds the trusted perception's age (since capture); ``untrusted_span_s``, when given,
+        also bounds the capture-time span of newer, untrusted ones (a run of missed frames)."""
+        if latest is None:
+            return f"no {what} received"
+        if trusted is None:
+            return self.untrusted(latest, view)
+        age = self._age(trusted)
+        if age > stale_s:
+            if trusted is latest:
+                return f"{what} is {age * 1e3:.0f} ms old"
+            return f"{self.untrusted(latest, view)} (nothing trusted for {age * 1e3:.0f} ms)"
+        if untrusted_span_s is not None and latest is not trusted:
+            span = latest.capture_t - trusted.capture_t
+            if span > untrusted_span_s:
+                return f"{self.untrusted(latest, view)} (nothing trusted in {span * 1e3:.0f} ms of B-scans)"
+        return None
+
+    def detection_problem(self, strict: bool = False) -> str | None:
+        """``strict`` (starting or resuming): the newest detection itself must be trusted."""
+        ps = self.core.s.perception
+        problem = self.perception_problem(self.det, self.det_latest, "microscope view", "microscope detection",
+                                          ps.detection_stale_s)
+        if problem is None and strict and self.det_latest is not None:
+            problem = self.untrusted(self.det_latest, "microscope view")
+        return problem
+
+    def carried_forward(self, b: BScanPerception | None, to_layer_m: float | None) -> float | None:
+        """A tip-to-layer depth from B-scan ``b``, less how far the tip has moved down since its capture."""
+        core = self.core
+        if b is None or to_layer_m is None or core.p is None or not core.history.covers(b.capture_t):
+            return None
+        return to_layer_m - float(core.history.at(b.capture_t)[2] - core.p[2])
+
+    def far_from_tissue(self, b: BScanPerception | None) -> bool:
+        """The trusted B-scan ``b``'s ILM clearance, carried forward by the motion since, is still large."""
+        clearance = self.carried_forward(b, b.tip_to_ilm_m() if b is not None else None)
+        return clearance is not None and clearance >= self.core.s.perception.far_clearance_m
+
+    def bscan_problem(self, need_ilm: bool = True, strict: bool = False, inserting: bool = False) -> str | None:
+        """``strict`` (starting or resuming an insertion or a descent): the newest B-scan itself must be
+        trusted.  ``inserting``: the trusted B-scan may be ``bscan_stale_s`` old, but B-scans that missed
+        the needle may span at most ``insert_stale_s`` after it.  Otherwise, far from the retina, a trusted
+        B-scan stays good for ``bscan_far_stale_s``."""
+        ps = self.core.s.perception
+        stale_s, span_s = ps.bscan_stale_s, (ps.insert_stale_s if inserting else None)
+        if not inserting and not strict and self.far_from_tissue(self.bscan):
+            stale_s = max(stale_s, ps.bscan_far_stale_s)
+        problem = self.perception_problem(self.bscan, self.bscan_latest, "B-scan", "B-scan perception", stale_s,
+                                          span_s)
+        if problem is None and strict and self.bscan_latest is not None:
+            problem = self.untrusted(self.bscan_latest, "B-scan")
+        if problem is None and need_ilm and self.bscan is not None and self.bscan.tip_to_ilm_m() is None:
+            return "no ILM segmentation below the needle tip"
+        return problem
+
+    def hold_reason(self, trusted: Perception | None, what: str, start_s: float, end_s: float) -> str | None:
+        """Hold still while the trusted perception's age lies in (``start_s``, ``end_s``]."""
+        if trusted is None:
+            return None
+        age = self._age(trusted)
+        if start_s < age <= end_s:
+            return f"holding for a fresh {what} (the last is {age * 1e3:.0f} ms old)"
+        return None
+
+    def detection_hold(self) -> str | None:
+        """Why to hold still for a microscope detection: the newest one is trusted (nothing newer came at all,
+        so the pipeline is slow rather than the needle lost) and between ``hold_late_s`` and ``late_pause_s`` old."""
+        if self.det_latest is not self.det:
+            return None
+        ps = self.core.s.perception
+        return self.hold_reason(self.det, "microscope detection", ps.hold_late_s, ps.late_pause_s)
+
+    def bscan_hold(self, inserting: bool = False, moving_since: float = -math.inf) -> str | None:
+        """Why to hold still for a B-scan: before the supervisor's staleness limit would stop a deeper step.
+
+        The trusted B-scan is older than ``hold_late_s`` (``far_hold_s`` far from tissue) but not yet
+        ``late_pause_s`` old, when the workflow pauses.  That holds whether nothing newer came at all (a
+        slow pipeline) or newer B-scans lost the needle: standing still is as safe as a pause and lets the
+        plane catch up with the needle.  While inserting, B-scans that lost the needle pause sooner
+        (``insert_stale_s`` of them, or a trusted one ``bscan_stale_s`` old).  Navigating, within
+        ``late_pause_s`` of ``moving_since`` (when the motion started or resumed, on an older B-scan)
+        the hold lasts until a B-scan shows the needle."""
+        b = self.bscan
+        ps = self.core.s.perception
+        far = not inserting and b is not None and self.far_from_tissue(b)
+        end = max(ps.late_pause_s, ps.bscan_far_stale_s) if far else ps.late_pause_s
+        what = "B-scan perception"
+        if self.bscan_latest is not b:
+            what = "B-scan that shows the needle"
+            if inserting:
+                end = ps.bscan_stale_s
+        if not inserting and self.core.t - moving_since <= ps.late_pause_s:
+            end = math.inf  # just started or resumed on an older B-scan: the plane gets late_pause_s to show it
+        return self.hold_reason(b, what, ps.far_hold_s if far else ps.hold_late_s, end)
