@@ -1,4 +1,4 @@
-# The lab deployment: a Zenoh router plus the four services, one image.
+# The lab deployment: a Zenoh router plus the five services (robot, OCT, camera, inference, gateway), one image.
 #   all on one machine:           docker compose --profile all up
 #   the paper's three computers:  robot computer  -> docker compose --profile robot-host up
 #                                 OCT computer    -> docker compose --profile oct-host up
@@ -53,6 +53,17 @@ services:
       retries: 3
       start_period: 20s
 
+  camera:
+    <<: *service
+    profiles: [all, oct-host]
+    command: ["camera", "--config", "deploy/hosts/camera.yaml"]
+    healthcheck:
+      test: ["CMD", "eyesurg", "health", "camera"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 20s
+
   inference:
     <<: *service
     profiles: [all, gpu-host]
@@ -80,7 +91,7 @@ services:
       EYESURG_OPERATOR_TOKEN: ${EYESURG_OPERATOR_TOKEN:-}  # empty: the gateway generates one and logs it
     ports: ["8000:8000"]
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/api/health')"]
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz')"]
       interval: 10s
       timeout: 5s
       retries: 3

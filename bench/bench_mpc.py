@@ -18,10 +18,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.common import emit  # noqa: E402
+from eyesurg.sim.plant import KinematicPlant  # noqa: E402
 from services.robot.logic.kinematics import Kinematics  # noqa: E402
 from services.robot.logic.mpc import MPCController  # noqa: E402
 from services.robot.logic.settings import MPCSettings  # noqa: E402
-from eyesurg.sim.plant import KinematicPlant  # noqa: E402
 from services.robot.logic.types import HalfSpace, MotionMode, MotionTarget  # noqa: E402
 
 

@@ -56,7 +56,7 @@ def main() -> int:
     rng = np.random.default_rng(0)
     b = BScanRenderer(rig)
     m = MicroscopeRenderer(rig)
-    rig.textures  # built once per eye, outside the timing
+    _ = rig.textures  # built once per eye, outside the timing
     n = int(os.environ.get("BENCH_N", "60"))
     start = rig.static_truth()  # 1.5 mm above the retina: the most defocused needle
     bscan = _median_ms(lambda: b.render(b.geometry(v0, dv, 512, 0.0, truth), rng), n)

@@ -8,6 +8,7 @@ COPY requirements.txt pyproject.toml ./
 RUN pip install --no-cache-dir --extra-index-url ${TORCH_INDEX} -r requirements.txt
 COPY shared ./shared
 COPY services ./services
+COPY eyesurg ./eyesurg
 COPY models ./models
 COPY deploy ./deploy
 RUN pip install --no-cache-dir --no-deps -e .

@@ -35,6 +35,14 @@ services:
       - ./calibration:/app/calibration
       - *certs
 
+  camera:
+    environment:
+      EYESURG_ZENOH__CONNECT: '["${ZENOH_ROUTER:-tls/zenohd:7447}"]'
+      EYESURG_ZENOH__CONFIG_FILE: deploy/zenoh/tls/camera.json5
+    volumes:
+      - ./calibration:/app/calibration
+      - *certs
+
   inference:
     environment:
       EYESURG_ZENOH__CONNECT: '["${ZENOH_ROUTER:-tls/zenohd:7447}"]'

@@ -33,9 +33,10 @@ import logging
 import os
 import threading
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Generic, Iterable, TypeVar
+from typing import Any, Generic, TypeVar
 
 from shared import messages as m
 from shared import topics as tp
@@ -132,7 +133,7 @@ class Subscription(Generic[M]):
     """A typed subscription.  With a callback, messages are delivered to it as they arrive;
     without one they are queued (latest only, or FIFO for commands) for ``recv``/``latest``."""
 
-    def __init__(self, bus: "BaseBus", topic: tp.Topic, callback: Callable[[M], None] | None, latest_only: bool) -> None:
+    def __init__(self, bus: BaseBus, topic: tp.Topic, callback: Callable[[M], None] | None, latest_only: bool) -> None:
         self.bus = bus
         self.topic = topic
         self.callback = callback
@@ -197,7 +198,7 @@ class Watch:
     Like a callback ``Subscription``: payloads that do not decode are counted (here and on the
     bus) and skipped, and a failing callback is logged without reaching the transport thread."""
 
-    def __init__(self, bus: "BaseBus", what: str) -> None:
+    def __init__(self, bus: BaseBus, what: str) -> None:
         self.bus = bus
         self.what = what
         self.count = 0
@@ -237,7 +238,7 @@ def service_of_key(key: Any) -> str | None:
 
 
 class Publisher(Generic[M]):
-    def __init__(self, bus: "BaseBus", topic: tp.Topic, send: Callable[[bytes], None], matching: Callable[[], bool],
+    def __init__(self, bus: BaseBus, topic: tp.Topic, send: Callable[[bytes], None], matching: Callable[[], bool],
                  close: Callable[[], None] | None = None) -> None:
         self.bus = bus
         self._close = close

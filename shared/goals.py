@@ -19,8 +19,8 @@ the same data.  Pure functions of numbers and arrays, no I/O.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 

@@ -79,7 +79,7 @@ class Header:
                 return t
         return None
 
-    def derived(self, source: str, seq: int) -> "Header":
+    def derived(self, source: str, seq: int) -> Header:
         """Header for a message computed from the one carrying this header."""
         return Header(source, seq, self.capture_time, list(self.stamps))
 

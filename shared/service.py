@@ -12,7 +12,8 @@ import logging
 import signal
 import sys
 import threading
-from typing import Any, Callable, Protocol
+from collections.abc import Callable
+from typing import Any, Protocol
 
 from shared.bus import ZenohBus, open_session, zenoh_config
 from shared.settings import ServiceSettings, SettingsError, load_settings

@@ -15,11 +15,11 @@ from typing import Any
 
 import numpy as np
 
+from eyesurg.trials.harness import OperatorConfig, TrialProcedure
+from eyesurg.trials.report import TrialResult
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import ZenohBus, open_session, zenoh_config
-from eyesurg.trials.harness import OperatorConfig, TrialProcedure
-from eyesurg.trials.report import TrialResult
 
 
 class LiveRig:
@@ -109,7 +109,7 @@ class LiveRig:
         self.bus.close()
 
 
-def ready_for_next_trial(rig: "LiveRig", timeout_s: float = 60.0) -> None:
+def ready_for_next_trial(rig: LiveRig, timeout_s: float = 60.0) -> None:
     """As an operator between trials on one stack: abort what is left of the last one, retract the needle
     if it is still in, then start a new trial."""
     def state() -> str:

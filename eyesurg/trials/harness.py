@@ -10,14 +10,13 @@ process, simulated clock) and the live runtime (the real services over Zenoh).
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 
-from shared import messages as m
 from eyesurg.trials import metrics as mt
+from shared import messages as m
 from shared.twin.tool import ToolTruth
 from shared.twin.truth import bscan_label, microscope_label
 

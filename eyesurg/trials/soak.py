@@ -109,9 +109,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.minutes <= 0:
         ap.error("--minutes must be positive")
     from eyesurg.launcher import free_port, spawn, stack_env, stop_all, twin_env
-    from shared.bus import alive_services, open_session, zenoh_config
     from eyesurg.runtime.live import LiveRig, ready_for_next_trial
     from eyesurg.trials.harness import TrialProcedure
+    from shared.bus import alive_services, open_session, zenoh_config
 
     args.out.mkdir(parents=True, exist_ok=True)
     port = free_port()

@@ -14,11 +14,11 @@ from __future__ import annotations
 import logging
 import threading
 
+from services.camera.settings import CameraSettings
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import BaseBus
 from shared.clock import Clock, RealClock
-from services.camera.settings import CameraSettings
 from shared.devices import CameraDriver
 from shared.preview import PreviewWorker
 

@@ -13,8 +13,9 @@ B-scan).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 from shared import messages as m
 from shared.goals import GOAL_AXIS_TOL_M, GOAL_MIN_ABOVE_RPE_M, BScanGoalCheck, axis_offset, tool_points, usable_layers

@@ -107,7 +107,7 @@ def load_weights(net: str, models_dir: str = DEFAULT_MODELS_DIR) -> tuple[torch.
     try:
         model, _ = load_state_into(build_net(card.get("arch_kind", net)), path)
     except Exception as e:  # a file whose hash matches but does not fit the architecture
-        raise WeightsError(f"weights {path} do not load ({e}); retrain the network with `{retrain_command(net)}`")
+        raise WeightsError(f"weights {path} do not load ({e}); retrain the network with `{retrain_command(net)}`") from e
     return model.eval(), card
 
 
@@ -212,7 +212,7 @@ class _Runner:
         self.backend = backend or select_backend()
         self.window_rows = int(window_rows)  # full-res height of the row window also run (0: none)
         self.eager = self.model = model.eval()
-        self._graphs: dict[tuple[int, int], torch.nn.Module] = {}  # frozen graph per network input size
+        self._graphs: dict[tuple[int, ...], torch.nn.Module] = {}  # frozen graph per network input size
         if self.backend.precision == "measure":
             self.backend = self._measure_precision()
         self._place()
@@ -220,7 +220,7 @@ class _Runner:
     def _place(self) -> None:
         self.eager = self.eager.to(self.backend.device)
         if self.backend.channels_last:
-            self.eager = self.eager.to(memory_format=torch.channels_last)
+            self.eager = self.eager.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # Module.to takes memory_format; torch's overloads omit it
         self.model = self.eager
         self._graphs = {}
         if self.backend.graph:

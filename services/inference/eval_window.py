@@ -17,13 +17,20 @@ import glob
 import json
 import os
 import sys
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import torch
 
-from .engine import (DEFAULT_MODELS_DIR, DEFAULT_WINDOW_ROWS, BScanDetector, FusedBScanDetector, LayerSegmenter,
-                     select_backend)
+from .engine import (
+    DEFAULT_MODELS_DIR,
+    DEFAULT_WINDOW_ROWS,
+    BScanDetector,
+    FusedBScanDetector,
+    LayerSegmenter,
+    select_backend,
+)
 from .window import RowWindow, WindowConfig
 
 
@@ -63,6 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.threads:
         torch.set_num_threads(a.threads)
     be = select_backend("auto", "auto", a.threads, a.graph)
+    run: Callable[..., tuple[Any, Any]]  # (image, rows=None) -> (keypoints, layers)
     if a.fused:
         fused = FusedBScanDetector(a.models, be, window_rows=a.rows)
         run = fused.process
@@ -88,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
             if rows is None:
                 continue
             whole.append(_errors(kp, layers, *gt))
-            windowed.append(_errors(*run(img, rows), *gt))
+            windowed.append(_errors(*run(img, rows), *gt))  # type: ignore[call-arg]  # mypy misplaces a second *tuple
     out = {"val": a.val, "n": n, "n_windowed": len(windowed), "rows": a.rows, "fused": a.fused, "graph": a.graph,
            "backend": be.precision, "whole": _summary(whole), "window": _summary(windowed)}
     print(json.dumps(out, indent=2))

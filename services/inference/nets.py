@@ -16,7 +16,8 @@ all three nets' weights stay well under 100 MB in fp16; the encoder is the stand
 """
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -144,7 +145,7 @@ class KeypointNet(nn.Module):
         self.encoder = ResNet18Encoder(in_ch)
         self.decoders = nn.ModuleList([UNetDecoder(in_ch, 1, widths) for _ in range(n_decoders)])
         for d in self.decoders:
-            nn.init.constant_(d.head.bias, -8.0)  # start below NULL_LOGIT: "no keypoint" until evidence
+            nn.init.constant_(cast(torch.Tensor, cast(UNetDecoder, d).head.bias), -8.0)  # start below NULL_LOGIT: "no keypoint" until evidence
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         feats = self.encoder(x)
@@ -177,7 +178,7 @@ class FusedBScanNet(nn.Module):
         self.kp_decoders = nn.ModuleList([UNetDecoder(in_ch, 1, widths) for _ in range(2)])
         self.layer_decoder = UNetDecoder(in_ch, 3, widths)
         for d in self.kp_decoders:
-            nn.init.constant_(d.head.bias, -8.0)
+            nn.init.constant_(cast(torch.Tensor, cast(UNetDecoder, d).head.bias), -8.0)  # the head Conv2d has a bias
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         feats = self.encoder(x)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -53,7 +54,7 @@ def decode_keypoints(logits: np.ndarray, window: int = 3, null_logit: float = NU
     xy = np.zeros((k, 2))
     conf = np.zeros(k)
     for i in range(k):
-        r, c = np.unravel_index(int(np.argmax(probs[i])), (h, w))
+        r, c = cast(tuple[int, int], np.unravel_index(int(np.argmax(probs[i])), (h, w)))  # np.intp indices
         r0, r1 = max(r - window, 0), min(r + window + 1, h)
         c0, c1 = max(c - window, 0), min(c + window + 1, w)
         patch = probs[i, r0:r1, c0:c1]
@@ -179,8 +180,8 @@ def clean_layers(rows: LayerRows, image: np.ndarray, half_window: int = 24, max_
     Once the shadow is cut out, what the layer net placed inside it stands alone, and a second, wider
     continuity check (``reject_outliers`` over +-``half_window`` columns, needing half of them valid, ``max_dev``
     px = 104 µm at half resolution, far beyond the retina's slope) removes it.  On held-out twin scans these
-    were short runs (5-15 columns) of ILM put on the needle, ~500 px above the retina, in 52 of 300 B-scans:
-    they made the ILM's mean error 3.2 px where the median was 0.2 px.
+    are short runs (5-15 columns) of ILM put on the needle, ~500 px above the retina, in 52 of 300 B-scans:
+    left in, they make the ILM's mean error 3.2 px where the median is 0.2 px.
     """
     rows = mark_shadowed(rows, image)
     ilm_v = reject_outliers(rows.ilm_row, rows.ilm_valid, half_window, max_dev)

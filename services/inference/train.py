@@ -19,7 +19,7 @@ import platform
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -103,7 +103,7 @@ def _crop(batch: dict[str, np.ndarray], crop: tuple[int, int], rng: np.random.Ge
                 dst[i] = np.where((r >= -0.5) & (r <= ch - 0.5), r, np.nan)
     out = dict(batch, images=out_img, tip=tip, base=base)
     if new_ilm is not None:
-        out["ilm"], out["rpe"] = new_ilm, new_rpe
+        out["ilm"], out["rpe"] = new_ilm, cast(np.ndarray, new_rpe)  # the layer labels come as a pair
     return out
 
 
@@ -163,8 +163,10 @@ def evaluate(net: str, model: torch.nn.Module, ds: Dataset, device: str, channel
     """Held-out metrics in full-resolution pixels, decoded exactly as the engine decodes them."""
     model.eval()
     tip_err, base_err, tip_depth_err, conf_tip, conf_min, vis = [], [], [], [], [], []
-    ilm_err, rpe_err = [], []
-    ilm_err_lit, rpe_err_lit = [], []  # A-lines not under the needle's shadow
+    ilm_err: list[float] = []
+    rpe_err: list[float] = []
+    ilm_err_lit: list[float] = []  # A-lines not under the needle's shadow
+    rpe_err_lit: list[float] = []
     layer_counts = {"gt_cols": 0, "missed": 0, "false_valid": 0, "outlier": 0, "pred_cols": 0,
                     "lit_cols": 0, "lit_missed": 0, "shadow_cols": 0, "shadow_valid": 0}
     s = ds.scale
@@ -256,10 +258,10 @@ def score(net: str, m: dict[str, float]) -> float:
 
     Keypoints: the median error plus the failure rates (any failure, and those the confidence does not flag,
     which are the dangerous ones).  The p95 is left out: with a few percent of failures it measures only how
-    far away the wrong peaks happened to land, and it made the picker prefer epochs that failed more often.
+    far away the wrong peaks land, and would make the picker prefer epochs that fail more often.
     The visibility verdict counts too: visible tips rejected and confident tips on planes that miss the tip
-    (grazing planes show a needle ending short of it, so such a tip is too shallow).  Without it, fine-tuning
-    on tracking B-scans picked an epoch that vouched for 42 % of those planes.
+    (grazing planes show a needle ending short of it, so such a tip is too shallow); without it, fine-tuning
+    on tracking B-scans can pick an epoch that vouches for many of those planes.
     """
     def rate(k: str) -> float:
         v = m.get(k, float("nan"))
@@ -521,7 +523,7 @@ def _start_run(a: argparse.Namespace, device: str, amp: torch.dtype | None, rng:
         print(f"warm start from {a.init_from}: {warm_start(a.net, model, a.init_from)} tensors", flush=True)
     model = model.to(device)
     if amp is not None:
-        model = model.to(memory_format=torch.channels_last)
+        model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # Module.to takes memory_format; torch's overloads omit it
     opt = torch.optim.Adam(model.parameters(), lr=a.lr)
     scaler = torch.amp.GradScaler("cuda") if device == "cuda" else None
     ckpt_dir = a.ckpt_dir or os.path.join("runs", a.net)
@@ -531,7 +533,7 @@ def _start_run(a: argparse.Namespace, device: str, amp: torch.dtype | None, rng:
 
 
 def _resume(run: _Run) -> None:
-    """Continue from the checkpoint (``--resume``), rescoring its best epoch under today's score."""
+    """Continue from the checkpoint (``--resume``), rescoring its best epoch under the current ``score``."""
     a = run.a
     if not (a.resume and os.path.exists(run.ckpt_path)):
         return
@@ -547,7 +549,7 @@ def _resume(run: _Run) -> None:
         last = history[-1] if history else None
         metrics = {k: v for k, v in (last or {}).items() if k not in ("epoch", "steps", "minutes", "train_loss", "score")}
         if last is not None and last["epoch"] != best["epoch"] and score(a.net, metrics) < best["score"]:
-            # Under today's score the checkpoint's own (last) epoch is the best one: its weights are at hand.
+            # Under the current score the checkpoint's own (last) epoch is the best one: its weights are at hand.
             run.best = {"score": score(a.net, metrics), "epoch": last["epoch"], "metrics": metrics, "steps": last["steps"]}
             torch.save(run.model.state_dict(), run.best_path)
             print(f"rescored: epoch {last['epoch']} is now the best", flush=True)
@@ -628,12 +630,12 @@ def _write_best_weights(run: _Run, val: Dataset) -> str:
     assert best is not None
     run.model.load_state_dict(torch.load(run.best_path, map_location=run.device, weights_only=True))
     w_path = os.path.join(a.out, f"{a.net}.pt")
-    save_weights(run.model.cpu().to(memory_format=torch.contiguous_format), w_path, int8=a.int8_weights)
+    save_weights(run.model.cpu().to(memory_format=torch.contiguous_format), w_path, int8=a.int8_weights)  # type: ignore[call-overload]  # Module.to takes memory_format; torch's overloads omit it
     if a.int8_weights:
         model, _ = load_state_into(build_net(a.net), w_path)
         model = model.to(run.device)
         if run.channels_last:
-            model = model.to(memory_format=torch.channels_last)
+            model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # Module.to takes memory_format; torch's overloads omit it
         run.model = model
         best["metrics"] = evaluate(a.net, model, val, run.device, run.channels_last, run.amp)
     return w_path
@@ -720,7 +722,7 @@ def main_eval(argv: list[str]) -> int:
     ds = load_dataset(a.val, DATA_KIND[a.net], float(card.get("scale", 2.0)), a.limit)
     model = model.to(be.device)
     if be.channels_last:
-        model = model.to(memory_format=torch.channels_last)
+        model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # Module.to takes memory_format; torch's overloads omit it
     batch = 8
     if a.graph:
         from .engine import freeze_for_inference  # noqa: PLC0415

@@ -24,7 +24,7 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -154,7 +154,7 @@ class GalvoCalibration:
         }
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "GalvoCalibration":
+    def from_dict(cls, d: dict[str, Any]) -> GalvoCalibration:
         if not isinstance(d, dict) or d.get("format") != FILE_FORMAT:
             raise CalibrationError("not a galvo calibration file")
         if d.get("version") != FILE_VERSION:
@@ -217,7 +217,7 @@ class GalvoCalibration:
         return p
 
     @classmethod
-    def load(cls, path: str | Path) -> "GalvoCalibration":
+    def load(cls, path: str | Path) -> GalvoCalibration:
         p = Path(path)
         raw = p.read_bytes()
         if len(raw) > MAX_FILE_BYTES:
@@ -371,6 +371,7 @@ def find_spot(image: np.ndarray, *, background: np.ndarray | None = None, sigma_
     img = np.asarray(image, dtype=np.float32)
     if img.ndim == 2:
         img = img[..., None]
+    bg: np.ndarray
     if background is not None:
         bg = np.asarray(background, dtype=np.float32).reshape(img.shape)
     else:
@@ -379,7 +380,7 @@ def find_spot(image: np.ndarray, *, background: np.ndarray | None = None, sigma_
     diff = img - bg
     mag = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
     sm = cv2.GaussianBlur(mag, (0, 0), sigma_px)
-    v, u = np.unravel_index(int(np.argmax(sm)), sm.shape)
+    v, u = cast(tuple[int, int], np.unravel_index(int(np.argmax(sm)), sm.shape))  # np.intp indices
     peak = float(sm[v, u])
     med = float(np.median(sm))
     mad = float(np.median(np.abs(sm - med))) * 1.4826 + 1e-6

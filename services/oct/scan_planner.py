@@ -132,7 +132,7 @@ class ScanPlan:
     plane_offset_m: float = 0.0  # sideways offset of the line from the detected tip (plane search)
 
     def slice_offset(self, offset_m: float, cal: GalvoCalibration, limits: tuple[np.ndarray, np.ndarray],
-                     microscope_px_m: float = MICROSCOPE_PX_M) -> "ScanPlan":
+                     microscope_px_m: float = MICROSCOPE_PX_M) -> ScanPlan:
         """The same scan moved ``offset_m`` perpendicular to its axis (a C-scan slice)."""
         u = _unit_or(self.dx_px, np.array([1.0, 0.0]))
         n = np.array([-u[1], u[0]])

@@ -26,7 +26,7 @@ import logging
 import math
 import threading
 import time
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 

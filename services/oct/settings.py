@@ -84,7 +84,7 @@ class PlannerSettings(BaseModel):
     # Parallax correction: the microscope camera's centre of projection above the focal plane (about the
     # objective's working distance; 0.15 m is the twin's) and its principal point (None: the image centre).
     # Off (None) by default: with 0.15 m on the twin, the live closed-loop benchmark trial (eye1, seed 0)
-    # lost the needle in the B-scan for 9 s at the start, twice, and succeeded with it off; not yet explained.
+    # loses the needle in the B-scan for seconds at its start (not understood); with it off the trial succeeds.
     camera_distance_m: float | None = Field(None, gt=0.01, le=2.0)
     camera_principal_px: tuple[float, float] | None = None
 

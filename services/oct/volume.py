@@ -96,6 +96,7 @@ class ScanScheduler:
     def next(self, tracking: ScanPlan, cal: GalvoCalibration | None,
              limits: tuple[np.ndarray, np.ndarray]) -> NextScan:
         """The scan to run next, given the tracking scan planned for now."""
+        job: VolumeJob | None
         if self.active is None and self._pending and cal is not None:
             rid, n, spacing, t = self._pending.popleft()
             job = VolumeJob(rid, n, spacing, centre=tracking, requested_at=t)

@@ -20,7 +20,7 @@ queryable; operator actions from ``command`` or the ``OPERATOR`` topic.
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -62,6 +62,8 @@ _MESSAGES = {
 
 
 class AssistedNode(RobotNodeBase):
+    loop: AssistedLoop
+
     def __init__(self, bus: BaseBus, driver: RobotDriver, settings: RobotSettings | None = None,
                  kinematics: Kinematics | None = None, *, hand: Callable[[RobotSettings, Kinematics], HandInput],
                  p_rcm: np.ndarray | None = None,

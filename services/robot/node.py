@@ -21,7 +21,7 @@ import numpy as np
 
 from services.robot.logic import types as lt
 from services.robot.logic.kinematics import Kinematics
-from services.robot.logic.loop import AutonomyLoop, LoopOutput
+from services.robot.logic.loop import AssistedLoop, AutonomyLoop, LoopOutput
 from services.robot.logic.settings import RobotSettings
 from shared import messages as m
 from shared import topics as tp
@@ -122,6 +122,8 @@ class RobotNodeBase:
     turns the latest perception messages into the logic's types.  ``RobotNode`` (the autonomous
     workflow) and ``AssistedNode`` (the robot-assisted baseline) differ only in the loop they run and
     in how they answer operators, so the lockstep runtime and the trials harness can swap them."""
+
+    loop: AutonomyLoop | AssistedLoop  # set by each subclass's _make_loop
 
     def __init__(self, bus: BaseBus, driver: RobotDriver, settings: RobotSettings | None = None,
                  kinematics: Kinematics | None = None, *,
@@ -224,6 +226,8 @@ class RobotNodeBase:
 
 class RobotNode(RobotNodeBase):
     """The autonomous workflow (``AutonomyLoop``: workflow -> MPC -> supervisor) on the bus."""
+
+    loop: AutonomyLoop
 
     def _make_loop(self) -> None:
         self.loop = AutonomyLoop(self.settings, self.kin)

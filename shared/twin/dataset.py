@@ -38,7 +38,7 @@ import cv2
 import numpy as np
 
 from shared.twin.bscan import BScanAppearance, BScanRenderer
-from shared.twin.config import load_twin_config, trial_eyes, training_eyes
+from shared.twin.config import load_twin_config, training_eyes, trial_eyes
 from shared.twin.eye import LAYERS, TissueState
 from shared.twin.microscope import MicroscopeAppearance, MicroscopeRenderer
 from shared.twin.rig import Rig

@@ -22,16 +22,29 @@ from __future__ import annotations
 
 import math
 import weakref
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from shared import topics as tp
 from shared.clock import Clock, RealClock
-from shared.devices import (CameraDriver, DeviceContext, Frame, JointState, OCTScanner, OperatingState, RawBScan,
-                            RobotDriver, ScanCommand, register_camera, register_robot, register_scanner)
+from shared.devices import (
+    CameraDriver,
+    DeviceContext,
+    Frame,
+    JointState,
+    OCTScanner,
+    OperatingState,
+    RawBScan,
+    RobotDriver,
+    ScanCommand,
+    register_camera,
+    register_robot,
+    register_scanner,
+)
 from shared.twin.bscan import BScanRenderer
 from shared.twin.config import TwinConfig
 from shared.twin.feed import SimTruthFeed, truth_message

@@ -18,6 +18,7 @@ simulator and carried in ``ToolTruth`` so every renderer shows the same thing.
 from __future__ import annotations
 
 from dataclasses import dataclass
+
 import cv2
 import numpy as np
 

@@ -13,8 +13,9 @@ Only simulated drivers and evaluation may use this; nothing that steers the robo
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from dataclasses import replace
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 

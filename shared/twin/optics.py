@@ -114,7 +114,7 @@ class Galvo:
     scale: float
 
     @classmethod
-    def from_config(cls, cfg: TwinConfig) -> "Galvo":
+    def from_config(cls, cfg: TwinConfig) -> Galvo:
         g = cfg.galvo
         G = g.scale_m_per_v * rot2(np.deg2rad(g.angle_deg)) @ np.array([[1.0, g.skew], [0.0, g.aspect]])
         return cls(G=G, g0=np.asarray(g.offset_m, float), cubic=float(g.cubic), v_min=np.asarray(g.v_min, float),

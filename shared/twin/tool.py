@@ -55,7 +55,7 @@ class ToolTruth:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "ToolTruth":
+    def from_dict(cls, d: dict[str, Any]) -> ToolTruth:
         known = cls.__dataclass_fields__
         return cls(**{k: (list(v) if isinstance(v, (list, tuple, np.ndarray)) else v)
                       for k, v in d.items() if k in known})

@@ -21,8 +21,8 @@ Label conventions (also those of the datasets):
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 

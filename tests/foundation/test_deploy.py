@@ -8,7 +8,7 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[2]
 COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
-SERVICES = ("robot", "oct", "inference", "gateway")
+SERVICES = ("robot", "oct", "camera", "inference", "gateway")
 
 
 def test_compose_has_router_and_services_with_health_and_restart():
@@ -28,7 +28,7 @@ def test_each_lab_machine_has_a_profile_for_its_part():
         for p in s["profiles"]:
             by_profile.setdefault(p, set()).add(name)
     assert by_profile["robot-host"] == {"zenohd", "robot"}
-    assert by_profile["oct-host"] == {"oct"}
+    assert by_profile["oct-host"] == {"oct", "camera"}
     assert by_profile["gpu-host"] == {"inference", "gateway"}
 
 

@@ -194,7 +194,7 @@ class FakeRig:
 
     # ------------------------------------------------------------------ loop
 
-    def start(self) -> "FakeRig":
+    def start(self) -> FakeRig:
         b = self.buses
         b["trials"].publish(tp.TRIAL_RECORD, m.TrialRecord(
             trial_id="trial-001", eye="eye1", success=True,

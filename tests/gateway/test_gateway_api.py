@@ -5,11 +5,10 @@ import time
 
 import numpy as np
 import pytest
+from gw_support import jpeg_bytes, make_client, perception, until
 
 from shared import messages as m
 from shared import topics as tp
-
-from gw_support import jpeg_bytes, make_client, perception, until
 
 
 def test_pages_and_static_files_are_served(client):

@@ -61,7 +61,7 @@ def test_bscans_arrive_at_11_hz_with_the_profile(zenoh_router, peer_factory):
     time.sleep(0.5)
     seconds = 3.0
     sent = _publish(oct_bus, seconds)
-    for i in range(20):
+    for _i in range(20):
         oct_bus.publish(tp.BSCAN_PREVIEW, m.JpegImage(view="bscan", jpeg=b"\xff\xd8x"))
     time.sleep(0.5)
     try:

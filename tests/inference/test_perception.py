@@ -12,8 +12,15 @@ from services.inference import engine as eng
 from services.inference.data import layer_mask, load_dataset, resample_columns, synthetic_dataset
 from services.inference.losses import keypoint_loss, layer_loss, soft_argmax
 from services.inference.nets import NULL_LOGIT, FusedBScanNet, KeypointNet, LayerNet, ResNet18Encoder, count_params
-from services.inference.postprocess import (LayerRows, decode_keypoints, extract_layers, full_to_net,
-                                            gaussian_heatmap, layers_to_full, net_to_full)
+from services.inference.postprocess import (
+    LayerRows,
+    decode_keypoints,
+    extract_layers,
+    full_to_net,
+    gaussian_heatmap,
+    layers_to_full,
+    net_to_full,
+)
 
 torch.set_num_threads(2)
 

@@ -12,11 +12,11 @@ import torch
 from services.inference import engine as eng
 from services.inference.nets import LayerNet
 from services.inference.node import InferenceNode
+from services.inference.window import RowWindow, WindowConfig
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import LocalBus, LocalHub
 from shared.clock import SimClock
-from services.inference.window import RowWindow, WindowConfig
 
 torch.set_num_threads(2)
 

@@ -1,20 +1,19 @@
 """The camera node (frames with capture stamps, reduced-rate JPEG preview) and the SIM_TRUTH feed."""
 from __future__ import annotations
 
-
 import cv2
 import numpy as np
 import pytest
 
 from services.camera.node import CameraNode
 from services.camera.settings import CameraSettings
-from shared.preview import PreviewWorker, encode_jpeg
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import LocalBus, LocalHub
 from shared.clock import SimClock
 from shared.devices import CameraDriver, Frame
 from shared.kinematics import RobotModel
+from shared.preview import PreviewWorker, encode_jpeg
 from shared.twin.feed import SimTruthFeed, TruthTracker, truth_message
 from shared.twin.tool import ToolTruth
 

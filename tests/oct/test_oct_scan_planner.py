@@ -177,7 +177,7 @@ def test_plane_search_steps_sideways_on_misses_and_keeps_the_offset_that_hits():
     planner.update(_det(tip, base, t))
     assert _perp_offset_m(planner, planner.plan(t), tip) == pytest.approx(0.0, abs=1e-12)
     seen = []
-    for k in range(5):  # every B-scan misses: 0 -> +s -> -s -> +2s -> -2s -> 0
+    for _k in range(5):  # every B-scan misses: 0 -> +s -> -s -> +2s -> -2s -> 0
         t += 0.01
         planner.update(_det(tip, base, t))
         planner.observe(scan_start=t, tip_found=False, confidence=0.0, tracking=True, now=t)
@@ -283,7 +283,7 @@ def test_plane_search_finds_a_biased_needle_within_a_few_bscans(bias_um):
     planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
     tip, base = np.array([350.0, 260.0]), np.array([310.0, 290.0])
     hits, t = [], 0.0
-    for k in range(20):
+    for _k in range(20):
         t += 1 / 30
         planner.update(_det(tip, base, t))
         plan = planner.plan(t)

@@ -17,7 +17,6 @@ from shared import topics as tp
 from shared.bus import LocalBus, LocalHub
 from shared.geometry import point_line_distance
 
-
 FAST = CalibrationSettings(settle_frames=0, frames_per_point=1)
 
 

@@ -20,8 +20,9 @@ import shutil
 import subprocess
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import pytest
 import zenoh
@@ -31,7 +32,7 @@ from eyesurg.launcher import free_port
 ROOT = Path(__file__).resolve().parents[2]
 ACL = ROOT / "deploy" / "zenoh" / "acl"
 TLS = ROOT / "deploy" / "zenoh" / "tls"
-SERVICES = ("robot", "oct", "inference", "gateway", "trials", "observer")
+SERVICES = ("robot", "oct", "camera", "inference", "gateway", "trials", "observer")
 RIG = "eyesurg/rig0"
 WAIT_S = 10.0
 
@@ -176,6 +177,21 @@ def test_only_the_robot_publishes_robot_commands(net):
     assert cmd.wait_for(b"allowed-robot")
     assert not [p for p in cmd.items if p.startswith(b"forbidden")], cmd.items
     assert not [p for p in other.items if p.startswith(b"forbidden")]
+
+
+def test_only_the_camera_publishes_camera_frames(net):
+    camera, observer, oct_, inference = net("camera"), net("observer"), net("oct"), net("inference")
+    frames, other = Received(), Received()
+    observer.declare_subscriber(f"{RIG}/camera/frame", frames)
+    observer.declare_subscriber(f"{RIG}/**", other)
+    _wait_route(camera, f"{RIG}/camera/frame", frames)
+    for name, s, own in (("oct", oct_, "oct/bscan"), ("inference", inference, "inference/tool")):
+        _put_then_marker(s, f"{RIG}/camera/frame", f"forbidden-{name}".encode(), f"{RIG}/{own}",
+                         f"marker-{name}".encode())
+        assert other.wait_for(f"marker-{name}".encode()), f"{name} cannot even publish on its own key"
+    camera.put(f"{RIG}/camera/frame", b"allowed-camera")
+    assert frames.wait_for(b"allowed-camera")
+    assert not [p for p in frames.items if p.startswith(b"forbidden")], frames.items
 
 
 def test_only_the_gateway_sends_operator_commands_and_estops(net):

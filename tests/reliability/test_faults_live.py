@@ -16,23 +16,22 @@ does, how fast, and that it says why.  Bounds (also in README "Reliability"):
 from __future__ import annotations
 
 import json
-import os
 import re
 import signal
-import urllib.request
 import subprocess
 import sys
 import time
+import urllib.request
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from eyesurg.launcher import free_port, spawn, stack_env, twin_env
+from eyesurg.runtime.live import LiveRig
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import ZenohBus, alive_services, open_session, zenoh_config
-from eyesurg.runtime.live import LiveRig
 
 ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable

@@ -27,8 +27,8 @@ from hypothesis import strategies as st
 
 from services.robot.logic.settings import PerceptionSettings
 from services.robot.logic.types import BScanPerception as BScanObs
-from services.robot.node import RobotNode, to_bscan, to_detection
 from services.robot.logic.workflow import MOTION_STATES, TaskState
+from services.robot.node import RobotNode, to_bscan, to_detection
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import LocalBus, LocalHub

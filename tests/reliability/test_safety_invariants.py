@@ -30,10 +30,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from eyesurg.sim.plant import KinematicPlant, PlanarRetina, SyntheticCamera
 from services.robot.logic.kinematics import Kinematics
 from services.robot.logic.loop import AutonomyLoop
 from services.robot.logic.settings import RobotSettings
-from eyesurg.sim.plant import KinematicPlant, PlanarRetina, SyntheticCamera
 from services.robot.logic.types import CommandKind as K
 from services.robot.logic.types import OperatorCommand, StopCode
 from services.robot.logic.workflow import TaskState

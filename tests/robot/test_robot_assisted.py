@@ -4,12 +4,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from eyesurg.sim.plant import KinematicPlant, PlanarRetina, SyntheticCamera
 from eyesurg.sim.surgeon import PhysiologicalTremor, simulated_surgeon
 from services.robot.logic.assisted import CooperativeController
 from services.robot.logic.kinematics import Kinematics
 from services.robot.logic.loop import AssistedLoop
 from services.robot.logic.settings import AssistSettings, RobotSettings
-from eyesurg.sim.plant import KinematicPlant, PlanarRetina, SyntheticCamera
 from services.robot.logic.types import RobotState
 
 KIN = Kinematics()

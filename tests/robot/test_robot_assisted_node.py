@@ -9,18 +9,17 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+from robot_fakes import FakeDriver
 
+from eyesurg.sim.plant import PlanarRetina, SyntheticCamera
 from eyesurg.sim.surgeon import simulated_surgeon
 from services.robot.assisted_node import AssistedNode
 from services.robot.logic.kinematics import Kinematics
 from services.robot.logic.settings import RobotSettings, SupervisorSettings
-from eyesurg.sim.plant import PlanarRetina, SyntheticCamera
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import LocalBus, LocalHub
 from shared.clock import SimClock
-
-from robot_fakes import FakeDriver
 
 KIN = Kinematics()
 Q0 = np.zeros(5)

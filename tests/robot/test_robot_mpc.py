@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from eyesurg.sim.plant import KinematicPlant
 from services.robot.logic.kinematics import Kinematics, axis_offset
 from services.robot.logic.mpc import MPCController
 from services.robot.logic.settings import MPCSettings
-from eyesurg.sim.plant import KinematicPlant
 from services.robot.logic.types import HalfSpace, MotionMode, MotionTarget
 
 KIN = Kinematics()
@@ -45,7 +45,7 @@ def test_2mm_move_keeps_rcm_error_under_5um():
     assert all(o.status in ("Solved", "AlmostSolved") for o in outs)
     # Bounds: joint velocity limits and tool-frame velocity boxes.
     s = MPCSettings()
-    for q, o in zip(qs, outs):
+    for _q, o in zip(qs, outs):
         assert np.all(np.abs(o.command.qdot) <= KIN.qd_max * (1 + 1e-6))
         nu = KIN.tool_twist_of(o.q_predicted, o.command.qdot)
         assert np.all(np.abs(nu[:3]) <= max(s.v_lateral_max_m_s, s.v_axial_max_m_s) * (1 + 1e-5) + 1e-9)

@@ -7,6 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from robot_fakes import FakeDriver
 
 from services.robot.logic.kinematics import Kinematics
 from services.robot.logic.settings import RobotSettings
@@ -16,8 +17,6 @@ from shared import messages as m
 from shared import topics as tp
 from shared.bus import LocalBus, LocalHub
 from shared.clock import SimClock
-
-from robot_fakes import FakeDriver
 
 KIN = Kinematics()
 DT = 0.02

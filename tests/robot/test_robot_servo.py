@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from eyesurg.sim.plant import SyntheticCamera
 from services.robot.logic.servo import BroydenJacobian, VisualServo2D
 from services.robot.logic.settings import ServoSettings
-from eyesurg.sim.plant import SyntheticCamera
 
 Z0 = -0.03
 

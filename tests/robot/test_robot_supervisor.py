@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from eyesurg.sim.plant import PlanarRetina
 from services.robot.logic.kinematics import Kinematics
 from services.robot.logic.settings import SupervisorSettings
-from eyesurg.sim.plant import PlanarRetina
 from services.robot.logic.supervisor import Supervisor, SupervisorContext
 from services.robot.logic.types import JointVelocityCommand, MicroscopeDetection, RobotState, StopCode
 

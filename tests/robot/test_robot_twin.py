@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 from eyesurg.sim.surgeon import simulated_surgeon
+from eyesurg.trials import metrics as mt
 from services.robot.assisted_node import AssistedNode
 from services.robot.logic.settings import RobotSettings
 from services.robot.node import RobotNode
@@ -30,7 +31,6 @@ from shared import topics as tp
 from shared.bus import LocalBus, LocalHub
 from shared.clock import SimClock
 from shared.devices import make_robot
-from eyesurg.trials import metrics as mt
 from shared.twin.config import load_twin_config
 from shared.twin.rig import Rig
 from shared.twin.truth import bscan_label, microscope_label

@@ -7,10 +7,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from eyesurg.sim.plant import KinematicPlant, PlanarRetina, SyntheticCamera
 from services.robot.logic.kinematics import Kinematics
 from services.robot.logic.loop import AutonomyLoop
 from services.robot.logic.settings import InsertionSettings, PerceptionSettings, RobotSettings, WorkflowSettings
-from eyesurg.sim.plant import KinematicPlant, PlanarRetina, SyntheticCamera
 from services.robot.logic.types import CommandKind as K
 from services.robot.logic.types import MotionMode, OperatorCommand, RobotState, Stop, StopCode
 from services.robot.logic.workflow import TaskState, Workflow

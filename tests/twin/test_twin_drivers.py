@@ -6,8 +6,18 @@ import numpy as np
 import pytest
 
 from shared.clock import SimClock
-from shared.devices import (CameraDriver, Frame, OCTScanner, OperatingState, RawBScan, RobotDriver, ScanCommand,
-                            make_camera, make_robot, make_scanner)
+from shared.devices import (
+    CameraDriver,
+    Frame,
+    OCTScanner,
+    OperatingState,
+    RawBScan,
+    RobotDriver,
+    ScanCommand,
+    make_camera,
+    make_robot,
+    make_scanner,
+)
 from shared.twin.drivers import SimCamera, SimOCTScanner, SimRobot
 from shared.twin.rig import Rig
 from shared.twin.tool import ToolTruth

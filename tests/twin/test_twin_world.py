@@ -6,7 +6,7 @@ import pytest
 
 from shared.clock import SimClock
 from shared.twin.bscan import BScanRenderer, bscan_geometry
-from shared.twin.config import list_eyes, load_eye_params, trial_eyes, training_eyes
+from shared.twin.config import list_eyes, load_eye_params, training_eyes, trial_eyes
 from shared.twin.drivers import SimRobot
 from shared.twin.microscope import MicroscopeAppearance, MicroscopeRenderer
 from shared.twin.rig import Rig

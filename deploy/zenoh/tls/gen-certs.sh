@@ -6,7 +6,7 @@
 # Environment: ROUTER_HOSTS  extra names/addresses the router is reached by, comma separated
 #                            SAN entries (default "DNS:zenohd"; add e.g. "IP:192.0.2.10")
 #              NAMES         client identities, one certificate each, CN = the name
-#                            (default "robot oct inference gateway trials observer")
+#                            (default "robot oct camera inference gateway trials observer")
 #              DAYS          validity (default 365)
 # The router's certificate always also covers localhost and 127.0.0.1.  Keys are ECDSA P-256 in
 # PKCS#8 and are written with mode 600; the CA key stays in OUT_DIR: move it off the lab network.
@@ -14,7 +14,7 @@ set -euo pipefail
 
 OUT="${1:-$(dirname "$0")/certs}"
 ROUTER_HOSTS="${ROUTER_HOSTS:-DNS:zenohd}"
-NAMES="${NAMES:-robot oct inference gateway trials observer}"
+NAMES="${NAMES:-robot oct camera inference gateway trials observer}"
 DAYS="${DAYS:-365}"
 
 command -v openssl >/dev/null || { echo "gen-certs.sh: openssl is required" >&2; exit 2; }

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from typing import cast
 
 import clarabel
 import numpy as np
@@ -310,7 +311,9 @@ class MPCController:
         if target.rcm is not None:
             rcm_err = float(np.linalg.norm(axis_offset(np.asarray(target.rcm, float), pose0.p, pose0.d)))
         if target.on_line:
-            line_err = float(np.linalg.norm(axis_offset(pose0.p, target.line_origin, target.line_direction)))
+            # on_line: a target along a line (MotionTarget.along_line) has its origin and direction
+            line_err = float(np.linalg.norm(axis_offset(pose0.p, cast(np.ndarray, target.line_origin),
+                                                        cast(np.ndarray, target.line_direction))))
 
         if z is not None:
             U = z[NX * N: NX * N + NU * N].reshape(N, NU)
@@ -413,8 +416,8 @@ class MPCController:
             row, elastic = _rcm_rows(A, bvec, row, elastic, np.asarray(target.rcm, float) * MM, Rb, pb, db, N,
                                      s.rcm_contraction)
         if line_on:
-            row, elastic = _line_rows(A, bvec, row, elastic, target.line_origin, target.line_direction, pb, N,
-                                      s.line_contraction)
+            row, elastic = _line_rows(A, bvec, row, elastic, cast(np.ndarray, target.line_origin),
+                                      cast(np.ndarray, target.line_direction), pb, N, s.line_contraction)
         assert row == n_eq
         # Inequalities (A z <= b).
         umax, dumax = self._bounds(line_on)
@@ -426,7 +429,9 @@ class MPCController:
         if rebuild:
             self._build_solver(key, A, bvec, qvec, n_eq, n_in, nz)
         else:
-            self._solver.update(q=qvec, A=self._pattern.values(A.values()), b=bvec)
+            # Not rebuilding: the solver and its pattern were built for this key.
+            solver, pattern = cast(clarabel.DefaultSolver, self._solver), cast(_Pattern, self._pattern)
+            solver.update(q=qvec, A=pattern.values(A.values()), b=bvec)
         return self._run_solver()
 
     def _linear_cost(self, nz: int, target: MotionTarget, db: np.ndarray, u_prev: np.ndarray,

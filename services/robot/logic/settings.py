@@ -82,7 +82,7 @@ class PerceptionSettings:
     # the robot's own motion, bounds the depth for longer (the plane lags a fast lateral move).
     # More than the supervisor's far_clearance_m (300 µm), whose clearance also counts two cycles of the
     # commanded motion: between the two the workflow already holds as near the retina, so the supervisor
-    # never has to stop a step the workflow took for a far one (a live trial stopped at 291 µm that way).
+    # never has to stop a step the workflow took for a far one.
     far_clearance_m: float = 350e-6
     bscan_far_stale_s: float = 1.5
     # No B-scan perception at all (trusted or not) for this long: the stream is gone, navigation pauses.
@@ -101,7 +101,8 @@ class PerceptionSettings:
     # Far from the retina a B-scan that lost the needle (the plane lags a fast lateral move) is good for
     # bscan_far_stale_s; the motion keeps going until far_hold_s and then holds still.  Once the needle
     # stands still the plane needs ~0.6 s to show it again live (detection ~0.2 s, a B-scan, its
-    # inference ~0.3 s): from 1.0 s it had 0.5 s before the pause and live trials paused.
+    # inference ~0.3 s): holding from 0.6 s leaves that time before late_pause_s, where a hold from
+    # 1.0 s would leave only 0.5 s and the motion would pause.
     far_hold_s: float = 0.6
 
 

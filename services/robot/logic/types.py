@@ -175,13 +175,13 @@ class MotionTarget:
 
     @staticmethod
     def hold(p: np.ndarray, rcm: np.ndarray | None = None, direction: np.ndarray | None = None,
-             depth_limit: HalfSpace | None = None) -> "MotionTarget":
+             depth_limit: HalfSpace | None = None) -> MotionTarget:
         return MotionTarget(MotionMode.HOLD, np.asarray(p, float).copy(), rcm, direction=direction,
                             depth_limit=depth_limit)
 
     @staticmethod
     def along_line(mode: MotionMode, origin: np.ndarray, direction: np.ndarray, distance_m: float,
-                   rcm: np.ndarray | None, depth_limit: HalfSpace | None = None) -> "MotionTarget":
+                   rcm: np.ndarray | None, depth_limit: HalfSpace | None = None) -> MotionTarget:
         o = np.asarray(origin, float).copy()
         u = np.asarray(direction, float) / float(np.linalg.norm(direction))
         return MotionTarget(mode, o + distance_m * u, rcm, o, u, depth_limit)
@@ -203,7 +203,7 @@ class JointVelocityCommand:
     clamped: tuple[str, ...] = ()  # supervisor clamps applied
 
     @staticmethod
-    def zero(t: float, source: str = "stop") -> "JointVelocityCommand":
+    def zero(t: float, source: str = "stop") -> JointVelocityCommand:
         return JointVelocityCommand(t, np.zeros(5), source)
 
 

@@ -43,6 +43,10 @@ clock), outputs are the MPC's motion target, the state, what it waits for and ev
 """
 from __future__ import annotations
 
+from typing import cast
+
+import numpy as np
+
 from services.robot.logic.kinematics import Kinematics
 from services.robot.logic.settings import WorkflowSettings
 from services.robot.logic.types import (
@@ -134,14 +138,14 @@ class Workflow:
     def _target(self) -> MotionTarget:
         core, st = self.core, self.core.state
         if core.waiting is not None:
-            return MotionTarget.hold(core.hold_p, core.p_rcm, direction=core.hold_d)
+            return MotionTarget.hold(cast(np.ndarray, core.hold_p), core.p_rcm, direction=core.hold_d)
         if st is TaskState.NAVIGATE:
             return self.nav.target()
         if st is TaskState.INSERT:
             return self.insertion.insert_target()
         if st is TaskState.RETRACT:
             return self.insertion.retract_target()
-        return MotionTarget.hold(core.hold_p, core.p_rcm, direction=core.hold_d)
+        return MotionTarget.hold(cast(np.ndarray, core.hold_p), core.p_rcm, direction=core.hold_d)
 
     def output(self, mark_delivered: bool = False) -> WorkflowOutput:
         """The current outputs; events: those of the latest step plus any emitted since.

@@ -19,9 +19,11 @@ current state, or whose goal breaks a rule, is rejected with the reason and chan
 """
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 
-from services.robot.logic.types import CommandKind, CommandReply, OperatorCommand
+from services.robot.logic.types import BScanPerception, CommandKind, CommandReply, OperatorCommand
 from services.robot.logic.workflow_core import MOTION_STATES, NavPhase, TaskState, WorkflowCore
 from services.robot.logic.workflow_insertion import Insertion
 from services.robot.logic.workflow_navigation import Navigation
@@ -99,7 +101,7 @@ class Commands:
         off = float(core.s.entry_offset_m if cmd.shaft_offset_m is None else cmd.shaft_offset_m)
         if not (0.0 <= off < 0.05):
             return core.reject(f"shaft offset {off} m out of range [0, 0.05)")
-        core.p_rcm = core.p - off * core.d
+        core.p_rcm = cast(np.ndarray, core.p) - off * cast(np.ndarray, core.d)  # handle(): a robot state came
         core.go(TaskState.WAIT_MICROSCOPE_GOAL, "sclera entry recorded; click the goal in the microscope view")
         return core.accept("sclera entry point recorded")
 
@@ -135,7 +137,7 @@ class Commands:
         problem = self.trust.bscan_problem(need_ilm=False)
         if problem is not None:
             return core.reject(f"cannot place a B-scan goal: {problem}")
-        b, ins = self.trust.bscan, core.s.insertion
+        b, ins = cast(BScanPerception, self.trust.bscan), core.s.insertion  # no problem: a trusted B-scan
         g = b.geometry
         col, row = float(cmd.px[0]), float(cmd.px[1])
         check = check_bscan_goal(col, row, tip_px=b.tip_px, base_px=b.base_px, ilm_row=b.ilm_row, rpe_row=b.rpe_row,
@@ -145,7 +147,7 @@ class Commands:
                                  reach_cols=b.LAYER_REACH_COLS, min_support=b.LAYER_MIN_SUPPORT)
         if not check.ok:
             return core.reject(check.message)
-        distance = check.distance_m
+        distance = cast(float, check.distance_m)  # set when the check is ok
         self.insertion.set_goal(col, row, distance)
         core.event("goal", f"B-scan goal ({col:.1f}, {row:.1f}); insertion {distance * 1e6:.0f} µm",
                    view="bscan", px=[col, row], distance_m=distance)

@@ -20,6 +20,7 @@ cycles (a command handled outside ``step``) reaches the next output.
 from __future__ import annotations
 
 import enum
+from typing import cast
 
 import numpy as np
 
@@ -108,7 +109,7 @@ class WorkflowCore:
         self.waiting = None
         self.rpe_hold_since = None
         if state not in MOTION_STATES and self.p is not None:
-            self.hold_p, self.hold_d = self.p.copy(), self.d.copy()
+            self.hold_p, self.hold_d = self.p.copy(), cast(np.ndarray, self.d).copy()  # set with p
         self.event("state", message, previous=prev.value, state=state.value)
 
     def reject(self, message: str) -> CommandReply:
@@ -135,7 +136,7 @@ class WorkflowCore:
             return False
         if self.waiting is None:
             self.waits += 1
-            self.hold_p, self.hold_d = self.p.copy(), self.d.copy()
+            self.hold_p, self.hold_d = cast(np.ndarray, self.p).copy(), cast(np.ndarray, self.d).copy()
             self.event("wait", reason)
         self.waiting = reason
         self.message = reason

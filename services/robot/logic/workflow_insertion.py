@@ -16,6 +16,8 @@ it, and goes on once the tip is ``rpe_hold_hysteresis_m`` further away; held lon
 """
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 
 from services.robot.logic.types import HalfSpace, MotionMode, MotionTarget
@@ -47,11 +49,12 @@ class Insertion:
 
     def begin(self) -> None:
         """Start inserting from where the tip is now, along the needle's current direction."""
-        self.line_o, self.line_u = self.core.p.copy(), self.core.d.copy()
+        self.line_o, self.line_u = cast(np.ndarray, self.core.p).copy(), cast(np.ndarray, self.core.d).copy()
         self.inserted = True
 
     def _end(self) -> np.ndarray:
-        return self.line_o + self.distance_m * self.line_u
+        # Called once the goal is set and the insertion began (``set_goal``, ``begin``).
+        return cast(np.ndarray, self.line_o) + cast(float, self.distance_m) * cast(np.ndarray, self.line_u)
 
     # ---- the cycle ---------------------------------------------------------------------------
 
@@ -94,17 +97,18 @@ class Insertion:
         """Set the retraction line from where the tip is now; how far it retracts."""
         core, ins = self.core, self.core.s.insertion
         if self.line_o is not None and self.inserted:
-            u = self.line_u
+            u = cast(np.ndarray, self.line_u)  # set with line_o
             inserted = max(0.0, float((core.p - self.line_o) @ u))
             dist = max(inserted + ins.retract_clearance_m, ins.min_retract_m)
         else:
-            u = core.d.copy()
+            u = cast(np.ndarray, core.d).copy()
             dist = ins.min_retract_m
-        self.retract_o, self.retract_u, self.retract_dist = core.p.copy(), -u, dist
+        self.retract_o, self.retract_u, self.retract_dist = cast(np.ndarray, core.p).copy(), -u, dist
         return dist
 
     def retract_step(self) -> None:
-        if self.core.settled_at(self.retract_o + self.retract_dist * self.retract_u):
+        # Retracting: plan_retract set the line.
+        if self.core.settled_at(cast(np.ndarray, self.retract_o) + self.retract_dist * cast(np.ndarray, self.retract_u)):
             self.inserted = False
             self.core.go(TaskState.DONE, "retracted; trial done")
 
@@ -114,8 +118,9 @@ class Insertion:
         """Just past the insertion end point, along the insertion line."""
         if self.line_o is None:
             return None
-        end = self.distance_m + self.core.s.insertion.reach_tol_m
-        return HalfSpace(self.line_u.copy(), float(self.line_u @ self.line_o) + end)
+        line_u = cast(np.ndarray, self.line_u)  # set with line_o, as the distance is
+        end = cast(float, self.distance_m) + self.core.s.insertion.reach_tol_m
+        return HalfSpace(line_u.copy(), float(line_u @ self.line_o) + end)
 
     def remaining(self) -> float | None:
         """Remaining insertion distance along the axis."""
@@ -124,9 +129,9 @@ class Insertion:
         return float(self.distance_m - (self.core.p - self.line_o) @ self.line_u)
 
     def insert_target(self) -> MotionTarget:
-        return MotionTarget.along_line(MotionMode.INSERT, self.line_o, self.line_u, self.distance_m,
-                                       self.core.p_rcm, self.depth_limit())
+        return MotionTarget.along_line(MotionMode.INSERT, cast(np.ndarray, self.line_o), cast(np.ndarray, self.line_u),
+                                       cast(float, self.distance_m), self.core.p_rcm, self.depth_limit())
 
     def retract_target(self) -> MotionTarget:
-        return MotionTarget.along_line(MotionMode.RETRACT, self.retract_o, self.retract_u, self.retract_dist,
-                                       self.core.p_rcm)
+        return MotionTarget.along_line(MotionMode.RETRACT, cast(np.ndarray, self.retract_o),
+                                       cast(np.ndarray, self.retract_u), self.retract_dist, self.core.p_rcm)

@@ -19,11 +19,12 @@ from sinking below the waypoint's height.
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import numpy as np
 
 from services.robot.logic.servo import VisualServo2D
-from services.robot.logic.types import HalfSpace, MicroscopeDetection, MotionMode, MotionTarget
+from services.robot.logic.types import BScanPerception, HalfSpace, MicroscopeDetection, MotionMode, MotionTarget
 from services.robot.logic.workflow_core import NavPhase, TaskState, WorkflowCore
 from services.robot.logic.workflow_trust import PerceptionTrust
 
@@ -59,7 +60,7 @@ class Navigation:
     def begin(self) -> None:
         """Start (or resume) navigation: align from where the tip is now."""
         self.realign()
-        self.wp = self.core.p.copy()
+        self.wp = cast(np.ndarray, self.core.p).copy()
         self.arrived_t = None
         self.moving_since = self.core.t
 
@@ -78,7 +79,7 @@ class Navigation:
             self.core.pause(f"navigation paused: {problem}")
             return
         if new_det:
-            self._servo(trust.det)
+            self._servo(cast(MicroscopeDetection, trust.det))  # new_det: a trusted one arrived
         if self.phase is NavPhase.LOWER:
             self._lower(new_bscan)
 
@@ -101,7 +102,7 @@ class Navigation:
     def _servo(self, det: MicroscopeDetection) -> None:
         """A trusted detection: update the image Jacobian and the XY waypoint, switch phase on the error."""
         nav, core = self.core.s.navigation, self.core
-        p_cap = core.history.at(det.capture_t)
+        p_cap = cast(np.ndarray, core.history.at(det.capture_t))  # the history holds this cycle's pose
         step = self.servo.update(np.asarray(det.tip_px, float), p_cap)
         if step.jacobian_updated:
             core.event("jacobian", "image Jacobian updated", J=self.servo.jacobian.J.tolist())
@@ -110,18 +111,18 @@ class Navigation:
         if self.phase is NavPhase.ALIGN:
             done_px = max(0.0, nav.realign_px - nav.realign_hysteresis_px) if self.realigning else nav.align_px
             if err <= done_px:
-                self.wp = np.array([p_cap[0], p_cap[1], self.wp[2]])
+                self.wp = np.array([p_cap[0], p_cap[1], cast(np.ndarray, self.wp)[2]])
                 self.phase = NavPhase.LOWER
                 self.realigning = False
                 self.arrived_t = None
                 core.message = f"aligned ({err:.2f} px); lowering towards the retina"
                 core.event("info", core.message)
             else:
-                self.wp = np.array([step.waypoint_xy[0], step.waypoint_xy[1], self.wp[2]])
+                self.wp = np.array([step.waypoint_xy[0], step.waypoint_xy[1], cast(np.ndarray, self.wp)[2]])
         elif err > nav.realign_px:
             self.phase = NavPhase.ALIGN
             self.realigning = True
-            self.wp = np.array([step.waypoint_xy[0], step.waypoint_xy[1], self.wp[2]])
+            self.wp = np.array([step.waypoint_xy[0], step.waypoint_xy[1], cast(np.ndarray, self.wp)[2]])
             core.message = f"pixel error {err:.2f} px; realigning"
             core.event("info", core.message)
 
@@ -130,16 +131,19 @@ class Navigation:
         nav, core = self.core.s.navigation, self.core
         b = self.trust.bscan
         to_ilm = b.tip_to_ilm_m() if new_bscan and b is not None else None
-        if to_ilm is not None and core.history.covers(b.capture_t):
+        if to_ilm is not None and core.history.covers(cast(BScanPerception, b).capture_t):  # to_ilm: b is set
             # The retina came up (eye motion) under a waypoint set from an older B-scan: the depth floor
             # now keeps the tip from reaching it, so it would never count as reached.  Raising is safe.
-            z_hover = float(core.history.at(b.capture_t)[2]) - (to_ilm - nav.hover_m)
-            if self.wp[2] < z_hover - nav.depth_tol_m:
-                self.wp = np.array([self.wp[0], self.wp[1], z_hover])
+            z_hover = float(cast(np.ndarray, core.history.at(cast(BScanPerception, b).capture_t))[2]) \
+                - (to_ilm - nav.hover_m)
+            wp = cast(np.ndarray, self.wp)  # set when navigation began
+            if wp[2] < z_hover - nav.depth_tol_m:
+                self.wp = np.array([wp[0], wp[1], z_hover])
                 self.arrived_t = None
-        if self.arrived_t is None and core.settled_at(self.wp):
+        if self.arrived_t is None and core.settled_at(cast(np.ndarray, self.wp)):
             self.arrived_t = core.t
-        if new_bscan and self.arrived_t is not None and b.capture_t >= self.arrived_t:
+        if new_bscan and self.arrived_t is not None and cast(BScanPerception, b).capture_t >= self.arrived_t:
+            b = cast(BScanPerception, b)  # new_bscan: a trusted B-scan arrived this cycle
             tip_to_ilm = b.tip_to_ilm_m()
             if tip_to_ilm is None:
                 core.pause("navigation paused: no ILM segmentation below the needle tip")
@@ -151,9 +155,10 @@ class Navigation:
                     core.go(TaskState.WAIT_BSCAN_GOAL,
                             f"{tip_to_ilm * 1e6:.0f} µm above the ILM; click the subretinal goal in the B-scan")
                 return
-            z_cap = core.history.at(b.capture_t)[2]
+            z_cap = cast(np.ndarray, core.history.at(b.capture_t))[2]
             dz = float(np.clip(remaining, -nav.lower_step_m, nav.lower_step_m))
-            self.wp = np.array([self.wp[0], self.wp[1], z_cap - dz])
+            wp = cast(np.ndarray, self.wp)
+            self.wp = np.array([wp[0], wp[1], z_cap - dz])
             self.arrived_t = None
 
     # ---- outputs -----------------------------------------------------------------------------
@@ -176,4 +181,4 @@ class Navigation:
         return None
 
     def target(self) -> MotionTarget:
-        return MotionTarget(MotionMode.MOVE, self.wp.copy(), self.core.p_rcm, depth_limit=self.depth_limit())
+        return MotionTarget(MotionMode.MOVE, cast(np.ndarray, self.wp).copy(), self.core.p_rcm, depth_limit=self.depth_limit())

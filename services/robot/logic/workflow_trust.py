@@ -22,6 +22,9 @@ lags a fast lateral move.
 from __future__ import annotations
 
 import math
+from typing import cast
+
+import numpy as np
 
 from services.robot.logic.supervisor import data_age
 from services.robot.logic.types import BScanPerception, MicroscopeDetection
@@ -102,7 +105,7 @@ class PerceptionTrust:
         core = self.core
         if b is None or to_layer_m is None or core.p is None or not core.history.covers(b.capture_t):
             return None
-        return to_layer_m - float(core.history.at(b.capture_t)[2] - core.p[2])
+        return to_layer_m - float(cast(np.ndarray, core.history.at(b.capture_t))[2] - core.p[2])  # covered: not None
 
     def far_from_tissue(self, b: BScanPerception | None) -> bool:
         """The trusted B-scan ``b``'s ILM clearance, carried forward by the motion since, is still large."""
