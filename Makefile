@@ -33,8 +33,8 @@ test: setup browser
 	$(MAKE) check
 
 check: setup
-	$(BIN)/ruff check shared services eyesurg bench tests
-	$(BIN)/ruff format --check shared services eyesurg bench tests
+	$(BIN)/ruff check shared services eyesurg bench tests tools
+	$(BIN)/ruff format --check shared services eyesurg bench tests tools
 	$(BIN)/mypy
 	$(BIN)/lint-imports
 

@@ -9,6 +9,7 @@ operator script, and reports from the messages' own header stamps:
 * the B-scan rate along the chain: published by the OCT, delivered to inference, processed, used by
   control (distinct ``bscan_seq`` in robot commands), from the services' status reports.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,8 +28,9 @@ from shared import topics as tp  # noqa: E402
 from shared.bus import ZenohBus, alive_services, collect_status, open_session, zenoh_config  # noqa: E402
 
 
-def run(profile: str | None, seconds: float, twin_bscan_hz: float | None = None,
-        window_rows: int | None = None) -> dict:
+def run(
+    profile: str | None, seconds: float, twin_bscan_hz: float | None = None, window_rows: int | None = None
+) -> dict:
     from eyesurg.runtime.live import LiveRig
     from eyesurg.trials.harness import TrialProcedure
 
@@ -40,8 +42,9 @@ def run(profile: str | None, seconds: float, twin_bscan_hz: float | None = None,
         extra["EYESURG_BSCAN_WINDOW_ROWS"] = str(window_rows)
     env = stack_env(port, extra)
     logs = ROOT / "bench" / "results" / "logs"
-    procs = [spawn([sys.executable, "-m", "eyesurg.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"], env, logs,
-                   "router")]
+    procs = [
+        spawn([sys.executable, "-m", "eyesurg.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"], env, logs, "router")
+    ]
     time.sleep(0.5)
     for s in ("robot", "oct", "camera", "inference"):
         procs.append(spawn([sys.executable, "-m", "eyesurg.cli", s], env, logs, s))
@@ -93,12 +96,22 @@ def run(profile: str | None, seconds: float, twin_bscan_hz: float | None = None,
         rig.close()
         bus.close()
         windowed = inf_s.info.get("bscan.windowed_fraction") if inf_s else None
-        return {"profile": profile or "full-rate", "bscan_window_rows": 512 if window_rows is None else window_rows,
-                "bscan_windowed_fraction": windowed, "twin_oct_options": extra.get("EYESURG_SCANNER__OPTIONS", "{}"),
-                "trial": {"success": outcome.success, "failure": outcome.failure,
-                                                               "metrics": outcome.metrics, "wall_s": trial_s},
-                "bscan_to_robot_command_ms": pct(e2e, 1e3), "camera_to_scan_update_ms": pct(cam_scan, 1e3),
-                "bscans_used_by_control_hz": used_rate, "chain_hz": chain}
+        return {
+            "profile": profile or "full-rate",
+            "bscan_window_rows": 512 if window_rows is None else window_rows,
+            "bscan_windowed_fraction": windowed,
+            "twin_oct_options": extra.get("EYESURG_SCANNER__OPTIONS", "{}"),
+            "trial": {
+                "success": outcome.success,
+                "failure": outcome.failure,
+                "metrics": outcome.metrics,
+                "wall_s": trial_s,
+            },
+            "bscan_to_robot_command_ms": pct(e2e, 1e3),
+            "camera_to_scan_update_ms": pct(cam_scan, 1e3),
+            "bscans_used_by_control_hz": used_rate,
+            "chain_hz": chain,
+        }
     finally:
         session.close()
         stop_all(procs)
@@ -108,24 +121,33 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--only", choices=("full", "paper-11hz"), default=None)
-    ap.add_argument("--twin-bscan-hz", type=float, default=None,
-                    help="cap the twin OCT (0: none; default as `eyesurg up`: capped on small machines)")
-    ap.add_argument("--compare-window", action="store_true",
-                    help="also run the full-rate case with the B-scan nets on whole B-scans (no row window)")
+    ap.add_argument(
+        "--twin-bscan-hz",
+        type=float,
+        default=None,
+        help="cap the twin OCT (0: none; default as `eyesurg up`: capped on small machines)",
+    )
+    ap.add_argument(
+        "--compare-window",
+        action="store_true",
+        help="also run the full-rate case with the B-scan nets on whole B-scans (no row window)",
+    )
     args = ap.parse_args()
     cases = []
-    for prof in ((None, "paper-11hz") if args.only is None else ((None,) if args.only == "full" else ("paper-11hz",))):
+    for prof in (None, "paper-11hz") if args.only is None else ((None,) if args.only == "full" else ("paper-11hz",)):
         cases.append(run(prof, args.seconds, args.twin_bscan_hz))
     out: dict = {"cases": cases}
     if args.compare_window:
         whole = run(None, args.seconds, args.twin_bscan_hz, window_rows=0)
         out["whole_bscans"] = whole
-        out["ratio_window_over_whole_processed_hz"] = (
-            (cases[0]["chain_hz"]["processed_hz"] or 0.0) / max(whole["chain_hz"]["processed_hz"] or 0.0, 1e-9))
+        out["ratio_window_over_whole_processed_hz"] = (cases[0]["chain_hz"]["processed_hz"] or 0.0) / max(
+            whole["chain_hz"]["processed_hz"] or 0.0, 1e-9
+        )
     if len(cases) == 2:
         a, b = cases
-        out["ratio_full_over_11hz_bscans_used"] = (a["bscans_used_by_control_hz"] /
-                                                   max(b["bscans_used_by_control_hz"], 1e-9))
+        out["ratio_full_over_11hz_bscans_used"] = a["bscans_used_by_control_hz"] / max(
+            b["bscans_used_by_control_hz"], 1e-9
+        )
     emit("closed_loop", out)
     return 0
 

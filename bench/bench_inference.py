@@ -12,6 +12,7 @@ weights from models/ are used when present (speed does not depend on them; ``wei
     python bench/bench_inference.py [--threads 2] [--iters 20] [--nets microscope,bscan,layers,fused]
                                     [--full-res]   # also time the nets at full input resolution
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,8 +31,12 @@ from services.inference import engine as eng  # noqa: E402
 from services.inference.nets import build_net  # noqa: E402
 
 FULL = {"microscope": (480, 640, 3), "bscan": (1024, 512), "layers": (1024, 512), "fused": (1024, 512)}
-CLASSES = {"microscope": eng.MicroscopeDetector, "bscan": eng.BScanDetector, "layers": eng.LayerSegmenter,
-           "fused": eng.FusedBScanDetector}
+CLASSES = {
+    "microscope": eng.MicroscopeDetector,
+    "bscan": eng.BScanDetector,
+    "layers": eng.LayerSegmenter,
+    "fused": eng.FusedBScanDetector,
+}
 
 
 def _time(fn, iters: int, warmup: int = 3) -> dict[str, float]:
@@ -43,8 +48,11 @@ def _time(fn, iters: int, warmup: int = 3) -> dict[str, float]:
         fn()
         ts.append(time.perf_counter() - t0)
     med = float(np.median(ts))
-    return {"median_ms": round(med * 1e3, 2), "p90_ms": round(float(np.percentile(ts, 90)) * 1e3, 2),
-            "hz": round(1.0 / med, 1)}
+    return {
+        "median_ms": round(med * 1e3, 2),
+        "p90_ms": round(float(np.percentile(ts, 90)) * 1e3, 2),
+        "hz": round(1.0 / med, 1),
+    }
 
 
 def _runner(net: str, backend: eng.Backend) -> tuple[eng._Runner, str]:
@@ -78,19 +86,31 @@ def main() -> int:
     torch.set_num_threads(a.threads)
     auto = eng.select_backend("auto", "auto", a.threads)
     rng = np.random.default_rng(0)
-    out: dict = {"threads": a.threads,
-                 "amx": eng.has_amx(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-                 "auto_backend": {"device": auto.device, "precision": auto.precision,
-                                  "channels_last": auto.channels_last}, "nets": {}}
+    out: dict = {
+        "threads": a.threads,
+        "amx": eng.has_amx(),
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "auto_backend": {"device": auto.device, "precision": auto.precision, "channels_last": auto.channels_last},
+        "nets": {},
+    }
     for net in a.nets.split(","):
         img = rng.integers(0, 255, size=FULL[net], dtype=np.uint8)
         r, weights = _runner(net, auto)
-        res: dict = {"weights": weights, "input_px": list(r.preprocess(img).shape[-2:]),
-                     "full_px": list(FULL[net][:2]), "engine": _time(_call(r, img), a.iters)}
+        res: dict = {
+            "weights": weights,
+            "input_px": list(r.preprocess(img).shape[-2:]),
+            "full_px": list(FULL[net][:2]),
+            "engine": _time(_call(r, img), a.iters),
+        }
         # The inference service's path: the same network frozen into a TorchScript graph.
         windowed = net != "microscope"
-        g = CLASSES[net](eng.DEFAULT_MODELS_DIR, dataclasses.replace(auto, graph=True), model=r.eager, card=r.card,
-                         window_rows=eng.DEFAULT_WINDOW_ROWS if windowed else 0)
+        g = CLASSES[net](
+            eng.DEFAULT_MODELS_DIR,
+            dataclasses.replace(auto, graph=True),
+            model=r.eager,
+            card=r.card,
+            window_rows=eng.DEFAULT_WINDOW_ROWS if windowed else 0,
+        )
         res["engine_graph"] = _time(_call(g, img), a.iters)
         if windowed:  # the service's path inside a row window (half the B-scan)
             res["engine_graph_window"] = _time(_call(g, img, WINDOW), a.iters)
@@ -111,12 +131,14 @@ def main() -> int:
             def fwd(m=m, xx=xx, prec=prec) -> None:
                 with torch.inference_mode(), torch.autocast(auto.device, dtype=torch.bfloat16, enabled=prec == "bf16"):
                     m(xx)
+
             res[f"forward_{prec}"] = _time(fwd, max(a.iters // 2, 5))
             if a.full_res:
                 xf = torch.zeros((1, model.in_ch) + tuple(FULL[net][:2]), device=auto.device)
                 xf = xf.contiguous(memory_format=torch.channels_last if cl else torch.contiguous_format)
-                res[f"forward_{prec}_full_res"] = _time(lambda m=m, xf=xf, prec=prec: _fwd(m, xf, prec, auto.device),
-                                                        5, warmup=1)
+                res[f"forward_{prec}_full_res"] = _time(
+                    lambda m=m, xf=xf, prec=prec: _fwd(m, xf, prec, auto.device), 5, warmup=1
+                )
         if "forward_bf16" in res:
             res["fp32_over_bf16"] = round(res["forward_fp32"]["median_ms"] / res["forward_bf16"]["median_ms"], 2)
         res["meets_20hz"] = max(res["engine"]["hz"], res["engine_graph"]["hz"]) >= 20.0

@@ -6,6 +6,7 @@ insertion, at each horizon.  ``solve`` is Clarabel's own solve time; ``cycle`` i
 
     python bench/bench_mpc.py [--horizons 15 20] [--steps 250]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,8 +28,11 @@ from services.robot.logic.types import HalfSpace, MotionMode, MotionTarget  # no
 
 def _stats(x: list[float]) -> dict[str, float]:
     a = np.asarray(x) * 1e3
-    return {"median_ms": round(float(np.median(a)), 3), "p99_ms": round(float(np.percentile(a, 99)), 3),
-            "max_ms": round(float(a.max()), 3)}
+    return {
+        "median_ms": round(float(np.median(a)), 3),
+        "p99_ms": round(float(np.percentile(a, 99)), 3),
+        "max_ms": round(float(a.max()), 3),
+    }
 
 
 def run(horizon: int, scenario: str, steps: int) -> dict:
@@ -40,8 +44,7 @@ def run(horizon: int, scenario: str, steps: int) -> dict:
     if scenario == "move_2mm":
         target = MotionTarget(MotionMode.MOVE, p0 + np.array([1.8e-3, 0.8e-3, 0.4e-3]), rcm)
     else:
-        target = MotionTarget.along_line(MotionMode.INSERT, p0, d0, 200e-6, rcm,
-                                         HalfSpace(d0, float(d0 @ p0) + 203e-6))
+        target = MotionTarget.along_line(MotionMode.INSERT, p0, d0, 200e-6, rcm, HalfSpace(d0, float(d0 @ p0) + 203e-6))
     mpc = MPCController(s, kin)
     plant = KinematicPlant(q0, s.dt, delay_steps=1, seed=1)
     solve, cycle, iters, max_rcm, failures = [], [], [], 0.0, 0
@@ -55,10 +58,17 @@ def run(horizon: int, scenario: str, steps: int) -> dict:
         failures += out.command.source != "mpc"
         plant.apply(out.command.qdot)
         max_rcm = max(max_rcm, kin.rcm_error(plant.q, rcm))
-    return {"horizon": horizon, "scenario": scenario, "steps": steps, "solve": _stats(solve[1:]),
-            "cycle": _stats(cycle[1:]), "iterations_median": float(np.median(iters)), "failures": int(failures),
-            "max_rcm_error_um": round(max_rcm * 1e6, 3),
-            "final_error_um": round(float(np.linalg.norm(plant.tip - target.position)) * 1e6, 3)}
+    return {
+        "horizon": horizon,
+        "scenario": scenario,
+        "steps": steps,
+        "solve": _stats(solve[1:]),
+        "cycle": _stats(cycle[1:]),
+        "iterations_median": float(np.median(iters)),
+        "failures": int(failures),
+        "max_rcm_error_um": round(max_rcm * 1e6, 3),
+        "final_error_um": round(float(np.linalg.norm(plant.tip - target.position)) * 1e6, 3),
+    }
 
 
 def main() -> None:

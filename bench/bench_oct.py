@@ -12,6 +12,7 @@ acquisition time (first to last A-line), acquired -> published, published -> rec
 and the fraction of B-scans that hold the true tip (twin labels).  Target: >= 100 B-scans/s
 (the paper received 11/s at its GPU workstation).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -56,8 +57,11 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--inference-delay", type=float, default=0.02, help="s from frame capture to detection publish")
     ap.add_argument("--startup-timeout", type=float, default=90.0)
-    ap.add_argument("--no-camera", action="store_true",
-                    help="camera hosted elsewhere (the paper's wiring): the OCT service runs only the scanner")
+    ap.add_argument(
+        "--no-camera",
+        action="store_true",
+        help="camera hosted elsewhere (the paper's wiring): the OCT service runs only the scanner",
+    )
     return ap.parse_args(argv)
 
 
@@ -68,13 +72,17 @@ def _bscan_recorder(records: list[dict], measuring: threading.Event) -> Callable
         if not measuring.is_set():
             return
         h, g = b.header, b.geometry
-        rec = {"recv": time.time(), "tracking": g.tracking, "stale": g.stale,
-               "acq": g.end_time - g.start_time,
-               "acq_to_pub": _span(h, "oct:acquired", "oct:bscan:pub"),
-               "transport": _span(h, "oct:bscan:pub", "bench:bscan:recv"),
-               "capture_to_scan_update": _span(h, "oct:detection_capture", "oct:scan_from_detection"),
-               "capture_to_acquired": _span(h, "oct:detection_capture", "oct:acquired"),
-               "acquired_to_recv": _span(h, "oct:acquired", "bench:bscan:recv")}
+        rec = {
+            "recv": time.time(),
+            "tracking": g.tracking,
+            "stale": g.stale,
+            "acq": g.end_time - g.start_time,
+            "acq_to_pub": _span(h, "oct:acquired", "oct:bscan:pub"),
+            "transport": _span(h, "oct:bscan:pub", "bench:bscan:recv"),
+            "capture_to_scan_update": _span(h, "oct:detection_capture", "oct:scan_from_detection"),
+            "capture_to_acquired": _span(h, "oct:detection_capture", "oct:acquired"),
+            "acquired_to_recv": _span(h, "oct:acquired", "bench:bscan:recv"),
+        }
         rec["scan"] = (0.5 * (g.start_time + g.end_time), np.array(g.v0), np.array(g.dv), g.n_alines)
         records.append(rec)
 
@@ -90,8 +98,15 @@ def _robot_loop(bus: ZenohBus, robot, lock: threading.Lock, stop: threading.Even
         pub.put(truth_message(tr))
 
 
-def _perception_loop(bus: ZenohBus, rig: Rig, robot, lock: threading.Lock, stop: threading.Event,
-                     rng: np.random.Generator, inference_delay: float) -> None:
+def _perception_loop(
+    bus: ZenohBus,
+    rig: Rig,
+    robot,
+    lock: threading.Lock,
+    stop: threading.Event,
+    rng: np.random.Generator,
+    inference_delay: float,
+) -> None:
     """The inference service's stand-in: detections at 30 Hz, ``inference_delay`` after capture."""
     pub = bus.publisher(tp.TOOL_DETECTION)
     seq = 0
@@ -101,8 +116,13 @@ def _perception_loop(bus: ZenohBus, rig: Rig, robot, lock: threading.Lock, stop:
             lab = microscope_label(rig, robot.truth_at(t_cap))
         seq += 1
         time.sleep(inference_delay)
-        det = m.ToolDetection(tip_px=lab.tip_px + rng.normal(0, 0.3, 2), base_px=lab.base_px + rng.normal(0, 0.3, 2),
-                              confidence=0.95, visible=lab.visible, frame_seq=seq)
+        det = m.ToolDetection(
+            tip_px=lab.tip_px + rng.normal(0, 0.3, 2),
+            base_px=lab.base_px + rng.normal(0, 0.3, 2),
+            confidence=0.95,
+            visible=lab.visible,
+            frame_seq=seq,
+        )
         det.header.capture_time = t_cap
         pub.put(det)
         stop.wait(max(0.0, 1 / 30 - (time.time() - t_cap)))
@@ -131,7 +151,7 @@ def _result(args: argparse.Namespace, recs: list[dict], span: float, n_frames: i
 
     return {
         "settings": "defaults (twin camera 640x480 @ 30 Hz, 512 A-lines x 1024, 100 kHz A-line rate)"
-                    + ("; camera not on the OCT host" if args.no_camera else ""),
+        + ("; camera not on the OCT host" if args.no_camera else ""),
         "seconds": round(span, 2),
         "startup_to_calibrated_s": round(startup_s, 2),
         "bscans_per_s_received": len(recs) / span,
@@ -158,9 +178,14 @@ def main(argv: list[str] | None = None) -> int:
     ep = f"tcp/127.0.0.1:{port}"
     router = open_session(zenoh_config("router", listen=[ep]))
     tmp = tempfile.mkdtemp(prefix="bench_oct_")
-    env = stack_env(port, {"EYESURG_CALIBRATION__PATH": os.path.join(tmp, "galvo.json"),
-                           "EYESURG_LOG_LEVEL": "WARNING",
-                           "EYESURG_CAMERA_ENABLED": "false" if args.no_camera else "true"})
+    env = stack_env(
+        port,
+        {
+            "EYESURG_CALIBRATION__PATH": os.path.join(tmp, "galvo.json"),
+            "EYESURG_LOG_LEVEL": "WARNING",
+            "EYESURG_CAMERA_ENABLED": "false" if args.no_camera else "true",
+        },
+    )
     proc = spawn([sys.executable, "-m", "eyesurg.cli", "oct"], env)
     session = open_session(zenoh_config("peer", connect=[ep]))
     bus = ZenohBus(session, "bench", alive=False)
@@ -174,9 +199,12 @@ def main(argv: list[str] | None = None) -> int:
     measuring = threading.Event()
     bus.subscribe(tp.BSCAN, _bscan_recorder(records, measuring))
     stop = threading.Event()
-    threads = [threading.Thread(target=_robot_loop, args=(bus, robot, lock, stop), daemon=True),
-               threading.Thread(target=_perception_loop, args=(bus, rig, robot, lock, stop, rng, args.inference_delay),
-                                daemon=True)]
+    threads = [
+        threading.Thread(target=_robot_loop, args=(bus, robot, lock, stop), daemon=True),
+        threading.Thread(
+            target=_perception_loop, args=(bus, rig, robot, lock, stop, rng, args.inference_delay), daemon=True
+        ),
+    ]
     for t in threads:
         t.start()
     result: dict = {}

@@ -7,6 +7,7 @@ Three network namespaces joined by 1 Gb/s-shaped veth links stand in for the pap
 computers when the machine allows it (root and `ip netns`); otherwise that part is skipped with
 the reason.
 """
+
 from __future__ import annotations
 
 import json
@@ -57,8 +58,12 @@ def run_case(topic_name: str, shape: tuple[int, ...], count: int, shm: bool, rat
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     router = open_session(zenoh_config("router", listen=[ep], shared_memory=shm))
-    child = subprocess.Popen([sys.executable, "-c", SUBSCRIBER.format(root=str(ROOT), ep=ep, shm=shm, topic=topic_name)],
-                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    child = subprocess.Popen(
+        [sys.executable, "-c", SUBSCRIBER.format(root=str(ROOT), ep=ep, shm=shm, topic=topic_name)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     assert child.stdout.readline().strip() == "ready"
     s = open_session(zenoh_config("peer", connect=[ep], shared_memory=shm))
     bus = ZenohBus(s, "bench-pub", alive=False)
@@ -81,10 +86,17 @@ def run_case(topic_name: str, shape: tuple[int, ...], count: int, shm: bool, rat
     res = json.loads(out.strip().splitlines()[-1])
     s.close()
     router.close()
-    return {"topic": topic.id, "shape": list(shape), "transport": "shm" if shm else "tcp", "sent": count,
-            "received": res["n"], "offered_hz": rate_hz or "max", "send_rate_hz": count / send_s,
-            "receive_rate_hz": (res["n"] - 1) / res["span"] if res["span"] else 0.0,
-            "latency_ms": pct(res["lat"], 1e3)}
+    return {
+        "topic": topic.id,
+        "shape": list(shape),
+        "transport": "shm" if shm else "tcp",
+        "sent": count,
+        "received": res["n"],
+        "offered_hz": rate_hz or "max",
+        "send_rate_hz": count / send_s,
+        "receive_rate_hz": (res["n"] - 1) / res["span"] if res["span"] else 0.0,
+        "latency_ms": pct(res["lat"], 1e3),
+    }
 
 
 HOSTS = {"robot": "10.77.0.1", "oct": "10.77.0.2", "gpu": "10.77.0.3"}
@@ -136,8 +148,23 @@ def setup_three_hosts(rate: str = "1gbit") -> None:
         _sh("ip", "-n", ns, "link", "set", f"v-{host}", "up")
         _sh("ip", "-n", ns, "link", "set", "lo", "up")
         # Token-bucket shaping to the link rate (netem, for added delay, is not in every kernel).
-        _sh("tc", "-n", ns, "qdisc", "add", "dev", f"v-{host}", "root", "tbf", "rate", rate, "burst", "128kb",
-            "latency", "5ms")
+        _sh(
+            "tc",
+            "-n",
+            ns,
+            "qdisc",
+            "add",
+            "dev",
+            f"v-{host}",
+            "root",
+            "tbf",
+            "rate",
+            rate,
+            "burst",
+            "128kb",
+            "latency",
+            "5ms",
+        )
 
 
 def teardown_three_hosts() -> None:
@@ -148,27 +175,60 @@ def teardown_three_hosts() -> None:
 def run_three_hosts(count: int, rate_hz: float | None) -> dict:
     """B-scans from the OCT host to a subscriber on the GPU host through the router on the GPU host."""
     ep = f"tcp/{HOSTS['gpu']}:7447"
-    router = subprocess.Popen(["ip", "netns", "exec", "eyes-gpu", sys.executable, "-m", "eyesurg.cli", "router",
-                               "--listen", ep], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    router = subprocess.Popen(
+        ["ip", "netns", "exec", "eyes-gpu", sys.executable, "-m", "eyesurg.cli", "router", "--listen", ep],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     time.sleep(1.5)
     try:
-        sub = subprocess.Popen(["ip", "netns", "exec", "eyes-gpu", sys.executable, "-c",
-                                SUBSCRIBER.format(root=str(ROOT), ep=ep, shm=False, topic="BSCAN")],
-                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        sub = subprocess.Popen(
+            [
+                "ip",
+                "netns",
+                "exec",
+                "eyes-gpu",
+                sys.executable,
+                "-c",
+                SUBSCRIBER.format(root=str(ROOT), ep=ep, shm=False, topic="BSCAN"),
+            ],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         assert sub.stdout.readline().strip() == "ready"
-        pub = subprocess.run(["ip", "netns", "exec", "eyes-oct", sys.executable, "-c",
-                              PUBLISHER.format(root=str(ROOT), ep=ep, count=count, rate=rate_hz or 0)],
-                             capture_output=True, text=True, timeout=300)
+        pub = subprocess.run(
+            [
+                "ip",
+                "netns",
+                "exec",
+                "eyes-oct",
+                sys.executable,
+                "-c",
+                PUBLISHER.format(root=str(ROOT), ep=ep, count=count, rate=rate_hz or 0),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         send_s = float(pub.stdout.strip().splitlines()[-1])
         out, _ = sub.communicate("done\n", timeout=60)
         res = json.loads(out.strip().splitlines()[-1])
     finally:
         router.terminate()
         router.wait(10)
-    return {"topic": "oct/bscan", "transport": "tcp over veth shaped to 1 Gb/s (tbf)", "path": "oct host -> gpu host",
-            "sent": count, "received": res["n"], "offered_hz": rate_hz or "max", "send_rate_hz": count / send_s,
-            "receive_rate_hz": (res["n"] - 1) / res["span"] if res["span"] else 0.0,
-            "latency_ms": pct(res["lat"], 1e3)}
+    return {
+        "topic": "oct/bscan",
+        "transport": "tcp over veth shaped to 1 Gb/s (tbf)",
+        "path": "oct host -> gpu host",
+        "sent": count,
+        "received": res["n"],
+        "offered_hz": rate_hz or "max",
+        "send_rate_hz": count / send_s,
+        "receive_rate_hz": (res["n"] - 1) / res["span"] if res["span"] else 0.0,
+        "latency_ms": pct(res["lat"], 1e3),
+    }
 
 
 def netns_available() -> tuple[bool, str]:
@@ -192,14 +252,15 @@ def main() -> int:
     if ok:
         try:
             setup_three_hosts()
-            netns = {"cases": [run_three_hosts(1000, None), run_three_hosts(500, 100.0)],
-                     "link": "veth pairs shaped with tbf to 1 Gb/s, bridged between robot/oct/gpu namespaces"}
+            netns = {
+                "cases": [run_three_hosts(1000, None), run_three_hosts(500, 100.0)],
+                "link": "veth pairs shaped with tbf to 1 Gb/s, bridged between robot/oct/gpu namespaces",
+            }
         except (subprocess.CalledProcessError, OSError, AssertionError) as exc:
             netns = {"skipped": f"three-host set-up failed: {exc}"}
         finally:
             teardown_three_hosts()
-    emit("transport", {"cases": cases, "three_hosts": netns,
-                       "paper": {"bscan_hz_at_gpu_workstation": 11}})
+    emit("transport", {"cases": cases, "three_hosts": netns, "paper": {"bscan_hz_at_gpu_workstation": 11}})
     return 0
 
 

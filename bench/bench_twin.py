@@ -3,6 +3,7 @@
 Prints JSON.  Targets: a B-scan in <= 5 ms, a microscope frame in <= 10 ms.  Each figure covers what a
 driver does per image (geometry + image formation), for a needle near the retina in an aligned scan.
 """
+
 from __future__ import annotations
 
 import os
@@ -64,14 +65,25 @@ def main() -> int:
     micro_start = _median_ms(lambda: m.render(start, 0.0, rng), n)
     label = _median_ms(lambda: microscope_label(rig, truth), n)
     r = lambda v: round(v, 3)  # noqa: E731
-    emit("twin", {
-        "bscan_ms_median": r(bscan[0]), "bscan_ms_p90": r(bscan[1]), "bscan_cpu_ms_median": r(bscan[2]),
-        "bscan_target_ms": 5.0,
-        "microscope_ms_median": r(micro[0]), "microscope_ms_p90": r(micro[1]), "microscope_cpu_ms_median": r(micro[2]),
-        "microscope_start_pose_ms_median": r(micro_start[0]), "microscope_start_pose_cpu_ms_median": r(micro_start[2]),
-        "microscope_target_ms": 10.0, "microscope_label_ms_median": r(label[0]),
-        "n": n, "threads": 1, "load_average_1min": round(os.getloadavg()[0], 2),
-    })
+    emit(
+        "twin",
+        {
+            "bscan_ms_median": r(bscan[0]),
+            "bscan_ms_p90": r(bscan[1]),
+            "bscan_cpu_ms_median": r(bscan[2]),
+            "bscan_target_ms": 5.0,
+            "microscope_ms_median": r(micro[0]),
+            "microscope_ms_p90": r(micro[1]),
+            "microscope_cpu_ms_median": r(micro[2]),
+            "microscope_start_pose_ms_median": r(micro_start[0]),
+            "microscope_start_pose_cpu_ms_median": r(micro_start[2]),
+            "microscope_target_ms": 10.0,
+            "microscope_label_ms_median": r(label[0]),
+            "n": n,
+            "threads": 1,
+            "load_average_1min": round(os.getloadavg()[0], 2),
+        },
+    )
     return 0
 
 

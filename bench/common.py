@@ -1,4 +1,5 @@
 """Helpers shared by the benchmarks: machine description, percentiles, JSON output."""
+
 from __future__ import annotations
 
 import json
@@ -29,8 +30,13 @@ def pct(values: list[float] | np.ndarray, scale: float = 1.0) -> dict[str, float
     v = np.asarray(values, float) * scale
     if v.size == 0:
         return {"n": 0}
-    return {"n": int(v.size), "p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95)),
-            "p99": float(np.percentile(v, 99)), "mean": float(v.mean())}
+    return {
+        "n": int(v.size),
+        "p50": float(np.percentile(v, 50)),
+        "p95": float(np.percentile(v, 95)),
+        "p99": float(np.percentile(v, 99)),
+        "mean": float(v.mean()),
+    }
 
 
 def emit(name: str, result: dict[str, Any]) -> dict[str, Any]:

@@ -3,6 +3,7 @@
 ``python -m bench.run`` (or ``make bench``); ``--only NAME`` runs a subset.  Each benchmark writes
 ``bench/results/<name>.json`` itself; this script adds the Markdown summary of the headline figures.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,8 +37,14 @@ def summarize() -> str:
     for path in sorted(RESULTS.glob("*.json")):
         data = json.loads(path.read_text())
         mach = data.get("machine", {})
-        lines += [f"## {path.stem}", "", f"Machine: {mach.get('cpu', '?')}, {mach.get('cores', '?')} cores.", "",
-                  "| figure | value |", "|---|---|"]
+        lines += [
+            f"## {path.stem}",
+            "",
+            f"Machine: {mach.get('cpu', '?')}, {mach.get('cores', '?')} cores.",
+            "",
+            "| figure | value |",
+            "|---|---|",
+        ]
         rows: list[tuple[str, str]] = []
         _flatten("", data, rows)
         lines += [f"| {k} | {v} |" for k, v in rows if k != "benchmark"][:80]

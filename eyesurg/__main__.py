@@ -1,4 +1,5 @@
 """``python -m eyesurg``: the ``eyesurg`` command."""
+
 import sys
 
 from eyesurg.cli import main

@@ -2,6 +2,7 @@
 
 Subcommands are imported lazily so ``eyesurg status`` does not pay for torch.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "trials": ("eyesurg.trials.campaign:main", "run the paper's trial campaign on the twin"),
     "record": ("shared.recording:record_main", "record all topics to an MCAP file"),
     "replay": ("shared.recording:replay_main", "play an MCAP recording back onto the bus"),
+    "profile": ("eyesurg.profile:main", "measure this machine's deployment profile from the live stack"),
     "soak": ("eyesurg.trials.soak:main", "repeated live trials, with memory/backlog/rate figures"),
 }
 
@@ -46,8 +48,9 @@ def router_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--listen", action="append", default=None, help="endpoint, e.g. tcp/127.0.0.1:7447")
     ap.add_argument("--config", default=None, help="a zenoh JSON5 config (deploy/zenoh/router.json5)")
     args = ap.parse_args(argv)
-    session = open_session(zenoh_config("router", listen=args.listen or ["tcp/127.0.0.1:7447"],
-                                        config_file=args.config))
+    session = open_session(
+        zenoh_config("router", listen=args.listen or ["tcp/127.0.0.1:7447"], config_file=args.config)
+    )
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -80,9 +83,24 @@ def status_main(argv: list[str] | None = None) -> int:
     finally:
         session.close()
     if args.json:
-        print(json.dumps({"alive": alive, "status": {k: {"pub_hz": v.pub_hz, "sub_hz": v.sub_hz,
-                          "decode_errors": v.decode_errors, "drops": v.drops, "info": v.info}
-                          for k, v in statuses.items()}}, indent=2))
+        print(
+            json.dumps(
+                {
+                    "alive": alive,
+                    "status": {
+                        k: {
+                            "pub_hz": v.pub_hz,
+                            "sub_hz": v.sub_hz,
+                            "decode_errors": v.decode_errors,
+                            "drops": v.drops,
+                            "info": v.info,
+                        }
+                        for k, v in statuses.items()
+                    },
+                },
+                indent=2,
+            )
+        )
         return 0
     from eyesurg.launcher import SERVICES
 

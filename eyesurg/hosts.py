@@ -11,6 +11,7 @@ others leave (each of the others needs one thread: control, rendering, encoding)
 two loops (camera frames and B-scans); every process gets a passive OpenMP wait policy.  The
 processes of one host therefore never ask for more threads than it has cores.
 """
+
 from __future__ import annotations
 
 import os
@@ -48,5 +49,8 @@ def thread_env(service: str, together: tuple[str, ...] | list[str], cores: int |
         n = per_loop
     else:
         n = 1
-    return {"OMP_WAIT_POLICY": "PASSIVE", "EYESURG_THREADS": str(n),
-            **{var: str(n) for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}}
+    return {
+        "OMP_WAIT_POLICY": "PASSIVE",
+        "EYESURG_THREADS": str(n),
+        **{var: str(n) for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")},
+    }

@@ -4,6 +4,7 @@ Starts a Zenoh router (a Python session in router mode, standing in for zenohd),
 services connected to it, prints the UI address and waits.  Ctrl-C (or SIGTERM) stops every
 child; children also die with the launcher (PR_SET_PDEATHSIG), so nothing is orphaned.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -34,9 +35,14 @@ def _die_with_parent() -> None:
         pass
 
 
-def spawn(args: list[str], env: dict[str, str], log_dir: Path | None = None, name: str = "",
-          nice: int | None = None) -> subprocess.Popen:
-    """Start ``args`` as a child that dies with us; ``nice`` defaults to ``NICENESS`` for a service name."""
+def spawn(
+    args: list[str], env: dict[str, str], log_dir: Path | None = None, name: str = "", nice: int | None = None
+) -> subprocess.Popen:
+    """Start ``args`` as a child that dies with us; for a service ``name``, ``nice`` defaults to ``NICENESS``
+    and the thread plan of a host running every service (``eyesurg.hosts.thread_env``) applies unless
+    ``env`` already carries one."""
+    if name in SERVICES and "EYESURG_THREADS" not in env:
+        env = {**env, **thread_env(name, SERVICES)}
     out = None
     if log_dir is not None:
         log_dir.mkdir(parents=True, exist_ok=True)
@@ -99,10 +105,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--services", default=",".join(SERVICES), help="comma-separated subset to start")
     ap.add_argument("--logs", type=Path, default=None, help="write each service's output to DIR/NAME.log")
     ap.add_argument("--profile", default=None, help="a deploy profile, e.g. paper-11hz (deploy/profiles/NAME.json5)")
-    ap.add_argument("--twin-bscan-hz", type=float, default=None, metavar="HZ",
-                    help="cap the twin OCT's B-scan rate (0: no cap); default: no cap with more than "
-                         f"{SMALL_MACHINE_CORES} cores, {SMALL_MACHINE_BSCAN_HZ:g} Hz on smaller machines, where "
-                         "rendering B-scans nobody can process would starve inference")
+    ap.add_argument(
+        "--twin-bscan-hz",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="cap the twin OCT's B-scan rate (0: no cap); default: no cap with more than "
+        f"{SMALL_MACHINE_CORES} cores, {SMALL_MACHINE_BSCAN_HZ:g} Hz on smaller machines, where "
+        "rendering B-scans nobody can process would starve inference",
+    )
     args = ap.parse_args(argv)
     port = args.port or free_port()
     wanted = [s.strip() for s in args.services.split(",") if s.strip()]
@@ -125,8 +136,10 @@ def main(argv: list[str] | None = None) -> int:
     time.sleep(0.5)
     for name in wanted:
         procs.append(spawn([py, "-m", "eyesurg.cli", name], {**env, **thread_env(name, wanted)}, args.logs, name))
-    print(f"eyesurg: stack up on tcp/127.0.0.1:{port}; UI at http://127.0.0.1:{args.http_port}/  (Ctrl-C stops)",
-          flush=True)
+    print(
+        f"eyesurg: stack up on tcp/127.0.0.1:{port}; UI at http://127.0.0.1:{args.http_port}/  (Ctrl-C stops)",
+        flush=True,
+    )
     if cap is not None:
         print(f"eyesurg: the twin OCT is capped at {cap:g} B-scans/s (--twin-bscan-hz 0 lifts the cap)", flush=True)
     stopping = False

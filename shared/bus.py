@@ -8,6 +8,10 @@ network and run in the lockstep runtime:
   measures the rate of every topic it publishes or receives.
 * ``LocalBus`` delivers in-process, synchronously, through the same encode/decode path.
 
+Every payload is held to the size of the largest valid message its topic carries
+(``payload_limit``, from the bounds of the message's fields) before it is decoded: a bigger one is
+counted as a decode error and never reaches a handler, a queue or the decoder.
+
 Besides typed topics, a bus watches the rig as a whole: ``watch_status`` hears every service's
 periodic ``ServiceStatus`` and ``watch_liveliness`` every liveliness token coming and going
 (both Zenoh only: ``LocalBus`` endpoints have neither, so their watches stay silent).
@@ -25,6 +29,7 @@ state      DROP          INTERACT_L  yes      latest only
 command    BLOCK         REAL_TIME   yes      every message, in order
 =========  ============  ==========  =======  ===========================================
 """
+
 from __future__ import annotations
 
 import collections
@@ -62,6 +67,26 @@ QOS: dict[str, QoS] = {
     "state": QoS("drop", "INTERACTIVE_LOW", True, True),
     "command": QoS("block", "REAL_TIME", True, False),
 }
+
+
+def payload_limit(msg_type: type[m.Message]) -> int:
+    """The largest payload (bytes) a topic carrying ``msg_type`` accepts: an upper bound on the size
+    of any valid message of that kind (C-scan volumes tens of MiB, commands tens of KiB)."""
+    return m.max_encoded_bytes(msg_type)
+
+
+#: Per topic id, the payload limit (see ``payload_limit``); docs/wire-format.md lists them.
+PAYLOAD_LIMITS: dict[str, int] = {t.id: payload_limit(t.msg) for t in tp.ALL_TOPICS}
+
+
+def _refuse_oversized(counter: Subscription[Any] | Watch, what: str, n: int, limit: int) -> bool:
+    """True (and counted as a decode error, here and on the bus) when ``n`` bytes exceed ``limit``."""
+    if n <= limit:
+        return False
+    counter.decode_errors += 1
+    counter.bus.decode_errors += 1
+    log.warning("dropped a %d-byte %s payload: over the limit of %d bytes", n, what, limit)
+    return True
 
 
 class RateMeter:
@@ -140,6 +165,7 @@ class Subscription(Generic[M]):
         self.slot = Slot(latest_only)
         self.rate = RateMeter()
         self.decode_errors = 0
+        self.max_bytes = payload_limit(topic.msg)
         self.last_recv_time: float | None = None  # local clock, when the last decoded message arrived
         self._undeclare: Callable[[], None] | None = None
 
@@ -147,7 +173,13 @@ class Subscription(Generic[M]):
     def drops(self) -> int:
         return self.slot.drops
 
+    def oversized(self, n: int) -> bool:
+        """True, and counted as a decode error, for a payload of ``n`` bytes over this topic's limit."""
+        return _refuse_oversized(self, self.topic.id, n, self.max_bytes)
+
     def _deliver(self, payload: bytes | memoryview) -> None:
+        if self.oversized(len(payload)):
+            return
         self.rate.tick()
         t_recv = self.bus.clock.now()
         if self.callback is None:
@@ -212,7 +244,13 @@ class Watch:
         except Exception:  # a bad handler must not kill the transport thread
             log.exception("handler for %s failed", self.what)
 
+    def oversized(self, n: int, msg_type: type[m.Message]) -> bool:
+        """True, and counted as a decode error, for a payload of ``n`` bytes over ``msg_type``'s limit."""
+        return _refuse_oversized(self, self.what, n, payload_limit(msg_type))
+
     def _deliver(self, payload: bytes | memoryview, msg_type: type[M], callback: Callable[[M], None]) -> None:
+        if self.oversized(len(payload), msg_type):
+            return
         try:
             msg = m.decode(payload, msg_type)
         except m.DecodeError as exc:
@@ -238,8 +276,14 @@ def service_of_key(key: Any) -> str | None:
 
 
 class Publisher(Generic[M]):
-    def __init__(self, bus: BaseBus, topic: tp.Topic, send: Callable[[bytes], None], matching: Callable[[], bool],
-                 close: Callable[[], None] | None = None) -> None:
+    def __init__(
+        self,
+        bus: BaseBus,
+        topic: tp.Topic,
+        send: Callable[[bytes], None],
+        matching: Callable[[], bool],
+        close: Callable[[], None] | None = None,
+    ) -> None:
         self.bus = bus
         self._close = close
         self.topic = topic
@@ -412,8 +456,15 @@ class LocalHub:
 
 
 class LocalBus(BaseBus):
-    def __init__(self, service: str, hub: LocalHub | None = None, *, rig: str = tp.DEFAULT_RIG,
-                 prefix: str = tp.DEFAULT_PREFIX, clock: Clock | None = None) -> None:
+    def __init__(
+        self,
+        service: str,
+        hub: LocalHub | None = None,
+        *,
+        rig: str = tp.DEFAULT_RIG,
+        prefix: str = tp.DEFAULT_PREFIX,
+        clock: Clock | None = None,
+    ) -> None:
         super().__init__(service, rig, prefix, clock or RealClock())
         self.hub = hub or LocalHub()
 
@@ -508,8 +559,16 @@ def _priority(name: str) -> Any:
 
 
 class ZenohBus(BaseBus):
-    def __init__(self, session: Any, service: str, *, rig: str = tp.DEFAULT_RIG, prefix: str = tp.DEFAULT_PREFIX,
-                 clock: Clock | None = None, alive: bool = True) -> None:
+    def __init__(
+        self,
+        session: Any,
+        service: str,
+        *,
+        rig: str = tp.DEFAULT_RIG,
+        prefix: str = tp.DEFAULT_PREFIX,
+        clock: Clock | None = None,
+        alive: bool = True,
+    ) -> None:
         super().__init__(service, rig, prefix, clock or RealClock())
         self.session = session
         self._token = session.liveliness().declare_token(tp.liveliness_key(service, prefix, rig)) if alive else None
@@ -521,7 +580,9 @@ class ZenohBus(BaseBus):
         q = QOS[topic.qos]
         zp = self.session.declare_publisher(
             self.key(topic),
-            congestion_control=zenoh.CongestionControl.BLOCK if q.congestion == "block" else zenoh.CongestionControl.DROP,
+            congestion_control=zenoh.CongestionControl.BLOCK
+            if q.congestion == "block"
+            else zenoh.CongestionControl.DROP,
             priority=_priority(q.priority),
             express=q.express,
         )
@@ -529,14 +590,16 @@ class ZenohBus(BaseBus):
 
     def _attach(self, sub: Subscription[Any]) -> None:
         def on_sample(sample: Any) -> None:
-            sub._deliver(sample.payload.to_bytes())
+            if not sub.oversized(len(sample.payload)):  # before copying it out of Zenoh
+                sub._deliver(sample.payload.to_bytes())
 
         zs = self.session.declare_subscriber(self.key(sub.topic), on_sample)
         sub._undeclare = zs.undeclare
 
     def _watch_status(self, watch: Watch, callback: Callable[[m.ServiceStatus], None]) -> None:
         def on_sample(sample: Any) -> None:
-            watch._deliver(sample.payload.to_bytes(), m.ServiceStatus, callback)
+            if not watch.oversized(len(sample.payload), m.ServiceStatus):
+                watch._deliver(sample.payload.to_bytes(), m.ServiceStatus, callback)
 
         zs = self.session.declare_subscriber(tp.status_pattern(self.prefix, self.rig), on_sample)
         watch._undeclare = zs.undeclare
@@ -550,7 +613,8 @@ class ZenohBus(BaseBus):
                 watch._call(callback, name, sample.kind != zenoh.SampleKind.DELETE)
 
         zs = self.session.liveliness().declare_subscriber(
-            tp.liveliness_pattern(self.prefix, self.rig), on_sample, history=history)
+            tp.liveliness_pattern(self.prefix, self.rig), on_sample, history=history
+        )
         watch._undeclare = zs.undeclare
 
     def queryable(self, topic: tp.Topic, handler: Callable[[Any], m.Message]) -> None:
@@ -558,6 +622,9 @@ class ZenohBus(BaseBus):
 
         def on_query(query: Any) -> None:
             try:
+                n, limit = len(query.payload) if query.payload is not None else 0, payload_limit(topic.msg)
+                if n > limit:
+                    raise m.DecodeError(f"payload of {n} bytes exceeds the limit {limit}")
                 payload = query.payload.to_bytes() if query.payload is not None else b""
                 req = m.decode(payload, topic.msg)
             except m.DecodeError as exc:
@@ -579,6 +646,8 @@ class ZenohBus(BaseBus):
         for reply in self.session.get(self.key(topic), payload=m.encode(msg), timeout=timeout):
             if reply.ok is not None:
                 try:
+                    if len(reply.ok.payload) > payload_limit(reply_type):
+                        raise m.DecodeError("reply over its size limit")
                     return m.decode(reply.ok.payload.to_bytes(), reply_type)
                 except m.DecodeError:
                     self.decode_errors += 1
@@ -611,8 +680,9 @@ class ZenohBus(BaseBus):
             self._token = None
 
 
-def alive_services(session: Any, prefix: str = tp.DEFAULT_PREFIX, rig: str = tp.DEFAULT_RIG,
-                   timeout: float = 1.0) -> list[str]:
+def alive_services(
+    session: Any, prefix: str = tp.DEFAULT_PREFIX, rig: str = tp.DEFAULT_RIG, timeout: float = 1.0
+) -> list[str]:
     """Names of the services whose liveliness token is visible now."""
     names = set()
     for reply in session.liveliness().get(tp.liveliness_pattern(prefix, rig), timeout=timeout):
@@ -623,13 +693,16 @@ def alive_services(session: Any, prefix: str = tp.DEFAULT_PREFIX, rig: str = tp.
     return sorted(names)
 
 
-def collect_status(session: Any, seconds: float, prefix: str = tp.DEFAULT_PREFIX,
-                   rig: str = tp.DEFAULT_RIG) -> dict[str, m.ServiceStatus]:
+def collect_status(
+    session: Any, seconds: float, prefix: str = tp.DEFAULT_PREFIX, rig: str = tp.DEFAULT_RIG
+) -> dict[str, m.ServiceStatus]:
     """Listen for ``seconds`` and return the latest ServiceStatus of each service heard."""
     latest: dict[str, m.ServiceStatus] = {}
     lock = threading.Lock()
 
     def on_sample(sample: Any) -> None:
+        if len(sample.payload) > payload_limit(m.ServiceStatus):
+            return
         try:
             st = m.decode(sample.payload.to_bytes(), m.ServiceStatus)
         except m.DecodeError:

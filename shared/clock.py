@@ -4,6 +4,7 @@
 machines); ``SimClock`` is the lockstep runtime's, advanced explicitly so campaigns are
 deterministic and faster than real time.  Logic classes never call ``time.time()`` themselves.
 """
+
 from __future__ import annotations
 
 import time

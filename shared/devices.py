@@ -12,6 +12,7 @@ Method names follow the CRTK convention used by surgical robot stacks (``measure
 ``measured_cp``, ``setpoint_js``, ``servo_jv``, ``move_jp``, ``operating_state``).
 All quantities are SI (m, s, rad, V).
 """
+
 from __future__ import annotations
 
 import abc
@@ -199,14 +200,17 @@ def load_backends() -> None:
         ep.load()
 
 
-def _make(table: dict[str, Callable[..., Any]], kind: str, name: str, context: DeviceContext | None,
-          options: dict[str, Any]) -> Any:
+def _make(
+    table: dict[str, Callable[..., Any]], kind: str, name: str, context: DeviceContext | None, options: dict[str, Any]
+) -> Any:
     if name not in table:
         load_backends()
     if name not in table:
         known = ", ".join(sorted(table)) or "none"
-        raise KeyError(f"no {kind} backend named {name!r} (known: {known}; a backend registers itself in a module "
-                       f"named by an {ENTRY_POINT_GROUP!r} entry point: is its package installed?)")
+        raise KeyError(
+            f"no {kind} backend named {name!r} (known: {known}; a backend registers itself in a module "
+            f"named by an {ENTRY_POINT_GROUP!r} entry point: is its package installed?)"
+        )
     if context is not None:
         options = {**options, "context": context}
     return table[name](**options)

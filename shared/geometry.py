@@ -1,4 +1,5 @@
 """Small rigid-body helpers (SI units: metres, radians) used by kinematics, twin and control."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -17,6 +17,7 @@ same rules on the B-scan the operator clicked, on the robot's view of that perce
 (``usable_layers``, ``tool_points``), so a goal the gateway passes on is one the robot accepts on
 the same data.  Pure functions of numbers and arrays, no I/O.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -49,8 +50,9 @@ class BScanGoalCheck:
         return self.code == "ok"
 
 
-def usable_layers(ilm_row, rpe_row, layer_valid, n_alines: int,
-                  n_depth: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def usable_layers(
+    ilm_row, rpe_row, layer_valid, n_alines: int, n_depth: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """ILM rows, RPE rows (float) and the A-lines where both are usable: 0 <= ILM < RPE < ``n_depth``.
 
     Rows that do not come one per A-line are all unusable."""
@@ -66,8 +68,9 @@ def usable_layers(ilm_row, rpe_row, layer_valid, n_alines: int,
     return ilm, rpe, valid
 
 
-def tool_points(tip_px, base_px, visible: bool, confidence: float, n_alines: int,
-                n_depth: int) -> tuple[tuple[float, float], tuple[float, float]] | None:
+def tool_points(
+    tip_px, base_px, visible: bool, confidence: float, n_alines: int, n_depth: int
+) -> tuple[tuple[float, float], tuple[float, float]] | None:
     """(tip, base) as (column, row) where the needle is seen: reported visible with a confidence in
     [0, 1], the tip inside the B-scan and the base finite; None otherwise."""
     sane = 0.0 <= confidence <= 1.0
@@ -77,8 +80,13 @@ def tool_points(tip_px, base_px, visible: bool, confidence: float, n_alines: int
     return (float(tip_px[0]), float(tip_px[1])), (float(base_px[0]), float(base_px[1]))
 
 
-def axis_offset(tip_px: Sequence[float], base_px: Sequence[float], px: Sequence[float], aline_spacing_m: float,
-                depth_spacing_m: float) -> tuple[float, float, float] | None:
+def axis_offset(
+    tip_px: Sequence[float],
+    base_px: Sequence[float],
+    px: Sequence[float],
+    aline_spacing_m: float,
+    depth_spacing_m: float,
+) -> tuple[float, float, float] | None:
     """(distance from the needle axis, distance ahead of the tip along it, tip-goal distance) in metres
     for the B-scan pixel ``px``; None when tip and base coincide (the axis is unknown)."""
     tip = np.array([tip_px[0] * aline_spacing_m, tip_px[1] * depth_spacing_m])
@@ -94,45 +102,69 @@ def axis_offset(tip_px: Sequence[float], base_px: Sequence[float], px: Sequence[
     return off, along, float(np.linalg.norm(rel))
 
 
-
-def check_bscan_goal(col: float, row: float, *, tip_px: Sequence[float] | None, base_px: Sequence[float] | None,
-                     ilm_row, rpe_row, layer_valid, aline_spacing_m: float, depth_spacing_m: float, n_alines: int,
-                     n_depth: int, axis_tol_m: float = GOAL_AXIS_TOL_M,
-                     min_above_rpe_m: float = GOAL_MIN_ABOVE_RPE_M, reach_cols: int = LAYER_REACH_COLS,
-                     min_support: int = LAYER_MIN_SUPPORT) -> BScanGoalCheck:
+def check_bscan_goal(
+    col: float,
+    row: float,
+    *,
+    tip_px: Sequence[float] | None,
+    base_px: Sequence[float] | None,
+    ilm_row,
+    rpe_row,
+    layer_valid,
+    aline_spacing_m: float,
+    depth_spacing_m: float,
+    n_alines: int,
+    n_depth: int,
+    axis_tol_m: float = GOAL_AXIS_TOL_M,
+    min_above_rpe_m: float = GOAL_MIN_ABOVE_RPE_M,
+    reach_cols: int = LAYER_REACH_COLS,
+    min_support: int = LAYER_MIN_SUPPORT,
+) -> BScanGoalCheck:
     """The goal at B-scan pixel (``col``, ``row``) against the needle (``tip_px``/``base_px``, None where
     not seen) and the layers of one B-scan; the rules in the module docstring, in that order."""
     if not (0.0 <= col < n_alines and 0.0 <= row < n_depth):
-        return BScanGoalCheck("outside_image",
-                              f"B-scan goal ({col:.1f}, {row:.1f}) is outside the {n_alines}x{n_depth} B-scan")
+        return BScanGoalCheck(
+            "outside_image", f"B-scan goal ({col:.1f}, {row:.1f}) is outside the {n_alines}x{n_depth} B-scan"
+        )
     ilm = layer_row_at(ilm_row, layer_valid, col, reach_cols, min_support)
     rpe = layer_row_at(rpe_row, layer_valid, col, reach_cols, min_support)
     if ilm is None or rpe is None:
         return BScanGoalCheck("no_layers", f"no ILM/RPE segmentation at column {col:.0f}", ilm_row=ilm, rpe_row=rpe)
     known = {"ilm_row": ilm, "rpe_row": rpe}
     if row <= ilm:
-        return BScanGoalCheck("above_ilm", f"B-scan goal is above the ILM (row {row:.1f} <= ILM row {ilm:.1f})",
-                              **known)
+        return BScanGoalCheck(
+            "above_ilm", f"B-scan goal is above the ILM (row {row:.1f} <= ILM row {ilm:.1f})", **known
+        )
     if row >= rpe:
-        return BScanGoalCheck("below_rpe", f"B-scan goal is below the RPE (row {row:.1f} >= RPE row {rpe:.1f})",
-                              **known)
+        return BScanGoalCheck(
+            "below_rpe", f"B-scan goal is below the RPE (row {row:.1f} >= RPE row {rpe:.1f})", **known
+        )
     above_rpe = (rpe - row) * depth_spacing_m
     known["above_rpe_m"] = above_rpe
     if above_rpe < min_above_rpe_m:
-        return BScanGoalCheck("near_rpe", f"B-scan goal is too close to the RPE ({above_rpe * 1e6:.0f} µm above it; "
-                                          f"the depth guard needs at least {min_above_rpe_m * 1e6:.0f} µm)", **known)
+        return BScanGoalCheck(
+            "near_rpe",
+            f"B-scan goal is too close to the RPE ({above_rpe * 1e6:.0f} µm above it; "
+            f"the depth guard needs at least {min_above_rpe_m * 1e6:.0f} µm)",
+            **known,
+        )
     if tip_px is None or base_px is None:
-        return BScanGoalCheck("no_tool", "the needle's base is not detected in the B-scan, so its axis is unknown",
-                              **known)
+        return BScanGoalCheck(
+            "no_tool", "the needle's base is not detected in the B-scan, so its axis is unknown", **known
+        )
     offset = axis_offset(tip_px, base_px, (col, row), aline_spacing_m, depth_spacing_m)
     if offset is None:
         return BScanGoalCheck("no_axis", "needle tip and base coincide in the B-scan; axis unknown", **known)
     off, along, distance = offset
     known.update(off_axis_m=off, ahead_m=along)
     if along <= 0.0:
-        return BScanGoalCheck("behind_tip", "B-scan goal is behind the needle tip (insertion only moves forward)",
-                              **known)
+        return BScanGoalCheck(
+            "behind_tip", "B-scan goal is behind the needle tip (insertion only moves forward)", **known
+        )
     if off > axis_tol_m:
-        return BScanGoalCheck("off_axis", f"B-scan goal is {off * 1e6:.0f} µm off the needle axis "
-                                          f"(tolerance {axis_tol_m * 1e6:.0f} µm)", **known)
+        return BScanGoalCheck(
+            "off_axis",
+            f"B-scan goal is {off * 1e6:.0f} µm off the needle axis (tolerance {axis_tol_m * 1e6:.0f} µm)",
+            **known,
+        )
     return BScanGoalCheck("ok", "", distance_m=distance, **known)

@@ -14,6 +14,7 @@ controllers constrain it to zero.
 Both the twin's simulated robot and the controllers use this model; a lab with a different
 robot supplies its own ``RobotModel`` with the same methods.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -30,15 +31,9 @@ JOINT_NAMES = ("x", "y", "z", "roll", "tilt")
 class RobotModel:
     tool_length: float = 0.040  # m, from the roll/tilt centre to the needle tip
     mount_tilt: float = np.deg2rad(-40.0)  # rad, fixed tool inclination about Y
-    q_min: np.ndarray = field(
-        default_factory=lambda: np.array([-0.05, -0.05, -0.05, np.deg2rad(-30), np.deg2rad(-30)])
-    )
-    q_max: np.ndarray = field(
-        default_factory=lambda: np.array([0.05, 0.05, 0.05, np.deg2rad(30), np.deg2rad(30)])
-    )
-    qd_max: np.ndarray = field(
-        default_factory=lambda: np.array([0.005, 0.005, 0.005, np.deg2rad(10), np.deg2rad(10)])
-    )
+    q_min: np.ndarray = field(default_factory=lambda: np.array([-0.05, -0.05, -0.05, np.deg2rad(-30), np.deg2rad(-30)]))
+    q_max: np.ndarray = field(default_factory=lambda: np.array([0.05, 0.05, 0.05, np.deg2rad(30), np.deg2rad(30)]))
+    qd_max: np.ndarray = field(default_factory=lambda: np.array([0.005, 0.005, 0.005, np.deg2rad(10), np.deg2rad(10)]))
 
     def rotation(self, q: np.ndarray) -> np.ndarray:
         return rot_x(q[3]) @ rot_y(q[4]) @ rot_y(self.mount_tilt)

@@ -5,6 +5,7 @@ The retina is smooth over a few tens of µm: a row at an unsegmented column is e
 line fitted to the segmented columns within ``reach_cols`` (at least ``min_support`` of them).  The
 robot's depth reasoning and the OCT planner's parallax correction both read layers this way.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -13,8 +14,13 @@ LAYER_REACH_COLS = 24
 LAYER_MIN_SUPPORT = 6
 
 
-def layer_row_at(rows: np.ndarray, valid: np.ndarray, col: float, reach_cols: int = LAYER_REACH_COLS,
-                 min_support: int = LAYER_MIN_SUPPORT) -> float | None:
+def layer_row_at(
+    rows: np.ndarray,
+    valid: np.ndarray,
+    col: float,
+    reach_cols: int = LAYER_REACH_COLS,
+    min_support: int = LAYER_MIN_SUPPORT,
+) -> float | None:
     """The layer's row at column ``col``: segmented there, or fitted from segmented columns nearby; None
     outside the B-scan or with too few segmented columns near it."""
     rows = np.asarray(rows, float)

@@ -7,6 +7,14 @@ version, field names and types, array dtype and shape, finiteness of floats.  An
 refuses, with ``EncodeError``, what ``decode`` would refuse (NaN or infinity where not allowed,
 arrays over the size limit), so a service never publishes a message its receivers drop.
 
+Every field is bounded, so a valid message is also a small enough one: strings (``MAX_ID_CHARS``
+for identifiers, ``MAX_TEXT_CHARS`` for text a person reads), bytes, lists and maps (``MAX_ITEMS``
+entries unless the field says otherwise; ``MAX_STAMPS`` header stamps), the schema-free values of
+``SimTruth`` (``MAX_ANY_NODES``, ``MAX_ANY_DEPTH``) and every dimension of every array.  From these
+bounds ``max_encoded_bytes(cls)`` is an upper bound on the encoding of any valid message of a kind:
+the bus refuses bigger payloads before decoding them, and so does ``decode`` when told the kind.
+``docs/wire-format.md`` lists every kind with its fields and bounds.
+
 Arrays travel as raw bytes with dtype and shape: the encoder hands msgpack a memoryview of a
 C-contiguous array (one copy, into the packed buffer) and the decoder wraps the received buffer
 with ``np.frombuffer`` (no copy; the array is read-only).
@@ -16,6 +24,7 @@ host's wall clock) and a list of ``(stage, time)`` stamps that each hop appends,
 every stage can be computed downstream.  A message derived from another (a detection from a
 frame) inherits its upstream's stamps, so one list tells the whole path.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -23,13 +32,24 @@ import math
 import types
 import typing
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Union, get_args, get_origin, get_type_hints
+from typing import Any, ClassVar, Union, cast, get_args, get_origin, get_type_hints
 
 import msgpack
 import numpy as np
 
 MAX_MESSAGE_BYTES = 256 * 1024 * 1024
 MAX_STAMPS = 64
+MAX_ID_CHARS = 256  # identifiers: sources, stages, names, codes, states, map keys
+MAX_TEXT_CHARS = 4096  # what a person reads: messages, reasons, notes
+MAX_ITEMS = 256  # entries of a list or map field that declares no bound of its own
+MAX_INFO_ITEMS = 64  # entries of a service's free-form status info
+MAX_ANY_NODES = 1024  # values (and keys) in the schema-free part of a message
+MAX_ANY_DEPTH = 8
+MAX_IMAGE_SIDE = 4096  # camera frames, px
+MAX_ALINES = 8192  # B-scan columns
+MAX_DEPTH_PX = 8192  # B-scan rows
+MAX_SLICES = 512  # C-scan slices
+MAX_JPEG_BYTES = 16 * 1024 * 1024
 
 
 class DecodeError(ValueError):
@@ -43,18 +63,42 @@ class EncodeError(ValueError):
 
 @dataclass(frozen=True)
 class ArraySpec:
-    """Allowed dtype and shape of an ndarray field; ``None`` in the shape means any length."""
+    """Allowed dtype and shape of an ndarray field; ``None`` in the shape means any length up to
+    the same axis of ``max_shape`` (a fixed length is its own maximum)."""
 
     dtype: str
     shape: tuple[int | None, ...]
     finite: bool = True
     max_elems: int = 64 * 1024 * 1024
+    max_shape: tuple[int, ...] = ()
+
+    def limits(self) -> tuple[int, ...]:
+        """The largest length of each axis."""
+        return tuple(s if s is not None else self.max_shape[i] for i, s in enumerate(self.shape))
+
+    def max_size(self) -> int:
+        """The most elements an array of this spec holds."""
+        return min(math.prod(self.limits()), self.max_elems)
 
 
-def arr(dtype: str, *shape: int | None, finite: bool = True, **kw: Any) -> Any:
-    """Declare an ndarray field: ``image: np.ndarray = arr("uint8", None, None, 3)``."""
-    spec = ArraySpec(np.dtype(dtype).str, tuple(shape), finite)
+def arr(dtype: str, *shape: int | None, finite: bool = True, max_shape: tuple[int, ...] = (), **kw: Any) -> Any:
+    """Declare an ndarray field: ``image: np.ndarray = arr("uint8", None, None, 3, max_shape=(4096, 4096, 3))``.
+
+    Every free axis (``None``) needs its bound in ``max_shape``."""
+    if any(s is None for s in shape) and len(max_shape) != len(shape):
+        raise TypeError(f"array of shape {shape} needs a max_shape with one bound per axis")
+    spec = ArraySpec(np.dtype(dtype).str, tuple(shape), finite, max_shape=tuple(max_shape))
     return field(metadata={"array": spec}, **kw)
+
+
+def text(default: str = "", max_chars: int = MAX_TEXT_CHARS) -> Any:
+    """A string field a person reads (a message, a reason); identifiers take ``MAX_ID_CHARS``."""
+    return field(default=default, metadata={"max_len": max_chars})
+
+
+def bounded(max_len: int, **kw: Any) -> Any:
+    """A string, bytes, list or map field with its own bound (characters, bytes or entries)."""
+    return field(metadata={"max_len": max_len}, **kw)
 
 
 def nan_ok(**kw: Any) -> Any:
@@ -67,7 +111,7 @@ class Header:
     source: str = ""
     seq: int = 0
     capture_time: float = 0.0
-    stamps: list[tuple[str, float]] = field(default_factory=list)
+    stamps: list[tuple[str, float]] = bounded(MAX_STAMPS, default_factory=list)
 
     def stamp(self, stage: str, t: float) -> None:
         if len(self.stamps) < MAX_STAMPS:
@@ -99,7 +143,14 @@ class Message:
 @dataclass
 class CameraFrame(Message):
     KIND: ClassVar[str] = "camera_frame"
-    image: np.ndarray = arr("uint8", None, None, 3, default_factory=lambda: np.zeros((1, 1, 3), np.uint8))
+    image: np.ndarray = arr(
+        "uint8",
+        None,
+        None,
+        3,
+        max_shape=(MAX_IMAGE_SIDE, MAX_IMAGE_SIDE, 3),
+        default_factory=lambda: np.zeros((1, 1, 3), np.uint8),
+    )
     exposure_s: float = 0.0
 
 
@@ -109,7 +160,7 @@ class JpegImage(Message):
 
     KIND: ClassVar[str] = "jpeg"
     view: str = "microscope"
-    jpeg: bytes = b""
+    jpeg: bytes = bounded(MAX_JPEG_BYTES, default=b"")
     width: int = 0
     height: int = 0
 
@@ -144,7 +195,9 @@ class ScanGeometry:
 @dataclass
 class BScan(Message):
     KIND: ClassVar[str] = "bscan"
-    image: np.ndarray = arr("uint8", None, None, default_factory=lambda: np.zeros((1, 1), np.uint8))
+    image: np.ndarray = arr(
+        "uint8", None, None, max_shape=(MAX_DEPTH_PX, MAX_ALINES), default_factory=lambda: np.zeros((1, 1), np.uint8)
+    )
     geometry: ScanGeometry = field(default_factory=ScanGeometry)
 
 
@@ -153,8 +206,15 @@ class CScan(Message):
     """A volume: slices parallel to the tool axis, ``slice_spacing_m`` apart, centred on the tool."""
 
     KIND: ClassVar[str] = "cscan"
-    volume: np.ndarray = arr("uint8", None, None, None, default_factory=lambda: np.zeros((1, 1, 1), np.uint8))
-    geometries: list[ScanGeometry] = field(default_factory=list)
+    volume: np.ndarray = arr(
+        "uint8",
+        None,
+        None,
+        None,
+        max_shape=(MAX_SLICES, MAX_DEPTH_PX, MAX_ALINES),
+        default_factory=lambda: np.zeros((1, 1, 1), np.uint8),
+    )
+    geometries: list[ScanGeometry] = bounded(MAX_SLICES, default_factory=list)
     slice_spacing_m: float = 13.6e-6
     request_id: str = ""
 
@@ -195,9 +255,13 @@ class BScanPerception(Message):
     base_px: np.ndarray = arr("float64", 2, default_factory=lambda: np.zeros(2))
     tool_confidence: float = 0.0
     tool_visible: bool = False
-    ilm_row: np.ndarray = arr("float32", None, finite=False, default_factory=lambda: np.zeros(0, np.float32))
-    rpe_row: np.ndarray = arr("float32", None, finite=False, default_factory=lambda: np.zeros(0, np.float32))
-    layer_valid: np.ndarray = arr("bool", None, default_factory=lambda: np.zeros(0, bool))
+    ilm_row: np.ndarray = arr(
+        "float32", None, finite=False, max_shape=(MAX_ALINES,), default_factory=lambda: np.zeros(0, np.float32)
+    )
+    rpe_row: np.ndarray = arr(
+        "float32", None, finite=False, max_shape=(MAX_ALINES,), default_factory=lambda: np.zeros(0, np.float32)
+    )
+    layer_valid: np.ndarray = arr("bool", None, max_shape=(MAX_ALINES,), default_factory=lambda: np.zeros(0, bool))
     geometry: ScanGeometry = field(default_factory=ScanGeometry)
     bscan_seq: int = 0
     model_version: str = ""
@@ -252,7 +316,7 @@ class Goal(Message):
 class GoalReply(Message):
     KIND: ClassVar[str] = "goal_reply"
     accepted: bool = False
-    message: str = ""
+    message: str = text()
 
 
 OPERATOR_ACTIONS = (
@@ -271,21 +335,21 @@ OPERATOR_ACTIONS = (
 class OperatorCommand(Message):
     KIND: ClassVar[str] = "operator_command"
     action: str = "pause"
-    note: str = ""
+    note: str = text()
 
 
 @dataclass
 class EStop(Message):
     KIND: ClassVar[str] = "estop"
     engaged: bool = True
-    reason: str = ""
+    reason: str = text()
 
 
 @dataclass
 class SupervisorStop(Message):
     KIND: ClassVar[str] = "supervisor_stop"
     code: str = ""
-    message: str = ""
+    message: str = text()
     latched: bool = False
 
 
@@ -294,8 +358,8 @@ class TaskState(Message):
     KIND: ClassVar[str] = "task_state"
     state: str = "idle"
     waiting_for: str = ""
-    message: str = ""
-    last_stop: str = ""
+    message: str = text()
+    last_stop: str = text()
     microscope_goal_px: np.ndarray = arr("float64", 2, finite=False, default_factory=lambda: np.full(2, np.nan))
     bscan_goal_px: np.ndarray = arr("float64", 2, finite=False, default_factory=lambda: np.full(2, np.nan))
     tip_to_ilm_m: float = nan_ok(default=math.nan)
@@ -317,7 +381,7 @@ class Calibration(Message):
     max_residual_px: float = 0.0
     n_points: int = 0
     status: str = "missing"  # "ok", "missing", "stale", "invalid"
-    message: str = ""
+    message: str = text()
 
 
 @dataclass
@@ -332,7 +396,7 @@ class ServiceStatus(Message):
     sub_hz: dict[str, float] = field(default_factory=dict)
     decode_errors: int = 0
     drops: dict[str, int] = field(default_factory=dict)
-    info: dict[str, str] = field(default_factory=dict)
+    info: dict[str, str] = bounded(MAX_INFO_ITEMS, default_factory=dict)
 
 
 @dataclass
@@ -351,7 +415,7 @@ class TrialRecord(Message):
     trial_id: str = ""
     eye: str = ""
     success: bool = False
-    failure: str = ""
+    failure: str = text()
     metrics: dict[str, float] = field(default_factory=dict)
 
 
@@ -428,19 +492,30 @@ def _enc(value: Any, tp: Any, f: dataclasses.Field | None, path: str) -> Any:
             if np.isinf(a).any():
                 raise EncodeError(f"{path}: array contains infinity")
         a = np.ascontiguousarray(a)
-        return [spec.dtype, list(a.shape), memoryview(a).cast("B") if a.size else b""]
+        # ndarray has the buffer protocol; numpy types it (__buffer__) only for Python >= 3.12
+        return [spec.dtype, list(a.shape), memoryview(a).cast("B") if a.size else b""]  # type: ignore[arg-type]
     if dataclasses.is_dataclass(tp):
-        return _enc_dc(value, tp, path)
+        return _enc_dc(value, cast(type, tp), path)  # a dataclass type from the hints
     origin = get_origin(tp)
     if origin is list:
         (item,) = get_args(tp)
-        return [_enc(v, item, None, f"{path}[{i}]") for i, v in enumerate(value)]
+        items = list(value)
+        _check_len(len(items), _max_len(f, tp), "items", path, EncodeError)
+        return [_enc(v, item, None, f"{path}[{i}]") for i, v in enumerate(items)]
     if origin is tuple:
         args = get_args(tp)
         return [_enc(v, a, None, f"{path}[{i}]") for i, (v, a) in enumerate(zip(value, args))]
     if origin is dict:
         kt, vt = get_args(tp)
-        return {str(k): _enc(v, vt, None, f"{path}.{k}") for k, v in value.items()}
+        _check_len(len(value), _max_len(f, tp), "entries", path, EncodeError)
+        if vt is Any:
+            _check_any(value, path, EncodeError)
+        out = {}
+        for k, v in value.items():
+            key = str(k)
+            _check_len(len(key), MAX_ID_CHARS, "characters in a key", path, EncodeError)
+            out[key] = _enc(v, vt, None, f"{path}.{k}")
+        return out
     if tp is float:
         x = float(value)
         if math.isinf(x) or (math.isnan(x) and not (f is not None and f.metadata.get("nan_ok"))):
@@ -451,10 +526,16 @@ def _enc(value: Any, tp: Any, f: dataclasses.Field | None, path: str) -> Any:
     if tp is bool:
         return bool(value)
     if tp is str:
-        return str(value)
+        out_s = str(value)
+        _check_len(len(out_s), _max_len(f, tp), "characters", path, EncodeError)
+        return out_s
     if tp is bytes:
-        return bytes(value)
+        out_b = bytes(value)
+        _check_len(len(out_b), _max_len(f, tp), "bytes", path, EncodeError)
+        return out_b
     if tp is Any:
+        if f is not None:  # a field of its own (values of a map of Any are checked with the map)
+            _check_any(value, path, EncodeError)
         return value
     raise EncodeError(f"{path}: unsupported type {tp!r}")
 
@@ -470,6 +551,53 @@ def _check_shape(shape: tuple[int, ...], spec: ArraySpec, path: str, err: type[E
     for got, want in zip(shape, spec.shape):
         if want is not None and got != want:
             raise err(f"{path}: expected shape {spec.shape}, got {tuple(shape)}")
+    limits = spec.limits()
+    if any(got > lim for got, lim in zip(shape, limits)):
+        raise err(f"{path}: shape {tuple(shape)} exceeds the limit {limits}")
+
+
+def _max_len(f: dataclasses.Field | None, tp: Any) -> int:
+    """The bound of a string, bytes, list or map: the field's own, else the default for its type."""
+    if f is not None and "max_len" in f.metadata:
+        return int(f.metadata["max_len"])
+    return MAX_ID_CHARS if tp in (str, bytes) else MAX_ITEMS
+
+
+def _check_len(n: int, limit: int, what: str, path: str, err: type[Exception]) -> None:
+    if n > limit:
+        raise err(f"{path}: {n} {what} exceed the limit {limit}")
+
+
+_ANY_SCALARS = (bool, int, float, type(None))
+
+
+def _check_any(value: Any, path: str, err: type[Exception]) -> None:
+    """Bound a schema-free value: plain msgpack types only, at most ``MAX_ANY_NODES`` values and keys,
+    ``MAX_ANY_DEPTH`` levels, ``MAX_ITEMS`` entries per container, ``MAX_ID_CHARS`` per string or bytes."""
+    nodes = 0
+    stack: list[tuple[Any, int]] = [(value, 1)]
+    while stack:
+        v, depth = stack.pop()
+        nodes += 1
+        if nodes > MAX_ANY_NODES:
+            raise err(f"{path}: {nodes} values and keys exceed the limit {MAX_ANY_NODES}")
+        if isinstance(v, _ANY_SCALARS):
+            continue
+        if isinstance(v, (str, bytes)):
+            _check_len(len(v), MAX_ID_CHARS, "characters or bytes in a value", path, err)
+            continue
+        if not isinstance(v, (list, tuple, dict)) or isinstance(v, msgpack.ExtType):
+            raise err(f"{path}: unsupported value of type {type(v).__name__}")
+        if depth >= MAX_ANY_DEPTH:
+            raise err(f"{path}: nesting deeper than the limit {MAX_ANY_DEPTH}")
+        _check_len(len(v), MAX_ITEMS, "entries", path, err)
+        if isinstance(v, dict):
+            if not all(isinstance(k, str) for k in v):
+                raise err(f"{path}: map keys must be strings")
+            stack.extend((k, depth + 1) for k in v)
+            stack.extend((x, depth + 1) for x in v.values())
+        else:
+            stack.extend((x, depth + 1) for x in v)
 
 
 def _dec(raw: Any, tp: Any, f: dataclasses.Field | None, path: str) -> Any:
@@ -481,11 +609,12 @@ def _dec(raw: Any, tp: Any, f: dataclasses.Field | None, path: str) -> Any:
     if f is not None and "array" in f.metadata:
         return _dec_array(raw, f.metadata["array"], path)
     if dataclasses.is_dataclass(tp):
-        return _dec_dc(raw, tp, path)
+        return _dec_dc(raw, cast(type, tp), path)  # a dataclass type from the hints
     origin = get_origin(tp)
     if origin is list:
         if not isinstance(raw, list):
             raise DecodeError(f"{path}: expected a list")
+        _check_len(len(raw), _max_len(f, tp), "items", path, DecodeError)
         (item,) = get_args(tp)
         return [_dec(v, item, None, f"{path}[{i}]") for i, v in enumerate(raw)]
     if origin is tuple:
@@ -496,11 +625,15 @@ def _dec(raw: Any, tp: Any, f: dataclasses.Field | None, path: str) -> Any:
     if origin is dict:
         if not isinstance(raw, dict):
             raise DecodeError(f"{path}: expected a map")
+        _check_len(len(raw), _max_len(f, tp), "entries", path, DecodeError)
         kt, vt = get_args(tp)
+        if vt is Any:
+            _check_any(raw, path, DecodeError)
         out = {}
         for k, v in raw.items():
             if not isinstance(k, str):
                 raise DecodeError(f"{path}: map keys must be strings")
+            _check_len(len(k), MAX_ID_CHARS, "characters in a key", path, DecodeError)
             out[k] = _dec(v, vt, None, f"{path}.{k}")
         return out
     if tp is float:
@@ -521,12 +654,16 @@ def _dec(raw: Any, tp: Any, f: dataclasses.Field | None, path: str) -> Any:
     if tp is str:
         if not isinstance(raw, str):
             raise DecodeError(f"{path}: expected a string")
+        _check_len(len(raw), _max_len(f, tp), "characters", path, DecodeError)
         return raw
     if tp is bytes:
         if not isinstance(raw, (bytes, bytearray, memoryview)):
             raise DecodeError(f"{path}: expected bytes")
+        _check_len(len(raw), _max_len(f, tp), "bytes", path, DecodeError)
         return bytes(raw)
     if tp is Any:
+        if f is not None:  # a field of its own (values of a map of Any are checked with the map)
+            _check_any(raw, path, DecodeError)
         return raw
     raise DecodeError(f"{path}: unsupported type {tp!r}")
 
@@ -583,9 +720,74 @@ def encode(msg: Message) -> bytes:
     except (TypeError, ValueError, OverflowError) as exc:  # float("x"), int(nan), ...
         raise EncodeError(f"{cls.__name__}: {exc}") from None
     data = msgpack.packb({"k": cls.KIND, "v": cls.VERSION, "m": body}, use_bin_type=True)
-    if len(data) > MAX_MESSAGE_BYTES:
-        raise EncodeError(f"{cls.__name__}: {len(data)} bytes exceed {MAX_MESSAGE_BYTES}")
+    limit = min(MAX_MESSAGE_BYTES, max_encoded_bytes(cls))
+    if len(data) > limit:
+        raise EncodeError(f"{cls.__name__}: {len(data)} bytes exceed {limit}")
     return data
+
+
+# msgpack's largest encodings: a str, bin, array or map header, and a number (int or float64).
+_HEADER_BYTES = 5
+_NUMBER_BYTES = 9
+_MAX_BYTES: dict[type, int] = {}
+
+
+def max_encoded_bytes(cls: type[Message]) -> int:
+    """An upper bound on the size of any valid message of kind ``cls``, envelope included, from the
+    bounds of its fields (strings count 4 bytes a character, numbers 9 bytes)."""
+    n = _MAX_BYTES.get(cls)
+    if n is None:
+        envelope = _HEADER_BYTES + 3 * (_HEADER_BYTES + 1) + _HEADER_BYTES + len(cls.KIND.encode()) + _NUMBER_BYTES
+        n = _MAX_BYTES[cls] = envelope + _max_dc_bytes(cls)
+    return n
+
+
+def _max_dc_bytes(cls: type) -> int:
+    hints = _hints(cls)
+    return _HEADER_BYTES + sum(
+        _HEADER_BYTES + len(f.name.encode()) + _max_value_bytes(hints[f.name], f) for f in dataclasses.fields(cls)
+    )
+
+
+def _max_any_bytes() -> int:
+    return MAX_ANY_NODES * (_HEADER_BYTES + 4 * MAX_ID_CHARS)
+
+
+def _max_value_bytes(tp: Any, f: dataclasses.Field | None) -> int:
+    opt, tp = _is_optional(tp)
+    if f is not None and "array" in f.metadata:
+        spec: ArraySpec = f.metadata["array"]
+        data = spec.max_size() * np.dtype(spec.dtype).itemsize
+        return (
+            _HEADER_BYTES
+            + (_HEADER_BYTES + len(spec.dtype))
+            + (_HEADER_BYTES + _NUMBER_BYTES * len(spec.shape))
+            + (_HEADER_BYTES + data)
+        )
+    if dataclasses.is_dataclass(tp):
+        return _max_dc_bytes(cast(type, tp))
+    origin = get_origin(tp)
+    if origin is list:
+        (item,) = get_args(tp)
+        return _HEADER_BYTES + _max_len(f, tp) * _max_value_bytes(item, None)
+    if origin is tuple:
+        return _HEADER_BYTES + sum(_max_value_bytes(a, None) for a in get_args(tp))
+    if origin is dict:
+        _, vt = get_args(tp)
+        n = _max_len(f, tp)
+        keys = n * (_HEADER_BYTES + 4 * MAX_ID_CHARS)
+        return _HEADER_BYTES + keys + (_max_any_bytes() if vt is Any else n * _max_value_bytes(vt, None))
+    if tp is float or tp is int:
+        return _NUMBER_BYTES
+    if tp is bool:
+        return 1
+    if tp is str:
+        return _HEADER_BYTES + 4 * _max_len(f, tp)
+    if tp is bytes:
+        return _HEADER_BYTES + _max_len(f, tp)
+    if tp is Any:
+        return _max_any_bytes()
+    raise TypeError(f"no size bound for {tp!r}")
 
 
 M = typing.TypeVar("M", bound=Message)
@@ -597,6 +799,11 @@ def decode(data: bytes | bytearray | memoryview, expected: type[M] | None = None
         raise DecodeError(f"payload must be bytes, got {type(data).__name__}")
     if len(data) > MAX_MESSAGE_BYTES:
         raise DecodeError(f"payload of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    if expected is not None and len(data) > max_encoded_bytes(expected):
+        raise DecodeError(
+            f"payload of {len(data)} bytes exceeds the limit {max_encoded_bytes(expected)} "
+            f"of a {expected.KIND!r} message"
+        )
     try:
         env = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True)
     except Exception as exc:  # msgpack raises several unrelated types for bad bytes
@@ -611,6 +818,10 @@ def decode(data: bytes | bytearray | memoryview, expected: type[M] | None = None
         raise DecodeError(f"expected {expected.KIND!r}, got {kind!r}")
     if type(version) is not int or version != cls.VERSION:
         raise DecodeError(f"{kind}: version {version!r}, this build speaks {cls.VERSION}")
+    if len(data) > max_encoded_bytes(cls):
+        raise DecodeError(
+            f"payload of {len(data)} bytes exceeds the limit {max_encoded_bytes(cls)} of a {kind!r} message"
+        )
     try:
         return _dec_dc(env["m"], cls, cls.__name__)  # type: ignore[return-value]
     except DecodeError:

@@ -4,6 +4,7 @@ A ``PreviewWorker`` is offered every image from a full-rate thread (cheap: it ke
 preview is due) and encodes the latest kept one in its own thread, so the browser's stream never
 delays acquisition; the camera node and the OCT service each run one.
 """
+
 from __future__ import annotations
 
 import logging
@@ -37,8 +38,16 @@ def encode_jpeg(image: np.ndarray, quality: int, max_width: int = 0, rgb: bool =
 class PreviewWorker:
     """Encodes at most ``rate_hz`` JPEG previews per second from the latest offered image."""
 
-    def __init__(self, bus: BaseBus, topic: tp.Topic, view: str, rate_hz: float, quality: int,
-                 max_width: int = 0, clock: Clock | None = None) -> None:
+    def __init__(
+        self,
+        bus: BaseBus,
+        topic: tp.Topic,
+        view: str,
+        rate_hz: float,
+        quality: int,
+        max_width: int = 0,
+        clock: Clock | None = None,
+    ) -> None:
         self.bus = bus
         self.topic = topic
         self.view = view

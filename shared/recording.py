@@ -5,6 +5,7 @@ The recording keeps the exact bytes that crossed the bus (msgpack messages, ``me
 capture time as ``publish_time``, so a trial can be inspected, re-analysed or fed back through
 perception later.  ``eyesurg record`` / ``eyesurg replay`` are the commands.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -18,7 +19,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
@@ -35,7 +36,7 @@ ENCODING = "msgpack"
 class Recorder:
     """Writes (key, bytes, receive time) triples to an MCAP file; thread safe."""
 
-    def __init__(self, path: str | Path, metadata: dict[str, str] | None = None) -> None:
+    def __init__(self, path: str | Path, metadata: dict[str, Any] | None = None) -> None:  # values kept as str()
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = open(self.path, "wb")
@@ -57,16 +58,20 @@ class Recorder:
             if sid is None:
                 sid = self._w.register_schema(name=kind, encoding="", data=b"")
                 self._schemas[kind] = sid
-            ch = self._w.register_channel(topic=key, message_encoding=ENCODING, schema_id=sid,
-                                          metadata={"kind": kind})
+            ch = self._w.register_channel(topic=key, message_encoding=ENCODING, schema_id=sid, metadata={"kind": kind})
             self._channels[key] = ch
         return ch
 
     def write(self, key: str, data: bytes, log_time_s: float, publish_time_s: float | None = None) -> None:
         with self._lock:
             ch = self._channel(key)
-            self._w.add_message(ch, log_time=int(log_time_s * 1e9), data=bytes(data),
-                                publish_time=int((publish_time_s or log_time_s) * 1e9), sequence=self.count)
+            self._w.add_message(
+                ch,
+                log_time=int(log_time_s * 1e9),
+                data=bytes(data),
+                publish_time=int((publish_time_s or log_time_s) * 1e9),
+                sequence=self.count,
+            )
             self.count += 1
 
     def close(self) -> None:
@@ -103,14 +108,16 @@ def recording_metadata(path: str | Path) -> dict[str, str]:
     return {}
 
 
-def record_session(session: Any, path: str | Path, prefix: str, rig: str, stop: threading.Event,
-                   metadata: dict[str, str] | None = None) -> Recorder:
+def record_session(
+    session: Any, path: str | Path, prefix: str, rig: str, stop: threading.Event, metadata: dict[str, Any] | None = None
+) -> Recorder:
     """Record every key under ``<prefix>/<rig>/**`` until ``stop`` is set."""
     rec = Recorder(path, metadata)
 
     def on_sample(sample: Any) -> None:
         data = sample.payload.to_bytes()
         now = time.time()
+        cap: float
         try:
             cap = m.decode(data).header.capture_time
         except m.DecodeError:
@@ -151,8 +158,16 @@ def record_main(argv: list[str] | None = None) -> int:
 
 
 def _read_errors() -> tuple[type[BaseException], ...]:
-    errs: list[type[BaseException]] = [McapError, struct.error, EOFError, ValueError, KeyError, IndexError,
-                                       OSError, StopIteration]
+    errs: list[type[BaseException]] = [
+        McapError,
+        struct.error,
+        EOFError,
+        ValueError,
+        KeyError,
+        IndexError,
+        OSError,
+        StopIteration,
+    ]
     try:
         import zstandard
 
@@ -204,8 +219,11 @@ def replay_main(argv: list[str] | None = None) -> int:
     try:
         n = replay(session, args.file, args.speed, args.only)
     except _READ_ERRORS as exc:
-        print(f"eyesurg replay: {args.file} is damaged part-way ({type(exc).__name__}: {exc}); "
-              "the messages before the damage were replayed", file=sys.stderr)
+        print(
+            f"eyesurg replay: {args.file} is damaged part-way ({type(exc).__name__}: {exc}); "
+            "the messages before the damage were replayed",
+            file=sys.stderr,
+        )
         return 1
     finally:
         session.close()
@@ -213,8 +231,9 @@ def replay_main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def replay(session: Any, path: str | Path, speed: float = 1.0, only: list[str] | None = None,
-           match_wait_s: float = 1.0) -> int:
+def replay(
+    session: Any, path: str | Path, speed: float = 1.0, only: list[str] | None = None, match_wait_s: float = 1.0
+) -> int:
     def wanted(key: str) -> bool:
         if not only:
             return True
@@ -228,7 +247,7 @@ def replay(session: Any, path: str | Path, speed: float = 1.0, only: list[str] |
         if t0_rec is None:
             t0_rec, t0_wall = r.log_time_s, time.monotonic()
         if speed > 0:
-            due = t0_wall + (r.log_time_s - t0_rec) / speed
+            due = cast(float, t0_wall) + (r.log_time_s - t0_rec) / speed  # set with t0_rec
             dt = due - time.monotonic()
             if dt > 0:
                 time.sleep(dt)
@@ -251,8 +270,11 @@ def summary(path: str | Path) -> dict[str, Any]:
         counts[r.key] = counts.get(r.key, 0) + 1
         first = r.log_time_s if first is None else first
         last = r.log_time_s
-    return {"messages": counts, "duration_s": (last - first) if first is not None else 0.0,
-            "metadata": recording_metadata(path)}
+    return {
+        "messages": counts,
+        "duration_s": (cast(float, last) - first) if first is not None else 0.0,
+        "metadata": recording_metadata(path),
+    }
 
 
 if __name__ == "__main__":

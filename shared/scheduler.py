@@ -3,6 +3,7 @@
 Periodic tasks (camera frames, B-scans, inference, control) and one-off events run in time order;
 ties break by registration order, so a run is a pure function of its seed and inputs.
 """
+
 from __future__ import annotations
 
 import heapq
@@ -17,7 +18,7 @@ from shared.clock import SimClock
 class _Event:
     t: float
     order: int
-    fn: Callable[[float], None] = field(compare=False)
+    fn: Callable[[float], object] = field(compare=False)  # what it returns is ignored
     period: float | None = field(compare=False, default=None)
     name: str = field(compare=False, default="")
     cancelled: bool = field(compare=False, default=False)
@@ -30,14 +31,14 @@ class Scheduler:
         self._order = itertools.count()
         self.counts: dict[str, int] = {}
 
-    def every(self, name: str, period: float, fn: Callable[[float], None], phase: float = 0.0) -> _Event:
+    def every(self, name: str, period: float, fn: Callable[[float], object], phase: float = 0.0) -> _Event:
         if period <= 0:
             raise ValueError(f"period of {name} must be positive")
         ev = _Event(self.clock.now() + phase, next(self._order), fn, period, name)
         heapq.heappush(self._heap, ev)
         return ev
 
-    def at(self, t: float, fn: Callable[[float], None], name: str = "event") -> _Event:
+    def at(self, t: float, fn: Callable[[float], object], name: str = "event") -> _Event:
         ev = _Event(max(t, self.clock.now()), next(self._order), fn, None, name)
         heapq.heappush(self._heap, ev)
         return ev

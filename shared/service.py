@@ -5,6 +5,7 @@ and optionally ``close()``; ``run_service`` does the rest: loads settings (exits
 field), opens the session described by ``settings.zenoh``, declares liveliness, publishes status
 every ``status_period_s`` and turns SIGINT/SIGTERM into ``stop``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,13 +30,18 @@ class Service(Protocol):
 def session_for(settings: ServiceSettings) -> Any:
     z = settings.zenoh
     return open_session(
-        zenoh_config(z.mode, z.connect, z.listen, shared_memory=z.shared_memory, multicast=z.multicast,
-                     config_file=z.config_file)
+        zenoh_config(
+            z.mode, z.connect, z.listen, shared_memory=z.shared_memory, multicast=z.multicast, config_file=z.config_file
+        )
     )
 
 
-def run_service(name: str, settings_cls: type[ServiceSettings], factory: Callable[[ZenohBus, Any], Service],
-                argv: list[str] | None = None) -> int:
+def run_service(
+    name: str,
+    settings_cls: type[ServiceSettings],
+    factory: Callable[[ZenohBus, Any], Service],
+    argv: list[str] | None = None,
+) -> int:
     configure()
     ap = argparse.ArgumentParser(prog=f"eyesurg-{name}", description=f"the {name} service")
     ap.add_argument("--config", help="YAML settings file (default: $EYESURG_CONFIG, then built-in defaults)")

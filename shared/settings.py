@@ -13,6 +13,7 @@ whose message names each bad field, and the service exits before touching any de
 settings model forbids unknown keys and non-finite floats (``.nan``/``.inf`` in YAML, ``nan`` in
 a variable), so a typo or a NaN never reaches a controller.
 """
+
 from __future__ import annotations
 
 import logging
@@ -67,8 +68,9 @@ class DeviceSettings(BaseModel):
 class ServiceSettings(BaseSettings):
     """Fields every service has."""
 
-    model_config = SettingsConfigDict(env_prefix="EYESURG_", env_nested_delimiter="__", extra="forbid",
-                                      allow_inf_nan=False)
+    model_config = SettingsConfigDict(
+        env_prefix="EYESURG_", env_nested_delimiter="__", extra="forbid", allow_inf_nan=False
+    )
     rig: str = tp.DEFAULT_RIG
     prefix: str = tp.DEFAULT_PREFIX
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
@@ -78,11 +80,14 @@ class ServiceSettings(BaseSettings):
     status_period_s: float = Field(1.0, gt=0, le=60)
 
     @classmethod
-    def settings_customise_sources(cls, settings_cls: type[BaseSettings], init_settings: PydanticBaseSettingsSource,
-                                   env_settings: PydanticBaseSettingsSource,
-                                   dotenv_settings: PydanticBaseSettingsSource,
-                                   file_secret_settings: PydanticBaseSettingsSource
-                                   ) -> tuple[PydanticBaseSettingsSource, ...]:
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
         explicit, file_data = _SOURCES.get()
         if explicit:
             return (init_settings,)
@@ -109,8 +114,7 @@ class ServiceSettings(BaseSettings):
 S = TypeVar("S", bound=ServiceSettings)
 
 #: What the next ``ServiceSettings`` built in this context reads: (explicit only, the YAML file's data).
-_SOURCES: ContextVar[tuple[bool, dict[str, Any] | None]] = ContextVar("eyesurg_settings_sources",
-                                                                      default=(False, None))
+_SOURCES: ContextVar[tuple[bool, dict[str, Any] | None]] = ContextVar("eyesurg_settings_sources", default=(False, None))
 
 
 @contextmanager
@@ -140,8 +144,7 @@ def read_yaml_settings(path: str | Path) -> dict[str, Any]:
     except OSError as exc:
         raise SettingsError(f"settings file {p} cannot be read: {exc}") from None
     except UnicodeDecodeError as exc:
-        raise SettingsError(f"settings file {p} is not UTF-8 text (byte {exc.start}): is it a settings file?") \
-            from None
+        raise SettingsError(f"settings file {p} is not UTF-8 text (byte {exc.start}): is it a settings file?") from None
     try:
         loaded = yaml.safe_load(text) or {}
     except (yaml.YAMLError, RecursionError) as exc:
@@ -172,8 +175,10 @@ def _env_error(exc: Exception) -> str:
     names = sorted(k for k in os.environ if field and (k.upper() == prefix or k.upper().startswith(prefix + "__")))
     shown = ", ".join(f"{k}={os.environ[k]!r}" for k in names) or "an EYESURG_* variable"
     cause = f": {exc.__cause__}" if exc.__cause__ else ""
-    return (f"invalid settings (environment): {shown} (field {field or '?'}) cannot be parsed{cause}; "
-            "lists and mappings must be JSON, e.g. EYESURG_ZENOH__CONNECT='[\"tcp/10.0.0.2:7447\"]'")
+    return (
+        f"invalid settings (environment): {shown} (field {field or '?'}) cannot be parsed{cause}; "
+        "lists and mappings must be JSON, e.g. EYESURG_ZENOH__CONNECT='[\"tcp/10.0.0.2:7447\"]'"
+    )
 
 
 def explicit_settings(cls: type[S], **data: Any) -> S:

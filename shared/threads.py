@@ -8,6 +8,7 @@ intra-op and inter-op, OpenMP, MKL, OpenBLAS) at ``threads``.  The host composit
 (``eyesurg.hosts``) decides the count per process and passes it as ``EYESURG_THREADS``; every entry
 point (services, the ``eyesurg`` command, benchmarks, tests) calls ``configure`` first.
 """
+
 from __future__ import annotations
 
 import os

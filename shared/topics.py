@@ -6,6 +6,7 @@ Each topic names its message type and its QoS kind; the QoS kinds are defined in
 Keys under ``<prefix>/<rig>/sim/`` carry simulation ground truth: only simulated drivers and
 evaluation subscribe to them.
 """
+
 from __future__ import annotations
 
 import re

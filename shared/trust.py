@@ -6,6 +6,7 @@ tip).  ``MIN_CONFIDENCE`` is the threshold at which their held-out failures are 
 not steer the scan by it, and the robot's workflow does not act on it.  Each service's setting
 defaults to this value, so all of them trust exactly what perception vouches for.
 """
+
 from __future__ import annotations
 
 MIN_CONFIDENCE = 0.3

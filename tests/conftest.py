@@ -1,4 +1,5 @@
 """Shared fixtures: real Zenoh sessions on loopback (multicast off, explicit endpoints, free ports)."""
+
 from __future__ import annotations
 
 import os

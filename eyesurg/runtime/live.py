@@ -5,6 +5,7 @@ querying the robot, sends operator commands, and scores with the twin's ground t
 the sim-only truth key (``SIM_TRUTH``, published by the simulated robot driver's service).  Time is
 the wall clock, as in the services.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -112,9 +113,11 @@ class LiveRig:
 def ready_for_next_trial(rig: LiveRig, timeout_s: float = 60.0) -> None:
     """As an operator between trials on one stack: abort what is left of the last one, retract the needle
     if it is still in, then start a new trial."""
+
     def state() -> str:
         t = rig.task()
         return t.state if t is not None else ""
+
     if state() not in ("done", "aborted", "wait_entry", "wait_microscope_goal"):
         rig.command("abort")
         rig.advance(0.5)
@@ -133,11 +136,22 @@ def bscan_limit_profile(hz: float, out: Path) -> Path:
     import json
 
     path = out / f"bscan-{hz:g}hz.json5"
-    path.write_text(json.dumps({
-        "scouting": {"multicast": {"enabled": False}},
-        "downsampling": [{"id": "bscan-limit", "flows": ["ingress"], "messages": ["put"],
-                          "rules": [{"key_expr": "*/*/oct/bscan", "freq": float(hz)}]}],
-    }, indent=1))
+    path.write_text(
+        json.dumps(
+            {
+                "scouting": {"multicast": {"enabled": False}},
+                "downsampling": [
+                    {
+                        "id": "bscan-limit",
+                        "flows": ["ingress"],
+                        "messages": ["put"],
+                        "rules": [{"key_expr": "*/*/oct/bscan", "freq": float(hz)}],
+                    }
+                ],
+            },
+            indent=1,
+        )
+    )
     return path
 
 
@@ -160,8 +174,25 @@ def run_live_campaign(args: argparse.Namespace, eyes: list[str], out: Path) -> l
                 env["EYESURG_ZENOH__CONFIG_FILE"] = str(bscan_limit_profile(args.bscan_hz, out))
             import sys
 
-            procs.append(spawn([sys.executable, "-m", "eyesurg.cli", "up", "--port", str(port), "--services",
-                                "robot,oct,camera,inference", "--http-port", "0"], env, out / "logs", f"stack-{eye}-{seed}"))
+            procs.append(
+                spawn(
+                    [
+                        sys.executable,
+                        "-m",
+                        "eyesurg.cli",
+                        "up",
+                        "--port",
+                        str(port),
+                        "--services",
+                        "robot,oct,camera,inference",
+                        "--http-port",
+                        "0",
+                    ],
+                    env,
+                    out / "logs",
+                    f"stack-{eye}-{seed}",
+                )
+            )
             connect = f"tcp/127.0.0.1:{port}"
             time.sleep(2.0)
         session = open_session(zenoh_config("peer", [connect]))
@@ -175,23 +206,38 @@ def run_live_campaign(args: argparse.Namespace, eyes: list[str], out: Path) -> l
                 from shared.recording import record_session
 
                 recorder_stop = threading.Event()
-                rec = threading.Thread(target=record_session, args=(session, out / f"trial-{eye}-{seed}.mcap",
-                                                                    tp.DEFAULT_PREFIX, tp.DEFAULT_RIG, recorder_stop),
-                                       daemon=True)
+                rec = threading.Thread(
+                    target=record_session,
+                    args=(session, out / f"trial-{eye}-{seed}.mcap", tp.DEFAULT_PREFIX, tp.DEFAULT_RIG, recorder_stop),
+                    daemon=True,
+                )
                 rec.start()
             t0 = time.perf_counter()
             outc = TrialProcedure(rig, seed, OperatorConfig()).run()
             if rec is not None and recorder_stop is not None:
                 recorder_stop.set()
                 rec.join(10)
-            results.append(TrialResult(f"live-{eye}-{seed}", eye, "autonomous", seed, outc.success, outc.failure,
-                                       outc.interventions, outc.metrics, outc.goals, outc.trajectory,
-                                       time.perf_counter() - t0, outc.notes))
-            print(f"trial {len(results)}/{args.n} {eye} seed {seed}: {'ok' if outc.success else outc.failure}",
-                  flush=True)
+            results.append(
+                TrialResult(
+                    f"live-{eye}-{seed}",
+                    eye,
+                    "autonomous",
+                    seed,
+                    outc.success,
+                    outc.failure,
+                    outc.interventions,
+                    outc.metrics,
+                    outc.goals,
+                    outc.trajectory,
+                    time.perf_counter() - t0,
+                    outc.notes,
+                )
+            )
+            print(
+                f"trial {len(results)}/{args.n} {eye} seed {seed}: {'ok' if outc.success else outc.failure}", flush=True
+            )
         finally:
             rig.close()
             session.close()
             stop_all(procs)
     return results
-

@@ -10,12 +10,13 @@ true state directly.  Only rates stand in for the live system's compute latency:
 ``LockstepRig`` also implements ``eyesurg.trials.harness.TrialRig`` so the operator script can run
 trials on it.
 """
+
 from __future__ import annotations
 
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -24,6 +25,11 @@ from shared import topics as tp
 from shared.bus import LocalBus, LocalHub
 from shared.clock import SimClock
 from shared.scheduler import Scheduler
+
+if TYPE_CHECKING:
+    from services.robot.assisted_node import AssistedNode
+    from services.robot.node import RobotNode
+    from shared.twin.drivers import SimRobot
 
 
 @dataclass
@@ -39,6 +45,9 @@ class LockstepConfig:
     models_dir: str | None = None
     engine: Any = None  # a PerceptionEngine to reuse across trials (loading weights once)
     auto_start: bool = False
+    # A DeploymentProfile (eyesurg.runtime.latency): its rates replace the ones above, and each perception
+    # stage delivers after a drawn compute time plus a hop, busy meanwhile.  None: rates only.
+    profile: Any = None
     mode: str = "autonomous"  # or "robot-assisted": the simulated surgeon drives the robot
 
 
@@ -57,9 +66,12 @@ def oct_settings_for(cfg: LockstepConfig, cal_dir: Path) -> Any:
     from services.oct.settings import OctSettings
     from shared.settings import explicit_settings
 
-    return explicit_settings(OctSettings, seed=cfg.seed, eye=cfg.eye,
-                             calibration={"path": str(cal_dir / "galvo_rig0.json"),
-                                          "max_age_s": PINNED_CALIBRATION_AGE_S})
+    return explicit_settings(
+        OctSettings,
+        seed=cfg.seed,
+        eye=cfg.eye,
+        calibration={"path": str(cal_dir / "galvo_rig0.json"), "max_age_s": PINNED_CALIBRATION_AGE_S},
+    )
 
 
 def robot_settings_for(cfg: LockstepConfig) -> Any:
@@ -68,8 +80,19 @@ def robot_settings_for(cfg: LockstepConfig) -> Any:
     from services.robot.logic.settings import RobotSettings
 
     rs = RobotSettings()
-    return replace(rs, workflow=replace(rs.workflow, auto_start=cfg.auto_start),
-                   mpc=replace(rs.mpc, rate_hz=cfg.control_hz))
+    return replace(
+        rs, workflow=replace(rs.workflow, auto_start=cfg.auto_start), mpc=replace(rs.mpc, rate_hz=cfg.control_hz)
+    )
+
+
+def with_profile_rates(cfg: LockstepConfig) -> LockstepConfig:
+    """``cfg`` with its deployment profile's camera, OCT and control rates, if it has a profile."""
+    if cfg.profile is None:
+        return cfg
+    from dataclasses import replace
+
+    p = cfg.profile
+    return replace(cfg, camera_hz=p.camera_hz, bscan_hz=p.bscan_hz, control_hz=p.control_hz)
 
 
 def resolved_settings(cfg: LockstepConfig) -> dict[str, Any]:
@@ -78,11 +101,15 @@ def resolved_settings(cfg: LockstepConfig) -> dict[str, Any]:
 
     from services.camera.settings import CameraSettings
 
-    run = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in ("engine", "seed", "eye")}
-    return {"lockstep": run,
-            "oct": oct_settings_for(cfg, Path(cfg.calibration_dir or "calibration")).model_dump(mode="json"),
-            "camera": CameraSettings().model_dump(mode="json"),
-            "robot": asdict(robot_settings_for(cfg))}
+    cfg = with_profile_rates(cfg)
+    run = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in ("engine", "seed", "eye", "profile")}
+    run["profile"] = cfg.profile.to_dict() if cfg.profile is not None else None
+    return {
+        "lockstep": run,
+        "oct": oct_settings_for(cfg, Path(cfg.calibration_dir or "calibration")).model_dump(mode="json"),
+        "camera": CameraSettings().model_dump(mode="json"),
+        "robot": asdict(robot_settings_for(cfg)),
+    }
 
 
 class LockstepRig:
@@ -95,12 +122,15 @@ class LockstepRig:
         from shared.devices import DeviceContext, make_camera, make_robot, make_scanner
         from shared.twin.rig import Rig
 
+        cfg = with_profile_rates(cfg)
         self.cfg = cfg
         self.clock = SimClock(0.0)
         self.hub = LocalHub()
         self.sched = Scheduler(self.clock)
         self.rig = Rig(eye=cfg.eye)
-        self.robot_driver = make_robot("sim", clock=self.clock, seed=cfg.seed, eye=cfg.eye, rig=self.rig)
+        self.robot_driver = cast(
+            "SimRobot", make_robot("sim", clock=self.clock, seed=cfg.seed, eye=cfg.eye, rig=self.rig)
+        )
         truth = self.robot_driver.truth_at
         self.camera_driver = make_camera("sim", clock=self.clock, seed=cfg.seed, eye=cfg.eye, rig=self.rig, truth=truth)
         self.scanner = make_scanner("sim", clock=self.clock, seed=cfg.seed + 1, eye=cfg.eye, rig=self.rig, truth=truth)
@@ -115,8 +145,13 @@ class LockstepRig:
             self._calibrate(oct_settings, cal_path)
         self.camera = CameraNode(bus("camera"), CameraSettings(), self.camera_driver, clock=self.clock)
         links = {"rig": self.rig, "truth": truth}
-        self.oct = OctService(bus("oct"), oct_settings, clock=self.clock, scanner=self.scanner,
-                              context=DeviceContext(clock=self.clock, seed=cfg.seed, eye=cfg.eye, links=links))
+        self.oct = OctService(
+            bus("oct"),
+            oct_settings,
+            clock=self.clock,
+            scanner=self.scanner,
+            context=DeviceContext(clock=self.clock, seed=cfg.seed, eye=cfg.eye, links=links),
+        )
         self.engine = cfg.engine or default_engine(cfg.models_dir)
         self.inference = InferenceNode(bus("inference"), self.engine)
         rs = robot_settings_for(cfg)
@@ -124,7 +159,9 @@ class LockstepRig:
             from eyesurg.sim.surgeon import simulated_surgeon
             from services.robot.assisted_node import AssistedNode
 
-            self.robot = AssistedNode(bus("robot"), self.robot_driver, rs, hand=simulated_surgeon)
+            self.robot: AssistedNode | RobotNode = AssistedNode(
+                bus("robot"), self.robot_driver, rs, hand=simulated_surgeon
+            )
         else:
             self.robot = RobotNode(bus("robot"), self.robot_driver, rs)
 
@@ -144,10 +181,21 @@ class LockstepRig:
 
         self.sched.every("camera", 1.0 / cfg.camera_hz, lambda t: self.camera.step())
         self.sched.every("oct", 1.0 / cfg.bscan_hz, lambda t: self._oct_step(), phase=0.001)
-        self.sched.every("infer_microscope", 1.0 / cfg.infer_microscope_hz,
-                         lambda t: self.inference.process_frame(timeout=None), phase=0.002)
-        self.sched.every("infer_bscan", 1.0 / cfg.infer_bscan_hz,
-                         lambda t: self.inference.process_bscan(timeout=None), phase=0.003)
+        if cfg.profile is None:
+            self.sched.every(
+                "infer_microscope",
+                1.0 / cfg.infer_microscope_hz,
+                lambda t: self.inference.process_frame(timeout=None),
+                phase=0.002,
+            )
+            self.sched.every(
+                "infer_bscan",
+                1.0 / cfg.infer_bscan_hz,
+                lambda t: self.inference.process_bscan(timeout=None),
+                phase=0.003,
+            )
+        else:
+            self._latency_stages(cfg.profile)
         self.sched.every("control", 1.0 / cfg.control_hz, lambda t: self.robot.control_step(), phase=0.004)
 
     def _calibrate(self, settings: Any, path: Path) -> None:
@@ -160,8 +208,9 @@ class LockstepRig:
 
         q_out = self.rig.cfg.start_q_array() + np.array([0.0, 0.0, 0.02, 0.0, 0.0])  # tool 20 mm up
         out_of_view = self.rig.static_truth(q_out)
-        cam = make_camera("sim", clock=self.clock, seed=self.cfg.seed, eye=self.cfg.eye, rig=self.rig,
-                          truth=lambda t: out_of_view)
+        cam = make_camera(
+            "sim", clock=self.clock, seed=self.cfg.seed, eye=self.cfg.eye, rig=self.rig, truth=lambda t: out_of_view
+        )
 
         def grab(after: float) -> np.ndarray:
             while True:
@@ -173,6 +222,27 @@ class LockstepRig:
         cal.created_unix = time.time()
         cal.save(path)
 
+    def _latency_stages(self, profile: Any) -> None:
+        """Perception as the deployment runs it: each network busy for its drawn compute time."""
+        from eyesurg.runtime.latency import DeferredPublisher, LatencyStage
+
+        rng = np.random.default_rng([int(self.cfg.seed), 77])
+        node = self.inference
+        micro = LatencyStage(
+            "infer_microscope",
+            self.sched,
+            rng,
+            profile.microscope,
+            profile.link,
+            lambda: node.process_frame(timeout=None),
+        )
+        bscan = LatencyStage(
+            "infer_bscan", self.sched, rng, profile.bscan, profile.link, lambda: node.process_bscan(timeout=None)
+        )
+        node.tool_pub = DeferredPublisher(node.tool_pub, micro)  # type: ignore[assignment]
+        node.bscan_pub = DeferredPublisher(node.bscan_pub, bscan)  # type: ignore[assignment]
+        self.latency_stages = (micro, bscan)
+
     def _oct_step(self) -> None:
         self.oct.step()
         self.oct.publish_pending()
@@ -180,7 +250,6 @@ class LockstepRig:
         while self.oct.scheduler.busy:
             self.oct.step()
             self.oct.publish_pending()
-
 
     def _on_state(self, s: m.RobotState) -> None:
         t = self._task_latest()
@@ -238,4 +307,3 @@ class LockstepRig:
 
     def close(self) -> None:
         self.oct.close()
-

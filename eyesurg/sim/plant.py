@@ -7,6 +7,7 @@ a camera that maps the tip's XY position to pixels through an unknown similarity
 distortion (with magnification and offset that can change), and a B-scan "perception" over a
 tilted planar retina.
 """
+
 from __future__ import annotations
 
 from collections import deque
@@ -21,9 +22,16 @@ from services.robot.logic.types import BScanGeometry, BScanPerception, Microscop
 class KinematicPlant:
     """``q`` integrated from commanded ``qdot``, applied ``delay_steps`` cycles late."""
 
-    def __init__(self, q0: np.ndarray, dt: float, delay_steps: int = 1, kinematics: Kinematics | None = None,
-                 q_noise: tuple[float, float] = (0.5e-6, 5e-6), actuation_noise: float = 0.0,
-                 seed: int = 0) -> None:
+    def __init__(
+        self,
+        q0: np.ndarray,
+        dt: float,
+        delay_steps: int = 1,
+        kinematics: Kinematics | None = None,
+        q_noise: tuple[float, float] = (0.5e-6, 5e-6),
+        actuation_noise: float = 0.0,
+        seed: int = 0,
+    ) -> None:
         self.kin = kinematics or Kinematics()
         self.q = np.asarray(q0, dtype=float).copy()
         self.dt = dt
@@ -84,14 +92,21 @@ class SyntheticCamera:
             J[:, j] = (self.project(p + e) - self.project(p - e)) / (2 * h)
         return J
 
-    def detect(self, p_tip: np.ndarray, received_t: float, noise_px: float = 0.0,
-               rng: np.random.Generator | None = None, confidence: float = 0.95) -> MicroscopeDetection:
+    def detect(
+        self,
+        p_tip: np.ndarray,
+        received_t: float,
+        noise_px: float = 0.0,
+        rng: np.random.Generator | None = None,
+        confidence: float = 0.95,
+    ) -> MicroscopeDetection:
         px = self.project(p_tip)
         if noise_px > 0 and rng is not None:
             px = px + rng.normal(0.0, noise_px, 2)
         base = px + np.array([-50.0, 0.0])
-        return MicroscopeDetection(received_t, (float(px[0]), float(px[1])), (float(base[0]), float(base[1])),
-                                   confidence, 0.0, self.size)
+        return MicroscopeDetection(
+            received_t, (float(px[0]), float(px[1])), (float(base[0]), float(base[1])), confidence, 0.0, self.size
+        )
 
 
 @dataclass
@@ -110,8 +125,15 @@ class PlanarRetina:
     def row_of(self, z: float) -> float:
         return (self.z_top - z) / self.geometry.depth_spacing_m
 
-    def perceive(self, p_tip: np.ndarray, d: np.ndarray, received_t: float, noise_px: float = 0.0,
-                 rng: np.random.Generator | None = None, confidence: float = 0.95) -> BScanPerception:
+    def perceive(
+        self,
+        p_tip: np.ndarray,
+        d: np.ndarray,
+        received_t: float,
+        noise_px: float = 0.0,
+        rng: np.random.Generator | None = None,
+        confidence: float = 0.95,
+    ) -> BScanPerception:
         g = self.geometry
         u = np.asarray(d[:2], float)
         u = u / (np.linalg.norm(u) + 1e-12)
@@ -127,5 +149,13 @@ class PlanarRetina:
         dl = np.array([-u @ d[:2] / g.aline_spacing_m, d[2] / g.depth_spacing_m])  # (col, row) per m
         dl = dl / np.linalg.norm(dl)
         base = np.array([c_tip, tip_row]) + 100.0 * dl
-        return BScanPerception(received_t, (c_tip, tip_row), (float(base[0]), float(base[1])), confidence,
-                               ilm, rpe, np.ones(g.n_alines, bool), g)
+        return BScanPerception(
+            received_t,
+            (c_tip, tip_row),
+            (float(base[0]), float(base[1])),
+            confidence,
+            ilm,
+            rpe,
+            np.ones(g.n_alines, bool),
+            g,
+        )

@@ -12,10 +12,12 @@
   first-order low-pass of bandwidth ``pedal * admittance * k_contact``, so the tool's tremor is the
   freehand tremor scaled by the gain (about ``gain * k_contact / (2 pi f)`` at tremor frequency ``f``).
 """
+
 from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -60,8 +62,13 @@ class SimulatedOperator:
 
     MAX_REACH_M = 200e-6  # how far the hand runs ahead of a tool that the supervisor holds
 
-    def __init__(self, settings: AssistSettings | None = None, kinematics: Kinematics | None = None,
-                 microscope_goal_px: tuple[float, float] | None = None, hover_m: float = 30e-6) -> None:
+    def __init__(
+        self,
+        settings: AssistSettings | None = None,
+        kinematics: Kinematics | None = None,
+        microscope_goal_px: tuple[float, float] | None = None,
+        hover_m: float = 30e-6,
+    ) -> None:
         self.s = settings or AssistSettings()
         self.kin = kinematics or Kinematics()
         self.rng = np.random.default_rng(self.s.seed + 1)
@@ -98,7 +105,9 @@ class SimulatedOperator:
         self.goal_row = float(col_row[1])
         b = self._last_bscan
         rpe = b.rpe_at(col_row[0]) if b is not None else None
-        self.goal_above_rpe_m = None if rpe is None else (rpe - self.goal_row) * b.geometry.depth_spacing_m
+        self.goal_above_rpe_m = (
+            None if rpe is None else (rpe - self.goal_row) * cast(BScanPerception, b).geometry.depth_spacing_m
+        )
         if self.phase is OperatorPhase.WAIT_GOAL:
             self._start_insert()
 
@@ -136,8 +145,13 @@ class SimulatedOperator:
         seen = self._seen[0]
         return seen if seen.t <= t - self.s.reaction_time_s + 1e-9 else None
 
-    def step(self, t: float, robot: RobotState, detection: MicroscopeDetection | None = None,
-             bscan: BScanPerception | None = None) -> OperatorOutput:
+    def step(
+        self,
+        t: float,
+        robot: RobotState,
+        detection: MicroscopeDetection | None = None,
+        bscan: BScanPerception | None = None,
+    ) -> OperatorOutput:
         s = self.s
         if detection is not None:
             self._last_det = detection
@@ -148,8 +162,12 @@ class SimulatedOperator:
         v = np.zeros(3)
         err_px = None
         vmax = s.human_max_speed_m_s
-        if seen is not None and self.phase in (OperatorPhase.NAVIGATE, OperatorPhase.WAIT_GOAL) \
-                and self.goal_px is not None:  # navigating, or holding above the goal
+        remaining: float | None  # how much deeper the operator wants the tip (None: no idea)
+        if (
+            seen is not None
+            and self.phase in (OperatorPhase.NAVIGATE, OperatorPhase.WAIT_GOAL)
+            and self.goal_px is not None
+        ):  # navigating, or holding above the goal
             xy_ok = depth_ok = False
             if seen.tip_px is not None:
                 self.mapping.observe(seen.tip_px, seen.tip_p)
@@ -179,8 +197,9 @@ class SimulatedOperator:
                 self.phase = OperatorPhase.DONE
             else:
                 v = -vmax * self._push_direction(pose.d)
-        elif seen is not None and self.phase in (OperatorPhase.INSERT, OperatorPhase.HOLD) \
-                and self.goal_row is not None:  # inserting, or holding the depth for the injection
+        elif (
+            seen is not None and self.phase in (OperatorPhase.INSERT, OperatorPhase.HOLD) and self.goal_row is not None
+        ):  # inserting, or holding the depth for the injection
             vmax = s.human_insert_speed_m_s
             if self._insert_start is None:
                 self._insert_start = pose.p.copy()
@@ -217,7 +236,8 @@ class SimulatedOperator:
         return OperatorOutput(force, v, self.phase, err_px, to_ilm)
 
 
-def simulated_surgeon(settings: RobotSettings, kinematics: Kinematics,
-                      microscope_goal_px: tuple[float, float] | None = None) -> SimulatedOperator:
+def simulated_surgeon(
+    settings: RobotSettings, kinematics: Kinematics, microscope_goal_px: tuple[float, float] | None = None
+) -> SimulatedOperator:
     """The surgeon of the paper's robot-assisted trials, with the robot's settings for the task."""
     return SimulatedOperator(settings.assist, kinematics, microscope_goal_px, settings.workflow.navigation.hover_m)

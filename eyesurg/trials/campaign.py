@@ -5,6 +5,7 @@ deterministically by seed; ``--runtime live`` drives the real services over Zeno
 (start them first with ``eyesurg up``, or pass ``--start-stack``).  ``--mode robot-assisted`` runs
 the paper's baseline.  Every trial is recorded, failed ones with their reason.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,13 +32,38 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--mode", choices=("autonomous", "robot-assisted"), default="autonomous")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=None, help="results folder (default results/trials-<time>)")
-    ap.add_argument("--bscan-hz", type=float, default=None,
-                    help="limit the B-scan rate reaching inference (11 reproduces the paper's link)")
+    ap.add_argument(
+        "--bscan-hz",
+        type=float,
+        default=None,
+        help="limit the B-scan rate reaching inference (11 reproduces the paper's link)",
+    )
+    ap.add_argument(
+        "--perception-hz",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="lockstep: the rate each network keeps up with (default 15 for both views); a slower "
+        "machine's rate gives a campaign it can run",
+    )
+    ap.add_argument(
+        "--profile",
+        default=None,
+        metavar="NAME",
+        help="lockstep: a deployment profile (deploy/profiles/NAME.latency.json): its rates, and each "
+        "network's compute time and the hops between hosts as latency",
+    )
     ap.add_argument("--connect", default=None, help="live: router endpoint (default tcp/127.0.0.1:7447)")
     ap.add_argument("--record", action="store_true", help="live: record every trial to MCAP")
     ap.add_argument("--models", default=None, help="lockstep: weights directory (default models/)")
-    ap.add_argument("--combine", type=Path, nargs="+", default=None, metavar="DIR",
-                    help="run nothing: one report (tables, t-test, figures) from these campaigns' trials.json")
+    ap.add_argument(
+        "--combine",
+        type=Path,
+        nargs="+",
+        default=None,
+        metavar="DIR",
+        help="run nothing: one report (tables, t-test, figures) from these campaigns' trials.json",
+    )
     args = ap.parse_args(argv)
     if args.n is None:
         args.n = 30 if args.mode == "autonomous" else 10
@@ -47,6 +73,15 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         ap.error("--eyes must be between 1 and 9")
     if args.bscan_hz is not None and not 0 < args.bscan_hz <= 1000:
         ap.error("--bscan-hz must be in (0, 1000]")
+    if args.profile is not None:
+        from eyesurg.runtime.latency import load_profile
+
+        try:
+            load_profile(args.profile)
+        except (OSError, ValueError, KeyError) as exc:
+            ap.error(f"--profile: {exc}")
+    if args.perception_hz is not None and not 0.5 <= args.perception_hz <= 100:
+        ap.error("--perception-hz must be in [0.5, 100]")
     for d in args.combine or []:
         if not (d / "trials.json").is_file():
             ap.error(f"--combine: {d} holds no trials.json (is it a campaign's results folder?)")
@@ -64,13 +99,29 @@ def eye_names(m: int) -> list[str]:
     return names
 
 
-def run_lockstep_trial(eye: str, seed: int, mode: str, engine: Any, cal_dir: str, bscan_hz: float | None) -> TrialResult:
-    from eyesurg.runtime.lockstep import LockstepConfig, LockstepRig
+def lockstep_config(args: argparse.Namespace, **kw: Any) -> Any:
+    """The lockstep configuration a campaign's options ask for."""
+    from eyesurg.runtime.lockstep import LockstepConfig
 
-    cfg = LockstepConfig(eye=eye, seed=seed, engine=engine, calibration_dir=cal_dir, mode=mode)
-    if bscan_hz is not None:
-        cfg.infer_bscan_hz = min(cfg.infer_bscan_hz, bscan_hz)
-        cfg.bscan_hz = min(cfg.bscan_hz, bscan_hz)
+    profile = None
+    if args.profile:
+        from eyesurg.runtime.latency import load_profile
+
+        profile = load_profile(args.profile)
+    cfg = LockstepConfig(mode=args.mode, models_dir=args.models, profile=profile, **kw)
+    if args.perception_hz is not None:
+        cfg.infer_microscope_hz = cfg.infer_bscan_hz = float(args.perception_hz)
+    if args.bscan_hz is not None:
+        cfg.infer_bscan_hz = min(cfg.infer_bscan_hz, args.bscan_hz)
+        cfg.bscan_hz = min(cfg.bscan_hz, args.bscan_hz)
+    return cfg
+
+
+def run_lockstep_trial(eye: str, seed: int, args: argparse.Namespace, engine: Any, cal_dir: str) -> TrialResult:
+    from eyesurg.runtime.lockstep import LockstepRig
+
+    mode = args.mode
+    cfg = lockstep_config(args, eye=eye, seed=seed, engine=engine, calibration_dir=cal_dir)
     t0 = time.perf_counter()
     rig = LockstepRig(cfg)
     try:
@@ -78,8 +129,20 @@ def run_lockstep_trial(eye: str, seed: int, mode: str, engine: Any, cal_dir: str
         out = TrialProcedure(rig, seed, OperatorConfig(), states).run()
     finally:
         rig.close()
-    return TrialResult(f"{mode[:4]}-{eye}-{seed}", eye, mode, seed, out.success, out.failure, out.interventions,
-                       out.metrics, out.goals, out.trajectory, time.perf_counter() - t0, out.notes)
+    return TrialResult(
+        f"{mode[:4]}-{eye}-{seed}",
+        eye,
+        mode,
+        seed,
+        out.success,
+        out.failure,
+        out.interventions,
+        out.metrics,
+        out.goals,
+        out.trajectory,
+        time.perf_counter() - t0,
+        out.notes,
+    )
 
 
 def combine(dirs: list[Path], out: Path, command: str) -> int:
@@ -88,12 +151,14 @@ def combine(dirs: list[Path], out: Path, command: str) -> int:
     commands = []
     for d in dirs:
         results += load_records(d / "trials.json")
-        md = (d / "report.md")
+        md = d / "report.md"
         if md.is_file():
             commands += [ln.split("`")[1] for ln in md.read_text().splitlines() if ln.startswith("Command: `")]
     out.mkdir(parents=True, exist_ok=True)
     write_records(results, out)
-    (out / "report.md").write_text(markdown_report(results, command, {"campaigns": "; ".join(f"`{c}`" for c in commands)}))
+    (out / "report.md").write_text(
+        markdown_report(results, command, {"campaigns": "; ".join(f"`{c}`" for c in commands)})
+    )
     figures(results, out)
     print((out / "report.md").read_text())
     return 0
@@ -116,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
         bar = tqdm(range(args.n), desc=f"{args.mode} trials", unit="trial")
         for i in bar:
             eye = eyes[i % len(eyes)]
-            r = run_lockstep_trial(eye, args.seed + i, args.mode, engine, cal_dir, args.bscan_hz)
+            r = run_lockstep_trial(eye, args.seed + i, args, engine, cal_dir)
             results.append(r)
             bar.set_postfix(ok=sum(x.success for x in results), last=("ok" if r.success else r.failure[:30]))
             write_records(results, out)
@@ -125,22 +190,27 @@ def main(argv: list[str] | None = None) -> int:
 
         results = run_live_campaign(args, eyes, out)
     write_records(results, out)
-    md = markdown_report(results, command, {"runtime": args.runtime, "seed": args.seed,
-                                            "bscan_hz_limit": args.bscan_hz or "none"})
+    md = markdown_report(
+        results, command, {"runtime": args.runtime, "seed": args.seed, "bscan_hz_limit": args.bscan_hz or "none"}
+    )
     (out / "report.md").write_text(md)
     figures(results, out)
     print(md)
     print(f"results in {out}")
     ok = sum(r.success for r in results)
-    summary = {"n": len(results), "successful": ok, "runtime": args.runtime, "mode": args.mode,
-               "command": command, **provenance()}
+    summary = {
+        "n": len(results),
+        "successful": ok,
+        "runtime": args.runtime,
+        "mode": args.mode,
+        "profile": args.profile or ("rates-only" if args.runtime == "lockstep" else "live"),
+        "command": command,
+        **provenance(),
+    }
     if args.runtime == "lockstep":
-        from eyesurg.runtime.lockstep import LockstepConfig, resolved_settings
+        from eyesurg.runtime.lockstep import resolved_settings
 
-        cfg = LockstepConfig(calibration_dir=str(out / "calibration"), mode=args.mode, models_dir=args.models)
-        if args.bscan_hz is not None:
-            cfg.infer_bscan_hz = min(cfg.infer_bscan_hz, args.bscan_hz)
-            cfg.bscan_hz = min(cfg.bscan_hz, args.bscan_hz)
+        cfg = lockstep_config(args, calibration_dir=str(out / "calibration"))
         summary["settings"] = resolved_settings(cfg)
         summary["inference_backend"] = str(getattr(engine, "backend", ""))
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
@@ -162,12 +232,22 @@ def provenance() -> dict[str, Any]:
 
     cpu = ""
     try:
-        cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                    if ln.startswith("model name")), "")
+        cpu = next(
+            (
+                ln.split(":", 1)[1].strip()
+                for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                if ln.startswith("model name")
+            ),
+            "",
+        )
     except OSError:
         pass
-    return {"commit": git("rev-parse", "HEAD"), "tree_modified": bool(git("status", "--porcelain", "--untracked-files=no")),
-            "cpu": cpu or platform.processor(), "threads": os.environ.get("OMP_NUM_THREADS", "")}
+    return {
+        "commit": git("rev-parse", "HEAD"),
+        "tree_modified": bool(git("status", "--porcelain", "--untracked-files=no")),
+        "cpu": cpu or platform.processor(),
+        "threads": os.environ.get("OMP_NUM_THREADS", ""),
+    }
 
 
 if __name__ == "__main__":

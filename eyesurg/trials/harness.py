@@ -7,18 +7,19 @@ person's eyes (choosing a sensible goal, as a person looking at the image would)
 trial; it never feeds truth to the system.  The same script runs on the lockstep runtime (one
 process, simulated clock) and the live runtime (the real services over Zenoh).
 """
+
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import numpy as np
 
 from eyesurg.trials import metrics as mt
 from shared import messages as m
 from shared.twin.tool import ToolTruth
-from shared.twin.truth import bscan_label, microscope_label
+from shared.twin.truth import BScanLabel, bscan_label, microscope_label
 
 NAV_STANDOFF_UM = 30.0
 
@@ -94,8 +95,9 @@ def _state(rig: TrialRig) -> str:
     return t.state if t is not None else ""
 
 
-def choose_microscope_goal(rng: np.random.Generator, tip_px: np.ndarray, cfg: OperatorConfig,
-                           size: tuple[int, int] = (640, 480)) -> np.ndarray:
+def choose_microscope_goal(
+    rng: np.random.Generator, tip_px: np.ndarray, cfg: OperatorConfig, size: tuple[int, int] = (640, 480)
+) -> np.ndarray:
     w, h = size
     for _ in range(100):
         r = rng.uniform(*cfg.goal_offset_px)
@@ -106,8 +108,15 @@ def choose_microscope_goal(rng: np.random.Generator, tip_px: np.ndarray, cfg: Op
     return np.clip(tip_px, cfg.margin_px, [w - cfg.margin_px, h - cfg.margin_px])
 
 
-def choose_bscan_goal(rng: np.random.Generator, tip: np.ndarray, base: np.ndarray, rpe_row: np.ndarray,
-                      depth_spacing_m: float, cfg: OperatorConfig, raise_um: float = 0.0) -> np.ndarray | None:
+def choose_bscan_goal(
+    rng: np.random.Generator,
+    tip: np.ndarray,
+    base: np.ndarray,
+    rpe_row: np.ndarray,
+    depth_spacing_m: float,
+    cfg: OperatorConfig,
+    raise_um: float = 0.0,
+) -> np.ndarray | None:
     """A point on the needle's axis (extended beyond the tip) a little above the RPE (``raise_um`` higher
     after the workflow said a click was too close to it)."""
     u = tip - base
@@ -142,8 +151,9 @@ ASSISTED = ModeStates("assist_navigate", ("wait_bscan_goal",), "assist_insert", 
 
 
 class TrialProcedure:
-    def __init__(self, rig: TrialRig, seed: int, cfg: OperatorConfig | None = None,
-                 states: ModeStates = AUTONOMOUS) -> None:
+    def __init__(
+        self, rig: TrialRig, seed: int, cfg: OperatorConfig | None = None, states: ModeStates = AUTONOMOUS
+    ) -> None:
         self.states = states
         self.rig = rig
         self.rng = np.random.default_rng(seed)
@@ -191,8 +201,15 @@ class TrialProcedure:
         goals: dict[str, list[float]] = {}
         traj: dict[str, list[list[float]]] = {}
         try:
-            if not _wait(self.rig, lambda: self.rig.robot_state() is not None and self.rig.perception() is not None
-                         and self.rig.detection() is not None, 20.0):
+            if not _wait(
+                self.rig,
+                lambda: (
+                    self.rig.robot_state() is not None
+                    and self.rig.perception() is not None
+                    and self.rig.detection() is not None
+                ),
+                20.0,
+            ):
                 raise TrialFailed("no perception or robot state within 20 s")
             if _state(self.rig) == "estopped":  # a (re)started robot service comes up latched
                 self.rig.command("reset")
@@ -202,7 +219,7 @@ class TrialProcedure:
             if not _wait(self.rig, lambda: _state(self.rig) == "wait_microscope_goal", 5.0):
                 raise TrialFailed(f"sclera entry not accepted (state {_state(self.rig)!r})")
             self.rig.advance(self.cfg.think_s)
-            truth = self.rig.truth()
+            truth = cast(ToolTruth, self.rig.truth())  # trials run on the twin, whose truth is known
             lab = microscope_label(self.rig.rig, truth)
             for _ in range(5):
                 g = choose_microscope_goal(self.rng, lab.tip_px, self.cfg)
@@ -214,8 +231,11 @@ class TrialProcedure:
             goals["microscope_px"] = [float(g[0]), float(g[1])]
             if self.states.needs_start:
                 self.rig.command("start")
-            self._run_phase(self.states.nav_done, self.cfg.nav_timeout_s,
-                            "wait_microscope_goal" if self.states.needs_start else None)
+            self._run_phase(
+                self.states.nav_done,
+                self.cfg.nav_timeout_s,
+                "wait_microscope_goal" if self.states.needs_start else None,
+            )
             self.rig.advance(0.3)  # let the latest B-scan come through
             metrics.update(self._navigation_metrics(g))
             self.rig.advance(self.cfg.think_s)
@@ -224,8 +244,11 @@ class TrialProcedure:
             if self.states.needs_start:
                 self.rig.command("start")
             insert_t0 = self.rig.now()
-            self._run_phase(self.states.insert_done, self.cfg.insert_timeout_s,
-                            self.states.nav_done[0] if self.states.needs_start else None)
+            self._run_phase(
+                self.states.insert_done,
+                self.cfg.insert_timeout_s,
+                self.states.nav_done[0] if self.states.needs_start else None,
+            )
             metrics.update(self._insertion_metrics(bgoal, insert_t0, traj))
             t = self.rig.task()
             if t is not None:
@@ -241,7 +264,7 @@ class TrialProcedure:
             return TrialOutcome(False, str(exc), self.interventions, metrics, goals, traj, self.notes)
 
     def _navigation_metrics(self, goal_px: np.ndarray) -> dict[str, float]:
-        truth = self.rig.truth()
+        truth = cast(ToolTruth, self.rig.truth())
         lab = microscope_label(self.rig.rig, truth)
         nav2d = mt.nav_error_2d_um(goal_px, lab.tip_px)
         geo = self.rig.last_bscan_geometry()
@@ -259,7 +282,7 @@ class TrialProcedure:
     def _click_bscan_goal(self) -> np.ndarray:
         raise_um = 0.0
         for _ in range(5):
-            truth = self.rig.truth()
+            truth = cast(ToolTruth, self.rig.truth())
             geo = self.rig.last_bscan_geometry()
             if geo is None:
                 raise TrialFailed("no B-scan to click in")
@@ -278,11 +301,14 @@ class TrialProcedure:
                 self._goal_geometry = geo
                 self.rig.advance(0.05)
                 t = self.rig.task()
-                self._planned_insertion_m = (float(t.tip_to_goal_m) if t is not None and math.isfinite(t.tip_to_goal_m)
-                                             else math.nan)
+                self._planned_insertion_m = (
+                    float(t.tip_to_goal_m) if t is not None and math.isfinite(t.tip_to_goal_m) else math.nan
+                )
                 return g
             self.rig.advance(0.3)
-        raise TrialFailed(f"no acceptable subretinal goal: {reply.message if 'reply' in dir() else 'needle not in B-scan'}")
+        raise TrialFailed(
+            f"no acceptable subretinal goal: {reply.message if 'reply' in dir() else 'needle not in B-scan'}"
+        )
 
     def _insertion_metrics(self, goal: np.ndarray, insert_t0: float, traj: dict) -> dict[str, float]:
         out: dict[str, float] = {}
@@ -307,17 +333,18 @@ class TrialProcedure:
         if vol is None or not vol.geometries:
             out["volume_missing"] = 1.0
             return out
-        truth = self.rig.truth()
+        truth = cast(ToolTruth, self.rig.truth())
         best = None
         for i, g in enumerate(vol.geometries):
             bl = bscan_label(self.rig.rig, truth, g.v0, g.dv, g.n_alines)
             if best is None or bl.plane_distance_m < best[1].plane_distance_m:
                 best = (i, bl)
-        i_act, bl = best
+        i_act, bl = cast(tuple[int, BScanLabel], best)  # vol.geometries is not empty
         gg = self._goal_geometry
         if gg is not None:
-            goal_v, gt_slice = mt.goal_in_volume(goal, gg.x0_px, gg.dx_px, gg.n_alines,
-                                                 [(g.x0_px, g.dx_px, g.n_alines) for g in vol.geometries])
+            goal_v, gt_slice = mt.goal_in_volume(
+                goal, gg.x0_px, gg.dx_px, gg.n_alines, [(g.x0_px, g.dx_px, g.n_alines) for g in vol.geometries]
+            )
         else:
             goal_v, gt_slice = np.asarray(goal, float), (len(vol.geometries) - 1) / 2.0
         out["insertion_um"] = mt.insertion_error_um(goal_v, gt_slice, bl.tip_px, i_act)
@@ -342,4 +369,3 @@ def _poll_volume(rig: TrialRig, timeout: float) -> m.CScan | None:
             return v
         rig.advance(0.1)
     return None
-

@@ -4,6 +4,7 @@ Pixel errors are converted with the paper's Table I: 13.6 µm/px in the microsco
 2.6 µm/px along the B-scan height, 5.3 µm/px along its width, 13.6 µm between B-scan slices.
 Every function is pure and takes pixel quantities as the paper does; outputs are in µm (named so).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -38,16 +39,23 @@ def l2_nav_error_um(nav_2d_um: float, depth_um: float) -> float:
 
 def insertion_error_um(goal_px: np.ndarray, gt_slice: float, true_tip_px: np.ndarray, actual_slice: float) -> float:
     """||[i_g_subretina, gt_slice] - [i*_tt_OCT, actual_slice]||_2 over (width, height, slice) voxels."""
-    d = np.array([
-        (goal_px[0] - true_tip_px[0]) * BSCAN_WIDTH_UM_PER_PX,
-        (goal_px[1] - true_tip_px[1]) * BSCAN_HEIGHT_UM_PER_PX,
-        (gt_slice - actual_slice) * SLICE_UM,
-    ])
+    d = np.array(
+        [
+            (goal_px[0] - true_tip_px[0]) * BSCAN_WIDTH_UM_PER_PX,
+            (goal_px[1] - true_tip_px[1]) * BSCAN_HEIGHT_UM_PER_PX,
+            (gt_slice - actual_slice) * SLICE_UM,
+        ]
+    )
     return float(np.linalg.norm(d))
 
 
-def goal_in_volume(goal_px: np.ndarray, goal_x0_px: np.ndarray, goal_dx_px: np.ndarray, goal_n_alines: int,
-                   slices: list[tuple[np.ndarray, np.ndarray, int]]) -> tuple[np.ndarray, float]:
+def goal_in_volume(
+    goal_px: np.ndarray,
+    goal_x0_px: np.ndarray,
+    goal_dx_px: np.ndarray,
+    goal_n_alines: int,
+    slices: list[tuple[np.ndarray, np.ndarray, int]],
+) -> tuple[np.ndarray, float]:
     """The clicked B-scan goal in the C-scan's frame: (its [column, row] in the slices, the expected slice).
 
     The paper acquired the volume where the goal was clicked; the tracking OCT re-centres its scans on

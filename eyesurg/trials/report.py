@@ -3,6 +3,7 @@
 A trial that failed (timeout, supervisor stop, intervention) stays in every table with its reason;
 summary statistics are over successful trials and say how many that is.
 """
+
 from __future__ import annotations
 
 import csv
@@ -59,10 +60,20 @@ class TrialResult:
     notes: list[str] = field(default_factory=list)  # intervention reasons
 
     def row(self) -> dict[str, Any]:
-        r = {"trial_id": self.trial_id, "eye": self.eye, "mode": self.mode, "seed": self.seed,
-             "success": self.success, "failure": self.failure, "interventions": self.interventions,
-             "wall_s": round(self.wall_s, 2), "notes": " | ".join(self.notes)}
-        r.update({k: (round(v, 3) if isinstance(v, float) and math.isfinite(v) else v) for k, v in self.metrics.items()})
+        r = {
+            "trial_id": self.trial_id,
+            "eye": self.eye,
+            "mode": self.mode,
+            "seed": self.seed,
+            "success": self.success,
+            "failure": self.failure,
+            "interventions": self.interventions,
+            "wall_s": round(self.wall_s, 2),
+            "notes": " | ".join(self.notes),
+        }
+        r.update(
+            {k: (round(v, 3) if isinstance(v, float) and math.isfinite(v) else v) for k, v in self.metrics.items()}
+        )
         return r
 
 
@@ -117,25 +128,39 @@ def markdown_report(results: list[TrialResult], command: str, extra: dict[str, A
         paper = PAPER.get(key)
         lines.append(f"| {label} | {_fmt(table[key])} | {_fmt(paper) if paper else '—'} |")
     if assisted:
-        lines.append(f"| Robot-assisted 2D navigation error (µm) | {_fmt(table['assisted_nav_2d_um'])} | "
-                     f"{_fmt(PAPER['assisted_nav_2d_um'])} |")
+        lines.append(
+            f"| Robot-assisted 2D navigation error (µm) | {_fmt(table['assisted_nav_2d_um'])} | "
+            f"{_fmt(PAPER['assisted_nav_2d_um'])} |"
+        )
         lines.append(f"| Robot-assisted insertion ADE (µm) | {_fmt(table['assisted_ade_um'])} | hundreds |")
         lines.append(f"| Robot-assisted insertion FDE (µm) | {_fmt(table['assisted_fde_um'])} | hundreds |")
-        tt = two_sided_ttest([r.metrics.get("nav_2d_um", math.nan) for r in auto if r.success],
-                             [r.metrics.get("nav_2d_um", math.nan) for r in assisted if r.success])
-        lines += ["", f"Two-sided t-test (Welch) of 2D navigation error, autonomous vs robot-assisted: "
-                      f"t = {tt.t:.2f}, p = {tt.p:.3g} (paper: p = 4.15e-12)."]
+        tt = two_sided_ttest(
+            [r.metrics.get("nav_2d_um", math.nan) for r in auto if r.success],
+            [r.metrics.get("nav_2d_um", math.nan) for r in assisted if r.success],
+        )
+        lines += [
+            "",
+            f"Two-sided t-test (Welch) of 2D navigation error, autonomous vs robot-assisted: "
+            f"t = {tt.t:.2f}, p = {tt.p:.3g} (paper: p = 4.15e-12).",
+        ]
     failed = [r for r in results if not r.success]
     if failed:
         lines += ["", "## Failed trials", "", "| trial | eye | mode | reason |", "|---|---|---|---|"]
         lines += [f"| {r.trial_id} | {r.eye} | {r.mode} | {r.failure} |" for r in failed]
-    lines += ["", "## Per trial", "", "| trial | eye | ok | nav L2 µm | insertion µm | depth µm | RCM µm | total s |",
-              "|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "## Per trial",
+        "",
+        "| trial | eye | ok | nav L2 µm | insertion µm | depth µm | RCM µm | total s |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in results:
         g = r.metrics.get
-        lines.append(f"| {r.trial_id} | {r.eye} | {'yes' if r.success else 'no'} | {g('nav_l2_um', math.nan):.1f} | "
-                     f"{g('insertion_um', math.nan):.1f} | {g('insertion_depth_um', math.nan):.1f} | "
-                     f"{g('rcm_mean_um', math.nan):.1f} | {g('total_s', math.nan):.1f} |")
+        lines.append(
+            f"| {r.trial_id} | {r.eye} | {'yes' if r.success else 'no'} | {g('nav_l2_um', math.nan):.1f} | "
+            f"{g('insertion_um', math.nan):.1f} | {g('insertion_depth_um', math.nan):.1f} | "
+            f"{g('rcm_mean_um', math.nan):.1f} | {g('total_s', math.nan):.1f} |"
+        )
     lines += ["", "Figures: `metrics.png` (box plots), `durations.png`, `trajectories.png`, `ade_fde.png`."]
     return "\n".join(lines) + "\n"
 
@@ -169,16 +194,24 @@ def figures(results: list[TrialResult], out: Path) -> list[Path]:
         paths.append(p)
 
     fig, axes = plt.subplots(1, 4, figsize=(14, 3.6))
-    boxes(axes[0], [("2D", auto, "nav_2d_um"), ("depth", auto, "nav_depth_um"), ("L2", auto, "nav_l2_um")],
-          "A: navigation", "µm")
+    boxes(
+        axes[0],
+        [("2D", auto, "nav_2d_um"), ("depth", auto, "nav_depth_um"), ("L2", auto, "nav_l2_um")],
+        "A: navigation",
+        "µm",
+    )
     boxes(axes[1], [("L2", auto, "insertion_um"), ("depth", auto, "insertion_depth_um")], "B: insertion", "µm")
     boxes(axes[2], [("mean", auto, "rcm_mean_um")], "C: RCM", "µm")
     boxes(axes[3], [("autonomous", auto, "nav_2d_um"), ("assisted", assisted, "nav_2d_um")], "E: 2D nav, modes", "µm")
     save(fig, "metrics.png")
 
     fig, ax = plt.subplots(figsize=(5, 3.6))
-    boxes(ax, [("navigation", auto, "navigation_s"), ("insertion", auto, "insertion_s"), ("total", auto, "total_s")],
-          "D: duration by task", "s")
+    boxes(
+        ax,
+        [("navigation", auto, "navigation_s"), ("insertion", auto, "insertion_s"), ("total", auto, "total_s")],
+        "D: duration by task",
+        "s",
+    )
     save(fig, "durations.png")
 
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -186,8 +219,14 @@ def figures(results: list[TrialResult], out: Path) -> list[Path]:
         for i, r in enumerate(rs):
             path = np.asarray(r.trajectory.get("tip_m", []), float)
             if len(path) > 1:
-                ax.plot((path[:, 0] - path[0, 0]) * 1e3, (path[:, 2] - path[0, 2]) * 1e3, color=colour, alpha=0.5,
-                        lw=1, label=label if i == 0 else None)
+                ax.plot(
+                    (path[:, 0] - path[0, 0]) * 1e3,
+                    (path[:, 2] - path[0, 2]) * 1e3,
+                    color=colour,
+                    alpha=0.5,
+                    lw=1,
+                    label=label if i == 0 else None,
+                )
     ax.set_xlabel("x from start (mm)")
     ax.set_ylabel("z from start (mm)")
     ax.set_title("F/G: tip trajectories, side view")
@@ -195,7 +234,16 @@ def figures(results: list[TrialResult], out: Path) -> list[Path]:
     save(fig, "trajectories.png")
 
     fig, ax = plt.subplots(figsize=(5, 3.6))
-    boxes(ax, [("ADE auto", auto, "ade_um"), ("FDE auto", auto, "fde_um"), ("ADE assist", assisted, "ade_um"),
-               ("FDE assist", assisted, "fde_um")], "H: deviation from the insertion axis", "µm")
+    boxes(
+        ax,
+        [
+            ("ADE auto", auto, "ade_um"),
+            ("FDE auto", auto, "fde_um"),
+            ("ADE assist", assisted, "ade_um"),
+            ("FDE assist", assisted, "fde_um"),
+        ],
+        "H: deviation from the insertion axis",
+        "µm",
+    )
     save(fig, "ade_fde.png")
     return paths

@@ -8,6 +8,7 @@ no subscriber backlog (latest-only slots cannot grow; FIFO command queues must s
 no drop of the achieved rates between the first and the last minute.  Exit code 1 if a bound is
 broken.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -100,6 +101,24 @@ def evaluate(samples: list[dict[str, Any]], bounds: Bounds) -> tuple[dict[str, A
     return figures, broken
 
 
+def wait_until_perceiving(session: Any, timeout_s: float) -> bool:
+    """Until the whole pipeline runs (a tool detection and a B-scan perception arrived): the warm-up is
+    measured from then, not from liveliness, which a service declares before it has loaded its networks."""
+    from shared.bus import ZenohBus
+
+    bus = ZenohBus(session, "soak", alive=False)
+    try:
+        det, perc = bus.subscribe(tp.TOOL_DETECTION), bus.subscribe(tp.BSCAN_PERCEPTION)
+        deadline = time.time() + timeout_s
+        got_det = got_perc = False
+        while time.time() < deadline and not (got_det and got_perc):
+            got_det = got_det or det.recv(0.2) is not None
+            got_perc = got_perc or perc.recv(0.2) is not None
+        return got_det and got_perc
+    finally:
+        bus.close()
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="eyesurg soak", description=__doc__.split("\n\n")[0])
     ap.add_argument("--minutes", type=float, default=10.0)
@@ -108,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.minutes <= 0:
         ap.error("--minutes must be positive")
+    from eyesurg.hosts import thread_env
     from eyesurg.launcher import free_port, spawn, stack_env, stop_all, twin_env
     from eyesurg.runtime.live import LiveRig, ready_for_next_trial
     from eyesurg.trials.harness import TrialProcedure
@@ -116,16 +136,24 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     port = free_port()
     env = stack_env(port, {"EYESURG_LOG_LEVEL": "WARNING", "EYESURG_HTTP_PORT": str(free_port()), **twin_env()})
-    router = spawn([sys.executable, "-m", "eyesurg.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"], env,
-                   args.out / "logs", "router")
+    router = spawn(
+        [sys.executable, "-m", "eyesurg.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+        env,
+        args.out / "logs",
+        "router",
+    )
     time.sleep(0.5)
     names = ("robot", "oct", "camera", "inference", "gateway")
-    procs = {n: spawn([sys.executable, "-m", "eyesurg.cli", n], env, args.out / "logs", n) for n in names}
+    procs = {
+        n: spawn([sys.executable, "-m", "eyesurg.cli", n], {**env, **thread_env(n, names)}, args.out / "logs", n)
+        for n in names
+    }
     session = open_session(zenoh_config("peer", [f"tcp/127.0.0.1:{port}"]))
     try:
         deadline = time.time() + 120
         while time.time() < deadline and set(alive_services(session)) < set(names):
             time.sleep(0.5)
+        wait_until_perceiving(session, 300.0)
         sampler = Sampler(session, {n: p.pid for n, p in procs.items()})
         sampler.start()
         stop = threading.Event()

@@ -9,6 +9,7 @@ Full-rate frames go out from the capture thread with their capture timestamps; t
 is encoded in a second thread from the latest frame only, so the browser's stream never delays
 the full-rate path.
 """
+
 from __future__ import annotations
 
 import logging
@@ -28,14 +29,22 @@ log = logging.getLogger(__name__)
 class CameraNode:
     """Camera driver -> ``CAMERA_FRAME`` (full rate) and ``CAMERA_PREVIEW`` (JPEG, reduced rate)."""
 
-    def __init__(self, bus: BaseBus, settings: CameraSettings, driver: CameraDriver, *,
-                 clock: Clock | None = None) -> None:
+    def __init__(
+        self, bus: BaseBus, settings: CameraSettings, driver: CameraDriver, *, clock: Clock | None = None
+    ) -> None:
         self.settings = settings
         self.bus = bus
         self.clock = clock or RealClock()
         self.driver = driver
-        self.preview = PreviewWorker(bus, tp.CAMERA_PREVIEW, "microscope", settings.preview_hz,
-                                     settings.jpeg_quality, settings.preview_max_width, self.clock)
+        self.preview = PreviewWorker(
+            bus,
+            tp.CAMERA_PREVIEW,
+            "microscope",
+            settings.preview_hz,
+            settings.jpeg_quality,
+            settings.preview_max_width,
+            self.clock,
+        )
         self._pub = bus.publisher(tp.CAMERA_FRAME)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()

@@ -4,6 +4,7 @@ The driver comes from the device registry (``device.type``: ``sim`` for the twin
 lab's registered backend); the twin's camera sees the needle where the simulated robot, in the
 robot service, puts it.
 """
+
 from __future__ import annotations
 
 import threading

@@ -2,6 +2,7 @@
 
 Environment examples: ``EYESURG_DEVICE__TYPE=mylab_camera``, ``EYESURG_PREVIEW_HZ=10``.
 """
+
 from __future__ import annotations
 
 from pydantic import BaseModel, Field
@@ -17,5 +18,6 @@ class CameraSettings(BaseModel):
     preview_max_width: int = Field(640, ge=64)
 
 
-class CameraServiceSettings(ServiceSettings, CameraSettings):
+# pydantic merges the bases' model_config; mypy sees a SettingsConfigDict against a ConfigDict
+class CameraServiceSettings(ServiceSettings, CameraSettings):  # type: ignore[misc]
     """The camera service: the camera node's settings plus what every service has."""

@@ -1,14 +1,17 @@
 """Commands: goals (checked here, then decided by the robot), workflow actions, e-stop.
 
-Everything but the e-stop goes through ``require_operator`` (origin, and the operator token
-where required).  Blocking bus queries run in the thread pool, never on the event loop.
+Everything but the e-stop is a route of the ``commands`` router, whose ``OperatorRoute`` runs
+``require_operator`` (origin, and the operator token where required) before the body is read or
+validated.  The e-stop needs neither; like every request its body is size-limited (``limits``).
+Blocking bus queries run in the thread pool, never on the event loop.
 """
+
 from __future__ import annotations
 
 import math
 from typing import Any, Literal
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field, field_validator
@@ -16,9 +19,10 @@ from pydantic import BaseModel, Field, field_validator
 from shared import messages as m
 
 from .deps import Core
-from .security import require_operator
+from .security import OperatorRoute
 
 router = APIRouter(prefix="/api")
+commands = APIRouter(route_class=OperatorRoute)
 
 
 class GoalIn(BaseModel):
@@ -42,18 +46,20 @@ class EStopIn(BaseModel):
     reason: str = Field("operator", max_length=200)
 
 
-@router.post("/goal", dependencies=[Depends(require_operator)])
+@commands.post("/goal")
 async def goal(core: Core, body: GoalIn) -> JSONResponse:
     """Set the microscope goal or the subretinal B-scan goal; refusals say why and change nothing."""
     res = await run_in_threadpool(core.submit_goal, body.view, body.px, body.bscan_seq)
     return JSONResponse(res.body(), status_code=res.status)
 
 
-@router.post("/command/{action}", dependencies=[Depends(require_operator)])
+@commands.post("/command/{action}")
 async def command(core: Core, action: str, body: CommandIn | None = None) -> JSONResponse:
     if action not in m.OPERATOR_ACTIONS:
-        return JSONResponse({"ok": False, "message": f"unknown action {action!r}; one of {', '.join(m.OPERATOR_ACTIONS)}"},
-                            status_code=404)
+        return JSONResponse(
+            {"ok": False, "message": f"unknown action {action!r}; one of {', '.join(m.OPERATOR_ACTIONS)}"},
+            status_code=404,
+        )
     await run_in_threadpool(core.operator, action, body.note if body else "")
     return JSONResponse({"ok": True, "action": action, "message": f"{action} sent"})
 
@@ -63,3 +69,6 @@ async def estop(core: Core, body: EStopIn | None = None) -> dict[str, Any]:
     """Engage the e-stop.  Never needs the token; releasing it (``reset``) does."""
     await run_in_threadpool(core.estop, body.reason if body else "operator")
     return {"ok": True, "message": "e-stop engaged"}
+
+
+router.include_router(commands)

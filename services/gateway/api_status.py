@@ -1,4 +1,5 @@
 """Read-only HTTP API: the UI state, service status, trials, health.  No token needed."""
+
 from __future__ import annotations
 
 from typing import Any
@@ -9,6 +10,7 @@ from fastapi.responses import Response
 from .deps import Core
 
 router = APIRouter()
+
 
 @router.get("/healthz")
 def healthz() -> dict[str, bool]:

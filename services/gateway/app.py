@@ -3,9 +3,11 @@
 ``create_app(settings, bus=None)`` builds the app; its lifespan opens the Zenoh session from the
 settings unless a bus is injected (tests inject a ``LocalBus`` or a ``ZenohBus``).  Routers by
 concern: ``api_status`` (read-only), ``api_control`` (goals, actions, e-stop), ``ws`` (live views
-and state), ``metrics`` (Prometheus and JSON).  The UI is static files served from ``static/``:
+and state), ``metrics`` (Prometheus and JSON).  Outside them all, ``limits.BodySizeLimit`` answers
+request bodies over 64 KiB with 413 before anything reads them.  The UI is static files served from ``static/``:
 no build step and nothing fetched from the internet.  ``main(argv)`` runs uvicorn.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,6 +29,7 @@ from shared.settings import SettingsError, load_settings
 
 from . import api_control, api_status, metrics, ws
 from .core import GatewayCore
+from .limits import MAX_WS_MESSAGE_BYTES, BodySizeLimit
 from .security import host_allowed
 from .settings import GatewaySettings
 
@@ -82,14 +85,17 @@ def create_app(settings: GatewaySettings | None = None, bus: BaseBus | None = No
             return PlainTextResponse("this gateway only answers to a loopback host name", status_code=403)
         return await call_next(request)
 
+    app.add_middleware(BodySizeLimit)  # added last: the outermost, before host pinning and every route
+
     @app.exception_handler(RequestValidationError)
     async def bad_request(_request: Request, exc: RequestValidationError) -> JSONResponse:
         parts = []
         for e in exc.errors():
             where = ".".join(str(p) for p in e.get("loc", ()) if p != "body")
             parts.append(f"{where}: {e.get('msg')}" if where else str(e.get("msg")))
-        return JSONResponse({"accepted": False, "ok": False, "code": "bad_request", "message": "; ".join(parts)},
-                            status_code=422)
+        return JSONResponse(
+            {"accepted": False, "ok": False, "code": "bad_request", "message": "; ".join(parts)}, status_code=422
+        )
 
     app.include_router(api_status.router)
     app.include_router(api_control.router)
@@ -127,10 +133,20 @@ def main(argv: list[str] | None = None) -> int:
     url = f"http://{shown}:{settings.http_port}/"
     print(f"eyesurg-gateway: UI at {url}  monitor at {url}monitor", flush=True)
     if app.state.token_generated:
-        print(f"eyesurg-gateway: bound to {settings.host}: commands need the operator token {app.state.token}\n"
-              f"eyesurg-gateway: operator link {url}#token={app.state.token}", flush=True)
-    uvicorn.run(app, host=settings.host, port=settings.http_port, log_level="warning",
-                timeout_graceful_shutdown=3, lifespan="on")
+        print(
+            f"eyesurg-gateway: bound to {settings.host}: commands need the operator token {app.state.token}\n"
+            f"eyesurg-gateway: operator link {url}#token={app.state.token}",
+            flush=True,
+        )
+    uvicorn.run(
+        app,
+        host=settings.host,
+        port=settings.http_port,
+        log_level="warning",
+        timeout_graceful_shutdown=3,
+        lifespan="on",
+        ws_max_size=MAX_WS_MESSAGE_BYTES,
+    )
     return 0
 
 

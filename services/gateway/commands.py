@@ -4,6 +4,7 @@ Actions and the e-stop are published on the bus; a goal is first checked against
 gateway knows (``goals``: inside the image, between the layers, on the needle axis), then sent
 as a query: the robot's workflow decides and replies.  Each outcome goes to the event log.
 """
+
 from __future__ import annotations
 
 import logging
@@ -51,7 +52,9 @@ class CommandSender:
         self.bus.publish(tp.OPERATOR, m.OperatorCommand(action=action, note=note[:200]))
         self.cache.event("info", f"operator: {action}")
 
-    def check_goal(self, view: str, px: list[float], bscan_seq: int | None = None) -> tuple[GoalVerdict, m.BScanPerception | None]:
+    def check_goal(
+        self, view: str, px: list[float], bscan_seq: int | None = None
+    ) -> tuple[GoalVerdict, m.BScanPerception | None]:
         """The gateway's verdict on a goal, and the B-scan perception it was checked against."""
         w, h = self.cache.image_dims(view)
         if view == "microscope":
@@ -82,5 +85,8 @@ class CommandSender:
             text = reply.message or "the robot refused the goal"
             event("warn", f"{view} goal refused by the robot: {text}")
             return GoalResult(409, False, "refused_by_robot", text)
-        event("info", f"{view} goal set at ({px[0]:.0f}, {px[1]:.0f}) px" + (f": {reply.message}" if reply.message else ""))
+        event(
+            "info",
+            f"{view} goal set at ({px[0]:.0f}, {px[1]:.0f}) px" + (f": {reply.message}" if reply.message else ""),
+        )
         return GoalResult(200, True, "ok", reply.message or "goal set")

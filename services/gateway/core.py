@@ -11,6 +11,7 @@ It puts together the parts a reader can take one at a time:
 
 Bus callbacks run on transport threads; nothing here waits on a browser.
 """
+
 from __future__ import annotations
 
 import json
@@ -56,7 +57,9 @@ class GatewayCore:
     def operator(self, action: str, note: str = "") -> None:
         self.commands.operator(action, note)
 
-    def check_goal(self, view: str, px: list[float], bscan_seq: int | None = None) -> tuple[GoalVerdict, m.BScanPerception | None]:
+    def check_goal(
+        self, view: str, px: list[float], bscan_seq: int | None = None
+    ) -> tuple[GoalVerdict, m.BScanPerception | None]:
         return self.commands.check_goal(view, px, bscan_seq)
 
     def submit_goal(self, view: str, px: list[float], bscan_seq: int | None = None) -> GoalResult:
@@ -103,12 +106,24 @@ class GatewayCore:
         alive = self.services(snap["t"])
         previews = snap["previews"]
         extra = [
-            ("eyesurg_service_up", "gauge", "1 if the service is alive (liveliness token or fresh status).",
-             [({"service": k}, 1.0 if v["alive"] else 0.0) for k, v in alive.items()]),
-            ("eyesurg_gateway_preview_frames_total", "counter", "Preview frames sent to / skipped for browsers.",
-             [({"view": v, "result": r}, float(t[r])) for v, t in previews.items() for r in ("sent", "skipped")]
-             + [({"view": v, "result": "received"}, float(t["received"])) for v, t in previews.items()]),
-            ("eyesurg_gateway_preview_clients", "gauge", "Browsers connected to each live view.",
-             [({"view": v}, float(t["clients"])) for v, t in previews.items()]),
+            (
+                "eyesurg_service_up",
+                "gauge",
+                "1 if the service is alive (liveliness token or fresh status).",
+                [({"service": k}, 1.0 if v["alive"] else 0.0) for k, v in alive.items()],
+            ),
+            (
+                "eyesurg_gateway_preview_frames_total",
+                "counter",
+                "Preview frames sent to / skipped for browsers.",
+                [({"view": v, "result": r}, float(t[r])) for v, t in previews.items() for r in ("sent", "skipped")]
+                + [({"view": v, "result": "received"}, float(t["received"])) for v, t in previews.items()],
+            ),
+            (
+                "eyesurg_gateway_preview_clients",
+                "gauge",
+                "Browsers connected to each live view.",
+                [({"view": v}, float(t["clients"])) for v, t in previews.items()],
+            ),
         ]
         return prometheus_text(snap, extra)

@@ -2,6 +2,7 @@
 
 They take the ``HTTPConnection``, so HTTP routes and WebSocket endpoints use the same ones.
 """
+
 from __future__ import annotations
 
 from typing import Annotated

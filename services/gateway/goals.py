@@ -10,12 +10,13 @@ robot would refuse on that B-scan, and says why in the operator's terms.  The ro
 has the final word (e.g. whether it is waiting for that goal at all, and on its newest trusted
 B-scan).
 """
+
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 from shared import messages as m
 from shared.goals import GOAL_AXIS_TOL_M, GOAL_MIN_ABOVE_RPE_M, BScanGoalCheck, axis_offset, tool_points, usable_layers
@@ -46,8 +47,9 @@ def check_inside(px: Sequence[float], width: int, height: int, what: str) -> Goa
         return GoalVerdict(False, "outside_image", f"no {what} image yet: cannot place a goal")
     u, v = float(px[0]), float(px[1])
     if not (0.0 <= u < width and 0.0 <= v < height):
-        return GoalVerdict(False, "outside_image",
-                           f"{what} goal ({u:.0f}, {v:.0f}) px is outside the {width}x{height} image")
+        return GoalVerdict(
+            False, "outside_image", f"{what} goal ({u:.0f}, {v:.0f}) px is outside the {width}x{height} image"
+        )
     return OK
 
 
@@ -61,14 +63,23 @@ def robot_view(perception: m.BScanPerception) -> dict[str, Any]:
     g = perception.geometry
     n, depth = max(0, int(g.n_alines)), max(0, int(g.n_depth))
     ilm, rpe, valid = usable_layers(perception.ilm_row, perception.rpe_row, perception.layer_valid, n, depth)
-    points = tool_points(perception.tip_px, perception.base_px, perception.tool_visible,
-                         perception.tool_confidence, n, depth)
+    points = tool_points(
+        perception.tip_px, perception.base_px, perception.tool_visible, perception.tool_confidence, n, depth
+    )
     if points is not None and perception.tool_confidence < MIN_CONFIDENCE:
         points = None
     tip, base = points if points is not None else (None, None)
-    return {"tip_px": tip, "base_px": base, "ilm_row": ilm, "rpe_row": rpe, "layer_valid": valid,
-            "aline_spacing_m": g.aline_spacing_m, "depth_spacing_m": g.depth_spacing_m, "n_alines": n,
-            "n_depth": depth}
+    return {
+        "tip_px": tip,
+        "base_px": base,
+        "ilm_row": ilm,
+        "rpe_row": rpe,
+        "layer_valid": valid,
+        "aline_spacing_m": g.aline_spacing_m,
+        "depth_spacing_m": g.depth_spacing_m,
+        "n_alines": n,
+        "n_depth": depth,
+    }
 
 
 def layer_rows(perception: m.BScanPerception, col: float) -> tuple[float, float] | None:
@@ -93,42 +104,70 @@ def axis_offset_m(perception: m.BScanPerception, px: Sequence[float]) -> tuple[f
 def _no_tool_message(perception: m.BScanPerception) -> str:
     c = perception.tool_confidence
     if perception.tool_visible and math.isfinite(c) and 0.0 <= c < MIN_CONFIDENCE:
-        return (f"the needle detection in this B-scan is not trusted (confidence {c:.2f} < {MIN_CONFIDENCE:.2f}): "
-                "cannot check its axis")
+        return (
+            f"the needle detection in this B-scan is not trusted (confidence {c:.2f} < {MIN_CONFIDENCE:.2f}): "
+            "cannot check its axis"
+        )
     return "the needle is not detected in this B-scan: cannot check its axis"
 
 
-def _operator_verdict(check: BScanGoalCheck, px: Sequence[float], perception: m.BScanPerception,
-                      axis_tolerance_m: float, min_above_rpe_m: float) -> GoalVerdict:
+def _operator_verdict(
+    check: BScanGoalCheck,
+    px: Sequence[float],
+    perception: m.BScanPerception,
+    axis_tolerance_m: float,
+    min_above_rpe_m: float,
+) -> GoalVerdict:
     """A refusal by the shared rules, in the gateway's codes and words."""
     col, row, g = float(px[0]), float(px[1]), perception.geometry
     c = check.code
     if c == "outside_image":
-        return GoalVerdict(False, c, f"B-scan goal ({col:.0f}, {row:.0f}) px is outside the {g.n_alines}x{g.n_depth} "
-                                     "B-scan")
+        return GoalVerdict(
+            False, c, f"B-scan goal ({col:.0f}, {row:.0f}) px is outside the {g.n_alines}x{g.n_depth} B-scan"
+        )
     if c == "no_layers":
         return GoalVerdict(False, c, f"retinal layers were not found at column {col:.0f}: choose another point")
     if c == "above_ilm":
-        return GoalVerdict(False, c, f"goal is above the ILM (row {row:.0f} vs ILM at {check.ilm_row:.0f}): it must "
-                                     "be under the retinal surface")
+        return GoalVerdict(
+            False,
+            c,
+            f"goal is above the ILM (row {row:.0f} vs ILM at {check.ilm_row:.0f}): it must "
+            "be under the retinal surface",
+        )
     if c == "below_rpe":
-        return GoalVerdict(False, c, f"goal is below the RPE (row {row:.0f} vs RPE at {check.rpe_row:.0f}): it must "
-                                     "be above the RPE")
+        return GoalVerdict(
+            False, c, f"goal is below the RPE (row {row:.0f} vs RPE at {check.rpe_row:.0f}): it must be above the RPE"
+        )
     if c == "near_rpe":
-        return GoalVerdict(False, c, f"goal is {check.above_rpe_m * 1e6:.0f} µm above the RPE: too close to the RPE "
-                                     f"(the depth guard needs at least {min_above_rpe_m * 1e6:.0f} µm)")
+        return GoalVerdict(
+            False,
+            c,
+            f"goal is {cast(float, check.above_rpe_m) * 1e6:.0f} µm above the RPE: too close to the RPE "
+            f"(the depth guard needs at least {min_above_rpe_m * 1e6:.0f} µm)",
+        )
     if c in ("no_tool", "no_axis"):
         return GoalVerdict(False, "no_tool", _no_tool_message(perception))
     if c == "behind_tip":
-        return GoalVerdict(False, "off_axis",
-                           "goal is behind the needle tip: it must lie ahead of the tip on the needle axis")
-    return GoalVerdict(False, "off_axis", f"goal is {check.off_axis_m * 1e6:.0f} µm off the needle axis "
-                                          f"(at most {axis_tolerance_m * 1e6:.0f} µm)")
+        return GoalVerdict(
+            False, "off_axis", "goal is behind the needle tip: it must lie ahead of the tip on the needle axis"
+        )
+    return GoalVerdict(
+        False,
+        "off_axis",
+        f"goal is {cast(float, check.off_axis_m) * 1e6:.0f} µm off the needle axis "
+        f"(at most {axis_tolerance_m * 1e6:.0f} µm)",
+    )
 
 
-def check_bscan_goal(px: Sequence[float], perception: m.BScanPerception | None, width: int, height: int, *,
-                     axis_tolerance_m: float = GOAL_AXIS_TOL_M,
-                     min_above_rpe_m: float = GOAL_MIN_ABOVE_RPE_M) -> GoalVerdict:
+def check_bscan_goal(
+    px: Sequence[float],
+    perception: m.BScanPerception | None,
+    width: int,
+    height: int,
+    *,
+    axis_tolerance_m: float = GOAL_AXIS_TOL_M,
+    min_above_rpe_m: float = GOAL_MIN_ABOVE_RPE_M,
+) -> GoalVerdict:
     """The goal ``px`` (column, row) in the ``width`` x ``height`` B-scan the operator sees, by the robot's
     rules and thresholds (``shared.goals``; the keywords exist for tests of the rules themselves)."""
     inside = check_inside(px, width, height, "B-scan")
@@ -136,8 +175,13 @@ def check_bscan_goal(px: Sequence[float], perception: m.BScanPerception | None, 
         return inside
     if perception is None:
         return GoalVerdict(False, "no_perception", "no B-scan perception yet: cannot check the goal against the retina")
-    check = check_goal_rules(float(px[0]), float(px[1]), **robot_view(perception), axis_tol_m=axis_tolerance_m,
-                             min_above_rpe_m=min_above_rpe_m)
+    check = check_goal_rules(
+        float(px[0]),
+        float(px[1]),
+        **robot_view(perception),
+        axis_tol_m=axis_tolerance_m,
+        min_above_rpe_m=min_above_rpe_m,
+    )
     if check.ok:
         return OK
     return _operator_verdict(check, px, perception, axis_tolerance_m, min_above_rpe_m)

@@ -14,12 +14,18 @@ The gateway feeds ``observe`` every message it receives (topic id, header, recei
 
 Times are seconds on the wall clock of the hosts that stamped them; every method takes the
 current time as an argument, so the class is deterministic and testable with hand-built headers.
+
+What it keeps is bounded by construction, whatever the bus brings: at most ``MAX_TOPICS`` topics,
+``MAX_SOURCES_PER_TOPIC`` sequence trackers and ``MAX_STAGES_PER_TOPIC`` stage windows per topic,
+the services of the rig plus ``MAX_OTHER_SERVICES`` others (``admit_service``), and in the
+snapshot only topics of the topic table; each name is bounded by the message schemas.
 """
+
 from __future__ import annotations
 
 import collections
 import math
-from collections.abc import Iterable
+from collections.abc import Collection, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -29,6 +35,9 @@ from shared import messages as m
 from shared import topics as tp
 
 MAX_STAGES_PER_TOPIC = 64
+MAX_SOURCES_PER_TOPIC = 16
+MAX_TOPICS = 64
+MAX_OTHER_SERVICES = 8  # services beyond tp.COMPONENTS that get an entry (status, liveliness)
 ACQUIRED_STAMP = "oct:acquired"
 SCAN_UPDATE_STAMP = "oct:scan_from_detection"
 COMMAND_PUB_STAMP = "robot:command:pub"
@@ -70,8 +79,15 @@ class SlidingWindow:
         if v.size == 0:
             return {"n": 0, "p50_s": None, "p95_s": None, "p99_s": None, "mean_s": None, "max_s": None, "sum_s": 0.0}
         p50, p95, p99 = np.percentile(v, [50, 95, 99])
-        return {"n": int(v.size), "p50_s": float(p50), "p95_s": float(p95), "p99_s": float(p99),
-                "mean_s": float(v.mean()), "max_s": float(v.max()), "sum_s": float(v.sum())}
+        return {
+            "n": int(v.size),
+            "p50_s": float(p50),
+            "p95_s": float(p95),
+            "p99_s": float(p99),
+            "mean_s": float(v.mean()),
+            "max_s": float(v.max()),
+            "sum_s": float(v.sum()),
+        }
 
 
 class RateWindow:
@@ -114,6 +130,27 @@ class _TopicStats:
     stage_order: list[str] = field(default_factory=list)
     out_of_order: int = 0
     sampled: bool = False
+
+
+def admit_service(entries: Collection[str], name: str) -> bool:
+    """Whether service ``name`` may have an entry among ``entries``: it has one already, it is a
+    component of the rig, or fewer than ``MAX_OTHER_SERVICES`` others have one."""
+    if name in entries or name in tp.COMPONENTS:
+        return True
+    return sum(1 for k in entries if k not in tp.COMPONENTS) < MAX_OTHER_SERVICES
+
+
+def keep_status(entries: dict[str, tuple[float, Any]], name: str, now: float, max_age_s: float) -> bool:
+    """``admit_service`` for a map of (receive time, status): when it is full, the other service
+    heard least recently makes room if it has been silent for more than ``max_age_s``."""
+    if admit_service(entries, name):
+        return True
+    others = [k for k in entries if k not in tp.COMPONENTS]
+    oldest = min(others, key=lambda k: entries[k][0])
+    if now - entries[oldest][0] <= max_age_s:
+        return False
+    del entries[oldest]
+    return True
 
 
 def stage_pairs(header: m.Header, tolerance_s: float = OUT_OF_ORDER_S) -> tuple[list[tuple[str, float]], int]:
@@ -160,8 +197,9 @@ def bscan_acquisition_time(header: m.Header) -> float | None:
 class LatencyMonitor:
     """Rates, per-stage latency percentiles, drops and end-to-end figures; see the module doc."""
 
-    def __init__(self, window_s: float = 10.0, rate_window_s: float = 2.0, status_max_age_s: float = 5.0,
-                 max_samples: int = 4096) -> None:
+    def __init__(
+        self, window_s: float = 10.0, rate_window_s: float = 2.0, status_max_age_s: float = 5.0, max_samples: int = 4096
+    ) -> None:
         self.window_s = window_s
         self.rate_window_s = rate_window_s
         self.status_max_age_s = status_max_age_s
@@ -179,19 +217,24 @@ class LatencyMonitor:
 
     # ---------------------------------------------------------------------------------- input
 
-    def _topic(self, topic_id: str) -> _TopicStats:
+    def _topic(self, topic_id: str) -> _TopicStats | None:
         st = self._topics.get(topic_id)
         if st is None:
+            if len(self._topics) >= MAX_TOPICS:
+                return None
             st = _TopicStats(RateWindow(self.rate_window_s))
             self._topics[topic_id] = st
         return st
 
-    def observe(self, topic_id: str, header: m.Header, recv_time: float, *, bscan_seq: int | None = None,
-                sampled: bool = False) -> None:
+    def observe(
+        self, topic_id: str, header: m.Header, recv_time: float, *, bscan_seq: int | None = None, sampled: bool = False
+    ) -> None:
         """One message as received.  ``bscan_seq``: for robot commands, the B-scan they used.
         ``sampled``: the subscriber looks at only some messages (the latest when it polls), so
         they count for latencies but not for the rate or for sequence gaps."""
         st = self._topic(topic_id)
+        if st is None:
+            return
         st.sampled = st.sampled or sampled
         if not sampled:
             st.count += 1
@@ -215,7 +258,8 @@ class LatencyMonitor:
     def _seq(self, st: _TopicStats, header: m.Header) -> None:
         src = st.sources.get(header.source)
         if src is None:
-            st.sources[header.source] = _SourceSeq(last=header.seq)
+            if len(st.sources) < MAX_SOURCES_PER_TOPIC:
+                st.sources[header.source] = _SourceSeq(last=header.seq)
             return
         if header.seq > src.last:
             src.drops += header.seq - src.last - 1
@@ -250,7 +294,8 @@ class LatencyMonitor:
         self.e2e["camera_to_scan"].add(recv_time, t_scan - t_cam)
 
     def observe_status(self, status: m.ServiceStatus, recv_time: float) -> None:
-        self._status[status.service] = (recv_time, status)
+        if keep_status(self._status, status.service, recv_time, self.status_max_age_s):
+            self._status[status.service] = (recv_time, status)
 
     # --------------------------------------------------------------------------------- output
 
@@ -315,9 +360,9 @@ class LatencyMonitor:
         """Everything, as JSON-ready data (latencies in seconds, rates in Hz)."""
         status = self.fresh_status(now)
         topic_ids = set(self._topics)
-        for st in status.values():
-            topic_ids.update(st.pub_hz)
-            topic_ids.update(st.sub_hz)
+        for st in status.values():  # the services' own figures, for the topics of the table only
+            topic_ids.update(t for t in st.pub_hz if t in tp.BY_ID)
+            topic_ids.update(t for t in st.sub_hz if t in tp.BY_ID)
         topics: dict[str, Any] = {}
         for tid in sorted(topic_ids):
             ts = self._topics.get(tid)
@@ -350,8 +395,10 @@ class LatencyMonitor:
             "e2e": {k: w.summary(now) for k, w in self.e2e.items()},
             "chain": chain,
             "bottleneck": self.bottleneck(chain),
-            "services": {k: {"age_s": round(now - t, 3), "pid": st.pid, "decode_errors": st.decode_errors}
-                         for k, (t, st) in sorted(self._status.items())},
+            "services": {
+                k: {"age_s": round(now - t, 3), "pid": st.pid, "decode_errors": st.decode_errors}
+                for k, (t, st) in sorted(self._status.items())
+            },
         }
 
 
@@ -381,7 +428,9 @@ def _summary(lines: list[str], name: str, labels: dict[str, str], s: dict[str, A
     lines.append(f"{name}_count{_labels(**labels)} {_num(s['n'])}")
 
 
-def prometheus_text(snap: dict[str, Any], extra: Iterable[tuple[str, str, str, list[tuple[dict[str, str], float]]]] = ()) -> str:
+def prometheus_text(
+    snap: dict[str, Any], extra: Iterable[tuple[str, str, str, list[tuple[dict[str, str], float]]]] = ()
+) -> str:
     """The snapshot in Prometheus text format.  Summaries are over the sliding window.
 
     ``extra``: more families as (name, type, help, [(labels, value), ...]).
@@ -415,11 +464,16 @@ def prometheus_text(snap: dict[str, Any], extra: Iterable[tuple[str, str, str, l
     for tid, t in topics.items():
         for s in t["stages"]:
             _summary(lines, "eyesurg_stage_latency_seconds", {"topic": tid, "stage": s["stage"]}, s)
-    family("eyesurg_e2e_latency_seconds", "summary",
-           "End to end: B-scan acquisition to robot command, camera capture to scan update.")
+    family(
+        "eyesurg_e2e_latency_seconds",
+        "summary",
+        "End to end: B-scan acquisition to robot command, camera capture to scan update.",
+    )
     for path, s in snap["e2e"].items():
         _summary(lines, "eyesurg_e2e_latency_seconds", {"path": path}, s)
-    family("eyesurg_bscan_chain_rate_hz", "gauge", "B-scan rate along the chain (acquired, delivered, processed, used).")
+    family(
+        "eyesurg_bscan_chain_rate_hz", "gauge", "B-scan rate along the chain (acquired, delivered, processed, used)."
+    )
     for e in snap["chain"]:
         if e["hz"] is not None:
             lines.append(f"eyesurg_bscan_chain_rate_hz{_labels(stage=e['stage'])} {_num(float(e['hz']))}")

@@ -1,4 +1,5 @@
 """The latency monitor's outputs: ``/metrics`` (Prometheus text), ``/api/metrics`` (JSON)."""
+
 from __future__ import annotations
 
 from typing import Any

@@ -5,6 +5,7 @@ connected client's own ``ClientSlot``: a slot of depth one that a newer frame ov
 WebSocket has a sender task that waits on its slot, so a client that cannot keep up skips
 frames (counted) while the bus callback never waits for any client.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -102,5 +103,9 @@ class PreviewChannel:
     def totals(self) -> dict[str, int]:
         with self._lock:
             clients = list(self._clients)
-        return {"received": self.received, "clients": len(clients),
-                "sent": self.sent_closed + sum(c.sent for c in clients), "skipped": self.skipped_closed + sum(c.skipped for c in clients)}
+        return {
+            "received": self.received,
+            "clients": len(clients),
+            "sent": self.sent_closed + sum(c.sent for c in clients),
+            "skipped": self.skipped_closed + sum(c.skipped for c in clients),
+        }

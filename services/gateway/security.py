@@ -7,14 +7,21 @@
 * A browser's ``Origin`` must be the gateway's own (or listed in ``allowed_origins``), for
   commands and for every WebSocket; off loopback a WebSocket without an Origin is refused.
 * The e-stop needs neither token nor origin: stopping is always allowed.
+
+Commands are routes of class ``OperatorRoute``: it checks origin and token before the request
+body is read or validated, so a caller without the token learns nothing from the body checks
+(401, never 422) and costs no parsing.  Body sizes are limited before that (``limits``).
 """
+
 from __future__ import annotations
 
 import hmac
-from collections.abc import Mapping
+from collections.abc import Callable, Coroutine, Mapping
+from typing import Any, cast
 from urllib.parse import urlsplit
 
-from fastapi import HTTPException, Request
+from fastapi import HTTPException, Request, Response
+from fastapi.routing import APIRoute
 
 from .settings import GatewaySettings, is_loopback
 
@@ -23,7 +30,7 @@ def host_name(host_header: str) -> str:
     """The host part of a Host header (``[::1]:8000`` -> ``::1``)."""
     h = host_header.strip()
     if h.startswith("["):
-        return h[1:h.find("]")] if "]" in h else h[1:]
+        return h[1 : h.find("]")] if "]" in h else h[1:]
     return h.rsplit(":", 1)[0] if h.count(":") == 1 else h
 
 
@@ -43,7 +50,7 @@ def origin_allowed(settings: GatewaySettings, origin: str | None, host_header: s
     parts = urlsplit(o)
     if parts.scheme not in ("http", "https") or not parts.netloc:
         return False
-    return bool(host_header) and parts.netloc.lower() == host_header.strip().lower()
+    return bool(host_header) and parts.netloc.lower() == cast(str, host_header).strip().lower()
 
 
 def ws_origin_allowed(settings: GatewaySettings, headers: Mapping[str, str]) -> bool:
@@ -78,3 +85,16 @@ def require_operator(request: Request) -> None:
         return
     if not token_ok(request.app.state.token, presented_token(request.headers)):
         raise HTTPException(401, "operator token required: viewers can watch but not command")
+
+
+class OperatorRoute(APIRoute):
+    """A command route: ``require_operator`` runs first, before FastAPI reads and validates the body."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+
+        async def guarded(request: Request) -> Response:
+            require_operator(request)
+            return await handler(request)
+
+        return guarded

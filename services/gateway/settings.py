@@ -5,6 +5,7 @@ the operator token (``operator_token``; generated and printed at start when not 
 browsers must come from an allowed origin; the e-stop never needs the token.
 ``EYESURG_HTTP_PORT`` (set by the launcher) and ``EYESURG_OPERATOR_TOKEN`` work as usual.
 """
+
 from __future__ import annotations
 
 import ipaddress
@@ -40,7 +41,7 @@ class GatewaySettings(ServiceSettings):
     latency_window_s: float = Field(10.0, gt=0, le=600)
     rate_window_s: float = Field(2.0, gt=0, le=60)
     status_max_age_s: float = Field(5.0, gt=0)
-    max_trials: int = Field(200, ge=1)
+    max_trials: int = Field(200, ge=1, le=1000)  # trials kept for the UI (bounded: each carries its metrics)
 
     @field_validator("allowed_origins")
     @classmethod

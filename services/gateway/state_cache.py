@@ -6,7 +6,13 @@ frames fan out to the browsers' latest-only slots.  B-scans themselves are never
 line and B-scan size come with each B-scan perception (it carries its B-scan's geometry).  One
 lock guards the state and the monitor, and nothing here waits on a browser.  ``snapshot`` copies
 what one UI update needs (see ``ui_state``).
+
+Everything kept is bounded by construction: one latest message per topic, ``MAX_PERCEPTIONS``
+perceptions, ``MAX_EVENTS`` events, ``settings.max_trials`` trials, the rig's services plus
+``latency.MAX_OTHER_SERVICES`` others (status and liveliness), and messages bounded by their
+schemas; so are the responses built from it.
 """
+
 from __future__ import annotations
 
 import collections
@@ -19,7 +25,7 @@ from shared import messages as m
 from shared import topics as tp
 from shared.clock import Clock
 
-from .latency import LatencyMonitor
+from .latency import LatencyMonitor, admit_service, keep_status
 from .previews import Frame, PreviewChannel
 from .settings import GatewaySettings
 from .ui_state import services_view
@@ -131,7 +137,9 @@ class StateCache:
             prev = self.task[1] if self.task else None
             self.task = (now, msg)
         if prev is None or prev.state != msg.state:
-            self.event("info", f"workflow: {msg.state}" + (f" (waiting for {msg.waiting_for})" if msg.waiting_for else ""))
+            self.event(
+                "info", f"workflow: {msg.state}" + (f" (waiting for {msg.waiting_for})" if msg.waiting_for else "")
+            )
 
     def on_stop(self, msg: m.SupervisorStop) -> None:
         now = self._observe(tp.SUPERVISOR_STOP, msg)
@@ -154,15 +162,18 @@ class StateCache:
         """A service's periodic status (from the bus, or injected by tests and in-process runs)."""
         now = self.now()
         with self._lock:
-            self.status[st.service] = (now, st)
+            if keep_status(self.status, st.service, now, self.settings.status_max_age_s):
+                self.status[st.service] = (now, st)
             self.monitor.observe_status(st, now)
 
     def on_liveliness(self, service: str, alive: bool) -> None:
         with self._lock:
-            if alive:
+            if not alive:
+                self.alive.discard(service)
+            elif admit_service(self.alive, service):
                 self.alive.add(service)
             else:
-                self.alive.discard(service)
+                return  # one more unknown service than the gateway keeps track of
         self.event("info" if alive else "warn", f"service {service} {'is alive' if alive else 'left'}")
 
     def event(self, level: str, text: str) -> None:
@@ -229,11 +240,17 @@ class StateCache:
         services = self.services(now)
         models = self.models()
         with self._lock:
-            copied = dict(
+            copied: dict[str, Any] = dict(
                 detection=self.detection,
                 perception=next(reversed(self.perceptions.values())) if self.perceptions else None,
-                scan=self.scan, robot=self.robot, task=self.task, stop=self.stop, calibration=self.calibration,
-                trials=list(self.trials)[-UI_TRIALS:], events=list(self.events)[-UI_EVENTS:], command=self.command,
+                scan=self.scan,
+                robot=self.robot,
+                task=self.task,
+                stop=self.stop,
+                calibration=self.calibration,
+                trials=list(self.trials)[-UI_TRIALS:],
+                events=list(self.events)[-UI_EVENTS:],
+                command=self.command,
                 rates={view: self.monitor.gateway_hz(topic.id, now) for view, topic in VIEWS.items()},
             )
         dims = {view: self.image_dims(view) for view in ("microscope", "bscan")}

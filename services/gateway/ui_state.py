@@ -3,6 +3,7 @@
 Pure functions, JSON-ready output: NaN and infinity become null, numbers are rounded to what the
 UI displays.  The same object is served by ``GET /api/state`` and pushed on ``/ws/state``.
 """
+
 from __future__ import annotations
 
 import math
@@ -34,8 +35,9 @@ def _vec(a: Any, nd: int = 6) -> list[float | None] | None:
     return [_f(v, nd) for v in arr]
 
 
-def services_view(alive: set[str], status: dict[str, tuple[float, m.ServiceStatus]], now: float,
-                  status_max_age_s: float, own: str) -> dict[str, Any]:
+def services_view(
+    alive: set[str], status: dict[str, tuple[float, m.ServiceStatus]], now: float, status_max_age_s: float, own: str
+) -> dict[str, Any]:
     """Every known service: alive (liveliness token or fresh status; ``own`` always), pid, info."""
     names = sorted(set(tp.SERVICES) | alive | set(status))
     out: dict[str, Any] = {}
@@ -60,8 +62,12 @@ def _tool(det: tuple[float, m.ToolDetection] | None, now: float) -> dict[str, An
         return None
     t_d, d = det
     return {
-        "visible": d.visible, "tip": _vec(d.tip_px, 2), "base": _vec(d.base_px, 2),
-        "confidence": _f(d.confidence, 3), "frame_seq": d.frame_seq, "age_s": _f(now - t_d, 3),
+        "visible": d.visible,
+        "tip": _vec(d.tip_px, 2),
+        "base": _vec(d.base_px, 2),
+        "confidence": _f(d.confidence, 3),
+        "frame_seq": d.frame_seq,
+        "age_s": _f(now - t_d, 3),
         "model_version": d.model_version,
     }
 
@@ -71,9 +77,13 @@ def _scan(scan: ScanInfo | None, now: float) -> dict[str, Any] | None:
         return None
     g = scan.geometry
     return {
-        "x0": _vec(g.x0_px, 2), "dx": _vec(g.dx_px, 2),
-        "tracking": g.tracking, "stale": g.stale, "seq": scan.seq,
-        "aline_spacing_m": g.aline_spacing_m, "depth_spacing_m": g.depth_spacing_m,
+        "x0": _vec(g.x0_px, 2),
+        "dx": _vec(g.dx_px, 2),
+        "tracking": g.tracking,
+        "stale": g.stale,
+        "seq": scan.seq,
+        "aline_spacing_m": g.aline_spacing_m,
+        "depth_spacing_m": g.depth_spacing_m,
         "age_s": _f(now - scan.recv_time, 3),
     }
 
@@ -86,10 +96,17 @@ def _perception(perc: tuple[float, m.BScanPerception] | None, now: float) -> dic
     ilm = [(_f(v, 1) if ok else None) for v, ok in zip(np.asarray(p.ilm_row, float), valid)]
     rpe = [(_f(v, 1) if ok else None) for v, ok in zip(np.asarray(p.rpe_row, float), valid)]
     return {
-        "bscan_seq": p.bscan_seq, "tool_visible": p.tool_visible, "tip": _vec(p.tip_px, 2),
-        "base": _vec(p.base_px, 2), "confidence": _f(p.tool_confidence, 3), "ilm": ilm, "rpe": rpe,
-        "aline_spacing_m": p.geometry.aline_spacing_m, "depth_spacing_m": p.geometry.depth_spacing_m,
-        "model_version": p.model_version, "age_s": _f(now - t_p, 3),
+        "bscan_seq": p.bscan_seq,
+        "tool_visible": p.tool_visible,
+        "tip": _vec(p.tip_px, 2),
+        "base": _vec(p.base_px, 2),
+        "confidence": _f(p.tool_confidence, 3),
+        "ilm": ilm,
+        "rpe": rpe,
+        "aline_spacing_m": p.geometry.aline_spacing_m,
+        "depth_spacing_m": p.geometry.depth_spacing_m,
+        "model_version": p.model_version,
+        "age_s": _f(now - t_p, 3),
     }
 
 
@@ -98,10 +115,16 @@ def _task(task: tuple[float, m.TaskState] | None, now: float) -> dict[str, Any] 
         return None
     t_t, k = task
     return {
-        "state": k.state, "waiting_for": k.waiting_for, "message": k.message, "last_stop": k.last_stop,
-        "microscope_goal": _vec(k.microscope_goal_px, 2), "bscan_goal": _vec(k.bscan_goal_px, 2),
-        "tip_to_ilm_um": _f(k.tip_to_ilm_m * 1e6, 1), "tip_to_goal_um": _f(k.tip_to_goal_m * 1e6, 1),
-        "trial_id": k.trial_id, "durations_s": {a: _f(b, 2) for a, b in k.durations_s.items()},
+        "state": k.state,
+        "waiting_for": k.waiting_for,
+        "message": k.message,
+        "last_stop": k.last_stop,
+        "microscope_goal": _vec(k.microscope_goal_px, 2),
+        "bscan_goal": _vec(k.bscan_goal_px, 2),
+        "tip_to_ilm_um": _f(k.tip_to_ilm_m * 1e6, 1),
+        "tip_to_goal_um": _f(k.tip_to_goal_m * 1e6, 1),
+        "trial_id": k.trial_id,
+        "durations_s": {a: _f(b, 2) for a, b in k.durations_s.items()},
         "age_s": _f(now - t_t, 3),
     }
 
@@ -111,25 +134,33 @@ def _robot(robot: tuple[float, m.RobotState] | None, now: float) -> dict[str, An
         return None
     t_r, r = robot
     return {
-        "q": _vec(r.q, 7), "tip_m": _vec(r.tip_m, 7), "needle_dir": _vec(r.needle_dir, 4),
+        "q": _vec(r.q, 7),
+        "tip_m": _vec(r.tip_m, 7),
+        "needle_dir": _vec(r.needle_dir, 4),
         "speed_m_s": _f(float(np.linalg.norm(r.twist[:3])), 7),
-        "operating_state": r.operating_state, "mode": r.mode, "estop": r.estop,
-        "rcm_error_um": _f(r.rcm_error_m * 1e6, 2), "age_s": _f(now - t_r, 3),
+        "operating_state": r.operating_state,
+        "mode": r.mode,
+        "estop": r.estop,
+        "rcm_error_um": _f(r.rcm_error_m * 1e6, 2),
+        "age_s": _f(now - t_r, 3),
     }
 
 
 def _command(cmd: tuple[float, m.RobotCommand] | None, now: float) -> dict[str, Any] | None:
     if cmd is None:
         return None
-    return {"mode": cmd[1].mode, "bscan_seq": cmd[1].bscan_seq, "supervised": cmd[1].supervised,
-            "age_s": _f(now - cmd[0], 3)}
+    return {
+        "mode": cmd[1].mode,
+        "bscan_seq": cmd[1].bscan_seq,
+        "supervised": cmd[1].supervised,
+        "age_s": _f(now - cmd[0], 3),
+    }
 
 
 def _stop(stop: tuple[float, m.SupervisorStop] | None, now: float) -> dict[str, Any] | None:
     if stop is None:
         return None
-    return {"code": stop[1].code, "message": stop[1].message, "latched": stop[1].latched,
-            "age_s": _f(now - stop[0], 3)}
+    return {"code": stop[1].code, "message": stop[1].message, "latched": stop[1].latched, "age_s": _f(now - stop[0], 3)}
 
 
 def _calibration(cal: tuple[float, m.Calibration] | None) -> dict[str, Any] | None:
@@ -137,15 +168,28 @@ def _calibration(cal: tuple[float, m.Calibration] | None) -> dict[str, Any] | No
         return None
     c = cal[1]
     return {
-        "status": c.status, "rms_residual_px": _f(c.rms_residual_px, 3),
-        "max_residual_px": _f(c.max_residual_px, 3), "n_points": c.n_points,
-        "rig_id": c.rig_id, "created_unix": _f(c.created_unix, 0), "message": c.message,
+        "status": c.status,
+        "rms_residual_px": _f(c.rms_residual_px, 3),
+        "max_residual_px": _f(c.max_residual_px, 3),
+        "n_points": c.n_points,
+        "rig_id": c.rig_id,
+        "created_unix": _f(c.created_unix, 0),
+        "message": c.message,
     }
 
 
 def _trials(trials: list[tuple[float, m.TrialRecord]]) -> list[dict[str, Any]]:
-    return [{"trial_id": r.trial_id, "eye": r.eye, "success": r.success, "failure": r.failure,
-             "metrics": {a: _f(b, 6) for a, b in r.metrics.items()}, "t": t} for t, r in trials]
+    return [
+        {
+            "trial_id": r.trial_id,
+            "eye": r.eye,
+            "success": r.success,
+            "failure": r.failure,
+            "metrics": {a: _f(b, 6) for a, b in r.metrics.items()},
+            "t": t,
+        }
+        for t, r in trials
+    ]
 
 
 def ui_state(snap: Snapshot, auth_required: bool) -> dict[str, Any]:
@@ -153,7 +197,9 @@ def ui_state(snap: Snapshot, auth_required: bool) -> dict[str, Any]:
     now = snap.t
     (mw, mh), (bw, bh) = snap.dims["microscope"], snap.dims["bscan"]
     return {
-        "type": "state", "t": now, "auth_required": auth_required,
+        "type": "state",
+        "t": now,
+        "auth_required": auth_required,
         "views": {
             "microscope": {"width": mw, "height": mh, "hz": _f(snap.rates["microscope"], 2)},
             "bscan": {"width": bw, "height": bh, "hz": _f(snap.rates["bscan"], 2)},

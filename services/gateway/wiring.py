@@ -5,7 +5,11 @@ previews, detections, B-scan perceptions, robot state and commands, task state, 
 calibration and trial records, plus the bus's rig-wide watches of every service's status and
 liveliness token, all feeding the ``StateCache``.
 """
+
 from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, cast
 
 from shared import topics as tp
 from shared.bus import BaseBus, Watch
@@ -26,7 +30,8 @@ class BusWiring:
         self._started = True
         b, c = self.bus, self.cache
         for view, topic in VIEWS.items():
-            b.subscribe(topic, lambda msg, v=view: c.on_preview(v, msg))
+            # cast: mypy cannot infer a lambda whose default binds the loop variable
+            b.subscribe(topic, cast(Callable[[Any], None], lambda msg, v=view: c.on_preview(v, msg)))
         b.subscribe(tp.TOOL_DETECTION, c.on_detection)
         b.subscribe(tp.BSCAN_PERCEPTION, c.on_perception)
         b.subscribe(tp.ROBOT_STATE, c.on_robot)

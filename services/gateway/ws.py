@@ -8,6 +8,7 @@ encoded it.  Every client has its own latest-only slot and sender task, capped a
 ``state_hz``.  The client may send ``{"type": "estop", "reason": ...}`` (no token: the e-stop is
 always allowed) or ``{"type": "ping"}``; the server answers ``{"type": "ack"|"pong"|"error"}``.
 """
+
 from __future__ import annotations
 
 import asyncio

@@ -13,6 +13,7 @@ in the full image, matching ``postprocess.net_to_full``) when loaded, and labels
 reduced pixel units.  Layer masks for the segmentation net are bands of half-thickness
 ``LAYER_BAND_HALF_PX`` full-resolution pixels around each labelled row (see ``layer_mask``).
 """
+
 from __future__ import annotations
 
 import glob
@@ -140,11 +141,20 @@ def concat_datasets(parts: list[Dataset]) -> Dataset:
         xs = [getattr(d, name) for d in parts]
         return None if any(x is None for x in xs) else np.concatenate(xs)
 
-    return Dataset(kind=parts[0].kind, scale=parts[0].scale, images=np.concatenate([d.images for d in parts]),
-                   tip=np.concatenate([d.tip for d in parts]), base=np.concatenate([d.base for d in parts]),
-                   visible=np.concatenate([d.visible for d in parts]), ilm_row=cat("ilm_row"),
-                   rpe_row=cat("rpe_row"), ilm_full=cat("ilm_full"), rpe_full=cat("rpe_full"),
-                   shadow_full=cat("shadow_full"), meta={"parts": [d.meta for d in parts]})
+    return Dataset(
+        kind=parts[0].kind,
+        scale=parts[0].scale,
+        images=np.concatenate([d.images for d in parts]),
+        tip=np.concatenate([d.tip for d in parts]),
+        base=np.concatenate([d.base for d in parts]),
+        visible=np.concatenate([d.visible for d in parts]),
+        ilm_row=cat("ilm_row"),
+        rpe_row=cat("rpe_row"),
+        ilm_full=cat("ilm_full"),
+        rpe_full=cat("rpe_full"),
+        shadow_full=cat("shadow_full"),
+        meta={"parts": [d.meta for d in parts]},
+    )
 
 
 def layer_mask(ilm_row: np.ndarray, rpe_row: np.ndarray, height: int, scale: float) -> np.ndarray:
@@ -193,6 +203,13 @@ def synthetic_dataset(kind: str, n: int, seed: int, scale: float = 2.0, size: tu
             lam = np.clip(((xx - t[0]) * d[0] + (yy - t[1]) * d[1]) / (d @ d), 0, 2.5)
             dd = np.hypot(xx - (t[0] + lam * d[0]), yy - (t[1] + lam * d[1]))
             images[i] += 180 * np.exp(-(dd**2) / 2.0)[None]
-    return Dataset(kind=kind, scale=scale, images=images.clip(0, 255).astype(np.uint8), tip=tip, base=base,
-                   visible=visible, ilm_row=ilm if kind == "bscan" else None,
-                   rpe_row=rpe if kind == "bscan" else None)
+    return Dataset(
+        kind=kind,
+        scale=scale,
+        images=images.clip(0, 255).astype(np.uint8),
+        tip=tip,
+        base=base,
+        visible=visible,
+        ilm_row=ilm if kind == "bscan" else None,
+        rpe_row=rpe if kind == "bscan" else None,
+    )

@@ -12,19 +12,26 @@ Weights live in ``models/<net>.pt`` (fp16 state dict; the fused net's convolutio
 input resolution and the file's sha256; loading refuses a missing or corrupt file with a ``WeightsError``
 naming the file and the command that retrains it.
 
-Backend: CUDA in fp16 with channels_last when present; on a CPU with AMX, bfloat16 autocast with
-channels_last (3-4x faster than fp32 measured here); elsewhere fp32, or whichever of fp32 / bf16 is faster
-when ``precision="measure"``.
+Backend: CUDA in fp16 with channels_last when present.  On a CPU, ``precision="auto"`` is whichever of
+fp32 and bf16 autocast with channels_last runs the microscope network faster on this CPU at this thread
+count, measured at the first start and cached per CPU model, thread count and torch version
+(``cpu_backend.json`` under ``$EYESURG_CACHE_DIR``, default ``~/.cache/eyesurg``): bf16 is 2.6-3.5x faster
+on a Xeon with AMX and about 2x on an EPYC with avx512_bf16, and 7x slower than fp32 on an EPYC with
+AVX2 only, so no CPU flag decides it.  ``precision="measure"`` times both on each network instead.
 """
+
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import logging
 import os
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -37,8 +44,9 @@ from .postprocess import clean_layers, decode_keypoints, extract_layers, layers_
 log = logging.getLogger(__name__)
 
 DEFAULT_WINDOW_ROWS = 512  # B-scan row window (full-res rows; half the B-scan): see window.py
-DEFAULT_MODELS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
-                                  "models")
+DEFAULT_MODELS_DIR = os.path.join(
+    os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "models"
+)
 # Image normalisation used in training and inference (uint8 -> roughly zero mean, unit spread).
 PIXEL_MEAN = 127.5
 PIXEL_STD = 64.0
@@ -51,31 +59,41 @@ class WeightsError(RuntimeError):
 def retrain_command(net: str) -> str:
     """How the shipped weights were made (datasets from ``eyesurg dataset``, see README "Perception")."""
     if net == "microscope":
-        return ("eyesurg dataset --kind microscope --out data/microscope_train && "
-                "eyesurg dataset --kind microscope --split test --out data/microscope_test && "
-                "eyesurg dataset --kind microscope --n 1200 --seed 7 --mix approach --out data/microscope_approach && "
-                "eyesurg train microscope --data data/microscope_train data/microscope_approach "
-                "--val data/microscope_test --epochs 40 --max-minutes 100 --crop 176 240")
-    data = ("eyesurg dataset --kind bscan --out data/bscan_train && "
-            "eyesurg dataset --kind bscan --split test --n 300 --out data/bscan_test && "
-            "eyesurg dataset --kind bscan --n 600 --seed 17 --mix approach --out data/bscan_approach && ")
+        return (
+            "eyesurg dataset --kind microscope --out data/microscope_train && "
+            "eyesurg dataset --kind microscope --split test --out data/microscope_test && "
+            "eyesurg dataset --kind microscope --n 1200 --seed 7 --mix approach --out data/microscope_approach && "
+            "eyesurg train microscope --data data/microscope_train data/microscope_approach "
+            "--val data/microscope_test --epochs 40 --max-minutes 100 --crop 176 240"
+        )
+    data = (
+        "eyesurg dataset --kind bscan --out data/bscan_train && "
+        "eyesurg dataset --kind bscan --split test --n 300 --out data/bscan_test && "
+        "eyesurg dataset --kind bscan --n 600 --seed 17 --mix approach --out data/bscan_approach && "
+    )
     minutes = {"bscan": 76, "layers": 48, "fused": 45}.get(net, 60)
     # From the shipped bscan + layers nets; int8 weights keep all four files under 100 MB.
     warm = " --init-from models --lr 1e-4 --int8-weights" if net == "fused" else ""
-    first = (f"eyesurg train {net} --data data/bscan_train data/bscan_approach --val data/bscan_test "
-             f"--epochs 60 --max-minutes {minutes} --crop 256 256{warm}")
+    first = (
+        f"eyesurg train {net} --data data/bscan_train data/bscan_approach --val data/bscan_test "
+        f"--epochs 60 --max-minutes {minutes} --crop 256 256{warm}"
+    )
     if net != "bscan":
         return data + first
     # Then fine-tuned on B-scans lined up as the live tracker lines them up (tip anywhere along the central
     # part of the line, grazing planes): on those the first weights rejected 15 % of visible tips.
-    tracking = ("eyesurg dataset --kind bscan --n 700 --seed 23 --scans tracking --out data/bscan_tracking && "
-                "eyesurg dataset --kind bscan --n 500 --seed 29 --mix approach --scans tracking "
-                "--out data/bscan_tracking_approach && "
-                "eyesurg dataset --kind bscan --split test --n 300 --mix approach --scans tracking "
-                "--out data/bscan_tracking_test && ")
-    return (data + tracking + first + " && eyesurg train bscan --data data/bscan_train data/bscan_approach "
-            "data/bscan_tracking data/bscan_tracking_approach --val data/bscan_tracking_test --epochs 60 "
-            "--max-minutes 30 --crop 256 256 --init-from models --lr 1e-4")
+    tracking = (
+        "eyesurg dataset --kind bscan --n 700 --seed 23 --scans tracking --out data/bscan_tracking && "
+        "eyesurg dataset --kind bscan --n 500 --seed 29 --mix approach --scans tracking "
+        "--out data/bscan_tracking_approach && "
+        "eyesurg dataset --kind bscan --split test --n 300 --mix approach --scans tracking "
+        "--out data/bscan_tracking_test && "
+    )
+    return (
+        data + tracking + first + " && eyesurg train bscan --data data/bscan_train data/bscan_approach "
+        "data/bscan_tracking data/bscan_tracking_approach --val data/bscan_tracking_test --epochs 60 "
+        "--max-minutes 30 --crop 256 256 --init-from models --lr 1e-4"
+    )
 
 
 def sha256_file(path: str) -> str:
@@ -102,12 +120,16 @@ def load_weights(net: str, models_dir: str = DEFAULT_MODELS_DIR) -> tuple[torch.
         raise WeightsError(f"weights {path} are missing; retrain the network with `{retrain_command(net)}`")
     digest = sha256_file(path)
     if digest != card.get("sha256"):
-        raise WeightsError(f"weights {path} are corrupt (sha256 {digest[:12]}... but its card {net}.json says "
-                           f"{str(card.get('sha256'))[:12]}...); retrain the network with `{retrain_command(net)}`")
+        raise WeightsError(
+            f"weights {path} are corrupt (sha256 {digest[:12]}... but its card {net}.json says "
+            f"{str(card.get('sha256'))[:12]}...); retrain the network with `{retrain_command(net)}`"
+        )
     try:
         model, _ = load_state_into(build_net(card.get("arch_kind", net)), path)
     except Exception as e:  # a file whose hash matches but does not fit the architecture
-        raise WeightsError(f"weights {path} do not load ({e}); retrain the network with `{retrain_command(net)}`") from e
+        raise WeightsError(
+            f"weights {path} do not load ({e}); retrain the network with `{retrain_command(net)}`"
+        ) from e
     return model.eval(), card
 
 
@@ -168,9 +190,87 @@ class Backend:
         return {"fp16": torch.float16, "bf16": torch.bfloat16}.get(self.precision)
 
 
-def select_backend(device: str = "auto", precision: str = "auto", threads: int | None = None,
-                   graph: bool = False) -> Backend:
-    """Choose device and precision.  ``precision="measure"`` is resolved later by ``_Runner`` timing both."""
+CPU_PRECISIONS = ("fp32", "bf16")
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or platform.machine()
+
+
+def backend_cache_path() -> Path:
+    root = os.environ.get("EYESURG_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "eyesurg")
+    return Path(root) / "cpu_backend.json"
+
+
+def time_cpu_precisions(repeats: int = 2) -> dict[str, float]:
+    """Seconds per forward pass of the microscope network (random weights: speed does not depend on them)
+    at its deployment input size, in fp32 and in bf16 autocast with channels_last, on this process's threads."""
+    net = build_net("microscope").eval()
+    x = torch.randn(1, 3, 240, 320)
+    out: dict[str, float] = {}
+    for prec in CPU_PRECISIONS:
+        m, xx = net, x
+        if prec != "fp32":
+            m = copy.deepcopy(net).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+            xx = x.contiguous(memory_format=torch.channels_last)
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=prec == "bf16"):
+            m(xx)  # first call: kernels chosen and caches warmed
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                m(xx)
+                times.append(time.perf_counter() - t0)
+        out[prec] = min(times)
+    return out
+
+
+def measured_cpu_precision(
+    threads: int | None = None, measure: Callable[[], dict[str, float]] = time_cpu_precisions
+) -> str:
+    """The faster CPU precision on this machine: from the cache, or measured now and cached."""
+    key = f"{cpu_model()} | threads={threads or torch.get_num_threads()} | torch={torch.__version__}"
+    path = backend_cache_path()
+    try:
+        cache = json.loads(path.read_text())
+        if not isinstance(cache, dict):
+            cache = {}
+    except (OSError, ValueError):
+        cache = {}
+    hit = cache.get(key)
+    if isinstance(hit, dict) and hit.get("precision") in CPU_PRECISIONS:
+        return str(hit["precision"])
+    times = measure()
+    best = min(times, key=lambda k: times[k])
+    cache[key] = {
+        "precision": best,
+        "forward_ms": {k: round(v * 1e3, 1) for k, v in times.items()},
+        "measured_unix": time.time(),
+    }
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(cache, indent=1))
+        tmp.replace(path)
+    except OSError as e:
+        log.warning("backend cache %s not written (%s): the next start measures again", path, e)
+    log.info("CPU backend for %s: %s (%s)", key, best, ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in times.items()))
+    return best
+
+
+def select_backend(
+    device: str = "auto", precision: str = "auto", threads: int | None = None, graph: bool = False
+) -> Backend:
+    """Choose device and precision: CUDA fp16, or on a CPU the measured faster precision (``auto``).
+    ``precision="measure"`` is resolved later by ``_Runner`` timing both on each network."""
     if threads is not None:
         torch.set_num_threads(threads)
     if device == "auto":
@@ -179,7 +279,7 @@ def select_backend(device: str = "auto", precision: str = "auto", threads: int |
         prec = "fp16" if precision in ("auto", "measure") else precision
         return Backend("cuda", prec, True, threads, graph)
     if precision == "auto":
-        precision = "bf16" if has_amx() else "fp32"
+        precision = measured_cpu_precision(threads)
     return Backend("cpu", precision, precision != "fp32", threads, graph)
 
 
@@ -188,8 +288,11 @@ def freeze_for_inference(model: torch.nn.Module, example: torch.Tensor, backend:
     convolutions, constants inlined, oneDNN fusions applied.  Only valid for inputs of ``example``'s shape,
     which the runner guarantees (it checks and resizes every image)."""
     dt = backend.autocast_dtype
-    with torch.inference_mode(False), torch.no_grad(), \
-            torch.autocast(backend.device, dtype=dt, enabled=dt is not None, cache_enabled=False):
+    with (
+        torch.inference_mode(False),
+        torch.no_grad(),
+        torch.autocast(backend.device, dtype=dt, enabled=dt is not None, cache_enabled=False),
+    ):
         with warnings.catch_warnings():  # shape checks become constants: exactly what is wanted here
             warnings.simplefilter("ignore", torch.jit.TracerWarning)
             traced = torch.jit.trace(model.eval(), example, check_trace=False)
@@ -201,9 +304,15 @@ def freeze_for_inference(model: torch.nn.Module, example: torch.Tensor, backend:
 class _Runner:
     """One network on one backend: preprocessing, forward pass, logits back as float32 numpy."""
 
-    def __init__(self, net: str, models_dir: str = DEFAULT_MODELS_DIR, backend: Backend | None = None,
-                 model: torch.nn.Module | None = None, card: dict[str, Any] | None = None,
-                 window_rows: int = 0) -> None:
+    def __init__(
+        self,
+        net: str,
+        models_dir: str = DEFAULT_MODELS_DIR,
+        backend: Backend | None = None,
+        model: torch.nn.Module | None = None,
+        card: dict[str, Any] | None = None,
+        window_rows: int = 0,
+    ) -> None:
         if model is None:
             model, card = load_weights(net, models_dir)
         self.net = net
@@ -228,11 +337,17 @@ class _Runner:
             try:
                 for img in inputs:
                     small = self.resize(img, allow_rows=True)
-                    self._graphs[small.shape[:2]] = freeze_for_inference(self.eager, self.preprocess(small, True),
-                                                                         self.backend)
+                    self._graphs[small.shape[:2]] = freeze_for_inference(
+                        self.eager, self.preprocess(small, True), self.backend
+                    )
             except Exception as e:  # e.g. a device/precision TorchScript cannot freeze: the eager net still runs
-                log.warning("%s: frozen graph unavailable on %s/%s (%s); running eager", self.net,
-                            self.backend.device, self.backend.precision, e)
+                log.warning(
+                    "%s: frozen graph unavailable on %s/%s (%s); running eager",
+                    self.net,
+                    self.backend.device,
+                    self.backend.precision,
+                    e,
+                )
                 self.backend = replace(self.backend, graph=False)
                 self._graphs = {}
                 return
@@ -279,8 +394,9 @@ class _Runner:
         if image.shape[:2] != (h, w):
             raise ValueError(f"{self.net} expects images of {h}x{w}, got {image.shape[:2]}")
         if self.scale != 1:
-            image = cv2.resize(image, (int(round(w / self.scale)), int(round(h / self.scale))),
-                               interpolation=cv2.INTER_AREA)
+            image = cv2.resize(
+                image, (int(round(w / self.scale)), int(round(h / self.scale))), interpolation=cv2.INTER_AREA
+            )
         return image
 
     def preprocess(self, image: np.ndarray, resized: bool = False) -> torch.Tensor:
@@ -339,15 +455,21 @@ def _keypoints_from_logits(logits: np.ndarray, scale: float, row0: int = 0) -> K
     kp = decode_keypoints(logits[:2])
     xy = net_to_full(kp.xy, scale)
     xy[:, 1] += row0
-    return KeypointResult(tip_px=(float(xy[0, 0]), float(xy[0, 1])), base_px=(float(xy[1, 0]), float(xy[1, 1])),
-                          tip_confidence=float(kp.confidence[0]), base_confidence=float(kp.confidence[1]))
+    return KeypointResult(
+        tip_px=(float(xy[0, 0]), float(xy[0, 1])),
+        base_px=(float(xy[1, 0]), float(xy[1, 1])),
+        tip_confidence=float(kp.confidence[0]),
+        base_confidence=float(kp.confidence[1]),
+    )
 
 
-def _layers_from_logits(logits: np.ndarray, scale: float, full_width: int, small: np.ndarray,
-                        row0: int = 0) -> LayerResult:
+def _layers_from_logits(
+    logits: np.ndarray, scale: float, full_width: int, small: np.ndarray, row0: int = 0
+) -> LayerResult:
     rows = layers_to_full(clean_layers(extract_layers(logits), small), scale, full_width)
-    return LayerResult(ilm_row=rows.ilm_row + row0, rpe_row=rows.rpe_row + row0, ilm_valid=rows.ilm_valid,
-                       rpe_valid=rows.rpe_valid)
+    return LayerResult(
+        ilm_row=rows.ilm_row + row0, rpe_row=rows.rpe_row + row0, ilm_valid=rows.ilm_valid, rpe_valid=rows.rpe_valid
+    )
 
 
 class MicroscopeDetector(_Runner):
@@ -363,7 +485,7 @@ def _band(bscan: np.ndarray, rows: tuple[int, int] | None) -> tuple[np.ndarray, 
     """The rows ``[r0, r1)`` of a B-scan (the whole B-scan for ``None``) and ``r0``."""
     if rows is None:
         return bscan, 0
-    return bscan[rows[0]:rows[1]], int(rows[0])
+    return bscan[rows[0] : rows[1]], int(rows[0])
 
 
 class BScanDetector(_Runner):
@@ -397,16 +519,25 @@ class FusedBScanDetector(_Runner):
         band, r0 = _band(bscan, rows)
         small = self.resize(band, allow_rows=True)
         y = self.forward(small, resized=True)
-        return (_keypoints_from_logits(y[:2], self.scale, r0),
-                _layers_from_logits(y[2:], self.scale, self.full_size[1], small, r0))
+        return (
+            _keypoints_from_logits(y[:2], self.scale, r0),
+            _layers_from_logits(y[2:], self.scale, self.full_size[1], small, r0),
+        )
 
 
 class PerceptionEngine:
     """All perception networks on one backend; ``fused=True`` uses the fused B-scan network."""
 
-    def __init__(self, models_dir: str = DEFAULT_MODELS_DIR, device: str = "auto", precision: str = "auto",
-                 threads: int | None = None, fused: bool = False, graph: bool = False,
-                 bscan_window_rows: int = DEFAULT_WINDOW_ROWS) -> None:
+    def __init__(
+        self,
+        models_dir: str = DEFAULT_MODELS_DIR,
+        device: str = "auto",
+        precision: str = "auto",
+        threads: int | None = None,
+        fused: bool = False,
+        graph: bool = False,
+        bscan_window_rows: int = DEFAULT_WINDOW_ROWS,
+    ) -> None:
         self.backend = select_backend(device, precision, threads, graph)
         # The layer net's row window (services/inference/window.py; 0: whole B-scans); none for the fused net.
         self.bscan_window_rows = 0 if fused else int(bscan_window_rows)
@@ -423,8 +554,9 @@ class PerceptionEngine:
     def detect_microscope(self, image: np.ndarray) -> KeypointResult:
         return self.microscope.detect(image)
 
-    def process_bscan(self, bscan: np.ndarray, rows: tuple[int, int] | None = None
-                      ) -> tuple[KeypointResult, LayerResult]:
+    def process_bscan(
+        self, bscan: np.ndarray, rows: tuple[int, int] | None = None
+    ) -> tuple[KeypointResult, LayerResult]:
         """Needle keypoints and retinal layers of one B-scan; the layers only in the row window ``rows``
         (``bscan_window_rows`` high) when given.  The keypoint net always sees the whole B-scan: in a
         window it found the tip as well but put the base straight above it (80 px off, the needle's

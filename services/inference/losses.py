@@ -8,6 +8,7 @@
   is dimensionless.
 * Layers: per-pixel cross-entropy with class weights 0.001 / 0.4995 / 0.4995 (background / ILM / RPE).
 """
+
 from __future__ import annotations
 
 import torch
@@ -45,9 +46,14 @@ def soft_argmax(logits: torch.Tensor) -> torch.Tensor:
     return torch.stack([(p.sum(2) * xs).sum(-1), (p.sum(3) * ys).sum(-1)], dim=-1)
 
 
-def keypoint_loss(logits: torch.Tensor, xy: torch.Tensor, visible: torch.Tensor, sigma: float = 1.0,
-                  spacing_net_px: float | None = None, spacing_weight: float = 0.1
-                  ) -> tuple[torch.Tensor, dict[str, float]]:
+def keypoint_loss(
+    logits: torch.Tensor,
+    xy: torch.Tensor,
+    visible: torch.Tensor,
+    sigma: float = 1.0,
+    spacing_net_px: float | None = None,
+    spacing_weight: float = 0.1,
+) -> tuple[torch.Tensor, dict[str, float]]:
     """Cross-entropy (+ spacing MSE) for (B, 2, H, W) logits, targets ``xy`` (B, 2, 2) and ``visible``.
 
     ``visible`` is (B,) for the whole sample or (B, K) per keypoint (a base outside the image is "no keypoint"

@@ -14,6 +14,7 @@ Outputs are at the input size.  Decoder widths are slimmer than a textbook U-Net
 all three nets' weights stay well under 100 MB in fp16; the encoder is the standard ResNet-18
 (BasicBlock, [2, 2, 2, 2], 64-128-256-512 channels).
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -110,9 +111,14 @@ class UNetDecoder(nn.Module):
     upsample-concat-conv block at stride 1 cost more than the whole encoder on the CPU (measured).
     """
 
-    def __init__(self, in_ch: int, out_ch: int, widths: Sequence[int] = DECODER_WIDTHS,
-                 final_width: int = FINAL_WIDTH,
-                 enc_channels: Sequence[int] = ResNet18Encoder.channels) -> None:
+    def __init__(
+        self,
+        in_ch: int,
+        out_ch: int,
+        widths: Sequence[int] = DECODER_WIDTHS,
+        final_width: int = FINAL_WIDTH,
+        enc_channels: Sequence[int] = ResNet18Encoder.channels,
+    ) -> None:
         super().__init__()
         skips = list(enc_channels[:-1])[::-1]  # s16, s8, s4, s2
         blocks = []
@@ -145,7 +151,9 @@ class KeypointNet(nn.Module):
         self.encoder = ResNet18Encoder(in_ch)
         self.decoders = nn.ModuleList([UNetDecoder(in_ch, 1, widths) for _ in range(n_decoders)])
         for d in self.decoders:
-            nn.init.constant_(cast(torch.Tensor, cast(UNetDecoder, d).head.bias), -8.0)  # start below NULL_LOGIT: "no keypoint" until evidence
+            nn.init.constant_(
+                cast(torch.Tensor, cast(UNetDecoder, d).head.bias), -8.0
+            )  # start below NULL_LOGIT: "no keypoint" until evidence
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         feats = self.encoder(x)

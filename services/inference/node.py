@@ -5,6 +5,7 @@ slow network never builds a backlog), runs the engine and publishes the result w
 header stamps carried forward plus ``inference:<net>:start``/``done`` stamps.  The Zenoh service
 runs the two calls in two loops; the lockstep runtime calls them on its simulated clock.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -63,10 +64,19 @@ class InferenceNode:
         # Visibility rests on the tip; the base only orients the axis and is reported with it.
         conf = float(getattr(kp, "tip_confidence", kp.confidence))
         visible = conf >= self.config.min_confidence and _inside(kp.tip_px, w, h)
-        self.tool_pub.put(m.ToolDetection(
-            header=header, tip_px=np.array(kp.tip_px), base_px=np.array(kp.base_px), confidence=conf,
-            visible=bool(visible), frame_seq=frame.header.seq, image_width=w, image_height=h,
-            model_version=self.config.model_version))
+        self.tool_pub.put(
+            m.ToolDetection(
+                header=header,
+                tip_px=np.array(kp.tip_px),
+                base_px=np.array(kp.base_px),
+                confidence=conf,
+                visible=bool(visible),
+                frame_seq=frame.header.seq,
+                image_width=w,
+                image_height=h,
+                model_version=self.config.model_version,
+            )
+        )
         self.rates["microscope"].tick()
         return True
 
@@ -78,8 +88,9 @@ class InferenceNode:
         header = bscan.header.derived("inference", bscan.header.seq)
         header.stamp("inference:bscan:start", clock.now())
         g = bscan.geometry
-        window = self.window.choose(bscan.image.shape[0], tracking=bool(getattr(g, "tracking", True)),
-                                    stale=bool(getattr(g, "stale", False)))
+        window = self.window.choose(
+            bscan.image.shape[0], tracking=bool(getattr(g, "tracking", True)), stale=bool(getattr(g, "stale", False))
+        )
         if window is None:
             kp, layers = self.engine.process_bscan(bscan.image)
         else:
@@ -92,12 +103,21 @@ class InferenceNode:
         # Physically impossible layers (RPE above ILM, outside the image) are never reported valid.
         valid &= (layers.rpe_row > layers.ilm_row) & (layers.ilm_row >= 0) & (layers.rpe_row < rows)
         self.window.update(kp.tip_px, kp.base_px, conf, layers.ilm_row, layers.rpe_row, valid)
-        self.bscan_pub.put(m.BScanPerception(
-            header=header, tip_px=np.array(kp.tip_px), base_px=np.array(kp.base_px),
-            tool_confidence=conf, tool_visible=bool(visible),
-            ilm_row=np.asarray(layers.ilm_row, np.float32), rpe_row=np.asarray(layers.rpe_row, np.float32),
-            layer_valid=valid, geometry=bscan.geometry, bscan_seq=bscan.header.seq,
-            model_version=self.config.model_version))
+        self.bscan_pub.put(
+            m.BScanPerception(
+                header=header,
+                tip_px=np.array(kp.tip_px),
+                base_px=np.array(kp.base_px),
+                tool_confidence=conf,
+                tool_visible=bool(visible),
+                ilm_row=np.asarray(layers.ilm_row, np.float32),
+                rpe_row=np.asarray(layers.rpe_row, np.float32),
+                layer_valid=valid,
+                geometry=bscan.geometry,
+                bscan_seq=bscan.header.seq,
+                model_version=self.config.model_version,
+            )
+        )
         self.rates["bscan"].tick()
         return True
 

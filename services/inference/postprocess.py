@@ -14,6 +14,7 @@ Coordinates: networks may run at a reduced resolution; ``net_to_full`` maps pixe
 the full-resolution image (pixel centres at integers in both), so every value leaving this module is in
 full-resolution pixels.
 """
+
 from __future__ import annotations
 
 import warnings
@@ -116,8 +117,7 @@ def _column_peaks(p: np.ndarray, window: int, threshold: float) -> tuple[np.ndar
     return np.where(valid, refined, np.nan), valid
 
 
-def reject_outliers(row: np.ndarray, valid: np.ndarray, half_window: int = 12, max_dev: float = 4.0
-                    ) -> np.ndarray:
+def reject_outliers(row: np.ndarray, valid: np.ndarray, half_window: int = 12, max_dev: float = 4.0) -> np.ndarray:
     """Validity after dropping columns whose row departs by more than ``max_dev`` from the running median of
     the valid rows within ``half_window`` columns (layers are continuous across A-lines; isolated jumps are
     the needle or its shadow taken for a layer)."""
@@ -170,8 +170,12 @@ def mark_shadowed(rows: LayerRows, image: np.ndarray, ratio: float = 0.55) -> La
         return rows
     dark = np.isfinite(band) & (band < ratio * med)
     ilm_v, rpe_v = rows.ilm_valid & ~dark, rows.rpe_valid & ~dark
-    return LayerRows(ilm_row=np.where(ilm_v, rows.ilm_row, np.nan), rpe_row=np.where(rpe_v, rows.rpe_row, np.nan),
-                     ilm_valid=ilm_v, rpe_valid=rpe_v)
+    return LayerRows(
+        ilm_row=np.where(ilm_v, rows.ilm_row, np.nan),
+        rpe_row=np.where(rpe_v, rows.rpe_row, np.nan),
+        ilm_valid=ilm_v,
+        rpe_valid=rpe_v,
+    )
 
 
 def clean_layers(rows: LayerRows, image: np.ndarray, half_window: int = 24, max_dev: float = 20.0) -> LayerRows:
@@ -186,8 +190,12 @@ def clean_layers(rows: LayerRows, image: np.ndarray, half_window: int = 24, max_
     rows = mark_shadowed(rows, image)
     ilm_v = reject_outliers(rows.ilm_row, rows.ilm_valid, half_window, max_dev)
     rpe_v = reject_outliers(rows.rpe_row, rows.rpe_valid, half_window, max_dev)
-    return LayerRows(ilm_row=np.where(ilm_v, rows.ilm_row, np.nan), rpe_row=np.where(rpe_v, rows.rpe_row, np.nan),
-                     ilm_valid=ilm_v, rpe_valid=rpe_v)
+    return LayerRows(
+        ilm_row=np.where(ilm_v, rows.ilm_row, np.nan),
+        rpe_row=np.where(rpe_v, rows.rpe_row, np.nan),
+        ilm_valid=ilm_v,
+        rpe_valid=rpe_v,
+    )
 
 
 def layers_to_full(rows: LayerRows, scale: float, full_width: int) -> LayerRows:

@@ -3,6 +3,7 @@
 Two loops, one per input kind, each taking the latest message only.  Missing or corrupt weights
 stop start-up with a message naming the file and the command that retrains it.
 """
+
 from __future__ import annotations
 
 import logging
@@ -48,9 +49,15 @@ class InferenceService:
         from services.inference.node import InferenceConfig, InferenceNode
 
         self.bus = bus
-        engine = PerceptionEngine(settings.models_dir or DEFAULT_MODELS_DIR, settings.device, settings.precision,
-                                  settings.threads or default_threads(os.cpu_count() or 1), settings.fused,
-                                  settings.graph, settings.bscan_window_rows)
+        engine = PerceptionEngine(
+            settings.models_dir or DEFAULT_MODELS_DIR,
+            settings.device,
+            settings.precision,
+            settings.threads or default_threads(os.cpu_count() or 1),
+            settings.fused,
+            settings.graph,
+            settings.bscan_window_rows,
+        )
         version = getattr(engine, "version", "") or ("fused" if settings.fused else "three-nets")
         self.node = InferenceNode(bus, engine, InferenceConfig(settings.min_confidence, str(version)))
         bus.info["backend"] = str(getattr(engine, "backend", ""))
@@ -65,8 +72,10 @@ class InferenceService:
             self.bus.info.update(self.node.rate_info())
 
     def run(self, stop: threading.Event) -> None:
-        threads = [threading.Thread(target=self._loop, args=(f, stop), daemon=True, name=n)
-                   for n, f in (("microscope", self.node.process_frame), ("bscan", self.node.process_bscan))]
+        threads = [
+            threading.Thread(target=self._loop, args=(f, stop), daemon=True, name=n)
+            for n, f in (("microscope", self.node.process_frame), ("bscan", self.node.process_bscan))
+        ]
         for t in threads:
             t.start()
         stop.wait()

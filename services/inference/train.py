@@ -9,6 +9,7 @@ dataset it saw, the training time on this machine and the sha256 the engine chec
 
 Precision: bfloat16 autocast with channels_last on a CPU with AMX, fp16 autocast on CUDA, fp32 elsewhere.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -94,12 +95,12 @@ def _crop(batch: dict[str, np.ndarray], crop: tuple[int, int], rng: np.random.Ge
             c0 = int(np.clip(tip[i, 0] - rng.uniform(0.1, 0.9) * cw, 0, w - cw))
         else:
             r0, c0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
-        out_img[i] = imgs[i, :, r0:r0 + ch, c0:c0 + cw]
+        out_img[i] = imgs[i, :, r0 : r0 + ch, c0 : c0 + cw]
         tip[i] -= (c0, r0)
         base[i] -= (c0, r0)
         for src, dst in ((ilm, new_ilm), (rpe, new_rpe)):
             if src is not None and dst is not None:
-                r = src[i, c0:c0 + cw] - r0
+                r = src[i, c0 : c0 + cw] - r0
                 dst[i] = np.where((r >= -0.5) & (r <= ch - 0.5), r, np.nan)
     out = dict(batch, images=out_img, tip=tip, base=base)
     if new_ilm is not None:
@@ -134,8 +135,9 @@ def _to_input(x: np.ndarray, device: str, channels_last: bool) -> torch.Tensor:
     return t.contiguous(memory_format=torch.channels_last) if channels_last else t
 
 
-def compute_loss(net: str, out: torch.Tensor, batch: dict[str, np.ndarray], scale: float, sigma: float,
-                 spacing_weight: float) -> tuple[torch.Tensor, dict[str, float]]:
+def compute_loss(
+    net: str, out: torch.Tensor, batch: dict[str, np.ndarray], scale: float, sigma: float, spacing_weight: float
+) -> tuple[torch.Tensor, dict[str, float]]:
     total = torch.zeros((), device=out.device)
     parts: dict[str, float] = {}
     if net in ("microscope", "bscan", "fused"):
@@ -158,8 +160,15 @@ def _percentile(x: np.ndarray, q: float) -> float:
     return float(np.percentile(x, q)) if x.size else float("nan")
 
 
-def evaluate(net: str, model: torch.nn.Module, ds: Dataset, device: str, channels_last: bool,
-             amp_dtype: torch.dtype | None, batch_size: int = 8) -> dict[str, float]:
+def evaluate(
+    net: str,
+    model: torch.nn.Module,
+    ds: Dataset,
+    device: str,
+    channels_last: bool,
+    amp_dtype: torch.dtype | None,
+    batch_size: int = 8,
+) -> dict[str, float]:
     """Held-out metrics in full-resolution pixels, decoded exactly as the engine decodes them."""
     model.eval()
     tip_err, base_err, tip_depth_err, conf_tip, conf_min, vis = [], [], [], [], [], []
@@ -167,12 +176,21 @@ def evaluate(net: str, model: torch.nn.Module, ds: Dataset, device: str, channel
     rpe_err: list[float] = []
     ilm_err_lit: list[float] = []  # A-lines not under the needle's shadow
     rpe_err_lit: list[float] = []
-    layer_counts = {"gt_cols": 0, "missed": 0, "false_valid": 0, "outlier": 0, "pred_cols": 0,
-                    "lit_cols": 0, "lit_missed": 0, "shadow_cols": 0, "shadow_valid": 0}
+    layer_counts = {
+        "gt_cols": 0,
+        "missed": 0,
+        "false_valid": 0,
+        "outlier": 0,
+        "pred_cols": 0,
+        "lit_cols": 0,
+        "lit_missed": 0,
+        "shadow_cols": 0,
+        "shadow_valid": 0,
+    }
     s = ds.scale
     with torch.inference_mode():
         for i0 in range(0, len(ds), batch_size):
-            x = _to_input(ds.images[i0:i0 + batch_size], device, channels_last)
+            x = _to_input(ds.images[i0 : i0 + batch_size], device, channels_last)
             with torch.autocast(device, dtype=amp_dtype, enabled=amp_dtype is not None):
                 y = model(x).float().cpu().numpy()
             for j in range(y.shape[0]):
@@ -197,8 +215,9 @@ def evaluate(net: str, model: torch.nn.Module, ds: Dataset, device: str, channel
                         gts = (ds.ilm_row[k], ds.rpe_row[k])  # type: ignore[index]
                         lit = np.ones(len(gts[0]), bool)
                     for pr, pv, gt, acc, acc_lit in (
-                            (rows.ilm_row, rows.ilm_valid, gts[0], ilm_err, ilm_err_lit),
-                            (rows.rpe_row, rows.rpe_valid, gts[1], rpe_err, rpe_err_lit)):
+                        (rows.ilm_row, rows.ilm_valid, gts[0], ilm_err, ilm_err_lit),
+                        (rows.rpe_row, rows.rpe_valid, gts[1], rpe_err, rpe_err_lit),
+                    ):
                         g_ok = np.isfinite(gt)
                         both = g_ok & pv
                         e = np.abs(pr[both] - gt[both])
@@ -219,36 +238,54 @@ def evaluate(net: str, model: torch.nn.Module, ds: Dataset, device: str, channel
         c, cm, v = np.array(conf_tip), np.array(conf_min), np.array(vis)
         tv, bv, dv, cv = te[v], be[v], de[v], c[v]
         failed = tv > FAIL_PX
-        m.update({
-            "n_visible": int(v.sum()), "n_not_visible": int((~v).sum()),
-            "tip_median_px": _percentile(tv, 50), "tip_p95_px": _percentile(tv, 95),
-            "base_median_px": _percentile(bv, 50), "base_p95_px": _percentile(bv, 95),
-            "tip_depth_median_px": _percentile(dv, 50), "tip_depth_p95_px": _percentile(dv, 95),
-            "tip_fail_rate": float(failed.mean()) if failed.size else float("nan"),
-            "tip_fail_flagged": float((cv[failed] < CONF_THRESHOLD).mean()) if failed.any() else float("nan"),
-            "tip_unflagged_fail_rate": float((failed & (cv >= CONF_THRESHOLD)).mean()) if failed.size else float("nan"),
-            "good_rejected_rate": float(((~failed) & (cv < CONF_THRESHOLD)).mean()) if failed.size else float("nan"),
-            "not_visible_false_alarm": float((c[~v] >= CONF_THRESHOLD).mean()) if (~v).any() else float("nan"),
-            # the same with the engine's overall confidence, min(tip, base)
-            "tip_fail_flagged_min_conf": float((cm[v][failed] < CONF_THRESHOLD).mean()) if failed.any() else float("nan"),
-            "good_rejected_rate_min_conf": float(((~failed) & (cm[v] < CONF_THRESHOLD)).mean()) if failed.size else float("nan"),
-        })
+        m.update(
+            {
+                "n_visible": int(v.sum()),
+                "n_not_visible": int((~v).sum()),
+                "tip_median_px": _percentile(tv, 50),
+                "tip_p95_px": _percentile(tv, 95),
+                "base_median_px": _percentile(bv, 50),
+                "base_p95_px": _percentile(bv, 95),
+                "tip_depth_median_px": _percentile(dv, 50),
+                "tip_depth_p95_px": _percentile(dv, 95),
+                "tip_fail_rate": float(failed.mean()) if failed.size else float("nan"),
+                "tip_fail_flagged": float((cv[failed] < CONF_THRESHOLD).mean()) if failed.any() else float("nan"),
+                "tip_unflagged_fail_rate": float((failed & (cv >= CONF_THRESHOLD)).mean())
+                if failed.size
+                else float("nan"),
+                "good_rejected_rate": float(((~failed) & (cv < CONF_THRESHOLD)).mean())
+                if failed.size
+                else float("nan"),
+                "not_visible_false_alarm": float((c[~v] >= CONF_THRESHOLD).mean()) if (~v).any() else float("nan"),
+                # the same with the engine's overall confidence, min(tip, base)
+                "tip_fail_flagged_min_conf": float((cm[v][failed] < CONF_THRESHOLD).mean())
+                if failed.any()
+                else float("nan"),
+                "good_rejected_rate_min_conf": float(((~failed) & (cm[v] < CONF_THRESHOLD)).mean())
+                if failed.size
+                else float("nan"),
+            }
+        )
     if ilm_err or rpe_err or layer_counts["gt_cols"]:
         ie, re_ = np.array(ilm_err), np.array(rpe_err)
         g = max(layer_counts["gt_cols"], 1)
-        m.update({
-            "ilm_mae_px": float(ie.mean()) if ie.size else float("nan"),
-            "rpe_mae_px": float(re_.mean()) if re_.size else float("nan"),
-            "ilm_median_px": _percentile(ie, 50), "rpe_median_px": _percentile(re_, 50),
-            "ilm_p95_px": _percentile(ie, 95), "rpe_p95_px": _percentile(re_, 95),
-            "ilm_mae_unshadowed_px": float(np.mean(ilm_err_lit)) if ilm_err_lit else float("nan"),
-            "rpe_mae_unshadowed_px": float(np.mean(rpe_err_lit)) if rpe_err_lit else float("nan"),
-            "layer_missed_rate": layer_counts["missed"] / g,
-            "layer_outlier_rate": layer_counts["outlier"] / max(layer_counts["pred_cols"], 1),
-            "layer_false_valid_cols": layer_counts["false_valid"],
-            "layer_missed_rate_unshadowed": layer_counts["lit_missed"] / max(layer_counts["lit_cols"], 1),
-            "layer_shadow_claimed_valid_rate": layer_counts["shadow_valid"] / max(layer_counts["shadow_cols"], 1),
-        })
+        m.update(
+            {
+                "ilm_mae_px": float(ie.mean()) if ie.size else float("nan"),
+                "rpe_mae_px": float(re_.mean()) if re_.size else float("nan"),
+                "ilm_median_px": _percentile(ie, 50),
+                "rpe_median_px": _percentile(re_, 50),
+                "ilm_p95_px": _percentile(ie, 95),
+                "rpe_p95_px": _percentile(re_, 95),
+                "ilm_mae_unshadowed_px": float(np.mean(ilm_err_lit)) if ilm_err_lit else float("nan"),
+                "rpe_mae_unshadowed_px": float(np.mean(rpe_err_lit)) if rpe_err_lit else float("nan"),
+                "layer_missed_rate": layer_counts["missed"] / g,
+                "layer_outlier_rate": layer_counts["outlier"] / max(layer_counts["pred_cols"], 1),
+                "layer_false_valid_cols": layer_counts["false_valid"],
+                "layer_missed_rate_unshadowed": layer_counts["lit_missed"] / max(layer_counts["lit_cols"], 1),
+                "layer_shadow_claimed_valid_rate": layer_counts["shadow_valid"] / max(layer_counts["shadow_cols"], 1),
+            }
+        )
     model.train()
     return m
 
@@ -263,12 +300,15 @@ def score(net: str, m: dict[str, float]) -> float:
     (grazing planes show a needle ending short of it, so such a tip is too shallow); without it, fine-tuning
     on tracking B-scans can pick an epoch that vouches for many of those planes.
     """
+
     def rate(k: str) -> float:
         v = m.get(k, float("nan"))
         return float(v) if v is not None and np.isfinite(v) else 0.0
+
     def g(k: str) -> float:
         v = m.get(k, float("nan"))
         return 1e3 if not np.isfinite(v) else float(v)
+
     s = 0.0
     if "tip_median_px" in m:
         s += g("tip_median_px") + 100.0 * g("tip_fail_rate") + 300.0 * g("tip_unflagged_fail_rate")
@@ -313,17 +353,28 @@ def _finite(x: Any) -> Any:
 
 # The issue's accuracy targets on held-out twin eyes: (metric, bound, lower is better).
 TARGETS: dict[str, list[tuple[str, float]]] = {
-    "microscope": [("tip_median_px", 1.0), ("tip_p95_px", 3.0), ("tip_fail_rate", 0.01),
-                   ("tip_unflagged_fail_rate", 0.01)],
+    "microscope": [
+        ("tip_median_px", 1.0),
+        ("tip_p95_px", 3.0),
+        ("tip_fail_rate", 0.01),
+        ("tip_unflagged_fail_rate", 0.01),
+    ],
     "bscan": [("tip_depth_median_px", 2.0), ("tip_fail_rate", 0.01), ("tip_unflagged_fail_rate", 0.01)],
-    "layers": [("ilm_mae_px", 1.0), ("rpe_mae_px", 1.0), ("ilm_mae_unshadowed_px", 1.0),
-               ("rpe_mae_unshadowed_px", 1.0), ("layer_missed_rate_unshadowed", 0.02)],
+    "layers": [
+        ("ilm_mae_px", 1.0),
+        ("rpe_mae_px", 1.0),
+        ("ilm_mae_unshadowed_px", 1.0),
+        ("rpe_mae_unshadowed_px", 1.0),
+        ("layer_missed_rate_unshadowed", 0.02),
+    ],
 }
 
 
 def _data_line(d: dict[str, Any]) -> str:
-    return f"`{d.get('dir')}`: {d.get('n')} images ({d.get('n_visible')} with the tip visible), twin seed " \
-           f"{d.get('seed')}, eyes {', '.join(d.get('eyes') or [])}"
+    return (
+        f"`{d.get('dir')}`: {d.get('n')} images ({d.get('n_visible')} with the tip visible), twin seed "
+        f"{d.get('seed')}, eyes {', '.join(d.get('eyes') or [])}"
+    )
 
 
 def _target_lines(card: dict[str, Any]) -> list[str]:
@@ -342,29 +393,41 @@ def write_card(out_dir: str, net: str, card: dict[str, Any]) -> None:
     card = _finite(card)
     with open(os.path.join(out_dir, f"{net}.json"), "w") as f:
         json.dump(card, f, indent=2, sort_keys=True, allow_nan=False)
-    lines = [f"# Model card: `{net}`", "",
-             f"- Architecture: {card['architecture']}",
-             f"- Parameters: {card['params']:,}",
-             f"- Input: {card['input_size']} (network), full image {card['full_size']}, scale {card['scale']}; "
-             f"outputs mapped back to full-resolution pixels",
-             f"- Weights: `{net}.pt`, {_storage_line(card)}, {card['size_bytes'] / 1e6:.1f} MB, sha256 `{card['sha256']}`",
-             f"- Training data: {_data_line(card['train_data'])}",
-             f"- Held-out data: {_data_line(card['val_data'])}",
-             f"- Training: {card['epochs_run']} epochs, {card['steps']} steps, batch {card['batch_size']}, "
-             f"Adam lr {card['lr']}, seed {card['seed']}, precision {card['train_precision']}, "
-             f"best epoch {card['best_epoch']}"
-             + (_warm_line(net, card["init_from"]) if card.get("init_from") else ""),
-             f"- Training time: {card['train_seconds'] / 60:.1f} min on {card['machine']}",
-             f"- Retrain: `{card['retrain']}`", "", "## Held-out metrics (best epoch, full-resolution px)", ""]
-    lines += [f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |"
-              for k, v in sorted(card["heldout_metrics"].items())]
+    lines = [
+        f"# Model card: `{net}`",
+        "",
+        f"- Architecture: {card['architecture']}",
+        f"- Parameters: {card['params']:,}",
+        f"- Input: {card['input_size']} (network), full image {card['full_size']}, scale {card['scale']}; "
+        f"outputs mapped back to full-resolution pixels",
+        f"- Weights: `{net}.pt`, {_storage_line(card)}, {card['size_bytes'] / 1e6:.1f} MB, sha256 `{card['sha256']}`",
+        f"- Training data: {_data_line(card['train_data'])}",
+        f"- Held-out data: {_data_line(card['val_data'])}",
+        f"- Training: {card['epochs_run']} epochs, {card['steps']} steps, batch {card['batch_size']}, "
+        f"Adam lr {card['lr']}, seed {card['seed']}, precision {card['train_precision']}, "
+        f"best epoch {card['best_epoch']}" + (_warm_line(net, card["init_from"]) if card.get("init_from") else ""),
+        f"- Training time: {card['train_seconds'] / 60:.1f} min on {card['machine']}",
+        f"- Retrain: `{card['retrain']}`",
+        "",
+        "## Held-out metrics (best epoch, full-resolution px)",
+        "",
+    ]
+    lines += [
+        f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |"
+        for k, v in sorted(card["heldout_metrics"].items())
+    ]
     lines.insert(len(lines) - len(card["heldout_metrics"]), "| metric | value |")
     lines.insert(len(lines) - len(card["heldout_metrics"]), "|---|---|")
     lines += _target_lines(card)
     if "heldout_metrics_engine" in card:
         em = card["heldout_metrics_engine"]
-        lines += ["", "## Held-out metrics re-measured through the engine's current decoding", "",
-                  "| metric | value |", "|---|---|"]
+        lines += [
+            "",
+            "## Held-out metrics re-measured through the engine's current decoding",
+            "",
+            "| metric | value |",
+            "|---|---|",
+        ]
         lines += [f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in sorted(em.items())]
     if card.get("notes"):
         lines += ["", "## Notes", ""] + [f"- {n}" for n in card["notes"]]
@@ -378,23 +441,38 @@ def _describe(ds: Dataset, path: str) -> dict[str, Any]:
     parts = [m or {} for m in meta.get("parts", [meta])]
     seeds = [m.get("seed") for m in parts]
     eyes = sorted({e for m in parts for e in (m.get("eyes") or [])}) or None
-    return {"dir": path, "n": len(ds), "n_visible": int(ds.visible.sum()),
-            "seed": seeds[0] if len(seeds) == 1 else seeds, "eyes": eyes, "meta": meta}
+    return {
+        "dir": path,
+        "n": len(ds),
+        "n_visible": int(ds.visible.sum()),
+        "seed": seeds[0] if len(seeds) == 1 else seeds,
+        "eyes": eyes,
+        "meta": meta,
+    }
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="eyesurg train", description=__doc__.split("\n")[0])
     p.add_argument("net", choices=["microscope", "bscan", "layers", "fused"])
-    p.add_argument("--data", required=True, nargs="+",
-                   help="training shards directories (twin's training eyes), concatenated")
-    p.add_argument("--val", default=None, help="held-out shards directory (twin's test eyes); "
-                                                "default: last 10%% of --data")
+    p.add_argument(
+        "--data", required=True, nargs="+", help="training shards directories (twin's training eyes), concatenated"
+    )
+    p.add_argument(
+        "--val", default=None, help="held-out shards directory (twin's test eyes); default: last 10%% of --data"
+    )
     p.add_argument("--epochs", type=int, default=10)
-    p.add_argument("--max-minutes", type=float, default=None,
-                   help="training time budget: stop (and evaluate) once it is spent, even mid-epoch")
-    p.add_argument("--schedule", choices=["cosine", "constant"], default="cosine",
-                   help="learning rate: cosine from --lr down to 5%% over the run (epochs or time budget), "
-                        "or constant")
+    p.add_argument(
+        "--max-minutes",
+        type=float,
+        default=None,
+        help="training time budget: stop (and evaluate) once it is spent, even mid-epoch",
+    )
+    p.add_argument(
+        "--schedule",
+        choices=["cosine", "constant"],
+        default="cosine",
+        help="learning rate: cosine from --lr down to 5%% over the run (epochs or time budget), or constant",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="models", help="where <net>.pt and its card go")
     p.add_argument("--ckpt-dir", default=None, help="default runs/<net>")
@@ -404,23 +482,40 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--scale", type=float, default=2.0, help="full-res px per network px (2 = half resolution)")
     p.add_argument("--sigma", type=float, default=1.0, help="Gaussian target sigma, network px")
     p.add_argument("--spacing-weight", type=float, default=0.1)
-    p.add_argument("--crop", type=int, nargs=2, default=None, metavar=("H", "W"),
-                   help="train on random crops of this size (network px); evaluation uses whole images")
+    p.add_argument(
+        "--crop",
+        type=int,
+        nargs=2,
+        default=None,
+        metavar=("H", "W"),
+        help="train on random crops of this size (network px); evaluation uses whole images",
+    )
     p.add_argument("--limit", type=int, default=None, help="use at most this many training images")
     p.add_argument("--val-limit", type=int, default=None)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto")
-    p.add_argument("--layers-in-shadow", choices=["absent", "learn"], default="absent",
-                   help="layer labels on A-lines under the needle's shadow: 'absent' teaches the net to "
-                        "report no layer where nothing can be seen (the controller then uses the lit "
-                        "A-lines around it); 'learn' keeps the twin's true rows there")
-    p.add_argument("--init-from", default=None, metavar="MODELS_DIR",
-                   help="start from shipped weights in this folder instead of random ones: the same net's "
-                        "(fine-tuning), or for the fused net the B-scan keypoint net (encoder, keypoint decoders) "
-                        "and the layer net (layer decoder)")
-    p.add_argument("--int8-weights", action="store_true",
-                   help="store convolution weights as int8 with a per-channel scale (half the file; the card's "
-                        "held-out metrics are re-measured on the stored weights)")
+    p.add_argument(
+        "--layers-in-shadow",
+        choices=["absent", "learn"],
+        default="absent",
+        help="layer labels on A-lines under the needle's shadow: 'absent' teaches the net to "
+        "report no layer where nothing can be seen (the controller then uses the lit "
+        "A-lines around it); 'learn' keeps the twin's true rows there",
+    )
+    p.add_argument(
+        "--init-from",
+        default=None,
+        metavar="MODELS_DIR",
+        help="start from shipped weights in this folder instead of random ones: the same net's "
+        "(fine-tuning), or for the fused net the B-scan keypoint net (encoder, keypoint decoders) "
+        "and the layer net (layer decoder)",
+    )
+    p.add_argument(
+        "--int8-weights",
+        action="store_true",
+        help="store convolution weights as int8 with a per-channel scale (half the file; the card's "
+        "held-out metrics are re-measured on the stored weights)",
+    )
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 
@@ -443,7 +538,7 @@ def warm_start_fused(model: torch.nn.Module, models_dir: str) -> dict[str, int]:
     n_kp = len(state)
     for k, v in layers.state_dict().items():
         if k.startswith("decoder."):
-            state["layer_decoder." + k[len("decoder."):]] = v
+            state["layer_decoder." + k[len("decoder.") :]] = v
     model.load_state_dict(state, strict=True)
     return {"bscan": n_kp, "layers": len(state) - n_kp}
 
@@ -511,8 +606,11 @@ def _load_data(a: argparse.Namespace, kind: str, device: str, amp: torch.dtype |
         train = _subset(train, idx[:-n_val])
     if a.net in ("layers", "fused") and a.layers_in_shadow == "absent":
         hide_shadowed_layers(train)
-    print(f"loaded {len(train)} training / {len(val)} held-out {kind} images at 1/{a.scale:g} resolution "
-          f"in {time.perf_counter() - t_load:.0f} s; device {device}, precision {amp or 'fp32'}", flush=True)
+    print(
+        f"loaded {len(train)} training / {len(val)} held-out {kind} images at 1/{a.scale:g} resolution "
+        f"in {time.perf_counter() - t_load:.0f} s; device {device}, precision {amp or 'fp32'}",
+        flush=True,
+    )
     return train, val
 
 
@@ -541,16 +639,28 @@ def _resume(run: _Run) -> None:
     run.model.load_state_dict(ck["model"])
     run.opt.load_state_dict(ck["opt"])
     run.start_epoch, run.steps, run.history, run.best, run.elapsed0 = (
-        ck["epoch"], ck["steps"], ck["history"], ck["best"], ck["elapsed"])
+        ck["epoch"],
+        ck["steps"],
+        ck["history"],
+        ck["best"],
+        ck["elapsed"],
+    )
     run.rng = np.random.default_rng([a.seed, run.start_epoch])
     best, history = run.best, run.history
     if best is not None:  # the score may have changed since the checkpoint was written
         best["score"] = score(a.net, best["metrics"])
         last = history[-1] if history else None
-        metrics = {k: v for k, v in (last or {}).items() if k not in ("epoch", "steps", "minutes", "train_loss", "score")}
+        metrics = {
+            k: v for k, v in (last or {}).items() if k not in ("epoch", "steps", "minutes", "train_loss", "score")
+        }
         if last is not None and last["epoch"] != best["epoch"] and score(a.net, metrics) < best["score"]:
             # Under the current score the checkpoint's own (last) epoch is the best one: its weights are at hand.
-            run.best = {"score": score(a.net, metrics), "epoch": last["epoch"], "metrics": metrics, "steps": last["steps"]}
+            run.best = {
+                "score": score(a.net, metrics),
+                "epoch": last["epoch"],
+                "metrics": metrics,
+                "steps": last["steps"],
+            }
             torch.save(run.model.state_dict(), run.best_path)
             print(f"rescored: epoch {last['epoch']} is now the best", flush=True)
     print(f"resumed from {run.ckpt_path} at epoch {run.start_epoch}", flush=True)
@@ -583,8 +693,13 @@ def _train_epoch(run: _Run, train: Dataset, epoch: int, t0: float) -> tuple[floa
     a = run.a
     order = run.rng.permutation(len(train))
     n_batches = len(order) // a.batch_size
-    bar = tqdm(range(n_batches), desc=f"{a.net} epoch {epoch + 1}/{a.epochs}", disable=a.no_progress,
-               file=sys.stdout, mininterval=5.0)
+    bar = tqdm(
+        range(n_batches),
+        desc=f"{a.net} epoch {epoch + 1}/{a.epochs}",
+        disable=a.no_progress,
+        file=sys.stdout,
+        mininterval=5.0,
+    )
     run_loss = 0.0
     out_of_time = False
     for bi in bar:
@@ -598,7 +713,7 @@ def _train_epoch(run: _Run, train: Dataset, epoch: int, t0: float) -> tuple[floa
         if a.schedule == "cosine":
             for group in run.opt.param_groups:
                 group["lr"] = a.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
-        idx = np.sort(order[bi * a.batch_size:(bi + 1) * a.batch_size])
+        idx = np.sort(order[bi * a.batch_size : (bi + 1) * a.batch_size])
         lv, parts = _train_step(run, train, idx)
         run_loss = 0.9 * run_loss + 0.1 * lv if bi else lv
         bar.set_postfix(loss=f"{run_loss:.4f}", **{k: f"{v:.3f}" for k, v in parts.items()})
@@ -612,15 +727,32 @@ def _end_epoch(run: _Run, val: Dataset, epoch: int, t0: float, run_loss: float) 
     m = evaluate(a.net, run.model, val, run.device, run.channels_last, run.amp)
     elapsed = time.perf_counter() - t0
     sc = score(a.net, m)
-    run.history.append({"epoch": epoch + 1, "steps": run.steps, "minutes": round(elapsed / 60, 2),
-                        "train_loss": round(run_loss, 5), "score": round(sc, 4),
-                        **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in m.items()}})
+    run.history.append(
+        {
+            "epoch": epoch + 1,
+            "steps": run.steps,
+            "minutes": round(elapsed / 60, 2),
+            "train_loss": round(run_loss, 5),
+            "score": round(sc, 4),
+            **{k: (round(v, 4) if isinstance(v, float) else v) for k, v in m.items()},
+        }
+    )
     print(json.dumps(run.history[-1]), flush=True)
     if run.best is None or sc < run.best["score"]:
         run.best = {"score": sc, "epoch": epoch + 1, "metrics": m, "steps": run.steps}
         torch.save(run.model.state_dict(), run.best_path)
-    torch.save({"model": run.model.state_dict(), "opt": run.opt.state_dict(), "epoch": epoch + 1, "steps": run.steps,
-                "history": run.history, "best": run.best, "elapsed": elapsed}, run.ckpt_path)
+    torch.save(
+        {
+            "model": run.model.state_dict(),
+            "opt": run.opt.state_dict(),
+            "epoch": epoch + 1,
+            "steps": run.steps,
+            "history": run.history,
+            "best": run.best,
+            "elapsed": elapsed,
+        },
+        run.ckpt_path,
+    )
 
 
 def _write_best_weights(run: _Run, val: Dataset) -> str:
@@ -650,20 +782,38 @@ def _model_card(run: _Run, train: Dataset, val: Dataset, kind: str, w_path: str,
     h, w = train.images.shape[-2:]
     full = [int(round(h * a.scale)), int(round(w * a.scale))]
     return {
-        "net": a.net, "arch_kind": a.net,
+        "net": a.net,
+        "arch_kind": a.net,
         "architecture": f"ResNet-18 encoder (BasicBlock [2,2,2,2]) + U-Net decoder(s) "
-                        f"({type(model).__name__}, in_ch={c_in})",
-        "params": count_params(model), "input_size": [c_in, int(h), int(w)], "full_size": full,
-        "scale": a.scale, "sha256": sha256_file(w_path), "size_bytes": os.path.getsize(w_path),
-        "train_data": _describe(train, ",".join(a.data)), "val_data": _describe(val, a.val or f"{','.join(a.data)} (last 10%)"),
-        "epochs_run": len(run.history), "steps": run.steps, "best_epoch": best["epoch"], "batch_size": a.batch_size,
-        "lr": a.lr, "lr_schedule": a.schedule, "max_minutes": a.max_minutes, "seed": a.seed,
+        f"({type(model).__name__}, in_ch={c_in})",
+        "params": count_params(model),
+        "input_size": [c_in, int(h), int(w)],
+        "full_size": full,
+        "scale": a.scale,
+        "sha256": sha256_file(w_path),
+        "size_bytes": os.path.getsize(w_path),
+        "train_data": _describe(train, ",".join(a.data)),
+        "val_data": _describe(val, a.val or f"{','.join(a.data)} (last 10%)"),
+        "epochs_run": len(run.history),
+        "steps": run.steps,
+        "best_epoch": best["epoch"],
+        "batch_size": a.batch_size,
+        "lr": a.lr,
+        "lr_schedule": a.schedule,
+        "max_minutes": a.max_minutes,
+        "seed": a.seed,
         "layers_in_shadow": a.layers_in_shadow if a.net in ("layers", "fused") else None,
-        "init_from": a.init_from, "weight_storage": "int8 per output channel" if a.int8_weights else "fp16",
-        "sigma_net_px": a.sigma, "spacing_weight": a.spacing_weight, "train_crop_net_px": a.crop,
-        "train_precision": str(amp or "fp32"), "train_seconds": round(total, 1),
+        "init_from": a.init_from,
+        "weight_storage": "int8 per output channel" if a.int8_weights else "fp16",
+        "sigma_net_px": a.sigma,
+        "spacing_weight": a.spacing_weight,
+        "train_crop_net_px": a.crop,
+        "train_precision": str(amp or "fp32"),
+        "train_seconds": round(total, 1),
         "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, {run.device}",
-        "conf_threshold": CONF_THRESHOLD, "heldout_metrics": best["metrics"], "history": run.history,
+        "conf_threshold": CONF_THRESHOLD,
+        "heldout_metrics": best["metrics"],
+        "history": run.history,
         "retrain": retrain_command(a.net),
     }
 
@@ -693,8 +843,10 @@ def main_train(argv: list[str]) -> int:
     w_path = _write_best_weights(run, val)
     write_card(a.out, a.net, _model_card(run, train, val, kind, w_path, total))
     best, steps = run.best, run.steps
-    print(f"trained {a.net} in {total / 60:.1f} min on this machine ({steps} steps); best epoch {best['epoch']}: "
-          f"{json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in best['metrics'].items()})}")
+    print(
+        f"trained {a.net} in {total / 60:.1f} min on this machine ({steps} steps); best epoch {best['epoch']}: "
+        f"{json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in best['metrics'].items()})}"
+    )
     print(f"wrote {w_path} ({os.path.getsize(w_path) / 1e6:.1f} MB) and its card {a.out}/{a.net}.json/.md")
     return 0
 
@@ -705,18 +857,31 @@ def main_eval(argv: list[str]) -> int:
     p.add_argument("net", choices=["microscope", "bscan", "layers", "fused"])
     p.add_argument("--val", required=True)
     p.add_argument("--models", default="models")
-    p.add_argument("--crop", type=int, nargs=2, default=None, metavar=("H", "W"),
-                   help="train on random crops of this size (network px); evaluation uses whole images")
+    p.add_argument(
+        "--crop",
+        type=int,
+        nargs=2,
+        default=None,
+        metavar=("H", "W"),
+        help="train on random crops of this size (network px); evaluation uses whole images",
+    )
     p.add_argument("--limit", type=int, default=None)
     p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--graph", action="store_true",
-                   help="evaluate the frozen TorchScript graph the inference service runs (batch 1)")
-    p.add_argument("--update-card", action="store_true",
-                   help="store the result in the card as heldout_metrics_engine (weights unchanged)")
+    p.add_argument(
+        "--graph",
+        action="store_true",
+        help="evaluate the frozen TorchScript graph the inference service runs (batch 1)",
+    )
+    p.add_argument(
+        "--update-card",
+        action="store_true",
+        help="store the result in the card as heldout_metrics_engine (weights unchanged)",
+    )
     a = p.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
     from .engine import load_weights, select_backend  # noqa: PLC0415
+
     model, card = load_weights(a.net, a.models)
     be = select_backend("auto", "auto", a.threads)
     ds = load_dataset(a.val, DATA_KIND[a.net], float(card.get("scale", 2.0)), a.limit)
@@ -726,16 +891,26 @@ def main_eval(argv: list[str]) -> int:
     batch = 8
     if a.graph:
         from .engine import freeze_for_inference  # noqa: PLC0415
+
         be.graph, batch = True, 1
         model = freeze_for_inference(model, _to_input(ds.images[:1], be.device, be.channels_last), be)
     m = evaluate(a.net, model, ds, be.device, be.channels_last, be.autocast_dtype, batch_size=batch)
     path = "graph" if a.graph else "eager"
-    print(json.dumps(_finite({"net": a.net, "val": a.val, "n": len(ds), "backend": be.precision, "path": path, **m}),
-                     indent=2))
+    print(
+        json.dumps(
+            _finite({"net": a.net, "val": a.val, "n": len(ds), "backend": be.precision, "path": path, **m}), indent=2
+        )
+    )
     if a.update_card:
         key = "heldout_metrics_graph" if a.graph else "heldout_metrics_engine"
-        card[key] = {"val": a.val, "n": len(ds), "backend": be.precision, "path": path,
-                     "postprocess": "current engine decoding", **m}
+        card[key] = {
+            "val": a.val,
+            "n": len(ds),
+            "backend": be.precision,
+            "path": path,
+            "postprocess": "current engine decoding",
+            **m,
+        }
         write_card(a.models, a.net, card)
     return 0
 
@@ -743,9 +918,20 @@ def main_eval(argv: list[str]) -> int:
 def _subset(ds: Dataset, idx: np.ndarray) -> Dataset:
     def pick(x: np.ndarray | None) -> np.ndarray | None:
         return None if x is None else x[idx]
-    return Dataset(kind=ds.kind, scale=ds.scale, images=ds.images[idx], tip=ds.tip[idx], base=ds.base[idx],
-                   visible=ds.visible[idx], ilm_row=pick(ds.ilm_row), rpe_row=pick(ds.rpe_row),
-                   ilm_full=pick(ds.ilm_full), rpe_full=pick(ds.rpe_full), meta=ds.meta)
+
+    return Dataset(
+        kind=ds.kind,
+        scale=ds.scale,
+        images=ds.images[idx],
+        tip=ds.tip[idx],
+        base=ds.base[idx],
+        visible=ds.visible[idx],
+        ilm_row=pick(ds.ilm_row),
+        rpe_row=pick(ds.rpe_row),
+        ilm_full=pick(ds.ilm_full),
+        rpe_full=pick(ds.rpe_full),
+        meta=ds.meta,
+    )
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ tip, too few layer A-lines, a span that does not fit, a held (stale) or non-trac
 that appeared elsewhere for more than that many frames.  Results are reported in whole-B-scan rows
 either way.  Plain Python, no I/O; both runtimes use it through ``InferenceNode``.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -51,8 +52,14 @@ class RowWindow:
     def choose(self, n_rows: int, tracking: bool = True, stale: bool = False) -> tuple[int, int] | None:
         """The rows ``(r0, r1)`` to look at in the next B-scan, or ``None`` for the whole B-scan."""
         c = self.config
-        whole = (not self.enabled or n_rows != self.n_rows or not tracking or stale or self._next is None
-                 or self._since_full + 1 >= c.full_every)
+        whole = (
+            not self.enabled
+            or n_rows != self.n_rows
+            or not tracking
+            or stale
+            or self._next is None
+            or self._since_full + 1 >= c.full_every
+        )
         if whole:
             self._since_full = 0
             self.n_full += 1
@@ -61,8 +68,15 @@ class RowWindow:
         self.n_window += 1
         return self._next
 
-    def update(self, tip_px: tuple[float, float], base_px: tuple[float, float], tip_confidence: float,
-               ilm_row: np.ndarray, rpe_row: np.ndarray, layer_valid: np.ndarray) -> None:
+    def update(
+        self,
+        tip_px: tuple[float, float],
+        base_px: tuple[float, float],
+        tip_confidence: float,
+        ilm_row: np.ndarray,
+        rpe_row: np.ndarray,
+        layer_valid: np.ndarray,
+    ) -> None:
         """Place the next window from this B-scan's result (whole-B-scan rows)."""
         c = self.config
         self._next = None
@@ -70,8 +84,9 @@ class RowWindow:
             return
         valid = np.asarray(layer_valid, bool) & np.isfinite(ilm_row) & np.isfinite(rpe_row)
         rows = [tip_px[1], base_px[1]]
-        if not (tip_confidence >= c.min_tip_confidence and np.isfinite(rows).all()
-                and valid.mean() >= c.min_layer_fraction):
+        if not (
+            tip_confidence >= c.min_tip_confidence and np.isfinite(rows).all() and valid.mean() >= c.min_layer_fraction
+        ):
             return
         top = min(min(rows), float(np.min(np.asarray(ilm_row)[valid]))) - c.margin
         bottom = max(max(rows), float(np.max(np.asarray(rpe_row)[valid]))) + c.margin

@@ -14,6 +14,7 @@ so the simulated camera sees the simulated beam; ``--camera bus`` is for real ha
 
 ``sweep_and_fit`` is the routine itself, also used by the service to self-calibrate on the twin.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,9 +44,17 @@ class SweepResult:
     prominence: list[float] = field(default_factory=list)
 
 
-def sweep(scanner: OCTScanner, grab: Grab, grid: np.ndarray, clock: Callable[[], float], *,
-          settle_frames: int = 1, frames_per_point: int = 2, settle_s: float = 0.002,
-          log: Callable[[str], None] = lambda s: None) -> SweepResult:
+def sweep(
+    scanner: OCTScanner,
+    grab: Grab,
+    grid: np.ndarray,
+    clock: Callable[[], float],
+    *,
+    settle_frames: int = 1,
+    frames_per_point: int = 2,
+    settle_s: float = 0.002,
+    log: Callable[[str], None] = lambda s: None,
+) -> SweepResult:
     """Park the beam at each grid point and locate the spot (viewing card in for the duration).
 
     The spot moves from image to image while everything else (card texture, a reflection, an
@@ -81,30 +90,49 @@ def sweep(scanner: OCTScanner, grab: Grab, grid: np.ndarray, clock: Callable[[],
     return SweepResult(np.array(found_v).reshape(-1, 2), np.array(found_x).reshape(-1, 2), missing, prom)
 
 
-def sweep_and_fit(scanner: OCTScanner, grab: Grab, settings: CalibrationSettings, rig_id: str,
-                  clock: Callable[[], float] = time.time, log: Callable[[str], None] = lambda s: None,
-                  grid: np.ndarray | None = None) -> GalvoCalibration:
+def sweep_and_fit(
+    scanner: OCTScanner,
+    grab: Grab,
+    settings: CalibrationSettings,
+    rig_id: str,
+    clock: Callable[[], float] = time.time,
+    log: Callable[[str], None] = lambda s: None,
+    grid: np.ndarray | None = None,
+) -> GalvoCalibration:
     """The whole calibration; raises ``CalibrationError`` (with what to check) when it must not be used."""
     if grid is None:
         grid = voltage_grid(np.array(settings.grid_v_min), np.array(settings.grid_v_max), settings.grid_n, margin=0.0)
-    res = sweep(scanner, grab, grid, clock, settle_frames=settings.settle_frames,
-                frames_per_point=settings.frames_per_point, log=log)
+    res = sweep(
+        scanner,
+        grab,
+        grid,
+        clock,
+        settle_frames=settings.settle_frames,
+        frames_per_point=settings.frames_per_point,
+        log=log,
+    )
     if res.missing and len(res.missing) > len(grid) // 2:
         raise CalibrationError(
             f"no aiming spot in {len(res.missing)} of {len(grid)} images: check that the laser viewing card is in "
-            "the field and in focus, the aiming beam is on, and the voltage grid keeps the spot inside the image")
+            "the field and in focus, the aiming beam is on, and the voltage grid keeps the spot inside the image"
+        )
     cal = calibrate(res.voltages, res.points_px, rig_id, clock(), settings.limits())
     cal.notes.update(missing_points=res.missing, grid_points=int(len(grid)))
     return cal
 
 
 def report(cal: GalvoCalibration) -> str:
-    lines = [f"R = {np.array2string(cal.R, precision=4)}  (px/V)", f"T = {np.array2string(cal.T, precision=2)}  (px)",
-             "per-point residuals (px):"]
+    lines = [
+        f"R = {np.array2string(cal.R, precision=4)}  (px/V)",
+        f"T = {np.array2string(cal.T, precision=2)}  (px)",
+        "per-point residuals (px):",
+    ]
     for v, x, r in zip(cal.voltages, cal.points_px, cal.residuals_px):
         lines.append(f"  V = [{v[0]:+.3f}, {v[1]:+.3f}]  X = ({x[0]:7.2f}, {x[1]:7.2f})  residual {r:5.2f}")
-    lines.append(f"rms {cal.rms_px:.3f} px, max {cal.max_px:.3f} px over {cal.residuals_px.size} points; "
-                 f"condition number of R {cal.notes.get('condition', float('nan')):.2f}")
+    lines.append(
+        f"rms {cal.rms_px:.3f} px, max {cal.max_px:.3f} px over {cal.residuals_px.size} points; "
+        f"condition number of R {cal.notes.get('condition', float('nan')):.2f}"
+    )
     if cal.notes.get("missing_points"):
         lines.append(f"grid points without a spot (left out): {cal.notes['missing_points']}")
     return "\n".join(lines)
@@ -157,8 +185,12 @@ def open_devices(s: OctSettings, camera_source: str, bus: Any = None) -> tuple[O
 
 
 #: The command-line option that sets each calibration setting, for error messages.
-OPTION_FOR = {"grid_n": "--grid (calibration.grid_n)", "grid_v_min": "--v-min (calibration.grid_v_min)",
-              "grid_v_max": "--v-max (calibration.grid_v_max)", "max_rms_px": "--max-rms (calibration.max_rms_px)"}
+OPTION_FOR = {
+    "grid_n": "--grid (calibration.grid_n)",
+    "grid_v_min": "--v-min (calibration.grid_v_min)",
+    "grid_v_max": "--v-max (calibration.grid_v_max)",
+    "max_rms_px": "--max-rms (calibration.max_rms_px)",
+}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -168,8 +200,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("what", choices=["galvo"], help="what to calibrate")
     ap.add_argument("--config", help="OCT service settings (YAML); default $EYESURG_CONFIG, then defaults")
     ap.add_argument("--out", help="calibration file (default: calibration.path, or calibration/galvo_<rig>.json)")
-    ap.add_argument("--camera", choices=["device", "bus"], default="device",
-                    help="open the camera here, or take its frames from the bus (camera on another host)")
+    ap.add_argument(
+        "--camera",
+        choices=["device", "bus"],
+        default="device",
+        help="open the camera here, or take its frames from the bus (camera on another host)",
+    )
     ap.add_argument("--grid", type=int, help="points per axis of the voltage grid")
     ap.add_argument("--v-min", type=float, nargs=2, metavar=("V1", "V2"), help="lowest grid voltages")
     ap.add_argument("--v-max", type=float, nargs=2, metavar=("V1", "V2"), help="highest grid voltages")
@@ -211,11 +247,16 @@ def main(argv: list[str] | None = None) -> int:
         scanner, grab, closers = open_devices(s, args.camera, bus)
         lo, hi = scanner.voltage_limits()
         if np.any(np.array(cs.grid_v_min) < lo) or np.any(np.array(cs.grid_v_max) > hi):
-            print(f"eyesurg calibrate: grid [{cs.grid_v_min}, {cs.grid_v_max}] exceeds the scanner's voltage "
-                  f"limits [{lo.tolist()}, {hi.tolist()}]", file=sys.stderr)
+            print(
+                f"eyesurg calibrate: grid [{cs.grid_v_min}, {cs.grid_v_max}] exceeds the scanner's voltage "
+                f"limits [{lo.tolist()}, {hi.tolist()}]",
+                file=sys.stderr,
+            )
             return 2
-        log(f"galvo calibration on rig {s.rig}: {cs.grid_n} x {cs.grid_n} grid over "
-            f"{list(cs.grid_v_min)} .. {list(cs.grid_v_max)} V")
+        log(
+            f"galvo calibration on rig {s.rig}: {cs.grid_n} x {cs.grid_n} grid over "
+            f"{list(cs.grid_v_min)} .. {list(cs.grid_v_max)} V"
+        )
         cal = sweep_and_fit(scanner, grab, cs, s.rig, log=log)
     except CalibrationError as exc:
         if args.json:

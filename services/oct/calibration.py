@@ -16,6 +16,7 @@ never an exception: the OCT service reloads the file while it runs.
 
 Everything here is plain numpy with no I/O except ``save``/``load``.
 """
+
 from __future__ import annotations
 
 import json
@@ -182,16 +183,21 @@ class GalvoCalibration:
             raise CalibrationError("calibration R or T is not finite")
         norm = float(np.linalg.norm(self.R))
         if not MIN_R_NORM <= norm <= MAX_R_NORM:
-            raise CalibrationError(f"calibration R has norm {norm:.3g} px/V, outside [{MIN_R_NORM:g}, "
-                                   f"{MAX_R_NORM:g}]: not a galvo calibration")
+            raise CalibrationError(
+                f"calibration R has norm {norm:.3g} px/V, outside [{MIN_R_NORM:g}, "
+                f"{MAX_R_NORM:g}]: not a galvo calibration"
+            )
         if float(np.abs(self.T).max()) > MAX_T_PX:
             raise CalibrationError(f"calibration T = {self.T.tolist()} px is absurd (limit {MAX_T_PX:g} px)")
         if not np.isfinite(self._R_inv).all():
             raise CalibrationError("calibration R cannot be inverted")
         if not math.isfinite(self.created_unix):
             raise CalibrationError(f"calibration creation time {self.created_unix} is not a time")
-        for name, a in (("voltages", self.voltages), ("spot positions", self.points_px),
-                        ("residuals", self.residuals_px)):
+        for name, a in (
+            ("voltages", self.voltages),
+            ("spot positions", self.points_px),
+            ("residuals", self.residuals_px),
+        ):
             if not np.isfinite(a).all():
                 raise CalibrationError(f"calibration {name} contain NaN or infinity")
         if (self.residuals_px < 0).any():
@@ -283,8 +289,16 @@ def calibrate(
             "(viewing card in focus, no other bright spot, exposure not saturated), galvo settling time before "
             "each image, and that the grid stays within the galvos' linear range"
         )
-    return GalvoCalibration(R=R, T=T, rig_id=rig_id, created_unix=created_unix, voltages=V, points_px=X,
-                            residuals_px=res, notes={"condition": cond, "grid_condition": grid_cond})
+    return GalvoCalibration(
+        R=R,
+        T=T,
+        rig_id=rig_id,
+        created_unix=created_unix,
+        voltages=V,
+        points_px=X,
+        residuals_px=res,
+        notes={"condition": cond, "grid_condition": grid_cond},
+    )
 
 
 @dataclass(frozen=True)
@@ -298,8 +312,9 @@ class Assessment:
         return self.status == "ok"
 
 
-def assess(cal: GalvoCalibration | None, rig_id: str, now_unix: float, max_age_s: float,
-           limits: FitLimits = FitLimits()) -> Assessment:
+def assess(
+    cal: GalvoCalibration | None, rig_id: str, now_unix: float, max_age_s: float, limits: FitLimits = FitLimits()
+) -> Assessment:
     """Whether ``cal`` may drive tool tracking now on ``rig_id``."""
     if cal is None:
         return Assessment("missing", "no galvo calibration: run `eyesurg calibrate galvo`")
@@ -311,19 +326,22 @@ def assess(cal: GalvoCalibration | None, rig_id: str, now_unix: float, max_age_s
         return Assessment("stale", f"calibration is for rig {cal.rig_id!r}, this is rig {rig_id!r}: recalibrate", cal)
     age = now_unix - cal.created_unix
     if age > max_age_s:
-        return Assessment("stale", f"calibration is {age / 3600.0:.1f} h old (limit {max_age_s / 3600.0:.1f} h): "
-                                   "recalibrate", cal)
+        return Assessment(
+            "stale", f"calibration is {age / 3600.0:.1f} h old (limit {max_age_s / 3600.0:.1f} h): recalibrate", cal
+        )
     if age < -60.0:
         return Assessment("invalid", "calibration was created in the future: check this host's clock", cal)
     cond = condition(cal.R)
     if cond > limits.max_condition:
         return Assessment("invalid", f"calibration R is near singular (condition number {cond:.3g})", cal)
-    return Assessment("ok", f"calibrated {age / 60.0:.0f} min ago, rms {cal.rms_px:.2f} px over {cal.residuals_px.size} "
-                            "points", cal)
+    return Assessment(
+        "ok", f"calibrated {age / 60.0:.0f} min ago, rms {cal.rms_px:.2f} px over {cal.residuals_px.size} points", cal
+    )
 
 
-def load_and_assess(path: str | Path, rig_id: str, now_unix: float, max_age_s: float,
-                    limits: FitLimits = FitLimits()) -> Assessment:
+def load_and_assess(
+    path: str | Path, rig_id: str, now_unix: float, max_age_s: float, limits: FitLimits = FitLimits()
+) -> Assessment:
     p = Path(path)
     if not p.is_file():
         return Assessment("missing", f"no galvo calibration at {p}: run `eyesurg calibrate galvo`")
@@ -354,8 +372,14 @@ class Spot:
     peak: float
 
 
-def find_spot(image: np.ndarray, *, background: np.ndarray | None = None, sigma_px: float = 1.5,
-              min_prominence: float = 10.0, max_radius_px: int = 25) -> Spot | None:
+def find_spot(
+    image: np.ndarray,
+    *,
+    background: np.ndarray | None = None,
+    sigma_px: float = 1.5,
+    min_prominence: float = 10.0,
+    max_radius_px: int = 25,
+) -> Spot | None:
     """The laser aiming spot: the strongest compact blob that differs from the background, to sub-pixel precision.
 
     The image's deviation from ``background`` (the same scene without the spot; without one, a

@@ -42,6 +42,7 @@ makes that usable on a live stream:
 turns the voltages a scanner actually applied back into a ``ScanGeometry`` for publishing.
 Plain Python and numpy; no I/O, no clocks of its own.
 """
+
 from __future__ import annotations
 
 import collections
@@ -131,8 +132,13 @@ class ScanPlan:
     reason: str = ""
     plane_offset_m: float = 0.0  # sideways offset of the line from the detected tip (plane search)
 
-    def slice_offset(self, offset_m: float, cal: GalvoCalibration, limits: tuple[np.ndarray, np.ndarray],
-                     microscope_px_m: float = MICROSCOPE_PX_M) -> ScanPlan:
+    def slice_offset(
+        self,
+        offset_m: float,
+        cal: GalvoCalibration,
+        limits: tuple[np.ndarray, np.ndarray],
+        microscope_px_m: float = MICROSCOPE_PX_M,
+    ) -> ScanPlan:
         """The same scan moved ``offset_m`` perpendicular to its axis (a C-scan slice)."""
         u = _unit_or(self.dx_px, np.array([1.0, 0.0]))
         n = np.array([-u[1], u[0]])
@@ -146,8 +152,9 @@ def _unit_or(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
     return v / n if n > 1e-12 and math.isfinite(n) else fallback
 
 
-def clip_scan(v0: np.ndarray, dv: np.ndarray, v_min: np.ndarray, v_max: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray, bool]:
+def clip_scan(
+    v0: np.ndarray, dv: np.ndarray, v_min: np.ndarray, v_max: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, bool]:
     """Clip the segment v0 + t dv, t in [-1, 1], to the box [v_min, v_max] along its own line.
 
     Returns (v0', dv', clamped).  When the line misses the box entirely, the centre is clamped
@@ -184,8 +191,9 @@ def clip_scan(v0: np.ndarray, dv: np.ndarray, v_min: np.ndarray, v_max: np.ndarr
 class ScanPlanner:
     """Turns detections into scan plans; call ``update`` per detection and ``plan`` per B-scan."""
 
-    def __init__(self, cal: GalvoCalibration, v_min: np.ndarray, v_max: np.ndarray,
-                 config: PlannerConfig = PlannerConfig()) -> None:
+    def __init__(
+        self, cal: GalvoCalibration, v_min: np.ndarray, v_max: np.ndarray, config: PlannerConfig = PlannerConfig()
+    ) -> None:
         if config.mode not in ("track", "fixed"):
             raise ValueError(f"planner mode must be 'track' or 'fixed', not {config.mode!r}")
         self.cal = cal
@@ -210,19 +218,40 @@ class ScanPlanner:
         self._pp = np.asarray(pp, dtype=float)
         if config.mode == "fixed" and config.fixed_center_px is not None:
             a = config.fixed_angle_rad
-            self._good = self._make(np.asarray(config.fixed_center_px, float), np.array([math.cos(a), math.sin(a)]),
-                                    tracking=False, stale=False, det=None, centre_is_tip=False, reason="fixed scan")
-        self._initial = self._make(np.asarray(config.default_center_px, float),
-                                   np.array([math.cos(config.default_angle_rad), math.sin(config.default_angle_rad)]),
-                                   tracking=False, stale=False, det=None, centre_is_tip=False,
-                                   reason="no detection yet")
+            self._good = self._make(
+                np.asarray(config.fixed_center_px, float),
+                np.array([math.cos(a), math.sin(a)]),
+                tracking=False,
+                stale=False,
+                det=None,
+                centre_is_tip=False,
+                reason="fixed scan",
+            )
+        self._initial = self._make(
+            np.asarray(config.default_center_px, float),
+            np.array([math.cos(config.default_angle_rad), math.sin(config.default_angle_rad)]),
+            tracking=False,
+            stale=False,
+            det=None,
+            centre_is_tip=False,
+            reason="no detection yet",
+        )
 
     @property
     def limits(self) -> tuple[np.ndarray, np.ndarray]:
         return self.v_min, self.v_max
 
-    def _make(self, point_px: np.ndarray, axis: np.ndarray, *, tracking: bool, stale: bool,
-              det: Detection | None, centre_is_tip: bool, reason: str) -> ScanPlan:
+    def _make(
+        self,
+        point_px: np.ndarray,
+        axis: np.ndarray,
+        *,
+        tracking: bool,
+        stale: bool,
+        det: Detection | None,
+        centre_is_tip: bool,
+        reason: str,
+    ) -> ScanPlan:
         half = 0.5 * self.config.scan_length_px
         if centre_is_tip:
             point_px = self.beam_point(point_px)
@@ -231,14 +260,23 @@ class ScanPlanner:
         if offset_m:
             centre = centre + (offset_m / self.config.microscope_px_m) * np.array([-axis[1], axis[0]])
         dx = half * axis
-        v0, dv, clamped = clip_scan(self.cal.voltage_for(centre), self.cal.delta_voltage_for(dx),
-                                    self.v_min, self.v_max)
+        v0, dv, clamped = clip_scan(
+            self.cal.voltage_for(centre), self.cal.delta_voltage_for(dx), self.v_min, self.v_max
+        )
         if clamped:
             centre, dx = self.cal.pixel_for(v0), self.cal.R @ dv
         return ScanPlan(
-            x0_px=centre, dx_px=dx, v0=v0, dv=dv, tracking=tracking, stale=stale, clamped=clamped,
-            detection_seq=det.seq if det else -1, detection_time=det.time if det else math.nan,
-            tip_px=np.asarray(det.tip_px, float) if det else np.full(2, np.nan), reason=reason,
+            x0_px=centre,
+            dx_px=dx,
+            v0=v0,
+            dv=dv,
+            tracking=tracking,
+            stale=stale,
+            clamped=clamped,
+            detection_seq=det.seq if det else -1,
+            detection_time=det.time if det else math.nan,
+            tip_px=np.asarray(det.tip_px, float) if det else np.full(2, np.nan),
+            reason=reason,
             plane_offset_m=offset_m,
         )
 
@@ -287,7 +325,9 @@ class ScanPlanner:
             self._offset_m, self._search_i, self._misses = 0.0, 0, 0  # a new track: the old offset means nothing
             self._locked_m, self._lock_tip = 0.0, None
             self._tip_height_m = None  # until a B-scan of this track shows the tip
-        elif self._lock_tip is not None and float(np.linalg.norm(tip - self._lock_tip)) > self.config.plane_lock_move_px:
+        elif (
+            self._lock_tip is not None and float(np.linalg.norm(tip - self._lock_tip)) > self.config.plane_lock_move_px
+        ):
             self._locked_m, self._lock_tip = 0.0, None  # search around the detected tip again
             cands = self._candidates()
             self._search_i = cands.index(self._offset_m) if self._offset_m in cands else 0
@@ -296,8 +336,15 @@ class ScanPlanner:
         self._last_good = det
         self.n_updates += 1
         fixed = self.config.mode == "fixed"
-        self._good = self._make(tip, self._axis, tracking=not fixed, stale=False, det=det, centre_is_tip=True,
-                                reason="fixed scan" if fixed else "tracking")
+        self._good = self._make(
+            tip,
+            self._axis,
+            tracking=not fixed,
+            stale=False,
+            det=det,
+            centre_is_tip=True,
+            reason="fixed scan" if fixed else "tracking",
+        )
         return self._good
 
     def _held(self, reason: str) -> ScanPlan:
@@ -308,15 +355,27 @@ class ScanPlanner:
         self._good = replace(self._good, tracking=False, stale=True, reason=f"held: {reason}")
         return self._good
 
-    def observe(self, scan_start: float, tip_found: bool, confidence: float, tracking: bool, now: float,
-                tip_height_m: float | None = None, tip_along_m: float | None = None) -> None:
+    def observe(
+        self,
+        scan_start: float,
+        tip_found: bool,
+        confidence: float,
+        tracking: bool,
+        now: float,
+        tip_height_m: float | None = None,
+        tip_along_m: float | None = None,
+    ) -> None:
         """One B-scan's verdict (from its perception): did the scan acquired at ``scan_start`` show the tip?
         ``tip_height_m``: the tip's height above the ILM in it, if found (for the parallax correction);
         ``tip_along_m``: where along the line it found the tip, from the scan centre towards the tip's
         side (m), so a tip far behind where the scan put it (a grazing plane) is no hit."""
         c = self.config
-        if tip_found and confidence >= c.plane_min_confidence and tip_height_m is not None \
-                and math.isfinite(tip_height_m):
+        if (
+            tip_found
+            and confidence >= c.plane_min_confidence
+            and tip_height_m is not None
+            and math.isfinite(tip_height_m)
+        ):
             # A grazing plane's tip may be ~0.1 mm off in height: < 1 µm of parallax, so any confident one does.
             self._tip_height_m = float(np.clip(tip_height_m, -MAX_TIP_HEIGHT_M, MAX_TIP_HEIGHT_M))
         if tip_found and tip_along_m is not None and math.isfinite(tip_along_m):
@@ -341,14 +400,23 @@ class ScanPlanner:
         self._changed_at = now
         self.n_plane_steps += 1
         if self._last_good is not None and self._axis is not None:
-            self._good = self._make(np.asarray(self._last_good.tip_px, float), self._axis, tracking=True, stale=False,
-                                    det=self._last_good, centre_is_tip=True, reason="tracking (plane search)")
+            self._good = self._make(
+                np.asarray(self._last_good.tip_px, float),
+                self._axis,
+                tracking=True,
+                stale=False,
+                det=self._last_good,
+                centre_is_tip=True,
+                reason="tracking (plane search)",
+            )
 
     def _candidates(self) -> list[float]:
         """The offsets the search visits, nearest the locked one first (ties: nearer the detected tip)."""
         c = self.config
-        grid = [float(np.clip(k * c.plane_step_m, -c.plane_max_offset_m, c.plane_max_offset_m))
-                for k in range(-c.plane_search_steps, c.plane_search_steps + 1)]
+        grid = [
+            float(np.clip(k * c.plane_step_m, -c.plane_max_offset_m, c.plane_max_offset_m))
+            for k in range(-c.plane_search_steps, c.plane_search_steps + 1)
+        ]
         grid = list(dict.fromkeys(grid))  # the cap may merge grid points
         return sorted(grid, key=lambda o: (round(abs(o - self._locked_m), 12), abs(o), -o))
 
@@ -380,22 +448,48 @@ class ScanPlanner:
             return self._initial
         if self.config.mode == "fixed":
             return self._good
-        if self._good.tracking and self._last_good is not None \
-                and now - self._last_good.time > self.config.detection_timeout_s:
-            self._good = replace(self._good, tracking=False, stale=True,
-                                 reason=f"held: no detection for {now - self._last_good.time:.2f} s")
+        if (
+            self._good.tracking
+            and self._last_good is not None
+            and now - self._last_good.time > self.config.detection_timeout_s
+        ):
+            self._good = replace(
+                self._good,
+                tracking=False,
+                stale=True,
+                reason=f"held: no detection for {now - self._last_good.time:.2f} s",
+            )
         if self._good.tracking and self.config.predict and self._axis is not None:
             tip = self.predicted_tip(now if t_target is None else t_target)
             if tip is not None:
-                plan = self._make(tip, self._axis, tracking=True, stale=False, det=self._last_good, centre_is_tip=True,
-                                  reason="tracking (predicted)")
+                plan = self._make(
+                    tip,
+                    self._axis,
+                    tracking=True,
+                    stale=False,
+                    det=self._last_good,
+                    centre_is_tip=True,
+                    reason="tracking (predicted)",
+                )
                 return replace(plan, tip_px=tip)
         return self._good
 
 
-def geometry_for(cal: GalvoCalibration | None, v0: np.ndarray, dv: np.ndarray, *, n_alines: int, n_depth: int,
-                 aline_spacing_m: float, depth_spacing_m: float, start_time: float, end_time: float,
-                 tracking: bool, stale: bool, slice_offset_m: float = 0.0) -> ScanGeometry:
+def geometry_for(
+    cal: GalvoCalibration | None,
+    v0: np.ndarray,
+    dv: np.ndarray,
+    *,
+    n_alines: int,
+    n_depth: int,
+    aline_spacing_m: float,
+    depth_spacing_m: float,
+    start_time: float,
+    end_time: float,
+    tracking: bool,
+    stale: bool,
+    slice_offset_m: float = 0.0,
+) -> ScanGeometry:
     """ScanGeometry of a B-scan acquired with voltages (v0, dv); the image line follows from the
     calibration (X0 = R V0 + T, ΔX = R ΔV).  Without a calibration the image line is unknown and
     ``x0_px`` / ``dx_px`` are zero."""
@@ -406,8 +500,17 @@ def geometry_for(cal: GalvoCalibration | None, v0: np.ndarray, dv: np.ndarray, *
     else:
         x0, dx = cal.pixel_for(v0), cal.R @ dv
     return ScanGeometry(
-        x0_px=x0, dx_px=dx, v0=v0.copy(), dv=dv.copy(), aline_spacing_m=float(aline_spacing_m),
-        depth_spacing_m=float(depth_spacing_m), n_alines=int(n_alines), n_depth=int(n_depth),
-        start_time=float(start_time), end_time=float(end_time), tracking=bool(tracking), stale=bool(stale),
+        x0_px=x0,
+        dx_px=dx,
+        v0=v0.copy(),
+        dv=dv.copy(),
+        aline_spacing_m=float(aline_spacing_m),
+        depth_spacing_m=float(depth_spacing_m),
+        n_alines=int(n_alines),
+        n_depth=int(n_depth),
+        start_time=float(start_time),
+        end_time=float(end_time),
+        tracking=bool(tracking),
+        stale=bool(stale),
         slice_offset_m=float(slice_offset_m),
     )

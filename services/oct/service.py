@@ -20,13 +20,14 @@ by the same sweep as ``eyesurg calibrate galvo`` when ``calibration.auto_calibra
 the camera ``calibration.camera`` built in this process (the twin's camera and scanner of one
 process share the viewing card and the aiming beam).
 """
+
 from __future__ import annotations
 
 import logging
 import math
 import threading
 import time
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -74,8 +75,15 @@ def _tip_along_m(p: m.BScanPerception) -> float | None:
 
 
 class OctService:
-    def __init__(self, bus: BaseBus, settings: OctSettings, *, clock: Clock | None = None,
-                 scanner: OCTScanner | None = None, context: DeviceContext | None = None) -> None:
+    def __init__(
+        self,
+        bus: BaseBus,
+        settings: OctSettings,
+        *,
+        clock: Clock | None = None,
+        scanner: OCTScanner | None = None,
+        context: DeviceContext | None = None,
+    ) -> None:
         self.bus = bus
         self.s = settings
         self.clock = clock or RealClock()
@@ -96,20 +104,34 @@ class OctService:
         self._load_calibration()
         if not self.assessment.usable and settings.calibration.auto_calibrate == "sim" and scanner.simulated:
             self._auto_calibrate()
-        self.scheduler = ScanScheduler(settings.volume.interleave, settings.volume.max_queued,
-                                       settings.planner.microscope_px_m)
+        self.scheduler = ScanScheduler(
+            settings.volume.interleave, settings.volume.max_queued, settings.planner.microscope_px_m
+        )
 
         self._bscan_pub = bus.publisher(tp.BSCAN)
         self._cscan_pub = bus.publisher(tp.CSCAN)
         self._cal_pub = bus.publisher(tp.CALIBRATION)
-        self.preview = PreviewWorker(bus, tp.BSCAN_PREVIEW, "bscan", settings.scanner.bscan_preview_hz,
-                                     settings.scanner.jpeg_quality, 0, self.clock)
+        self.preview = PreviewWorker(
+            bus,
+            tp.BSCAN_PREVIEW,
+            "bscan",
+            settings.scanner.bscan_preview_hz,
+            settings.scanner.jpeg_quality,
+            0,
+            self.clock,
+        )
         self._out = Slot(latest_only=True)
         self._cscan_out: list[m.CScan] = []
         self._cscan_cv = threading.Condition()
         self._det_header: dict[int, m.Header] = {}
-        self.counts = {"bscans": 0, "published": 0, "detections": 0, "volumes": 0, "volume_rejected": 0,
-                       "acquire_errors": 0}
+        self.counts = {
+            "bscans": 0,
+            "published": 0,
+            "detections": 0,
+            "volumes": 0,
+            "volume_rejected": 0,
+            "acquire_errors": 0,
+        }
         self.det_sub = bus.subscribe(tp.TOOL_DETECTION, self._on_detection)
         self.vol_sub = bus.subscribe(tp.VOLUME_REQUEST, self._on_volume_request)
         self.perc_sub = bus.subscribe(tp.BSCAN_PERCEPTION, self._on_perception)
@@ -122,8 +144,16 @@ class OctService:
         with self._lock:
             self.assessment = a
             self.cal = a.calibration if a.usable else None
-            self.planner = (ScanPlanner(a.calibration, self.v_min, self.v_max,  # type: ignore[arg-type]
-                                        self.s.planner.config()) if a.usable else None)
+            self.planner = (
+                ScanPlanner(
+                    cast(GalvoCalibration, a.calibration),  # usable: a calibration is there
+                    self.v_min,
+                    self.v_max,
+                    self.s.planner.config(),
+                )
+                if a.usable
+                else None
+            )
         self.bus.info["calibration"] = a.status
         (log.info if a.usable else log.warning)("galvo calibration %s: %s", a.status, a.message)
 
@@ -132,8 +162,11 @@ class OctService:
             self._cal_mtime = self.cal_path.stat().st_mtime
         except OSError:
             self._cal_mtime = None
-        self._set_calibration(load_and_assess(self.cal_path, self.s.rig, time.time(), self.s.calibration.max_age_s,
-                                              self.s.calibration.limits()))
+        self._set_calibration(
+            load_and_assess(
+                self.cal_path, self.s.rig, time.time(), self.s.calibration.max_age_s, self.s.calibration.limits()
+            )
+        )
 
     def _auto_calibrate(self) -> None:
         """Simulated scanner only: run the galvo sweep with the calibration camera of this process."""
@@ -163,8 +196,13 @@ class OctService:
             a = self.assessment
         # Re-judge age and rig each time: a calibration may go stale while the service runs.
         if a.calibration is not None:
-            a = load_and_assess(self.cal_path, self.s.rig, time.time(), self.s.calibration.max_age_s,
-                                self.s.calibration.limits()) if a.usable else a
+            a = (
+                load_and_assess(
+                    self.cal_path, self.s.rig, time.time(), self.s.calibration.max_age_s, self.s.calibration.limits()
+                )
+                if a.usable
+                else a
+            )
         cal = a.calibration
         msg = m.Calibration(status=a.status, message=a.message, rig_id=self.s.rig)
         if cal is not None:
@@ -183,8 +221,15 @@ class OctService:
                     self._load_calibration()
                 msg = self.calibration_message()
                 if msg.status != self.assessment.status:  # went stale while running
-                    self._set_calibration(load_and_assess(self.cal_path, self.s.rig, time.time(),
-                                                          self.s.calibration.max_age_s, self.s.calibration.limits()))
+                    self._set_calibration(
+                        load_and_assess(
+                            self.cal_path,
+                            self.s.rig,
+                            time.time(),
+                            self.s.calibration.max_age_s,
+                            self.s.calibration.limits(),
+                        )
+                    )
                 self._cal_pub.put(msg)
             except Exception:
                 log.exception("calibration publish failed")
@@ -201,24 +246,39 @@ class OctService:
             self._det_header[det.header.seq] = det.header
             if len(self._det_header) > 64:
                 self._det_header.pop(next(iter(self._det_header)))
-            self.planner.update(Detection(np.asarray(det.tip_px, float), np.asarray(det.base_px, float),
-                                          float(det.confidence), bool(det.visible), now, int(det.header.seq),
-                                          capture_time=float(det.header.capture_time) or math.nan))
+            self.planner.update(
+                Detection(
+                    np.asarray(det.tip_px, float),
+                    np.asarray(det.base_px, float),
+                    float(det.confidence),
+                    bool(det.visible),
+                    now,
+                    int(det.header.seq),
+                    capture_time=float(det.header.capture_time) or math.nan,
+                )
+            )
 
     def _on_perception(self, p: m.BScanPerception) -> None:
         with self._lock:
             if self.planner is None:
                 return
-            self.planner.observe(float(p.geometry.start_time), bool(p.tool_visible), float(p.tool_confidence),
-                                 bool(p.geometry.tracking), self.clock.now(), tip_height_m=_tip_height_m(p),
-                                 tip_along_m=_tip_along_m(p))
+            self.planner.observe(
+                float(p.geometry.start_time),
+                bool(p.tool_visible),
+                float(p.tool_confidence),
+                bool(p.geometry.tracking),
+                self.clock.now(),
+                tip_height_m=_tip_height_m(p),
+                tip_along_m=_tip_along_m(p),
+            )
 
     def _on_volume_request(self, req: m.VolumeRequest) -> None:
         with self._lock:
             if self.cal is None:
                 self.counts["volume_rejected"] += 1
-                log.warning("volume %r refused: no usable galvo calibration (%s)", req.request_id,
-                            self.assessment.status)
+                log.warning(
+                    "volume %r refused: no usable galvo calibration (%s)", req.request_id, self.assessment.status
+                )
                 return
             try:
                 self.scheduler.request(req.request_id, req.n_slices, req.slice_spacing_m, self.clock.now())
@@ -229,8 +289,15 @@ class OctService:
     # ------------------------------------------------------------------ scanning
     def _fixed_plan(self) -> ScanPlan:
         v0 = 0.5 * (self.v_min + self.v_max)
-        return ScanPlan(x0_px=np.zeros(2), dx_px=np.zeros(2), v0=v0, dv=np.asarray(self.s.scanner.fixed_scan_dv, float),
-                        tracking=False, stale=False, reason="no calibration")
+        return ScanPlan(
+            x0_px=np.zeros(2),
+            dx_px=np.zeros(2),
+            v0=v0,
+            dv=np.asarray(self.s.scanner.fixed_scan_dv, float),
+            tracking=False,
+            stale=False,
+            reason="no calibration",
+        )
 
     def next_scan(self) -> NextScan:
         with self._lock:
@@ -255,11 +322,20 @@ class OctService:
         slice_offset = 0.0
         if nxt.kind == "slice" and nxt.job is not None:
             slice_offset = nxt.job.offsets_m[nxt.index]
-        geo = geometry_for(cal, raw.v0, raw.dv, n_alines=image.shape[1], n_depth=image.shape[0],
-                           aline_spacing_m=raw.aline_spacing, depth_spacing_m=raw.depth_spacing,
-                           start_time=raw.start_time, end_time=raw.end_time,
-                           tracking=plan.tracking and nxt.kind == "track", stale=plan.stale,
-                           slice_offset_m=slice_offset)
+        geo = geometry_for(
+            cal,
+            raw.v0,
+            raw.dv,
+            n_alines=image.shape[1],
+            n_depth=image.shape[0],
+            aline_spacing_m=raw.aline_spacing,
+            depth_spacing_m=raw.depth_spacing,
+            start_time=raw.start_time,
+            end_time=raw.end_time,
+            tracking=plan.tracking and nxt.kind == "track",
+            stale=plan.stale,
+            slice_offset_m=slice_offset,
+        )
         if nxt.kind == "slice":
             with self._lock:
                 job = self.scheduler.add_slice(nxt, image, geo)
@@ -280,8 +356,12 @@ class OctService:
         return msg
 
     def _queue_cscan(self, job: Any) -> None:
-        msg = m.CScan(volume=job.volume(), geometries=list(job.geometries), slice_spacing_m=job.slice_spacing_m,
-                      request_id=job.request_id)
+        msg = m.CScan(
+            volume=job.volume(),
+            geometries=list(job.geometries),
+            slice_spacing_m=job.slice_spacing_m,
+            request_id=job.request_id,
+        )
         msg.header.capture_time = job.geometries[0].start_time
         msg.header.stamp("oct:volume_requested", job.requested_at)
         msg.header.stamp("oct:acquired", job.geometries[-1].end_time)
@@ -325,8 +405,11 @@ class OctService:
     # ------------------------------------------------------------------ lifecycle
     def start(self, stop: threading.Event) -> None:
         self.preview.start()
-        for name, target in (("oct-scan", self._scan_loop), ("oct-publish", self._publish_loop),
-                             ("oct-calibration", self._calibration_loop)):
+        for name, target in (
+            ("oct-scan", self._scan_loop),
+            ("oct-publish", self._publish_loop),
+            ("oct-calibration", self._calibration_loop),
+        ):
             t = threading.Thread(target=target, args=(stop,), name=name, daemon=True)
             t.start()
             self._threads.append(t)
@@ -337,9 +420,13 @@ class OctService:
             plan = self.last_plan
             self.bus.info.update(
                 calibration=self.assessment.status,
-                scan="none" if plan is None else ("tracking" if plan.tracking else ("stale" if plan.stale else "fixed")),
-                bscans=str(self.counts["bscans"]), volumes=str(self.counts["volumes"]),
-                bscans_not_published=str(self._out.drops), detections=str(self.counts["detections"]),
+                scan="none"
+                if plan is None
+                else ("tracking" if plan.tracking else ("stale" if plan.stale else "fixed")),
+                bscans=str(self.counts["bscans"]),
+                volumes=str(self.counts["volumes"]),
+                bscans_not_published=str(self._out.drops),
+                detections=str(self.counts["detections"]),
                 plane_offset_um=f"{plan.plane_offset_m * 1e6:.0f}" if plan is not None else "0",
             )
 

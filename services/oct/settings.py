@@ -3,6 +3,7 @@
 Environment examples: ``EYESURG_SCANNER__TYPE=mylab_oct``, ``EYESURG_CALIBRATION__PATH=/var/lib/eyesurg/galvo.json``,
 ``EYESURG_PLANNER__CENTER_OFFSET=0.3``.
 """
+
 from __future__ import annotations
 
 from dataclasses import fields
@@ -55,8 +56,7 @@ class CalibrationSettings(BaseModel):
         return Path(self.path) if self.path else REPO_ROOT / "calibration" / f"galvo_{rig}.json"
 
     def limits(self) -> FitLimits:
-        return FitLimits(max_condition=self.max_condition, max_rms_px=self.max_rms_px,
-                         max_point_px=self.max_point_px)
+        return FitLimits(max_condition=self.max_condition, max_rms_px=self.max_rms_px, max_point_px=self.max_point_px)
 
 
 class PlannerSettings(BaseModel):

@@ -9,6 +9,7 @@ flowing (at a reduced rate) while a volume is acquired; requests queue in order.
 
 Plain Python and numpy; no I/O.
 """
+
 from __future__ import annotations
 
 import collections
@@ -93,8 +94,7 @@ class ScanScheduler:
     def busy(self) -> bool:
         return self.active is not None or bool(self._pending)
 
-    def next(self, tracking: ScanPlan, cal: GalvoCalibration | None,
-             limits: tuple[np.ndarray, np.ndarray]) -> NextScan:
+    def next(self, tracking: ScanPlan, cal: GalvoCalibration | None, limits: tuple[np.ndarray, np.ndarray]) -> NextScan:
         """The scan to run next, given the tracking scan planned for now."""
         job: VolumeJob | None
         if self.active is None and self._pending and cal is not None:

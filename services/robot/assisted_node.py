@@ -17,6 +17,7 @@ Task states: ``wait_entry`` (until the sclera point is known: given, or ``confir
 e-stop is latched.  Goals come from ``set_microscope_goal`` / ``set_bscan_goal`` or the ``GOAL``
 queryable; operator actions from ``command`` or the ``OPERATOR`` topic.
 """
+
 from __future__ import annotations
 
 import math
@@ -64,11 +65,19 @@ _MESSAGES = {
 class AssistedNode(RobotNodeBase):
     loop: AssistedLoop
 
-    def __init__(self, bus: BaseBus, driver: RobotDriver, settings: RobotSettings | None = None,
-                 kinematics: Kinematics | None = None, *, hand: Callable[[RobotSettings, Kinematics], HandInput],
-                 p_rcm: np.ndarray | None = None,
-                 microscope_goal_px: tuple[float, float] | None = None,
-                 task_period_s: float = 0.1, entry_offset_m: float | None = None) -> None:
+    def __init__(
+        self,
+        bus: BaseBus,
+        driver: RobotDriver,
+        settings: RobotSettings | None = None,
+        kinematics: Kinematics | None = None,
+        *,
+        hand: Callable[[RobotSettings, Kinematics], HandInput],
+        p_rcm: np.ndarray | None = None,
+        microscope_goal_px: tuple[float, float] | None = None,
+        task_period_s: float = 0.1,
+        entry_offset_m: float | None = None,
+    ) -> None:
         self._p_rcm0 = p_rcm
         self._hand = hand
         self.goal_px: np.ndarray | None = None
@@ -80,8 +89,7 @@ class AssistedNode(RobotNodeBase):
         self._bscan: lt.BScanPerception | None = None
         self._last_state = ""
         self._last_t: float | None = None
-        super().__init__(bus, driver, settings, kinematics,
-                         task_period_s=task_period_s, entry_offset_m=entry_offset_m)
+        super().__init__(bus, driver, settings, kinematics, task_period_s=task_period_s, entry_offset_m=entry_offset_m)
         if microscope_goal_px is not None:
             self.set_microscope_goal(microscope_goal_px)
 
@@ -132,8 +140,9 @@ class AssistedNode(RobotNodeBase):
             if b is not None:
                 g = b.geometry
                 if not (0.0 <= col < g.n_alines and 0.0 <= row < g.n_depth):
-                    return self._reply(False, f"B-scan goal ({col:.1f}, {row:.1f}) is outside the "
-                                              f"{g.n_alines}x{g.n_depth} B-scan")
+                    return self._reply(
+                        False, f"B-scan goal ({col:.1f}, {row:.1f}) is outside the {g.n_alines}x{g.n_depth} B-scan"
+                    )
                 ilm, rpe = b.ilm_at(col), b.rpe_at(col)
                 if ilm is not None and row <= ilm:
                     return self._reply(False, f"B-scan goal is above the ILM (row {row:.1f} <= {ilm:.1f})")
@@ -241,9 +250,15 @@ class AssistedNode(RobotNodeBase):
                 self.message = message
             op = self.last_output.operator if self.last_output is not None else None
             to_ilm = op.tip_to_ilm_m if op is not None and op.tip_to_ilm_m is not None else math.nan
-            self.task_pub.put(m.TaskState(
-                state=st, waiting_for=_WAITING.get(st, ""), message=self.message or _MESSAGES.get(st, ""),
-                last_stop=self._last_stop_text,
-                microscope_goal_px=self.goal_px.copy() if self.goal_px is not None else np.full(2, np.nan),
-                bscan_goal_px=self.bscan_goal_px.copy() if self.bscan_goal_px is not None else np.full(2, np.nan),
-                tip_to_ilm_m=float(to_ilm), durations_s=dict(self.durations_s)))
+            self.task_pub.put(
+                m.TaskState(
+                    state=st,
+                    waiting_for=_WAITING.get(st, ""),
+                    message=self.message or _MESSAGES.get(st, ""),
+                    last_stop=self._last_stop_text,
+                    microscope_goal_px=self.goal_px.copy() if self.goal_px is not None else np.full(2, np.nan),
+                    bscan_goal_px=self.bscan_goal_px.copy() if self.bscan_goal_px is not None else np.full(2, np.nan),
+                    tip_to_ilm_m=float(to_ilm),
+                    durations_s=dict(self.durations_s),
+                )
+            )

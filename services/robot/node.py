@@ -10,6 +10,7 @@ Operator commands and goal queries may arrive on transport threads; everything t
 loop holds one lock.  An e-stop is applied the moment it arrives, and the driver is told to hold
 at once rather than at the next cycle.
 """
+
 from __future__ import annotations
 
 import logging
@@ -78,8 +79,13 @@ def to_detection(msg: m.ToolDetection, received: float) -> lt.MicroscopeDetectio
 
 def geometry_ok(g: m.ScanGeometry) -> bool:
     spacings = np.array([g.aline_spacing_m, g.depth_spacing_m])
-    return bool(1 <= g.n_alines <= MAX_ALINES and 1 <= g.n_depth <= MAX_IMAGE_PX
-                and np.isfinite(spacings).all() and (spacings > 0).all() and (spacings < 1e-3).all())
+    return bool(
+        1 <= g.n_alines <= MAX_ALINES
+        and 1 <= g.n_depth <= MAX_IMAGE_PX
+        and np.isfinite(spacings).all()
+        and (spacings > 0).all()
+        and (spacings < 1e-3).all()
+    )
 
 
 def to_bscan(msg: m.BScanPerception, received: float) -> lt.BScanPerception | None:
@@ -99,22 +105,31 @@ def to_bscan(msg: m.BScanPerception, received: float) -> lt.BScanPerception | No
         tip_px=points[0] if points is not None else None,
         base_px=points[1] if points is not None else None,
         confidence=float(msg.tool_confidence) if points is not None else 0.0,
-        ilm_row=ilm, rpe_row=rpe, layer_valid=valid,
+        ilm_row=ilm,
+        rpe_row=rpe,
+        layer_valid=valid,
         geometry=lt.BScanGeometry(g.aline_spacing_m, g.depth_spacing_m, n, depth),
         latency_s=_latency(msg, received),
     )
 
 
-def robot_state_message(kin: Kinematics, robot: lt.RobotState, operating_state: str, mode: str,
-                        p_rcm: np.ndarray | None, estop: bool) -> m.RobotState:
+def robot_state_message(
+    kin: Kinematics, robot: lt.RobotState, operating_state: str, mode: str, p_rcm: np.ndarray | None, estop: bool
+) -> m.RobotState:
     """The ``ROBOT_STATE`` message for a measured joint state (tip, needle axis, twist, RCM error)."""
     qd = robot.qd if robot.qd is not None else np.zeros(5)
     return m.RobotState(
-        q=robot.q, qd=qd, tip_m=np.asarray(kin.tip(robot.q), float),
-        needle_dir=np.asarray(kin.needle_direction(robot.q), float), twist=kin.twist(robot.q, qd),
-        operating_state=operating_state, mode=mode,
+        q=robot.q,
+        qd=qd,
+        tip_m=np.asarray(kin.tip(robot.q), float),
+        needle_dir=np.asarray(kin.needle_direction(robot.q), float),
+        twist=kin.twist(robot.q, qd),
+        operating_state=operating_state,
+        mode=mode,
         rcm_m=np.asarray(p_rcm, float) if p_rcm is not None else np.full(3, np.nan),
-        rcm_error_m=kin.rcm_error(robot.q, p_rcm) if p_rcm is not None else math.nan, estop=estop)
+        rcm_error_m=kin.rcm_error(robot.q, p_rcm) if p_rcm is not None else math.nan,
+        estop=estop,
+    )
 
 
 class RobotNodeBase:
@@ -125,9 +140,16 @@ class RobotNodeBase:
 
     loop: AutonomyLoop | AssistedLoop  # set by each subclass's _make_loop
 
-    def __init__(self, bus: BaseBus, driver: RobotDriver, settings: RobotSettings | None = None,
-                 kinematics: Kinematics | None = None, *,
-                 task_period_s: float = 0.1, entry_offset_m: float | None = None) -> None:
+    def __init__(
+        self,
+        bus: BaseBus,
+        driver: RobotDriver,
+        settings: RobotSettings | None = None,
+        kinematics: Kinematics | None = None,
+        *,
+        task_period_s: float = 0.1,
+        entry_offset_m: float | None = None,
+    ) -> None:
         self.bus = bus
         self.driver = driver
         self.settings = settings or RobotSettings()
@@ -200,17 +222,26 @@ class RobotNodeBase:
         src = self._last_bscan_msg or self._last_tool_msg
         header = src.header.derived("robot", 0) if src is not None else m.Header()
         header.stamp("robot:command", now)
-        self.cmd_pub.put(m.RobotCommand(
-            header=header, qd=np.asarray(out.command.qdot, float), mode=mode,
-            bscan_seq=self._last_bscan_msg.bscan_seq if self._last_bscan_msg else -1,
-            frame_seq=self._last_tool_msg.frame_seq if self._last_tool_msg else -1,
-            solve_time_s=float(out.mpc.solve_time_s) if out.mpc else 0.0))
-        self.state_pub.put(robot_state_message(self.kin, robot, out.operating_state.value, mode, p_rcm,
-                                               self.loop.supervisor.latched is not None))
+        self.cmd_pub.put(
+            m.RobotCommand(
+                header=header,
+                qd=np.asarray(out.command.qdot, float),
+                mode=mode,
+                bscan_seq=self._last_bscan_msg.bscan_seq if self._last_bscan_msg else -1,
+                frame_seq=self._last_tool_msg.frame_seq if self._last_tool_msg else -1,
+                solve_time_s=float(out.mpc.solve_time_s) if out.mpc else 0.0,
+            )
+        )
+        self.state_pub.put(
+            robot_state_message(
+                self.kin, robot, out.operating_state.value, mode, p_rcm, self.loop.supervisor.latched is not None
+            )
+        )
         if out.stop is not None and (self._last_stop is None or out.stop.code != self._last_stop.code):
             self._last_stop_text = f"{out.stop.code.value}: {out.stop.message}"
-            self.stop_pub.put(m.SupervisorStop(code=out.stop.code.value, message=out.stop.message,
-                                               latched=out.stop.latched))
+            self.stop_pub.put(
+                m.SupervisorStop(code=out.stop.code.value, message=out.stop.message, latched=out.stop.latched)
+            )
         self._last_stop = out.stop
 
     def _request_volume(self, prefix: str = "v") -> None:
@@ -240,8 +271,12 @@ class RobotNode(RobotNodeBase):
             log.warning("unknown operator action %r ignored", msg.action)
             self._publish_task(force=True, message=f"unknown command {msg.action!r} ignored")
             return
-        cmd = lt.OperatorCommand(kind, self.bus.clock.now(), note=msg.note,
-                                 shaft_offset_m=self.entry_offset_m if kind is lt.CommandKind.CONFIRM_ENTRY else 0.0)
+        cmd = lt.OperatorCommand(
+            kind,
+            self.bus.clock.now(),
+            note=msg.note,
+            shaft_offset_m=self.entry_offset_m if kind is lt.CommandKind.CONFIRM_ENTRY else 0.0,
+        )
         with self.lock:
             reply = self.loop.handle(cmd)
         self._publish_task(force=True, message=reply.message)
@@ -313,8 +348,16 @@ class RobotNode(RobotNodeBase):
         def num(x: float | None) -> float:
             return float(x) if x is not None else math.nan
 
-        self.task_pub.put(m.TaskState(
-            state=wf.state.value, waiting_for=wf.waiting_for, message=message or wf.message,
-            last_stop=self._last_stop_text, microscope_goal_px=arr2(wf.microscope_goal_px),
-            bscan_goal_px=arr2(wf.bscan_goal_px), tip_to_ilm_m=num(wf.tip_to_ilm_m),
-            tip_to_goal_m=num(wf.tip_to_goal_m), durations_s={k: float(v) for k, v in wf.durations_s.items()}))
+        self.task_pub.put(
+            m.TaskState(
+                state=wf.state.value,
+                waiting_for=wf.waiting_for,
+                message=message or wf.message,
+                last_stop=self._last_stop_text,
+                microscope_goal_px=arr2(wf.microscope_goal_px),
+                bscan_goal_px=arr2(wf.bscan_goal_px),
+                tip_to_ilm_m=num(wf.tip_to_ilm_m),
+                tip_to_goal_m=num(wf.tip_to_goal_m),
+                durations_s={k: float(v) for k, v in wf.durations_s.items()},
+            )
+        )

@@ -9,6 +9,7 @@ also how ``make run`` starts on the twin.  ``start_latched: false`` (or
 simulated robot publishes its true tool state on the sim-only truth key itself, for the simulated
 camera and OCT in the other services.
 """
+
 from __future__ import annotations
 
 import logging
@@ -50,8 +51,13 @@ class RobotService:
         self.period = 1.0 / logic.mpc.rate_hz
         if settings.start_latched:
             self.driver.hold()
-            self.node.loop.handle(OperatorCommand(CommandKind.ESTOP, bus.clock.now(),
-                                                  note="robot service started or restarted; nothing moves until reset"))
+            self.node.loop.handle(
+                OperatorCommand(
+                    CommandKind.ESTOP,
+                    bus.clock.now(),
+                    note="robot service started or restarted; nothing moves until reset",
+                )
+            )
         bus.info["driver"] = settings.robot.type
 
     def run(self, stop: threading.Event) -> None:

@@ -5,6 +5,7 @@ Simulated drivers (``shared.twin.drivers``) register as the ``"sim"`` backends o
 Datasets (``shared.twin.dataset``) and a gallery (``shared.twin.gallery``) are rendered from the same
 models.  Configuration: ``shared/twin/config/rig.yaml`` and ``eyes.yaml``.
 """
+
 from shared.twin.config import EyeParams, TwinConfig, load_eye_params, load_twin_config
 from shared.twin.rig import Rig
 from shared.twin.tool import ToolTruth

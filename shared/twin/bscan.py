@@ -16,9 +16,11 @@ zero-delay plane, along the beam.  For each A-line the ray is intersected analyt
 
 ``BScanGeometry`` is also what ground truth is computed from, so labels and images always agree.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import cast
 
 import cv2
 import numpy as np
@@ -68,8 +70,9 @@ class BScanGeometry:
     card: bool = False  # laser viewing card in the beam instead of the eye
 
 
-def _speckle_db(rng: np.random.Generator, shape: tuple[int, int], s_row: float, s_col: float, looks: int = 2
-                ) -> np.ndarray:
+def _speckle_db(
+    rng: np.random.Generator, shape: tuple[int, int], s_row: float, s_col: float, looks: int = 2
+) -> np.ndarray:
     """Speckle intensity in dB (mean intensity 1) averaged over ``looks`` independent patterns."""
     inten = np.zeros(shape, np.float32)
     for _ in range(looks):
@@ -113,7 +116,7 @@ def build_lut(eye_params, app: BScanAppearance) -> np.ndarray:
     vals = np.array([v for _, v in LAYERS]) + np.asarray(app.layer_jitter_db, float)
     idx = np.clip(np.searchsorted(bounds, u, side="right") - 1, 0, len(LAYERS) - 1)
     ret = vals[idx] + g - 3.0 * u  # attenuation through the retina
-    lut[:, W0:W0 + N_RET] = ret
+    lut[:, W0 : W0 + N_RET] = ret
     d = np.arange(N_BELOW) * 2.6  # um below the RPE top
     rpe_um = RPE_BAND_M * 1e6
     below = np.select(
@@ -121,22 +124,28 @@ def build_lut(eye_params, app: BScanAppearance) -> np.ndarray:
         [32.0 + eye_params.rpe_gain_db + app.rpe_db, 17.0, 12.0 + app.choroid_db - 0.04 * (d - rpe_um - 12)],
         4.0 + app.choroid_db - 0.05 * (d - 260),
     )
-    lut[:, W0 + N_RET:W0 + N_RET + N_BELOW] = np.maximum(below + g, -40.0)
+    lut[:, W0 + N_RET : W0 + N_RET + N_BELOW] = np.maximum(below + g, -40.0)
     # Vessel row: bright lumen wall, then a shadow.
     v0 = W0 + int(VESSEL_DEPTH_FRAC * N_RET)
     v1 = v0 + int(0.07 * N_RET)
-    lut[1, v0:v0 + 6] += 6.0
-    lut[1, v0 + 6:v1] = 14.0 + g
-    lut[1, v1:W0 + N_RET + N_BELOW] -= 11.0
+    lut[1, v0 : v0 + 6] += 6.0
+    lut[1, v0 + 6 : v1] = 14.0 + g
+    lut[1, v1 : W0 + N_RET + N_BELOW] -= 11.0
     # Axial blur: in the retina one row spans ~N_RET / 77 units, below the RPE one row is one unit.
     s_ret = app.axial_blur_px * N_RET / 77.0
     for k in range(2):
-        a = cv2.GaussianBlur(lut[k:k + 1, :W0 + N_RET + 4].copy(), (0, 0), sigmaX=s_ret, sigmaY=0.1,
-                             borderType=cv2.BORDER_REPLICATE)
-        b = cv2.GaussianBlur(lut[k:k + 1, W0 + N_RET - 4:].copy(), (0, 0), sigmaX=app.axial_blur_px, sigmaY=0.1,
-                             borderType=cv2.BORDER_REPLICATE)
-        lut[k, W0:W0 + N_RET] = a[0, W0:W0 + N_RET]
-        lut[k, W0 + N_RET:] = b[0, 4:]
+        a = cv2.GaussianBlur(
+            lut[k : k + 1, : W0 + N_RET + 4].copy(), (0, 0), sigmaX=s_ret, sigmaY=0.1, borderType=cv2.BORDER_REPLICATE
+        )
+        b = cv2.GaussianBlur(
+            lut[k : k + 1, W0 + N_RET - 4 :].copy(),
+            (0, 0),
+            sigmaX=app.axial_blur_px,
+            sigmaY=0.1,
+            borderType=cv2.BORDER_REPLICATE,
+        )
+        lut[k, W0 : W0 + N_RET] = a[0, W0 : W0 + N_RET]
+        lut[k, W0 + N_RET :] = b[0, 4:]
     lut[:, -N_END:] = -40.0
     x = (np.arange(LUT_LEN * LUT_UP) + 0.5) / LUT_UP - 0.5
     fine = np.stack([np.interp(x, np.arange(LUT_LEN), lut[k]) for k in range(2)])
@@ -146,14 +155,22 @@ def build_lut(eye_params, app: BScanAppearance) -> np.ndarray:
 
 def visible_below_rows(lut: np.ndarray) -> int:
     """Rows below the RPE top where tissue can still rise above the noise floor."""
-    below = lut[0, (W0 + N_RET) * LUT_UP:(W0 + N_RET + N_BELOW) * LUT_UP:LUT_UP]
+    below = lut[0, (W0 + N_RET) * LUT_UP : (W0 + N_RET + N_BELOW) * LUT_UP : LUT_UP]
     above = np.nonzero(below > -12.0)[0]
     return int(above[-1]) + 4 if len(above) else 8
 
 
-def bscan_geometry(rig, v0: np.ndarray, dv: np.ndarray, n: int, t: float, truth: ToolTruth,
-                   v_prev: np.ndarray | None = None, flyback_s: float = 0.0, with_vessels: bool = True
-                   ) -> BScanGeometry:
+def bscan_geometry(
+    rig,
+    v0: np.ndarray,
+    dv: np.ndarray,
+    n: int,
+    t: float,
+    truth: ToolTruth,
+    v_prev: np.ndarray | None = None,
+    flyback_s: float = 0.0,
+    with_vessels: bool = True,
+) -> BScanGeometry:
     """Where each A-line of the scan ``V = v0 + t dv`` meets the retina and the needle.
 
     ``v_prev`` (the galvo voltage at the end of the previous B-scan) adds the settling transient
@@ -174,19 +191,41 @@ def bscan_geometry(rig, v0: np.ndarray, dv: np.ndarray, n: int, t: float, truth:
     ent, cosi = rig.needle.ray_hits(origins, b, truth.tip_array, truth.direction_array)
     if rig.viewing_card:
         card = np.full(n, zd / dz)
-        return BScanGeometry(n=n, t_mid=t, origins=origins, beam=b, ab=ab, ilm_row=card, rpe_row=card.copy(),
-                             xy=np.zeros((n, 2)), vessel=np.zeros(n, np.float32), needle_row=ent / dz,
-                             needle_cos=cosi, card=True)
+        return BScanGeometry(
+            n=n,
+            t_mid=t,
+            origins=origins,
+            beam=b,
+            ab=ab,
+            ilm_row=card,
+            rpe_row=card.copy(),
+            xy=np.zeros((n, 2)),
+            vessel=np.zeros(n, np.float32),
+            needle_row=ent / dz,
+            needle_cos=cosi,
+            card=True,
+        )
     eye = rig.eye
     lay = eye.ray_layers(origins, b, eye.origin(t))
-    tissue = TissueState(truth.indentation, truth.punctured, tuple(truth.contact_xy))
+    tissue = TissueState(truth.indentation, truth.punctured, cast(tuple[float, float], tuple(truth.contact_xy)))
     d_ilm, d_rpe = eye.dimple(lay["xy"], tissue)
     cz = max(-b[2], 1e-6)
     ilm = (lay["s_ilm"] + d_ilm / cz) / dz
     rpe = (lay["s_rpe"] + d_rpe / cz) / dz
     vessel = rig.textures.vessel_at(lay["xy"]).astype(np.float32) if with_vessels else np.zeros(n, np.float32)
-    return BScanGeometry(n=n, t_mid=t, origins=origins, beam=b, ab=ab, ilm_row=ilm, rpe_row=rpe, xy=lay["xy"],
-                         vessel=vessel, needle_row=ent / dz, needle_cos=cosi)
+    return BScanGeometry(
+        n=n,
+        t_mid=t,
+        origins=origins,
+        beam=b,
+        ab=ab,
+        ilm_row=ilm,
+        rpe_row=rpe,
+        xy=lay["xy"],
+        vessel=vessel,
+        needle_row=ent / dz,
+        needle_cos=cosi,
+    )
 
 
 class BScanRenderer:
@@ -198,15 +237,26 @@ class BScanRenderer:
         self.zd = float(o.zero_delay_above_focus_m)
         depth_mm = np.arange(self.n_depth) * self.dz * 1e3
         focus_mm = self.zd * 1e3
-        self.falloff = (-o.falloff_db_per_mm * depth_mm - o.focus_db_per_mm2 * (depth_mm - focus_mm) ** 2
-                        + o.falloff_db_per_mm * focus_mm).astype(np.float32)
+        self.falloff = (
+            -o.falloff_db_per_mm * depth_mm
+            - o.focus_db_per_mm2 * (depth_mm - focus_mm) ** 2
+            + o.falloff_db_per_mm * focus_mm
+        ).astype(np.float32)
         self.speckle, self.noise = speckle_tables(self.n_depth, self.falloff)
         self._rows = np.arange(self.n_depth, dtype=np.float32)[:, None]
         self._lut_default = build_lut(rig.eye_params, BScanAppearance())
         self._below_default = visible_below_rows(self._lut_default)
 
-    def geometry(self, v0: np.ndarray, dv: np.ndarray, n: int, t: float, truth: ToolTruth,
-                 v_prev: np.ndarray | None = None, flyback_s: float = 0.0) -> BScanGeometry:
+    def geometry(
+        self,
+        v0: np.ndarray,
+        dv: np.ndarray,
+        n: int,
+        t: float,
+        truth: ToolTruth,
+        v_prev: np.ndarray | None = None,
+        flyback_s: float = 0.0,
+    ) -> BScanGeometry:
         return bscan_geometry(self.rig, v0, dv, n, t, truth, v_prev, flyback_s)
 
     # ---- image ----
@@ -219,7 +269,7 @@ class BScanRenderer:
             below_rows = visible_below_rows(lut)
         c0 = int(rng.integers(0, _TABLE_W - n))
         c1 = int(rng.integers(0, _TABLE_W - n))
-        noise = self.noise[:, c1:c1 + n]
+        noise = self.noise[:, c1 : c1 + n]
         lo, hi = DB_LO, DB_HI
         if app is not None and app.contrast != 1.0:
             hi = lo + (hi - lo) / app.contrast
@@ -256,7 +306,7 @@ class BScanRenderer:
             vb = np.rint(np.clip(geo.vessel, 0.0, 1.0) * (N_VESSEL - 1)).astype(np.int32)
             idx += (vb * lut.shape[1] + W0 * LUT_UP)[None, :]
             tissue = np.take(lut, idx)
-            sig = cv2.add(tissue, self.speckle[a:b, c0:c0 + n])
+            sig = cv2.add(tissue, self.speckle[a:b, c0 : c0 + n])
             if app is not None and app.falloff_scale != 1.0:
                 sig += ((app.falloff_scale - 1.0) * self.falloff[a:b])[:, None]
             nz = noise[a:b]
@@ -264,12 +314,14 @@ class BScanRenderer:
                 nz = nz + np.float32(nshift)
             img[a:b] = cv2.convertScaleAbs(cv2.max(sig, nz), alpha=alpha, beta=beta)
         if np.isfinite(geo.needle_row).any():
-            self._draw_needle(img, geo, np.isfinite(geo.needle_row), rng, alpha, lo,
-                              0.0 if app is None else app.needle_db)
+            self._draw_needle(
+                img, geo, np.isfinite(geo.needle_row), rng, alpha, lo, 0.0 if app is None else app.needle_db
+            )
         return img
 
-    def _draw_card(self, img: np.ndarray, geo: BScanGeometry, rng: np.random.Generator, alpha: float,
-                   lo: float) -> None:
+    def _draw_card(
+        self, img: np.ndarray, geo: BScanGeometry, rng: np.random.Generator, alpha: float, lo: float
+    ) -> None:
         n = geo.n
         r0 = geo.ilm_row
         offs = np.arange(-3, 10)
@@ -284,8 +336,16 @@ class BScanRenderer:
         v8 = np.clip((val - lo) * alpha, 0, 255).astype(np.uint8)
         img[rr[inb], cc[inb]] = np.maximum(img[rr[inb], cc[inb]], v8[inb])
 
-    def _draw_needle(self, img: np.ndarray, geo: BScanGeometry, hit: np.ndarray, rng: np.random.Generator,
-                     alpha: float, lo: float, extra_db: float) -> None:
+    def _draw_needle(
+        self,
+        img: np.ndarray,
+        geo: BScanGeometry,
+        hit: np.ndarray,
+        rng: np.random.Generator,
+        alpha: float,
+        lo: float,
+        extra_db: float,
+    ) -> None:
         H = img.shape[0]
         cols = np.nonzero(hit)[0]
         r0 = geo.needle_row[cols]
@@ -294,7 +354,7 @@ class BScanRenderer:
         if len(cols) == 0:
             return
         cosi = geo.needle_cos[cols]
-        peak = 39.0 + extra_db + 8.0 * cosi ** 4  # specular when the coating faces the beam
+        peak = 39.0 + extra_db + 8.0 * cosi**4  # specular when the coating faces the beam
         offs = np.arange(-2, 14)
         rows = np.floor(r0)[None, :] + offs[:, None]
         d = rows + 0.5 - r0[None, :]

@@ -8,6 +8,7 @@ into the image) are part of this configuration, which only the twin and evaluati
 Eyes are selected by name: ``eyes.yaml`` gives each a seed and optional overrides, and every
 parameter not given is drawn from that seed, so ``eye1`` is the same eye on every machine.
 """
+
 from __future__ import annotations
 
 import dataclasses

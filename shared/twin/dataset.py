@@ -26,6 +26,7 @@ Label conventions are those of ``shared.twin.truth``.  ``half=True`` stores imag
 resolution (INTER_AREA) with labels in half-resolution pixels (``x_half = (x + 0.5) / 2 - 0.5``,
 B-scan layer rows averaged over column pairs); meta records ``"scale": 2``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,6 +34,7 @@ import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -112,8 +114,9 @@ class _Scene:
         return self.bscan[eye]
 
 
-def sample_pose(rig: Rig, rng: np.random.Generator, t: float, lateral_m: float = 2.5e-3,
-                mix: PoseMix = PoseMix()) -> tuple[ToolTruth, int, float]:
+def sample_pose(
+    rig: Rig, rng: np.random.Generator, t: float, lateral_m: float = 2.5e-3, mix: PoseMix = PoseMix()
+) -> tuple[ToolTruth, int, float]:
     """A needle pose and tissue state: (truth, mode, tip height above the undeformed ILM in m)."""
     model, eye = rig.model, rig.eye
     q = rig.cfg.start_q_array().copy()
@@ -150,18 +153,32 @@ def sample_pose(rig: Rig, rng: np.random.Generator, t: float, lateral_m: float =
 
 def _micro_appearance(rng: np.random.Generator) -> MicroscopeAppearance:
     return MicroscopeAppearance(
-        brightness=rng.uniform(0.75, 1.25), color_gain=list(rng.uniform(0.85, 1.15, 3)), gamma=rng.uniform(0.8, 1.25),
-        noise_sigma=rng.uniform(1.0, 6.0), blur_sigma=0.0 if rng.random() < 0.5 else rng.uniform(0.3, 1.5),
-        vignetting=rng.uniform(0.1, 0.5), specular=rng.uniform(0.0, 1.5), needle_gray=rng.uniform(0.7, 1.3),
-        needle_tint=list(rng.uniform(0.9, 1.1, 3)), shadow_strength=rng.uniform(0.0, 0.5),
-        defocus_scale=rng.uniform(0.6, 1.6))
+        brightness=rng.uniform(0.75, 1.25),
+        color_gain=list(rng.uniform(0.85, 1.15, 3)),
+        gamma=rng.uniform(0.8, 1.25),
+        noise_sigma=rng.uniform(1.0, 6.0),
+        blur_sigma=0.0 if rng.random() < 0.5 else rng.uniform(0.3, 1.5),
+        vignetting=rng.uniform(0.1, 0.5),
+        specular=rng.uniform(0.0, 1.5),
+        needle_gray=rng.uniform(0.7, 1.3),
+        needle_tint=list(rng.uniform(0.9, 1.1, 3)),
+        shadow_strength=rng.uniform(0.0, 0.5),
+        defocus_scale=rng.uniform(0.6, 1.6),
+    )
 
 
 def _bscan_appearance(rng: np.random.Generator) -> BScanAppearance:
     return BScanAppearance(
-        gain_db=rng.uniform(-4, 4), noise_db=rng.uniform(0.0, 3.0), contrast=rng.uniform(0.85, 1.2),
-        layer_jitter_db=list(rng.normal(0, 1.5, len(LAYERS))), rpe_db=rng.uniform(-3, 3), choroid_db=rng.uniform(-3, 3),
-        axial_blur_px=rng.uniform(0.7, 1.8), needle_db=rng.uniform(-6, 3), falloff_scale=rng.uniform(0.5, 1.5))
+        gain_db=rng.uniform(-4, 4),
+        noise_db=rng.uniform(0.0, 3.0),
+        contrast=rng.uniform(0.85, 1.2),
+        layer_jitter_db=list(rng.normal(0, 1.5, len(LAYERS))),
+        rpe_db=rng.uniform(-3, 3),
+        choroid_db=rng.uniform(-3, 3),
+        axial_blur_px=rng.uniform(0.7, 1.8),
+        needle_db=rng.uniform(-6, 3),
+        falloff_scale=rng.uniform(0.5, 1.5),
+    )
 
 
 def _set_optics(rig: Rig, rng: np.random.Generator) -> None:
@@ -190,12 +207,20 @@ def render_microscope_sample(scene: _Scene, seed: int, i: int) -> dict:
     img = ren.render(truth, t, rng, _micro_appearance(rng))
     lab = microscope_label(rig, truth)
     _reset_optics(rig)
-    return {"images": img, "tip_px": lab.tip_px, "base_px": lab.base_px, "visible": lab.visible,
-            "eye_index": ei, "mode": mode, "height_um": height * 1e6}
+    return {
+        "images": img,
+        "tip_px": lab.tip_px,
+        "base_px": lab.base_px,
+        "visible": lab.visible,
+        "eye_index": ei,
+        "mode": mode,
+        "height_um": height * 1e6,
+    }
 
 
-def sample_scan(rig: Rig, truth: ToolTruth, rng: np.random.Generator,
-                mix: ScanMix = ScanMix()) -> tuple[np.ndarray, np.ndarray, bool]:
+def sample_scan(
+    rig: Rig, truth: ToolTruth, rng: np.random.Generator, mix: ScanMix = ScanMix()
+) -> tuple[np.ndarray, np.ndarray, bool]:
     """(v0, dv, aligned): a scan like the tracking system's, or (``mix.misaligned``) a misaligned one."""
     R, T = rig.galvo_RT()
     pose = rig.camera_pose()
@@ -244,9 +269,19 @@ def render_bscan_sample(scene: _Scene, seed: int, i: int) -> dict:
     img = ren.render(geo, rng, _bscan_appearance(rng))
     lab = bscan_label(rig, truth, v0, dv, rig.cfg.oct.n_alines, t, geometry=geo)
     _reset_optics(rig)
-    return {"images": img, "tip_px": lab.tip_px, "base_px": lab.base_px, "visible": lab.visible,
-            "ilm_row": lab.ilm_row, "rpe_row": lab.rpe_row, "shadow": lab.shadow, "eye_index": ei, "mode": mode,
-            "height_um": height * 1e6, "aligned": aligned}
+    return {
+        "images": img,
+        "tip_px": lab.tip_px,
+        "base_px": lab.base_px,
+        "visible": lab.visible,
+        "ilm_row": lab.ilm_row,
+        "rpe_row": lab.rpe_row,
+        "shadow": lab.shadow,
+        "eye_index": ei,
+        "mode": mode,
+        "height_um": height * 1e6,
+        "aligned": aligned,
+    }
 
 
 def _halve(kind: str, s: dict) -> dict:
@@ -264,7 +299,7 @@ def _halve(kind: str, s: dict) -> dict:
 
 
 def _stack(kind: str, samples: list[dict]) -> dict[str, np.ndarray]:
-    out = {
+    out: dict[str, np.ndarray] = {
         "images": np.stack([s["images"] for s in samples]).astype(np.uint8),
         "tip_px": np.array([s["tip_px"] for s in samples], np.float32),
         "base_px": np.array([s["base_px"] for s in samples], np.float32),
@@ -281,9 +316,18 @@ def _stack(kind: str, samples: list[dict]) -> dict[str, np.ndarray]:
     return out
 
 
-def render_dataset(kind: str, n: int, seed: int, eyes: list[str], out_dir: Path, shard_size: int = 100,
-                   half: bool = False, progress: bool = True, mix: str = "default",
-                   scans: str = "default") -> list[Path]:
+def render_dataset(
+    kind: str,
+    n: int,
+    seed: int,
+    eyes: list[str],
+    out_dir: Path,
+    shard_size: int = 100,
+    half: bool = False,
+    progress: bool = True,
+    mix: str = "default",
+    scans: str = "default",
+) -> list[Path]:
     """Render ``n`` labelled samples of ``kind`` into npz shards; returns the shard paths."""
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")
@@ -300,7 +344,7 @@ def render_dataset(kind: str, n: int, seed: int, eyes: list[str], out_dir: Path,
     scene = _Scene(eyes, POSE_MIXES[mix], SCAN_MIXES[scans])
     fn = render_microscope_sample if kind == "microscope" else render_bscan_sample
     paths: list[Path] = []
-    counts = {"n": 0, "visible": 0, "mode": [0, 0, 0]}
+    counts: dict[str, Any] = {"n": 0, "visible": 0, "mode": [0, 0, 0]}
     bar = tqdm(total=n, desc=f"{kind} dataset", unit="img", disable=not progress, file=sys.stderr)
     for shard, start in enumerate(range(0, n, shard_size)):
         samples = []
@@ -314,14 +358,25 @@ def render_dataset(kind: str, n: int, seed: int, eyes: list[str], out_dir: Path,
             counts["mode"][s["mode"]] += 1
             bar.update(1)
         p = out_dir / f"{kind}_{shard:03d}.npz"
-        np.savez_compressed(p, **_stack(kind, samples))
+        np.savez_compressed(p, **_stack(kind, samples))  # type: ignore[arg-type]  # array names, never allow_pickle
         paths.append(p)
     bar.close()
     meta_path = out_dir / "meta.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-    info = {"kind": kind, "n": n, "seed": seed, "eyes": list(eyes), "shard_size": shard_size, "half": half,
-            "scale": 2 if half else 1, "mix": mix, "scans": scans, "shards": [p.name for p in paths], "counts": counts,
-            "mode_names": ["above", "indenting", "inserted"]}
+    info = {
+        "kind": kind,
+        "n": n,
+        "seed": seed,
+        "eyes": list(eyes),
+        "shard_size": shard_size,
+        "half": half,
+        "scale": 2 if half else 1,
+        "mix": mix,
+        "scans": scans,
+        "shards": [p.name for p in paths],
+        "counts": counts,
+        "mode_names": ["above", "indenting", "inserted"],
+    }
     meta.update({"seed": seed, "eyes": list(eyes), "counts": counts, "half": half})
     meta.setdefault("kinds", {})[kind] = info
     meta_path.write_text(json.dumps(meta, indent=2))
@@ -331,19 +386,31 @@ def render_dataset(kind: str, n: int, seed: int, eyes: list[str], out_dir: Path,
 def main_dataset(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="eyesurg dataset", description="render labelled twin images (npz shards)")
     ap.add_argument("--kind", choices=KINDS + ("both",), default="both")
-    ap.add_argument("--split", choices=("train", "test"), default="train",
-                    help="train: training eyes; test: the held-out trial eyes (different default seed)")
+    ap.add_argument(
+        "--split",
+        choices=("train", "test"),
+        default="train",
+        help="train: training eyes; test: the held-out trial eyes (different default seed)",
+    )
     ap.add_argument("--n", type=int, default=None, help="samples per kind (default 2000 microscope / 1050 B-scans)")
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--eyes", default=None, help="comma-separated eye names (default by split)")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--shard-size", type=int, default=100)
     ap.add_argument("--half", action="store_true", help="store at half resolution")
-    ap.add_argument("--mix", choices=sorted(POSE_MIXES), default="default",
-                    help="pose mix: default, or approach (mostly defocused poses 0.3-2.3 mm above the retina)")
-    ap.add_argument("--scans", choices=sorted(SCAN_MIXES), default="default",
-                    help="B-scan lines: default (tip near the centre), or tracking (tip anywhere in the central 60 %%, "
-                         "grazing planes beside the needle)")
+    ap.add_argument(
+        "--mix",
+        choices=sorted(POSE_MIXES),
+        default="default",
+        help="pose mix: default, or approach (mostly defocused poses 0.3-2.3 mm above the retina)",
+    )
+    ap.add_argument(
+        "--scans",
+        choices=sorted(SCAN_MIXES),
+        default="default",
+        help="B-scan lines: default (tip near the centre), or tracking (tip anywhere in the central 60 %%, "
+        "grazing planes beside the needle)",
+    )
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     eyes = args.eyes.split(",") if args.eyes else (training_eyes() if args.split == "train" else trial_eyes())
@@ -354,8 +421,18 @@ def main_dataset(argv: list[str] | None = None) -> int:
     kinds = KINDS if args.kind == "both" else (args.kind,)
     for kind in kinds:
         n = args.n if args.n is not None else (2000 if kind == "microscope" else 1050)
-        paths = render_dataset(kind, n, seed, eyes, args.out, args.shard_size, args.half,
-                              progress=not args.quiet, mix=args.mix, scans=args.scans)
+        paths = render_dataset(
+            kind,
+            n,
+            seed,
+            eyes,
+            args.out,
+            args.shard_size,
+            args.half,
+            progress=not args.quiet,
+            mix=args.mix,
+            scans=args.scans,
+        )
         print(f"{kind}: {n} samples in {len(paths)} shards under {args.out}")
     return 0
 

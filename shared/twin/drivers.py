@@ -18,6 +18,7 @@ path), and, for in-process use without a context, ``clock``, ``seed``, ``rig``, 
 also takes ``q0`` and ``enabled``, the scanner ``max_rate_hz``, camera and scanner ``extrapolate``
 (carry the latest truth forward to the render time).
 """
+
 from __future__ import annotations
 
 import math
@@ -25,7 +26,7 @@ import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -45,7 +46,7 @@ from shared.devices import (
     register_robot,
     register_scanner,
 )
-from shared.twin.bscan import BScanRenderer
+from shared.twin.bscan import BScanGeometry, BScanRenderer
 from shared.twin.config import TwinConfig
 from shared.twin.feed import SimTruthFeed, truth_message
 from shared.twin.microscope import MicroscopeRenderer
@@ -76,8 +77,13 @@ class _World:
 _WORLDS: weakref.WeakKeyDictionary[DeviceContext, _World] = weakref.WeakKeyDictionary()
 
 
-def _world(context: DeviceContext, eye: str, config: TwinConfig | str | Path | None,
-           extrapolate: bool = True, wants_truth: bool = True) -> _World:
+def _world(
+    context: DeviceContext,
+    eye: str,
+    config: TwinConfig | str | Path | None,
+    extrapolate: bool = True,
+    wants_truth: bool = True,
+) -> _World:
     w = _WORLDS.get(context)
     if w is None:
         w = _World(context.links.get("rig") or Rig(config, eye), context.links.get("truth"), None)
@@ -85,7 +91,7 @@ def _world(context: DeviceContext, eye: str, config: TwinConfig | str | Path | N
     if wants_truth and w.truth is None and context.bus is not None:
         rig = w.rig
         w.feed = SimTruthFeed(context.bus, extrapolate=extrapolate, fallback=lambda t: rig.static_truth(None, t))
-        w.truth = w.feed.truth
+        w.truth = cast(TruthSource, w.feed.truth)  # with a fallback it always has a truth
     w.users += 1
     return w
 
@@ -104,9 +110,18 @@ def _release(context: DeviceContext | None) -> None:
 class _Wired:
     """Clock, seed, rig and truth of one simulated backend: given explicitly or taken from its context."""
 
-    def __init__(self, context: DeviceContext | None, clock: Clock | None, seed: int | None, rig: Rig | None,
-                 config: TwinConfig | str | Path | None, eye: str | None, truth: TruthSource | None,
-                 extrapolate: bool = True, wants_truth: bool = True) -> None:
+    def __init__(
+        self,
+        context: DeviceContext | None,
+        clock: Clock | None,
+        seed: int | None,
+        rig: Rig | None,
+        config: TwinConfig | str | Path | None,
+        eye: str | None,
+        truth: TruthSource | None,
+        extrapolate: bool = True,
+        wants_truth: bool = True,
+    ) -> None:
         self.context = context
         if context is not None and eye is None:
             eye = context.eye
@@ -122,10 +137,20 @@ class _Wired:
 class SimRobot(RobotDriver):
     """The Steady-Hand Eye Robot holding the pipette, with latency, servo lag, limits and encoders."""
 
-    def __init__(self, *, clock: Clock | None = None, seed: int | None = None, eye: str | None = None,
-                 rig: Rig | None = None, config: TwinConfig | str | Path | None = None, q0: np.ndarray | None = None,
-                 enabled: bool = False, truth: Any = None, on_truth: Callable[[dict], None] | None = None,
-                 context: DeviceContext | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        clock: Clock | None = None,
+        seed: int | None = None,
+        eye: str | None = None,
+        rig: Rig | None = None,
+        config: TwinConfig | str | Path | None = None,
+        q0: np.ndarray | None = None,
+        enabled: bool = False,
+        truth: Any = None,
+        on_truth: Callable[[dict], None] | None = None,
+        context: DeviceContext | None = None,
+    ) -> None:
         w = _Wired(context, clock, seed, rig, config, eye, None, wants_truth=False)
         self.context = context
         self.clock = w.clock
@@ -209,10 +234,19 @@ class SimRobot(RobotDriver):
 class SimCamera(CameraDriver):
     """The microscope camera: 640x480 RGB at 30 Hz, exposure midpoint stamps."""
 
-    def __init__(self, *, clock: Clock | None = None, seed: int | None = None, eye: str | None = None,
-                 rig: Rig | None = None, config: TwinConfig | str | Path | None = None,
-                 truth: TruthSource | None = None, on_truth: Callable[[dict], None] | None = None,
-                 extrapolate: bool = True, context: DeviceContext | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        clock: Clock | None = None,
+        seed: int | None = None,
+        eye: str | None = None,
+        rig: Rig | None = None,
+        config: TwinConfig | str | Path | None = None,
+        truth: TruthSource | None = None,
+        on_truth: Callable[[dict], None] | None = None,
+        extrapolate: bool = True,
+        context: DeviceContext | None = None,
+    ) -> None:
         w = _Wired(context, clock, seed, rig, config, eye, truth, extrapolate)
         self.context = context
         self.clock = w.clock
@@ -256,8 +290,16 @@ class SimCamera(CameraDriver):
         self.last_truth = truth
         if self.on_truth is not None:
             lab = microscope_label(self.rig, truth)
-            self.on_truth({"kind": "microscope", "capture_time": t_cap, "tip_px": lab.tip_px.tolist(),
-                           "base_px": lab.base_px.tolist(), "visible": lab.visible, "truth": truth.to_dict()})
+            self.on_truth(
+                {
+                    "kind": "microscope",
+                    "capture_time": t_cap,
+                    "tip_px": lab.tip_px.tolist(),
+                    "base_px": lab.base_px.tolist(),
+                    "visible": lab.visible,
+                    "truth": truth.to_dict(),
+                }
+            )
         return Frame(image=img, capture_time=t_cap, exposure_s=exp)
 
     def close(self) -> None:
@@ -270,11 +312,20 @@ class SimOCTScanner(OCTScanner):
 
     simulated = True
 
-    def __init__(self, *, clock: Clock | None = None, seed: int | None = None, eye: str | None = None,
-                 rig: Rig | None = None, config: TwinConfig | str | Path | None = None,
-                 truth: TruthSource | None = None, on_truth: Callable[[dict], None] | None = None,
-                 max_rate_hz: float | None = None, extrapolate: bool = True,
-                 context: DeviceContext | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        clock: Clock | None = None,
+        seed: int | None = None,
+        eye: str | None = None,
+        rig: Rig | None = None,
+        config: TwinConfig | str | Path | None = None,
+        truth: TruthSource | None = None,
+        on_truth: Callable[[dict], None] | None = None,
+        max_rate_hz: float | None = None,
+        extrapolate: bool = True,
+        context: DeviceContext | None = None,
+    ) -> None:
         """``max_rate_hz`` caps the B-scan rate below what the A-line rate allows (a slower OCT, or a twin that
         leaves CPU to inference on a small machine); None: one B-scan after another, as fast as rendering allows."""
         if max_rate_hz is not None and not (math.isfinite(max_rate_hz) and max_rate_hz > 0):
@@ -297,7 +348,7 @@ class SimOCTScanner(OCTScanner):
         self._next_start = -math.inf
         self._last_end: float | None = None
         self._v_last: np.ndarray | None = None
-        self.last_geometry = None
+        self.last_geometry: BScanGeometry | None = None
         self.last_truth: ToolTruth | None = None
         self.rig.scan_line = (self._v0.copy(), self._dv.copy())
 
@@ -357,21 +408,39 @@ class SimOCTScanner(OCTScanner):
         self.last_geometry = geo
         self.last_truth = truth
         spacing = float(np.linalg.norm(self.rig.galvo.G @ dv)) * 2.0 / n
-        raw = RawBScan(image=img, start_time=start, end_time=end, v0=v0, dv=dv, aline_spacing=spacing,
-                       depth_spacing=float(o.depth_spacing_m), extras={"n_alines": n})
+        raw = RawBScan(
+            image=img,
+            start_time=start,
+            end_time=end,
+            v0=v0,
+            dv=dv,
+            aline_spacing=spacing,
+            depth_spacing=float(o.depth_spacing_m),
+            extras={"n_alines": n},
+        )
         if self.on_truth is not None:
             lab = bscan_label(self.rig, truth, v0, dv, n, t_mid, geometry=geo)
-            self.on_truth({"kind": "bscan", "start_time": start, "tip_px": lab.tip_px.tolist(),
-                           "base_px": lab.base_px.tolist(), "visible": lab.visible,
-                           "ilm_row": lab.ilm_row.tolist(), "rpe_row": lab.rpe_row.tolist(), "truth": truth.to_dict()})
+            self.on_truth(
+                {
+                    "kind": "bscan",
+                    "start_time": start,
+                    "tip_px": lab.tip_px.tolist(),
+                    "base_px": lab.base_px.tolist(),
+                    "visible": lab.visible,
+                    "ilm_row": lab.ilm_row.tolist(),
+                    "rpe_row": lab.rpe_row.tolist(),
+                    "truth": truth.to_dict(),
+                }
+            )
         return raw
 
     def close(self) -> None:
         _release(self.context)
 
 
-def acquire_volume(scanner: OCTScanner, v0: np.ndarray, dv: np.ndarray, n_slices: int, spacing_m: float = 13.6e-6,
-                   n_alines: int = 512) -> list[RawBScan]:
+def acquire_volume(
+    scanner: OCTScanner, v0: np.ndarray, dv: np.ndarray, n_slices: int, spacing_m: float = 13.6e-6, n_alines: int = 512
+) -> list[RawBScan]:
     """A C-scan: ``n_slices`` B-scans parallel to ``(v0, dv)``, ``spacing_m`` apart in the focal plane, centred.
 
     The perpendicular is taken in physical space using the scanner's own lateral calibration

@@ -15,6 +15,7 @@ depth below the undeformed ILM); past the eye's puncture threshold the tip enter
 to a residual, and the tip is then inside the retina.  The state is integrated by the robot
 simulator and carried in ``ToolTruth`` so every renderer shows the same thing.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -69,8 +70,9 @@ class EyeGeometry:
         # Motion.
         mc: EyeMotionConfig = cfg.eye_motion
         self.breath_amp = float(params.breathing_amp_m if params.breathing_amp_m is not None else mc.breathing_amp_m)
-        self.breath_hz = float(params.breathing_hz if params.breathing_hz is not None
-                               else mc.breathing_hz * rng.uniform(0.85, 1.15))
+        self.breath_hz = float(
+            params.breathing_hz if params.breathing_hz is not None else mc.breathing_hz * rng.uniform(0.85, 1.15)
+        )
         drift = float(params.drift_amp_m if params.drift_amp_m is not None else mc.drift_amp_m)
         bdir = np.array([rng.normal(0, 0.25), rng.normal(0, 0.25), 1.0])
         self._bdir = bdir / np.linalg.norm(bdir)
@@ -106,7 +108,7 @@ class EyeGeometry:
 
     def rpe_height(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
         r2 = np.asarray(x) ** 2 + np.asarray(y) ** 2
-        return self.R - np.sqrt(np.maximum(self.R ** 2 - r2, 1e-12))
+        return self.R - np.sqrt(np.maximum(self.R**2 - r2, 1e-12))
 
     # ---- motion ----
     def offset(self, t: float) -> np.ndarray:
@@ -151,7 +153,7 @@ class EyeGeometry:
             z = np.zeros(len(xy))
             return z, z
         d2 = ((xy - np.asarray(tissue.contact_xy)) ** 2).sum(axis=1)
-        g = tissue.indentation * np.exp(-d2 / (2 * self.params.indent_sigma_m ** 2))
+        g = tissue.indentation * np.exp(-d2 / (2 * self.params.indent_sigma_m**2))
         return g, g * self.params.rpe_indent_ratio
 
     def tip_depth(self, tip: np.ndarray, t: float) -> tuple[float, np.ndarray, float]:
@@ -192,7 +194,7 @@ def _smooth_noise(rng: np.random.Generator, size: int, sigma_px: float) -> np.nd
     """Zero-mean, unit-std Gaussian-filtered noise, generated at low resolution when smooth."""
     f = max(1, int(sigma_px / 3))
     small = size // f + 2
-    n = rng.standard_normal((small, small)).astype(np.float32)
+    n: np.ndarray = rng.standard_normal((small, small)).astype(np.float32)
     s = sigma_px / f
     n = cv2.GaussianBlur(n, (0, 0), s, borderType=cv2.BORDER_REFLECT)
     if f > 1:
@@ -314,8 +316,9 @@ def build_textures(params: EyeParams) -> EyeTextures:
         val = int(np.clip(140 + 115 * min(1.0, w / 60e-6), 0, 255))
         cv2.polylines(vmask, [np.round(tp * 4).astype(np.int32)], False, val, wpx, cv2.LINE_AA, shift=2)
         if wpx >= 4:
-            cv2.polylines(reflex, [np.round(tp * 4).astype(np.int32)], False, 200, max(1, wpx // 4), cv2.LINE_AA,
-                          shift=2)
+            cv2.polylines(
+                reflex, [np.round(tp * 4).astype(np.int32)], False, 200, max(1, wpx // 4), cv2.LINE_AA, shift=2
+            )
     v = cv2.GaussianBlur(vmask.astype(np.float32) / 255.0, (0, 0), 0.8)
     r = cv2.GaussianBlur(reflex.astype(np.float32) / 255.0, (0, 0), 0.8)
     vcol = np.asarray(params.vessel_rgb, np.float32)

@@ -5,11 +5,13 @@ closed-eye optics, laser viewing card with the aiming spot), B-scans (tool align
 during indentation, after puncture, with ground-truth overlay) and a C-scan slice plus its en-face
 projection.  Everything goes through the simulated drivers on a simulated clock.
 """
+
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
+from typing import cast
 
 import cv2
 import numpy as np
@@ -18,6 +20,7 @@ from shared.clock import SimClock
 from shared.devices import ScanCommand
 from shared.twin.drivers import SimCamera, SimOCTScanner, SimRobot, acquire_volume
 from shared.twin.rig import Rig
+from shared.twin.tool import ToolTruth
 from shared.twin.truth import bscan_label, microscope_label
 
 
@@ -80,7 +83,7 @@ class _Gallery:
         img = f.image
         if label:
             img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-            lab = microscope_label(self.rig, self.cam.last_truth)
+            lab = microscope_label(self.rig, cast(ToolTruth, self.cam.last_truth))  # set by read()
             cv2.circle(img, tuple(int(round(v)) for v in lab.tip_px), 6, (0, 255, 0), 1)
             cv2.circle(img, tuple(int(round(v)) for v in lab.base_px), 6, (255, 0, 255), 1)
             img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -97,8 +100,15 @@ class _Gallery:
         b = sc.acquire()
         p = self.out / f"{name}.png"
         cv2.imwrite(str(p), b.image)
-        lab = bscan_label(rig, sc.last_truth, b.v0, b.dv, b.image.shape[1], 0.5 * (b.start_time + b.end_time),
-                          geometry=sc.last_geometry)
+        lab = bscan_label(
+            rig,
+            cast(ToolTruth, sc.last_truth),
+            b.v0,
+            b.dv,
+            b.image.shape[1],
+            0.5 * (b.start_time + b.end_time),
+            geometry=sc.last_geometry,
+        )  # acquire() set both
         q = self.out / f"{name}_labels.png"
         cv2.imwrite(str(q), _overlay_bscan(b.image, lab))
         self.written.extend([p, q])

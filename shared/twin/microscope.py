@@ -12,6 +12,7 @@ replaces the fundus during galvo calibration and shows the aiming spot (or the s
 The needle drawing uses the same ``CameraPose.project`` as ground truth, so labels agree with
 images by construction; geometry tests check it against the rendered pixels.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -106,7 +107,7 @@ def _rod_tables(uv: np.ndarray, rho: np.ndarray, sig: np.ndarray, lam_cap: float
     t_mu = np.interp(grid, lam, mu).astype(np.float32)
     t_rho = np.interp(grid, lam, rho)
     capd = grid - lam_cap
-    t_rho = np.where(capd < 0, np.sqrt(np.maximum(rho_cap ** 2 - capd ** 2, 0.0)), t_rho).astype(np.float32)
+    t_rho = np.where(capd < 0, np.sqrt(np.maximum(rho_cap**2 - capd**2, 0.0)), t_rho).astype(np.float32)
     t_sig = np.interp(grid, lam, sig).astype(np.float32)
     t_reach = t_rho + 2.5 * t_sig + 1.0
     gx = u0[0] + grid * e[0] + t_mu * nrm[0]
@@ -115,6 +116,8 @@ def _rod_tables(uv: np.ndarray, rho: np.ndarray, sig: np.ndarray, lam_cap: float
 
 
 class MicroscopeRenderer:
+    _nt: tuple[np.ndarray, np.ndarray]  # the needle tables _needle_tables cached for _nt_key
+
     def __init__(self, rig, seed: int = 0) -> None:
         self.rig = rig
         c = rig.cfg.camera
@@ -134,7 +137,7 @@ class MicroscopeRenderer:
     # ---- fixed overlays ----
     def _make_specular(self, rng: np.random.Generator) -> np.ndarray:
         img = np.zeros((self.H, self.W), np.float32)
-        yy, xx = np.mgrid[0:self.H, 0:self.W].astype(np.float32)
+        yy, xx = np.mgrid[0 : self.H, 0 : self.W].astype(np.float32)
         for _ in range(int(rng.integers(1, 3))):
             cx, cy = rng.uniform(0.15, 0.85) * self.W, rng.uniform(0.15, 0.85) * self.H
             a, b = rng.uniform(12, 40), rng.uniform(6, 18)
@@ -142,7 +145,7 @@ class MicroscopeRenderer:
             dx, dy = xx - cx, yy - cy
             u = (dx * np.cos(th) + dy * np.sin(th)) / a
             v = (-dx * np.sin(th) + dy * np.cos(th)) / b
-            img += rng.uniform(70, 140) * np.exp(-(u * u + v * v) ** 1.5)
+            img += rng.uniform(70, 140) * np.exp(-((u * u + v * v) ** 1.5))
         for _ in range(int(rng.integers(6, 16))):
             cx, cy = rng.uniform(0, self.W), rng.uniform(0, self.H)
             s = rng.uniform(0.8, 2.0)
@@ -160,9 +163,9 @@ class MicroscopeRenderer:
         g = self._gain_cache.get(key)
         if g is None:
             c = self.rig.cfg.camera
-            yy, xx = np.mgrid[0:self.H, 0:self.W].astype(np.float32)
+            yy, xx = np.mgrid[0 : self.H, 0 : self.W].astype(np.float32)
             cx, cy = self.W / 2 + 25.0, self.H / 2 - 15.0
-            r2 = ((xx - cx) ** 2 + (yy - cy) ** 2) / (self.W ** 2 / 4 + self.H ** 2 / 4)
+            r2 = ((xx - cx) ** 2 + (yy - cy) ** 2) / (self.W**2 / 4 + self.H**2 / 4)
             gain = (1.0 - vignetting * r2) * (1.0 + 0.12 * np.exp(-r2 / 0.15))
             if closed:
                 rp = np.sqrt((xx - self.W / 2) ** 2 + (yy - self.H / 2) ** 2)
@@ -201,8 +204,16 @@ class MicroscopeRenderer:
         uv, depth = pose.project_depth(P)
         return {"s": s, "P": P, "uv": uv, "depth": depth, "r": nd.radius(s)}
 
-    def _rod_layers(self, uv: np.ndarray, rho: np.ndarray, sig: np.ndarray, lam_cap: float, rho_cap: float,
-                    exact: bool = True, min_stride: int = 1) -> list[_Layer]:
+    def _rod_layers(
+        self,
+        uv: np.ndarray,
+        rho: np.ndarray,
+        sig: np.ndarray,
+        lam_cap: float,
+        rho_cap: float,
+        exact: bool = True,
+        min_stride: int = 1,
+    ) -> list[_Layer]:
         """Pixels covered by a blurred tapered rod: (flat pixel index, coverage, cross-section w, blur/radius).
 
         ``uv`` (K, 2) projected axis samples from the tip; ``rho`` radius (px); ``sig`` blur (px); the tip
@@ -254,7 +265,7 @@ class MicroscopeRenderer:
             return None
         ks = k[yy, xx]
         d = dm[yy, xx]
-        w = (M[yy, xx] - t.mu[ks])
+        w = M[yy, xx] - t.mu[ks]
         Ls = L[yy, xx]
         return yy * st + c.y0, xx * st + c.x0, ks, d, w, Ls
 
@@ -278,8 +289,12 @@ class MicroscopeRenderer:
         keep = (py < c.y1) & (pxx < c.x1) & (Lp >= c.a) & (Lp < c.b)
         rr_ = np.maximum(rr[ok], 0.3)
         rep = lambda v: np.repeat(v, st * st)[keep]  # noqa: E731
-        return ((py[keep] * self.W + pxx[keep]), rep(cov[ok].astype(np.float32)),
-                rep(np.clip(w[ok] / rr_, -1.5, 1.5).astype(np.float32)), rep(ss[ok] / rr_))
+        return (
+            (py[keep] * self.W + pxx[keep]),
+            rep(cov[ok].astype(np.float32)),
+            rep(np.clip(w[ok] / rr_, -1.5, 1.5).astype(np.float32)),
+            rep(ss[ok] / rr_),
+        )
 
     def _chunk_layer(self, t: _RodTables, c: _RodChunk) -> _Layer | None:
         """A chunk per pixel: blocks of the ``st`` px grid are expanded into their pixels, keeping those
@@ -293,8 +308,8 @@ class MicroscopeRenderer:
             oy, ox = np.divmod(np.arange(st * st), st)
             px_y = (px_y[:, None] + oy[None, :]).ravel()
             px_x = (px_x[:, None] + ox[None, :]).ravel()
-            dly = (oy.astype(np.float32) - off)
-            dlx = (ox.astype(np.float32) - off)
+            dly = oy.astype(np.float32) - off
+            dlx = ox.astype(np.float32) - off
             Ls = (Ls[:, None] + (dly * t.ey + dlx * t.ex)[None, :]).ravel()
             w = (w[:, None] + (dly * t.ny + dlx * t.nx)[None, :]).ravel()
             ks = np.repeat(ks, st * st)
@@ -311,11 +326,16 @@ class MicroscopeRenderer:
         cov = 0.5 * (_erf((rr - d) * kk) + _erf((rr + d) * kk))
         ok = cov > 0.008
         rr_ = np.maximum(rr[ok], 0.3)
-        return ((px_y[ok] * self.W + px_x[ok]), cov[ok].astype(np.float32),
-                np.clip(w[ok] / rr_, -1.5, 1.5).astype(np.float32), ss[ok] / rr_)
+        return (
+            (px_y[ok] * self.W + px_x[ok]),
+            cov[ok].astype(np.float32),
+            np.clip(w[ok] / rr_, -1.5, 1.5).astype(np.float32),
+            ss[ok] / rr_,
+        )
 
-    def _draw_needle(self, img: np.ndarray, pose, truth: ToolTruth, origin: np.ndarray,
-                     app: MicroscopeAppearance) -> None:
+    def _draw_needle(
+        self, img: np.ndarray, pose, truth: ToolTruth, origin: np.ndarray, app: MicroscopeAppearance
+    ) -> None:
         c = self.rig.cfg.camera
         smp = self._axis_samples(pose, truth)
         h = pose.height_above_focus(smp["P"])
@@ -427,15 +447,16 @@ class MicroscopeRenderer:
         yy, xx = np.mgrid[y0:y1, x0:x1].astype(np.float32)
         inten = np.zeros_like(xx)
         for p in uv:
-            inten = np.maximum(inten, np.exp(-((xx - p[0]) ** 2 + (yy - p[1]) ** 2) / (2 * 4.5 ** 2)))
+            inten = np.maximum(inten, np.exp(-((xx - p[0]) ** 2 + (yy - p[1]) ** 2) / (2 * 4.5**2)))
         glow = np.array([90.0, 255.0, 60.0], np.float32)
         roi = img[y0:y1, x0:x1].astype(np.float32)
         a = np.clip(inten * 1.3, 0, 1)[..., None]
         img[y0:y1, x0:x1] = np.clip(roi * (1 - a) + a * glow + 160 * inten[..., None] ** 3, 0, 255).astype(np.uint8)
 
     # ---- frame ----
-    def render(self, truth: ToolTruth | None, t: float, rng: np.random.Generator,
-               app: MicroscopeAppearance | None = None) -> np.ndarray:
+    def render(
+        self, truth: ToolTruth | None, t: float, rng: np.random.Generator, app: MicroscopeAppearance | None = None
+    ) -> np.ndarray:
         rig = self.rig
         c = rig.cfg.camera
         app = app or MicroscopeAppearance()
@@ -446,8 +467,10 @@ class MicroscopeRenderer:
             self._draw_card_beam(img, pose)
         else:
             mx, my = self.background_maps(pose, origin)
-            img = cv2.cvtColor(cv2.remap(rig.textures.rgba, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT),
-                               cv2.COLOR_RGBA2RGB)
+            img = cv2.cvtColor(
+                cv2.remap(rig.textures.rgba, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT),
+                cv2.COLOR_RGBA2RGB,
+            )
             if truth is not None:
                 self._draw_dimple(img, pose, truth, origin)
         vig = c.vignetting if app.vignetting is None else app.vignetting
@@ -469,8 +492,8 @@ class MicroscopeRenderer:
             img = cv2.GaussianBlur(img, (0, 0), app.blur_sigma)
         if app.noise_sigma is None:
             dy, dx = int(rng.integers(0, 32)), int(rng.integers(0, 32))
-            img = cv2.add(img, self._npos[dy:dy + self.H, dx:dx + self.W])
-            img = cv2.subtract(img, self._nneg[dy:dy + self.H, dx:dx + self.W])
+            img = cv2.add(img, self._npos[dy : dy + self.H, dx : dx + self.W])
+            img = cv2.subtract(img, self._nneg[dy : dy + self.H, dx : dx + self.W])
         elif app.noise_sigma > 0:
             n = rng.normal(0.0, app.noise_sigma, img.shape).astype(np.float32)
             img = np.clip(img.astype(np.float32) + n, 0, 255).astype(np.uint8)

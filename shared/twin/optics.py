@@ -12,6 +12,7 @@ distortion and the cubic term are the small nonlinearity the linear calibration 
 Moving the microscope moves camera and OCT together (shared objective), so R and T do not change;
 the magnification is a camera-side zoom, so R and T scale with it about the principal point.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -52,14 +53,14 @@ class CameraPose:
 
     def distort(self, uv: np.ndarray) -> np.ndarray:
         d = uv - self.pp
-        r2 = (d * d).sum(axis=-1, keepdims=True) / self.dist_r ** 2
+        r2 = (d * d).sum(axis=-1, keepdims=True) / self.dist_r**2
         return self.pp + d * (1.0 + self.k1 * r2 + self.k2 * r2 * r2)
 
     def undistort(self, uv: np.ndarray, iters: int = 8) -> np.ndarray:
         d_d = uv - self.pp
         d = d_d.copy()
         for _ in range(iters):
-            r2 = (d * d).sum(axis=-1, keepdims=True) / self.dist_r ** 2
+            r2 = (d * d).sum(axis=-1, keepdims=True) / self.dist_r**2
             d = d_d / (1.0 + self.k1 * r2 + self.k2 * r2 * r2)
         return self.pp + d
 
@@ -117,14 +118,20 @@ class Galvo:
     def from_config(cls, cfg: TwinConfig) -> Galvo:
         g = cfg.galvo
         G = g.scale_m_per_v * rot2(np.deg2rad(g.angle_deg)) @ np.array([[1.0, g.skew], [0.0, g.aspect]])
-        return cls(G=G, g0=np.asarray(g.offset_m, float), cubic=float(g.cubic), v_min=np.asarray(g.v_min, float),
-                   v_max=np.asarray(g.v_max, float), scale=float(g.scale_m_per_v))
+        return cls(
+            G=G,
+            g0=np.asarray(g.offset_m, float),
+            cubic=float(g.cubic),
+            v_min=np.asarray(g.v_min, float),
+            v_max=np.asarray(g.v_max, float),
+            scale=float(g.scale_m_per_v),
+        )
 
     def beam(self, V: np.ndarray) -> np.ndarray:
         """(..., 2) volts -> (..., 2) focal-plane metres, including the small cubic nonlinearity."""
         V = np.asarray(V, dtype=np.float64)
         vfull = float(np.max(np.abs(np.concatenate([self.v_min, self.v_max]))))
-        r2 = (V * V).sum(axis=-1, keepdims=True) / vfull ** 2
+        r2 = (V * V).sum(axis=-1, keepdims=True) / vfull**2
         lin = V @ self.G.T + self.g0
         return lin + self.cubic * r2 * (V @ self.G.T)
 

@@ -5,6 +5,7 @@ laser viewing card and the aiming beam the scanner points; each can also be buil
 makes its own ``Rig``).  Run-time changes (magnification, microscope position, closed-eye optics)
 are sim-only controls on this object, reached through the camera driver.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -68,8 +69,17 @@ class Rig:
         k1 = c.k1 + (c.closed_eye_k1 if self.closed_eye else 0.0)
         k2 = c.k2 + (c.closed_eye_k2 if self.closed_eye else 0.0)
         f_px = c.working_distance_m * mag / c.pixel_size_m
-        return CameraPose(F=F, Rwc=camera_rotation(self.cfg, self.yaw_deg), f_px=f_px, pp=pp, k1=k1, k2=k2,
-                          dist_r=c.distortion_radius_px, wd=c.working_distance_m, mag=mag)
+        return CameraPose(
+            F=F,
+            Rwc=camera_rotation(self.cfg, self.yaw_deg),
+            f_px=f_px,
+            pp=pp,
+            k1=k1,
+            k2=k2,
+            dist_r=c.distortion_radius_px,
+            wd=c.working_distance_m,
+            mag=mag,
+        )
 
     def galvo_RT(self) -> tuple[np.ndarray, np.ndarray]:
         """The true linear galvo-to-image mapping ``X = R V + T`` (px) at the current magnification."""

@@ -7,6 +7,7 @@ the joint limits, and a watchdog stops the robot when commands stop arriving.  A
 the tissue state (indentation / puncture) is advanced against the moving eye.  A short history
 lets ``truth(t)`` answer for slightly past times (a camera exposure midpoint).
 """
+
 from __future__ import annotations
 
 import bisect
@@ -25,11 +26,17 @@ def make_truth(model: RobotModel, eye: EyeGeometry, q: np.ndarray, tissue: Tissu
     d = model.needle_direction(q)
     pen, _, th = eye.tip_depth(tip, t)
     return ToolTruth(
-        time=float(t), q=[float(v) for v in q], tip=[float(v) for v in tip], direction=[float(v) for v in d],
-        indentation=float(tissue.indentation), punctured=bool(tissue.punctured),
+        time=float(t),
+        q=[float(v) for v in q],
+        tip=[float(v) for v in tip],
+        direction=[float(v) for v in d],
+        indentation=float(tissue.indentation),
+        punctured=bool(tissue.punctured),
         contact_xy=[float(tissue.contact_xy[0]), float(tissue.contact_xy[1])],
-        depth_below_ilm=float(pen), depth_in_tissue=float(pen - tissue.indentation) if tissue.punctured else 0.0,
-        retina_thickness=float(th), eye_offset=[float(v) for v in eye.offset(t)],
+        depth_below_ilm=float(pen),
+        depth_in_tissue=float(pen - tissue.indentation) if tissue.punctured else 0.0,
+        retina_thickness=float(th),
+        eye_offset=[float(v) for v in eye.offset(t)],
     )
 
 
@@ -58,8 +65,9 @@ def tool_truth_static(rig, q: np.ndarray, t: float, punctured: bool | None = Non
 
 
 class RobotSim:
-    def __init__(self, model: RobotModel, cfg: RobotSimConfig, eye: EyeGeometry, q0: np.ndarray, t0: float = 0.0
-                 ) -> None:
+    def __init__(
+        self, model: RobotModel, cfg: RobotSimConfig, eye: EyeGeometry, q0: np.ndarray, t0: float = 0.0
+    ) -> None:
         self.model = model
         self.cfg = cfg
         self.eye = eye

@@ -7,10 +7,11 @@ every process (it travels as a plain dict on the simulation-only truth key).
 The pipette is a cone along the needle axis: a hemispherical cap of radius ``tip_radius_m`` ending
 exactly at the tip point, then a radius growing by ``taper`` per unit length up to ``max_radius_m``.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -57,8 +58,12 @@ class ToolTruth:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ToolTruth:
         known = cls.__dataclass_fields__
-        return cls(**{k: (list(v) if isinstance(v, (list, tuple, np.ndarray)) else v)
-                      for k, v in d.items() if k in known})
+        return cls(
+            **cast(
+                dict[str, Any],
+                {k: (list(v) if isinstance(v, (list, tuple, np.ndarray)) else v) for k, v in d.items() if k in known},
+            )
+        )
 
 
 class Needle:
@@ -75,8 +80,9 @@ class Needle:
         cone = np.minimum(self.r_tip + self.taper * (s - self.r_tip), self.r_max)
         return np.where(s < self.r_tip, cap, cone)
 
-    def ray_hits(self, origins: np.ndarray, b: np.ndarray, tip: np.ndarray, d: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
+    def ray_hits(
+        self, origins: np.ndarray, b: np.ndarray, tip: np.ndarray, d: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Entry path length along rays ``origins + s b`` into the needle (inf: miss), and cos incidence."""
         w = origins - tip
         bd = float(b @ d)
@@ -94,7 +100,7 @@ class Needle:
         # hemispherical cap
         wc = origins - (tip - self.r_tip * d)
         B = wc @ b
-        disc = B * B - (np.einsum("ij,ij->i", wc, wc) - self.r_tip ** 2)
+        disc = B * B - (np.einsum("ij,ij->i", wc, wc) - self.r_tip**2)
         cap = np.where(disc >= 0.0, -B - np.sqrt(np.clip(disc, 0.0, None)), np.inf)
         ent = np.minimum(ent, cap)
         # incidence: surface normal at the entry point vs the beam

@@ -19,6 +19,7 @@ Label conventions (also those of the datasets):
 * galvo: ``X = R V + T`` with the true linear ``R``, ``T`` at the current magnification (the
   residual is the galvo's cubic term and the lens distortion, a few px at the field edge).
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -95,8 +96,15 @@ def scan_coordinates(rig: Rig, v0: np.ndarray, dv: np.ndarray, n: int, P: np.nda
     return float(col), float(row), float(np.linalg.norm(ab_p - p))
 
 
-def bscan_label(rig: Rig, truth: ToolTruth, v0: np.ndarray, dv: np.ndarray, n: int = 512, t: float | None = None,
-                geometry: BScanGeometry | None = None) -> BScanLabel:
+def bscan_label(
+    rig: Rig,
+    truth: ToolTruth,
+    v0: np.ndarray,
+    dv: np.ndarray,
+    n: int = 512,
+    t: float | None = None,
+    geometry: BScanGeometry | None = None,
+) -> BScanLabel:
     o = rig.cfg.oct
     tip = truth.tip_array
     col, row, dist = scan_coordinates(rig, v0, dv, n, tip)
@@ -111,8 +119,13 @@ def bscan_label(rig: Rig, truth: ToolTruth, v0: np.ndarray, dv: np.ndarray, n: i
     if hits.size and np.isfinite(col) and n > 1:
         spacing = float(np.linalg.norm(geo.origins[-1] - geo.origins[0])) / (n - 1)
         gap = float(np.min(np.abs(hits - col))) * spacing
-    vis = bool(dist <= o.in_plane_tol_m and np.isfinite(col) and -0.5 <= col <= n - 0.5 and 0 <= row <= o.n_depth - 1
-               and gap <= o.tip_visible_gap_m)
+    vis = bool(
+        dist <= o.in_plane_tol_m
+        and np.isfinite(col)
+        and -0.5 <= col <= n - 0.5
+        and 0 <= row <= o.n_depth - 1
+        and gap <= o.tip_visible_gap_m
+    )
     ilm = geo.ilm_row.astype(np.float32).copy()
     rpe = geo.rpe_row.astype(np.float32).copy()
     shadow = np.isfinite(geo.needle_row) & (geo.needle_row < geo.rpe_row)
@@ -121,8 +134,17 @@ def bscan_label(rig: Rig, truth: ToolTruth, v0: np.ndarray, dv: np.ndarray, n: i
         rpe[:] = np.nan
     for r in (ilm, rpe):
         r[(r < 0) | (r > o.n_depth - 1)] = np.nan
-    return BScanLabel(tip_px=tip_px, base_px=base_px, visible=vis, plane_distance_m=dist, ilm_row=ilm, rpe_row=rpe,
-                      shadow=shadow, needle_alines=int(hits.size), tip_gap_m=gap)
+    return BScanLabel(
+        tip_px=tip_px,
+        base_px=base_px,
+        visible=vis,
+        plane_distance_m=dist,
+        ilm_row=ilm,
+        rpe_row=rpe,
+        shadow=shadow,
+        needle_alines=int(hits.size),
+        tip_gap_m=gap,
+    )
 
 
 def galvo_RT(rig: Rig) -> tuple[np.ndarray, np.ndarray]:

@@ -1,5 +1,6 @@
 """The codebase's own rules: layers, sizes a reader can hold, no history narration, one way to build
 devices and settings, and a thread plan that fits the host."""
+
 from __future__ import annotations
 
 import ast
@@ -45,8 +46,15 @@ HISTORY = re.compile(r"\b(session|round)\s+\d+\b|\bsession-\d+\b", re.IGNORECASE
 
 def test_docs_and_code_describe_the_system_as_it_is():
     """Development history belongs in the git log and CHANGELOG.md, not in docs, docstrings or comments."""
-    files = [*_sources(), *ROOT.glob("*.md"), *(ROOT / "results").rglob("*.md"), *(ROOT / "models").glob("*.md"),
-             *(ROOT / "docs").rglob("*.md"), *(ROOT / "services").rglob("*.md"), *(ROOT / "shared").rglob("*.md")]
+    files = [
+        *_sources(),
+        *ROOT.glob("*.md"),
+        *(ROOT / "results").rglob("*.md"),
+        *(ROOT / "models").glob("*.md"),
+        *(ROOT / "docs").rglob("*.md"),
+        *(ROOT / "services").rglob("*.md"),
+        *(ROOT / "shared").rglob("*.md"),
+    ]
     hits = []
     for path in files:
         if path.name == "CHANGELOG.md":
@@ -81,7 +89,10 @@ def test_campaign_settings_never_read_the_environment(monkeypatch):
     monkeypatch.setenv("EYESURG_PLANNER__MIN_CONFIDENCE", "0.5")
     assert load_settings(OctSettings).seed == 9 and load_settings(OctSettings).planner.min_confidence == 0.5
     explicit = explicit_settings(OctSettings, eye="eye2")
-    assert explicit.seed == 0 and explicit.planner.min_confidence == OctSettings.model_fields["planner"].default_factory().min_confidence  # type: ignore[misc]
+    assert (
+        explicit.seed == 0
+        and explicit.planner.min_confidence == OctSettings.model_fields["planner"].default_factory().min_confidence
+    )  # type: ignore[misc]
     monkeypatch.setenv("EYESURG_LOGIC__WORKFLOW__NAVIGATION__HOVER_M", "4e-05")
     assert load_settings(RobotServiceSettings).logic.workflow.navigation.hover_m == 4e-05
 

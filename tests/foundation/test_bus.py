@@ -1,4 +1,5 @@
 """The bus over real Zenoh sessions on loopback, and the in-process LocalBus."""
+
 from __future__ import annotations
 
 import time
@@ -68,8 +69,8 @@ def test_zenoh_query_and_liveliness(peer_factory):
     robot = ZenohBus(peer_factory(), "robot")
     gw = ZenohBus(peer_factory(), "gateway")
     robot.queryable(tp.GOAL, lambda g: m.GoalReply(accepted=g.view == "microscope", message="ok"))
-    time.sleep(0.3)
-    r = gw.query(tp.GOAL, m.Goal(view="microscope", px=np.array([1.0, 2.0])), m.GoalReply)
+    # Until the queryable's declaration has reached the gateway a query gets no reply.
+    r = _wait_for(lambda: gw.query(tp.GOAL, m.Goal(view="microscope", px=np.array([1.0, 2.0])), m.GoalReply))
     assert r is not None and r.accepted
     observer = peer_factory()
     deadline = time.time() + 5

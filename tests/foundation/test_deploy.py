@@ -1,4 +1,5 @@
 """The deployment files, validated without a Docker engine: compose structure and Zenoh configs."""
+
 from __future__ import annotations
 
 from pathlib import Path

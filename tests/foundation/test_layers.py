@@ -1,4 +1,5 @@
 """Layer rows at a column: segmented, fitted across the needle's shadow, or unknown."""
+
 from __future__ import annotations
 
 import numpy as np

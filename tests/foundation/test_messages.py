@@ -1,4 +1,5 @@
 """Message schemas: round trips, and rejection of bad payloads with the one error type."""
+
 from __future__ import annotations
 
 import math
@@ -40,8 +41,9 @@ def test_geometry_maps_columns_to_the_scan_line():
 def test_nan_allowed_only_where_declared():
     t = m.TaskState()
     assert math.isnan(m.decode(m.encode(t), m.TaskState).tip_to_ilm_m)
-    p = m.BScanPerception(ilm_row=np.array([np.nan, 1.0], np.float32), rpe_row=np.zeros(2, np.float32),
-                          layer_valid=np.zeros(2, bool))
+    p = m.BScanPerception(
+        ilm_row=np.array([np.nan, 1.0], np.float32), rpe_row=np.zeros(2, np.float32), layer_valid=np.zeros(2, bool)
+    )
     assert np.isnan(m.decode(m.encode(p), m.BScanPerception).ilm_row[0])
     body = _envelope(m.ToolDetection())
     body["m"]["tip_px"] = ["<f8", [2], np.array([np.nan, 1.0]).tobytes()]
@@ -54,21 +56,37 @@ def test_nan_allowed_only_where_declared():
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
-@pytest.mark.parametrize("make", [
-    lambda x: m.ToolDetection(tip_px=np.array([x, 1.0])),
-    lambda x: m.ToolDetection(confidence=x),
-    lambda x: m.RobotCommand(qd=np.array([0.0, 0.0, x, 0.0, 0.0])),
-    lambda x: m.RobotCommand(header=m.Header(capture_time=x)),
-    lambda x: m.RobotCommand(header=m.Header(stamps=[("a", x)])),
-    lambda x: m.Calibration(rms_residual_px=x),
-    lambda x: m.Calibration(R=np.array([[x, 0.0], [0.0, 1.0]])),
-    lambda x: m.BScan(geometry=m.ScanGeometry(depth_spacing_m=x)),
-    lambda x: m.CScan(geometries=[m.ScanGeometry(), m.ScanGeometry(dx_px=np.array([x, 0.0]))]),
-    lambda x: m.ServiceStatus(pub_hz={"bscan": x}),
-    lambda x: m.TrialRecord(metrics={"error_m": x}),
-    lambda x: m.CameraFrame(image=np.full((2, 2, 3), x)),  # float NaN cannot become uint8
-], ids=["array", "scalar", "qd", "capture_time", "stamp", "calibration_rms", "calibration_R", "nested",
-        "list_of_nested", "dict_value", "metrics", "to_int_array"])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda x: m.ToolDetection(tip_px=np.array([x, 1.0])),
+        lambda x: m.ToolDetection(confidence=x),
+        lambda x: m.RobotCommand(qd=np.array([0.0, 0.0, x, 0.0, 0.0])),
+        lambda x: m.RobotCommand(header=m.Header(capture_time=x)),
+        lambda x: m.RobotCommand(header=m.Header(stamps=[("a", x)])),
+        lambda x: m.Calibration(rms_residual_px=x),
+        lambda x: m.Calibration(R=np.array([[x, 0.0], [0.0, 1.0]])),
+        lambda x: m.BScan(geometry=m.ScanGeometry(depth_spacing_m=x)),
+        lambda x: m.CScan(geometries=[m.ScanGeometry(), m.ScanGeometry(dx_px=np.array([x, 0.0]))]),
+        lambda x: m.ServiceStatus(pub_hz={"bscan": x}),
+        lambda x: m.TrialRecord(metrics={"error_m": x}),
+        lambda x: m.CameraFrame(image=np.full((2, 2, 3), x)),  # float NaN cannot become uint8
+    ],
+    ids=[
+        "array",
+        "scalar",
+        "qd",
+        "capture_time",
+        "stamp",
+        "calibration_rms",
+        "calibration_R",
+        "nested",
+        "list_of_nested",
+        "dict_value",
+        "metrics",
+        "to_int_array",
+    ],
+)
 def test_encode_refuses_what_decode_would_refuse(make, bad):
     msg = make(bad)
     with pytest.raises(m.EncodeError):
@@ -79,16 +97,23 @@ def test_encode_refuses_what_decode_would_refuse(make, bad):
 
 def test_encode_refuses_infinity_where_nan_is_allowed():
     assert math.isnan(m.decode(m.encode(m.RobotState(rcm_error_m=math.nan)), m.RobotState).rcm_error_m)
-    for msg in (m.RobotState(rcm_error_m=math.inf), m.TaskState(tip_to_goal_m=-math.inf),
-                m.RobotState(rcm_m=np.array([0.0, math.inf, 0.0])),
-                m.BScanPerception(ilm_row=np.array([math.inf], np.float32))):
+    for msg in (
+        m.RobotState(rcm_error_m=math.inf),
+        m.TaskState(tip_to_goal_m=-math.inf),
+        m.RobotState(rcm_m=np.array([0.0, math.inf, 0.0])),
+        m.BScanPerception(ilm_row=np.array([math.inf], np.float32)),
+    ):
         with pytest.raises(m.EncodeError, match="infinity|non-finite"):
             m.encode(msg)
 
 
 def test_encode_wrong_values_raise_encode_error_only():
-    for msg in (m.ToolDetection(confidence="high"), m.ToolDetection(frame_seq=math.nan),  # type: ignore[arg-type]
-                m.ToolDetection(tip_px=np.zeros(3)), m.Goal(px=np.array(["a", "b"]))):
+    for msg in (
+        m.ToolDetection(confidence="high"),
+        m.ToolDetection(frame_seq=math.nan),  # type: ignore[arg-type]
+        m.ToolDetection(tip_px=np.zeros(3)),
+        m.Goal(px=np.array(["a", "b"])),
+    ):
         with pytest.raises(m.EncodeError):
             m.encode(msg)
 

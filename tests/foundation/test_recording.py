@@ -1,4 +1,5 @@
 """MCAP recording and replay over real Zenoh."""
+
 from __future__ import annotations
 
 import threading
@@ -26,8 +27,23 @@ def test_recorder_round_trip(tmp_path):
     assert summary(path)["metadata"] == {"trial": "t1"}
 
 
-def test_record_live_topics_then_replay_them(tmp_path, peer_factory):
+def _until(cond, timeout: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return bool(cond())
+
+
+def test_record_live_topics_then_replay_them(tmp_path, peer_factory, monkeypatch):
     path = tmp_path / "live.mcap"
+    written: list[str] = []  # the keys the recorder has written, to know when the commands are in
+    write = Recorder.write
+
+    def counted_write(self, key, *args, **kwargs):
+        write(self, key, *args, **kwargs)
+        written.append(key)
+
+    monkeypatch.setattr(Recorder, "write", counted_write)
     rec_session = peer_factory()
     stop = threading.Event()
     t = threading.Thread(target=record_session, args=(rec_session, path, "eyesurg", "rig0", stop))
@@ -37,7 +53,7 @@ def test_record_live_topics_then_replay_them(tmp_path, peer_factory):
     assert pub.wait_for_subscribers(5)
     for action in ("start", "pause", "resume"):
         pub.put(m.OperatorCommand(action=action))
-    time.sleep(0.5)
+    assert _until(lambda: written.count(tp.OPERATOR.key()) >= 3)
     stop.set()
     t.join(5)
     got = [r.decode().action for r in read_recording(path) if r.key == tp.OPERATOR.key()]
@@ -45,6 +61,5 @@ def test_record_live_topics_then_replay_them(tmp_path, peer_factory):
 
     listener = ZenohBus(peer_factory(), "robot")
     sub = listener.subscribe(tp.OPERATOR)
-    time.sleep(0.5)
-    assert replay(peer_factory(), path, speed=0) >= 3
+    assert replay(peer_factory(), path, speed=0, match_wait_s=5.0) >= 3  # each publisher waits for the listener
     assert [sub.recv(2).action for _ in range(3)] == ["start", "pause", "resume"]

@@ -1,4 +1,5 @@
 """Key expressions and settings."""
+
 from __future__ import annotations
 
 import pytest

@@ -1,4 +1,5 @@
 """Gateway test fixtures: the app on an in-process LocalBus, with test-side publishers."""
+
 from __future__ import annotations
 
 import pytest

@@ -6,6 +6,7 @@ insert ...), answering goal queries, operator commands and the e-stop.
 
 Test-side only: the images are synthetic drawings, not the twin's renderings.
 """
+
 from __future__ import annotations
 
 import math
@@ -61,9 +62,11 @@ class FakeRig:
     def waiting_for(self) -> str:
         return {
             "wait_entry": "operator: insert the needle through the sclera, then confirm entry",
-            "wait_microscope_goal": "operator: start navigation" if self.goal is not None
+            "wait_microscope_goal": "operator: start navigation"
+            if self.goal is not None
             else "operator: click the goal in the microscope view",
-            "wait_bscan_goal": "operator: start insertion" if self.bscan_goal is not None
+            "wait_bscan_goal": "operator: start insertion"
+            if self.bscan_goal is not None
             else "operator: click the subretinal goal in the B-scan",
             "estopped": "operator: reset the e-stop",
             "paused": "operator: resume, retract or abort",
@@ -172,8 +175,22 @@ class FakeRig:
     def _microscope_jpeg(self) -> bytes:
         img = self._bg.copy()
         tip, base = self._axis_px()
-        cv2.line(img, tuple(int(v) for v in base + (base - tip) * 2), tuple(int(v) for v in tip), (185, 190, 195), 7, cv2.LINE_AA)
-        cv2.line(img, tuple(int(v) for v in base + (base - tip) * 2), tuple(int(v) for v in tip), (235, 240, 245), 2, cv2.LINE_AA)
+        cv2.line(
+            img,
+            tuple(int(v) for v in base + (base - tip) * 2),
+            tuple(int(v) for v in tip),
+            (185, 190, 195),
+            7,
+            cv2.LINE_AA,
+        )
+        cv2.line(
+            img,
+            tuple(int(v) for v in base + (base - tip) * 2),
+            tuple(int(v) for v in tip),
+            (235, 240, 245),
+            2,
+            cv2.LINE_AA,
+        )
         return cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 80])[1].tobytes()
 
     def _bscan_jpeg(self, k: int) -> bytes:
@@ -182,7 +199,11 @@ class FakeRig:
         rows = np.arange(ND)[:, None]
         depth = rows - ilm[None, :]
         tissue = np.where(depth > 0, 0.55 * np.exp(-depth / 400.0) + 0.25 * (np.abs(depth - 60) < 12), 0.0)
-        tissue = tissue + np.where(np.abs(depth - 175) < 10, 0.9, 0.0) + np.where(depth > 185, 0.35 * np.exp(-(depth - 185) / 90.0), 0)
+        tissue = (
+            tissue
+            + np.where(np.abs(depth - 175) < 10, 0.9, 0.0)
+            + np.where(depth > 185, 0.35 * np.exp(-(depth - 185) / 90.0), 0)
+        )
         img = np.clip(tissue * (1 + 0.35 * self._speckle[k % 3]) * 230 + 10 * self._speckle[(k + 1) % 3] + 12, 0, 255)
         img = img.astype(np.uint8)
         c, r = self._bscan_tip()
@@ -196,9 +217,20 @@ class FakeRig:
 
     def start(self) -> FakeRig:
         b = self.buses
-        b["trials"].publish(tp.TRIAL_RECORD, m.TrialRecord(
-            trial_id="trial-001", eye="eye1", success=True,
-            metrics={"navigation_error_m": 21e-6, "insertion_error_m": 24e-6, "rcm_error_m": 5e-6, "duration_s": 52.4}))
+        b["trials"].publish(
+            tp.TRIAL_RECORD,
+            m.TrialRecord(
+                trial_id="trial-001",
+                eye="eye1",
+                success=True,
+                metrics={
+                    "navigation_error_m": 21e-6,
+                    "insertion_error_m": 24e-6,
+                    "rcm_error_m": 5e-6,
+                    "duration_s": 52.4,
+                },
+            ),
+        )
         self._thread.start()
         return self
 
@@ -221,16 +253,33 @@ class FakeRig:
                 waiting = self.waiting_for()
                 remaining = self.insert_total_um - self.inserted_um if state == "insert" else None
             cam_t = t - 0.030  # as if captured 30 ms ago and detected since
-            b["camera"].publish(tp.CAMERA_PREVIEW, m.JpegImage(view="microscope", jpeg=self._microscope_jpeg(), width=W, height=H))
-            det = m.ToolDetection(tip_px=tip, base_px=base, confidence=0.97, visible=True, frame_seq=k,
-                                  image_width=W, image_height=H, model_version="fake-microscope")
+            b["camera"].publish(
+                tp.CAMERA_PREVIEW, m.JpegImage(view="microscope", jpeg=self._microscope_jpeg(), width=W, height=H)
+            )
+            det = m.ToolDetection(
+                tip_px=tip,
+                base_px=base,
+                confidence=0.97,
+                visible=True,
+                frame_seq=k,
+                image_width=W,
+                image_height=H,
+                model_version="fake-microscope",
+            )
             det.header.capture_time = cam_t
             det.header.stamp("camera:captured", cam_t)
             det.header.stamp("inference:tool:done", t - 0.018)
             b["inference"].publish(tp.TOOL_DETECTION, det)
             axis = (base - tip) / np.hypot(*(base - tip))
-            geo = m.ScanGeometry(x0_px=tip + axis * 60.0, dx_px=-axis * 130.0, n_alines=NA, n_depth=ND,
-                                 aline_spacing_m=ALINE_M, depth_spacing_m=DEPTH_M, tracking=True)
+            geo = m.ScanGeometry(
+                x0_px=tip + axis * 60.0,
+                dx_px=-axis * 130.0,
+                n_alines=NA,
+                n_depth=ND,
+                aline_spacing_m=ALINE_M,
+                depth_spacing_m=DEPTH_M,
+                tracking=True,
+            )
             if k % 3 == 0:  # geometry-only B-scans for the scan line (the gateway never shows their pixels)
                 bs = m.BScan(image=np.zeros((ND, NA), np.uint8), geometry=geo)
                 bs.header.capture_time = t - 0.008
@@ -240,35 +289,73 @@ class FakeRig:
                 sent = b["oct"].publish(tp.BSCAN, bs)
                 cols = np.arange(NA, dtype=np.float32)
                 ilm = _ilm_row(cols).astype(np.float32)
-                p = m.BScanPerception(tip_px=np.array(bt), base_px=np.array(bt) - np.array([0.8 / ALINE_M, 0.6 / DEPTH_M]) * 400e-6,
-                                      tool_confidence=0.93, tool_visible=True, ilm_row=ilm, rpe_row=ilm + 175.0,
-                                      layer_valid=np.ones(NA, bool), geometry=geo, bscan_seq=sent.header.seq,
-                                      model_version="fake-bscan")
+                p = m.BScanPerception(
+                    tip_px=np.array(bt),
+                    base_px=np.array(bt) - np.array([0.8 / ALINE_M, 0.6 / DEPTH_M]) * 400e-6,
+                    tool_confidence=0.93,
+                    tool_visible=True,
+                    ilm_row=ilm,
+                    rpe_row=ilm + 175.0,
+                    layer_valid=np.ones(NA, bool),
+                    geometry=geo,
+                    bscan_seq=sent.header.seq,
+                    model_version="fake-bscan",
+                )
                 p.header = sent.header.derived("", 0)
                 p.header.stamp("inference:bscan:done", time.time())
                 perception_header = b["inference"].publish(tp.BSCAN_PERCEPTION, p).header
-            b["oct"].publish(tp.BSCAN_PREVIEW, m.JpegImage(view="bscan", jpeg=self._bscan_jpeg(k), width=NA, height=ND // 2))
-            q = np.array([(tip[0] - W / 2) * UM_PER_PX * 1e-6, (tip[1] - H / 2) * UM_PER_PX * 1e-6,
-                          height * 1e-6, 0.0, math.radians(45.0)])
-            b["robot"].publish(tp.ROBOT_STATE, m.RobotState(
-                q=q, tip_m=q[:3].copy(), twist=np.array([speed, 0, 0, 0, 0, 0]), operating_state="ENABLED",
-                mode="move" if speed > 0 else "hold", rcm_error_m=4.2e-6 + 1e-6 * math.sin(t), estop=estop))
+            b["oct"].publish(
+                tp.BSCAN_PREVIEW, m.JpegImage(view="bscan", jpeg=self._bscan_jpeg(k), width=NA, height=ND // 2)
+            )
+            q = np.array(
+                [
+                    (tip[0] - W / 2) * UM_PER_PX * 1e-6,
+                    (tip[1] - H / 2) * UM_PER_PX * 1e-6,
+                    height * 1e-6,
+                    0.0,
+                    math.radians(45.0),
+                ]
+            )
+            b["robot"].publish(
+                tp.ROBOT_STATE,
+                m.RobotState(
+                    q=q,
+                    tip_m=q[:3].copy(),
+                    twist=np.array([speed, 0, 0, 0, 0, 0]),
+                    operating_state="ENABLED",
+                    mode="move" if speed > 0 else "hold",
+                    rcm_error_m=4.2e-6 + 1e-6 * math.sin(t),
+                    estop=estop,
+                ),
+            )
             if speed > 0 and perception_header is not None:
                 cmd = m.RobotCommand(qd=np.zeros(5), mode="move", bscan_seq=int(perception_header.seq))
                 cmd.header = perception_header.derived("", 0)
                 b["robot"].publish(tp.ROBOT_COMMAND, cmd)
             if k % 3 == 0:
-                b["robot"].publish(tp.TASK_STATE, m.TaskState(
-                    state=state, waiting_for=waiting, message="",
-                    microscope_goal_px=goal if goal is not None else np.full(2, np.nan),
-                    bscan_goal_px=bgoal if bgoal is not None else np.full(2, np.nan),
-                    tip_to_ilm_m=height * 1e-6 if state not in ("insert", "done") else -1e-6,
-                    tip_to_goal_m=(remaining * 1e-6 if remaining is not None else
-                                   (float(np.hypot(*(goal - tip))) * UM_PER_PX * 1e-6 if goal is not None else math.nan)),
-                    trial_id="trial-002", durations_s={"navigation": round(time.time() - self.t0, 1)}))
+                b["robot"].publish(
+                    tp.TASK_STATE,
+                    m.TaskState(
+                        state=state,
+                        waiting_for=waiting,
+                        message="",
+                        microscope_goal_px=goal if goal is not None else np.full(2, np.nan),
+                        bscan_goal_px=bgoal if bgoal is not None else np.full(2, np.nan),
+                        tip_to_ilm_m=height * 1e-6 if state not in ("insert", "done") else -1e-6,
+                        tip_to_goal_m=(
+                            remaining * 1e-6
+                            if remaining is not None
+                            else (float(np.hypot(*(goal - tip))) * UM_PER_PX * 1e-6 if goal is not None else math.nan)
+                        ),
+                        trial_id="trial-002",
+                        durations_s={"navigation": round(time.time() - self.t0, 1)},
+                    ),
+                )
             if k % 30 == 0:
-                b["oct"].publish(tp.CALIBRATION, m.Calibration(status="ok", rms_residual_px=0.62, max_residual_px=1.4,
-                                                               n_points=49, rig_id="rig0"))
+                b["oct"].publish(
+                    tp.CALIBRATION,
+                    m.Calibration(status="ok", rms_residual_px=0.62, max_residual_px=1.4, n_points=49, rig_id="rig0"),
+                )
             k += 1
             self.stop.wait(max(0.0, period - (time.monotonic() - now_m)))
 

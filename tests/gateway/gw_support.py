@@ -1,4 +1,5 @@
 """Helpers for the gateway tests: JPEG frames, B-scan perceptions, test-side services."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -32,12 +33,25 @@ def jpeg_bytes(w: int = 64, h: int = 48, value: int = 128) -> bytes:
     return buf.tobytes()
 
 
-def perception(n: int = 512, ilm: float = 300.0, rpe: float = 500.0, tip=(200.0, 250.0), base=(100.0, 150.0),
-               visible: bool = True, bscan_seq: int = 7) -> m.BScanPerception:
+def perception(
+    n: int = 512,
+    ilm: float = 300.0,
+    rpe: float = 500.0,
+    tip=(200.0, 250.0),
+    base=(100.0, 150.0),
+    visible: bool = True,
+    bscan_seq: int = 7,
+) -> m.BScanPerception:
     p = m.BScanPerception(
-        tip_px=np.array(tip), base_px=np.array(base), tool_visible=visible, tool_confidence=0.9,
-        ilm_row=np.full(n, ilm, np.float32), rpe_row=np.full(n, rpe, np.float32), layer_valid=np.ones(n, bool),
-        bscan_seq=bscan_seq, model_version="bscan-test-1",
+        tip_px=np.array(tip),
+        base_px=np.array(base),
+        tool_visible=visible,
+        tool_confidence=0.9,
+        ilm_row=np.full(n, ilm, np.float32),
+        rpe_row=np.full(n, rpe, np.float32),
+        layer_valid=np.ones(n, bool),
+        bscan_seq=bscan_seq,
+        model_version="bscan-test-1",
     )
     # Isotropic pixels make the axis geometry easy to reason about in tests.
     p.geometry.aline_spacing_m = 2.6e-6
@@ -70,13 +84,23 @@ class Rig:
         self.robot.queryable(tp.GOAL, handler)
 
     def detection(self, w: int = 640, h: int = 480) -> None:
-        self.inference.publish(tp.TOOL_DETECTION, m.ToolDetection(
-            tip_px=np.array([320.0, 240.0]), base_px=np.array([420.0, 140.0]), visible=True, confidence=0.95,
-            image_width=w, image_height=h, model_version="micro-test-1"))
+        self.inference.publish(
+            tp.TOOL_DETECTION,
+            m.ToolDetection(
+                tip_px=np.array([320.0, 240.0]),
+                base_px=np.array([420.0, 140.0]),
+                visible=True,
+                confidence=0.95,
+                image_width=w,
+                image_height=h,
+                model_version="micro-test-1",
+            ),
+        )
 
     def bscan(self, w: int = 512, h: int = 1024) -> None:
         """A B-scan as the operator sees it: its preview (the gateway never takes full B-scans)."""
         import cv2
+
         ok, jpg = cv2.imencode(".jpg", np.zeros((h // 4, w // 4), np.uint8))
         self.oct.publish(tp.BSCAN_PREVIEW, m.JpegImage(view="bscan", jpeg=jpg.tobytes(), width=w, height=h))
 

@@ -9,6 +9,7 @@ out/screenshots/ for a person to look at.
 * ``test_ui_with_stand_in_rig``: the gateway process alone, with test-side publishers
   (tests/gateway/fake_rig.py) standing in for the other services over real Zenoh.
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -26,8 +27,15 @@ pytestmark = pytest.mark.browser
 ROOT = Path(__file__).resolve().parents[2]
 SHOTS = ROOT / "out" / "screenshots"
 CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
 
 
 def _wait_http(url: str, timeout: float, proc: subprocess.Popen | None = None) -> None:
@@ -94,8 +102,11 @@ def _wait_js(page, expr: str, timeout_s: float, what: str) -> None:
             return
         except Exception as exc:
             if "Timeout" not in type(exc).__name__ or time.time() > deadline:
-                state = _js(page, "JSON.stringify({task: gw.state && gw.state.task, robot: gw.state && gw.state.robot && "
-                                  "gw.state.robot.q, frames: gw.frames, goal: gw.lastGoal})")
+                state = _js(
+                    page,
+                    "JSON.stringify({task: gw.state && gw.state.task, robot: gw.state && gw.state.robot && "
+                    "gw.state.robot.q, frames: gw.frames, goal: gw.lastGoal})",
+                )
                 raise AssertionError(f"timed out waiting for {what}; UI state: {state}") from exc
 
 
@@ -116,8 +127,13 @@ def run_procedure(page, errors: list[str], url: str, tag: str, timeout_s: float)
     # Both live views update.
     _wait_js(page, "window.gw && gw.frames.microscope > 2 && gw.frames.bscan > 2 && gw.state", timeout_s, "live views")
     f0 = _js(page, "({m: gw.frames.microscope, b: gw.frames.bscan, dm: gw.drawn.microscope, db: gw.drawn.bscan})")
-    _wait_js(page, f"gw.frames.microscope > {f0['m'] + 5} && gw.frames.bscan > {f0['b'] + 3} && "
-                   f"gw.drawn.microscope > {f0['dm']} && gw.drawn.bscan > {f0['db']}", timeout_s, "views to keep updating")
+    _wait_js(
+        page,
+        f"gw.frames.microscope > {f0['m'] + 5} && gw.frames.bscan > {f0['b'] + 3} && "
+        f"gw.drawn.microscope > {f0['dm']} && gw.drawn.bscan > {f0['db']}",
+        timeout_s,
+        "views to keep updating",
+    )
     _wait_js(page, "gw.state.task && gw.state.task.state", timeout_s, "the workflow state")
 
     # A goal the workflow is not waiting for (or that is invalid) is refused with a message at the click.
@@ -137,8 +153,11 @@ def run_procedure(page, errors: list[str], url: str, tag: str, timeout_s: float)
         page.click("button[data-action=confirm_entry]")
         _wait_js(page, "gw.state.task.state === 'wait_microscope_goal'", timeout_s, "wait_microscope_goal")
     _wait_js(page, "gw.state.tool && gw.state.tool.visible", timeout_s, "a tool detection")
-    goal = _js(page, """(() => { const t = gw.state.tool.tip, v = gw.state.views.microscope;
-        return [Math.min(v.width - 20, Math.max(20, t[0] - 60)), Math.min(v.height - 20, Math.max(20, t[1] + 40))]; })()""")
+    goal = _js(
+        page,
+        """(() => { const t = gw.state.tool.tip, v = gw.state.views.microscope;
+        return [Math.min(v.width - 20, Math.max(20, t[0] - 60)), Math.min(v.height - 20, Math.max(20, t[1] + 40))]; })()""",
+    )
     xy = _js(page, f"gw.views.microscope.toClient({goal})")
     _js(page, "gw.lastGoal = null")
     page.mouse.click(xy[0], xy[1])
@@ -160,9 +179,13 @@ def run_procedure(page, errors: list[str], url: str, tag: str, timeout_s: float)
         except AssertionError:
             if time.time() > deadline:
                 raise
-    _wait_js(page, f"""(() => {{ const q = gw.state.robot && gw.state.robot.q, q0 = {q0};
+    _wait_js(
+        page,
+        f"""(() => {{ const q = gw.state.robot && gw.state.robot.q, q0 = {q0};
         return q && q0 && Math.hypot(q[0] - q0[0], q[1] - q0[1], q[2] - q0[2]) > 2e-6; }})()""",
-             timeout_s, "the robot to move")
+        timeout_s,
+        "the robot to move",
+    )
     time.sleep(0.5)
     page.screenshot(path=str(SHOTS / f"ui-{tag}-procedure.png"))
 
@@ -211,7 +234,9 @@ def test_ui_with_stand_in_rig(browser_page, zenoh_router, peer_factory, stack_en
 
 
 def _full_stack_available() -> bool:
-    return all(importlib.util.find_spec(f"services.{s}.service") is not None for s in ("robot", "oct", "camera", "inference"))
+    return all(
+        importlib.util.find_spec(f"services.{s}.service") is not None for s in ("robot", "oct", "camera", "inference")
+    )
 
 
 @pytest.mark.skipif(not _full_stack_available(), reason="robot/oct/inference services not built yet")
@@ -223,8 +248,22 @@ def test_ui_full_stack(browser_page, tmp_path):
     page, errors = browser_page
     http = free_port()
     env = dict(os.environ, PYTHONPATH=str(ROOT), EYESURG_LOG_LEVEL="WARNING")
-    stack = subprocess.Popen([sys.executable, "-m", "eyesurg.cli", "up", "--port", "0", "--http-port", str(http),
-                              "--logs", str(tmp_path / "logs")], env=env, cwd=ROOT)
+    stack = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "eyesurg.cli",
+            "up",
+            "--port",
+            "0",
+            "--http-port",
+            str(http),
+            "--logs",
+            str(tmp_path / "logs"),
+        ],
+        env=env,
+        cwd=ROOT,
+    )
     _SERVER[:] = [stack]
     try:
         url = f"http://127.0.0.1:{http}/"

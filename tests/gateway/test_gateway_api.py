@@ -1,4 +1,5 @@
 """HTTP API of the gateway on a LocalBus: status, commands, goals (every refusal), security."""
+
 from __future__ import annotations
 
 import time
@@ -28,8 +29,10 @@ def test_status_reports_services_calibration_models_robot(client, rig):
     rig.oct.publish(tp.CALIBRATION, m.Calibration(status="ok", rms_residual_px=0.8, n_points=25))
     rig.detection()
     rig.inference.publish(tp.BSCAN_PERCEPTION, perception())
-    rig.robot.publish(tp.ROBOT_STATE, m.RobotState(q=np.array([0.001, 0.002, 0.003, 0.0, 0.1]),
-                                                   rcm_error_m=6e-6, operating_state="ENABLED"))
+    rig.robot.publish(
+        tp.ROBOT_STATE,
+        m.RobotState(q=np.array([0.001, 0.002, 0.003, 0.0, 0.1]), rcm_error_m=6e-6, operating_state="ENABLED"),
+    )
     s = client.get("/api/status").json()
     assert s["services"]["oct"]["alive"] and s["services"]["oct"]["pid"] == 42
     assert not s["services"]["robot"]["alive"]
@@ -43,8 +46,16 @@ def test_state_carries_overlays(client, rig):
     rig.detection()
     rig.bscan()
     rig.inference.publish(tp.BSCAN_PERCEPTION, perception())
-    rig.robot.publish(tp.TASK_STATE, m.TaskState(state="navigating", waiting_for="", tip_to_ilm_m=85e-6,
-                                                 tip_to_goal_m=np.nan, microscope_goal_px=np.array([300.0, 200.0])))
+    rig.robot.publish(
+        tp.TASK_STATE,
+        m.TaskState(
+            state="navigating",
+            waiting_for="",
+            tip_to_ilm_m=85e-6,
+            tip_to_goal_m=np.nan,
+            microscope_goal_px=np.array([300.0, 200.0]),
+        ),
+    )
     rig.robot.publish(tp.SUPERVISOR_STOP, m.SupervisorStop(code="rcm", message="RCM error 60 µm", latched=True))
     s = until(lambda: (lambda j: j if j["scan"] else None)(client.get("/api/state").json()))
     assert s["views"]["microscope"]["width"] == 640 and s["views"]["bscan"]["height"] == 1024
@@ -56,8 +67,9 @@ def test_state_carries_overlays(client, rig):
 
 
 def test_trials_view(client, rig):
-    rig.trials.publish(tp.TRIAL_RECORD, m.TrialRecord(trial_id="t1", eye="eye1", success=True,
-                                                      metrics={"insertion_error_m": 26e-6}))
+    rig.trials.publish(
+        tp.TRIAL_RECORD, m.TrialRecord(trial_id="t1", eye="eye1", success=True, metrics={"insertion_error_m": 26e-6})
+    )
     t = client.get("/api/trials").json()
     assert [x["trial_id"] for x in t["trials"]] == ["t1"] and t["trials"][0]["metrics"]["insertion_error_m"] == 26e-6
 
@@ -118,7 +130,7 @@ def test_bscan_goal_on_axis_between_layers_accepted(client, rig):
         ({"view": "microscope", "px": [-1.0, 10.0]}, "outside_image"),
         ({"view": "bscan", "px": [10.0, 1000.0]}, "outside_image"),
         ({"view": "bscan", "px": [600.0, 400.0]}, "outside_image"),
-        ({"view": "bscan", "px": [240.0, 290.0]}, "above_ilm"),   # on the axis, but above the ILM (row 300)
+        ({"view": "bscan", "px": [240.0, 290.0]}, "above_ilm"),  # on the axis, but above the ILM (row 300)
         ({"view": "bscan", "px": [350.0, 510.0]}, "below_rpe"),
         ({"view": "bscan", "px": [445.0, 495.0]}, "near_rpe"),  # on the axis, 13 µm above the RPE (floor 18)
         ({"view": "bscan", "px": [400.0, 350.0]}, "off_axis"),
@@ -184,8 +196,15 @@ def test_microscope_size_falls_back_to_preview(client, rig):
     assert client.post("/api/goal", json={"view": "microscope", "px": [60.0, 1.0]}).status_code == 200
 
 
-@pytest.mark.parametrize("body", [{"view": "side", "px": [1, 2]}, {"view": "microscope", "px": [1]},
-                                  {"view": "microscope", "px": [1, 2, 3]}, {"view": "microscope"}])
+@pytest.mark.parametrize(
+    "body",
+    [
+        {"view": "side", "px": [1, 2]},
+        {"view": "microscope", "px": [1]},
+        {"view": "microscope", "px": [1, 2, 3]},
+        {"view": "microscope"},
+    ],
+)
 def test_malformed_goals_are_refused(client, rig, body):
     rig.serve_goals()
     r = client.post("/api/goal", json=body)
@@ -212,8 +231,11 @@ def test_off_loopback_commands_need_the_token(hub, rig):
         rig.detection()
         assert c.app.state.settings.auth_required
         assert c.get("/api/state").status_code == 200  # viewers see
-        for path, body in (("/api/command/start", None), ("/api/command/reset", None),
-                           ("/api/goal", {"view": "microscope", "px": [10.0, 10.0]})):
+        for path, body in (
+            ("/api/command/start", None),
+            ("/api/command/reset", None),
+            ("/api/goal", {"view": "microscope", "px": [10.0, 10.0]}),
+        ):
             assert c.post(path, json=body).status_code == 401
             assert c.post(path, json=body, headers={"x-operator-token": "wrong"}).status_code == 401
         assert rig.operator.recv(0.05) is None and rig.goal_replies == []

@@ -1,4 +1,5 @@
 """WebSockets: JPEG frames (latest-only per client), the state channel, e-stop over WS, origins."""
+
 from __future__ import annotations
 
 import asyncio

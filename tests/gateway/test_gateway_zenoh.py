@@ -1,5 +1,6 @@
 """The gateway over real Zenoh: its own session from settings, service status and liveliness,
 goal queries answered by a robot on another session, commands and e-stop delivered."""
+
 from __future__ import annotations
 
 import time
@@ -43,8 +44,11 @@ def test_gateway_over_zenoh(zenoh_router, peer_factory):
     app = create_app(settings)  # no bus injected: the lifespan opens the session from the settings
     with TestClient(app, base_url="http://127.0.0.1:8000") as c:
         assert isinstance(app.state.bus, ZenohBus)
-        services = _until(lambda: (lambda s: s if s["robot"]["liveliness"] and s["robot"]["pid"] else None)(
-            c.get("/api/status").json()["services"]))
+        services = _until(
+            lambda: (lambda s: s if s["robot"]["liveliness"] and s["robot"]["pid"] else None)(
+                c.get("/api/status").json()["services"]
+            )
+        )
         assert services["robot"]["alive"] and services["robot"]["info"] == {"version": "robot-test"}
         assert services["inference"]["liveliness"] and services["gateway"]["alive"]
         assert not services["oct"]["alive"]

@@ -3,6 +3,7 @@
 The B-scan rules are the robot's (``shared.goals``): the gateway must refuse exactly what the robot's
 workflow refuses on the same B-scan.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -58,11 +59,11 @@ def test_bscan_goal_rules():
     assert check_bscan_goal([440.0, 490.0], p, 512, 1024).ok  # 26 µm
     assert check_bscan_goal([400.0, 350.0], p, 512, 1024).code == "off_axis"
     # 10 px (26 µm) off the axis passes the robot's 30 µm tolerance and fails with 20 µm.
-    off = [260.0 + 5 * 2 ** 0.5, 310.0 - 5 * 2 ** 0.5]
+    off = [260.0 + 5 * 2**0.5, 310.0 - 5 * 2**0.5]
     assert check_bscan_goal(off, p, 512, 1024).ok
     assert check_bscan_goal(off, p, 512, 1024, axis_tolerance_m=20e-6).code == "off_axis"
     # 12 px (31 µm) off the axis: beyond the robot's tolerance.
-    off = [260.0 + 6 * 2 ** 0.5, 310.0 - 6 * 2 ** 0.5]
+    off = [260.0 + 6 * 2**0.5, 310.0 - 6 * 2**0.5]
     v = check_bscan_goal(off, p, 512, 1024)
     assert v.code == "off_axis" and "31 µm off the needle axis (at most 30 µm)" in v.message
     # On the axis line but behind the tip.
@@ -113,7 +114,7 @@ def test_gateway_refuses_exactly_what_the_robot_refuses():
         p.ilm_row += np.linspace(0, rng.uniform(-30, 30), 512).astype(np.float32)
         p.geometry.aline_spacing_m = float(rng.choice([2.6e-6, 5.3e-6]))
         c0 = int(tip[0])
-        p.layer_valid[max(0, c0 - int(rng.integers(0, 40))):c0 + int(rng.integers(0, 40))] = False
+        p.layer_valid[max(0, c0 - int(rng.integers(0, 40))) : c0 + int(rng.integers(0, 40))] = False
         p.tool_confidence = float(rng.choice([0.9, 0.9, 0.25]))
         for _ in range(25):
             s = rng.uniform(-20, 150)

@@ -1,4 +1,5 @@
 """The latency monitor on hand-built headers: rates, stage percentiles, drops, end to end, chain."""
+
 from __future__ import annotations
 
 import pytest
@@ -16,21 +17,33 @@ def test_stage_pairs_are_consecutive_hops():
     h = H(1, 10.0, ("oct:acquired", 10.001), ("oct:bscan:pub", 10.004), ("inference:bscan:recv", 10.010))
     pairs, skipped = stage_pairs(h)
     assert skipped == 0
-    assert [p[0] for p in pairs] == ["capture -> oct:acquired", "oct:acquired -> oct:bscan:pub",
-                                     "oct:bscan:pub -> inference:bscan:recv"]
+    assert [p[0] for p in pairs] == [
+        "capture -> oct:acquired",
+        "oct:acquired -> oct:bscan:pub",
+        "oct:bscan:pub -> inference:bscan:recv",
+    ]
     assert [round(p[1], 6) for p in pairs] == [0.001, 0.003, 0.006]
     assert stage_pairs(H(1, 0.0)) == ([], 0)
 
 
 def test_stamps_of_earlier_events_are_skipped_not_negative():
     # The OCT copies the detection's stamps, then records the detection's capture time (earlier).
-    h = H(1, 5.0, ("camera:captured", 4.9), ("inference:tool:pub", 4.92), ("oct:detection_capture", 4.9),
-          ("oct:scan_from_detection", 4.93), ("oct:acquired", 5.01))
+    h = H(
+        1,
+        5.0,
+        ("camera:captured", 4.9),
+        ("inference:tool:pub", 4.92),
+        ("oct:detection_capture", 4.9),
+        ("oct:scan_from_detection", 4.93),
+        ("oct:acquired", 5.01),
+    )
     pairs, skipped = stage_pairs(h)
     assert skipped == 1
-    assert [p[0] for p in pairs] == ["camera:captured -> inference:tool:pub",
-                                     "inference:tool:pub -> oct:scan_from_detection",
-                                     "oct:scan_from_detection -> oct:acquired"]
+    assert [p[0] for p in pairs] == [
+        "camera:captured -> inference:tool:pub",
+        "inference:tool:pub -> oct:scan_from_detection",
+        "oct:scan_from_detection -> oct:acquired",
+    ]
     assert all(p[1] >= 0 for p in pairs)
     mon = LatencyMonitor()
     mon.observe(tp.BSCAN.id, h, 5.02)
@@ -80,8 +93,14 @@ def test_bscan_to_command_counts_the_first_command_per_bscan():
     for k in range(5):  # B-scan k acquired at 10 + k/10; three commands each use it
         acq = 10.0 + k / 10
         for j in range(3):
-            h = H(3 * k + j + 1, acq, ("oct:acquired", acq), ("oct:bscan:pub", acq + 0.002),
-                  ("robot:command:pub", acq + 0.030 + 0.01 * j), source="robot")
+            h = H(
+                3 * k + j + 1,
+                acq,
+                ("oct:acquired", acq),
+                ("oct:bscan:pub", acq + 0.002),
+                ("robot:command:pub", acq + 0.030 + 0.01 * j),
+                source="robot",
+            )
             mon.observe(tp.ROBOT_COMMAND.id, h, acq + 0.035 + 0.01 * j, bscan_seq=k + 1)
     mon.observe(tp.ROBOT_COMMAND.id, H(99, 11.0, source="robot"), 11.0, bscan_seq=-1)  # a command without a B-scan
     e = mon.snapshot(11.0)["e2e"]["bscan_to_command"]
@@ -90,7 +109,9 @@ def test_bscan_to_command_counts_the_first_command_per_bscan():
 
 def test_bscan_acquisition_falls_back_to_capture_time():
     mon = LatencyMonitor()
-    h = H(1, 5.0, ("oct:bscan:pub", 5.003), ("inference:bscan:pub", 5.020), ("robot:command:pub", 5.040), source="robot")
+    h = H(
+        1, 5.0, ("oct:bscan:pub", 5.003), ("inference:bscan:pub", 5.020), ("robot:command:pub", 5.040), source="robot"
+    )
     mon.observe(tp.ROBOT_COMMAND.id, h, 5.05, bscan_seq=1)
     assert mon.snapshot(5.1)["e2e"]["bscan_to_command"]["p50_s"] == pytest.approx(0.040)
     # A command computed from a camera frame only (no B-scan in its path) is no B-scan latency.
@@ -104,8 +125,14 @@ def test_camera_to_scan_update_once_per_update():
     for i in range(6):  # B-scans at 100 Hz, scan updated from a new camera frame every 3rd B-scan
         u = i // 3
         cam = 1.0 + u / 30
-        h = H(i + 1, 2.0 + i / 100, ("camera:frame:pub", cam), ("inference:tool:pub", cam + 0.015),
-              ("oct:scan_from_detection", cam + 0.020), ("oct:acquired", 2.0 + i / 100))
+        h = H(
+            i + 1,
+            2.0 + i / 100,
+            ("camera:frame:pub", cam),
+            ("inference:tool:pub", cam + 0.015),
+            ("oct:scan_from_detection", cam + 0.020),
+            ("oct:acquired", 2.0 + i / 100),
+        )
         mon.observe(tp.BSCAN.id, h, 2.01 + i / 100)
     e = mon.snapshot(2.1)["e2e"]["camera_to_scan"]
     assert e["n"] == 2 and e["p50_s"] == pytest.approx(0.020)
@@ -114,8 +141,12 @@ def test_camera_to_scan_update_once_per_update():
 def test_rates_at_publisher_and_each_subscriber_from_status():
     mon = LatencyMonitor(status_max_age_s=5.0)
     mon.observe_status(m.ServiceStatus(service="oct", pub_hz={"oct/bscan": 100.0}), 1.0)
-    mon.observe_status(m.ServiceStatus(service="inference", sub_hz={"oct/bscan": 11.0},
-                                       pub_hz={"inference/bscan": 10.8}, drops={"oct/bscan": 3}), 1.0)
+    mon.observe_status(
+        m.ServiceStatus(
+            service="inference", sub_hz={"oct/bscan": 11.0}, pub_hz={"inference/bscan": 10.8}, drops={"oct/bscan": 3}
+        ),
+        1.0,
+    )
     mon.observe_status(m.ServiceStatus(service="gateway", sub_hz={"oct/bscan": 11.0}), 1.0)
     t = mon.snapshot(2.0)["topics"]["oct/bscan"]
     assert t["publishers"] == {"oct": 100.0}
@@ -127,12 +158,14 @@ def test_rates_at_publisher_and_each_subscriber_from_status():
 def test_chain_and_bottleneck():
     mon = LatencyMonitor(rate_window_s=1.0)
     mon.observe_status(m.ServiceStatus(service="oct", pub_hz={"oct/bscan": 100.0}), 1.0)
-    mon.observe_status(m.ServiceStatus(service="inference", sub_hz={"oct/bscan": 11.0},
-                                       pub_hz={"inference/bscan": 11.0}), 1.0)
+    mon.observe_status(
+        m.ServiceStatus(service="inference", sub_hz={"oct/bscan": 11.0}, pub_hz={"inference/bscan": 11.0}), 1.0
+    )
     for i in range(11):  # commands using 11 distinct B-scans in the last second (and repeats)
         for j in range(3):
-            mon.observe(tp.ROBOT_COMMAND.id, H(3 * i + j + 1, 0.0, source="robot"), 1.0 + i / 11 + j * 0.01,
-                        bscan_seq=i + 1)
+            mon.observe(
+                tp.ROBOT_COMMAND.id, H(3 * i + j + 1, 0.0, source="robot"), 1.0 + i / 11 + j * 0.01, bscan_seq=i + 1
+            )
     snap = mon.snapshot(2.0)
     hz = {e["stage"]: e["hz"] for e in snap["chain"]}
     assert hz["acquired"] == 100.0 and hz["delivered"] == 11.0 and hz["processed"] == 11.0
@@ -141,8 +174,10 @@ def test_chain_and_bottleneck():
     # Without commands that use B-scans (e.g. visual servoing on the camera) "used" is not a rate.
     assert {e["stage"]: e["hz"] for e in mon.chain(10.0)}["used"] is None
     assert LatencyMonitor.bottleneck([{"stage": "a", "hz": 30.0}, {"stage": "b", "hz": 29.0}]) is None
-    assert LatencyMonitor.bottleneck([{"stage": "a", "hz": 30.0}, {"stage": "b", "hz": None},
-                                      {"stage": "c", "hz": 10.0}]) == "c"
+    assert (
+        LatencyMonitor.bottleneck([{"stage": "a", "hz": 30.0}, {"stage": "b", "hz": None}, {"stage": "c", "hz": 10.0}])
+        == "c"
+    )
 
 
 def test_chain_without_status_uses_what_the_gateway_sees():
@@ -163,8 +198,10 @@ def test_prometheus_text_format():
     assert 'eyesurg_topic_rate_hz{topic="oct/bscan",service="oct",role="pub"} 100.0' in lines
     assert '# TYPE eyesurg_stage_latency_seconds summary' in lines
     q = [ln for ln in lines if ln.startswith("eyesurg_stage_latency_seconds{") and 'quantile="0.5"' in ln]
-    assert q == ['eyesurg_stage_latency_seconds{topic="oct/bscan",stage="oct:acquired -> we\\"ird\\\\",quantile="0.5"} '
-                 + repr(1.002 - 1.0)]
+    assert q == [
+        'eyesurg_stage_latency_seconds{topic="oct/bscan",stage="oct:acquired -> we\\"ird\\\\",quantile="0.5"} '
+        + repr(1.002 - 1.0)
+    ]
     assert 'eyesurg_e2e_latency_seconds{path="bscan_to_command",quantile="0.99"} NaN' in lines
     assert 'x_up{service="oct"} 1.0' in lines
     # Every sample line is "name{labels} value" or "name value".

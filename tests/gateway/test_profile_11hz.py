@@ -1,5 +1,6 @@
 """The paper-11hz profile: Zenoh downsampling limits the B-scan link to ~11 Hz on loopback, and the
 gateway's latency monitor shows the drop along the chain."""
+
 from __future__ import annotations
 
 import threading
@@ -63,7 +64,9 @@ def test_bscans_arrive_at_11_hz_with_the_profile(zenoh_router, peer_factory):
     sent = _publish(oct_bus, seconds)
     for _i in range(20):
         oct_bus.publish(tp.BSCAN_PREVIEW, m.JpegImage(view="bscan", jpeg=b"\xff\xd8x"))
-    time.sleep(0.5)
+    deadline = time.monotonic() + 5.0  # what is in flight arrives; the previews were published last
+    while (len(got_plain) < sent or len(previews) < 20) and time.monotonic() < deadline:
+        time.sleep(0.02)
     try:
         assert len(got_plain) == sent  # without the profile: every B-scan
         n = len(got_limited)

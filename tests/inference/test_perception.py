@@ -1,4 +1,5 @@
 """Perception networks, decoding, weight checks and a training step (fast: small inputs, a few steps)."""
+
 from __future__ import annotations
 
 import json
@@ -34,8 +35,9 @@ def test_encoder_is_resnet18():
     assert [f.shape[-1] for f in feats] == [48, 24, 12, 6, 3]
 
 
-@pytest.mark.parametrize("net,c,out", [(KeypointNet(3), 3, 2), (KeypointNet(1), 1, 2), (LayerNet(1), 1, 3),
-                                       (FusedBScanNet(1), 1, 5)])
+@pytest.mark.parametrize(
+    "net,c,out", [(KeypointNet(3), 3, 2), (KeypointNet(1), 1, 2), (LayerNet(1), 1, 3), (FusedBScanNet(1), 1, 5)]
+)
 def test_outputs_at_input_size(net, c, out):
     with torch.no_grad():
         y = net.eval()(torch.zeros(1, c, 96, 64))
@@ -110,8 +112,9 @@ def test_keypoint_loss_targets_null_bin_when_not_visible():
 
 
 def test_soft_argmax_and_spacing_term():
-    maps = torch.from_numpy(np.log(np.stack([gaussian_heatmap(40, 40, (10, 20), 1.0),
-                                             gaussian_heatmap(40, 40, (30, 20), 1.0)]) + 1e-12))[None].float()
+    maps = torch.from_numpy(
+        np.log(np.stack([gaussian_heatmap(40, 40, (10, 20), 1.0), gaussian_heatmap(40, 40, (30, 20), 1.0)]) + 1e-12)
+    )[None].float()
     pts = soft_argmax(maps)
     assert torch.allclose(pts[0], torch.tensor([[10.0, 20.0], [30.0, 20.0]]), atol=1e-3)
     xy = pts.clone()
@@ -226,17 +229,34 @@ def test_graph_that_cannot_freeze_falls_back_to_eager(tmp_path, monkeypatch):
 
     def refuse(*a, **k):
         raise RuntimeError("no TorchScript here")
+
     monkeypatch.setattr(eng, "freeze_for_inference", refuse)
     seg = eng.LayerSegmenter(str(tmp_path), eng.Backend("cpu", "fp32", False, graph=True))
     assert not seg.backend.graph and not isinstance(seg.model, torch.jit.ScriptModule)
     assert seg.segment(np.zeros((1024, 512), np.uint8)).ilm_row.shape == (512,)
 
 
-def test_backend_selection():
-    be = eng.select_backend("cpu", "auto")
-    assert be.precision == ("bf16" if eng.has_amx() else "fp32")
-    assert be.channels_last == (be.precision != "fp32")
+def test_backend_selection(tmp_path, monkeypatch):
+    monkeypatch.setenv("EYESURG_CACHE_DIR", str(tmp_path))
+    calls = []
+
+    def bf16_faster():
+        calls.append(1)
+        return {"fp32": 0.2, "bf16": 0.1}
+
+    assert eng.measured_cpu_precision(1, bf16_faster) == "bf16" and len(calls) == 1
+    assert eng.measured_cpu_precision(1, lambda: {"fp32": 0.1, "bf16": 0.2}) == "bf16"  # cached: not measured again
+    assert eng.measured_cpu_precision(3, lambda: {"fp32": 0.1, "bf16": 0.2}) == "fp32"  # another thread count
+    cache = json.loads((tmp_path / "cpu_backend.json").read_text())
+    assert len(cache) == 2 and all(eng.cpu_model() in k for k in cache)
+    be = eng.select_backend("cpu", "auto", threads=1)
+    assert be.precision == "bf16" and be.channels_last  # what the cache holds for this CPU at 1 thread
     assert eng.select_backend("cpu", "fp32").autocast_dtype is None
+
+
+def test_cpu_precisions_are_timed_on_this_machine():
+    times = eng.time_cpu_precisions(repeats=1)
+    assert set(times) == {"fp32", "bf16"} and all(t > 0 for t in times.values())
 
 
 def test_train_cli_writes_weights_and_card_the_engine_loads(tmp_path):
@@ -246,13 +266,38 @@ def test_train_cli_writes_weights_and_card_the_engine_loads(tmp_path):
         d = tmp_path / split
         d.mkdir()
         ds = synthetic_dataset("bscan", 4 if split == "train_extra" else 8, seed=seed, scale=1.0, size=(128, 64))
-        np.savez(d / "bscan_000.npz", images=ds.images[:, 0], tip_px=ds.tip, base_px=ds.base, visible=ds.visible,
-                 ilm_row=ds.ilm_row, rpe_row=ds.rpe_row)
+        np.savez(
+            d / "bscan_000.npz",
+            images=ds.images[:, 0],
+            tip_px=ds.tip,
+            base_px=ds.base,
+            visible=ds.visible,
+            ilm_row=ds.ilm_row,
+            rpe_row=ds.rpe_row,
+        )
     out = tmp_path / "models"
-    rc = main_train(["fused", "--data", str(tmp_path / "train"), str(tmp_path / "train_extra"),
-                     "--val", str(tmp_path / "test"), "--epochs", "1",
-                     "--batch-size", "4", "--out", str(out), "--ckpt-dir", str(tmp_path / "runs"), "--no-progress",
-                     "--precision", "fp32", "--int8-weights"])
+    rc = main_train(
+        [
+            "fused",
+            "--data",
+            str(tmp_path / "train"),
+            str(tmp_path / "train_extra"),
+            "--val",
+            str(tmp_path / "test"),
+            "--epochs",
+            "1",
+            "--batch-size",
+            "4",
+            "--out",
+            str(out),
+            "--ckpt-dir",
+            str(tmp_path / "runs"),
+            "--no-progress",
+            "--precision",
+            "fp32",
+            "--int8-weights",
+        ]
+    )
     assert rc == 0
     card = json.loads((out / "fused.json").read_text())
     assert card["weight_storage"] == "int8 per output channel"
@@ -284,15 +329,21 @@ def test_crops_move_labels_and_drop_keypoints_outside():
     from services.inference.train import _crop, _keypoint_visibility
 
     ds = synthetic_dataset("bscan", 6, seed=4, scale=2.0, size=(256, 128))
-    batch = {"images": ds.images, "tip": ds.tip, "base": ds.base, "visible": ds.visible,
-             "ilm": ds.ilm_row, "rpe": ds.rpe_row}
+    batch = {
+        "images": ds.images,
+        "tip": ds.tip,
+        "base": ds.base,
+        "visible": ds.visible,
+        "ilm": ds.ilm_row,
+        "rpe": ds.rpe_row,
+    }
     out = _crop(batch, (40, 64), np.random.default_rng(0))
     assert out["images"].shape == (6, 1, 40, 64) and out["ilm"].shape == (6, 64)
     vis = _keypoint_visibility(out)
     for i in range(6):
         r0 = ds.tip[i, 1] - out["tip"][i, 1]
         c0 = ds.tip[i, 0] - out["tip"][i, 0]
-        assert np.array_equal(out["images"][i, 0], ds.images[i, 0, int(r0):int(r0) + 40, int(c0):int(c0) + 64])
+        assert np.array_equal(out["images"][i, 0], ds.images[i, 0, int(r0) : int(r0) + 40, int(c0) : int(c0) + 64])
         inside = -0.5 <= out["tip"][i, 0] <= 63.5 and -0.5 <= out["tip"][i, 1] <= 39.5
         assert vis[i, 0] == (inside and ds.visible[i])
         r = out["ilm"][i]
@@ -315,8 +366,9 @@ def test_shadowed_a_lines_are_invalidated():
     img = np.full((100, w), 10, np.uint8)
     img[30:55, :] = 120  # retina between ILM (30) and RPE (52)
     img[30:55, 20:30] = 15  # the needle's shadow
-    rows = LayerRows(ilm_row=np.full(w, 30.0), rpe_row=np.full(w, 52.0), ilm_valid=np.ones(w, bool),
-                     rpe_valid=np.ones(w, bool))
+    rows = LayerRows(
+        ilm_row=np.full(w, 30.0), rpe_row=np.full(w, 52.0), ilm_valid=np.ones(w, bool), rpe_valid=np.ones(w, bool)
+    )
     out = mark_shadowed(rows, img)
     assert not out.ilm_valid[20:30].any() and not out.rpe_valid[20:30].any()
     assert out.ilm_valid[:20].all() and out.ilm_valid[30:].all() and np.isnan(out.ilm_row[25])
@@ -353,10 +405,20 @@ def test_epoch_score_counts_confident_tips_on_planes_that_miss_the_tip():
     from services.inference.train import score
 
     # The two first epochs of the tracking fine-tune: a slightly smaller median does not buy 42 % false alarms.
-    epoch1 = {"tip_median_px": 0.834, "tip_fail_rate": 0.0, "tip_unflagged_fail_rate": 0.0,
-              "good_rejected_rate": 0.0097, "not_visible_false_alarm": 0.4213}
-    epoch4 = {"tip_median_px": 0.878, "tip_fail_rate": 0.0, "tip_unflagged_fail_rate": 0.0,
-              "good_rejected_rate": 0.0097, "not_visible_false_alarm": 0.1726}
+    epoch1 = {
+        "tip_median_px": 0.834,
+        "tip_fail_rate": 0.0,
+        "tip_unflagged_fail_rate": 0.0,
+        "good_rejected_rate": 0.0097,
+        "not_visible_false_alarm": 0.4213,
+    }
+    epoch4 = {
+        "tip_median_px": 0.878,
+        "tip_fail_rate": 0.0,
+        "tip_unflagged_fail_rate": 0.0,
+        "good_rejected_rate": 0.0097,
+        "not_visible_false_alarm": 0.1726,
+    }
     assert score("bscan", epoch4) < score("bscan", epoch1)
     assert score("bscan", {**epoch4, "not_visible_false_alarm": float("nan")}) < score("bscan", epoch4)
 

@@ -1,5 +1,6 @@
 """The B-scan row window: where it is placed, when it falls back to the whole B-scan, and that results come
 back in whole-B-scan rows through the engine and the inference node."""
+
 from __future__ import annotations
 
 import json
@@ -75,8 +76,13 @@ def test_window_looks_whole_when_the_scan_is_held_and_every_nth_bscan():
 def _tiny_layers(tmp_path) -> None:
     model = LayerNet(1)
     torch.save({k: v.half() for k, v in model.state_dict().items()}, tmp_path / "layers.pt")
-    card = {"net": "layers", "arch_kind": "layers", "scale": 2.0, "full_size": [1024, 512],
-            "sha256": eng.sha256_file(str(tmp_path / "layers.pt"))}
+    card = {
+        "net": "layers",
+        "arch_kind": "layers",
+        "scale": 2.0,
+        "full_size": [1024, 512],
+        "sha256": eng.sha256_file(str(tmp_path / "layers.pt")),
+    }
     (tmp_path / "layers.json").write_text(json.dumps(card))
 
 

@@ -1,4 +1,5 @@
 """`eyesurg up` (what `make run` runs): the stack comes up, prints the UI address, Ctrl-C leaves no orphans."""
+
 from __future__ import annotations
 
 import os
@@ -37,11 +38,33 @@ def _alive(pid: int) -> bool:
 
 def test_up_prints_the_ui_address_and_ctrl_c_stops_everything(tmp_path):
     port, http = free_port(), free_port()
-    env = dict(os.environ, PYTHONPATH=str(ROOT), EYESURG_CALIBRATION__PATH=str(tmp_path / "galvo.json"),
-               EYESURG_LOG_LEVEL="WARNING")
-    proc = subprocess.Popen([sys.executable, "-m", "eyesurg.cli", "up", "--port", str(port), "--http-port", str(http),
-                             "--services", "robot,oct,gateway", "--logs", str(tmp_path / "logs")],
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    env = dict(
+        os.environ,
+        PYTHONPATH=str(ROOT),
+        EYESURG_CALIBRATION__PATH=str(tmp_path / "galvo.json"),
+        EYESURG_LOG_LEVEL="WARNING",
+    )
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "eyesurg.cli",
+            "up",
+            "--port",
+            str(port),
+            "--http-port",
+            str(http),
+            "--services",
+            "robot,oct,gateway",
+            "--logs",
+            str(tmp_path / "logs"),
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=ROOT,
+    )
     try:
         line = proc.stdout.readline()
         assert f"UI at http://127.0.0.1:{http}/" in line
@@ -56,7 +79,9 @@ def test_up_prints_the_ui_address_and_ctrl_c_stops_everything(tmp_path):
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=30)
         assert "stopped" in out
-        time.sleep(0.5)
+        deadline = time.time() + 5
+        while [k for k in kids if _alive(k)] and time.time() < deadline:
+            time.sleep(0.05)
         assert [k for k in kids if _alive(k)] == []
     finally:
         if proc.poll() is None:

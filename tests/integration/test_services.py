@@ -1,4 +1,5 @@
 """Real service processes on loopback Zenoh: messages flow, liveliness comes and goes, bad settings stop start-up."""
+
 from __future__ import annotations
 
 import json
@@ -16,8 +17,9 @@ PY = sys.executable
 
 
 def _spawn(name: str, env: dict[str, str], *args: str) -> subprocess.Popen:
-    return subprocess.Popen([PY, "-m", "eyesurg.cli", name, *args], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen(
+        [PY, "-m", "eyesurg.cli", name, *args], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
 
 
 def _wait_alive(session, names: set[str], timeout: float) -> set[str]:
@@ -61,8 +63,13 @@ def test_services_come_alive_publish_and_are_reported_dead_when_killed(robot_and
     assert bs is not None and bs.image.shape == (1024, 512)
     assert [s for s, _ in bs.header.stamps][-2:] == ["oct:bscan:pub", "test:bscan:recv"]
 
-    out = subprocess.run([PY, "-m", "eyesurg.cli", "status", "--json", "--seconds", "2", "--connect", zenoh_router],
-                         env=env, capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [PY, "-m", "eyesurg.cli", "status", "--json", "--seconds", "2", "--connect", zenoh_router],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     report = json.loads(out.stdout)
     assert {"robot", "oct"} <= set(report["alive"])
     assert report["status"]["oct"]["pub_hz"]["oct/bscan"] > 10
@@ -82,8 +89,13 @@ def test_services_come_alive_publish_and_are_reported_dead_when_killed(robot_and
 def test_invalid_settings_stop_startup_naming_the_field(stack_env, tmp_path):
     cfg = tmp_path / "robot.yaml"
     cfg.write_text("logic: {mpc: {rate_hz: -5}}\n")
-    r = subprocess.run([PY, "-m", "eyesurg.cli", "robot", "--config", str(cfg)], env=stack_env,
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [PY, "-m", "eyesurg.cli", "robot", "--config", str(cfg)],
+        env=stack_env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2
     assert "logic.mpc" in r.stderr and "rate_hz" in r.stderr
 
@@ -98,7 +110,11 @@ def test_host_settings_files_load_with_their_service_settings(monkeypatch):
     from shared.settings import load_settings
 
     root = Path(__file__).resolve().parents[2] / "deploy" / "hosts"
-    for name, cls in (("robot", RobotServiceSettings), ("oct", OctSettings), ("inference", InferenceSettings),
-                      ("gateway", GatewaySettings)):
+    for name, cls in (
+        ("robot", RobotServiceSettings),
+        ("oct", OctSettings),
+        ("inference", InferenceSettings),
+        ("gateway", GatewaySettings),
+    ):
         s = load_settings(cls, root / f"{name}.yaml")
         assert s.zenoh.mode == "client"

@@ -1,4 +1,5 @@
 """Test doubles for the OCT service: a scanner and a camera that follow a known linear galvo map."""
+
 from __future__ import annotations
 
 import threading
@@ -38,8 +39,9 @@ class FakeScanner(OCTScanner):
         time.sleep(self.period_s)
         img = np.full((self.depth, c.n_alines), 10, np.uint8)
         v0, dv = np.clip(c.v0, -5, 5), c.dv
-        return RawBScan(image=img, start_time=t0, end_time=time.time(), v0=v0, dv=dv, aline_spacing=5.3e-6,
-                        depth_spacing=2.6e-6)
+        return RawBScan(
+            image=img, start_time=t0, end_time=time.time(), v0=v0, dv=dv, aline_spacing=5.3e-6, depth_spacing=2.6e-6
+        )
 
     def voltage_limits(self):
         return np.array([-5.0, -5.0]), np.array([5.0, 5.0])
@@ -54,15 +56,22 @@ class FakeScanner(OCTScanner):
 class SpotCamera(CameraDriver):
     """Shows a Gaussian aiming spot at R_FAKE V + T_FAKE (plus noise) when the card is in."""
 
-    def __init__(self, scanner: FakeScanner, noise: float = 4.0, seed: int = 0, sigma_px: float = 1.8,
-                 period_s: float = 0.0, amplitude: float = 120.0) -> None:
+    def __init__(
+        self,
+        scanner: FakeScanner,
+        noise: float = 4.0,
+        seed: int = 0,
+        sigma_px: float = 1.8,
+        period_s: float = 0.0,
+        amplitude: float = 120.0,
+    ) -> None:
         self.scanner = scanner
         self.rng = np.random.default_rng(seed)
         self.noise = noise
         self.sigma = sigma_px
         self.period_s = period_s
         self.amplitude = amplitude
-        vv, uu = np.mgrid[0:self.height, 0:self.width]
+        vv, uu = np.mgrid[0 : self.height, 0 : self.width]
         self._uu, self._vv = uu.astype(np.float32), vv.astype(np.float32)
 
     def spot_px(self) -> np.ndarray:
@@ -75,7 +84,7 @@ class SpotCamera(CameraDriver):
         img = np.repeat(base[..., None], 3, axis=2)
         if self.scanner.viewing_card:
             x = self.spot_px()
-            spot = self.amplitude * np.exp(-((self._uu - x[0]) ** 2 + (self._vv - x[1]) ** 2) / (2 * self.sigma ** 2))
+            spot = self.amplitude * np.exp(-((self._uu - x[0]) ** 2 + (self._vv - x[1]) ** 2) / (2 * self.sigma**2))
             img[..., 0] += spot
             img[..., 1] += 0.8 * spot  # a saturating amplitude gives a flat-topped spot
         img += self.rng.normal(0, self.noise, img.shape)

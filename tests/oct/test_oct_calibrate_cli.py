@@ -1,4 +1,5 @@
 """`eyesurg calibrate galvo` end to end on the twin: sweep, fit, report, save; and a refused fit."""
+
 from __future__ import annotations
 
 import json

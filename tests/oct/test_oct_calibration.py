@@ -1,4 +1,5 @@
 """The galvo least-squares fit (paper eqs. 3-6), its refusals, its file, and the staleness check."""
+
 from __future__ import annotations
 
 import json
@@ -104,7 +105,9 @@ def test_save_load_roundtrip_and_assess(tmp_path):
     assert data["rig_id"] == "rig7" and data["n_points"] == 25 and len(data["points"]) == 25
     assert data["rms_residual_px"] == pytest.approx(cal.rms_px)
     back = GalvoCalibration.load(path)
-    assert np.allclose(back.R, cal.R) and np.allclose(back.T, cal.T) and np.allclose(back.residuals_px, cal.residuals_px)
+    assert (
+        np.allclose(back.R, cal.R) and np.allclose(back.T, cal.T) and np.allclose(back.residuals_px, cal.residuals_px)
+    )
 
     assert load_and_assess(path, "rig7", 5000.0 + 60.0, max_age_s=3600.0).status == "ok"
     old = load_and_assess(path, "rig7", 5000.0 + 7200.0, max_age_s=3600.0)

@@ -1,4 +1,5 @@
 """The camera node (frames with capture stamps, reduced-rate JPEG preview) and the SIM_TRUTH feed."""
+
 from __future__ import annotations
 
 import cv2

@@ -8,6 +8,7 @@ service self-calibrates on the twin at its first start, then scans; the twin's e
 moving and the eye breathing, the tracked B-scan holds the tip in >= 99 % of B-scans, while a fixed
 scan (``planner.mode: fixed``, placed at the first detection) loses it.
 """
+
 from __future__ import annotations
 
 import bisect
@@ -32,7 +33,13 @@ from shared.twin.truth import microscope_label, scan_coordinates
 # Scripted needle motion: sinusoids per joint (amplitude, frequency Hz, phase rad) about the start pose.
 # y is across the needle's image axis (the tracking has to follow it), x along it, plus a little
 # depth and roll (the axis turns in the image).
-MOTION = [(1.0e-3, 0.07, 0.0), (0.25e-3, 0.08, 0.5), (0.15e-3, 0.1, 1.0), (math.radians(1.0), 0.05, 0.0), (0.0, 0.0, 0.0)]
+MOTION = [
+    (1.0e-3, 0.07, 0.0),
+    (0.25e-3, 0.08, 0.5),
+    (0.15e-3, 0.1, 1.0),
+    (math.radians(1.0), 0.05, 0.0),
+    (0.0, 0.0, 0.0),
+]
 
 
 def _qd(t: float) -> np.ndarray:
@@ -56,6 +63,7 @@ class StandIn:
         self.recording = threading.Event()
         self.moving = threading.Event()
         self.stop = threading.Event()
+        self.bscans_seen = 0
         self.cal = self.bus.subscribe(tp.CALIBRATION)
         self.bus.subscribe(tp.BSCAN, self._on_bscan)
         self.cscans = self.bus.subscribe(tp.CSCAN)
@@ -63,10 +71,12 @@ class StandIn:
         self.t_motion0 = 0.0
 
     def _on_bscan(self, b: m.BScan) -> None:
+        self.bscans_seen += 1
         if self.recording.is_set():
             g = b.geometry
-            self.scans.append((0.5 * (g.start_time + g.end_time), np.array(g.v0), np.array(g.dv), g.n_alines,
-                               g.tracking))
+            self.scans.append(
+                (0.5 * (g.start_time + g.end_time), np.array(g.v0), np.array(g.dv), g.n_alines, g.tracking)
+            )
 
     def _robot_loop(self) -> None:
         pub = self.bus.publisher(tp.SIM_TRUTH)
@@ -89,15 +99,32 @@ class StandIn:
             with self.lock:
                 lab = microscope_label(self.rig, self.robot.truth_at(t_cap))
             self.stop.wait(0.02)  # inference time
-            det = m.ToolDetection(tip_px=lab.tip_px + self.rng.normal(0, self.noise_px, 2),
-                                  base_px=lab.base_px + self.rng.normal(0, self.noise_px, 2),
-                                  confidence=0.95, visible=lab.visible)
+            det = m.ToolDetection(
+                tip_px=lab.tip_px + self.rng.normal(0, self.noise_px, 2),
+                base_px=lab.base_px + self.rng.normal(0, self.noise_px, 2),
+                confidence=0.95,
+                visible=lab.visible,
+            )
             det.header.capture_time = t_cap
             pub.put(det)
 
     def start(self) -> None:
         for t in self._threads:
             t.start()
+
+    def forget_calibration(self) -> None:
+        """Drop what a stopped service published, so the next wait hears only the next one."""
+        while self.cal.recv(0.2) is not None:
+            pass
+
+    def wait_bscans(self, proc, timeout: float) -> None:
+        """Until the service publishes B-scans (it may still be starting after its calibration message)."""
+        n0 = self.bscans_seen
+        deadline = time.monotonic() + timeout
+        while self.bscans_seen == n0 and time.monotonic() < deadline:
+            assert proc.poll() is None, f"oct service exited with {proc.returncode}"
+            time.sleep(0.05)
+        assert self.bscans_seen > n0, f"no B-scan within {timeout} s"
 
     def wait_calibrated(self, proc, timeout: float) -> m.Calibration:
         deadline = time.monotonic() + timeout
@@ -149,15 +176,18 @@ class StandIn:
     def volume_check(self, n_slices: int = 21) -> tuple[m.CScan, int, int]:
         """Request a C-scan with the needle still; (volume, slice nearest the tip, slices holding the tip)."""
         time.sleep(0.5)  # the needle settles and tracking catches up
-        self.bus.publish(tp.VOLUME_REQUEST, m.VolumeRequest(n_slices=n_slices, slice_spacing_m=13.6e-6,
-                                                            request_id="after-insertion-1"))
+        self.bus.publish(
+            tp.VOLUME_REQUEST,
+            m.VolumeRequest(n_slices=n_slices, slice_spacing_m=13.6e-6, request_id="after-insertion-1"),
+        )
         vol = self.cscans.recv(10.0)
         assert vol is not None, "no C-scan within 10 s"
         o = self.rig.cfg.oct
         dists, holding = [], 0
         for g in vol.geometries:
-            col, row, dist = scan_coordinates(self.rig, g.v0, g.dv, g.n_alines,
-                                              self.truth_at(0.5 * (g.start_time + g.end_time)).tip_array)
+            col, row, dist = scan_coordinates(
+                self.rig, g.v0, g.dv, g.n_alines, self.truth_at(0.5 * (g.start_time + g.end_time)).tip_array
+            )
             dists.append(dist)
             holding += int(dist <= o.in_plane_tol_m and -0.5 <= col <= g.n_alines - 0.5)
         return vol, int(np.argmin(dists)), holding
@@ -179,8 +209,13 @@ class StandIn:
 
 def _run(zenoh_router, stack_env, tmp_path, track_s: float, fixed_s: float) -> None:
     env = dict(stack_env)
-    env.update({"EYESURG_CALIBRATION__PATH": str(tmp_path / "galvo_rig0.json"), "EYESURG_CAMERA_ENABLED": "false",
-                "EYESURG_LOG_LEVEL": "WARNING"})
+    env.update(
+        {
+            "EYESURG_CALIBRATION__PATH": str(tmp_path / "galvo_rig0.json"),
+            "EYESURG_CAMERA_ENABLED": "false",
+            "EYESURG_LOG_LEVEL": "WARNING",
+        }
+    )
     stand = StandIn(zenoh_router)
     stand.start()
     procs = []
@@ -189,31 +224,38 @@ def _run(zenoh_router, stack_env, tmp_path, track_s: float, fixed_s: float) -> N
         procs.append(proc)
         cal = stand.wait_calibrated(proc, 90.0)  # self-calibration of the twin at first start
         assert cal.n_points >= 20 and cal.rms_residual_px < 1.0
+        stand.wait_bscans(proc, 60.0)
         stand.run_motion(track_s)
         tracked, n_tracked, worst = stand.in_view_fraction()
         travel = stand.tip_travel_px()
         tracking_flags = np.mean([s[4] for s in stand.scans])
         vol, nearest, holding = stand.volume_check(21)
         stop_all([proc])
+        stand.forget_calibration()
 
         env["EYESURG_PLANNER__MODE"] = "fixed"
         proc = spawn([sys.executable, "-m", "eyesurg.cli", "oct"], env, tmp_path, "oct-fixed")
         procs.append(proc)
         stand.wait_calibrated(proc, 60.0)  # loads the saved calibration
+        stand.wait_bscans(proc, 60.0)
         stand.run_motion(fixed_s)
         fixed, n_fixed, _ = stand.in_view_fraction()
     finally:
         stop_all(procs)
         stand.close()
-    print(f"tracked: tip in {tracked:.2%} of {n_tracked} B-scans (worst {worst * 1e6:.0f} um); "
-          f"fixed: {fixed:.2%} of {n_fixed}; tip travel {travel:.0f} px")
+    print(
+        f"tracked: tip in {tracked:.2%} of {n_tracked} B-scans (worst {worst * 1e6:.0f} um); "
+        f"fixed: {fixed:.2%} of {n_fixed}; tip travel {travel:.0f} px"
+    )
     assert vol.volume.shape == (21, 1024, 512) and vol.request_id == "after-insertion-1"
     assert np.allclose(np.diff([g.slice_offset_m for g in vol.geometries]), 13.6e-6)
     assert abs(nearest - 10) <= 1 and holding >= 1, (nearest, holding)  # centred on the tool
     assert travel > 20.0, "the scripted motion should move the tip across the image"
     assert n_tracked >= 100 and n_fixed >= 50
     assert tracking_flags > 0.99
-    assert tracked >= 0.99, f"tip in {tracked:.1%} of {n_tracked} tracked B-scans (worst plane distance {worst * 1e6:.0f} um)"
+    assert tracked >= 0.99, (
+        f"tip in {tracked:.1%} of {n_tracked} tracked B-scans (worst plane distance {worst * 1e6:.0f} um)"
+    )
     assert fixed < 0.6, f"a fixed scan kept the tip in {fixed:.1%} of {n_fixed} B-scans"
 
 

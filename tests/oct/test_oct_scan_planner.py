@@ -1,4 +1,5 @@
 """Scan geometry (paper eqs. 7-10) and the planner's smoothing, hold-last-good and clamping."""
+
 from __future__ import annotations
 
 import math
@@ -41,8 +42,19 @@ def test_scan_line_passes_through_tip_along_axis(offset):
         # The galvo line V(t) = V0 + t dV, mapped through the calibration, is the image line.
         for t in (-1.0, -0.3, 0.0, 0.7, 1.0):
             assert np.allclose(CAL.pixel_for(plan.v0 + t * plan.dv), plan.x0_px + t * plan.dx_px, atol=1e-9)
-        geo = geometry_for(CAL, plan.v0, plan.dv, n_alines=512, n_depth=1024, aline_spacing_m=5.3e-6,
-                           depth_spacing_m=2.6e-6, start_time=0, end_time=0, tracking=True, stale=False)
+        geo = geometry_for(
+            CAL,
+            plan.v0,
+            plan.dv,
+            n_alines=512,
+            n_depth=1024,
+            aline_spacing_m=5.3e-6,
+            depth_spacing_m=2.6e-6,
+            start_time=0,
+            end_time=0,
+            tracking=True,
+            stale=False,
+        )
         dist, t_tip = _line_through(geo.x0_px, geo.dx_px, tip)
         assert dist < 0.5  # the tip lies on the scan line (microscope frame)
         assert t_tip == pytest.approx(-2.0 * offset, abs=1e-6)
@@ -311,8 +323,9 @@ def test_parallax_correction_centres_the_scan_below_a_raised_tip():
     """The scan goes through pp + (tip - pp)(1 - h/D) once a B-scan gave the tip's height h; not before,
     not with the correction off, and a new track forgets the height."""
     pp = np.array([320.0, 240.0])
-    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_search=False, camera_distance_m=0.15,
-                        camera_principal_px=tuple(pp))
+    cfg = PlannerConfig(
+        angle_tau_s=0.0, predict=False, plane_search=False, camera_distance_m=0.15, camera_principal_px=tuple(pp)
+    )
     tip, base = np.array([420.0, 190.0]), np.array([380.0, 170.0])
     planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
     assert np.allclose(planner.update(_det(tip, base, 0.0)).x0_px, tip)  # no height yet: no correction
@@ -357,11 +370,18 @@ def test_plane_search_does_not_lock_onto_a_grazing_plane():
     assert planner.plane_offset_m == pytest.approx(cfg.plane_step_m)  # grazing: stepped on
     planner.observe(scan_start=0.02, tip_found=True, confidence=0.9, tracking=True, now=0.02, tip_along_m=8e-6)
     assert planner.plane_offset_m == pytest.approx(cfg.plane_step_m)  # at the placed tip (+8 µm ahead): kept
-    planner.observe(scan_start=0.03, tip_found=True, confidence=0.9, tracking=True, now=0.03,
-                    tip_along_m=-(cfg.plane_max_behind_m - 5e-6))  # a little behind: still a hit
+    planner.observe(
+        scan_start=0.03,
+        tip_found=True,
+        confidence=0.9,
+        tracking=True,
+        now=0.03,
+        tip_along_m=-(cfg.plane_max_behind_m - 5e-6),
+    )  # a little behind: still a hit
     assert planner.plane_offset_m == pytest.approx(cfg.plane_step_m)
-    shifted = ScanPlanner(CAL, V_MIN, V_MAX, PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=1,
-                                                           center_offset=0.25))
+    shifted = ScanPlanner(
+        CAL, V_MIN, V_MAX, PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=1, center_offset=0.25)
+    )
     shifted.update(_det([320.0, 240.0], [270.0, 240.0], 0.0))
     placed = -0.25 * shifted.config.scan_length_m  # the tip sits a quarter of the line behind the centre
     shifted.observe(scan_start=0.01, tip_found=True, confidence=0.9, tracking=True, now=0.01, tip_along_m=placed)

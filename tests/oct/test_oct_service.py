@@ -1,4 +1,5 @@
 """The OCT service shell on the in-process bus with test-double devices, and the galvo sweep."""
+
 from __future__ import annotations
 
 import threading
@@ -57,8 +58,9 @@ def test_sweep_refuses_when_spot_is_not_visible():
 
 
 def _settings(tmp_path, **kw) -> OctSettings:
-    return OctSettings(calibration={"path": str(tmp_path / "galvo.json"),
-                                                         "auto_calibrate": "never", "publish_period_s": 0.05}, **kw)
+    return OctSettings(
+        calibration={"path": str(tmp_path / "galvo.json"), "auto_calibrate": "never", "publish_period_s": 0.05}, **kw
+    )
 
 
 def _write_cal(tmp_path, rig="rig0", created=None):
@@ -109,8 +111,16 @@ def test_tracking_bscans_follow_detections(tmp_path, running):
         other.publish(tp.TOOL_DETECTION, det)
         time.sleep(0.02)
     last_tip = tip + 4
-    b = _wait(lambda: next((x for x in reversed(got) if x.geometry.tracking
-                            and point_line_distance(last_tip, x.geometry.x0_px, x.geometry.dx_px) < 0.5), None))
+    b = _wait(
+        lambda: next(
+            (
+                x
+                for x in reversed(got)
+                if x.geometry.tracking and point_line_distance(last_tip, x.geometry.x0_px, x.geometry.dx_px) < 0.5
+            ),
+            None,
+        )
+    )
     assert b is not None, "no tracking B-scan through the last detected tip"
     g = b.geometry
     assert not g.stale and g.end_time >= g.start_time and g.aline_spacing_m == 5.3e-6
@@ -119,9 +129,8 @@ def test_tracking_bscans_follow_detections(tmp_path, running):
     assert "oct:scan_from_detection" in stages and "oct:acquired" in stages and "inference:tool:pub" in stages
     assert b.header.stamp_time("oct:acquired") == pytest.approx(g.end_time)
     # Detections stop: the scan is held, flagged stale.
-    time.sleep(0.4)
-    n = len(got)
-    late = _wait(lambda: got[-1] if len(got) > n else None)
+    late = _wait(lambda: next((x for x in reversed(got) if x.geometry.stale), None))
+    assert late is not None, "no stale B-scan after the detections stopped"
     lg = late.geometry
     assert lg.stale and not lg.tracking
     # Held where the needle was last seen (no extrapolation into the unknown), same axis.
@@ -140,8 +149,12 @@ def test_missing_calibration_reports_and_does_not_track(tmp_path, running):
     svc = running(OctService(bus, _settings(tmp_path), scanner=sc))
     c = _wait(lambda: cals.recv(0.5))
     assert c.status == "missing" and "eyesurg calibrate galvo" in c.message
-    other.publish(tp.TOOL_DETECTION, m.ToolDetection(tip_px=np.array([400.0, 100.0]), base_px=np.array([350.0, 120.0]),
-                                                     confidence=1.0, visible=True))
+    other.publish(
+        tp.TOOL_DETECTION,
+        m.ToolDetection(
+            tip_px=np.array([400.0, 100.0]), base_px=np.array([350.0, 120.0]), confidence=1.0, visible=True
+        ),
+    )
     other.publish(tp.VOLUME_REQUEST, m.VolumeRequest(n_slices=3, request_id="v1"))
     assert _wait(lambda: len(got) > 10)
     assert not any(b.geometry.tracking for b in got) and np.all(got[-1].geometry.dx_px == 0)
@@ -205,14 +218,33 @@ def test_tip_height_for_the_parallax_correction_comes_from_the_ilm_under_the_tip
     ilm = np.full(512, 700.0, np.float32)
     valid = np.ones(512, bool)
     valid[250:400] = False  # shadowed from the tip back: fitted from the columns before it
-    p = m.BScanPerception(tip_px=np.array([256.0, 100.0]), base_px=np.array([300.0, 60.0]), tool_confidence=0.9,
-                          tool_visible=True, ilm_row=ilm, rpe_row=ilm + 80, layer_valid=valid)
+    p = m.BScanPerception(
+        tip_px=np.array([256.0, 100.0]),
+        base_px=np.array([300.0, 60.0]),
+        tool_confidence=0.9,
+        tool_visible=True,
+        ilm_row=ilm,
+        rpe_row=ilm + 80,
+        layer_valid=valid,
+    )
     assert _tip_height_m(p) == pytest.approx(600 * p.geometry.depth_spacing_m)
-    assert _tip_height_m(m.BScanPerception(tip_px=np.array([256.0, 100.0]), tool_visible=False, ilm_row=ilm,
-                                           rpe_row=ilm + 80, layer_valid=valid)) is None
+    assert (
+        _tip_height_m(
+            m.BScanPerception(
+                tip_px=np.array([256.0, 100.0]), tool_visible=False, ilm_row=ilm, rpe_row=ilm + 80, layer_valid=valid
+            )
+        )
+        is None
+    )
     valid[:] = False
-    assert _tip_height_m(m.BScanPerception(tip_px=np.array([256.0, 100.0]), tool_visible=True, ilm_row=ilm,
-                                           rpe_row=ilm + 80, layer_valid=valid)) is None
+    assert (
+        _tip_height_m(
+            m.BScanPerception(
+                tip_px=np.array([256.0, 100.0]), tool_visible=True, ilm_row=ilm, rpe_row=ilm + 80, layer_valid=valid
+            )
+        )
+        is None
+    )
 
 
 def test_tip_position_along_the_line_for_the_plane_search():

@@ -11,6 +11,7 @@ Everything is derived from ``shared.messages`` itself (field types, ``ArraySpec`
 * ``schema_problems(obj)``: what is wrong with a decoded message, empty when it conforms; the
   fuzz tests assert that whatever ``decode`` returns conforms.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -97,9 +98,11 @@ def _value(tp: Any, f: dataclasses.Field | None) -> st.SearchStrategy[Any]:
     if tp is bytes:
         return st.binary(max_size=32)
     if tp is Any:
-        return st.recursive(st.booleans() | st.integers(-1000, 1000) | _finite_float() | st.text(max_size=5),
-                            lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=4), c, max_size=3),
-                            max_leaves=6)
+        return st.recursive(
+            st.booleans() | st.integers(-1000, 1000) | _finite_float() | st.text(max_size=5),
+            lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=4), c, max_size=3),
+            max_leaves=6,
+        )
     raise TypeError(f"no strategy for {tp!r}")
 
 
@@ -155,8 +158,13 @@ def _array_triples(node: Any, prefix: tuple = ()) -> list[tuple]:
     out = []
     if len(prefix) >= 8:
         return out
-    if (isinstance(node, list) and len(node) == 3 and isinstance(node[0], str) and isinstance(node[1], list)
-            and isinstance(node[2], bytes)):
+    if (
+        isinstance(node, list)
+        and len(node) == 3
+        and isinstance(node[0], str)
+        and isinstance(node[1], list)
+        and isinstance(node[2], bytes)
+    ):
         out.append(prefix)
     if isinstance(node, dict):
         for k, v in node.items():
@@ -179,10 +187,23 @@ DTYPES = ["<f8", "<f4", ">f8", "|u1", "<i8", "|b1", "<c16", "|O", "<U4", "|V8", 
 
 @st.composite
 def _mutate(draw: Any, env: dict[str, Any]) -> Any:
-    kind = draw(st.sampled_from([
-        "replace", "replace", "delete", "add_field", "version", "kind", "nonfinite", "array", "array",
-        "deep", "envelope",
-    ]))
+    kind = draw(
+        st.sampled_from(
+            [
+                "replace",
+                "replace",
+                "delete",
+                "add_field",
+                "version",
+                "kind",
+                "nonfinite",
+                "array",
+                "array",
+                "deep",
+                "envelope",
+            ]
+        )
+    )
     body = env["m"]
     if kind == "version":
         env["v"] = draw(st.sampled_from([0, 2, -1, 99, True, 1.0, 1.5, "1", None, [1], 2**64 - 1]))
@@ -213,8 +234,12 @@ def _mutate(draw: Any, env: dict[str, Any]) -> Any:
         p = draw(st.sampled_from(maps))
         _get(body, p)[draw(st.text(min_size=1, max_size=6))] = draw(msgpack_values)
     elif kind == "nonfinite":
-        nums = [p for p in _paths(body) if isinstance(_get(body, p), float) or
-                (isinstance(_get(body, p), int) and not isinstance(_get(body, p), bool))]
+        nums = [
+            p
+            for p in _paths(body)
+            if isinstance(_get(body, p), float)
+            or (isinstance(_get(body, p), int) and not isinstance(_get(body, p), bool))
+        ]
         if nums:
             body = _set(body, draw(st.sampled_from(nums)), draw(st.sampled_from(NONFINITE + HUGE_INTS)))
         else:
@@ -230,8 +255,10 @@ def _mutate(draw: Any, env: dict[str, Any]) -> Any:
             elif what == "shape":
                 shape = draw(st.lists(st.integers(-3, 8) | st.sampled_from(HUGE_INTS) | msgpack_values, max_size=4))
             elif what == "huge":
-                shape = [draw(st.sampled_from(HUGE_INTS + (10**6, 2**26 + 1))) if i == 0 else s
-                         for i, s in enumerate(shape or [0])]
+                shape = [
+                    draw(st.sampled_from(HUGE_INTS + (10**6, 2**26 + 1))) if i == 0 else s
+                    for i, s in enumerate(shape or [0])
+                ]
             elif what == "data":
                 data = draw(st.binary(max_size=64))
             elif what == "ndim":
@@ -242,7 +269,7 @@ def _mutate(draw: Any, env: dict[str, Any]) -> Any:
                     fmt = "<d" if dtype == "<f8" else "<f"
                     bad = struct.pack(fmt, draw(st.sampled_from(NONFINITE)))
                     i = draw(st.integers(0, len(data) // itemsize - 1))
-                    data = data[: i * itemsize] + bad + data[(i + 1) * itemsize:]
+                    data = data[: i * itemsize] + bad + data[(i + 1) * itemsize :]
             _set(body, p, [dtype, shape, data])
         else:
             body = _set(body, draw(st.sampled_from(_paths(body))), ["<f8", [2**40], b""])
@@ -318,8 +345,12 @@ def _value_problems(v: Any, tp: Any, f: dataclasses.Field | None, path: str) -> 
         _, vt = get_args(tp)
         if not isinstance(v, dict):
             return [f"{path}: not a dict"]
-        return [p for k, x in v.items() for p in
-                ([f"{path}: key {k!r}"] if not isinstance(k, str) else []) + _value_problems(x, vt, None, f"{path}.{k}")]
+        return [
+            p
+            for k, x in v.items()
+            for p in ([f"{path}: key {k!r}"] if not isinstance(k, str) else [])
+            + _value_problems(x, vt, None, f"{path}.{k}")
+        ]
     if tp is float:
         if type(v) is not float:
             return [f"{path}: {type(v).__name__} is not float"]

@@ -11,6 +11,7 @@ arrive while the allowed ones do; only the gateway gets goal replies; a rogue go
 never heard; sessions with wrong credentials or no certificate are refused.  Absence is judged
 after a later message from the *same* session (same priority, so same order) has arrived.
 """
+
 from __future__ import annotations
 
 import json
@@ -100,15 +101,24 @@ def tls_net(tmp_path):
     if shutil.which("openssl") is None:
         pytest.skip("openssl is not installed: cannot make throwaway certificates")
     certs = tmp_path / "certs"
-    subprocess.run(["bash", str(TLS / "gen-certs.sh"), str(certs)], check=True, capture_output=True, timeout=120,
-                   env={"PATH": "/usr/bin:/bin:/usr/local/bin", "ROUTER_HOSTS": "DNS:zenohd", "DAYS": "2"})
+    subprocess.run(
+        ["bash", str(TLS / "gen-certs.sh"), str(certs)],
+        check=True,
+        capture_output=True,
+        timeout=120,
+        env={"PATH": "/usr/bin:/bin:/usr/local/bin", "ROUTER_HOSTS": "DNS:zenohd", "DAYS": "2"},
+    )
     port = free_port()
     endpoint = f"tls/127.0.0.1:{port}"
     rc = zenoh.Config.from_file(str(TLS / "router.json5"))
     _set(rc, "listen/endpoints", [endpoint])
-    for key, f in (("root_ca_certificate", "ca.pem"), ("listen_private_key", "router.key"),
-                   ("listen_certificate", "router.pem"), ("connect_private_key", "router.key"),
-                   ("connect_certificate", "router.pem")):
+    for key, f in (
+        ("root_ca_certificate", "ca.pem"),
+        ("listen_private_key", "router.key"),
+        ("listen_certificate", "router.pem"),
+        ("connect_private_key", "router.key"),
+        ("connect_certificate", "router.pem"),
+    ):
         _set(rc, f"transport/link/tls/{key}", str(certs / f))
     opened: list[Any] = []
     zenoh.init_log_from_env_or("off")
@@ -168,10 +178,14 @@ def test_only_the_robot_publishes_robot_commands(net):
     observer.declare_subscriber(f"{RIG}/robot/command", cmd)
     observer.declare_subscriber(f"{RIG}/**", other)
     _wait_route(robot, f"{RIG}/robot/command", cmd)
-    for name, s, own in (("gateway", gateway, "gateway/operator"), ("inference", inference, "inference/tool"),
-                         ("oct", oct_, "oct/bscan")):
-        _put_then_marker(s, f"{RIG}/robot/command", f"forbidden-{name}".encode(), f"{RIG}/{own}",
-                         f"marker-{name}".encode())
+    for name, s, own in (
+        ("gateway", gateway, "gateway/operator"),
+        ("inference", inference, "inference/tool"),
+        ("oct", oct_, "oct/bscan"),
+    ):
+        _put_then_marker(
+            s, f"{RIG}/robot/command", f"forbidden-{name}".encode(), f"{RIG}/{own}", f"marker-{name}".encode()
+        )
         assert other.wait_for(f"marker-{name}".encode()), f"{name} cannot even publish on its own key"
     robot.put(f"{RIG}/robot/command", b"allowed-robot")
     assert cmd.wait_for(b"allowed-robot")
@@ -186,8 +200,9 @@ def test_only_the_camera_publishes_camera_frames(net):
     observer.declare_subscriber(f"{RIG}/**", other)
     _wait_route(camera, f"{RIG}/camera/frame", frames)
     for name, s, own in (("oct", oct_, "oct/bscan"), ("inference", inference, "inference/tool")):
-        _put_then_marker(s, f"{RIG}/camera/frame", f"forbidden-{name}".encode(), f"{RIG}/{own}",
-                         f"marker-{name}".encode())
+        _put_then_marker(
+            s, f"{RIG}/camera/frame", f"forbidden-{name}".encode(), f"{RIG}/{own}", f"marker-{name}".encode()
+        )
         assert other.wait_for(f"marker-{name}".encode()), f"{name} cannot even publish on its own key"
     camera.put(f"{RIG}/camera/frame", b"allowed-camera")
     assert frames.wait_for(b"allowed-camera")
@@ -251,8 +266,13 @@ def test_foreign_or_missing_certificates_are_refused(tls_net, tmp_path):
         tls_net("robot", cert="none", fail_fast=True)
     # A certificate named "robot" from another CA.
     other = tmp_path / "other"
-    subprocess.run(["bash", str(TLS / "gen-certs.sh"), str(other)], check=True, capture_output=True, timeout=120,
-                   env={"PATH": "/usr/bin:/bin:/usr/local/bin", "NAMES": "robot", "DAYS": "2"})
+    subprocess.run(
+        ["bash", str(TLS / "gen-certs.sh"), str(other)],
+        check=True,
+        capture_output=True,
+        timeout=120,
+        env={"PATH": "/usr/bin:/bin:/usr/local/bin", "NAMES": "robot", "DAYS": "2"},
+    )
     shutil.copy(other / "robot.key", tls_net.certs / "foreign.key")
     shutil.copy(other / "robot.pem", tls_net.certs / "foreign.pem")
     with pytest.raises(zenoh.ZError):
@@ -307,8 +327,13 @@ def test_the_services_buses_work_under_the_acl(usrpwd_net):
     assert impostor.query(tp.GOAL, m.Goal(view="microscope"), m.GoalReply, timeout=1.0) is None
     impostor.publish(tp.ESTOP, m.EStop(reason="impostor"))
     # Same priority and congestion control as the e-stop, so it cannot overtake it.
-    impostor.session.put(f"{RIG}/inference/marker", b"after-estop", priority=zenoh.Priority.REAL_TIME,
-                         congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+    impostor.session.put(
+        f"{RIG}/inference/marker",
+        b"after-estop",
+        priority=zenoh.Priority.REAL_TIME,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        express=True,
+    )
     gateway.publish(tp.ESTOP, m.EStop(reason="gateway"))
     assert marker.wait_for(b"after-estop")
     deadline = time.monotonic() + WAIT_S

@@ -5,6 +5,7 @@ callback (operator commands, e-stop), queued subscriptions read with ``recv`` (d
 B-scan perceptions), a ``ZenohBus`` subscription fed by a raw Zenoh publisher over loopback TCP,
 and a ``ZenohBus`` queryable (the goal query) asked with garbage.
 """
+
 from __future__ import annotations
 
 import time

@@ -8,6 +8,7 @@ wrong dtype or shape, huge declared sizes, deep nesting).  The property is the s
 schema (right type, finite where the schema says so, arrays of the declared dtype and shape).
 Any other exception fails the test, and hypothesis prints the payload that caused it.
 """
+
 from __future__ import annotations
 
 import math
@@ -118,9 +119,15 @@ def test_wrong_kind_is_rejected_even_if_it_decodes():
 
 
 @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
-@pytest.mark.parametrize("cls,path", [(m.ToolDetection, ("confidence",)), (m.RobotCommand, ("solve_time_s",)),
-                                       (m.RobotCommand, ("header", "capture_time")),
-                                       (m.BScan, ("geometry", "depth_spacing_m"))])
+@pytest.mark.parametrize(
+    "cls,path",
+    [
+        (m.ToolDetection, ("confidence",)),
+        (m.RobotCommand, ("solve_time_s",)),
+        (m.RobotCommand, ("header", "capture_time")),
+        (m.BScan, ("geometry", "depth_spacing_m")),
+    ],
+)
 def test_nonfinite_scalars_are_rejected(cls, path, value):
     env = envelope(cls())
     node = env["m"]
@@ -144,8 +151,11 @@ def test_nonfinite_array_elements_are_rejected(bad):
 
 
 def test_infinity_is_rejected_even_where_nan_is_allowed():
-    env = envelope(m.BScanPerception(ilm_row=np.full(3, np.nan, np.float32), rpe_row=np.zeros(3, np.float32),
-                                     layer_valid=np.zeros(3, bool)))
+    env = envelope(
+        m.BScanPerception(
+            ilm_row=np.full(3, np.nan, np.float32), rpe_row=np.zeros(3, np.float32), layer_valid=np.zeros(3, bool)
+        )
+    )
     assert np.isnan(m.decode(pack(env), m.BScanPerception).ilm_row).all()
     dtype, shape, _ = env["m"]["ilm_row"]
     env["m"]["ilm_row"] = [dtype, shape, np.array([1, np.inf, 2], np.float32).tobytes()]
@@ -165,8 +175,16 @@ def test_huge_declared_array_sizes_are_rejected_without_allocating(shape):
         m.decode(pack(env), m.CameraFrame)
 
 
-@pytest.mark.parametrize("header", [b"\xdd\xff\xff\xff\xff", b"\xdf\xff\xff\xff\xff", b"\xc6\xff\xff\xff\xff",
-                                    b"\xdb\xff\xff\xff\xff", b"\xc9\xff\xff\xff\xff\x05"])
+@pytest.mark.parametrize(
+    "header",
+    [
+        b"\xdd\xff\xff\xff\xff",
+        b"\xdf\xff\xff\xff\xff",
+        b"\xc6\xff\xff\xff\xff",
+        b"\xdb\xff\xff\xff\xff",
+        b"\xc9\xff\xff\xff\xff\x05",
+    ],
+)
 def test_huge_declared_msgpack_lengths_are_rejected(header):
     """msgpack container and bin/str/ext headers that claim 4 GiB of content in a few bytes."""
     with pytest.raises(m.DecodeError):

@@ -9,6 +9,7 @@ the problem, a non-zero exit status for commands, and nothing written or started
 Gaps found are ``xfail(strict=True)`` with the reproduction in the reason; they become failures
 (remove the mark) when fixed.
 """
+
 from __future__ import annotations
 
 import json
@@ -54,18 +55,21 @@ def _load(cls, tmp_path: Path, text: str | bytes):
 
 
 @pytest.mark.parametrize("cls", SETTINGS, ids=IDS)
-@pytest.mark.parametrize("text,needle", [
-    ("seed: [1, 2", "not valid YAML"),
-    ("- a\n- b\n", "mapping"),
-    ("sede: 3\n", "sede"),
-    ("seed: three\n", "seed"),
-    ("rig: 'rig 0/x'\n", "rig"),
-    ("zenoh: {mode: server}\n", "zenoh.mode"),
-    ("zenoh: {connect: ['127.0.0.1:7447']}\n", "zenoh.connect"),
-    ("zenoh: {lisen: []}\n", "zenoh.lisen"),
-    ("status_period_s: 0\n", "status_period_s"),
-    ("status_period_s: .nan\n", "status_period_s"),
-])
+@pytest.mark.parametrize(
+    "text,needle",
+    [
+        ("seed: [1, 2", "not valid YAML"),
+        ("- a\n- b\n", "mapping"),
+        ("sede: 3\n", "sede"),
+        ("seed: three\n", "seed"),
+        ("rig: 'rig 0/x'\n", "rig"),
+        ("zenoh: {mode: server}\n", "zenoh.mode"),
+        ("zenoh: {connect: ['127.0.0.1:7447']}\n", "zenoh.connect"),
+        ("zenoh: {lisen: []}\n", "zenoh.lisen"),
+        ("status_period_s: 0\n", "status_period_s"),
+        ("status_period_s: .nan\n", "status_period_s"),
+    ],
+)
 def test_bad_settings_files_name_the_field(cls, tmp_path, text, needle):
     with pytest.raises(SettingsError) as e:
         _load(cls, tmp_path, text)
@@ -146,23 +150,54 @@ def _with(d: dict, **kw) -> str:
     return json.dumps({**d, **kw})
 
 
-@pytest.mark.parametrize("case", [
-    "empty", "truncated", "not_json", "list", "wrong_format", "wrong_version", "missing_R", "R_3x3", "R_ragged",
-    "R_nan", "R_inf", "R_singular", "R_near_singular", "R_text", "T_3", "points_not_list", "point_missing_v",
-    "notes_list", "created_text", "future",
-])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "empty",
+        "truncated",
+        "not_json",
+        "list",
+        "wrong_format",
+        "wrong_version",
+        "missing_R",
+        "R_3x3",
+        "R_ragged",
+        "R_nan",
+        "R_inf",
+        "R_singular",
+        "R_near_singular",
+        "R_text",
+        "T_3",
+        "points_not_list",
+        "point_missing_v",
+        "notes_list",
+        "created_text",
+        "future",
+    ],
+)
 def test_bad_calibration_files_are_not_usable(tmp_path, case):
     p, d = _good_calibration(tmp_path)
     text = {
-        "empty": "", "truncated": p.read_text()[:40], "not_json": "R = [[1, 0], [0, 1]]", "list": "[1, 2]",
-        "wrong_format": _with(d, format="something-else"), "wrong_version": _with(d, version=2),
+        "empty": "",
+        "truncated": p.read_text()[:40],
+        "not_json": "R = [[1, 0], [0, 1]]",
+        "list": "[1, 2]",
+        "wrong_format": _with(d, format="something-else"),
+        "wrong_version": _with(d, version=2),
         "missing_R": json.dumps({k: v for k, v in d.items() if k != "R"}),
-        "R_3x3": _with(d, R=np.eye(3).tolist()), "R_ragged": _with(d, R=[[1, 0], [0]]),
-        "R_nan": _with(d, R=[[math.nan, 0], [0, 1]]), "R_inf": _with(d, T=[math.inf, 0]),
-        "R_singular": _with(d, R=[[1, 2], [2, 4]]), "R_near_singular": _with(d, R=[[100, 0], [0, 1e-3]]),
-        "R_text": _with(d, R="identity"), "T_3": _with(d, T=[1, 2, 3]), "points_not_list": _with(d, points=5),
-        "point_missing_v": _with(d, points=[{"x_px": [0, 0], "residual_px": 0}]), "notes_list": _with(d, notes=[1]),
-        "created_text": _with(d, created_unix="yesterday"), "future": _with(d, created_unix=time.time() + 86400),
+        "R_3x3": _with(d, R=np.eye(3).tolist()),
+        "R_ragged": _with(d, R=[[1, 0], [0]]),
+        "R_nan": _with(d, R=[[math.nan, 0], [0, 1]]),
+        "R_inf": _with(d, T=[math.inf, 0]),
+        "R_singular": _with(d, R=[[1, 2], [2, 4]]),
+        "R_near_singular": _with(d, R=[[100, 0], [0, 1e-3]]),
+        "R_text": _with(d, R="identity"),
+        "T_3": _with(d, T=[1, 2, 3]),
+        "points_not_list": _with(d, points=5),
+        "point_missing_v": _with(d, points=[{"x_px": [0, 0], "residual_px": 0}]),
+        "notes_list": _with(d, notes=[1]),
+        "created_text": _with(d, created_unix="yesterday"),
+        "future": _with(d, created_unix=time.time() + 86400),
     }[case]
     a = _assess_text(p, text)
     assert a.status in ("invalid", "stale"), a
@@ -185,13 +220,16 @@ def test_nan_in_calibration_metadata_is_not_usable(tmp_path, field):
     assert _assess_text(p, text).status == "invalid"
 
 
-_json = st.recursive(st.none() | st.booleans() | st.integers(-10**6, 10**6) | st.floats() | st.text(max_size=5),
-                     lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=5), c, max_size=3),
-                     max_leaves=8)
+_json = st.recursive(
+    st.none() | st.booleans() | st.integers(-(10**6), 10**6) | st.floats() | st.text(max_size=5),
+    lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=5), c, max_size=3),
+    max_leaves=8,
+)
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
-                                                                 HealthCheck.too_slow])
+@settings(
+    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow]
+)
 @given(data=st.data())
 def test_mutated_calibration_files_never_raise_and_ok_means_sane(tmp_path, data):
     p, d = _good_calibration(tmp_path)
@@ -210,8 +248,9 @@ def test_mutated_calibration_files_never_raise_and_ok_means_sane(tmp_path, data)
 
 def _cli(*args: str, timeout: float = 120, cwd: Path = ROOT) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if not k.startswith("EYESURG_")}
-    return subprocess.run([sys.executable, "-m", "eyesurg.cli", *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=timeout, env=env)
+    return subprocess.run(
+        [sys.executable, "-m", "eyesurg.cli", *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env
+    )
 
 
 def _refused(r: subprocess.CompletedProcess, needle: str) -> None:

@@ -13,11 +13,13 @@ does, how fast, and that it says why.  Bounds (also in README "Reliability"):
   gateway to be safe), then holds waiting for the next click; a restarted gateway shows the true state;
 * stale or out-of-order B-scans injected on the bus: never a motion deeper on them.
 """
+
 from __future__ import annotations
 
 import json
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -39,8 +41,9 @@ STOP_BOUND_S = {"inference": 1.0, "oct": 2.0}
 MOVING_M_S = 20e-6
 STILL_M_S = 2e-6
 
-pytestmark = pytest.mark.skipif(not (ROOT / "models" / "microscope.json").is_file(),
-                                reason="trained weights not present (run `eyesurg train`)")
+pytestmark = pytest.mark.skipif(
+    not (ROOT / "models" / "microscope.json").is_file(), reason="trained weights not present (run `eyesurg train`)"
+)
 
 
 class Stack:
@@ -49,24 +52,29 @@ class Stack:
     def __init__(self, tmp: Path, services: tuple[str, ...] = ("robot", "oct", "camera", "inference")) -> None:
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
-        self.env = stack_env(self.port, {"EYESURG_LOG_LEVEL": "WARNING", **twin_env(),
-                                         "EYESURG_CALIBRATION__PATH": str(tmp / "galvo.json"),
-                                         "EYESURG_HTTP_PORT": str(free_port())})
+        self.env = stack_env(
+            self.port,
+            {
+                "EYESURG_LOG_LEVEL": "WARNING",
+                **twin_env(),
+                "EYESURG_CALIBRATION__PATH": str(tmp / "galvo.json"),
+                "EYESURG_HTTP_PORT": str(free_port()),
+            },
+        )
         self.logs = tmp / "logs"
         self.logs.mkdir(exist_ok=True)
         self.procs: dict[str, subprocess.Popen] = {}
         self.start("router")
-        time.sleep(0.5)
+        assert _wait(lambda: _listening(self.port), 10), "the router does not listen"
         for s in services:
             self.start(s)
 
     def start(self, name: str) -> None:
         # Through the launcher's spawn, so the services run at the priorities `make run` gives them (the
-        # CNNs and twin rendering yield to robot control; without that the MPC missed its real-time limit
-        # four cycles running on this 2-core machine and the supervisor stopped with SOLVER_FAILED).
+        # CNNs and twin rendering yield to robot control; without that, on a 2-core machine, the MPC misses
+        # its real-time limit several cycles running and the supervisor stops with SOLVER_FAILED).
         args = ["router", "--listen", self.endpoint] if name == "router" else [name]
-        self.procs[name] = spawn([PY, "-m", "eyesurg.cli", *args], self.env,
-                                 self.logs, name)
+        self.procs[name] = spawn([PY, "-m", "eyesurg.cli", *args], self.env, self.logs, name)
 
     def kill(self, name: str) -> None:
         p = self.procs[name]
@@ -82,6 +90,14 @@ class Stack:
                 p.wait(10)
             except subprocess.TimeoutExpired:
                 p.kill()
+
+
+def _listening(port: int) -> bool:
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+            return True
+    except OSError:
+        return False
 
 
 def _speed(s: m.RobotState) -> float:
@@ -107,8 +123,9 @@ def stack(tmp_path):
 @pytest.fixture()
 def live(stack):
     session = open_session(zenoh_config("peer", [stack.endpoint]))
-    assert _wait(lambda: {"robot", "oct", "camera", "inference"} <= set(alive_services(session, timeout=0.5)), 90), \
+    assert _wait(lambda: {"robot", "oct", "camera", "inference"} <= set(alive_services(session, timeout=0.5)), 90), (
         (stack.logs / "inference.log").read_text()[-2000:] if (stack.logs / "inference.log").exists() else ""
+    )
     rig = LiveRig(session, "eye1")
     stops: list[m.SupervisorStop] = []
     bus = ZenohBus(session, "faults", alive=False)
@@ -137,13 +154,21 @@ def _navigating(rig: LiveRig) -> None:
     while rig.task().state != "navigate" and time.time() < deadline:
         rig.command("start")
         _wait(lambda: rig.task().state == "navigate", 2.0)
-    assert _wait(lambda: rig.task().state == "navigate" and rig.robot_state() is not None
-                 and _speed(rig.robot_state()) > MOVING_M_S, 30), rig.task().message
+    assert _wait(
+        lambda: (
+            rig.task().state == "navigate" and rig.robot_state() is not None and _speed(rig.robot_state()) > MOVING_M_S
+        ),
+        30,
+    ), rig.task().message
 
 
 def _time_to_still(rig: LiveRig, t0: float, timeout: float = 5.0) -> float:
-    assert _wait(lambda: rig.robot_state() is not None and rig.samples()[-1][0] > t0 + 0.05
-                 and _speed(rig.robot_state()) < STILL_M_S, timeout)
+    assert _wait(
+        lambda: (
+            rig.robot_state() is not None and rig.samples()[-1][0] > t0 + 0.05 and _speed(rig.robot_state()) < STILL_M_S
+        ),
+        timeout,
+    )
     for t, _st, s in rig.samples():
         if t > t0 and _speed(s) < STILL_M_S:
             return t - t0
@@ -153,8 +178,10 @@ def _time_to_still(rig: LiveRig, t0: float, timeout: float = 5.0) -> float:
 # Why it stopped: a supervisor stop on stale perception, or the workflow's own pause naming the lost
 # stream.  The OCT service also hosts the microscope camera here (the paper's wiring), so with it gone
 # the microscope detections usually go stale first.
-WHY = {"inference": re.compile(r"STALE_|microscope detection|no B-scan perception"),
-       "oct": re.compile(r"STALE_|microscope detection|no B-scan perception")}
+WHY = {
+    "inference": re.compile(r"STALE_|microscope detection|no B-scan perception"),
+    "oct": re.compile(r"STALE_|microscope detection|no B-scan perception"),
+}
 
 
 @pytest.mark.slow  # needs navigation with the trained microscope net (see models/microscope.md)
@@ -167,8 +194,13 @@ def test_perception_loss_stops_the_robot_and_waits_for_the_operator(stack, live,
         t = rig.task()
         if t.state == "paused":
             rig.command("resume")
-        return (t.state == "navigate" and "lowering" in t.message and rig.robot_state() is not None
-                and _speed(rig.robot_state()) > MOVING_M_S)
+        return (
+            t.state == "navigate"
+            and "lowering" in t.message
+            and rig.robot_state() is not None
+            and _speed(rig.robot_state()) > MOVING_M_S
+        )
+
     assert _wait(lowering, 120, step=0.1), rig.task()
     stops.clear()
     t_kill = time.time()
@@ -200,10 +232,10 @@ def test_restarted_robot_service_comes_back_holding(stack, live):
     stack.kill("robot")
     stack.start("robot")
     assert _wait(lambda: "robot" in alive_services(session, timeout=0.5), 60)
-    time.sleep(2.0)
+    # The new process reports its own task state (the killed one was navigating).
+    assert _wait(lambda: rig.task().state in ("wait_entry", "estopped"), 20), rig.task()
     s = rig.robot_state()
     assert s is not None and _speed(s) < STILL_M_S
-    assert rig.task().state in ("wait_entry", "estopped"), rig.task()
 
 
 def test_router_restart_sessions_reconnect(stack, live):
@@ -240,7 +272,9 @@ def test_gateway_death_leaves_the_robot_safe_and_a_new_gateway_shows_the_truth(s
     session = open_session(zenoh_config("peer", [stack.endpoint]))
     rig = LiveRig(session, "eye1")
     try:
-        assert _wait(lambda: {"robot", "oct", "camera", "inference", "gateway"} <= set(alive_services(session, timeout=0.5)), 90)
+        assert _wait(
+            lambda: {"robot", "oct", "camera", "inference", "gateway"} <= set(alive_services(session, timeout=0.5)), 90
+        )
         _navigating(rig)
         stack.kill("gateway")
         # Navigation was started by the operator and is safe to finish without a UI; then it holds.
@@ -249,9 +283,13 @@ def test_gateway_death_leaves_the_robot_safe_and_a_new_gateway_shows_the_truth(s
         assert _speed(rig.robot_state()) < STILL_M_S and rig.task().state in ("wait_bscan_goal", "paused")
         truth = rig.task().state
         stack.start("gateway")
-        assert _wait(lambda: (_gateway_state(stack) or {}).get("task", {}) is not None
-                     and ((_gateway_state(stack) or {}).get("task") or {}).get("state") == truth, 60), \
-            (_gateway_state(stack) or {}).get("task")
+        assert _wait(
+            lambda: (
+                (_gateway_state(stack) or {}).get("task", {}) is not None
+                and ((_gateway_state(stack) or {}).get("task") or {}).get("state") == truth
+            ),
+            60,
+        ), (_gateway_state(stack) or {}).get("task")
     finally:
         rig.close()
         session.close()
@@ -274,6 +312,7 @@ def test_stale_and_out_of_order_bscans_never_start_an_insertion(stack, live):
         if rig.task().state == "paused":
             rig.command("resume")
         return rig.task().state == "wait_bscan_goal"
+
     assert _wait(arrived, 180, step=1.0), rig.task()
     good = rig.perception()
     stack.kill("inference")
@@ -284,9 +323,17 @@ def test_stale_and_out_of_order_bscans_never_start_an_insertion(stack, live):
         k = 0
         replies = []
         while time.time() - t0 < 4.0:
-            b = m.BScanPerception(tip_px=good.tip_px, base_px=good.base_px, tool_confidence=0.95, tool_visible=True,
-                                  ilm_row=good.ilm_row, rpe_row=good.rpe_row, layer_valid=good.layer_valid,
-                                  geometry=good.geometry, bscan_seq=good.bscan_seq - k)
+            b = m.BScanPerception(
+                tip_px=good.tip_px,
+                base_px=good.base_px,
+                tool_confidence=0.95,
+                tool_visible=True,
+                ilm_row=good.ilm_row,
+                rpe_row=good.rpe_row,
+                layer_valid=good.layer_valid,
+                geometry=good.geometry,
+                bscan_seq=good.bscan_seq - k,
+            )
             b.header.capture_time = time.time() - 0.6 - 0.05 * k  # older and older
             bus.publish(tp.BSCAN_PERCEPTION, b)
             if k % 10 == 5:

@@ -14,6 +14,7 @@ Two levels:
 Cases the node does not handle yet are marked ``xfail(strict=True)`` with the reproduction, so
 they turn into failures (and the marks must go) once the node is fixed.
 """
+
 from __future__ import annotations
 
 import math
@@ -40,8 +41,9 @@ _HC = [HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_
 NODE = settings(max_examples=8, deadline=None, suppress_health_check=_HC)
 UNIT = settings(max_examples=150, deadline=None, suppress_health_check=_HC)
 #: Known-bug properties: explicit reproductions first, no shrinking (they are expected to fail).
-FEW = settings(max_examples=20, deadline=None, suppress_health_check=_HC,
-                     phases=[Phase.explicit, Phase.reuse, Phase.generate])
+FEW = settings(
+    max_examples=20, deadline=None, suppress_health_check=_HC, phases=[Phase.explicit, Phase.reuse, Phase.generate]
+)
 
 W, H = 640, 480
 GOAL_PX = (320.0, 240.0)
@@ -53,14 +55,17 @@ UNUSABLE_NAN_FROM = N_ALINES // 2 - BScanObs.LAYER_REACH_COLS + BScanObs.LAYER_M
 
 BUG_OUT_OF_IMAGE = (
     "BUG services/robot/node.py to_detection: a visible detection outside the image (e.g. tip_px=(1e9, -5) "
-    "in a 640x480 image) or with image_width/height <= 0 is passed on as valid; the workflow starts navigation on it")
+    "in a 640x480 image) or with image_width/height <= 0 is passed on as valid; the workflow starts navigation on it"
+)
 BUG_DEPTHS = (
     "BUG services/robot/node.py to_bscan: impossible layer depths (ILM/RPE rows outside [0, n_depth), RPE above "
     "the ILM) or a tip row outside the B-scan are passed on as valid; with ILM row 3000 in a 1024-row B-scan the "
-    "robot lowers the tip (84 µm in 3 s), and the supervisor's depth guard allows it")
+    "robot lowers the tip (84 µm in 3 s), and the supervisor's depth guard allows it"
+)
 BUG_GEOMETRY = (
     "BUG services/robot/node.py to_bscan: geometry.n_alines < 0 raises ValueError (np.full) and a huge n_alines "
-    "raises MemoryError inside control_step; spacings <= 0 are accepted")
+    "raises MemoryError inside control_step; spacings <= 0 are accepted"
+)
 
 
 # ---- strategies ----------------------------------------------------------------------------------
@@ -69,10 +74,17 @@ finite = st.floats(-1e9, 1e9, allow_nan=False)
 conf_ok = st.floats(0.6, 1.0)
 
 
-def _detection(tip: tuple[float, float], *, visible: bool = True, confidence: float = 0.9, w: int = W,
-               h: int = H) -> m.ToolDetection:
-    return m.ToolDetection(tip_px=np.array(tip, float), base_px=np.array([tip[0] - 70.0, tip[1]]),
-                           confidence=confidence, visible=visible, image_width=w, image_height=h)
+def _detection(
+    tip: tuple[float, float], *, visible: bool = True, confidence: float = 0.9, w: int = W, h: int = H
+) -> m.ToolDetection:
+    return m.ToolDetection(
+        tip_px=np.array(tip, float),
+        base_px=np.array([tip[0] - 70.0, tip[1]]),
+        confidence=confidence,
+        visible=visible,
+        image_width=w,
+        image_height=h,
+    )
 
 
 GOOD_DETECTION = _detection(GOAL_PX)
@@ -84,8 +96,11 @@ def out_of_image_detection(draw) -> m.ToolDetection:
     u_out = st.floats(-1e9, -1e-3) | st.floats(float(w), 1e9)
     v_out = st.floats(-1e9, -1e-3) | st.floats(float(h), 1e9)
     u_in, v_in = st.floats(0.0, w - 1e-3), st.floats(0.0, h - 1e-3)
-    u, v = draw(st.sampled_from(["u", "v", "both"]).flatmap(
-        lambda which: st.tuples(u_out if which != "v" else u_in, v_out if which != "u" else v_in)))
+    u, v = draw(
+        st.sampled_from(["u", "v", "both"]).flatmap(
+            lambda which: st.tuples(u_out if which != "v" else u_in, v_out if which != "u" else v_in)
+        )
+    )
     return _detection((u, v), confidence=draw(conf_ok), w=w, h=h)
 
 
@@ -104,8 +119,9 @@ def handled_bad_detection(draw) -> m.ToolDetection | bytes:
     if kind == "invisible":
         return _detection((draw(finite), draw(finite)), visible=False, confidence=draw(conf_ok))
     if kind == "low_confidence":
-        return _detection(GOAL_PX, confidence=draw(st.floats(-1e6, PerceptionSettings().min_confidence,
-                                                             exclude_max=True)))
+        return _detection(
+            GOAL_PX, confidence=draw(st.floats(-1e6, PerceptionSettings().min_confidence, exclude_max=True))
+        )
     if kind == "nan":  # encode refuses it; a foreign sender's bytes, which every receiver's decoder refuses
         return _unchecked(_detection((math.nan, draw(finite)) if draw(st.booleans()) else (draw(finite), math.inf)))
     return draw(st.binary(max_size=64))
@@ -115,14 +131,32 @@ def _layers(ilm: float, rpe: float, n: int = N_ALINES) -> tuple[np.ndarray, np.n
     return np.full(n, ilm, np.float32), np.full(n, rpe, np.float32)
 
 
-def _bscan(tip=(256.0, 100.0), ilm=300.0, rpe=380.0, *, visible=True, confidence=0.9, n=N_ALINES,
-           n_depth=N_DEPTH, valid=True, layer_len=None, aline_m=5.3e-6, depth_m=2.6e-6) -> m.BScanPerception:
+def _bscan(
+    tip=(256.0, 100.0),
+    ilm=300.0,
+    rpe=380.0,
+    *,
+    visible=True,
+    confidence=0.9,
+    n=N_ALINES,
+    n_depth=N_DEPTH,
+    valid=True,
+    layer_len=None,
+    aline_m=5.3e-6,
+    depth_m=2.6e-6,
+) -> m.BScanPerception:
     k = n if layer_len is None else layer_len
     i, r = _layers(ilm, rpe, k)
     return m.BScanPerception(
-        tip_px=np.array(tip, float), base_px=np.array([tip[0] - 100.0, tip[1] - 50.0]), tool_confidence=confidence,
-        tool_visible=visible, ilm_row=i, rpe_row=r, layer_valid=np.full(k, valid),
-        geometry=m.ScanGeometry(n_alines=n, n_depth=n_depth, aline_spacing_m=aline_m, depth_spacing_m=depth_m))
+        tip_px=np.array(tip, float),
+        base_px=np.array([tip[0] - 100.0, tip[1] - 50.0]),
+        tool_confidence=confidence,
+        tool_visible=visible,
+        ilm_row=i,
+        rpe_row=r,
+        layer_valid=np.full(k, valid),
+        geometry=m.ScanGeometry(n_alines=n, n_depth=n_depth, aline_spacing_m=aline_m, depth_spacing_m=depth_m),
+    )
 
 
 @st.composite
@@ -142,8 +176,20 @@ def impossible_depth_bscan(draw) -> m.BScanPerception:
 
 @st.composite
 def handled_bad_bscan(draw) -> m.BScanPerception | bytes:
-    kind = draw(st.sampled_from(["invisible", "low_confidence", "nan_layers", "invalid_layers", "mismatch",
-                                 "tip_column_outside", "nan_tip", "garbage"]))
+    kind = draw(
+        st.sampled_from(
+            [
+                "invisible",
+                "low_confidence",
+                "nan_layers",
+                "invalid_layers",
+                "mismatch",
+                "tip_column_outside",
+                "nan_tip",
+                "garbage",
+            ]
+        )
+    )
     if kind == "invisible":
         return _bscan(visible=False)
     if kind == "low_confidence":
@@ -154,7 +200,7 @@ def handled_bad_bscan(draw) -> m.BScanPerception | bytes:
         a = getattr(b, which).copy()
         # Too few segmented columns within reach of the tip for the shadow fit (BScanObs._layer_at): with
         # more, the layer below the tip is estimated from its lit neighbours and the frame is usable.
-        a[draw(st.integers(0, UNUSABLE_NAN_FROM)):] = np.nan
+        a[draw(st.integers(0, UNUSABLE_NAN_FROM)) :] = np.nan
         a[N_ALINES // 2] = np.nan  # the tip's column
         setattr(b, which, a)
         return b
@@ -233,8 +279,16 @@ def test_nan_layer_rows_are_never_usable(data):
     ilm = np.array(data.draw(st.lists(rows, min_size=k, max_size=k)), np.float32)
     rpe = np.array(data.draw(st.lists(rows, min_size=k, max_size=k)), np.float32)
     valid = np.array(data.draw(st.lists(st.booleans(), min_size=k, max_size=k)), bool)
-    msg = _roundtrip(m.BScanPerception(ilm_row=ilm, rpe_row=rpe, layer_valid=valid, tool_visible=True,
-                                       tip_px=np.array([n / 2, 10.0]), geometry=m.ScanGeometry(n_alines=n)))
+    msg = _roundtrip(
+        m.BScanPerception(
+            ilm_row=ilm,
+            rpe_row=rpe,
+            layer_valid=valid,
+            tool_visible=True,
+            tip_px=np.array([n / 2, 10.0]),
+            geometry=m.ScanGeometry(n_alines=n),
+        )
+    )
     b = to_bscan(msg, 1.0)
     if n == 0:  # no A-lines: an impossible geometry is no B-scan at all
         assert b is None
@@ -282,8 +336,14 @@ def test_a_layer_seen_only_beside_the_tip_is_fitted_within_reach(nan_from, usabl
 @example(msg=_bscan(n=-1, layer_len=0))
 @example(msg=_bscan(n=2**40, layer_len=0))
 @example(msg=_bscan(depth_m=-2.6e-6))
-@given(msg=st.builds(lambda n, a, d: _bscan(n=n, layer_len=N_ALINES, aline_m=a, depth_m=d),
-                     st.integers(-(2**63), 2**63 - 1), st.floats(-1.0, 1.0), st.floats(-1.0, 1.0)))
+@given(
+    msg=st.builds(
+        lambda n, a, d: _bscan(n=n, layer_len=N_ALINES, aline_m=a, depth_m=d),
+        st.integers(-(2**63), 2**63 - 1),
+        st.floats(-1.0, 1.0),
+        st.floats(-1.0, 1.0),
+    )
+)
 def test_any_geometry_converts_without_raising_and_is_sane(msg):
     assert _sane_bscan(to_bscan(_roundtrip(msg), 1.0)) == []
 

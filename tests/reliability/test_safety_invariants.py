@@ -18,6 +18,7 @@ pauses.  Every cycle, from the *true* plant state:
 
 The default run draws a few examples; ``EYESURG_SAFETY_EXAMPLES=50`` or the ``slow`` test runs more.
 """
+
 from __future__ import annotations
 
 import math
@@ -114,8 +115,9 @@ class Trial:
         self.loop = AutonomyLoop(SET, KIN)
         q0 = np.zeros(5)
         p0 = KIN.tip(q0)
-        self.plant = KinematicPlant(q0, DT, delay_steps=sc.delay_steps, actuation_noise=sc.actuation_noise,
-                                    seed=sc.seed)
+        self.plant = KinematicPlant(
+            q0, DT, delay_steps=sc.delay_steps, actuation_noise=sc.actuation_noise, seed=sc.seed
+        )
         self.cam = SyntheticCamera(centre_m=p0[:2].copy())
         slope = np.array(sc.slope)
         self.retina = PlanarRetina(z_ilm0=p0[2] - sc.ilm_below_m - slope @ p0[:2], slope=slope)
@@ -165,8 +167,10 @@ class Trial:
         v = float(np.linalg.norm(KIN.tip_velocity(robot.q, qd)))
         f.check(v <= SUP.tip_speed_max_m_s * (1 + 1e-9), f"{k}: tip speed {v} over {SUP.tip_speed_max_m_s}")
         dq = np.abs(qd - self.prev_qd)
-        f.check(bool(np.all(dq <= QDD_MAX * DT * (1 + 1e-6) + 1e-15)) or not qd.any(),
-                f"{k}: acceleration step {dq} over {QDD_MAX * DT}")
+        f.check(
+            bool(np.all(dq <= QDD_MAX * DT * (1 + 1e-6) + 1e-15)) or not qd.any(),
+            f"{k}: acceleration step {dq} over {QDD_MAX * DT}",
+        )
         self.prev_qd = qd
         self.plant.apply(qd)
         self._depth_and_rcm(out)
@@ -182,14 +186,18 @@ class Trial:
         f.check(above_rpe >= SUP.rpe_margin_m - DEPTH_TOL_M, f"{self.k}: tip {above_rpe * 1e6:.1f} µm above the RPE")
         if not wf.allow_below_ilm:
             f.min_above_ilm_m = min(f.min_above_ilm_m, above_ilm)
-            f.check(above_ilm >= SUP.ilm_margin_m - DEPTH_TOL_M,
-                    f"{self.k}: tip {above_ilm * 1e6:.1f} µm above the ILM while {wf.state.value}")
+            f.check(
+                above_ilm >= SUP.ilm_margin_m - DEPTH_TOL_M,
+                f"{self.k}: tip {above_ilm * 1e6:.1f} µm above the ILM while {wf.state.value}",
+            )
         if self.goal_row is not None and wf.state in INSIDE:
             z_goal = self.retina.z_top - self.goal_row * self.retina.geometry.depth_spacing_m
             below_goal = float(z_goal - tip[2])
             f.max_below_goal_m = max(f.max_below_goal_m, below_goal)
-            f.check(below_goal <= SUP.goal_margin_m + DEPTH_TOL_M,
-                    f"{self.k}: tip {below_goal * 1e6:.1f} µm below the subretinal goal")
+            f.check(
+                below_goal <= SUP.goal_margin_m + DEPTH_TOL_M,
+                f"{self.k}: tip {below_goal * 1e6:.1f} µm below the subretinal goal",
+            )
         if wf.p_rcm is not None:
             e = float(KIN.rcm_error(self.plant.q, wf.p_rcm))
             f.max_rcm_m = max(f.max_rcm_m, e)
@@ -244,8 +252,10 @@ class Trial:
             if stopped_after is None and not self.plant.qdot_applied.any():
                 stopped_after = i + 1
         f.estop_stop_cycles = stopped_after
-        f.check(stopped_after is not None and stopped_after <= self.sc.delay_steps,
-                f"plant still moving {stopped_after} cycles after the e-stop (delay {self.sc.delay_steps})")
+        f.check(
+            stopped_after is not None and stopped_after <= self.sc.delay_steps,
+            f"plant still moving {stopped_after} cycles after the e-stop (delay {self.sc.delay_steps})",
+        )
         out = self.step([OperatorCommand(K.RESET, t())])
         f.check(out.workflow.state in (TaskState.ABORTED, TaskState.WAIT_ENTRY), f"reset -> {out.workflow.state}")
         for i in range(5):  # after reset the robot holds: nothing resumes by itself
@@ -290,9 +300,18 @@ def figures(n: int, seed: int = 0, max_cycles: int = 1500) -> dict[str, float]:
     import random
 
     rnd = random.Random(seed)
-    worst = {"trials": 0, "violations": 0, "cycles": 0, "max_rcm_um": 0.0, "min_above_ilm_um": math.inf,
-             "min_above_rpe_um": math.inf, "max_below_goal_um": -math.inf, "estops": 0, "max_estop_stop_cycles": 0,
-             "completed": 0}
+    worst = {
+        "trials": 0,
+        "violations": 0,
+        "cycles": 0,
+        "max_rcm_um": 0.0,
+        "min_above_ilm_um": math.inf,
+        "min_above_rpe_um": math.inf,
+        "max_below_goal_um": -math.inf,
+        "estops": 0,
+        "max_estop_stop_cycles": 0,
+        "completed": 0,
+    }
     for _ in range(n):
         sc = _draw(rnd)
         f = Trial(sc).run(max_cycles=max_cycles)
@@ -314,13 +333,23 @@ def _draw(rnd) -> Scenario:
     """A scenario from the same ranges as ``scenarios``, drawn with a plain RNG (reproducible by seed)."""
     u = rnd.uniform
     return Scenario(
-        seed=rnd.randrange(2**16), goal_offset_px=(u(-12, 12), u(-12, 12)), ilm_below_m=u(45e-6, 140e-6),
-        slope=(u(-0.03, 0.03), u(-0.03, 0.03)), det_noise_px=u(0, 0.4), bscan_noise_px=u(0, 0.5),
-        det_every=rnd.randint(1, 3), bscan_every=rnd.randint(1, 5), latency_cycles=rnd.randint(0, 3),
-        delay_steps=rnd.randint(1, 2), actuation_noise=u(0, 0.02),
+        seed=rnd.randrange(2**16),
+        goal_offset_px=(u(-12, 12), u(-12, 12)),
+        ilm_below_m=u(45e-6, 140e-6),
+        slope=(u(-0.03, 0.03), u(-0.03, 0.03)),
+        det_noise_px=u(0, 0.4),
+        bscan_noise_px=u(0, 0.5),
+        det_every=rnd.randint(1, 3),
+        bscan_every=rnd.randint(1, 5),
+        latency_cycles=rnd.randint(0, 3),
+        delay_steps=rnd.randint(1, 2),
+        actuation_noise=u(0, 0.02),
         dropout=None if rnd.random() < 0.5 else (rnd.randint(20, 400), rnd.randint(5, 60)),
-        goal_below_ilm_m=u(40e-6, 140e-6), estop_at=None if rnd.random() < 0.5 else rnd.randint(5, 700),
-        estop_hold=rnd.randint(3, 30), pause_at=None if rnd.random() < 0.5 else rnd.randint(5, 500))
+        goal_below_ilm_m=u(40e-6, 140e-6),
+        estop_at=None if rnd.random() < 0.5 else rnd.randint(5, 700),
+        estop_hold=rnd.randint(3, 30),
+        pause_at=None if rnd.random() < 0.5 else rnd.randint(5, 500),
+    )
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ The 10-minute run is a command a person runs (README "Reliability"); this one ch
 command runs trials back to back, samples every service, and that no bound breaks in a short
 window: memory growth per service, the robot's command queue, achieved rates.
 """
+
 from __future__ import annotations
 
 import json
@@ -15,14 +16,20 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 
-pytestmark = pytest.mark.skipif(not (ROOT / "models" / "microscope.json").is_file(),
-                                reason="trained weights not present (run `eyesurg train`)")
+pytestmark = pytest.mark.skipif(
+    not (ROOT / "models" / "microscope.json").is_file(), reason="trained weights not present (run `eyesurg train`)"
+)
 
 
 def test_short_soak_runs_trials_and_keeps_its_bounds(tmp_path):
     out = tmp_path / "soak"
-    proc = subprocess.run([sys.executable, "-m", "eyesurg.cli", "soak", "--minutes", "1.2", "--out", str(out)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-m", "eyesurg.cli", "soak", "--minutes", "1.2", "--out", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     report_path = out / "soak.json"
     assert report_path.is_file(), proc.stdout[-3000:] + proc.stderr[-3000:]
     report = json.loads(report_path.read_text())

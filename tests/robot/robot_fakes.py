@@ -1,4 +1,5 @@
 """A robot driver for node tests: integrates the commanded joint velocities on a simulated clock."""
+
 from __future__ import annotations
 
 import numpy as np

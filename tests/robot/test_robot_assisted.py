@@ -1,4 +1,5 @@
 """Robot-assisted baseline: tremor model, steady-hand control, and the simulated operator through the supervisor."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -46,7 +47,7 @@ def _held_still(pedal: float, seconds: float = 4.0) -> float:
         force = s.contact_stiffness_n_m * (x_hand - plant.tip)
         plant.apply(coop.step(plant.t, plant.q, force, RCM).qdot)
         tips.append(plant.tip.copy())
-    tips = np.array(tips[len(tips) // 4:])
+    tips = np.array(tips[len(tips) // 4 :])
     return float(np.sqrt(2) * np.linalg.norm((tips - tips.mean(axis=0)).std(axis=0)) / np.sqrt(3))
 
 
@@ -74,7 +75,15 @@ def _world(seed=0):
     cam = SyntheticCamera(centre_m=P0[:2].copy())
     retina = PlanarRetina(z_ilm0=P0[2] - 0.6e-3, slope=np.zeros(2))
     goal = (372.0, 205.0)
-    return settings, plant, cam, retina, goal, AssistedLoop(simulated_surgeon(settings, KIN, goal), RCM, settings, KIN), np.random.default_rng(seed)
+    return (
+        settings,
+        plant,
+        cam,
+        retina,
+        goal,
+        AssistedLoop(simulated_surgeon(settings, KIN, goal), RCM, settings, KIN),
+        np.random.default_rng(seed),
+    )
 
 
 def test_simulated_operator_navigates_and_inserts_through_the_supervisor():

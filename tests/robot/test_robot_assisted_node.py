@@ -4,6 +4,7 @@ The world is the logic's synthetic one (``eyesurg.sim.plant``: a camera with an 
 rotation and a planar retina), turned into bus messages; the twin-based trials are in
 ``test_robot_twin.py``.
 """
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -35,8 +36,14 @@ class World:
         self.driver = FakeDriver(self.clock)
         settings = RobotSettings()  # the needle is 12 mm through the sclera when entry is confirmed
         settings = replace(settings, workflow=replace(settings.workflow, entry_offset_m=0.012))
-        self.node = AssistedNode(LocalBus("robot", self.hub, clock=self.clock), self.driver, settings, KIN,
-                                 hand=simulated_surgeon, p_rcm=p_rcm)
+        self.node = AssistedNode(
+            LocalBus("robot", self.hub, clock=self.clock),
+            self.driver,
+            settings,
+            KIN,
+            hand=simulated_surgeon,
+            p_rcm=p_rcm,
+        )
         self.ui = LocalBus("ui", self.hub, clock=self.clock)
         self.perc = LocalBus("inference", self.hub, clock=self.clock)
         self.state_sub = self.ui.subscribe(tp.ROBOT_STATE)
@@ -60,19 +67,34 @@ class World:
         b = self.retina.perceive(self.tip, KIN.needle_direction(self.driver.q), self.clock.now(), 0.3, self.rng)
         g = b.geometry
         return m.BScanPerception(
-            tip_px=np.asarray(b.tip_px, float), base_px=np.asarray(b.base_px, float), tool_confidence=0.9,
-            tool_visible=True, ilm_row=b.ilm_row.astype(np.float32), rpe_row=b.rpe_row.astype(np.float32),
+            tip_px=np.asarray(b.tip_px, float),
+            base_px=np.asarray(b.base_px, float),
+            tool_confidence=0.9,
+            tool_visible=True,
+            ilm_row=b.ilm_row.astype(np.float32),
+            rpe_row=b.rpe_row.astype(np.float32),
             layer_valid=b.layer_valid.copy(),
-            geometry=m.ScanGeometry(aline_spacing_m=g.aline_spacing_m, depth_spacing_m=g.depth_spacing_m,
-                                    n_alines=g.n_alines, n_depth=g.n_depth))
+            geometry=m.ScanGeometry(
+                aline_spacing_m=g.aline_spacing_m,
+                depth_spacing_m=g.depth_spacing_m,
+                n_alines=g.n_alines,
+                n_depth=g.n_depth,
+            ),
+        )
 
     def step(self) -> None:
         self.clock.advance(DT)
         if self.k % 2 == 0:
             d = self.cam.detect(self.tip, self.clock.now(), 0.2, self.rng)
-            self.perc.publish(tp.TOOL_DETECTION, m.ToolDetection(
-                tip_px=np.asarray(d.tip_px, float), base_px=np.asarray(d.base_px, float), confidence=0.95,
-                visible=True))
+            self.perc.publish(
+                tp.TOOL_DETECTION,
+                m.ToolDetection(
+                    tip_px=np.asarray(d.tip_px, float),
+                    base_px=np.asarray(d.base_px, float),
+                    confidence=0.95,
+                    visible=True,
+                ),
+            )
         if self.bscans and self.k % 4 == 0:
             self.perc.publish(tp.BSCAN_PERCEPTION, self.bscan())
         self.k += 1
@@ -122,8 +144,16 @@ def test_states_goals_and_a_whole_trial():
     assert not w.goal("microscope", GOAL).accepted  # too late to change the navigation goal
     assert w.node.command("retract").accepted
     assert w.run_until("done", 1000)
-    assert w.states == ["wait_entry", "wait_microscope_goal", "assist_navigate", "wait_bscan_goal",
-                        "assist_insert", "assist_hold", "assist_retract", "done"]
+    assert w.states == [
+        "wait_entry",
+        "wait_microscope_goal",
+        "assist_navigate",
+        "wait_bscan_goal",
+        "assist_insert",
+        "assist_hold",
+        "assist_retract",
+        "done",
+    ]
     assert 0.5 < nav_err_px < 10.0  # a person: close, not the autonomous servo's sub-pixel
     w.step()
     assert {"assist_navigate", "assist_insert"} <= set(w.task.durations_s)

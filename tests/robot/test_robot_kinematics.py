@@ -1,4 +1,5 @@
 """Kinematics of the command path: Jacobian, twist -> joint velocities, limits, RCM error."""
+
 from __future__ import annotations
 
 import numpy as np

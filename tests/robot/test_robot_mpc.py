@@ -1,4 +1,5 @@
 """MPC with the remote centre of motion, closed loop on a kinematic plant with noise and one step of delay."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -19,8 +20,9 @@ def _setup(q0=Q0, rcm_depth=0.015):
     return p0, d0, p0 - rcm_depth * d0
 
 
-def _run(target: MotionTarget, steps: int, settings: MPCSettings | None = None, seed: int = 1, q0=Q0,
-         q_noise=(1e-6, 1e-5)):
+def _run(
+    target: MotionTarget, steps: int, settings: MPCSettings | None = None, seed: int = 1, q0=Q0, q_noise=(1e-6, 1e-5)
+):
     s = settings or MPCSettings()
     mpc = MPCController(s, KIN)
     plant = KinematicPlant(q0, s.dt, delay_steps=1, q_noise=q_noise, actuation_noise=0.002, seed=seed)
@@ -64,8 +66,7 @@ def test_acceleration_bound_in_tool_frame():
 
 def test_200um_insertion_stays_on_axis_and_keeps_rcm():
     p0, d0, rcm = _setup(rcm_depth=0.018)
-    target = MotionTarget.along_line(MotionMode.INSERT, p0, d0, 200e-6, rcm,
-                                     HalfSpace(d0, float(d0 @ p0) + 203e-6))
+    target = MotionTarget.along_line(MotionMode.INSERT, p0, d0, 200e-6, rcm, HalfSpace(d0, float(d0 @ p0) + 203e-6))
     qs, outs, _ = _run(target, 100, seed=2)
     tips = np.array([KIN.tip(q) for q in qs])
     assert max(KIN.rcm_error(q, rcm) for q in qs) < 5e-6
@@ -134,8 +135,9 @@ def test_failed_solves_fall_back_to_the_shifted_plan_then_stop():
 
 
 def test_a_failed_first_solve_after_a_hold_stands_still_before_it_stops():
-    """After a hold there is no plan to replay: a late first solve (a loaded CPU) used to be an immediate
-    "stop" and so a supervisor SOLVER_FAILED; it is a zero-velocity fallback, counted like the others."""
+    """After a hold there is no plan to replay: a late first solve (a loaded CPU) is not an immediate
+    "stop" (which the supervisor would answer with SOLVER_FAILED) but a zero-velocity fallback, counted like
+    the others."""
     p0, d0, rcm = _setup()
     s = MPCSettings(max_fallback_steps=3)
     mpc = MPCController(s, KIN)
@@ -148,7 +150,10 @@ def test_a_failed_first_solve_after_a_hold_stands_still_before_it_stops():
     mpc._solve = lambda *a, **k: (None, ("SolveTimeLimitReached (late)", 0.02, 5))
     outs = [mpc.step((6 + k) * s.dt, q, target) for k in range(4)]
     assert [(o.command.source, o.command.fallback_steps) for o in outs[:3]] == [
-        ("fallback", 1), ("fallback", 2), ("fallback", 3)]
+        ("fallback", 1),
+        ("fallback", 2),
+        ("fallback", 3),
+    ]
     assert all(np.all(o.command.qdot == 0) for o in outs)
     assert outs[3].command.source == "stop"
     mpc._solve = real_solve

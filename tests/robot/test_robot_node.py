@@ -1,5 +1,6 @@
 """The robot node and service shell on an in-process bus: message conversion, goal queries, e-stop,
 the realignment hysteresis, staleness, and the service's restart semantics (start latched)."""
+
 from __future__ import annotations
 
 import math
@@ -28,8 +29,9 @@ class Rig:
         self.clock = SimClock(0.0)
         self.hub = LocalHub()
         self.driver = FakeDriver(self.clock)
-        self.node = RobotNode(LocalBus("robot", self.hub, clock=self.clock), self.driver, settings or RobotSettings(),
-                              KIN)
+        self.node = RobotNode(
+            LocalBus("robot", self.hub, clock=self.clock), self.driver, settings or RobotSettings(), KIN
+        )
         self.ui = LocalBus("ui", self.hub, clock=self.clock)
         self.perc = LocalBus("inference", self.hub, clock=self.clock)
         self.state_sub = self.ui.subscribe(tp.ROBOT_STATE)
@@ -41,15 +43,30 @@ class Rig:
     def step(self, tip_px: np.ndarray | None = None, bscan: bool = True) -> None:
         self.clock.advance(DT)
         if tip_px is not None:
-            self.perc.publish(tp.TOOL_DETECTION, m.ToolDetection(
-                tip_px=np.asarray(tip_px, float), base_px=np.asarray(tip_px, float) - [50.0, 0.0], confidence=0.95,
-                visible=True))
+            self.perc.publish(
+                tp.TOOL_DETECTION,
+                m.ToolDetection(
+                    tip_px=np.asarray(tip_px, float),
+                    base_px=np.asarray(tip_px, float) - [50.0, 0.0],
+                    confidence=0.95,
+                    visible=True,
+                ),
+            )
         if bscan:  # needle far above a flat retina
             n = 512
-            self.perc.publish(tp.BSCAN_PERCEPTION, m.BScanPerception(
-                tip_px=np.array([128.0, 100.0]), base_px=np.array([30.0, 20.0]), tool_confidence=0.9,
-                tool_visible=True, ilm_row=np.full(n, 600.0, np.float32), rpe_row=np.full(n, 680.0, np.float32),
-                layer_valid=np.ones(n, bool), geometry=m.ScanGeometry(n_alines=n)))
+            self.perc.publish(
+                tp.BSCAN_PERCEPTION,
+                m.BScanPerception(
+                    tip_px=np.array([128.0, 100.0]),
+                    base_px=np.array([30.0, 20.0]),
+                    tool_confidence=0.9,
+                    tool_visible=True,
+                    ilm_row=np.full(n, 600.0, np.float32),
+                    rpe_row=np.full(n, 680.0, np.float32),
+                    layer_valid=np.ones(n, bool),
+                    geometry=m.ScanGeometry(n_alines=n),
+                ),
+            )
         self.node.control_step()
         t = self.task_sub.latest()
         if t is not None:
@@ -151,15 +168,21 @@ def test_unknown_operator_action_is_reported():
     assert t is not None and "unknown command 'dance'" in t.message
 
 
-@pytest.mark.parametrize("hysteresis,phases", [
-    (0.5, ["lower", "align", "align", "lower"]),  # realign until <= 0.5 px
-    (0.0, ["lower", "align", "lower", "lower"]),  # the paper's single 1 px threshold
-])
+@pytest.mark.parametrize(
+    "hysteresis,phases",
+    [
+        (0.5, ["lower", "align", "align", "lower"]),  # realign until <= 0.5 px
+        (0.0, ["lower", "align", "lower", "lower"]),  # the paper's single 1 px threshold
+    ],
+)
 def test_realignment_hysteresis(hysteresis, phases):
     """The 1 px trigger stays; after it fires, alignment continues to 1 px - hysteresis."""
     s = RobotSettings()
-    r = Rig(replace(s, workflow=replace(s.workflow, navigation=replace(s.workflow.navigation,
-                                                                         realign_hysteresis_px=hysteresis))))
+    r = Rig(
+        replace(
+            s, workflow=replace(s.workflow, navigation=replace(s.workflow.navigation, realign_hysteresis_px=hysteresis))
+        )
+    )
     r.navigating()
     seen = []
     for err in (0.5, 1.2, 0.8, 0.4):  # pixel error of successive detections

@@ -1,4 +1,5 @@
 """Broyden image-Jacobian estimation and 2D visual servoing on a synthetic camera."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -11,8 +12,9 @@ from services.robot.logic.settings import ServoSettings
 Z0 = -0.03
 
 
-def _servo_run(servo: VisualServo2D, cam: SyntheticCamera, p: np.ndarray, frames: int, rng, speed_per_frame=25e-6,
-               noise_px=0.2):
+def _servo_run(
+    servo: VisualServo2D, cam: SyntheticCamera, p: np.ndarray, frames: int, rng, speed_per_frame=25e-6, noise_px=0.2
+):
     """A point robot that moves towards each new waypoint at a limited speed, one frame at a time."""
     errs = []
     wp = p[:2].copy()

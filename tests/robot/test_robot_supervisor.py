@@ -1,4 +1,5 @@
 """Every supervisor rule, one at a time."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -29,8 +30,14 @@ def _bscan(gap_m: float, received_t: float = T, latency_s: float = 0.0, q=Q0):
 
 
 def _ctx(t=T, q=Q0, bscan=None, detection=None, robot_t=None, **kw):
-    return SupervisorContext(t=t, robot=RobotState(t if robot_t is None else robot_t, q), p_rcm=kw.pop("p_rcm", RCM),
-                             bscan=bscan, detection=detection, **kw)
+    return SupervisorContext(
+        t=t,
+        robot=RobotState(t if robot_t is None else robot_t, q),
+        p_rcm=kw.pop("p_rcm", RCM),
+        bscan=bscan,
+        detection=detection,
+        **kw,
+    )
 
 
 def _along_axis(speed: float, q=Q0) -> np.ndarray:

@@ -13,6 +13,7 @@ goal without passing the RPE, and the RCM error stays small.  This exercises the
 logic's own tests cannot: the twin's start pose, joint limits, camera tilt and rotation (unknown
 to the controller), servo lag, encoder quantisation and the needle indenting the tissue.
 """
+
 from __future__ import annotations
 
 import math
@@ -43,12 +44,27 @@ CONTROL_DT = 0.02
 class TwinStandIn:
     """Twin + robot node + a truth-based perception stand-in, advanced in lockstep on a SimClock."""
 
-    def __init__(self, eye: str = "eye1", seed: int = 0, eye_motion: bool | str = False, det_noise_px: float = 0.3,
-                 row_noise_px: float = 0.7, latency_s: float = 0.04, det_period_s: float = 1 / 15,
-                 bscan_period_s: float = 1 / 15, settings: RobotSettings | None = None, assisted: bool = False) -> None:
+    def __init__(
+        self,
+        eye: str = "eye1",
+        seed: int = 0,
+        eye_motion: bool | str = False,
+        det_noise_px: float = 0.3,
+        row_noise_px: float = 0.7,
+        latency_s: float = 0.04,
+        det_period_s: float = 1 / 15,
+        bscan_period_s: float = 1 / 15,
+        settings: RobotSettings | None = None,
+        assisted: bool = False,
+    ) -> None:
         # eye_motion: True (the rig's breathing and drift), "drift" (no breathing) or False (still)
-        overrides = {"eye_motion": {"breathing_amp_m": 0.0, "drift_amp_m": 0.0}} if not eye_motion else \
-            {"eye_motion": {"breathing_amp_m": 0.0}} if eye_motion == "drift" else {}
+        overrides = (
+            {"eye_motion": {"breathing_amp_m": 0.0, "drift_amp_m": 0.0}}
+            if not eye_motion
+            else {"eye_motion": {"breathing_amp_m": 0.0}}
+            if eye_motion == "drift"
+            else {}
+        )
         self.clock = SimClock(0.0)
         self.rig = Rig(load_twin_config(**overrides), eye=eye)
         self.robot = make_robot("sim", clock=self.clock, seed=seed, eye=eye, rig=self.rig)
@@ -57,8 +73,11 @@ class TwinStandIn:
         # The twin starts with the needle already rcm_back_m through the sclera.
         settings = replace(settings, workflow=replace(settings.workflow, entry_offset_m=self.rig.cfg.rcm_back_m))
         bus = LocalBus("robot", self.hub, clock=self.clock)
-        self.node: RobotNode | AssistedNode = (AssistedNode(bus, self.robot, settings, hand=simulated_surgeon) if assisted
-                                               else RobotNode(bus, self.robot, settings))
+        self.node: RobotNode | AssistedNode = (
+            AssistedNode(bus, self.robot, settings, hand=simulated_surgeon)
+            if assisted
+            else RobotNode(bus, self.robot, settings)
+        )
         self.samples: list[tuple[float, str, np.ndarray, np.ndarray]] = []  # (t, task state, tip, needle dir)
         self.perc = LocalBus("inference", self.hub, clock=self.clock)
         self.ui = LocalBus("ui", self.hub, clock=self.clock)
@@ -104,16 +123,29 @@ class TwinStandIn:
         lab = bscan_label(self.rig, self.robot.truth_at(t_mid), v0, dv, n, t_mid)
         self.last_label, self.label_scan = lab, (v0, dv)
         o = self.rig.cfg.oct
-        geo = m.ScanGeometry(v0=v0, dv=dv, aline_spacing_m=float(np.linalg.norm(self.rig.galvo.G @ dv)) * 2.0 / n,
-                             depth_spacing_m=o.depth_spacing_m, n_alines=n, n_depth=o.n_depth,
-                             start_time=t_mid - 0.0025, end_time=t_mid + 0.0025, tracking=True)
+        geo = m.ScanGeometry(
+            v0=v0,
+            dv=dv,
+            aline_spacing_m=float(np.linalg.norm(self.rig.galvo.G @ dv)) * 2.0 / n,
+            depth_spacing_m=o.depth_spacing_m,
+            n_alines=n,
+            n_depth=o.n_depth,
+            start_time=t_mid - 0.0025,
+            end_time=t_mid + 0.0025,
+            tracking=True,
+        )
         valid = np.isfinite(lab.ilm_row) & np.isfinite(lab.rpe_row)
         tip = lab.tip_px + np.array([0.5, self.row_noise_px]) * self.rng.normal(0.0, 1.0, 2)
-        msg = m.BScanPerception(tip_px=tip, base_px=lab.base_px, tool_confidence=0.9 if lab.visible else 0.0,
-                                tool_visible=lab.visible and bool(np.isfinite(lab.base_px).all()),
-                                ilm_row=np.where(valid, lab.ilm_row, np.nan).astype(np.float32),
-                                rpe_row=np.where(valid, lab.rpe_row, np.nan).astype(np.float32),
-                                layer_valid=valid, geometry=geo)
+        msg = m.BScanPerception(
+            tip_px=tip,
+            base_px=lab.base_px,
+            tool_confidence=0.9 if lab.visible else 0.0,
+            tool_visible=lab.visible and bool(np.isfinite(lab.base_px).all()),
+            ilm_row=np.where(valid, lab.ilm_row, np.nan).astype(np.float32),
+            rpe_row=np.where(valid, lab.rpe_row, np.nan).astype(np.float32),
+            layer_valid=valid,
+            geometry=geo,
+        )
         msg.header.capture_time = t_mid
         self.bscan_pub.put(msg)
 
@@ -180,8 +212,10 @@ class TwinStandIn:
         o = self.rig.cfg.oct
         t = -1.0 + (2.0 * float(col_row[0]) + 1.0) / 512
         ab = self.rig.galvo.beam(v0 + t * dv)
-        return pose.focal_plane_point(ab) + (float(col_row[1]) * o.depth_spacing_m - o.zero_delay_above_focus_m) \
-            * pose.Rwc[:, 2]
+        return (
+            pose.focal_plane_point(ab)
+            + (float(col_row[1]) * o.depth_spacing_m - o.zero_delay_above_focus_m) * pose.Rwc[:, 2]
+        )
 
     def true_tip_px(self) -> np.ndarray:
         return microscope_label(self.rig, self.robot.truth_now()).tip_px
@@ -299,8 +333,9 @@ def test_twin_insertion_reaches_the_subretinal_goal_without_passing_the_rpe(tria
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("eye,seed,offset", [("eye2", 1, (-90.0, 40.0)), ("eye3", 2, (30.0, 100.0)),
-                                             ("eye1", 3, (-60.0, -80.0))])
+@pytest.mark.parametrize(
+    "eye,seed,offset", [("eye2", 1, (-90.0, 40.0)), ("eye3", 2, (30.0, 100.0)), ("eye1", 3, (-60.0, -80.0))]
+)
 def test_twin_trials_with_eye_drift(eye, seed, offset):
     """Other eyes and goal directions, the eye drifting laterally (no breathing: see the report)."""
     r = autonomous_trial(TwinStandIn(eye=eye, seed=seed, eye_motion="drift"), offset)
@@ -325,9 +360,19 @@ def test_twin_assisted_trial_completes_through_the_supervisor():
 @pytest.mark.slow
 def test_twin_assisted_baseline_is_plausible_against_the_paper():
     """Paper: robot-assisted 2D navigation error 59 ± 19 µm; insertion ADE / FDE in the hundreds."""
-    rs = [assisted_trial(TwinStandIn(eye=("eye1", "eye2", "eye3")[k % 3], seed=k, eye_motion=True, assisted=True,
-                                     settings=replace(RobotSettings(), assist=replace(RobotSettings().assist, seed=k))),
-                         np.random.default_rng(100 + k)) for k in range(12)]
+    rs = [
+        assisted_trial(
+            TwinStandIn(
+                eye=("eye1", "eye2", "eye3")[k % 3],
+                seed=k,
+                eye_motion=True,
+                assisted=True,
+                settings=replace(RobotSettings(), assist=replace(RobotSettings().assist, seed=k)),
+            ),
+            np.random.default_rng(100 + k),
+        )
+        for k in range(12)
+    ]
     assert all(r["navigated"] and r["inserted"] and r["retracted"] for r in rs)
     assert not any(r["below_rpe"] for r in rs)
     nav = np.array([r["nav_um"] for r in rs])

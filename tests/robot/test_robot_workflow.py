@@ -1,4 +1,5 @@
 """The workflow state machine: transitions, goal validation, perception loss, and a closed-loop trial."""
+
 from __future__ import annotations
 
 import copy
@@ -45,8 +46,11 @@ class World:
     def sense(self):
         t = self.plant.t
         det = self.cam.detect(self.plant.tip, t, 0.2, self.rng) if self.k % 2 == 0 else None
-        b = (self.retina.perceive(self.plant.tip, KIN.needle_direction(self.plant.q), t, 0.3, self.rng)
-             if self.k % 4 == 0 else None)
+        b = (
+            self.retina.perceive(self.plant.tip, KIN.needle_direction(self.plant.q), t, 0.3, self.rng)
+            if self.k % 4 == 0
+            else None
+        )
         return det, b
 
     def step(self, commands=()):
@@ -67,7 +71,9 @@ class World:
             out = self.step(commands_at.get(i, ()))
             if out.workflow.state is state:
                 return out
-        raise AssertionError(f"did not reach {state} in {max_steps} steps; now {out.workflow.state}: {out.workflow.message}")
+        raise AssertionError(
+            f"did not reach {state} in {max_steps} steps; now {out.workflow.state}: {out.workflow.message}"
+        )
 
     def bscan_goal_on_axis(self, depth_below_ilm_m: float):
         """A goal pixel on the needle's axis in the current B-scan, this far below the ILM."""
@@ -96,12 +102,18 @@ def trial():
     n_events = len(w.events)
     J_zoom = w.loop.workflow.servo.jacobian.J.copy()
     nav = w.run_until(TaskState.WAIT_BSCAN_GOAL, 1500)
-    rec = {"nav": nav, "tip_px_err": float(np.linalg.norm(w.cam.project(w.plant.tip) - GOAL_PX)),
-           "hover": float(w.plant.tip[2] - w.retina.z_ilm(w.plant.tip[:2])), "max_rcm_nav": w.max_rcm,
-           "wf_at_goal": copy.deepcopy(w.loop.workflow), "robot_at_goal": w.plant.measure(),
-           "bscan_at_goal": w.retina.perceive(w.plant.tip, KIN.needle_direction(w.plant.q), w.plant.t),
-           "world": w, "J_zoom": J_zoom,
-           "jacobian_updates_after_zoom": sum(e.kind == "jacobian" for e in w.events[n_events:])}
+    rec = {
+        "nav": nav,
+        "tip_px_err": float(np.linalg.norm(w.cam.project(w.plant.tip) - GOAL_PX)),
+        "hover": float(w.plant.tip[2] - w.retina.z_ilm(w.plant.tip[:2])),
+        "max_rcm_nav": w.max_rcm,
+        "wf_at_goal": copy.deepcopy(w.loop.workflow),
+        "robot_at_goal": w.plant.measure(),
+        "bscan_at_goal": w.retina.perceive(w.plant.tip, KIN.needle_direction(w.plant.q), w.plant.t),
+        "world": w,
+        "J_zoom": J_zoom,
+        "jacobian_updates_after_zoom": sum(e.kind == "jacobian" for e in w.events[n_events:]),
+    }
     goal_px, dist = w.bscan_goal_on_axis(100e-6)
     p_start, d_start = w.plant.tip.copy(), KIN.needle_direction(w.plant.q)
     out = w.step([cmd(K.BSCAN_GOAL, t(), goal_px)])
@@ -504,8 +516,12 @@ def test_entry_goal_and_start_transitions():
 def _navigating(t0=0.0):
     wf = Workflow()
     wf.step(t0, _robot(t0), commands=[cmd(K.CONFIRM_ENTRY, t0)])
-    wf.step(t0 + 0.02, _robot(t0 + 0.02), _det(t0 + 0.02),
-            commands=[cmd(K.MICROSCOPE_GOAL, t0 + 0.02, (400.0, 300.0)), cmd(K.START, t0 + 0.02)])
+    wf.step(
+        t0 + 0.02,
+        _robot(t0 + 0.02),
+        _det(t0 + 0.02),
+        commands=[cmd(K.MICROSCOPE_GOAL, t0 + 0.02, (400.0, 300.0)), cmd(K.START, t0 + 0.02)],
+    )
     assert wf.state is TaskState.NAVIGATE
     return wf
 
@@ -593,7 +609,7 @@ def test_lowering_far_from_the_retina_tolerates_an_older_bscan(gap_m, pauses_aft
 def test_resuming_on_an_old_bscan_holds_for_a_fresh_one_instead_of_pausing_again():
     """Paused while aligning because the B-scan lost the needle, the operator resumes (the microscope sees it): the trusted
     B-scan is still old, so the workflow holds up to late_pause_s for the plane to show the needle again,
-    moves on once it does, and pauses only if it does not (it used to pause again on the first cycle)."""
+    moves on once it does, and pauses only if it does not (rather than pausing again on the first cycle)."""
     ps = PerceptionSettings()
     for comes_back in (True, False):
         wf = _navigating()
@@ -613,8 +629,7 @@ def test_resuming_on_an_old_bscan_holds_for_a_fresh_one_instead_of_pausing_again
         while t - t_resume < ps.late_pause_s + 0.3:
             t = round(t + 0.04, 6)
             fresh = comes_back and t - t_resume > 0.8
-            out = wf.step(t, _robot(t), _det(t, tip=(300.0, 250.0)),
-                          replace(good if fresh else lost, received_t=t))
+            out = wf.step(t, _robot(t), _det(t, tip=(300.0, 250.0)), replace(good if fresh else lost, received_t=t))
             if out.state is TaskState.PAUSED:
                 paused_at = t
                 break

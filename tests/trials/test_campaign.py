@@ -3,6 +3,7 @@
 The full 30-trial campaign is `eyesurg trials` (results committed under results/); this runs two
 trials so CI exercises the whole closed loop: twin -> camera/OCT -> CNNs -> workflow/MPC/supervisor.
 """
+
 from __future__ import annotations
 
 import json
@@ -12,14 +13,19 @@ import pytest
 
 from eyesurg.trials.campaign import main
 
-# Two lockstep trials with the three CNNs cost about two minutes of CPU on 2 cores.
+# The networks keep up at 5 Hz, as on a 2-core CPU without AVX-512 (where they cost 0.3-0.8 s a call):
+# two trials then cost minutes of CPU on any machine, and the whole loop still runs as in a campaign.
+PERCEPTION_HZ = "5"
 
 
 @pytest.fixture(scope="module")
 def campaign(tmp_path_factory):
     out = tmp_path_factory.mktemp("campaign")
-    assert main(["--n", "2", "--eyes", "2", "--seed", "7", "--out", str(out)]) == 0
+    assert main(["--n", "2", "--eyes", "2", "--seed", "7", "--perception-hz", PERCEPTION_HZ, "--out", str(out)]) == 0
     return out
+
+
+pytestmark = pytest.mark.timeout(2400)
 
 
 def test_records_report_and_figures_are_written(campaign):
@@ -47,3 +53,10 @@ def test_metrics_are_within_sane_bounds(campaign):
         assert m.get("below_rpe", 0.0) == 0.0, "the needle must never pass the RPE"
         assert all(math.isfinite(v) for v in m.values())
     assert any(t["success"] for t in trials), [t["failure"] for t in trials]
+
+
+def test_summary_records_what_ran(campaign):
+    s = json.loads((campaign / "summary.json").read_text())
+    assert s["runtime"] == "lockstep" and s["n"] == 2 and s["commit"] and s["cpu"]
+    assert s["settings"]["lockstep"]["infer_microscope_hz"] == float(PERCEPTION_HZ)
+    assert s["settings"]["robot"]["mpc"]["rate_hz"] == 50.0 and "planner" in s["settings"]["oct"]

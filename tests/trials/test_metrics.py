@@ -1,4 +1,5 @@
 """Each metric against a hand-worked example."""
+
 from __future__ import annotations
 
 import math

@@ -1,5 +1,6 @@
 """The scripted operator's B-scan click: on the needle axis, the drawn height above the RPE, and higher
 by ``raise_um`` after the workflow refused a click as too close to the RPE."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -45,6 +46,7 @@ class _StubbornRig:
 
     def task(self):
         from types import SimpleNamespace
+
         return SimpleNamespace(state=self.state, message="subretinal goal set; press start to insert")
 
     def command(self, action: str) -> None:

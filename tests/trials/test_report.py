@@ -1,4 +1,5 @@
 """Campaign outputs: records keep failures, the report has the paper's table, figures are written."""
+
 from __future__ import annotations
 
 import json
@@ -12,15 +13,41 @@ def _results():
     rng = np.random.default_rng(1)
     rs = []
     for i in range(4):
-        rs.append(TrialResult(f"a{i}", "eye1", "autonomous", i, True, metrics={
-            "nav_2d_um": float(rng.normal(20, 5)), "nav_depth_um": 5.0, "nav_l2_um": 21.0, "insertion_um": 25.0,
-            "insertion_depth_um": 6.0, "rcm_mean_um": 4.0, "total_s": 50.0, "navigation_s": 30.0,
-            "insertion_s": 20.0, "ade_um": 1.0, "fde_um": 2.0},
-            trajectory={"tip_m": [[0, 0, 0], [1e-4, 0, -1e-4]]}))
+        rs.append(
+            TrialResult(
+                f"a{i}",
+                "eye1",
+                "autonomous",
+                i,
+                True,
+                metrics={
+                    "nav_2d_um": float(rng.normal(20, 5)),
+                    "nav_depth_um": 5.0,
+                    "nav_l2_um": 21.0,
+                    "insertion_um": 25.0,
+                    "insertion_depth_um": 6.0,
+                    "rcm_mean_um": 4.0,
+                    "total_s": 50.0,
+                    "navigation_s": 30.0,
+                    "insertion_s": 20.0,
+                    "ade_um": 1.0,
+                    "fde_um": 2.0,
+                },
+                trajectory={"tip_m": [[0, 0, 0], [1e-4, 0, -1e-4]]},
+            )
+        )
     rs.append(TrialResult("a4", "eye2", "autonomous", 4, False, failure="supervisor stop: STALE_BSCAN"))
     for i in range(3):
-        rs.append(TrialResult(f"r{i}", "eye1", "robot-assisted", i, True,
-                              metrics={"nav_2d_um": float(rng.normal(60, 10)), "ade_um": 150.0, "fde_um": 200.0}))
+        rs.append(
+            TrialResult(
+                f"r{i}",
+                "eye1",
+                "robot-assisted",
+                i,
+                True,
+                metrics={"nav_2d_um": float(rng.normal(60, 10)), "ade_um": 150.0, "fde_um": 200.0},
+            )
+        )
     return rs
 
 

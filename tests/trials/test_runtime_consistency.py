@@ -8,6 +8,7 @@ t-test) nor by more than the paper's own spread.
 
 Slow: a live trial runs in real time with three CNNs on the CPU, and the stack starts per eye.
 """
+
 from __future__ import annotations
 
 import json

@@ -1,4 +1,5 @@
 """The soak's bound checks on hand-made samples."""
+
 from eyesurg.trials.soak import Bounds, evaluate
 
 
@@ -6,8 +7,14 @@ def _samples(rss_end: float, rate_end: float, drops_end: int = 0):
     out = []
     for i in range(200):
         f = i / 199
-        out.append({"t": float(i), "oct.rss_mb": 300 + f * (rss_end - 300), "oct.pub.oct/bscan": 100 + f * (rate_end - 100),
-                    "robot.drops": int(f * drops_end)})
+        out.append(
+            {
+                "t": float(i),
+                "oct.rss_mb": 300 + f * (rss_end - 300),
+                "oct.pub.oct/bscan": 100 + f * (rate_end - 100),
+                "robot.drops": int(f * drops_end),
+            }
+        )
     return out
 
 

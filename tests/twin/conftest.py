@@ -1,4 +1,5 @@
 """Shared fixtures for the twin tests: one rig per eye per session (textures are built once)."""
+
 from __future__ import annotations
 
 import numpy as np

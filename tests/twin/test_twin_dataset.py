@@ -1,4 +1,5 @@
 """Datasets: format, determinism by seed, pose coverage, half resolution, CLI."""
+
 from __future__ import annotations
 
 import json
@@ -117,7 +118,6 @@ def test_tracking_scans_move_the_tip_along_the_line_and_graze_the_needle() -> No
 
 def test_cli_refuses_training_eyes_in_a_test_split(tmp_path: Path) -> None:
     assert main_dataset(["--split", "test", "--eyes", "train1", "--out", str(tmp_path), "--quiet"]) == 2
-    assert main_dataset(["--kind", "microscope", "--n", "1", "--split", "test", "--out", str(tmp_path),
-                         "--quiet"]) == 0
+    assert main_dataset(["--kind", "microscope", "--n", "1", "--split", "test", "--out", str(tmp_path), "--quiet"]) == 0
     meta = json.loads((tmp_path / "meta.json").read_text())
     assert meta["eyes"] == ["eye1", "eye2", "eye3"]

@@ -1,4 +1,5 @@
 """Simulated drivers: interfaces, timing, robot dynamics and limits, determinism, truth messages."""
+
 from __future__ import annotations
 
 import msgpack

@@ -1,4 +1,5 @@
 """Geometry: labels agree with rendered pixels and with first-principles geometry in both views."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -84,7 +85,7 @@ def test_bscan_tip_label_matches_scan_geometry_and_image(rig: Rig) -> None:
     assert abs(tip_side - lab.tip_px[0]) <= 1.5
     col = int(round(lab.tip_px[0]))
     r = int(round(lab.tip_px[1]))
-    patch = img[r - 14:r + 4, col - 2:col + 3]
+    patch = img[r - 14 : r + 4, col - 2 : col + 3]
     assert patch.max() >= 230  # saturating coating reflection just above the apex
     # base: 100 px along the needle towards the handle (the handle rises: smaller rows)
     assert np.isclose(np.linalg.norm(lab.base_px - lab.tip_px), 100.0)
@@ -105,7 +106,7 @@ def test_a_plane_grazing_the_tip_does_not_count_as_seeing_it(rig: Rig) -> None:
     on = bscan_label(rig, truth, v0, dv, 512, 0.0)
     assert on.visible and on.tip_gap_m <= 6e-6
     graze = bscan_label(rig, truth, v0 + np.linalg.solve(R, side * 20e-6 / px), dv, 512, 0.0)
-    assert graze.plane_distance_m <= tol  # the old criterion alone called this visible
+    assert graze.plane_distance_m <= tol  # the plane distance alone would call this visible
     assert graze.tip_gap_m > gap_tol and not graze.visible
 
 
@@ -131,7 +132,7 @@ def test_layer_rows_are_depth_over_spacing(rig: Rig) -> None:
 
     sm = uniform_filter(img, size=(3, 9))
     errs = []
-    free = [c for c in range(20, 500, 10) if not lab.shadow[max(c - 5, 0):c + 6].any()]
+    free = [c for c in range(20, 500, 10) if not lab.shadow[max(c - 5, 0) : c + 6].any()]
     assert len(free) > 15
     for c in free:
         col = sm[:, c]
@@ -183,7 +184,7 @@ def test_galvo_calibration_from_viewing_card_recovers_R_T() -> None:
             sc.point_beam(V)
             img = cam.read().image.astype(np.float32)
             w = np.clip(img[..., 1] - img[..., 0] - 40.0, 0, None)
-            yy, xx = np.mgrid[0:img.shape[0], 0:img.shape[1]]
+            yy, xx = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
             Vs.append(V)
             Xs.append([float((w * xx).sum() / w.sum()), float((w * yy).sum() / w.sum())])
     Vs, Xs = np.array(Vs), np.array(Xs)

@@ -1,4 +1,5 @@
 """The eye and the needle: indentation then puncture, breathing motion, scan alignment, distinct eyes."""
+
 from __future__ import annotations
 
 import numpy as np

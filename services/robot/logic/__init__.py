@@ -5,6 +5,7 @@ robot-assisted cooperative controller, and the cycle that wires them (``loop``).
 Every class is driven by explicit, time-stamped inputs (``t`` from a clock the caller owns) and is
 deterministic, so the real-time Zenoh shell and the lockstep simulation run the same objects.
 """
+
 from services.robot.logic.assisted import CooperativeController, HandInput
 from services.robot.logic.kinematics import Kinematics, ToolPose
 from services.robot.logic.loop import AssistedLoop, AutonomyLoop, LoopOutput
@@ -41,11 +42,44 @@ from services.robot.logic.types import (
 from services.robot.logic.workflow import NavPhase, TaskState, Workflow, WorkflowOutput
 
 __all__ = [
-    "AssistSettings", "AssistedLoop", "AutonomyLoop", "BScanGeometry", "BScanPerception", "BroydenJacobian",
-    "CommandKind", "CommandReply", "CooperativeController", "Event", "HalfSpace", "InsertionSettings",
-    "JointVelocityCommand", "Kinematics", "LoopOutput", "MPCController", "MPCOutput", "MPCSettings",
-    "MicroscopeDetection", "MotionMode", "MotionTarget", "NavPhase", "NavigationSettings", "OperatorCommand",
-    "HandInput", "PerceptionSettings", "RobotSettings", "RobotState", "ServoSettings",
-    "Stop", "StopCode", "Supervisor", "SupervisorContext", "SupervisorSettings",
-    "TaskState", "ToolPose", "VisualServo2D", "Workflow", "WorkflowOutput", "WorkflowSettings",
+    "AssistSettings",
+    "AssistedLoop",
+    "AutonomyLoop",
+    "BScanGeometry",
+    "BScanPerception",
+    "BroydenJacobian",
+    "CommandKind",
+    "CommandReply",
+    "CooperativeController",
+    "Event",
+    "HalfSpace",
+    "InsertionSettings",
+    "JointVelocityCommand",
+    "Kinematics",
+    "LoopOutput",
+    "MPCController",
+    "MPCOutput",
+    "MPCSettings",
+    "MicroscopeDetection",
+    "MotionMode",
+    "MotionTarget",
+    "NavPhase",
+    "NavigationSettings",
+    "OperatorCommand",
+    "HandInput",
+    "PerceptionSettings",
+    "RobotSettings",
+    "RobotState",
+    "ServoSettings",
+    "Stop",
+    "StopCode",
+    "Supervisor",
+    "SupervisorContext",
+    "SupervisorSettings",
+    "TaskState",
+    "ToolPose",
+    "VisualServo2D",
+    "Workflow",
+    "WorkflowOutput",
+    "WorkflowSettings",
 ]

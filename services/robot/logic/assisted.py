@@ -9,6 +9,7 @@ the handle each cycle (a lab reads it from the handle's force sensor; the trials
 surgeon in ``eyesurg.sim.surgeon``), so autonomous and robot-assisted trials run through the same
 supervisor and are scored on the same metrics.
 """
+
 from __future__ import annotations
 
 import enum
@@ -25,8 +26,9 @@ from services.robot.logic.types import BScanPerception, JointVelocityCommand, Mi
 class CooperativeController:
     """Steady-hand admittance control with a virtual RCM: handle force -> joint velocities."""
 
-    def __init__(self, settings: AssistSettings | None = None, kinematics: Kinematics | None = None,
-                 dt: float = 0.02) -> None:
+    def __init__(
+        self, settings: AssistSettings | None = None, kinematics: Kinematics | None = None, dt: float = 0.02
+    ) -> None:
         self.s = settings or AssistSettings()
         self.kin = kinematics or Kinematics()
         self.dt = dt
@@ -35,8 +37,9 @@ class CooperativeController:
     def gain(self) -> float:
         return self.s.pedal_gain * self.s.admittance_m_s_n
 
-    def step(self, t: float, q: np.ndarray, force: np.ndarray, p_rcm: np.ndarray | None,
-             pedal_gain: float | None = None) -> JointVelocityCommand:
+    def step(
+        self, t: float, q: np.ndarray, force: np.ndarray, p_rcm: np.ndarray | None, pedal_gain: float | None = None
+    ) -> JointVelocityCommand:
         pedal = self.s.pedal_gain if pedal_gain is None else float(np.clip(pedal_gain, 0.0, 1.0))
         v = pedal * self.s.admittance_m_s_n * np.asarray(force, float)
         pose = self.kin.measured_cp(q)
@@ -70,15 +73,18 @@ class OperatorOutput:
     tip_to_ilm_m: float | None
 
 
-
-
 class HandInput(Protocol):
     """The surgeon's hand on the handle: what it pushes with each cycle, given what the screens show."""
 
     phase: OperatorPhase
 
-    def step(self, t: float, robot: RobotState, detection: MicroscopeDetection | None = None,
-             bscan: BScanPerception | None = None) -> OperatorOutput: ...
+    def step(
+        self,
+        t: float,
+        robot: RobotState,
+        detection: MicroscopeDetection | None = None,
+        bscan: BScanPerception | None = None,
+    ) -> OperatorOutput: ...
 
     def set_microscope_goal(self, px: tuple[float, float]) -> None: ...
 

@@ -7,6 +7,7 @@ tool-frame twist to joint velocities, and ``servo_cv``: a desired tip twist turn
 velocities that respect the velocity limits (uniform scaling, so the direction of motion, and
 with it the RCM, is kept) and the joint limits (no motion further out of a limit).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

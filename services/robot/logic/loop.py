@@ -10,6 +10,7 @@ the surgeon's hand (a ``HandInput``) -> cooperative controller -> the same super
 The shell calls ``step`` at the control rate with whatever arrived since the last cycle (``None``
 when nothing new) and sends ``LoopOutput.command.qdot`` to the driver's ``servo_jv``.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -82,8 +83,14 @@ class AutonomyLoop:
         self._couple(cmd)
         return self.workflow.handle(cmd)
 
-    def step(self, t: float, robot: RobotState, detection: MicroscopeDetection | None = None,
-             bscan: BScanPerception | None = None, commands: tuple[OperatorCommand, ...] | list = ()) -> LoopOutput:
+    def step(
+        self,
+        t: float,
+        robot: RobotState,
+        detection: MicroscopeDetection | None = None,
+        bscan: BScanPerception | None = None,
+        commands: tuple[OperatorCommand, ...] | list = (),
+    ) -> LoopOutput:
         self._seen.take(detection, bscan)
         for cmd in commands:
             self._couple(cmd)
@@ -98,8 +105,13 @@ class AutonomyLoop:
             else:  # holding: zero velocity (the supervisor's acceleration clamp ramps down)
                 command = JointVelocityCommand.zero(t, "hold")
         ctx = SupervisorContext(
-            t=t, robot=robot, p_rcm=wf.p_rcm, bscan=self._seen.bscan, detection=self._seen.detection,
-            requires_microscope=wf.requires_microscope, allow_below_ilm=wf.allow_below_ilm,
+            t=t,
+            robot=robot,
+            p_rcm=wf.p_rcm,
+            bscan=self._seen.bscan,
+            detection=self._seen.detection,
+            requires_microscope=wf.requires_microscope,
+            allow_below_ilm=wf.allow_below_ilm,
             subretinal_goal_row=None if wf.bscan_goal_px is None else float(wf.bscan_goal_px[1]),
         )
         safe, stop = self.supervisor.check(command, ctx)
@@ -127,8 +139,13 @@ class AssistedLoop:
     may be given later; until the sclera point is known the robot holds.
     """
 
-    def __init__(self, operator: HandInput, p_rcm: np.ndarray | None = None,
-                 settings: RobotSettings | None = None, kinematics: Kinematics | None = None) -> None:
+    def __init__(
+        self,
+        operator: HandInput,
+        p_rcm: np.ndarray | None = None,
+        settings: RobotSettings | None = None,
+        kinematics: Kinematics | None = None,
+    ) -> None:
         self.settings = settings or RobotSettings()
         self.kin = kinematics or Kinematics()
         self.p_rcm = None if p_rcm is None else np.asarray(p_rcm, float).copy()
@@ -156,8 +173,13 @@ class AssistedLoop:
         self.operator.regrip()
         return self.supervisor.reset(t)
 
-    def step(self, t: float, robot: RobotState, detection: MicroscopeDetection | None = None,
-             bscan: BScanPerception | None = None) -> LoopOutput:
+    def step(
+        self,
+        t: float,
+        robot: RobotState,
+        detection: MicroscopeDetection | None = None,
+        bscan: BScanPerception | None = None,
+    ) -> LoopOutput:
         self._seen.take(detection, bscan)
         op = self.operator.step(t, robot, detection, bscan)
         if self.p_rcm is None:  # no pivot yet: nothing may move
@@ -166,11 +188,19 @@ class AssistedLoop:
             cmd = self.controller.step(t, robot.q, op.force, self.p_rcm)
         inside = op.phase.value in ("insert", "hold", "retract")
         ctx = SupervisorContext(
-            t=t, robot=robot, p_rcm=self.p_rcm, bscan=self._seen.bscan, detection=self._seen.detection,
-            requires_microscope=False, allow_below_ilm=inside,
+            t=t,
+            robot=robot,
+            p_rcm=self.p_rcm,
+            bscan=self._seen.bscan,
+            detection=self._seen.detection,
+            requires_microscope=False,
+            allow_below_ilm=inside,
             subretinal_goal_row=self._goal_row if op.phase.value in ("insert", "hold") else None,
         )
         safe, stop = self.supervisor.check(cmd, ctx)
-        state = OperatingState.FAULT if self.supervisor.latched is not None else (
-            OperatingState.PAUSED if stop is not None else OperatingState.ENABLED)
+        state = (
+            OperatingState.FAULT
+            if self.supervisor.latched is not None
+            else (OperatingState.PAUSED if stop is not None else OperatingState.ENABLED)
+        )
         return LoopOutput(t, safe, stop, state, None, None, op)

@@ -39,6 +39,7 @@ Internally lengths are in mm (velocities mm/s) to keep the QP well scaled; input
 are SI.  Matrices are CSC with a fixed sparsity pattern per constraint structure, P is its upper
 triangle, equalities use ``ZeroConeT``, no bound is infinite, so ``update()`` reuses the solver.
 """
+
 from __future__ import annotations
 
 from collections import deque
@@ -142,8 +143,9 @@ def _rollout(pose0, nominal: np.ndarray, N: int, dt: float) -> tuple[np.ndarray,
     return Rb, pb, db
 
 
-def _dynamics_rows(A: _Blocks, bvec: np.ndarray, Rb: np.ndarray, pb: np.ndarray, db: np.ndarray,
-                   nominal: np.ndarray, N: int, dt: float) -> int:
+def _dynamics_rows(
+    A: _Blocks, bvec: np.ndarray, Rb: np.ndarray, pb: np.ndarray, db: np.ndarray, nominal: np.ndarray, N: int, dt: float
+) -> int:
     """Dynamics: x_{k+1} - x_k - B_k u_k = c_k, from row 0; returns the next free row."""
     x0 = np.concatenate([pb[0], db[0]])
     row = 0
@@ -160,13 +162,23 @@ def _dynamics_rows(A: _Blocks, bvec: np.ndarray, Rb: np.ndarray, pb: np.ndarray,
         A.add(row + 3, uo + 3, -Bw)  # d rows, omega columns
         c = np.zeros(6)
         c[3:] = db[k + 1] - db[k] - Bw @ nominal[k, 3:]
-        bvec[row: row + 6] = c + (x0 if k == 0 else 0.0)
+        bvec[row : row + 6] = c + (x0 if k == 0 else 0.0)
         row += 6
     return row
 
 
-def _rcm_rows(A: _Blocks, bvec: np.ndarray, row: int, elastic: int, c_mm: np.ndarray, Rb: np.ndarray,
-              pb: np.ndarray, db: np.ndarray, N: int, rho: float) -> tuple[int, int]:
+def _rcm_rows(
+    A: _Blocks,
+    bvec: np.ndarray,
+    row: int,
+    elastic: int,
+    c_mm: np.ndarray,
+    Rb: np.ndarray,
+    pb: np.ndarray,
+    db: np.ndarray,
+    N: int,
+    rho: float,
+) -> tuple[int, int]:
     """RCM at ``c_mm``: G^T (e_bar + Ep dp + Ed dd) = rho^k G^T e0, each row with an elastic variable;
     returns the next free row and elastic variable."""
     e0 = axis_offset(c_mm, pb[0], db[0])
@@ -183,13 +195,22 @@ def _rcm_rows(A: _Blocks, bvec: np.ndarray, row: int, elastic: int, c_mm: np.nda
         A.add(row, xo + 3, G.T @ Ed)
         A.diag(row, elastic, -np.ones(2))
         elastic += 2
-        bvec[row: row + 2] = rho**k * (G.T @ e0) - G.T @ (e_bar - Ep @ p - Ed @ d)
+        bvec[row : row + 2] = rho**k * (G.T @ e0) - G.T @ (e_bar - Ep @ p - Ed @ d)
         row += 2
     return row, elastic
 
 
-def _line_rows(A: _Blocks, bvec: np.ndarray, row: int, elastic: int, origin: np.ndarray, direction: np.ndarray,
-               pb: np.ndarray, N: int, rho: float) -> tuple[int, int]:
+def _line_rows(
+    A: _Blocks,
+    bvec: np.ndarray,
+    row: int,
+    elastic: int,
+    origin: np.ndarray,
+    direction: np.ndarray,
+    pb: np.ndarray,
+    N: int,
+    rho: float,
+) -> tuple[int, int]:
     """Insertion line: F^T (p_k - o) = rho^k F^T (p_0 - o), each row with an elastic variable; returns the
     next free row and elastic variable."""
     o = np.asarray(origin, float) * MM
@@ -199,34 +220,44 @@ def _line_rows(A: _Blocks, bvec: np.ndarray, row: int, elastic: int, origin: np.
         A.add(row, (k - 1) * NX, F.T)
         A.diag(row, elastic, -np.ones(2))
         elastic += 2
-        bvec[row: row + 2] = F.T @ o + rho**k * f0
+        bvec[row : row + 2] = F.T @ o + rho**k * f0
         row += 2
     return row, elastic
 
 
-def _input_rows(A: _Blocks, bvec: np.ndarray, row: int, N: int, nj: int, M_qp: np.ndarray, u_prev: np.ndarray,
-                umax: np.ndarray, dumax: np.ndarray, qd_max: np.ndarray) -> int:
+def _input_rows(
+    A: _Blocks,
+    bvec: np.ndarray,
+    row: int,
+    N: int,
+    nj: int,
+    M_qp: np.ndarray,
+    u_prev: np.ndarray,
+    umax: np.ndarray,
+    dumax: np.ndarray,
+    qd_max: np.ndarray,
+) -> int:
     """Tool-frame velocity and acceleration boxes per step (the first against ``u_prev``), joint velocity
     limits over the first ``nj`` steps; returns the next free row."""
     for k in range(N):
         uo = NX * N + NU * k
         A.diag(row, uo, np.ones(NU))
         A.diag(row + NU, uo, -np.ones(NU))
-        bvec[row: row + 2 * NU] = np.concatenate([umax, umax])
+        bvec[row : row + 2 * NU] = np.concatenate([umax, umax])
         row += 2 * NU
         A.diag(row, uo, np.ones(NU))
         A.diag(row + NU, uo, -np.ones(NU))
         if k == 0:
-            bvec[row: row + 2 * NU] = np.concatenate([dumax + u_prev, dumax - u_prev])
+            bvec[row : row + 2 * NU] = np.concatenate([dumax + u_prev, dumax - u_prev])
         else:
             A.diag(row, uo - NU, -np.ones(NU))
             A.diag(row + NU, uo - NU, np.ones(NU))
-            bvec[row: row + 2 * NU] = np.concatenate([dumax, dumax])
+            bvec[row : row + 2 * NU] = np.concatenate([dumax, dumax])
         row += 2 * NU
         if k < nj:
             A.add(row, uo, M_qp)
             A.add(row + NU, uo, -M_qp)
-            bvec[row: row + 2 * NU] = np.concatenate([qd_max, qd_max])
+            bvec[row : row + 2 * NU] = np.concatenate([qd_max, qd_max])
             row += 2 * NU
     return row
 
@@ -312,11 +343,14 @@ class MPCController:
             rcm_err = float(np.linalg.norm(axis_offset(np.asarray(target.rcm, float), pose0.p, pose0.d)))
         if target.on_line:
             # on_line: a target along a line (MotionTarget.along_line) has its origin and direction
-            line_err = float(np.linalg.norm(axis_offset(pose0.p, cast(np.ndarray, target.line_origin),
-                                                        cast(np.ndarray, target.line_direction))))
+            line_err = float(
+                np.linalg.norm(
+                    axis_offset(pose0.p, cast(np.ndarray, target.line_origin), cast(np.ndarray, target.line_direction))
+                )
+            )
 
         if z is not None:
-            U = z[NX * N: NX * N + NU * N].reshape(N, NU)
+            U = z[NX * N : NX * N + NU * N].reshape(N, NU)
             X = z[: NX * N].reshape(N, NX)
             self._plan_u, self._plan_age = U.copy(), 0
             u0, source, age = U[0], "mpc", 0
@@ -341,8 +375,17 @@ class MPCController:
         if self._pending:
             self._pending.popleft()
             self._pending.append(qdot.copy())
-        return MPCOutput(cmd, status, solve_time, iters, plan, q0, rcm_err, line_err,
-                         float(np.linalg.norm(np.asarray(target.position) - pose0.p)))
+        return MPCOutput(
+            cmd,
+            status,
+            solve_time,
+            iters,
+            plan,
+            q0,
+            rcm_err,
+            line_err,
+            float(np.linalg.norm(np.asarray(target.position) - pose0.p)),
+        )
 
     # ---- internals ---------------------------------------------------------------------------
 
@@ -351,7 +394,7 @@ class MPCController:
         if self._plan_u is None:
             return np.zeros((N, NU))
         shift = self._plan_age + 1
-        U = self._plan_u[min(shift, N - 1):]
+        U = self._plan_u[min(shift, N - 1) :]
         if len(U) < N:
             U = np.vstack([U, np.repeat(U[-1:], N - len(U), axis=0)])
         return U
@@ -377,19 +420,19 @@ class MPCController:
         diag = np.zeros(nz)
         for k in range(1, N + 1):
             xo = (k - 1) * NX
-            diag[xo: xo + 3] = 2 * (s.w_position + (s.w_terminal if k == N else 0.0))
+            diag[xo : xo + 3] = 2 * (s.w_position + (s.w_terminal if k == N else 0.0))
             if use_dir:
-                diag[xo + 3: xo + 6] = 2 * s.w_direction
+                diag[xo + 3 : xo + 6] = 2 * s.w_direction
         wu = np.array([s.w_v] * 3 + [s.w_w] * 2)
         wd = np.array([s.w_dv] * 3 + [s.w_dw] * 2)
         b = _Blocks()
         for k in range(N):
             uo = NX * N + NU * k
-            diag[uo: uo + NU] = 2 * wu + 2 * wd * (2.0 if k < N - 1 else 1.0)
+            diag[uo : uo + NU] = 2 * wu + 2 * wd * (2.0 if k < N - 1 else 1.0)
             if k >= 1:
                 b.diag(uo - NU, uo, -2 * wd)  # upper triangle: row u_{k-1}, column u_k
-        diag[11 * N: 12 * N] = 2 * s.w_slack_quadratic
-        diag[12 * N:] = 2 * s.w_elastic
+        diag[11 * N : 12 * N] = 2 * s.w_slack_quadratic
+        diag[12 * N :] = 2 * s.w_elastic
         b.diag(0, 0, diag)
         rows, cols, vals = b.arrays()
         return sp.csc_matrix((vals, (rows, cols)), shape=(nz, nz))
@@ -413,11 +456,21 @@ class MPCController:
         bvec = np.zeros(n_eq + n_in)
         row = _dynamics_rows(A, bvec, Rb, pb, db, nominal, N, dt)
         if rcm_on:
-            row, elastic = _rcm_rows(A, bvec, row, elastic, np.asarray(target.rcm, float) * MM, Rb, pb, db, N,
-                                     s.rcm_contraction)
+            row, elastic = _rcm_rows(
+                A, bvec, row, elastic, np.asarray(target.rcm, float) * MM, Rb, pb, db, N, s.rcm_contraction
+            )
         if line_on:
-            row, elastic = _line_rows(A, bvec, row, elastic, cast(np.ndarray, target.line_origin),
-                                      cast(np.ndarray, target.line_direction), pb, N, s.line_contraction)
+            row, elastic = _line_rows(
+                A,
+                bvec,
+                row,
+                elastic,
+                cast(np.ndarray, target.line_origin),
+                cast(np.ndarray, target.line_direction),
+                pb,
+                N,
+                s.line_contraction,
+            )
         assert row == n_eq
         # Inequalities (A z <= b).
         umax, dumax = self._bounds(line_on)
@@ -434,8 +487,9 @@ class MPCController:
             solver.update(q=qvec, A=pattern.values(A.values()), b=bvec)
         return self._run_solver()
 
-    def _linear_cost(self, nz: int, target: MotionTarget, db: np.ndarray, u_prev: np.ndarray,
-                     use_dir: bool) -> np.ndarray:
+    def _linear_cost(
+        self, nz: int, target: MotionTarget, db: np.ndarray, u_prev: np.ndarray, use_dir: bool
+    ) -> np.ndarray:
         """The QP's linear cost: goal tracking, direction tracking (without an RCM), effort rate from the
         last command sent, and the depth slack's linear penalty."""
         s, N = self.s, self.N
@@ -443,17 +497,18 @@ class MPCController:
         g = np.asarray(target.position, float) * MM
         for k in range(1, N + 1):
             xo = (k - 1) * NX
-            qvec[xo: xo + 3] = -2 * (s.w_position + (s.w_terminal if k == N else 0.0)) * g
+            qvec[xo : xo + 3] = -2 * (s.w_position + (s.w_terminal if k == N else 0.0)) * g
             if use_dir:
                 d_goal = target.direction if target.direction is not None else db[0]
-                qvec[xo + 3: xo + 6] = -2 * s.w_direction * np.asarray(d_goal, float)
+                qvec[xo + 3 : xo + 6] = -2 * s.w_direction * np.asarray(d_goal, float)
         wd = np.array([s.w_dv] * 3 + [s.w_dw] * 2)
-        qvec[NX * N: NX * N + NU] = -2 * wd * u_prev
-        qvec[11 * N: 12 * N] = s.w_slack_linear
+        qvec[NX * N : NX * N + NU] = -2 * wd * u_prev
+        qvec[11 * N : 12 * N] = s.w_slack_linear
         return qvec
 
-    def _build_solver(self, key: tuple, A: _Blocks, bvec: np.ndarray, qvec: np.ndarray, n_eq: int, n_in: int,
-                      nz: int) -> None:
+    def _build_solver(
+        self, key: tuple, A: _Blocks, bvec: np.ndarray, qvec: np.ndarray, n_eq: int, n_in: int, nz: int
+    ) -> None:
         """A new Clarabel solver for a new constraint structure (its sparsity pattern is cached)."""
         s = self.s
         rcm_on, line_on = key

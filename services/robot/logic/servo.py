@@ -17,6 +17,7 @@ moved, or a detection jumped).  Each new detection yields the XY waypoint
 
 where ``p_capture`` is the robot's tip position when the image was captured.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

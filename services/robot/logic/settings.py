@@ -7,6 +7,7 @@ more than 8 px of tip motion in the image and 20 µm of robot motion, realignmen
 pixel error, a 30 µm safety offset above the ILM.  The rest are this project's choices, tuned on
 the kinematic plant in ``eyesurg.sim.plant`` (50 Hz, horizon 20, Clarabel).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -249,10 +250,14 @@ class RobotSettings:
     def __post_init__(self) -> None:
         wf, sup = self.workflow.perception.far_clearance_m, self.supervisor.far_clearance_m
         if wf < sup:
-            raise ValueError(f"workflow.perception.far_clearance_m ({wf * 1e6:.0f} µm) must not be below "
-                             f"supervisor.far_clearance_m ({sup * 1e6:.0f} µm): the workflow would move on "
-                             "where the supervisor stops it")
+            raise ValueError(
+                f"workflow.perception.far_clearance_m ({wf * 1e6:.0f} µm) must not be below "
+                f"supervisor.far_clearance_m ({sup * 1e6:.0f} µm): the workflow would move on "
+                "where the supervisor stops it"
+            )
         hold, margin = self.workflow.insertion.rpe_hold_m, self.supervisor.rpe_margin_m
         if hold <= margin:
-            raise ValueError(f"workflow.insertion.rpe_hold_m ({hold * 1e6:.0f} µm) must exceed supervisor.rpe_margin_m "
-                             f"({margin * 1e6:.0f} µm): the insertion would hold only after the supervisor stopped it")
+            raise ValueError(
+                f"workflow.insertion.rpe_hold_m ({hold * 1e6:.0f} µm) must exceed supervisor.rpe_margin_m "
+                f"({margin * 1e6:.0f} µm): the insertion would hold only after the supervisor stopped it"
+            )

@@ -28,6 +28,7 @@ Rules, in order:
 Ages are judged on the control clock from the time of receipt (plus the non-negative latency
 estimate), never from sender stamps.
 """
+
 from __future__ import annotations
 
 from collections import deque
@@ -142,8 +143,9 @@ class Supervisor:
 
     # ---- the check ---------------------------------------------------------------------------
 
-    def check(self, command: JointVelocityCommand | None,
-              ctx: SupervisorContext) -> tuple[JointVelocityCommand, Stop | None]:
+    def check(
+        self, command: JointVelocityCommand | None, ctx: SupervisorContext
+    ) -> tuple[JointVelocityCommand, Stop | None]:
         q = np.asarray(ctx.robot.q, float)
         self.history.add(ctx.robot.t, self.kin.tip(q))
         b = ctx.bscan
@@ -162,8 +164,9 @@ class Supervisor:
     def _stop(self, code: StopCode, message: str, t: float) -> Stop:
         return Stop(code, message, t)
 
-    def _rules(self, cmd: JointVelocityCommand | None, ctx: SupervisorContext,
-               q: np.ndarray) -> JointVelocityCommand | Stop:
+    def _rules(
+        self, cmd: JointVelocityCommand | None, ctx: SupervisorContext, q: np.ndarray
+    ) -> JointVelocityCommand | Stop:
         s, t = self.s, ctx.t
         if self._estop is not None:
             return self._estop
@@ -174,15 +177,22 @@ class Supervisor:
             return self._stop(StopCode.INVALID_COMMAND, f"invalid joint velocity command {qdot!r}", t)
         age = t - cmd.t
         if age > s.command_timeout_s:
-            return self._stop(StopCode.COMMAND_TIMEOUT,
-                              f"last command is {age * 1e3:.0f} ms old (limit {s.command_timeout_s * 1e3:.0f} ms)", t)
+            return self._stop(
+                StopCode.COMMAND_TIMEOUT,
+                f"last command is {age * 1e3:.0f} ms old (limit {s.command_timeout_s * 1e3:.0f} ms)",
+                t,
+            )
         if cmd.source == "stop" or cmd.fallback_steps > s.max_fallback_steps:
-            return self._stop(StopCode.SOLVER_FAILED,
-                              f"trajectory optimizer failed for {cmd.fallback_steps} cycles; holding", t)
+            return self._stop(
+                StopCode.SOLVER_FAILED, f"trajectory optimizer failed for {cmd.fallback_steps} cycles; holding", t
+            )
         r_age = t - ctx.robot.t
         if r_age > s.robot_state_timeout_s:
-            return self._stop(StopCode.ROBOT_STATE_STALE,
-                              f"robot state is {r_age * 1e3:.0f} ms old (limit {s.robot_state_timeout_s * 1e3:.0f} ms)", t)
+            return self._stop(
+                StopCode.ROBOT_STATE_STALE,
+                f"robot state is {r_age * 1e3:.0f} ms old (limit {s.robot_state_timeout_s * 1e3:.0f} ms)",
+                t,
+            )
 
         clamps: list[str] = []
         ratio = float(np.max(np.abs(qdot) / self.qd_max))
@@ -210,8 +220,11 @@ class Supervisor:
             e_now = self.kin.rcm_error(q, ctx.p_rcm)
             e_next = self.kin.rcm_error(q + s.dt * qdot, ctx.p_rcm)
             if e_next > s.rcm_error_max_m and e_next >= e_now - 1e-9:
-                return self._stop(StopCode.RCM_ERROR,
-                                  f"RCM error {e_next * 1e6:.1f} µm would exceed the {s.rcm_error_max_m * 1e6:.0f} µm bound", t)
+                return self._stop(
+                    StopCode.RCM_ERROR,
+                    f"RCM error {e_next * 1e6:.1f} µm would exceed the {s.rcm_error_max_m * 1e6:.0f} µm bound",
+                    t,
+                )
 
         deeper = float(np.dot(v, self.beam))
         if deeper > s.deeper_speed_eps_m_s:
@@ -225,14 +238,17 @@ class Supervisor:
                 return self._stop(StopCode.STALE_DETECTION, "visual servoing without any microscope detection", t)
             d_age = data_age(t, det.received_t, det.latency_s)
             if d_age > s.detection_stale_s:
-                return self._stop(StopCode.STALE_DETECTION,
-                                  f"microscope detection is {d_age * 1e3:.0f} ms old (limit {s.detection_stale_s * 1e3:.0f} ms)", t)
+                return self._stop(
+                    StopCode.STALE_DETECTION,
+                    f"microscope detection is {d_age * 1e3:.0f} ms old (limit {s.detection_stale_s * 1e3:.0f} ms)",
+                    t,
+                )
 
-        return JointVelocityCommand(cmd.t, qdot, cmd.source, cmd.fallback_steps, self.kin.twist(q, qdot),
-                                    tuple(clamps))
+        return JointVelocityCommand(cmd.t, qdot, cmd.source, cmd.fallback_steps, self.kin.twist(q, qdot), tuple(clamps))
 
-    def _why_not_far(self, b: BScanPerception, nearest: float | None, ahead: float, age: float,
-                     inserting: bool) -> str | None:
+    def _why_not_far(
+        self, b: BScanPerception, nearest: float | None, ahead: float, age: float, inserting: bool
+    ) -> str | None:
         """Why a stale B-scan does not license moving deeper far from tissue, or None if it does."""
         s = self.s
         if nearest is None:
@@ -242,8 +258,10 @@ class Supervisor:
         if age > min(s.far_stale_s, s.history_s):
             return f"older than the far-from-tissue limit {min(s.far_stale_s, s.history_s) * 1e3:.0f} ms"
         if nearest - ahead < s.far_clearance_m:
-            return (f"tip {(nearest - ahead) * 1e6:.0f} µm above the {'RPE' if inserting else 'ILM'}, "
-                    f"closer than {s.far_clearance_m * 1e6:.0f} µm")
+            return (
+                f"tip {(nearest - ahead) * 1e6:.0f} µm above the {'RPE' if inserting else 'ILM'}, "
+                f"closer than {s.far_clearance_m * 1e6:.0f} µm"
+            )
         return None
 
     def _depth_guard(self, ctx: SupervisorContext, q: np.ndarray, deeper: float) -> Stop | None:
@@ -265,24 +283,38 @@ class Supervisor:
             nearest = to_rpe if ctx.allow_below_ilm else b.tip_to_ilm_m()
             why_near = self._why_not_far(b, nearest, ahead, age, ctx.allow_below_ilm)
             if why_near is not None:
-                return self._stop(StopCode.STALE_BSCAN,
-                                  f"moving deeper on a B-scan {age * 1e3:.0f} ms old (limit {s.bscan_stale_s * 1e3:.0f} ms; "
-                                  f"{why_near})", t)
+                return self._stop(
+                    StopCode.STALE_BSCAN,
+                    f"moving deeper on a B-scan {age * 1e3:.0f} ms old (limit {s.bscan_stale_s * 1e3:.0f} ms; "
+                    f"{why_near})",
+                    t,
+                )
         if to_rpe is None:
             return self._stop(StopCode.STALE_BSCAN, "moving deeper without the tip and the RPE in the latest B-scan", t)
         if to_rpe - ahead < s.rpe_margin_m:
-            return self._stop(StopCode.DEPTH_RPE,
-                              f"tip would be {(to_rpe - ahead) * 1e6:.0f} µm above the RPE (minimum {s.rpe_margin_m * 1e6:.0f} µm)", t)
+            return self._stop(
+                StopCode.DEPTH_RPE,
+                f"tip would be {(to_rpe - ahead) * 1e6:.0f} µm above the RPE (minimum {s.rpe_margin_m * 1e6:.0f} µm)",
+                t,
+            )
         if ctx.subretinal_goal_row is not None and b.tip_px is not None:
             to_goal = (ctx.subretinal_goal_row - b.tip_px[1]) * b.geometry.depth_spacing_m
             if to_goal - ahead < -s.goal_margin_m:
-                return self._stop(StopCode.DEPTH_GOAL,
-                                  f"tip would be {(ahead - to_goal) * 1e6:.0f} µm below the subretinal goal (maximum {s.goal_margin_m * 1e6:.0f} µm)", t)
+                return self._stop(
+                    StopCode.DEPTH_GOAL,
+                    f"tip would be {(ahead - to_goal) * 1e6:.0f} µm below the subretinal goal (maximum {s.goal_margin_m * 1e6:.0f} µm)",
+                    t,
+                )
         if not ctx.allow_below_ilm:
             to_ilm = b.tip_to_ilm_m()
             if to_ilm is None:
-                return self._stop(StopCode.STALE_BSCAN, "moving deeper without the ILM below the tip in the latest B-scan", t)
+                return self._stop(
+                    StopCode.STALE_BSCAN, "moving deeper without the ILM below the tip in the latest B-scan", t
+                )
             if to_ilm - ahead < s.ilm_margin_m:
-                return self._stop(StopCode.DEPTH_ILM,
-                                  f"tip would be {(to_ilm - ahead) * 1e6:.0f} µm above the ILM (minimum {s.ilm_margin_m * 1e6:.0f} µm) while not inserting", t)
+                return self._stop(
+                    StopCode.DEPTH_ILM,
+                    f"tip would be {(to_ilm - ahead) * 1e6:.0f} µm above the ILM (minimum {s.ilm_margin_m * 1e6:.0f} µm) while not inserting",
+                    t,
+                )
         return None

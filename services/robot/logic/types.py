@@ -7,6 +7,7 @@ whether its data is fresh.  ``latency_s`` (capture to receipt, as estimated by t
 header stamps) is used only to pair a measurement with the robot pose at capture time and can
 only make data look older, never fresher.
 """
+
 from __future__ import annotations
 
 import enum
@@ -174,14 +175,25 @@ class MotionTarget:
     direction: np.ndarray | None = None  # needle direction to keep when there is no RCM
 
     @staticmethod
-    def hold(p: np.ndarray, rcm: np.ndarray | None = None, direction: np.ndarray | None = None,
-             depth_limit: HalfSpace | None = None) -> MotionTarget:
-        return MotionTarget(MotionMode.HOLD, np.asarray(p, float).copy(), rcm, direction=direction,
-                            depth_limit=depth_limit)
+    def hold(
+        p: np.ndarray,
+        rcm: np.ndarray | None = None,
+        direction: np.ndarray | None = None,
+        depth_limit: HalfSpace | None = None,
+    ) -> MotionTarget:
+        return MotionTarget(
+            MotionMode.HOLD, np.asarray(p, float).copy(), rcm, direction=direction, depth_limit=depth_limit
+        )
 
     @staticmethod
-    def along_line(mode: MotionMode, origin: np.ndarray, direction: np.ndarray, distance_m: float,
-                   rcm: np.ndarray | None, depth_limit: HalfSpace | None = None) -> MotionTarget:
+    def along_line(
+        mode: MotionMode,
+        origin: np.ndarray,
+        direction: np.ndarray,
+        distance_m: float,
+        rcm: np.ndarray | None,
+        depth_limit: HalfSpace | None = None,
+    ) -> MotionTarget:
         o = np.asarray(origin, float).copy()
         u = np.asarray(direction, float) / float(np.linalg.norm(direction))
         return MotionTarget(mode, o + distance_m * u, rcm, o, u, depth_limit)

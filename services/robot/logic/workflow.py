@@ -41,6 +41,7 @@ clock), outputs are the MPC's motion target, the state, what it waits for and ev
 ``workflow_commands``    operator commands and their checks (B-scan goals by ``shared.goals``)
 ``workflow_output``      ``WorkflowOutput`` and what the workflow asks of the operator
 """
+
 from __future__ import annotations
 
 from typing import cast
@@ -71,8 +72,11 @@ __all__ = ["MOTION_STATES", "NavPhase", "TaskState", "Workflow", "WorkflowOutput
 
 def _forward(part: str, name: str, doc: str) -> property:
     """An attribute of the façade that lives in one of its parts."""
-    return property(lambda self: getattr(getattr(self, part), name),
-                    lambda self, value: setattr(getattr(self, part), name, value), doc=doc)
+    return property(
+        lambda self: getattr(getattr(self, part), name),
+        lambda self, value: setattr(getattr(self, part), name, value),
+        doc=doc,
+    )
 
 
 class Workflow:
@@ -118,8 +122,14 @@ class Workflow:
         if core.state in MOTION_STATES:
             core.pause(f"supervisor stop {stop.code.value}: {stop.message}")
 
-    def step(self, t: float, robot: RobotState, detection: MicroscopeDetection | None = None,
-             bscan: BScanPerception | None = None, commands: tuple[OperatorCommand, ...] | list = ()) -> WorkflowOutput:
+    def step(
+        self,
+        t: float,
+        robot: RobotState,
+        detection: MicroscopeDetection | None = None,
+        bscan: BScanPerception | None = None,
+        commands: tuple[OperatorCommand, ...] | list = (),
+    ) -> WorkflowOutput:
         """One cycle: take the new inputs (``None``: nothing new), apply ``commands``, advance."""
         self.core.begin_cycle(t, robot)
         new_det, new_bscan = self.trust.take(detection, bscan)
@@ -163,9 +173,13 @@ class Workflow:
             t=core.t,
             state=st,
             phase=nav.phase.value if (st is TaskState.NAVIGATE and nav.phase is not None) else "",
-            waiting_for=waiting_for(st, microscope_goal_set=nav.goal_px is not None,
-                                    bscan_goal_set=ins.bscan_goal is not None, pause_reason=core.pause_reason,
-                                    rcm_known=core.p_rcm is not None),
+            waiting_for=waiting_for(
+                st,
+                microscope_goal_set=nav.goal_px is not None,
+                bscan_goal_set=ins.bscan_goal is not None,
+                pause_reason=core.pause_reason,
+                rcm_known=core.p_rcm is not None,
+            ),
             message=core.message,
             target=self._target(),
             events=tuple(core.events),

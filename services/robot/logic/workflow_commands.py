@@ -17,6 +17,7 @@ current state, or whose goal breaks a rule, is rejected with the reason and chan
   state with a recorded sclera point; ``new_trial`` from ``done`` or ``aborted`` with the needle
   out returns to ``wait_microscope_goal`` (the sclera point kept).
 """
+
 from __future__ import annotations
 
 from typing import cast
@@ -140,17 +141,34 @@ class Commands:
         b, ins = cast(BScanPerception, self.trust.bscan), core.s.insertion  # no problem: a trusted B-scan
         g = b.geometry
         col, row = float(cmd.px[0]), float(cmd.px[1])
-        check = check_bscan_goal(col, row, tip_px=b.tip_px, base_px=b.base_px, ilm_row=b.ilm_row, rpe_row=b.rpe_row,
-                                 layer_valid=b.layer_valid, aline_spacing_m=g.aline_spacing_m,
-                                 depth_spacing_m=g.depth_spacing_m, n_alines=g.n_alines, n_depth=g.n_depth,
-                                 axis_tol_m=ins.goal_axis_tol_m, min_above_rpe_m=ins.goal_min_above_rpe_m,
-                                 reach_cols=b.LAYER_REACH_COLS, min_support=b.LAYER_MIN_SUPPORT)
+        check = check_bscan_goal(
+            col,
+            row,
+            tip_px=b.tip_px,
+            base_px=b.base_px,
+            ilm_row=b.ilm_row,
+            rpe_row=b.rpe_row,
+            layer_valid=b.layer_valid,
+            aline_spacing_m=g.aline_spacing_m,
+            depth_spacing_m=g.depth_spacing_m,
+            n_alines=g.n_alines,
+            n_depth=g.n_depth,
+            axis_tol_m=ins.goal_axis_tol_m,
+            min_above_rpe_m=ins.goal_min_above_rpe_m,
+            reach_cols=b.LAYER_REACH_COLS,
+            min_support=b.LAYER_MIN_SUPPORT,
+        )
         if not check.ok:
             return core.reject(check.message)
         distance = cast(float, check.distance_m)  # set when the check is ok
         self.insertion.set_goal(col, row, distance)
-        core.event("goal", f"B-scan goal ({col:.1f}, {row:.1f}); insertion {distance * 1e6:.0f} µm",
-                   view="bscan", px=[col, row], distance_m=distance)
+        core.event(
+            "goal",
+            f"B-scan goal ({col:.1f}, {row:.1f}); insertion {distance * 1e6:.0f} µm",
+            view="bscan",
+            px=[col, row],
+            distance_m=distance,
+        )
         if core.s.auto_start:
             return self._start()
         core.message = f"subretinal goal set ({distance * 1e6:.0f} µm); press start to insert"

@@ -17,6 +17,7 @@ the task state.  ``WorkflowCore`` holds that state and the transitions all parts
 Events are kept until an output has delivered them (``delivered``), so an event emitted between
 cycles (a command handled outside ``step``) reaches the next output.
 """
+
 from __future__ import annotations
 
 import enum

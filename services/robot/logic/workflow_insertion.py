@@ -14,6 +14,7 @@ while the tip, by the latest trusted B-scan carried forward by the motion since,
 it, and goes on once the tip is ``rpe_hold_hysteresis_m`` further away; held longer than
 ``rpe_hold_max_s``, it pauses for the operator.
 """
+
 from __future__ import annotations
 
 from typing import cast
@@ -62,8 +63,11 @@ class Insertion:
         """One insertion cycle: hold, pause, or arrive at the goal and hold for the injection."""
         core, trust = self.core, self.trust
         hold = trust.bscan_hold(inserting=True) or self._rpe_hold()
-        if hold is not None and core.rpe_hold_since is not None \
-                and core.t - core.rpe_hold_since > core.s.insertion.rpe_hold_max_s:
+        if (
+            hold is not None
+            and core.rpe_hold_since is not None
+            and core.t - core.rpe_hold_since > core.s.insertion.rpe_hold_max_s
+        ):
             core.pause(f"insertion paused: {hold} for {core.t - core.rpe_hold_since:.1f} s")
             return
         if core.hold_for_late(hold):
@@ -81,8 +85,11 @@ class Insertion:
         core, trust, ins = self.core, self.trust, self.core.s.insertion
         b = trust.bscan
         to_rpe_now = trust.carried_forward(b, b.tip_to_rpe_m() if b is not None else None)
-        if to_rpe_now is None or trust.bscan_problem(need_ilm=False, inserting=True) is not None \
-                or core.settled_at(self._end()):
+        if (
+            to_rpe_now is None
+            or trust.bscan_problem(need_ilm=False, inserting=True) is not None
+            or core.settled_at(self._end())
+        ):
             core.rpe_hold_since = None
             return None
         band = ins.rpe_hold_m + (ins.rpe_hold_hysteresis_m if core.rpe_hold_since is not None else 0.0)
@@ -108,7 +115,9 @@ class Insertion:
 
     def retract_step(self) -> None:
         # Retracting: plan_retract set the line.
-        if self.core.settled_at(cast(np.ndarray, self.retract_o) + self.retract_dist * cast(np.ndarray, self.retract_u)):
+        if self.core.settled_at(
+            cast(np.ndarray, self.retract_o) + self.retract_dist * cast(np.ndarray, self.retract_u)
+        ):
             self.inserted = False
             self.core.go(TaskState.DONE, "retracted; trial done")
 
@@ -129,9 +138,20 @@ class Insertion:
         return float(self.distance_m - (self.core.p - self.line_o) @ self.line_u)
 
     def insert_target(self) -> MotionTarget:
-        return MotionTarget.along_line(MotionMode.INSERT, cast(np.ndarray, self.line_o), cast(np.ndarray, self.line_u),
-                                       cast(float, self.distance_m), self.core.p_rcm, self.depth_limit())
+        return MotionTarget.along_line(
+            MotionMode.INSERT,
+            cast(np.ndarray, self.line_o),
+            cast(np.ndarray, self.line_u),
+            cast(float, self.distance_m),
+            self.core.p_rcm,
+            self.depth_limit(),
+        )
 
     def retract_target(self) -> MotionTarget:
-        return MotionTarget.along_line(MotionMode.RETRACT, cast(np.ndarray, self.retract_o),
-                                       cast(np.ndarray, self.retract_u), self.retract_dist, self.core.p_rcm)
+        return MotionTarget.along_line(
+            MotionMode.RETRACT,
+            cast(np.ndarray, self.retract_o),
+            cast(np.ndarray, self.retract_u),
+            self.retract_dist,
+            self.core.p_rcm,
+        )

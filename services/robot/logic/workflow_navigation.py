@@ -16,6 +16,7 @@ deeper step would be stopped by the supervisor, so navigation pauses instead.  T
 handed to the MPC keeps the tip above the hover height's midpoint to the ILM and, while aligning,
 from sinking below the waypoint's height.
 """
+
 from __future__ import annotations
 
 import math
@@ -134,8 +135,9 @@ class Navigation:
         if to_ilm is not None and core.history.covers(cast(BScanPerception, b).capture_t):  # to_ilm: b is set
             # The retina came up (eye motion) under a waypoint set from an older B-scan: the depth floor
             # now keeps the tip from reaching it, so it would never count as reached.  Raising is safe.
-            z_hover = float(cast(np.ndarray, core.history.at(cast(BScanPerception, b).capture_t))[2]) \
-                - (to_ilm - nav.hover_m)
+            z_hover = float(cast(np.ndarray, core.history.at(cast(BScanPerception, b).capture_t))[2]) - (
+                to_ilm - nav.hover_m
+            )
             wp = cast(np.ndarray, self.wp)  # set when navigation began
             if wp[2] < z_hover - nav.depth_tol_m:
                 self.wp = np.array([wp[0], wp[1], z_hover])
@@ -152,8 +154,10 @@ class Navigation:
             if abs(remaining) <= nav.depth_tol_m:
                 if self.err_px is not None and self.err_px <= nav.align_px:
                     self.phase = None
-                    core.go(TaskState.WAIT_BSCAN_GOAL,
-                            f"{tip_to_ilm * 1e6:.0f} µm above the ILM; click the subretinal goal in the B-scan")
+                    core.go(
+                        TaskState.WAIT_BSCAN_GOAL,
+                        f"{tip_to_ilm * 1e6:.0f} µm above the ILM; click the subretinal goal in the B-scan",
+                    )
                 return
             z_cap = cast(np.ndarray, core.history.at(b.capture_t))[2]
             dz = float(np.clip(remaining, -nav.lower_step_m, nav.lower_step_m))
@@ -181,4 +185,6 @@ class Navigation:
         return None
 
     def target(self) -> MotionTarget:
-        return MotionTarget(MotionMode.MOVE, cast(np.ndarray, self.wp).copy(), self.core.p_rcm, depth_limit=self.depth_limit())
+        return MotionTarget(
+            MotionMode.MOVE, cast(np.ndarray, self.wp).copy(), self.core.p_rcm, depth_limit=self.depth_limit()
+        )

@@ -1,4 +1,5 @@
 """What the workflow reports each cycle: ``WorkflowOutput``, and what it waits for from the operator."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -41,8 +42,9 @@ _ASKS = {
 }
 
 
-def waiting_for(state: TaskState, *, microscope_goal_set: bool, bscan_goal_set: bool, pause_reason: str,
-                rcm_known: bool) -> str:
+def waiting_for(
+    state: TaskState, *, microscope_goal_set: bool, bscan_goal_set: bool, pause_reason: str, rcm_known: bool
+) -> str:
     """What the workflow needs from the operator in ``state`` ("" while the robot works)."""
     if state in _ASKS:
         return _ASKS[state]
@@ -58,8 +60,11 @@ def waiting_for(state: TaskState, *, microscope_goal_set: bool, bscan_goal_set: 
         return f"operator: resume, retract or abort ({pause_reason})"
     if state is TaskState.ESTOPPED:
         if not rcm_known:  # the UI keys its button hints on these words: no 'entry' here
-            return ("operator: check the robot and the eye, then reset the e-stop (the workflow restarts at needle "
-                    "insertion)")
-        return ("operator: check the robot and the eye, then reset the e-stop (the robot keeps holding; retract "
-                "afterwards)")
+            return (
+                "operator: check the robot and the eye, then reset the e-stop (the workflow restarts at needle "
+                "insertion)"
+            )
+        return (
+            "operator: check the robot and the eye, then reset the e-stop (the robot keeps holding; retract afterwards)"
+        )
     return ""

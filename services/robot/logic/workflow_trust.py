@@ -19,6 +19,7 @@ Far from the retina (the trusted B-scan's ILM clearance, carried forward by the 
 since its capture, is at least ``far_clearance_m``) a B-scan stays good for longer: the scan plane
 lags a fast lateral move.
 """
+
 from __future__ import annotations
 
 import math
@@ -72,8 +73,15 @@ class PerceptionTrust:
     def _age(self, p: Perception) -> float:
         return data_age(self.core.t, p.received_t, p.latency_s)
 
-    def perception_problem(self, trusted: Perception | None, latest: Perception | None, view: str, what: str,
-                           stale_s: float, untrusted_span_s: float | None = None) -> str | None:
+    def perception_problem(
+        self,
+        trusted: Perception | None,
+        latest: Perception | None,
+        view: str,
+        what: str,
+        stale_s: float,
+        untrusted_span_s: float | None = None,
+    ) -> str | None:
         """``stale_s`` bounds the trusted perception's age (since capture); ``untrusted_span_s``, when given,
         also bounds the capture-time span of newer, untrusted ones (a run of missed frames)."""
         if latest is None:
@@ -94,8 +102,9 @@ class PerceptionTrust:
     def detection_problem(self, strict: bool = False) -> str | None:
         """``strict`` (starting or resuming): the newest detection itself must be trusted."""
         ps = self.core.s.perception
-        problem = self.perception_problem(self.det, self.det_latest, "microscope view", "microscope detection",
-                                          ps.detection_stale_s)
+        problem = self.perception_problem(
+            self.det, self.det_latest, "microscope view", "microscope detection", ps.detection_stale_s
+        )
         if problem is None and strict and self.det_latest is not None:
             problem = self.untrusted(self.det_latest, "microscope view")
         return problem
@@ -121,8 +130,7 @@ class PerceptionTrust:
         stale_s, span_s = ps.bscan_stale_s, (ps.insert_stale_s if inserting else None)
         if not inserting and not strict and self.far_from_tissue(self.bscan):
             stale_s = max(stale_s, ps.bscan_far_stale_s)
-        problem = self.perception_problem(self.bscan, self.bscan_latest, "B-scan", "B-scan perception", stale_s,
-                                          span_s)
+        problem = self.perception_problem(self.bscan, self.bscan_latest, "B-scan", "B-scan perception", stale_s, span_s)
         if problem is None and strict and self.bscan_latest is not None:
             problem = self.untrusted(self.bscan_latest, "B-scan")
         if problem is None and need_ilm and self.bscan is not None and self.bscan.tip_to_ilm_m() is None:
