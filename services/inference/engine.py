@@ -233,10 +233,11 @@ def time_cpu_precisions(repeats: int = 2) -> dict[str, float]:
     return out
 
 
-def measured_cpu_precision(
+def cpu_backend_record(
     threads: int | None = None, measure: Callable[[], dict[str, float]] = time_cpu_precisions
-) -> str:
-    """The faster CPU precision on this machine: from the cache, or measured now and cached."""
+) -> dict[str, Any]:
+    """This machine's CPU precision record (``precision``, ``forward_ms`` per precision): cached, or measured
+    now and cached."""
     key = f"{cpu_model()} | threads={threads or torch.get_num_threads()} | torch={torch.__version__}"
     path = backend_cache_path()
     try:
@@ -246,15 +247,16 @@ def measured_cpu_precision(
     except (OSError, ValueError):
         cache = {}
     hit = cache.get(key)
-    if isinstance(hit, dict) and hit.get("precision") in CPU_PRECISIONS:
-        return str(hit["precision"])
+    if isinstance(hit, dict) and hit.get("precision") in CPU_PRECISIONS and isinstance(hit.get("forward_ms"), dict):
+        return hit
     times = measure()
     best = min(times, key=lambda k: times[k])
-    cache[key] = {
+    record = {
         "precision": best,
         "forward_ms": {k: round(v * 1e3, 1) for k, v in times.items()},
         "measured_unix": time.time(),
     }
+    cache[key] = record
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
@@ -263,7 +265,14 @@ def measured_cpu_precision(
     except OSError as e:
         log.warning("backend cache %s not written (%s): the next start measures again", path, e)
     log.info("CPU backend for %s: %s (%s)", key, best, ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in times.items()))
-    return best
+    return record
+
+
+def measured_cpu_precision(
+    threads: int | None = None, measure: Callable[[], dict[str, float]] = time_cpu_precisions
+) -> str:
+    """The faster CPU precision on this machine: from the cache, or measured now and cached."""
+    return str(cpu_backend_record(threads, measure)["precision"])
 
 
 def select_backend(

@@ -160,6 +160,113 @@ def _percentile(x: np.ndarray, q: float) -> float:
     return float(np.percentile(x, q)) if x.size else float("nan")
 
 
+def _count_layer_errors(
+    rows: Any,
+    gts: tuple[np.ndarray, np.ndarray],
+    lit: np.ndarray,
+    errs: tuple[list[float], list[float], list[float], list[float]],
+    layer_counts: dict[str, int],
+) -> None:
+    """One B-scan's layer errors (all and unshadowed A-lines, ILM and RPE) and column counts, accumulated."""
+    ilm_err, rpe_err, ilm_err_lit, rpe_err_lit = errs
+    for pr, pv, gt, acc, acc_lit in (
+        (rows.ilm_row, rows.ilm_valid, gts[0], ilm_err, ilm_err_lit),
+        (rows.rpe_row, rows.rpe_valid, gts[1], rpe_err, rpe_err_lit),
+    ):
+        g_ok = np.isfinite(gt)
+        both = g_ok & pv
+        e = np.abs(pr[both] - gt[both])
+        acc.extend(e.tolist())
+        acc_lit.extend(e[lit[both]].tolist())
+        layer_counts["gt_cols"] += int(g_ok.sum())
+        layer_counts["pred_cols"] += int(both.sum())
+        layer_counts["missed"] += int((g_ok & ~pv).sum())
+        layer_counts["false_valid"] += int((~g_ok & pv).sum())
+        layer_counts["outlier"] += int((e > FAIL_PX).sum())
+        layer_counts["lit_cols"] += int((g_ok & lit).sum())
+        layer_counts["lit_missed"] += int((g_ok & lit & ~pv).sum())
+        layer_counts["shadow_cols"] += int((g_ok & ~lit).sum())
+        layer_counts["shadow_valid"] += int((g_ok & ~lit & pv).sum())
+
+
+def _keypoint_metrics(
+    tip_err: list[float],
+    base_err: list[float],
+    tip_depth_err: list[float],
+    conf_tip: list[float],
+    conf_min: list[float],
+    vis: list[bool],
+) -> dict[str, float]:
+    """Held-out keypoint metrics: errors on visible tips, failures and how confidence flags them."""
+    m: dict[str, float] = {}
+    if tip_err:
+        te, be, de = np.array(tip_err), np.array(base_err), np.array(tip_depth_err)
+        c, cm, v = np.array(conf_tip), np.array(conf_min), np.array(vis)
+        tv, bv, dv, cv = te[v], be[v], de[v], c[v]
+        failed = tv > FAIL_PX
+        m.update(
+            {
+                "n_visible": int(v.sum()),
+                "n_not_visible": int((~v).sum()),
+                "tip_median_px": _percentile(tv, 50),
+                "tip_p95_px": _percentile(tv, 95),
+                "base_median_px": _percentile(bv, 50),
+                "base_p95_px": _percentile(bv, 95),
+                "tip_depth_median_px": _percentile(dv, 50),
+                "tip_depth_p95_px": _percentile(dv, 95),
+                "tip_fail_rate": float(failed.mean()) if failed.size else float("nan"),
+                "tip_fail_flagged": float((cv[failed] < CONF_THRESHOLD).mean()) if failed.any() else float("nan"),
+                "tip_unflagged_fail_rate": float((failed & (cv >= CONF_THRESHOLD)).mean())
+                if failed.size
+                else float("nan"),
+                "good_rejected_rate": float(((~failed) & (cv < CONF_THRESHOLD)).mean())
+                if failed.size
+                else float("nan"),
+                "not_visible_false_alarm": float((c[~v] >= CONF_THRESHOLD).mean()) if (~v).any() else float("nan"),
+                # the same with the engine's overall confidence, min(tip, base)
+                "tip_fail_flagged_min_conf": float((cm[v][failed] < CONF_THRESHOLD).mean())
+                if failed.any()
+                else float("nan"),
+                "good_rejected_rate_min_conf": float(((~failed) & (cm[v] < CONF_THRESHOLD)).mean())
+                if failed.size
+                else float("nan"),
+            }
+        )
+    return m
+
+
+def _layer_metrics(
+    ilm_err: list[float],
+    rpe_err: list[float],
+    ilm_err_lit: list[float],
+    rpe_err_lit: list[float],
+    layer_counts: dict[str, int],
+) -> dict[str, float]:
+    """Held-out layer metrics: errors on valid A-lines, lit and shadowed columns, missed and false columns."""
+    m: dict[str, float] = {}
+    if ilm_err or rpe_err or layer_counts["gt_cols"]:
+        ie, re_ = np.array(ilm_err), np.array(rpe_err)
+        g = max(layer_counts["gt_cols"], 1)
+        m.update(
+            {
+                "ilm_mae_px": float(ie.mean()) if ie.size else float("nan"),
+                "rpe_mae_px": float(re_.mean()) if re_.size else float("nan"),
+                "ilm_median_px": _percentile(ie, 50),
+                "rpe_median_px": _percentile(re_, 50),
+                "ilm_p95_px": _percentile(ie, 95),
+                "rpe_p95_px": _percentile(re_, 95),
+                "ilm_mae_unshadowed_px": float(np.mean(ilm_err_lit)) if ilm_err_lit else float("nan"),
+                "rpe_mae_unshadowed_px": float(np.mean(rpe_err_lit)) if rpe_err_lit else float("nan"),
+                "layer_missed_rate": layer_counts["missed"] / g,
+                "layer_outlier_rate": layer_counts["outlier"] / max(layer_counts["pred_cols"], 1),
+                "layer_false_valid_cols": layer_counts["false_valid"],
+                "layer_missed_rate_unshadowed": layer_counts["lit_missed"] / max(layer_counts["lit_cols"], 1),
+                "layer_shadow_claimed_valid_rate": layer_counts["shadow_valid"] / max(layer_counts["shadow_cols"], 1),
+            }
+        )
+    return m
+
+
 def evaluate(
     net: str,
     model: torch.nn.Module,
@@ -214,78 +321,12 @@ def evaluate(
                     else:  # toy data without full-resolution labels: compare at network resolution
                         gts = (ds.ilm_row[k], ds.rpe_row[k])  # type: ignore[index]
                         lit = np.ones(len(gts[0]), bool)
-                    for pr, pv, gt, acc, acc_lit in (
-                        (rows.ilm_row, rows.ilm_valid, gts[0], ilm_err, ilm_err_lit),
-                        (rows.rpe_row, rows.rpe_valid, gts[1], rpe_err, rpe_err_lit),
-                    ):
-                        g_ok = np.isfinite(gt)
-                        both = g_ok & pv
-                        e = np.abs(pr[both] - gt[both])
-                        acc.extend(e.tolist())
-                        acc_lit.extend(e[lit[both]].tolist())
-                        layer_counts["gt_cols"] += int(g_ok.sum())
-                        layer_counts["pred_cols"] += int(both.sum())
-                        layer_counts["missed"] += int((g_ok & ~pv).sum())
-                        layer_counts["false_valid"] += int((~g_ok & pv).sum())
-                        layer_counts["outlier"] += int((e > FAIL_PX).sum())
-                        layer_counts["lit_cols"] += int((g_ok & lit).sum())
-                        layer_counts["lit_missed"] += int((g_ok & lit & ~pv).sum())
-                        layer_counts["shadow_cols"] += int((g_ok & ~lit).sum())
-                        layer_counts["shadow_valid"] += int((g_ok & ~lit & pv).sum())
+                    _count_layer_errors(rows, gts, lit, (ilm_err, rpe_err, ilm_err_lit, rpe_err_lit), layer_counts)
     m: dict[str, float] = {}
     if tip_err:
-        te, be, de = np.array(tip_err), np.array(base_err), np.array(tip_depth_err)
-        c, cm, v = np.array(conf_tip), np.array(conf_min), np.array(vis)
-        tv, bv, dv, cv = te[v], be[v], de[v], c[v]
-        failed = tv > FAIL_PX
-        m.update(
-            {
-                "n_visible": int(v.sum()),
-                "n_not_visible": int((~v).sum()),
-                "tip_median_px": _percentile(tv, 50),
-                "tip_p95_px": _percentile(tv, 95),
-                "base_median_px": _percentile(bv, 50),
-                "base_p95_px": _percentile(bv, 95),
-                "tip_depth_median_px": _percentile(dv, 50),
-                "tip_depth_p95_px": _percentile(dv, 95),
-                "tip_fail_rate": float(failed.mean()) if failed.size else float("nan"),
-                "tip_fail_flagged": float((cv[failed] < CONF_THRESHOLD).mean()) if failed.any() else float("nan"),
-                "tip_unflagged_fail_rate": float((failed & (cv >= CONF_THRESHOLD)).mean())
-                if failed.size
-                else float("nan"),
-                "good_rejected_rate": float(((~failed) & (cv < CONF_THRESHOLD)).mean())
-                if failed.size
-                else float("nan"),
-                "not_visible_false_alarm": float((c[~v] >= CONF_THRESHOLD).mean()) if (~v).any() else float("nan"),
-                # the same with the engine's overall confidence, min(tip, base)
-                "tip_fail_flagged_min_conf": float((cm[v][failed] < CONF_THRESHOLD).mean())
-                if failed.any()
-                else float("nan"),
-                "good_rejected_rate_min_conf": float(((~failed) & (cm[v] < CONF_THRESHOLD)).mean())
-                if failed.size
-                else float("nan"),
-            }
-        )
+        m.update(_keypoint_metrics(tip_err, base_err, tip_depth_err, conf_tip, conf_min, vis))
     if ilm_err or rpe_err or layer_counts["gt_cols"]:
-        ie, re_ = np.array(ilm_err), np.array(rpe_err)
-        g = max(layer_counts["gt_cols"], 1)
-        m.update(
-            {
-                "ilm_mae_px": float(ie.mean()) if ie.size else float("nan"),
-                "rpe_mae_px": float(re_.mean()) if re_.size else float("nan"),
-                "ilm_median_px": _percentile(ie, 50),
-                "rpe_median_px": _percentile(re_, 50),
-                "ilm_p95_px": _percentile(ie, 95),
-                "rpe_p95_px": _percentile(re_, 95),
-                "ilm_mae_unshadowed_px": float(np.mean(ilm_err_lit)) if ilm_err_lit else float("nan"),
-                "rpe_mae_unshadowed_px": float(np.mean(rpe_err_lit)) if rpe_err_lit else float("nan"),
-                "layer_missed_rate": layer_counts["missed"] / g,
-                "layer_outlier_rate": layer_counts["outlier"] / max(layer_counts["pred_cols"], 1),
-                "layer_false_valid_cols": layer_counts["false_valid"],
-                "layer_missed_rate_unshadowed": layer_counts["lit_missed"] / max(layer_counts["lit_cols"], 1),
-                "layer_shadow_claimed_valid_rate": layer_counts["shadow_valid"] / max(layer_counts["shadow_cols"], 1),
-            }
-        )
+        m.update(_layer_metrics(ilm_err, rpe_err, ilm_err_lit, rpe_err_lit, layer_counts))
     model.train()
     return m
 

@@ -215,6 +215,13 @@ def test_ui_with_stand_in_rig(browser_page, zenoh_router, peer_factory, stack_en
 
     from eyesurg.launcher import free_port, stop_all
 
+    ms = _microscope_forward_ms()
+    if ms > MAX_MICROSCOPE_FORWARD_MS:
+        pytest.skip(
+            f"this CPU runs the microscope network in {ms:.0f} ms on one thread (> {MAX_MICROSCOPE_FORWARD_MS:.0f} ms): "
+            "its detections reach the robot older than the 0.5 s the workflow needs to start, so the procedure "
+            "cannot start on this machine (docs/perception.md)"
+        )
     page, errors = browser_page
     http = free_port()
     env = dict(stack_env, EYESURG_HTTP_PORT=str(http))
@@ -239,12 +246,32 @@ def _full_stack_available() -> bool:
     )
 
 
+#: The workflow starts navigating only on a microscope detection under 0.5 s old (capture to receipt,
+#: ``perception.detection_stale_s``).  A frame waits for the latest-only loop to finish the call in
+#: progress, then takes one call itself: its age is up to two calls, so a call must stay under 250 ms.
+MAX_MICROSCOPE_FORWARD_MS = 250.0
+
+
+def _microscope_forward_ms() -> float:
+    from services.inference import engine as eng
+
+    rec = eng.cpu_backend_record(1)
+    return float(rec["forward_ms"][rec["precision"]])
+
+
 @pytest.mark.skipif(not _full_stack_available(), reason="robot/oct/inference services not built yet")
 def test_ui_full_stack(browser_page, tmp_path):
     """The whole stack on the twin (``eyesurg up``): the robot moves only once the microscope net sees the
     needle and the workflow trusts its perception, so this is the UI's end-to-end check (about 25 s)."""
     from eyesurg.launcher import free_port, stop_all
 
+    ms = _microscope_forward_ms()
+    if ms > MAX_MICROSCOPE_FORWARD_MS:
+        pytest.skip(
+            f"this CPU runs the microscope network in {ms:.0f} ms on one thread (> {MAX_MICROSCOPE_FORWARD_MS:.0f} ms): "
+            "its detections reach the robot older than the 0.5 s the workflow needs to start, so the procedure "
+            "cannot start on this machine (docs/perception.md)"
+        )
     page, errors = browser_page
     http = free_port()
     env = dict(os.environ, PYTHONPATH=str(ROOT), EYESURG_LOG_LEVEL="WARNING")

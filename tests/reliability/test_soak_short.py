@@ -21,6 +21,7 @@ pytestmark = pytest.mark.skipif(
 )
 
 
+@pytest.mark.timeout(900)  # the stack starts in minutes on a CPU where each network call takes 0.3-0.8 s
 def test_short_soak_runs_trials_and_keeps_its_bounds(tmp_path):
     out = tmp_path / "soak"
     proc = subprocess.run(
