@@ -51,6 +51,7 @@ def test_docs_and_code_describe_the_system_as_it_is():
         *ROOT.glob("*.md"),
         *(ROOT / "results").rglob("*.md"),
         *(ROOT / "models").glob("*.md"),
+        *(ROOT / "models").glob("*.json"),
         *(ROOT / "docs").rglob("*.md"),
         *(ROOT / "services").rglob("*.md"),
         *(ROOT / "shared").rglob("*.md"),
