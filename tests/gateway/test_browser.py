@@ -215,13 +215,6 @@ def test_ui_with_stand_in_rig(browser_page, zenoh_router, peer_factory, stack_en
 
     from eyesurg.launcher import free_port, stop_all
 
-    ms = _microscope_forward_ms()
-    if ms > MAX_MICROSCOPE_FORWARD_MS:
-        pytest.skip(
-            f"this CPU runs the microscope network in {ms:.0f} ms on one thread (> {MAX_MICROSCOPE_FORWARD_MS:.0f} ms): "
-            "its detections reach the robot older than the 0.5 s the workflow needs to start, so the procedure "
-            "cannot start on this machine (docs/perception.md)"
-        )
     page, errors = browser_page
     http = free_port()
     env = dict(stack_env, EYESURG_HTTP_PORT=str(http))
