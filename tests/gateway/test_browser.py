@@ -233,6 +233,28 @@ def test_ui_with_stand_in_rig(browser_page, zenoh_router, peer_factory, stack_en
         stop_all([gw])
 
 
+def test_a_token_link_works_in_an_already_open_tab(browser_page, stack_env):
+    from eyesurg.launcher import free_port, stop_all
+
+    page, errors = browser_page
+    http = free_port()
+    env = dict(stack_env, EYESURG_HTTP_PORT=str(http), EYESURG_REQUIRE_TOKEN="true", EYESURG_OPERATOR_TOKEN="t0ken-abc")
+    gw = subprocess.Popen([sys.executable, "-m", "eyesurg.cli", "gateway"], env=env, cwd=ROOT)
+    _SERVER[:] = [gw]
+    try:
+        url = f"http://127.0.0.1:{http}/"
+        _wait_http(url + "healthz", 30, gw)
+        page.goto(url)
+        _wait_js(page, "document.getElementById('auth-badge').textContent.includes('locked')", 20, "viewer, locked")
+        page.evaluate("location.hash = '#token=t0ken-abc'")
+        _wait_js(page, "document.getElementById('auth-badge').textContent === 'operator'", 10, "the token taken")
+        assert _js(page, "location.hash") == "" and _js(page, "gw.token") == "t0ken-abc"
+        assert not errors, errors
+    finally:
+        _SERVER.clear()
+        stop_all([gw])
+
+
 def _full_stack_available() -> bool:
     return all(
         importlib.util.find_spec(f"services.{s}.service") is not None for s in ("robot", "oct", "camera", "inference")

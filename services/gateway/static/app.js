@@ -481,6 +481,8 @@
 
   // ---------------------------------------------------------------- wiring
   loadToken();
+  // A token link pasted into a tab that is already open takes effect at once, not after a reload.
+  window.addEventListener("hashchange", loadToken);
   const views = [new View("microscope"), new View("bscan")];
   gw.views = { microscope: views[0], bscan: views[1] };
   connectState();
