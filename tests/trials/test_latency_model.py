@@ -89,3 +89,13 @@ def test_a_busy_stage_takes_the_latest_input_and_delivers_after_compute_plus_a_h
     assert 20 <= len(out) <= 35  # ~10 results/s: busy ~0.1 s each, not the input's 30/s
     assert ages.min() >= 0.04 and 0.11 <= np.median(ages) < 0.2  # compute (median 0.1) + the 0.01 s hop
     assert _run(1) == out and _run(2) != out  # deterministic by seed
+
+
+def test_campaign_options_refuse_an_unknown_profile_and_a_silly_rate(capsys):
+    from eyesurg.trials.campaign import parse
+
+    for argv, word in ((["--profile", "no-such-rig"], "--profile"), (["--perception-hz", "0"], "--perception-hz")):
+        with pytest.raises(SystemExit) as e:
+            parse(argv)
+        assert e.value.code == 2 and word in capsys.readouterr().err
+    assert parse(["--profile", "paper-rig"]).profile == "paper-rig"
