@@ -30,6 +30,10 @@ from shared import topics as tp
 class Bounds:
     memory_growth_mb: float = 64.0  # per service, from the end of warm-up to the end
     rate_drop_fraction: float = 0.25  # achieved rate in the last window vs the first
+    # Services count their rates over a sliding window (shared.bus.RateMeter, 2 s): a drop of fewer than
+    # this many messages per window is within what the count can resolve, at any bound.
+    rate_window_s: float = 2.0
+    rate_resolution_msgs: float = 2.0
     warmup_s: float = 60.0
 
 
@@ -94,7 +98,8 @@ def evaluate(samples: list[dict[str, Any]], bounds: Bounds) -> tuple[dict[str, A
         figures[k] = {"first": round(a, 2), "last": round(b, 2)}
         if k.endswith(".rss_mb") and b - a > bounds.memory_growth_mb:
             broken.append(f"{k}: grew {b - a:.1f} MB (bound {bounds.memory_growth_mb} MB)")
-        if ".pub." in k and a > 1.0 and b < (1.0 - bounds.rate_drop_fraction) * a:
+        resolvable = (a - b) * bounds.rate_window_s >= bounds.rate_resolution_msgs
+        if ".pub." in k and a > 1.0 and b < (1.0 - bounds.rate_drop_fraction) * a and resolvable:
             broken.append(f"{k}: rate fell from {a:.1f} to {b:.1f} Hz")
         if k.endswith(".drops") and k.startswith("robot.") and b > a:
             broken.append(f"{k}: the robot's command queue dropped messages")

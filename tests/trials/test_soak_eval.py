@@ -31,3 +31,14 @@ def test_memory_growth_rate_drop_and_command_drops_are_reported():
 
 def test_no_samples_is_a_failure():
     assert evaluate([], Bounds())[1] == ["no samples"]
+
+
+def test_a_rate_drop_is_judged_only_where_the_rate_window_can_resolve_it():
+    def samples(a: float, b: float):
+        return [{"t": float(i), "inference.pub.inference/tool": a if i < 100 else b} for i in range(200)]
+
+    # 1.5 -> 1.0 Hz is one message fewer per 2 s window: the count's own step, not a measured drop.
+    assert evaluate(samples(1.5, 1.0), Bounds(warmup_s=20))[1] == []
+    # 4 -> 2.5 Hz is three fewer per window, and more than 25 %: a drop.
+    assert evaluate(samples(4.0, 2.5), Bounds(warmup_s=20))[1]
+    assert evaluate(samples(20.0, 14.0), Bounds(warmup_s=20))[1]
