@@ -43,6 +43,9 @@ class LockstepConfig:
     control_hz: float = 50.0
     calibration_dir: str | None = None
     models_dir: str | None = None
+    # Network size (services.inference.nets.SIZES): pinned, never "auto", so a campaign's perception does not
+    # depend on which weights happen to ship; its path is the faster eager torch one on this CPU.
+    networks: str = "paper"
     engine: Any = None  # a PerceptionEngine to reuse across trials (loading weights once)
     auto_start: bool = False
     # A DeploymentProfile (eyesurg.runtime.latency): its rates replace the ones above, and each perception
@@ -51,10 +54,10 @@ class LockstepConfig:
     mode: str = "autonomous"  # or "robot-assisted": the simulated surgeon drives the robot
 
 
-def default_engine(models_dir: str | None = None) -> Any:
+def default_engine(models_dir: str | None = None, networks: str = "paper") -> Any:
     from services.inference.engine import DEFAULT_MODELS_DIR, PerceptionEngine
 
-    return PerceptionEngine(models_dir or DEFAULT_MODELS_DIR)
+    return PerceptionEngine(models_dir or DEFAULT_MODELS_DIR, precision="auto-eager", size=networks)
 
 
 #: A simulated rig does not drift, so a campaign's galvo calibration is pinned by the campaign, not by
@@ -152,7 +155,7 @@ class LockstepRig:
             scanner=self.scanner,
             context=DeviceContext(clock=self.clock, seed=cfg.seed, eye=cfg.eye, links=links),
         )
-        self.engine = cfg.engine or default_engine(cfg.models_dir)
+        self.engine = cfg.engine or default_engine(cfg.models_dir, cfg.networks)
         self.inference = InferenceNode(bus("inference"), self.engine)
         rs = robot_settings_for(cfg)
         if cfg.mode == "robot-assisted":

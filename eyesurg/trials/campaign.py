@@ -57,6 +57,12 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--record", action="store_true", help="live: record every trial to MCAP")
     ap.add_argument("--models", default=None, help="lockstep: weights directory (default models/)")
     ap.add_argument(
+        "--networks",
+        choices=("paper", "student"),
+        default="paper",
+        help="lockstep: the paper's networks or the students (services/inference/nets.py SIZES)",
+    )
+    ap.add_argument(
         "--combine",
         type=Path,
         nargs="+",
@@ -108,7 +114,7 @@ def lockstep_config(args: argparse.Namespace, **kw: Any) -> Any:
         from eyesurg.runtime.latency import load_profile
 
         profile = load_profile(args.profile)
-    cfg = LockstepConfig(mode=args.mode, models_dir=args.models, profile=profile, **kw)
+    cfg = LockstepConfig(mode=args.mode, models_dir=args.models, networks=args.networks, profile=profile, **kw)
     if args.perception_hz is not None:
         cfg.infer_microscope_hz = cfg.infer_bscan_hz = float(args.perception_hz)
     if args.bscan_hz is not None:
@@ -176,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.runtime == "lockstep":
         from eyesurg.runtime.lockstep import default_engine
 
-        engine = default_engine(args.models)
+        engine = default_engine(args.models, args.networks)
         cal_dir = str(out / "calibration")
         bar = tqdm(range(args.n), desc=f"{args.mode} trials", unit="trial")
         for i in bar:
@@ -213,6 +219,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = lockstep_config(args, calibration_dir=str(out / "calibration"))
         summary["settings"] = resolved_settings(cfg)
         summary["inference_backend"] = str(getattr(engine, "backend", ""))
+        summary["networks"] = str(getattr(engine, "size", "paper"))
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     return 0
 

@@ -8,37 +8,37 @@ reading the weights.  ``services/inference/service.py`` wraps this in the bus.
 * ``PerceptionEngine`` -- the three (or microscope + fused) together on one backend; the layer net can look
   at a row window of the B-scan only (``window.py`` places it, ``eval_window.py`` measures it).
 
-Weights live in ``models/<net>.pt`` (fp16 state dict; the fused net's convolutions int8 per channel) with a card ``models/<net>.json`` that records the
-input resolution and the file's sha256; loading refuses a missing or corrupt file with a ``WeightsError``
-naming the file and the command that retrains it.
+Weights live in ``models/<name>.pt`` (fp16 state dict; the fused net's convolutions int8 per channel) with a
+card ``models/<name>.json`` that records the architecture, input resolution and the file's sha256; loading
+refuses a missing or corrupt file with a ``WeightsError`` naming the file and the command that retrains it.
+Each net has the paper's size and a student (``nets.SIZES``); ``size="auto"`` runs the paper's on a GPU and
+the students on a CPU where all of them passed their gate against their teachers (``students_ship``).
 
-Backend: CUDA in fp16 with channels_last when present.  On a CPU, ``precision="auto"`` is whichever of
-fp32 and bf16 autocast with channels_last runs the microscope network faster on this CPU at this thread
-count, measured at the first start and cached per CPU model, thread count and torch version
-(``cpu_backend.json`` under ``$EYESURG_CACHE_DIR``, default ``~/.cache/eyesurg``): bf16 is 2.6-3.5x faster
-on a Xeon with AMX and about 2x on an EPYC with avx512_bf16, and 7x slower than fp32 on an EPYC with
-AVX2 only, so no CPU flag decides it.  ``precision="measure"`` times both on each network instead.
+Backend (``backend.py``): CUDA in fp16 with channels_last; on a CPU the path (fp32 or bf16, eager or frozen
+graph, or ONNX Runtime) measured fastest on this machine at the first start and cached.
 """
 
 from __future__ import annotations
 
-import copy
 import hashlib
 import json
 import logging
 import os
 import time
-import warnings
-from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 import torch
 
-from .nets import build_net
+from .backend import (
+    ONNXRUNTIME,
+    Backend,
+    freeze_for_inference,
+    select_backend,
+)
+from .nets import build_net, model_name
 from .postprocess import clean_layers, decode_keypoints, extract_layers, layers_to_full, net_to_full
 
 log = logging.getLogger(__name__)
@@ -125,7 +125,7 @@ def load_weights(net: str, models_dir: str = DEFAULT_MODELS_DIR) -> tuple[torch.
             f"{str(card.get('sha256'))[:12]}...); retrain the network with `{retrain_command(net)}`"
         )
     try:
-        model, _ = load_state_into(build_net(card.get("arch_kind", net)), path)
+        model, _ = load_state_into(build_net(card.get("arch_kind", net), card.get("arch_size", "paper")), path)
     except Exception as e:  # a file whose hash matches but does not fit the architecture
         raise WeightsError(
             f"weights {path} do not load ({e}); retrain the network with `{retrain_command(net)}`"
@@ -154,162 +154,6 @@ def load_state_into(model: torch.nn.Module, path: str) -> tuple[torch.nn.Module,
     return model, n_int8
 
 
-def has_amx() -> bool:
-    """True when the CPU has AMX tiles for bf16 (what makes bf16 autocast pay off on the CPU)."""
-    try:
-        cap = torch.backends.cpu.get_cpu_capability()
-        if "AMX" in str(cap).upper():
-            return True
-    except Exception:
-        pass
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    flags = line.split()
-                    return "amx_bf16" in flags and "amx_tile" in flags
-    except OSError:
-        pass
-    return False
-
-
-@dataclass
-class Backend:
-    """Where and how networks run."""
-
-    device: str  # "cuda" or "cpu"
-    precision: str  # "fp16", "bf16" or "fp32"
-    channels_last: bool
-    threads: int | None = None
-    # Run a frozen TorchScript graph (conv+BN folded, oneDNN-fused) instead of the eager module: ~20 % faster
-    # on this CPU; outputs differ from eager only by bf16 rounding (see ``freeze_for_inference``).
-    graph: bool = False
-
-    @property
-    def autocast_dtype(self) -> torch.dtype | None:
-        return {"fp16": torch.float16, "bf16": torch.bfloat16}.get(self.precision)
-
-
-CPU_PRECISIONS = ("fp32", "bf16")
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or platform.machine()
-
-
-def backend_cache_path() -> Path:
-    root = os.environ.get("EYESURG_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "eyesurg")
-    return Path(root) / "cpu_backend.json"
-
-
-def time_cpu_precisions(repeats: int = 2) -> dict[str, float]:
-    """Seconds per forward pass of the microscope network (random weights: speed does not depend on them)
-    at its deployment input size, in fp32 and in bf16 autocast with channels_last, on this process's threads."""
-    net = build_net("microscope").eval()
-    x = torch.randn(1, 3, 240, 320)
-    out: dict[str, float] = {}
-    for prec in CPU_PRECISIONS:
-        m, xx = net, x
-        if prec != "fp32":
-            m = copy.deepcopy(net).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-            xx = x.contiguous(memory_format=torch.channels_last)
-        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=prec == "bf16"):
-            m(xx)  # first call: kernels chosen and caches warmed
-            times = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                m(xx)
-                times.append(time.perf_counter() - t0)
-        out[prec] = min(times)
-    return out
-
-
-def cpu_backend_record(
-    threads: int | None = None, measure: Callable[[], dict[str, float]] = time_cpu_precisions
-) -> dict[str, Any]:
-    """This machine's CPU precision record (``precision``, ``forward_ms`` per precision): cached, or measured
-    now and cached."""
-    key = f"{cpu_model()} | threads={threads or torch.get_num_threads()} | torch={torch.__version__}"
-    path = backend_cache_path()
-    try:
-        cache = json.loads(path.read_text())
-        if not isinstance(cache, dict):
-            cache = {}
-    except (OSError, ValueError):
-        cache = {}
-    hit = cache.get(key)
-    if isinstance(hit, dict) and hit.get("precision") in CPU_PRECISIONS and isinstance(hit.get("forward_ms"), dict):
-        return hit
-    times = measure()
-    best = min(times, key=lambda k: times[k])
-    record = {
-        "precision": best,
-        "forward_ms": {k: round(v * 1e3, 1) for k, v in times.items()},
-        "measured_unix": time.time(),
-    }
-    cache[key] = record
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(cache, indent=1))
-        tmp.replace(path)
-    except OSError as e:
-        log.warning("backend cache %s not written (%s): the next start measures again", path, e)
-    log.info("CPU backend for %s: %s (%s)", key, best, ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in times.items()))
-    return record
-
-
-def measured_cpu_precision(
-    threads: int | None = None, measure: Callable[[], dict[str, float]] = time_cpu_precisions
-) -> str:
-    """The faster CPU precision on this machine: from the cache, or measured now and cached."""
-    return str(cpu_backend_record(threads, measure)["precision"])
-
-
-def select_backend(
-    device: str = "auto", precision: str = "auto", threads: int | None = None, graph: bool = False
-) -> Backend:
-    """Choose device and precision: CUDA fp16, or on a CPU the measured faster precision (``auto``).
-    ``precision="measure"`` is resolved later by ``_Runner`` timing both on each network."""
-    if threads is not None:
-        torch.set_num_threads(threads)
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    if device == "cuda":
-        prec = "fp16" if precision in ("auto", "measure") else precision
-        return Backend("cuda", prec, True, threads, graph)
-    if precision == "auto":
-        precision = measured_cpu_precision(threads)
-    return Backend("cpu", precision, precision != "fp32", threads, graph)
-
-
-def freeze_for_inference(model: torch.nn.Module, example: torch.Tensor, backend: Backend) -> torch.nn.Module:
-    """``model`` traced on ``example`` (the deployment input size) and frozen: batch norms folded into the
-    convolutions, constants inlined, oneDNN fusions applied.  Only valid for inputs of ``example``'s shape,
-    which the runner guarantees (it checks and resizes every image)."""
-    dt = backend.autocast_dtype
-    with (
-        torch.inference_mode(False),
-        torch.no_grad(),
-        torch.autocast(backend.device, dtype=dt, enabled=dt is not None, cache_enabled=False),
-    ):
-        with warnings.catch_warnings():  # shape checks become constants: exactly what is wanted here
-            warnings.simplefilter("ignore", torch.jit.TracerWarning)
-            traced = torch.jit.trace(model.eval(), example, check_trace=False)
-        frozen = torch.jit.optimize_for_inference(torch.jit.freeze(traced))
-    frozen.in_ch = getattr(model, "in_ch", example.shape[1])  # type: ignore[attr-defined]
-    return frozen
-
-
 class _Runner:
     """One network on one backend: preprocessing, forward pass, logits back as float32 numpy."""
 
@@ -321,6 +165,7 @@ class _Runner:
         model: torch.nn.Module | None = None,
         card: dict[str, Any] | None = None,
         window_rows: int = 0,
+        crop: tuple[int, int] = (0, 0),
     ) -> None:
         if model is None:
             model, card = load_weights(net, models_dir)
@@ -329,6 +174,7 @@ class _Runner:
         self.scale = float(self.card.get("scale", 2.0))
         self.backend = backend or select_backend()
         self.window_rows = int(window_rows)  # full-res height of the row window also run (0: none)
+        self.crop = (int(crop[0]), int(crop[1]))  # full-res (rows, cols) of the crop also run ((0, 0): none)
         self.eager = self.model = model.eval()
         self._graphs: dict[tuple[int, ...], torch.nn.Module] = {}  # frozen graph per network input size
         if self.backend.precision == "measure":
@@ -336,13 +182,17 @@ class _Runner:
         self._place()
 
     def _place(self) -> None:
+        self._onnx: dict[tuple[int, ...], Any] = {}
+        if self.backend.runtime == ONNXRUNTIME:
+            self._place_onnx()
+            return
         self.eager = self.eager.to(self.backend.device)
         if self.backend.channels_last:
             self.eager = self.eager.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # Module.to takes memory_format; torch's overloads omit it
         self.model = self.eager
         self._graphs = {}
         if self.backend.graph:
-            inputs = [self._dummy_input()] + ([self._dummy_input()[: self.window_rows]] if self.window_rows else [])
+            inputs = self._inputs()
             try:
                 for img in inputs:
                     small = self.resize(img, allow_rows=True)
@@ -366,6 +216,23 @@ class _Runner:
             for img in inputs:
                 for _ in range(3):
                     self.forward(self.resize(img, allow_rows=True), resized=True)
+
+    def _inputs(self) -> list[np.ndarray]:
+        """Full-resolution dummy images of every shape this runner is called with (whole, row window)."""
+        full = self._dummy_input()
+        out = [full] + ([full[: self.window_rows]] if self.window_rows else [])
+        return out + ([full[: self.crop[0], : self.crop[1]]] if self.crop[0] and self.crop[1] else [])
+
+    def _place_onnx(self) -> None:
+        from .onnx_runtime import OnnxModel  # noqa: PLC0415  (onnxruntime loads only where it is chosen)
+
+        self.eager = self.eager.to("cpu").to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]
+        self.model = self.eager
+        for img in self._inputs():
+            x = self.preprocess(self.resize(img, allow_rows=True), True)
+            self._onnx[tuple(x.shape[-2:])] = OnnxModel(self.eager, tuple(x.shape), self.backend.threads)
+        for img in self._inputs():
+            self.forward(self.resize(img, allow_rows=True), resized=True)  # first runs allocate: pay that now
 
     def _measure_precision(self) -> Backend:
         x = self._dummy_input()
@@ -392,19 +259,21 @@ class _Runner:
 
     @property
     def full_size(self) -> tuple[int, int]:
-        return tuple(self.card.get("full_size", (480, 640) if self.net == "microscope" else (1024, 512)))  # type: ignore[return-value]
+        return tuple(self.card.get("full_size", (480, 640) if self.net.startswith("microscope") else (1024, 512)))  # type: ignore[return-value]
 
     def resize(self, image: np.ndarray, allow_rows: bool = False) -> np.ndarray:
         """The full-resolution image checked and reduced to the network's input resolution.  With
-        ``allow_rows`` a band of whole rows (a row window of a B-scan) is accepted too."""
+        ``allow_rows`` a band of whole rows (a row window of a B-scan) or the crop is accepted too."""
         h, w = self.full_size
+        shapes = {(h, w)}
         if allow_rows:
-            h = image.shape[0] if image.shape[0] in (h, self.window_rows) else h
-        if image.shape[:2] != (h, w):
+            shapes |= {(self.window_rows, w), self.crop}
+        if image.shape[:2] not in shapes:
             raise ValueError(f"{self.net} expects images of {h}x{w}, got {image.shape[:2]}")
         if self.scale != 1:
+            ih, iw = image.shape[:2]
             image = cv2.resize(
-                image, (int(round(w / self.scale)), int(round(h / self.scale))), interpolation=cv2.INTER_AREA
+                image, (int(round(iw / self.scale)), int(round(ih / self.scale))), interpolation=cv2.INTER_AREA
             )
         return image
 
@@ -422,6 +291,8 @@ class _Runner:
     @torch.inference_mode()
     def forward(self, image: np.ndarray, resized: bool = False) -> np.ndarray:
         x = self.preprocess(image, resized)
+        if self._onnx:
+            return self._onnx[tuple(x.shape[-2:])](x.numpy())[0]
         dt = self.backend.autocast_dtype
         model = self._graphs.get(tuple(x.shape[-2:]), self.eager) if self._graphs else self.model
         with torch.autocast(self.backend.device, dtype=dt, enabled=dt is not None):
@@ -459,10 +330,11 @@ class LayerResult:
         self.valid = self.ilm_valid & self.rpe_valid
 
 
-def _keypoints_from_logits(logits: np.ndarray, scale: float, row0: int = 0) -> KeypointResult:
-    """``row0``: the full-resolution row the logits' first row starts at (a row window)."""
+def _keypoints_from_logits(logits: np.ndarray, scale: float, row0: int = 0, col0: int = 0) -> KeypointResult:
+    """``row0``, ``col0``: the full-resolution row and column the logits start at (a row window, a crop)."""
     kp = decode_keypoints(logits[:2])
     xy = net_to_full(kp.xy, scale)
+    xy[:, 0] += col0
     xy[:, 1] += row0
     return KeypointResult(
         tip_px=(float(xy[0, 0]), float(xy[0, 1])),
@@ -482,12 +354,22 @@ def _layers_from_logits(
 
 
 class MicroscopeDetector(_Runner):
-    def __init__(self, models_dir: str = DEFAULT_MODELS_DIR, backend: Backend | None = None, **kw: Any) -> None:
-        super().__init__("microscope", models_dir, backend, **kw)
+    def __init__(
+        self, models_dir: str = DEFAULT_MODELS_DIR, backend: Backend | None = None, size: str = "paper", **kw: Any
+    ) -> None:
+        super().__init__(model_name("microscope", size), models_dir, backend, **kw)
 
-    def detect(self, image: np.ndarray) -> KeypointResult:
-        """(480, 640, 3) uint8 RGB -> tip and base (u, v) in full-resolution pixels."""
-        return _keypoints_from_logits(self.forward(image), self.scale)
+    def detect(self, image: np.ndarray, crop: tuple[int, int] | None = None) -> KeypointResult:
+        """(480, 640, 3) uint8 RGB -> tip and base (u, v) in full-resolution pixels; ``crop``: look only in the
+        ``self.crop``-sized region whose top-left corner is (row, col) ``crop``, results still in the frame's
+        pixels."""
+        if crop is None:
+            return _keypoints_from_logits(self.forward(image), self.scale)
+        (r0, c0), (h, w) = crop, self.crop
+        if not (h and w and 0 <= r0 <= image.shape[0] - h and 0 <= c0 <= image.shape[1] - w):
+            raise ValueError(f"crop at {crop} of size {self.crop} does not fit a {image.shape[:2]} frame")
+        small = self.resize(image[r0 : r0 + h, c0 : c0 + w], allow_rows=True)
+        return _keypoints_from_logits(self.forward(small, resized=True), self.scale, r0, c0)
 
 
 def _band(bscan: np.ndarray, rows: tuple[int, int] | None) -> tuple[np.ndarray, int]:
@@ -498,8 +380,10 @@ def _band(bscan: np.ndarray, rows: tuple[int, int] | None) -> tuple[np.ndarray, 
 
 
 class BScanDetector(_Runner):
-    def __init__(self, models_dir: str = DEFAULT_MODELS_DIR, backend: Backend | None = None, **kw: Any) -> None:
-        super().__init__("bscan", models_dir, backend, **kw)
+    def __init__(
+        self, models_dir: str = DEFAULT_MODELS_DIR, backend: Backend | None = None, size: str = "paper", **kw: Any
+    ) -> None:
+        super().__init__(model_name("bscan", size), models_dir, backend, **kw)
 
     def detect(self, bscan: np.ndarray, rows: tuple[int, int] | None = None) -> KeypointResult:
         """(1024, 512) uint8 B-scan -> tip and base (col, row) in full-resolution pixels; ``rows``: look only
@@ -509,8 +393,10 @@ class BScanDetector(_Runner):
 
 
 class LayerSegmenter(_Runner):
-    def __init__(self, models_dir: str = DEFAULT_MODELS_DIR, backend: Backend | None = None, **kw: Any) -> None:
-        super().__init__("layers", models_dir, backend, **kw)
+    def __init__(
+        self, models_dir: str = DEFAULT_MODELS_DIR, backend: Backend | None = None, size: str = "paper", **kw: Any
+    ) -> None:
+        super().__init__(model_name("layers", size), models_dir, backend, **kw)
 
     def segment(self, bscan: np.ndarray, rows: tuple[int, int] | None = None) -> LayerResult:
         """(1024, 512) uint8 B-scan -> ILM and RPE row per A-line in full-resolution pixels (``rows``: as
@@ -521,8 +407,10 @@ class LayerSegmenter(_Runner):
 
 
 class FusedBScanDetector(_Runner):
-    def __init__(self, models_dir: str = DEFAULT_MODELS_DIR, backend: Backend | None = None, **kw: Any) -> None:
-        super().__init__("fused", models_dir, backend, **kw)
+    def __init__(
+        self, models_dir: str = DEFAULT_MODELS_DIR, backend: Backend | None = None, size: str = "paper", **kw: Any
+    ) -> None:
+        super().__init__(model_name("fused", size), models_dir, backend, **kw)
 
     def process(self, bscan: np.ndarray, rows: tuple[int, int] | None = None) -> tuple[KeypointResult, LayerResult]:
         band, r0 = _band(bscan, rows)
@@ -532,6 +420,33 @@ class FusedBScanDetector(_Runner):
             _keypoints_from_logits(y[:2], self.scale, r0),
             _layers_from_logits(y[2:], self.scale, self.full_size[1], small, r0),
         )
+
+
+SIZE_CHOICES = ("auto", "paper", "student")
+
+
+def students_ship(
+    models_dir: str = DEFAULT_MODELS_DIR, nets: tuple[str, ...] = ("microscope", "bscan", "layers")
+) -> bool:
+    """Whether every student of ``nets`` is in ``models_dir`` and passed its gate against its teacher."""
+    for net in nets:
+        try:
+            card = load_card(model_name(net, "student"), models_dir)
+        except WeightsError:
+            return False
+        if not (card.get("gate") or {}).get("ships"):
+            return False
+    return True
+
+
+def resolve_size(size: str, device: str = "auto", models_dir: str = DEFAULT_MODELS_DIR) -> str:
+    """``auto``: the paper's networks on a GPU, the students on a CPU where they ship, else the paper's."""
+    if size not in SIZE_CHOICES:
+        raise ValueError(f"unknown network size {size!r}; expected one of {SIZE_CHOICES}")
+    if size != "auto":
+        return size
+    on_gpu = device == "cuda" or (device == "auto" and torch.cuda.is_available())
+    return "student" if not on_gpu and students_ship(models_dir) else "paper"
 
 
 class PerceptionEngine:
@@ -546,22 +461,27 @@ class PerceptionEngine:
         fused: bool = False,
         graph: bool = False,
         bscan_window_rows: int = DEFAULT_WINDOW_ROWS,
+        size: str = "paper",
+        microscope_crop: tuple[int, int] = (0, 0),
     ) -> None:
-        self.backend = select_backend(device, precision, threads, graph)
+        self.size = resolve_size(size, device, models_dir)
+        self.microscope_crop = (int(microscope_crop[0]), int(microscope_crop[1]))  # crop.py; (0, 0): whole frames
+        self.backend = select_backend(device, precision, threads, graph, self.size)
         # The layer net's row window (services/inference/window.py; 0: whole B-scans); none for the fused net.
         self.bscan_window_rows = 0 if fused else int(bscan_window_rows)
-        self.microscope = MicroscopeDetector(models_dir, self.backend)
+        self.microscope = MicroscopeDetector(models_dir, self.backend, self.size, crop=self.microscope_crop)
         self.fused: FusedBScanDetector | None = None
         self.bscan: BScanDetector | None = None
         self.layers: LayerSegmenter | None = None
         if fused:  # one forward pass for keypoints and layers: always the whole B-scan (see process_bscan)
-            self.fused = FusedBScanDetector(models_dir, self.backend)
+            self.fused = FusedBScanDetector(models_dir, self.backend, self.size)
         else:
-            self.bscan = BScanDetector(models_dir, self.backend)
-            self.layers = LayerSegmenter(models_dir, self.backend, window_rows=self.bscan_window_rows)
+            self.bscan = BScanDetector(models_dir, self.backend, self.size)
+            self.layers = LayerSegmenter(models_dir, self.backend, self.size, window_rows=self.bscan_window_rows)
 
-    def detect_microscope(self, image: np.ndarray) -> KeypointResult:
-        return self.microscope.detect(image)
+    def detect_microscope(self, image: np.ndarray, crop: tuple[int, int] | None = None) -> KeypointResult:
+        """Tip and base in the frame; ``crop``: the top-left corner of a ``microscope_crop``-sized crop to look in."""
+        return self.microscope.detect(image, crop)
 
     def process_bscan(
         self, bscan: np.ndarray, rows: tuple[int, int] | None = None

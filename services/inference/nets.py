@@ -13,11 +13,17 @@ The paper (Network Detail) uses three U-Net-like networks on a ResNet-18 backbon
 Outputs are at the input size.  Decoder widths are slimmer than a textbook U-Net (``DECODER_WIDTHS``) so that
 all three nets' weights stay well under 100 MB in fp16; the encoder is the standard ResNet-18
 (BasicBlock, [2, 2, 2, 2], 64-128-256-512 channels).
+
+Each net comes in two sizes (``SIZES``): ``paper``, the networks above and the reference, and ``student``, the
+same topology at a quarter of the channels everywhere (ResNet-18 layout at 16-32-64-128, about 1/16 of the
+multiply-adds) for CPUs, where the paper's nets cannot keep up with the B-scan rate.  A student ships only
+where its held-out errors stay within 10 % of its teacher's (``train.student_gate``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import cast
 
 import torch
@@ -30,6 +36,26 @@ NULL_LOGIT = 0.0
 
 DECODER_WIDTHS: tuple[int, int, int, int] = (128, 64, 48, 32)
 FINAL_WIDTH = 8  # channels at stride 1, where every channel costs most
+
+
+@dataclass(frozen=True)
+class NetSize:
+    """Channel widths of one network size: the encoder's first stage, the decoder blocks, the stride-1 layer."""
+
+    encoder_width: int
+    decoder_widths: tuple[int, int, int, int]
+    final_width: int
+
+    @property
+    def encoder_channels(self) -> tuple[int, int, int, int, int]:
+        w = self.encoder_width
+        return (w, w, 2 * w, 4 * w, 8 * w)
+
+
+SIZES: dict[str, NetSize] = {
+    "paper": NetSize(64, DECODER_WIDTHS, FINAL_WIDTH),
+    "student": NetSize(16, (32, 16, 16, 8), 4),
+}
 
 
 class BasicBlock(nn.Module):
@@ -55,19 +81,21 @@ class BasicBlock(nn.Module):
 class ResNet18Encoder(nn.Module):
     """ResNet-18 without the classifier; returns the five feature maps a U-Net decoder needs.
 
-    Features at strides 2, 4, 8, 16, 32 with 64, 64, 128, 256, 512 channels.
+    Features at strides 2, 4, 8, 16, 32 with 64, 64, 128, 256, 512 channels (``width`` 64; other widths scale
+    all five).
     """
 
     channels: tuple[int, ...] = (64, 64, 128, 256, 512)
 
-    def __init__(self, in_ch: int = 3, layers: Sequence[int] = (2, 2, 2, 2)) -> None:
+    def __init__(self, in_ch: int = 3, layers: Sequence[int] = (2, 2, 2, 2), width: int = 64) -> None:
         super().__init__()
-        self.conv1 = nn.Conv2d(in_ch, 64, 7, 2, 3, bias=False)
-        self.bn1 = nn.BatchNorm2d(64)
+        self.channels = (width, width, 2 * width, 4 * width, 8 * width)
+        self.conv1 = nn.Conv2d(in_ch, width, 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(width)
         self.maxpool = nn.MaxPool2d(3, 2, 1)
-        widths = (64, 128, 256, 512)
+        widths = self.channels[1:]
         stages = []
-        in_w = 64
+        in_w = width
         for i, (w, n) in enumerate(zip(widths, layers)):
             blocks = [BasicBlock(in_w, w, 1 if i == 0 else 2)] + [BasicBlock(w, w) for _ in range(n - 1)]
             stages.append(nn.Sequential(*blocks))
@@ -142,14 +170,18 @@ class UNetDecoder(nn.Module):
         return self.head(x)
 
 
+def _decoder(in_ch: int, out_ch: int, size: NetSize) -> UNetDecoder:
+    return UNetDecoder(in_ch, out_ch, size.decoder_widths, size.final_width, size.encoder_channels)
+
+
 class KeypointNet(nn.Module):
     """Needle tip and base: shared ResNet-18 encoder, ``n_decoders`` decoders with one logit map each."""
 
-    def __init__(self, in_ch: int = 3, n_decoders: int = 2, widths: Sequence[int] = DECODER_WIDTHS) -> None:
+    def __init__(self, in_ch: int = 3, n_decoders: int = 2, size: NetSize = SIZES["paper"]) -> None:
         super().__init__()
         self.in_ch = in_ch
-        self.encoder = ResNet18Encoder(in_ch)
-        self.decoders = nn.ModuleList([UNetDecoder(in_ch, 1, widths) for _ in range(n_decoders)])
+        self.encoder = ResNet18Encoder(in_ch, width=size.encoder_width)
+        self.decoders = nn.ModuleList([_decoder(in_ch, 1, size) for _ in range(n_decoders)])
         for d in self.decoders:
             nn.init.constant_(
                 cast(torch.Tensor, cast(UNetDecoder, d).head.bias), -8.0
@@ -163,11 +195,11 @@ class KeypointNet(nn.Module):
 class LayerNet(nn.Module):
     """ILM/RPE segmentation: ResNet-18 encoder, one decoder with ``n_classes`` logits (bg, ILM, RPE)."""
 
-    def __init__(self, in_ch: int = 1, n_classes: int = 3, widths: Sequence[int] = DECODER_WIDTHS) -> None:
+    def __init__(self, in_ch: int = 1, n_classes: int = 3, size: NetSize = SIZES["paper"]) -> None:
         super().__init__()
         self.in_ch = in_ch
-        self.encoder = ResNet18Encoder(in_ch)
-        self.decoder = UNetDecoder(in_ch, n_classes, widths)
+        self.encoder = ResNet18Encoder(in_ch, width=size.encoder_width)
+        self.decoder = _decoder(in_ch, n_classes, size)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.decoder(self.encoder(x), x)
@@ -179,12 +211,12 @@ class FusedBScanNet(nn.Module):
     Returns ``(B, 5, H, W)``: channels 0-1 keypoint logits (tip, base), 2-4 layer logits (bg, ILM, RPE).
     """
 
-    def __init__(self, in_ch: int = 1, widths: Sequence[int] = DECODER_WIDTHS) -> None:
+    def __init__(self, in_ch: int = 1, size: NetSize = SIZES["paper"]) -> None:
         super().__init__()
         self.in_ch = in_ch
-        self.encoder = ResNet18Encoder(in_ch)
-        self.kp_decoders = nn.ModuleList([UNetDecoder(in_ch, 1, widths) for _ in range(2)])
-        self.layer_decoder = UNetDecoder(in_ch, 3, widths)
+        self.encoder = ResNet18Encoder(in_ch, width=size.encoder_width)
+        self.kp_decoders = nn.ModuleList([_decoder(in_ch, 1, size) for _ in range(2)])
+        self.layer_decoder = _decoder(in_ch, 3, size)
         for d in self.kp_decoders:
             nn.init.constant_(cast(torch.Tensor, cast(UNetDecoder, d).head.bias), -8.0)  # the head Conv2d has a bias
 
@@ -197,17 +229,28 @@ class FusedBScanNet(nn.Module):
 NET_KINDS = ("microscope", "bscan", "layers", "fused")
 
 
-def build_net(kind: str) -> nn.Module:
-    """The network for one of ``NET_KINDS`` with the project's default widths."""
+def build_net(kind: str, size: str = "paper") -> nn.Module:
+    """The network for one of ``NET_KINDS`` at one of ``SIZES``."""
+    if size not in SIZES:
+        raise ValueError(f"unknown network size {size!r}; expected one of {tuple(SIZES)}")
+    sz = SIZES[size]
     if kind == "microscope":
-        return KeypointNet(in_ch=3)
+        return KeypointNet(in_ch=3, size=sz)
     if kind == "bscan":
-        return KeypointNet(in_ch=1)
+        return KeypointNet(in_ch=1, size=sz)
     if kind == "layers":
-        return LayerNet(in_ch=1)
+        return LayerNet(in_ch=1, size=sz)
     if kind == "fused":
-        return FusedBScanNet(in_ch=1)
+        return FusedBScanNet(in_ch=1, size=sz)
     raise ValueError(f"unknown network {kind!r}; expected one of {NET_KINDS}")
+
+
+def model_name(kind: str, size: str = "paper") -> str:
+    """The file stem under ``models/`` of network ``kind`` at ``size``: ``bscan``, ``bscan-student``."""
+    return kind if size == "paper" else f"{kind}-{size}"
+
+
+MODEL_NAMES = tuple(model_name(k, s) for s in SIZES for k in NET_KINDS)
 
 
 def count_params(net: nn.Module) -> int:

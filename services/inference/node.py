@@ -18,11 +18,12 @@ from shared import topics as tp
 from shared.bus import BaseBus, RateMeter
 from shared.trust import MIN_CONFIDENCE
 
+from .crop import CropConfig, FrameCrop
 from .window import RowWindow, WindowConfig
 
 
 class Engine(Protocol):
-    def detect_microscope(self, image: np.ndarray) -> Any: ...
+    def detect_microscope(self, image: np.ndarray, crop: tuple[int, int] | None = None) -> Any: ...
 
     def process_bscan(self, bscan: np.ndarray, rows: tuple[int, int] | None = None) -> tuple[Any, Any]: ...
 
@@ -48,6 +49,8 @@ class InferenceNode:
         self.bscan_pub = bus.publisher(tp.BSCAN_PERCEPTION)
         # The engine's B-scan row window (window.py); engines without one look at whole B-scans.
         self.window = RowWindow(WindowConfig(height=int(getattr(engine, "bscan_window_rows", 0) or 0)))
+        # The engine's microscope crop (crop.py); engines without one look at whole frames.
+        self.crop = FrameCrop(CropConfig(size=tuple(getattr(engine, "microscope_crop", (0, 0)))))  # type: ignore[arg-type]
         self.rates = {"microscope": RateMeter(), "bscan": RateMeter()}
         self._seq = {"microscope": 0, "bscan": 0}
 
@@ -58,11 +61,17 @@ class InferenceNode:
         clock = self.bus.clock
         header = frame.header.derived("inference", frame.header.seq)
         header.stamp("inference:microscope:start", clock.now())
-        kp = self.engine.detect_microscope(frame.image)
-        header.stamp("inference:microscope:done", clock.now())
         h, w = frame.image.shape[:2]
-        # Visibility rests on the tip; the base only orients the axis and is reported with it.
+        corner = self.crop.choose((h, w))
+        kp = (
+            self.engine.detect_microscope(frame.image)
+            if corner is None
+            else self.engine.detect_microscope(frame.image, corner)
+        )
+        header.stamp("inference:microscope:done", clock.now())
         conf = float(getattr(kp, "tip_confidence", kp.confidence))
+        self.crop.update(kp.tip_px, kp.base_px, conf, float(getattr(kp, "base_confidence", kp.confidence)))
+        # Visibility rests on the tip; the base only orients the axis and is reported with it.
         visible = conf >= self.config.min_confidence and _inside(kp.tip_px, w, h)
         self.tool_pub.put(
             m.ToolDetection(
@@ -126,4 +135,7 @@ class InferenceNode:
         seen = self.window.n_window + self.window.n_full
         if self.window.enabled and seen:
             info["bscan.windowed_fraction"] = f"{self.window.n_window / seen:.2f}"
+        frames = self.crop.n_crop + self.crop.n_full
+        if self.crop.enabled and frames:
+            info["microscope.cropped_fraction"] = f"{self.crop.n_crop / frames:.2f}"
         return info

@@ -9,9 +9,9 @@ from __future__ import annotations
 import logging
 import os
 import threading
-from typing import Any
+from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from shared.bus import ZenohBus
 from shared.service import run_service
@@ -23,7 +23,11 @@ log = logging.getLogger(__name__)
 
 class InferenceSettings(ServiceSettings):
     device: str = "auto"  # auto | cuda | cpu
-    precision: str = "auto"  # auto | fp32 | bf16 | fp16 | measure
+    # auto: the path measured fastest on this CPU (services/inference/backend.py) | fp32 | bf16 | fp16 |
+    # onnxruntime | measure
+    precision: str = "auto"
+    # auto: the paper's networks on a GPU, the students on a CPU where they passed their gate | paper | student
+    networks: Literal["auto", "paper", "student"] = "auto"
     threads: int | None = Field(None, ge=1, le=256)  # torch threads per loop; default: cores / 2 loops
     fused: bool = False  # one B-scan network for keypoints and layers instead of two
     # Frozen TorchScript graphs (bench/bench_inference.py measures both paths and their agreement). The
@@ -31,8 +35,18 @@ class InferenceSettings(ServiceSettings):
     graph: bool = True
     # Row window of the B-scan nets (full-res rows, a multiple of 64; 0: whole B-scans): services/inference/window.py
     bscan_window_rows: int = Field(512, ge=0, le=1024, multiple_of=64)
+    # Crop of the microscope frame the network looks at, (rows, cols) full resolution, multiples of 64 (the
+    # network's stride at half resolution); (0, 0): whole frames.  services/inference/crop.py
+    microscope_crop: tuple[int, int] = (0, 0)
     models_dir: str | None = None
     min_confidence: float = Field(MIN_CONFIDENCE, ge=0.0, le=1.0)
+
+    @field_validator("microscope_crop")
+    @classmethod
+    def _crop_fits(cls, v: tuple[int, int]) -> tuple[int, int]:
+        if v != (0, 0) and not all(0 < x and x % 64 == 0 for x in v):
+            raise ValueError(f"microscope_crop {v}: (0, 0) or positive multiples of 64")
+        return v
 
 
 N_LOOPS = 2  # camera frames and B-scans, each in its own thread
@@ -57,10 +71,13 @@ class InferenceService:
             settings.fused,
             settings.graph,
             settings.bscan_window_rows,
+            settings.networks,
+            settings.microscope_crop,
         )
         version = getattr(engine, "version", "") or ("fused" if settings.fused else "three-nets")
         self.node = InferenceNode(bus, engine, InferenceConfig(settings.min_confidence, str(version)))
-        bus.info["backend"] = str(getattr(engine, "backend", ""))
+        bus.info["backend"] = engine.backend.path
+        bus.info["networks"] = engine.size
 
     def _loop(self, fn: Any, stop: threading.Event) -> None:
         while not stop.is_set():

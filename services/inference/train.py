@@ -28,10 +28,11 @@ from tqdm import tqdm
 
 from shared.trust import MIN_CONFIDENCE
 
+from .backend import measured_cpu_path
 from .data import Dataset, concat_datasets, layer_mask, load_dataset
-from .engine import INT8_SCALE_SUFFIX, PIXEL_MEAN, PIXEL_STD, has_amx, load_state_into, load_weights, sha256_file
+from .engine import INT8_SCALE_SUFFIX, PIXEL_MEAN, PIXEL_STD, load_state_into, load_weights, sha256_file
 from .losses import TIP_BASE_SPACING_PX, keypoint_loss, layer_loss
-from .nets import build_net, count_params
+from .nets import MODEL_NAMES, SIZES, build_net, count_params, model_name
 from .postprocess import clean_layers, decode_keypoints, extract_layers, layers_to_full, net_to_full
 
 DATA_KIND = {"microscope": "microscope", "bscan": "bscan", "layers": "bscan", "fused": "bscan"}
@@ -470,6 +471,10 @@ def write_card(out_dir: str, net: str, card: dict[str, Any]) -> None:
             "|---|---|",
         ]
         lines += [f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in sorted(em.items())]
+    if card.get("gate"):
+        from .gate import gate_lines  # noqa: PLC0415  (gate.py evaluates through this module)
+
+        lines += gate_lines(card["gate"])
     if card.get("notes"):
         lines += ["", "## Notes", ""] + [f"- {n}" for n in card["notes"]]
     lines += ["", "## Per-epoch history", "", "```", json.dumps(card["history"], indent=None)[:4000], "```", ""]
@@ -495,6 +500,12 @@ def _describe(ds: Dataset, path: str) -> dict[str, Any]:
 def parse_args(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="eyesurg train", description=__doc__.split("\n")[0])
     p.add_argument("net", choices=["microscope", "bscan", "layers", "fused"])
+    p.add_argument(
+        "--size",
+        choices=list(SIZES),
+        default="paper",
+        help="network size: the paper's, or the student (a quarter of the channels) stored as <net>-student",
+    )
     p.add_argument(
         "--data", required=True, nargs="+", help="training shards directories (twin's training eyes), concatenated"
     )
@@ -627,10 +638,12 @@ class _Run:
 
 
 def _precision(a: argparse.Namespace, device: str) -> torch.dtype | None:
-    """The autocast dtype: fp16 on CUDA; on CPU bf16 where asked for (``auto``: with AMX), else None (fp32)."""
+    """The autocast dtype: fp16 on CUDA; on CPU bf16 where asked for (``auto``: where bf16 inference measured
+    fastest on this machine, ``backend.measured_cpu_path``), else None (fp32)."""
     if device == "cuda":
         return torch.float16
-    prec = a.precision if a.precision != "auto" else ("bf16" if has_amx() else "fp32")
+    auto = "bf16" if measured_cpu_path(a.threads, a.size).startswith("bf16") else "fp32"
+    prec = a.precision if a.precision != "auto" else auto
     return torch.bfloat16 if prec == "bf16" else None
 
 
@@ -657,7 +670,7 @@ def _load_data(a: argparse.Namespace, kind: str, device: str, amp: torch.dtype |
 
 def _start_run(a: argparse.Namespace, device: str, amp: torch.dtype | None, rng: np.random.Generator) -> _Run:
     """The network (warm-started with ``--init-from``), its optimizer, and the output folders."""
-    model = build_net(a.net)
+    model = build_net(a.net, a.size)
     if a.init_from:
         print(f"warm start from {a.init_from}: {warm_start(a.net, model, a.init_from)} tensors", flush=True)
     model = model.to(device)
@@ -665,7 +678,7 @@ def _start_run(a: argparse.Namespace, device: str, amp: torch.dtype | None, rng:
         model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # Module.to takes memory_format; torch's overloads omit it
     opt = torch.optim.Adam(model.parameters(), lr=a.lr)
     scaler = torch.amp.GradScaler("cuda") if device == "cuda" else None
-    ckpt_dir = a.ckpt_dir or os.path.join("runs", a.net)
+    ckpt_dir = a.ckpt_dir or os.path.join("runs", model_name(a.net, a.size))
     os.makedirs(ckpt_dir, exist_ok=True)
     os.makedirs(a.out, exist_ok=True)
     return _Run(a, device, amp, model, opt, scaler, rng, ckpt_dir)
@@ -802,10 +815,10 @@ def _write_best_weights(run: _Run, val: Dataset) -> str:
     a, best = run.a, run.best
     assert best is not None
     run.model.load_state_dict(torch.load(run.best_path, map_location=run.device, weights_only=True))
-    w_path = os.path.join(a.out, f"{a.net}.pt")
+    w_path = os.path.join(a.out, f"{model_name(a.net, a.size)}.pt")
     save_weights(run.model.cpu().to(memory_format=torch.contiguous_format), w_path, int8=a.int8_weights)  # type: ignore[call-overload]  # Module.to takes memory_format; torch's overloads omit it
     if a.int8_weights:
-        model, _ = load_state_into(build_net(a.net), w_path)
+        model, _ = load_state_into(build_net(a.net, a.size), w_path)
         model = model.to(run.device)
         if run.channels_last:
             model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # Module.to takes memory_format; torch's overloads omit it
@@ -822,11 +835,15 @@ def _model_card(run: _Run, train: Dataset, val: Dataset, kind: str, w_path: str,
     c_in = 3 if kind == "microscope" else 1
     h, w = train.images.shape[-2:]
     full = [int(round(h * a.scale)), int(round(w * a.scale))]
+    size = SIZES[a.size]
+    widths = "-".join(str(c) for c in size.encoder_channels[1:])
     return {
-        "net": a.net,
+        "net": model_name(a.net, a.size),
         "arch_kind": a.net,
-        "architecture": f"ResNet-18 encoder (BasicBlock [2,2,2,2]) + U-Net decoder(s) "
-        f"({type(model).__name__}, in_ch={c_in})",
+        "arch_size": a.size,
+        "teacher": a.net if a.size != "paper" else None,
+        "architecture": f"ResNet-18 encoder (BasicBlock [2,2,2,2], {widths} channels) + U-Net decoder(s) "
+        f"{list(size.decoder_widths)} ({type(model).__name__}, in_ch={c_in})",
         "params": count_params(model),
         "input_size": [c_in, int(h), int(w)],
         "full_size": full,
@@ -855,7 +872,7 @@ def _model_card(run: _Run, train: Dataset, val: Dataset, kind: str, w_path: str,
         "conf_threshold": CONF_THRESHOLD,
         "heldout_metrics": best["metrics"],
         "history": run.history,
-        "retrain": retrain_command(a.net),
+        "retrain": retrain_command(model_name(a.net, a.size)),
     }
 
 
@@ -882,20 +899,21 @@ def main_train(argv: list[str]) -> int:
     total = time.perf_counter() - t0
     assert run.best is not None
     w_path = _write_best_weights(run, val)
-    write_card(a.out, a.net, _model_card(run, train, val, kind, w_path, total))
+    name = model_name(a.net, a.size)
+    write_card(a.out, name, _model_card(run, train, val, kind, w_path, total))
     best, steps = run.best, run.steps
     print(
-        f"trained {a.net} in {total / 60:.1f} min on this machine ({steps} steps); best epoch {best['epoch']}: "
+        f"trained {name} in {total / 60:.1f} min on this machine ({steps} steps); best epoch {best['epoch']}: "
         f"{json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in best['metrics'].items()})}"
     )
-    print(f"wrote {w_path} ({os.path.getsize(w_path) / 1e6:.1f} MB) and its card {a.out}/{a.net}.json/.md")
+    print(f"wrote {w_path} ({os.path.getsize(w_path) / 1e6:.1f} MB) and its card {a.out}/{name}.json/.md")
     return 0
 
 
 def main_eval(argv: list[str]) -> int:
     """``python -m services.inference.train --eval NET --val DIR``: held-out metrics of the shipped weights."""
     p = argparse.ArgumentParser(prog="eval")
-    p.add_argument("net", choices=["microscope", "bscan", "layers", "fused"])
+    p.add_argument("net", choices=MODEL_NAMES)
     p.add_argument("--val", required=True)
     p.add_argument("--models", default="models")
     p.add_argument(
@@ -921,21 +939,23 @@ def main_eval(argv: list[str]) -> int:
     a = p.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
-    from .engine import load_weights, select_backend  # noqa: PLC0415
+    from .backend import select_backend  # noqa: PLC0415
+    from .engine import load_weights  # noqa: PLC0415
 
     model, card = load_weights(a.net, a.models)
     be = select_backend("auto", "auto", a.threads)
-    ds = load_dataset(a.val, DATA_KIND[a.net], float(card.get("scale", 2.0)), a.limit)
+    kind = str(card.get("arch_kind", a.net))
+    ds = load_dataset(a.val, DATA_KIND[kind], float(card.get("scale", 2.0)), a.limit)
     model = model.to(be.device)
     if be.channels_last:
         model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # Module.to takes memory_format; torch's overloads omit it
     batch = 8
     if a.graph:
-        from .engine import freeze_for_inference  # noqa: PLC0415
+        from .backend import freeze_for_inference  # noqa: PLC0415
 
         be.graph, batch = True, 1
         model = freeze_for_inference(model, _to_input(ds.images[:1], be.device, be.channels_last), be)
-    m = evaluate(a.net, model, ds, be.device, be.channels_last, be.autocast_dtype, batch_size=batch)
+    m = evaluate(kind, model, ds, be.device, be.channels_last, be.autocast_dtype, batch_size=batch)
     path = "graph" if a.graph else "eager"
     print(
         json.dumps(

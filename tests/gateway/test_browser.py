@@ -268,10 +268,11 @@ MAX_MICROSCOPE_FORWARD_MS = 250.0
 
 
 def _microscope_forward_ms() -> float:
-    from services.inference import engine as eng
+    from services.inference.backend import cpu_backend_record
+    from services.inference.engine import resolve_size
 
-    rec = eng.cpu_backend_record(1)
-    return float(rec["forward_ms"][rec["precision"]])
+    rec = cpu_backend_record(1, resolve_size("auto", "cpu"))
+    return float(rec["forward_ms"][rec["path"]])
 
 
 @pytest.mark.skipif(not _full_stack_available(), reason="robot/oct/inference services not built yet")
@@ -305,12 +306,17 @@ def test_ui_full_stack(browser_page, tmp_path):
         ],
         env=env,
         cwd=ROOT,
+        stdout=subprocess.PIPE,
+        text=True,
     )
     _SERVER[:] = [stack]
     try:
         url = f"http://127.0.0.1:{http}/"
+        link = stack.stdout.readline() if stack.stdout else ""  # first line: the UI's operator link
+        assert "#token=" in link, f"eyesurg up printed no operator link: {link!r}"
         _wait_http(url + "healthz", 120, stack)
         _wait_services(url, ("robot", "oct", "camera", "inference", "gateway"), 180, stack)
+        page.goto(url + "#token=" + link.split("#token=", 1)[1].split()[0])  # the tab keeps it (sessionStorage)
         run_procedure(page, errors, url, "full-stack", timeout_s=180)
     except BaseException:
         for log in sorted((tmp_path / "logs").glob("*.log")):

@@ -9,10 +9,19 @@ import numpy as np
 import pytest
 import torch
 
+from services.inference import backend as be_mod
 from services.inference import engine as eng
 from services.inference.data import layer_mask, load_dataset, resample_columns, synthetic_dataset
 from services.inference.losses import keypoint_loss, layer_loss, soft_argmax
-from services.inference.nets import NULL_LOGIT, FusedBScanNet, KeypointNet, LayerNet, ResNet18Encoder, count_params
+from services.inference.nets import (
+    NULL_LOGIT,
+    FusedBScanNet,
+    KeypointNet,
+    LayerNet,
+    ResNet18Encoder,
+    build_net,
+    count_params,
+)
 from services.inference.postprocess import (
     LayerRows,
     decode_keypoints,
@@ -240,23 +249,42 @@ def test_backend_selection(tmp_path, monkeypatch):
     monkeypatch.setenv("EYESURG_CACHE_DIR", str(tmp_path))
     calls = []
 
-    def bf16_faster():
+    def ort_fastest():
         calls.append(1)
-        return {"fp32": 0.2, "bf16": 0.1}
+        return {"fp32": 0.2, "bf16": 0.3, "fp32-graph": 0.15, "onnxruntime": 0.1}
 
-    assert eng.measured_cpu_precision(1, bf16_faster) == "bf16" and len(calls) == 1
-    assert eng.measured_cpu_precision(1, lambda: {"fp32": 0.1, "bf16": 0.2}) == "bf16"  # cached: not measured again
-    assert eng.measured_cpu_precision(3, lambda: {"fp32": 0.1, "bf16": 0.2}) == "fp32"  # another thread count
+    assert be_mod.measured_cpu_path(1, "paper", ort_fastest) == "onnxruntime" and len(calls) == 1
+    assert be_mod.measured_cpu_path(1, "paper", lambda: {"bf16": 0.1}) == "onnxruntime"  # cached: not measured again
+    assert be_mod.measured_cpu_path(3, "paper", lambda: {"fp32": 0.1, "bf16": 0.2}) == "fp32"  # another thread count
+    assert be_mod.measured_cpu_path(1, "student", lambda: {"fp32": 0.3, "bf16-graph": 0.2}) == "bf16-graph"
     cache = json.loads((tmp_path / "cpu_backend.json").read_text())
-    assert len(cache) == 2 and all(eng.cpu_model() in k for k in cache)
-    be = eng.select_backend("cpu", "auto", threads=1)
-    assert be.precision == "bf16" and be.channels_last  # what the cache holds for this CPU at 1 thread
-    assert eng.select_backend("cpu", "fp32").autocast_dtype is None
+    assert len(cache) == 3 and all(be_mod.cpu_model() in k for k in cache)
+    be = be_mod.select_backend("cpu", "auto", threads=1)
+    assert be.runtime == "onnxruntime" and be.autocast_dtype is None  # what the cache holds at 1 thread
+    be = be_mod.select_backend("cpu", "auto", threads=1, size="student")
+    assert (be.precision, be.graph, be.channels_last, be.path) == ("bf16", True, True, "bf16-graph")
+    assert be_mod.select_backend("cpu", "fp32").autocast_dtype is None
+    assert be_mod.select_backend("cpu", "onnxruntime").path == "onnxruntime"
 
 
-def test_cpu_precisions_are_timed_on_this_machine():
-    times = eng.time_cpu_precisions(repeats=1)
-    assert set(times) == {"fp32", "bf16"} and all(t > 0 for t in times.values())
+def test_cpu_paths_are_timed_on_this_machine():
+    times = be_mod.time_cpu_paths("student", repeats=1, threads=1)
+    assert set(times) == set(be_mod.CPU_PATHS) and all(t > 0 for t in times.values())
+
+
+def test_onnxruntime_path_matches_eager(tmp_path):
+    """The ONNX Runtime path runs the same network: logits agree with the eager fp32 module's."""
+    for net in ("microscope", "layers"):
+        model = build_net(net, "student").eval()
+        card = {"scale": 2.0, "full_size": [480, 640] if net == "microscope" else [1024, 512]}
+        cls = eng.MicroscopeDetector if net == "microscope" else eng.LayerSegmenter
+        eager = cls(str(tmp_path), eng.Backend("cpu", "fp32", False), model=model, card=card)
+        ort = cls(str(tmp_path), be_mod.cpu_path_backend("onnxruntime", 1), model=model, card=card)
+        img = np.random.default_rng(0).integers(
+            0, 255, (*card["full_size"], 3) if net == "microscope" else card["full_size"], np.uint8
+        )
+        ye, yo = eager.forward(img), ort.forward(img)
+        assert ye.shape == yo.shape and np.abs(ye - yo).max() < 1e-3 * max(1.0, float(np.abs(ye).max()))
 
 
 def test_train_cli_writes_weights_and_card_the_engine_loads(tmp_path):

@@ -1,0 +1,102 @@
+"""The gate a student network passes before it ships: its held-out errors against its teacher's, same set.
+
+``eyesurg gate NAME --val DIR`` evaluates the student ``NAME`` (e.g. ``microscope-student``) and its teacher
+(the paper-size net of the same kind) on the same held-out images through the same decoding, and writes the
+verdict into the student's card (``gate``): it ships only where every error is within 10 % of the teacher's
+and no failure rate is higher.  ``engine.students_ship`` reads that verdict; nothing else decides it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+import torch
+
+from .backend import select_backend
+from .data import load_dataset
+from .engine import load_weights
+from .nets import MODEL_NAMES
+from .train import DATA_KIND, _finite, evaluate, write_card
+
+ERROR_TOLERANCE = 0.10  # a student's error may exceed its teacher's by this fraction
+
+#: Per kind: the errors (px) held to within ``ERROR_TOLERANCE`` and the failure rates held to no higher.
+ERRORS = {
+    "microscope": ("tip_median_px", "tip_p95_px", "base_median_px", "base_p95_px"),
+    "bscan": ("tip_median_px", "tip_p95_px", "base_median_px", "base_p95_px", "tip_depth_median_px"),
+    "layers": ("ilm_mae_px", "rpe_mae_px", "ilm_p95_px", "rpe_p95_px"),
+}
+FAILURES = {
+    "microscope": ("tip_fail_rate", "tip_unflagged_fail_rate", "good_rejected_rate", "not_visible_false_alarm"),
+    "bscan": ("tip_fail_rate", "tip_unflagged_fail_rate", "good_rejected_rate", "not_visible_false_alarm"),
+    "layers": ("layer_missed_rate", "layer_outlier_rate"),
+}
+
+
+def student_gate(kind: str, student: dict[str, float], teacher: dict[str, float]) -> dict[str, Any]:
+    """The verdict: one row per metric (student, teacher, bound, passed) and ``ships`` when all pass."""
+    rows = []
+    for key in ERRORS[kind] + FAILURES[kind]:
+        s, t = float(student.get(key, float("nan"))), float(teacher.get(key, float("nan")))
+        if t != t:  # teacher value undefined on this set (e.g. no failures to flag): nothing to compare
+            bound, ok = None, True
+        else:
+            bound = t * (1 + ERROR_TOLERANCE) if key in ERRORS[kind] else t
+            ok = s == s and s <= bound + 1e-12
+        rows.append({"metric": key, "student": s, "teacher": t, "bound": bound, "passed": bool(ok)})
+    return {"ships": all(r["passed"] for r in rows), "error_tolerance": ERROR_TOLERANCE, "rows": rows}
+
+
+def gate_lines(gate: dict[str, Any]) -> list[str]:
+    """The card's Markdown section for a gate verdict."""
+    verdict = "ships" if gate["ships"] else "does not ship (the teacher runs instead)"
+    lines = [
+        "",
+        f"## Against the teacher (same held-out set): {verdict}",
+        "",
+        f"Held-out set `{gate.get('val')}` ({gate.get('n')} images); errors may exceed the teacher's by "
+        f"{gate['error_tolerance']:.0%}, failure rates may not exceed them.",
+        "",
+        "| metric | student | teacher | bound | passed |",
+        "|---|---|---|---|---|",
+    ]
+
+    def fmt(v: float | None) -> str:
+        return "-" if v is None or v != v else f"{v:.4g}"
+
+    for r in gate["rows"]:
+        s, t, b = fmt(r["student"]), fmt(r["teacher"]), fmt(r["bound"])
+        lines.append(f"| {r['metric']} | {s} | {t} | {b} | {'yes' if r['passed'] else 'no'} |")
+    return lines
+
+
+def _metrics(name: str, models_dir: str, val: str, limit: int | None, threads: int | None) -> tuple[dict, dict, int]:
+    model, card = load_weights(name, models_dir)
+    kind = str(card.get("arch_kind", name))
+    be = select_backend("cpu" if not torch.cuda.is_available() else "auto", "fp32", threads)
+    ds = load_dataset(val, DATA_KIND[kind], float(card.get("scale", 2.0)), limit)
+    m = evaluate(kind, model.to(be.device), ds, be.device, False, None)
+    return m, card, len(ds)
+
+
+def main_gate(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="eyesurg gate", description=__doc__.split("\n")[0])
+    p.add_argument("net", choices=[n for n in MODEL_NAMES if n.endswith("-student")])
+    p.add_argument("--val", required=True, help="held-out shards directory (the teacher card's held-out set)")
+    p.add_argument("--val-limit", type=int, default=None)
+    p.add_argument("--models", default="models", help="where the student and its card are")
+    p.add_argument("--teacher-models", default="models", help="where the teacher is")
+    p.add_argument("--threads", type=int, default=None)
+    a = p.parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    student, card, n = _metrics(a.net, a.models, a.val, a.val_limit, a.threads)
+    kind = str(card["arch_kind"])
+    teacher, _, _ = _metrics(kind, a.teacher_models, a.val, a.val_limit, a.threads)
+    gate = {**student_gate(kind, student, teacher), "val": a.val, "n": n, "teacher": kind}
+    card["gate"] = gate
+    write_card(a.models, a.net, card)
+    print(json.dumps(_finite(gate), indent=1))
+    return 0 if gate["ships"] else 1
