@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "dataset": ("shared.twin.dataset:main_dataset", "render labelled training/test sets from the twin"),
     "gallery": ("shared.twin.gallery:main_gallery", "write representative twin images as PNGs"),
     "train": ("services.inference.train:main_train", "train one network (microscope, bscan, layers)"),
+    "gate": ("services.inference.gate:main_gate", "compare a student network with its teacher; record the verdict"),
     "calibrate": ("services.oct.calibrate:main", "calibrate the galvo scanner (`eyesurg calibrate galvo`)"),
     "trials": ("eyesurg.trials.campaign:main", "run the paper's trial campaign on the twin"),
     "record": ("shared.recording:record_main", "record all topics to an MCAP file"),
@@ -75,7 +76,8 @@ def status_main(argv: list[str] | None = None) -> int:
         print(exc, file=sys.stderr)
         return 2
     connect = args.connect or s.zenoh.connect
-    session = open_session(zenoh_config("client", connect))
+    # zenoh.config_file carries an identity for an access-controlled router (deploy/zenoh/acl/observer.json5).
+    session = open_session(zenoh_config("client", connect, config_file=s.zenoh.config_file))
     try:
         time.sleep(0.3)
         alive = alive_services(session, s.prefix, s.rig)

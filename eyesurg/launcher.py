@@ -3,6 +3,14 @@
 Starts a Zenoh router (a Python session in router mode, standing in for zenohd), then the
 services connected to it, prints the UI address and waits.  Ctrl-C (or SIGTERM) stops every
 child; children also die with the launcher (PR_SET_PDEATHSIG), so nothing is orphaned.
+
+Access control is on unless ``--open`` is given: the router enforces the deployment's ACL
+(``deploy/zenoh/acl/``, via ``eyesurg.access``) with credentials made for this run, each service
+joins as its own identity in client mode (so every message passes the router's checks and no
+service listens for direct connections), and the gateway requires an operator token made for
+this run, printed in the UI link.  Any other process on the machine can neither join the bus nor
+command through the UI; a browser without the token can watch.  The run's configs live in a
+private directory that is removed when the stack stops.
 """
 
 from __future__ import annotations
@@ -11,6 +19,8 @@ import argparse
 import ctypes
 import json
 import os
+import secrets
+import shutil
 import signal
 import socket
 import subprocess
@@ -18,6 +28,7 @@ import sys
 import time
 from pathlib import Path
 
+from eyesurg import access
 from eyesurg.hosts import NICENESS, SERVICES, thread_env
 
 
@@ -98,7 +109,19 @@ def twin_env(requested: float | None = None, cores: int | None = None) -> dict[s
     return {} if cap is None else {"EYESURG_SCANNER__OPTIONS": json.dumps({"max_rate_hz": cap})}
 
 
-def main(argv: list[str] | None = None) -> int:
+def identity_env(name: str, run: access.RunConfigs, token: str) -> dict[str, str]:
+    """Environment that makes service ``name`` join the ACL router as its own identity.
+
+    Client mode: every message goes through the router (and its checks), and the service does not
+    listen for peers.  The gateway also requires ``token`` for every command, even on loopback.
+    """
+    env = {"EYESURG_ZENOH__MODE": "client", "EYESURG_ZENOH__CONFIG_FILE": str(run.clients[name])}
+    if name == "gateway":
+        env.update(EYESURG_REQUIRE_TOKEN="true", EYESURG_OPERATOR_TOKEN=token)
+    return env
+
+
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="eyesurg up", description="run the whole stack on the twin")
     ap.add_argument("--port", type=int, default=7447, help="loopback Zenoh router port (0: pick a free one)")
     ap.add_argument("--http-port", type=int, default=8000)
@@ -114,7 +137,40 @@ def main(argv: list[str] | None = None) -> int:
         f"{SMALL_MACHINE_CORES} cores, {SMALL_MACHINE_BSCAN_HZ:g} Hz on smaller machines, where "
         "rendering B-scans nobody can process would starve inference",
     )
-    args = ap.parse_args(argv)
+    ap.add_argument(
+        "--open",
+        action="store_true",
+        help="development only: no Zenoh access control and no operator token, so any process on this "
+        "machine can command the robot",
+    )
+    return ap
+
+
+def _announce(port: int, http_port: int, wanted: list[str], run: access.RunConfigs | None, token: str) -> None:
+    ui = f"http://127.0.0.1:{http_port}/"
+    if run is not None and "gateway" in wanted:
+        ui += f"#token={token}"
+    print(f"eyesurg: stack up on tcp/127.0.0.1:{port}; UI at {ui}  (Ctrl-C stops)", flush=True)
+    if run is None:
+        return
+    print(
+        "eyesurg: access control on: each service joins the bus as its own Zenoh identity, with credentials "
+        f"made for this run in {run.directory} (removed at exit); commands in the UI need the token in the "
+        "link above, a browser without it can only watch",
+        flush=True,
+    )
+    print(f"eyesurg: to watch the bus: EYESURG_ZENOH__CONFIG_FILE={run.clients['observer']} eyesurg status", flush=True)
+
+
+OPEN_WARNING = (
+    "eyesurg: WARNING: --open: NO ACCESS CONTROL. Any process on this machine can join the bus on "
+    "tcp/127.0.0.1:{port} and command the robot (goals, e-stop reset, start), and the UI takes commands "
+    "without an operator token. For development only."
+)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     port = args.port or free_port()
     wanted = [s.strip() for s in args.services.split(",") if s.strip()]
     bad = [s for s in wanted if s not in SERVICES]
@@ -131,26 +187,40 @@ def main(argv: list[str] | None = None) -> int:
     cap = twin_bscan_cap(args.twin_bscan_hz, os.cpu_count() or 1)
     extra.update(twin_env(args.twin_bscan_hz))
     env = stack_env(port, extra)
-    py = sys.executable
-    procs = [spawn([py, "-m", "eyesurg.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"], env, args.logs, "router")]
-    time.sleep(0.5)
-    for name in wanted:
-        procs.append(spawn([py, "-m", "eyesurg.cli", name], {**env, **thread_env(name, wanted)}, args.logs, name))
-    print(
-        f"eyesurg: stack up on tcp/127.0.0.1:{port}; UI at http://127.0.0.1:{args.http_port}/  (Ctrl-C stops)",
-        flush=True,
-    )
-    if cap is not None:
-        print(f"eyesurg: the twin OCT is capped at {cap:g} B-scans/s (--twin-bscan-hz 0 lifts the cap)", flush=True)
     stopping = False
 
     def on_signal(_s: int, _f: object) -> None:
         nonlocal stopping
         stopping = True
 
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, on_signal)
+    if args.open:
+        print(OPEN_WARNING.format(port=port), file=sys.stderr, flush=True)
+    py = sys.executable
+    router = [py, "-m", "eyesurg.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"]
+    directory = None if args.open else access.private_dir()
+    procs: list[subprocess.Popen] = []
     try:
+        run, token = None, ""
+        if directory is not None:
+            base = env.get("EYESURG_ZENOH__CONFIG_FILE")  # a profile: the base of every client config
+            # Shared memory stays on, as in an open stack: on one machine it spares large messages (frames,
+            # B-scans) the copies through the router, and its segments are readable by this user only (0600).
+            endpoint = f"tcp/127.0.0.1:{port}"
+            run = access.write_run_configs(directory, endpoint, Path(base) if base else None, shared_memory=True)
+            token = env.get("EYESURG_OPERATOR_TOKEN") or secrets.token_urlsafe(24)
+            router += ["--config", str(run.router)]
+        procs.append(spawn(router, env, args.logs, "router"))
+        time.sleep(0.5)
+        for name in wanted:
+            own = {} if run is None else identity_env(name, run, token)
+            procs.append(
+                spawn([py, "-m", "eyesurg.cli", name], {**env, **thread_env(name, wanted), **own}, args.logs, name)
+            )
+        _announce(port, args.http_port, wanted, run, token)
+        if cap is not None:
+            print(f"eyesurg: the twin OCT is capped at {cap:g} B-scans/s (--twin-bscan-hz 0 lifts the cap)", flush=True)
         while not stopping:
             for p, name in zip(procs, ["router", *wanted]):
                 if p.poll() is not None:
@@ -159,5 +229,7 @@ def main(argv: list[str] | None = None) -> int:
             time.sleep(0.2)
     finally:
         stop_all(procs)
+        if directory is not None:
+            shutil.rmtree(directory, ignore_errors=True)
     print("eyesurg: stopped", flush=True)
     return 0

@@ -187,6 +187,7 @@ def run_live_campaign(args: argparse.Namespace, eyes: list[str], out: Path) -> l
                         "robot,oct,camera,inference",
                         "--http-port",
                         "0",
+                        "--open",  # a private stack: the rig clicks goals and commands as the operator would
                     ],
                     env,
                     out / "logs",

@@ -67,8 +67,11 @@ def test_up_prints_the_ui_address_and_ctrl_c_stops_everything(tmp_path):
     )
     try:
         line = proc.stdout.readline()
-        assert f"UI at http://127.0.0.1:{http}/" in line
-        session = open_session(zenoh_config("peer", [f"tcp/127.0.0.1:{port}"]))
+        assert f"UI at http://127.0.0.1:{http}/#token=" in line
+        while "eyesurg status" not in line:  # the observer identity's config, to watch the bus with
+            line = proc.stdout.readline()
+        observer = Path(line.split("EYESURG_ZENOH__CONFIG_FILE=", 1)[1].split()[0])
+        session = open_session(zenoh_config("client", [f"tcp/127.0.0.1:{port}"], config_file=observer))
         deadline = time.time() + 90
         while time.time() < deadline and not {"robot", "oct", "gateway"} <= set(alive_services(session, timeout=0.5)):
             time.sleep(0.5)
@@ -83,6 +86,7 @@ def test_up_prints_the_ui_address_and_ctrl_c_stops_everything(tmp_path):
         while [k for k in kids if _alive(k)] and time.time() < deadline:
             time.sleep(0.05)
         assert [k for k in kids if _alive(k)] == []
+        assert not observer.parent.exists()  # the run's credentials are removed with the stack
     finally:
         if proc.poll() is None:
             proc.kill()

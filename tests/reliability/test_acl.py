@@ -2,13 +2,14 @@
 
 A router-mode session is opened on loopback with the deployment's router config (only the
 listen endpoint, the credentials file and certificate paths are replaced by throwaway ones), and
-clients are opened with the deployment's per-service client configs.  Both identity schemes are
-exercised: user/password over TCP (``acl/``) and certificate common names over mutual TLS
-(``tls/``, certificates made by ``gen-certs.sh`` with openssl).
+clients are opened with the deployment's per-service client configs (user/password ones through
+``eyesurg.access``, as ``eyesurg up`` makes them).  Both identity schemes are exercised:
+user/password over TCP (``acl/``) and certificate common names over mutual TLS (``tls/``,
+certificates made by ``gen-certs.sh`` with openssl).
 
 Shown for each: a forbidden publisher's robot commands, operator commands and e-stops do not
-arrive while the allowed ones do; only the gateway gets goal replies; a rogue goal answerer is
-never heard; sessions with wrong credentials or no certificate are refused.  Absence is judged
+arrive while the allowed ones do; only the gateway gets goal and operator-action replies; a rogue
+goal answerer is never heard; sessions with wrong credentials or no certificate are refused.  Absence is judged
 after a later message from the *same* session (same priority, so same order) has arrived.
 """
 
@@ -16,7 +17,6 @@ from __future__ import annotations
 
 import json
 import re
-import secrets
 import shutil
 import subprocess
 import threading
@@ -28,12 +28,13 @@ from typing import Any
 import pytest
 import zenoh
 
+from eyesurg import access
 from eyesurg.launcher import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
-ACL = ROOT / "deploy" / "zenoh" / "acl"
+ACL = access.ACL_DIR
 TLS = ROOT / "deploy" / "zenoh" / "tls"
-SERVICES = ("robot", "oct", "camera", "inference", "gateway", "trials", "observer")
+SERVICES = access.IDENTITIES
 RIG = "eyesurg/rig0"
 WAIT_S = 10.0
 
@@ -67,21 +68,15 @@ def usrpwd_net(tmp_path):
     """Router and client factory with user/password identities over TCP."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    pw = {u: secrets.token_hex(8) for u in ("router", *SERVICES)}
+    pw = access.new_passwords()
     cred = tmp_path / "credentials.txt"
-    cred.write_text("".join(f"{u}:{p}\n" for u, p in pw.items()))
-    rc = zenoh.Config.from_file(str(ACL / "router.json5"))
-    _set(rc, "listen/endpoints", [endpoint])
-    _set(rc, "transport/auth/usrpwd/dictionary_file", str(cred))
-    _set(rc, "transport/auth/usrpwd/password", pw["router"])
+    cred.write_text(access.credentials_text(pw))
     opened: list[Any] = []
     zenoh.init_log_from_env_or("off")
-    router = zenoh.open(rc)
+    router = zenoh.open(access.router_config(endpoint, pw, cred))
 
     def client(name: str, password: str | None = None, fail_fast: bool = False) -> Any:
-        c = zenoh.Config.from_file(str(ACL / f"{name}.json5"))
-        _set(c, "connect/endpoints", [endpoint])
-        _set(c, "transport/auth/usrpwd/password", pw[name] if password is None else password)
+        c = access.client_config(name, endpoint, pw[name] if password is None else password)
         if fail_fast:
             _set(c, "connect/timeout_ms", 2000)
             _set(c, "connect/exit_on_failure", True)
@@ -229,10 +224,12 @@ def _replies(session: Any, key: str) -> list[bytes]:
     return [r.ok.payload.to_bytes() for r in session.get(key, timeout=2.0) if r.ok is not None]
 
 
-def test_only_the_gateway_gets_goal_replies(net):
+@pytest.mark.parametrize("name", ["goal", "operator"])
+def test_only_the_gateway_gets_goal_and_operator_replies(net, name):
+    """Goals and workflow actions are queries the robot answers; only the gateway's are answered."""
     robot, gateway, inference, observer = net("robot"), net("gateway"), net("inference"), net("observer")
     asked: list[str] = []
-    key = f"{RIG}/gateway/goal"
+    key = f"{RIG}/gateway/{name}"
 
     def answer(query: Any) -> None:
         asked.append("q")
