@@ -13,6 +13,7 @@ operator script, and reports from the messages' own header stamps:
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import threading
 import time
@@ -29,7 +30,11 @@ from shared.bus import ZenohBus, alive_services, collect_status, open_session, z
 
 
 def run(
-    profile: str | None, seconds: float, twin_bscan_hz: float | None = None, window_rows: int | None = None
+    profile: str | None,
+    seconds: float,
+    twin_bscan_hz: float | None = None,
+    window_rows: int | None = None,
+    inference_env: dict[str, str] | None = None,
 ) -> dict:
     from eyesurg.runtime.live import LiveRig
     from eyesurg.trials.harness import TrialProcedure
@@ -40,6 +45,7 @@ def run(
         extra["EYESURG_ZENOH__CONFIG_FILE"] = str(ROOT / "deploy" / "profiles" / f"{profile}.json5")
     if window_rows is not None:
         extra["EYESURG_BSCAN_WINDOW_ROWS"] = str(window_rows)
+    extra.update(inference_env or {})
     env = stack_env(port, extra)
     logs = ROOT / "bench" / "results" / "logs"
     procs = [
@@ -96,8 +102,15 @@ def run(
         rig.close()
         bus.close()
         windowed = inf_s.info.get("bscan.windowed_fraction") if inf_s else None
+        info = inf_s.info if inf_s else {}
         return {
             "profile": profile or "full-rate",
+            "inference": {
+                "path": info.get("backend"),
+                "networks": info.get("networks"),
+                "microscope_cropped_fraction": info.get("microscope.cropped_fraction"),
+                "settings": inference_env or {},
+            },
             "bscan_window_rows": 512 if window_rows is None else window_rows,
             "bscan_windowed_fraction": windowed,
             "twin_oct_options": extra.get("EYESURG_SCANNER__OPTIONS", "{}"),
@@ -132,13 +145,23 @@ def main() -> int:
         action="store_true",
         help="also run the full-rate case with the B-scan nets on whole B-scans (no row window)",
     )
+    ap.add_argument("--networks", choices=("auto", "paper", "student"), default=None, help="inference networks")
+    ap.add_argument("--precision", default=None, help="inference path (auto, fp32, bf16, onnxruntime)")
+    ap.add_argument("--crop", type=int, nargs=2, default=None, metavar=("ROWS", "COLS"), help="microscope crop")
     args = ap.parse_args()
+    inf_env = {}
+    if args.networks:
+        inf_env["EYESURG_NETWORKS"] = args.networks
+    if args.precision:
+        inf_env["EYESURG_PRECISION"] = args.precision
+    if args.crop:
+        inf_env["EYESURG_MICROSCOPE_CROP"] = json.dumps(args.crop)
     cases = []
     for prof in (None, "paper-11hz") if args.only is None else ((None,) if args.only == "full" else ("paper-11hz",)):
-        cases.append(run(prof, args.seconds, args.twin_bscan_hz))
+        cases.append(run(prof, args.seconds, args.twin_bscan_hz, inference_env=inf_env))
     out: dict = {"cases": cases}
     if args.compare_window:
-        whole = run(None, args.seconds, args.twin_bscan_hz, window_rows=0)
+        whole = run(None, args.seconds, args.twin_bscan_hz, window_rows=0, inference_env=inf_env)
         out["whole_bscans"] = whole
         out["ratio_window_over_whole_processed_hz"] = (cases[0]["chain_hz"]["processed_hz"] or 0.0) / max(
             whole["chain_hz"]["processed_hz"] or 0.0, 1e-9
