@@ -77,6 +77,9 @@ def payload_limit(msg_type: type[m.Message]) -> int:
 
 #: Per topic id, the payload limit (see ``payload_limit``); docs/wire-format.md lists them.
 PAYLOAD_LIMITS: dict[str, int] = {t.id: payload_limit(t.msg) for t in tp.ALL_TOPICS}
+#: The transport's reassembly limit: the largest valid message of any kind plus room for framing
+#: (Zenoh's own default is 1 GiB).
+TRANSPORT_MAX_MESSAGE = max(PAYLOAD_LIMITS.values()) + (1 << 20)
 
 
 def _refuse_oversized(counter: Subscription[Any] | Watch, what: str, n: int, limit: int) -> bool:
@@ -517,12 +520,15 @@ def zenoh_config(
     shared_memory: bool | None = None,
     multicast: bool = False,
     config_file: str | Path | None = None,
+    max_message_bytes: int | None = None,
 ) -> Any:
     """The one place a ``zenoh.Config`` is built.
 
     ``config_file`` (a deploy/ JSON5 file) is the base when given; explicit arguments override
     it.  Multicast scouting is off unless asked for, so tests and loopback stacks only talk to
-    the endpoints they name.
+    the endpoints they name.  The transport drops any message larger than ``max_message_bytes``
+    (default ``TRANSPORT_MAX_MESSAGE``) before reassembling it, so an oversized message costs a
+    receiver no memory before the per-topic limits apply.
     """
     import zenoh
 
@@ -538,6 +544,8 @@ def zenoh_config(
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
     if shared_memory is not None:
         conf.insert_json5("transport/shared_memory/enabled", json.dumps(bool(shared_memory)))
+    cap = TRANSPORT_MAX_MESSAGE if max_message_bytes is None else int(max_message_bytes)
+    conf.insert_json5("transport/link/rx/max_message_size", json.dumps(cap))
     # Keep retrying a router or peer that is not up yet (or restarts) instead of giving up.
     if mode != "router":
         conf.insert_json5("connect/timeout_ms", json.dumps(-1))

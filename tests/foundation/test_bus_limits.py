@@ -103,3 +103,36 @@ def test_zenoh_oversized_payloads_are_dropped_before_decoding(peer_factory):
     assert _wait_for(lambda: len(seen) == 1)
     assert [e.reason for e in seen] == ["small"] and sub.decode_errors == 1 and robot.decode_errors == 1
     robot.close()
+
+
+def test_the_transport_drops_a_message_over_its_reassembly_limit(zenoh_port):
+    """Below the per-topic limits, the transport itself refuses to reassemble a message over its cap: the
+    receiver holds no buffer for it, and the next message still arrives."""
+    import zenoh
+
+    from shared.bus import TRANSPORT_MAX_MESSAGE, open_session, zenoh_config
+
+    assert max(PAYLOAD_LIMITS.values()) < TRANSPORT_MAX_MESSAGE < 1 << 30  # Zenoh's default is 1 GiB
+    endpoint = f"tcp/127.0.0.1:{zenoh_port}"
+    cap = 1 << 20
+    rx = open_session(zenoh_config("peer", listen=[endpoint], shared_memory=False, max_message_bytes=cap))
+    tx = open_session(zenoh_config("peer", connect=[endpoint], shared_memory=False))
+    got: list[int] = []
+    try:
+        rx.declare_subscriber("limits/test", lambda s: got.append(len(s.payload.to_bytes())))
+        pub = tx.declare_publisher("limits/test", congestion_control=zenoh.CongestionControl.BLOCK)
+        deadline = time.time() + 10
+        while time.time() < deadline and not got:
+            pub.put(b"hello")
+            time.sleep(0.1)
+        assert got, "the subscriber never matched"
+        got.clear()
+        pub.put(b"x" * (4 * cap))
+        pub.put(b"after")
+        deadline = time.time() + 10
+        while time.time() < deadline and 5 not in got:
+            time.sleep(0.05)
+        assert got == [5]
+    finally:
+        tx.close()
+        rx.close()
