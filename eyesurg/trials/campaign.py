@@ -219,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = lockstep_config(args, calibration_dir=str(out / "calibration"))
         summary["settings"] = resolved_settings(cfg)
         summary["inference_backend"] = str(getattr(engine, "backend", ""))
-        summary["networks"] = str(getattr(engine, "size", "paper"))
+        summary["networks"] = dict(getattr(engine, "sizes", {}))
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     return 0
 

@@ -12,7 +12,7 @@ Weights live in ``models/<name>.pt`` (fp16 state dict; the fused net's convoluti
 card ``models/<name>.json`` that records the architecture, input resolution and the file's sha256; loading
 refuses a missing or corrupt file with a ``WeightsError`` naming the file and the command that retrains it.
 Each net has the paper's size and a student (``nets.SIZES``); ``size="auto"`` runs the paper's on a GPU and
-the students on a CPU where all of them passed their gate against their teachers (``students_ship``).
+on a CPU each network's student where it passed its gate against its teacher (``student_ships``).
 
 Backend (``backend.py``): CUDA in fp16 with channels_last; on a CPU the path (fp32 or bf16, eager or frozen
 graph, or ONNX Runtime) measured fastest on this machine at the first start and cached.
@@ -425,28 +425,23 @@ class FusedBScanDetector(_Runner):
 SIZE_CHOICES = ("auto", "paper", "student")
 
 
-def students_ship(
-    models_dir: str = DEFAULT_MODELS_DIR, nets: tuple[str, ...] = ("microscope", "bscan", "layers")
-) -> bool:
-    """Whether every student of ``nets`` is in ``models_dir`` and passed its gate against its teacher."""
-    for net in nets:
-        try:
-            card = load_card(model_name(net, "student"), models_dir)
-        except WeightsError:
-            return False
-        if not (card.get("gate") or {}).get("ships"):
-            return False
-    return True
+def student_ships(net: str, models_dir: str = DEFAULT_MODELS_DIR) -> bool:
+    """Whether the student of ``net`` is in ``models_dir`` and passed its gate against its teacher."""
+    try:
+        card = load_card(model_name(net, "student"), models_dir)
+    except WeightsError:
+        return False
+    return bool((card.get("gate") or {}).get("ships"))
 
 
-def resolve_size(size: str, device: str = "auto", models_dir: str = DEFAULT_MODELS_DIR) -> str:
-    """``auto``: the paper's networks on a GPU, the students on a CPU where they ship, else the paper's."""
+def resolve_size(size: str, device: str = "auto", models_dir: str = DEFAULT_MODELS_DIR, net: str = "microscope") -> str:
+    """``auto``: the paper's network on a GPU, on a CPU the student of ``net`` where it ships, else the paper's."""
     if size not in SIZE_CHOICES:
         raise ValueError(f"unknown network size {size!r}; expected one of {SIZE_CHOICES}")
     if size != "auto":
         return size
     on_gpu = device == "cuda" or (device == "auto" and torch.cuda.is_available())
-    return "student" if not on_gpu and students_ship(models_dir) else "paper"
+    return "student" if not on_gpu and student_ships(net, models_dir) else "paper"
 
 
 class PerceptionEngine:
@@ -464,20 +459,26 @@ class PerceptionEngine:
         size: str = "paper",
         microscope_crop: tuple[int, int] = (0, 0),
     ) -> None:
-        self.size = resolve_size(size, device, models_dir)
+        nets = ("microscope", "fused") if fused else ("microscope", "bscan", "layers")
+        # Per network: the paper's or its student (``resolve_size``); the CPU path is measured on the microscope's.
+        self.sizes = {n: resolve_size(size, device, models_dir, n) for n in nets}
         self.microscope_crop = (int(microscope_crop[0]), int(microscope_crop[1]))  # crop.py; (0, 0): whole frames
-        self.backend = select_backend(device, precision, threads, graph, self.size)
+        self.backend = select_backend(device, precision, threads, graph, self.sizes["microscope"])
         # The layer net's row window (services/inference/window.py; 0: whole B-scans); none for the fused net.
         self.bscan_window_rows = 0 if fused else int(bscan_window_rows)
-        self.microscope = MicroscopeDetector(models_dir, self.backend, self.size, crop=self.microscope_crop)
+        self.microscope = MicroscopeDetector(
+            models_dir, self.backend, self.sizes["microscope"], crop=self.microscope_crop
+        )
         self.fused: FusedBScanDetector | None = None
         self.bscan: BScanDetector | None = None
         self.layers: LayerSegmenter | None = None
         if fused:  # one forward pass for keypoints and layers: always the whole B-scan (see process_bscan)
-            self.fused = FusedBScanDetector(models_dir, self.backend, self.size)
+            self.fused = FusedBScanDetector(models_dir, self.backend, self.sizes["fused"])
         else:
-            self.bscan = BScanDetector(models_dir, self.backend, self.size)
-            self.layers = LayerSegmenter(models_dir, self.backend, self.size, window_rows=self.bscan_window_rows)
+            self.bscan = BScanDetector(models_dir, self.backend, self.sizes["bscan"])
+            self.layers = LayerSegmenter(
+                models_dir, self.backend, self.sizes["layers"], window_rows=self.bscan_window_rows
+            )
 
     def detect_microscope(self, image: np.ndarray, crop: tuple[int, int] | None = None) -> KeypointResult:
         """Tip and base in the frame; ``crop``: the top-left corner of a ``microscope_crop``-sized crop to look in."""

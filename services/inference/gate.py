@@ -3,7 +3,7 @@
 ``eyesurg gate NAME --val DIR`` evaluates the student ``NAME`` (e.g. ``microscope-student``) and its teacher
 (the paper-size net of the same kind) on the same held-out images through the same decoding, and writes the
 verdict into the student's card (``gate``): it ships only where every error is within 10 % of the teacher's
-and no failure rate is higher.  ``engine.students_ship`` reads that verdict; nothing else decides it.
+and no failure rate is higher.  ``engine.student_ships`` reads that verdict; nothing else decides it.
 """
 
 from __future__ import annotations

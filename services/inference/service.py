@@ -26,7 +26,7 @@ class InferenceSettings(ServiceSettings):
     # auto: the path measured fastest on this CPU (services/inference/backend.py) | fp32 | bf16 | fp16 |
     # onnxruntime | measure
     precision: str = "auto"
-    # auto: the paper's networks on a GPU, the students on a CPU where they passed their gate | paper | student
+    # auto: the paper's networks on a GPU; on a CPU each one's student where it passed its gate | paper | student
     networks: Literal["auto", "paper", "student"] = "auto"
     threads: int | None = Field(None, ge=1, le=256)  # torch threads per loop; default: cores / 2 loops
     fused: bool = False  # one B-scan network for keypoints and layers instead of two
@@ -77,7 +77,7 @@ class InferenceService:
         version = getattr(engine, "version", "") or ("fused" if settings.fused else "three-nets")
         self.node = InferenceNode(bus, engine, InferenceConfig(settings.min_confidence, str(version)))
         bus.info["backend"] = engine.backend.path
-        bus.info["networks"] = engine.size
+        bus.info["networks"] = ",".join(f"{n}={s}" for n, s in engine.sizes.items())
 
     def _loop(self, fn: Any, stop: threading.Event) -> None:
         while not stop.is_set():

@@ -480,3 +480,16 @@ def test_int8_weight_storage_halves_the_file_and_loads_close_to_the_original(tmp
     with torch.inference_mode():
         ref, got = model(x), back(x)
     assert float((got - ref).abs().max()) < 0.05 * float(ref.abs().max())
+
+
+def test_auto_size_runs_a_student_only_where_its_gate_passed(tmp_path):
+    """``size="auto"``: per network, the student where its card says it passed its gate, else the paper's."""
+    assert eng.resolve_size("auto", "cpu", str(tmp_path), "microscope") == "paper"  # no student at all
+    for net, ships in (("microscope", True), ("bscan", False)):
+        (tmp_path / f"{net}-student.json").write_text(json.dumps({"net": f"{net}-student", "gate": {"ships": ships}}))
+    assert eng.resolve_size("auto", "cpu", str(tmp_path), "microscope") == "student"
+    assert eng.resolve_size("auto", "cpu", str(tmp_path), "bscan") == "paper"  # its gate failed
+    assert eng.resolve_size("auto", "cuda", str(tmp_path), "microscope") == "paper"  # the paper's nets on a GPU
+    assert eng.resolve_size("student", "cpu", str(tmp_path), "bscan") == "student"  # asked for explicitly
+    with pytest.raises(ValueError):
+        eng.resolve_size("tiny")
