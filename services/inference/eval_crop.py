@@ -7,8 +7,8 @@ as the inference node would for the next frame (``FrameCrop``), then the crop is
 ``--jitter`` px in each direction (the needle moved since, within the crop's margin) and the same frame is
 looked at again inside it.  Both results are compared with the twin's labels on the frames that got a crop,
 in full-resolution pixels, with the metrics and thresholds of the model cards: tip and base errors over
-visible tips, failures (tip > 10 px off), and how often a visible tip is rejected (confidence below the
-trust threshold).  The JSON printed says how many frames got a crop.
+visible tips, failures (tip > 10 px off) and those the confidence does not flag, and how often a visible tip
+is rejected (confidence below the trust threshold).  The JSON printed says how many frames got a crop.
 """
 
 from __future__ import annotations
@@ -45,6 +45,7 @@ def summary(rows: list[tuple[float, float, float, bool]]) -> dict[str, float]:
         "base_median_px": float(np.median(base)),
         "base_p95_px": float(np.percentile(base, 95)),
         "tip_fail_rate": float(np.mean(tip > FAIL_PX)),
+        "tip_unflagged_fail_rate": float(np.mean((tip > FAIL_PX) & (conf >= MIN_CONFIDENCE))),
         "good_rejected_rate": float(np.mean((tip <= FAIL_PX) & (conf < MIN_CONFIDENCE))),
         "not_visible_false_alarm": float(np.mean(a[~vis, 2] >= MIN_CONFIDENCE)) if (~vis).any() else float("nan"),
     }
