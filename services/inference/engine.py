@@ -56,8 +56,30 @@ class WeightsError(RuntimeError):
     """Weights missing, unreadable or not matching their card's sha256."""
 
 
+def _student_command(net: str) -> str:
+    """How a student is trained on its teacher's data and judged against it on its held-out set."""
+    kind = net.removesuffix("-student")
+    teacher = retrain_command(kind).split(" && eyesurg train ")[0]
+    if kind == "microscope":
+        val, args = (
+            "data/microscope_test --val-limit 300",
+            "--data data/microscope_train data/microscope_approach --crop 176 240",
+        )
+    elif kind == "layers":
+        val, args = "data/bscan_test", "--data data/bscan_train data/bscan_approach --crop 256 256"
+    else:
+        val = "data/bscan_tracking_test"
+        args = "--data data/bscan_train data/bscan_approach data/bscan_tracking data/bscan_tracking_approach --crop 256 256"
+    return (
+        f"{teacher} && eyesurg train {kind} --size student {args} --val {val} --epochs 40 --max-minutes 130 --lr 1e-3 "
+        f"&& eyesurg gate {net} --val {val}"
+    )
+
+
 def retrain_command(net: str) -> str:
     """How the shipped weights were made (datasets from ``eyesurg dataset``, see README "Perception")."""
+    if net.endswith("-student"):
+        return _student_command(net)
     if net == "microscope":
         return (
             "eyesurg dataset --kind microscope --out data/microscope_train && "

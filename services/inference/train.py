@@ -595,15 +595,17 @@ def warm_start_fused(model: torch.nn.Module, models_dir: str) -> dict[str, int]:
     return {"bscan": n_kp, "layers": len(state) - n_kp}
 
 
-def warm_start(net: str, model: torch.nn.Module, models_dir: str) -> dict[str, int]:
-    """Load shipped weights into ``model`` before training: the same net's (fine-tuning on new data keeps
-    what it learned), or for ``fused`` the two nets it merges (``warm_start_fused``)."""
-    if net == "fused":
+def warm_start(net: str, model: torch.nn.Module, models_dir: str, size: str = "paper") -> dict[str, int]:
+    """Load shipped weights into ``model`` before training: the same net's at the same size (fine-tuning or
+    training on keeps what it learned), or for the paper's ``fused`` the two nets it merges
+    (``warm_start_fused``)."""
+    if net == "fused" and size == "paper":
         return warm_start_fused(model, models_dir)
-    shipped, _ = load_weights(net, models_dir)
+    name = model_name(net, size)
+    shipped, _ = load_weights(name, models_dir)
     state = shipped.state_dict()
     model.load_state_dict(state, strict=True)
-    return {net: len(state)}
+    return {name: len(state)}
 
 
 @dataclass
@@ -672,7 +674,7 @@ def _start_run(a: argparse.Namespace, device: str, amp: torch.dtype | None, rng:
     """The network (warm-started with ``--init-from``), its optimizer, and the output folders."""
     model = build_net(a.net, a.size)
     if a.init_from:
-        print(f"warm start from {a.init_from}: {warm_start(a.net, model, a.init_from)} tensors", flush=True)
+        print(f"warm start from {a.init_from}: {warm_start(a.net, model, a.init_from, a.size)} tensors", flush=True)
     model = model.to(device)
     if amp is not None:
         model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # Module.to takes memory_format; torch's overloads omit it
