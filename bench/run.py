@@ -2,6 +2,7 @@
 
 ``python -m bench.run`` (or ``make bench``); ``--only NAME`` runs a subset.  Each benchmark writes
 ``bench/results/<name>.json`` itself; this script adds the Markdown summary of the headline figures.
+A benchmark that also writes its own table (``results/<name>.md``, e.g. ``estop``) is summarized by it.
 """
 
 from __future__ import annotations
@@ -35,6 +36,11 @@ def _flatten(prefix: str, obj: object, out: list[tuple[str, str]], depth: int = 
 def summarize() -> str:
     lines = ["# Benchmark results", "", f"Written {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.", ""]
     for path in sorted(RESULTS.glob("*.json")):
+        own = path.with_suffix(".md")
+        if own.exists():
+            body = [line for line in own.read_text().splitlines() if not line.startswith("# ")]
+            lines += [f"## {path.stem}", *body, ""]
+            continue
         data = json.loads(path.read_text())
         mach = data.get("machine", {})
         lines += [

@@ -3,7 +3,8 @@
 Everything but the e-stop is a route of the ``commands`` router, whose ``OperatorRoute`` runs
 ``require_operator`` (origin, and the operator token where required) before the body is read or
 validated.  The e-stop needs neither; like every request its body is size-limited (``limits``).
-Blocking bus queries run in the thread pool, never on the event loop.
+Blocking bus queries run in the thread pool, never on the event loop.  The e-stop does not queue for
+that pool (a flood of requests can fill it): its publication, a non-blocking put, runs on the loop.
 """
 
 from __future__ import annotations
@@ -55,19 +56,20 @@ async def goal(core: Core, body: GoalIn) -> JSONResponse:
 
 @commands.post("/command/{action}")
 async def command(core: Core, action: str, body: CommandIn | None = None) -> JSONResponse:
+    """A workflow action, applied by the robot: 200 taken, 409 refused (``message`` says why), 503 no reply."""
     if action not in m.OPERATOR_ACTIONS:
         return JSONResponse(
             {"ok": False, "message": f"unknown action {action!r}; one of {', '.join(m.OPERATOR_ACTIONS)}"},
             status_code=404,
         )
-    await run_in_threadpool(core.operator, action, body.note if body else "")
-    return JSONResponse({"ok": True, "action": action, "message": f"{action} sent"})
+    res = await run_in_threadpool(core.commands.operator, action, body.note if body else "")
+    return JSONResponse(res.body(), status_code=res.status)
 
 
 @router.post("/estop")
 async def estop(core: Core, body: EStopIn | None = None) -> dict[str, Any]:
     """Engage the e-stop.  Never needs the token; releasing it (``reset``) does."""
-    await run_in_threadpool(core.estop, body.reason if body else "operator")
+    core.commands.estop(body.reason if body else "operator")
     return {"ok": True, "message": "e-stop engaged"}
 
 

@@ -1,8 +1,10 @@
 """What the operator sends: e-stop, workflow actions, goals.
 
-Actions and the e-stop are published on the bus; a goal is first checked against what the
-gateway knows (``goals``: inside the image, between the layers, on the needle axis), then sent
-as a query: the robot's workflow decides and replies.  Each outcome goes to the event log.
+The e-stop is published on the bus, at once and unconditionally.  A workflow action is sent as a
+query on the operator key: the robot applies it and replies whether it took it, and why not.  A
+goal is first checked against what the gateway knows (``goals``: the workflow state takes a goal in
+that view; inside the image, between the layers, on the needle axis), then sent as a query: the
+robot's workflow decides and replies.  Each outcome goes to the event log.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from shared import messages as m
 from shared import topics as tp
 from shared.bus import BaseBus
 
-from .goals import GoalVerdict, check_bscan_goal, check_microscope_goal
+from .goals import GoalVerdict, check_bscan_goal, check_microscope_goal, check_phase
 from .settings import GatewaySettings
 from .state_cache import StateCache
 
@@ -35,6 +37,26 @@ class GoalResult:
         return {"accepted": self.accepted, "code": self.code, "message": self.message}
 
 
+@dataclass
+class CommandResult:
+    """The robot's answer to a workflow action, as the HTTP status it maps to."""
+
+    status: int  # 200 taken, 409 refused by the robot, 503 no reply
+    action: str
+    accepted: bool
+    code: str
+    message: str
+
+    def body(self) -> dict[str, Any]:
+        return {
+            "ok": self.accepted,
+            "accepted": self.accepted,
+            "action": self.action,
+            "code": self.code,
+            "message": self.message,
+        }
+
+
 class CommandSender:
     def __init__(self, bus: BaseBus, cache: StateCache, settings: GatewaySettings) -> None:
         self.bus = bus
@@ -46,16 +68,36 @@ class CommandSender:
         log.warning("E-STOP from the UI (%s)", reason)
         self.cache.event("error", f"E-STOP sent ({reason})")
 
-    def operator(self, action: str, note: str = "") -> None:
+    def operator(self, action: str, note: str = "") -> CommandResult:
+        """Ask the robot to apply ``action`` (blocking, up to the timeout): taken, refused and why, or no reply."""
         if action not in m.OPERATOR_ACTIONS:
             raise ValueError(f"unknown action {action!r}; one of {', '.join(m.OPERATOR_ACTIONS)}")
-        self.bus.publish(tp.OPERATOR, m.OperatorCommand(action=action, note=note[:200]))
-        self.cache.event("info", f"operator: {action}")
+        cmd = m.OperatorCommand(action=action, note=note[:200])
+        try:
+            reply = self.bus.query(tp.OPERATOR, cmd, m.GoalReply, timeout=self.settings.goal_timeout_s)
+        except Exception as exc:  # transport failure: same as no reply for the operator
+            log.warning("operator query failed: %s", exc)
+            reply = None
+        if reply is None:
+            msg = f"robot service not reachable: '{action}' was not confirmed"
+            self.cache.event("error", msg)
+            return CommandResult(503, action, False, "robot_unreachable", msg)
+        if not reply.accepted:
+            msg = f"{action} refused by the robot: {reply.message or 'no reason given'}"
+            self.cache.event("warn", f"operator: {msg}")
+            return CommandResult(409, action, False, "refused_by_robot", msg)
+        msg = f"{action}: {reply.message}" if reply.message else f"{action} done"
+        self.cache.event("info", f"operator: {msg}")
+        return CommandResult(200, action, True, "ok", msg)
 
     def check_goal(
         self, view: str, px: list[float], bscan_seq: int | None = None
     ) -> tuple[GoalVerdict, m.BScanPerception | None]:
         """The gateway's verdict on a goal, and the B-scan perception it was checked against."""
+        if view in m.GOAL_VIEWS:
+            phase = check_phase(view, self.cache.task_state())
+            if not phase.ok:
+                return phase, None
         w, h = self.cache.image_dims(view)
         if view == "microscope":
             return check_microscope_goal(px, w, h), None
@@ -70,7 +112,7 @@ class CommandSender:
         verdict, perception = self.check_goal(view, px, bscan_seq)
         if not verdict.ok:
             event("warn", f"{view} goal refused: {verdict.message}")
-            return GoalResult(422, False, verdict.code, verdict.message)
+            return GoalResult(409 if verdict.code == "wrong_phase" else 422, False, verdict.code, verdict.message)
         goal = m.Goal(view=view, px=np.asarray(px, float), bscan_seq=perception.bscan_seq if perception else -1)
         try:
             reply = self.bus.query(tp.GOAL, goal, m.GoalReply, timeout=self.settings.goal_timeout_s)

@@ -185,3 +185,74 @@ def check_bscan_goal(
     if check.ok:
         return OK
     return _operator_verdict(check, px, perception, axis_tolerance_m, min_above_rpe_m)
+
+
+#: The workflow states in which the robot takes a goal click in each view: the autonomous workflow
+#: (``wait_microscope_goal``, ``navigate``: a new microscope goal replaces the old one;
+#: ``wait_bscan_goal``) and the robot-assisted baseline (``assist_navigate``).
+GOAL_STATES: dict[str, tuple[str, ...]] = {
+    "microscope": ("wait_microscope_goal", "navigate", "assist_navigate"),
+    "bscan": ("wait_bscan_goal", "assist_navigate"),
+}
+_VIEW_NAMES = {"microscope": "microscope", "bscan": "B-scan"}
+_WHEN = {
+    "microscope": "while the workflow waits for the microscope goal or navigates to it",
+    "bscan": "while the workflow waits for the subretinal goal",
+}
+_HINT_WHEN = {"microscope": "when waiting for the goal or navigating", "bscan": "when waiting for the subretinal goal"}
+#: Older than this (gateway receipt), a B-scan perception cannot be the trusted one a goal needs.
+HINT_MAX_PERCEPTION_AGE_S = 1.0
+
+
+def _states(view: str, now: str) -> str:
+    """The states that take a goal in ``view``, of the workflow ``now`` belongs to (autonomous or assisted)."""
+    assisted = now.startswith("assist_")
+    return ", ".join(f"'{s}'" for s in GOAL_STATES[view] if s.startswith("assist_") == assisted)
+
+
+def check_phase(view: str, state: str | None) -> GoalVerdict:
+    """Whether the workflow in ``state`` takes a goal clicked in ``view`` (None: state unknown, the robot
+    decides).  A refusal names the states that take one."""
+    if state is None or view not in GOAL_STATES or state in GOAL_STATES[view]:
+        return OK
+    name = _VIEW_NAMES[view]
+    now = "the e-stop is engaged (reset it first)" if state == "estopped" else f"it is now '{state}'"
+    return GoalVerdict(
+        False,
+        "wrong_phase",
+        f"{name} goals are taken only {_WHEN[view]} (state {_states(view, state)}); {now}",
+    )
+
+
+@dataclass(frozen=True)
+class ClickHint:
+    """What a view's hint says: whether a click there would be taken now, and in words."""
+
+    accepts: bool
+    text: str
+
+    def body(self) -> dict[str, Any]:
+        return {"accepts": self.accepts, "text": self.text}
+
+
+def click_hints(state: str | None, perception_age_s: float | None) -> dict[str, ClickHint]:
+    """The hint of each view for the workflow ``state`` (None: no task state yet) and the age of the
+    newest B-scan perception (None: none yet): lit only where the click would be taken."""
+    out: dict[str, ClickHint] = {}
+    for view in GOAL_STATES:
+        if state is None:
+            out[view] = ClickHint(False, "goal clicks: waiting for the workflow state")
+        elif state not in GOAL_STATES[view]:
+            out[view] = ClickHint(False, f"goal clicks: {_HINT_WHEN[view]}")
+        elif view == "microscope":
+            move = state != "wait_microscope_goal"
+            out[view] = ClickHint(
+                True, "click to move the microscope goal" if move else "click to set the microscope goal"
+            )
+        elif perception_age_s is None:
+            out[view] = ClickHint(False, "no B-scan perception yet: a subretinal goal needs one")
+        elif perception_age_s > HINT_MAX_PERCEPTION_AGE_S:
+            out[view] = ClickHint(False, f"B-scan perception is {perception_age_s:.1f} s old: wait for a fresh one")
+        else:
+            out[view] = ClickHint(True, "click the subretinal goal: below the ILM, on the needle axis")
+    return out

@@ -33,8 +33,11 @@ from .ui_state import services_view
 VIEWS = {"microscope": tp.CAMERA_PREVIEW, "bscan": tp.BSCAN_PREVIEW}
 MAX_PERCEPTIONS = 64
 MAX_EVENTS = 100
-UI_TRIALS = 50  # the last trials and events one UI update carries
+UI_TRIALS = 20  # the last trials and events one UI update carries
 UI_EVENTS = 30
+MAX_EVENT_CHARS = 300  # an event's text (bus messages quote texts of up to 4096 characters)
+#: Workflow states a supervisor stop or e-stop leaves it in until the operator acts.
+STOPPED_STATES = ("estopped", "paused")
 
 
 @dataclass
@@ -59,6 +62,7 @@ class Snapshot:
     robot: tuple[float, m.RobotState] | None
     task: tuple[float, m.TaskState] | None
     stop: tuple[float, m.SupervisorStop] | None
+    stop_current: bool  # the workflow has not moved on from that stop, nor the robot resumed since
     calibration: tuple[float, m.Calibration] | None
     command: tuple[float, m.RobotCommand] | None
     trials: list[tuple[float, m.TrialRecord]]
@@ -82,6 +86,7 @@ class StateCache:
         self.command: tuple[float, m.RobotCommand] | None = None
         self.task: tuple[float, m.TaskState] | None = None
         self.stop: tuple[float, m.SupervisorStop] | None = None
+        self.stop_current = False
         self.calibration: tuple[float, m.Calibration] | None = None
         self.trials: collections.deque[tuple[float, m.TrialRecord]] = collections.deque(maxlen=settings.max_trials)
         self.status: dict[str, tuple[float, m.ServiceStatus]] = {}
@@ -125,6 +130,12 @@ class StateCache:
         now = self._observe(tp.ROBOT_STATE, msg)
         with self._lock:
             self.robot = (now, msg)
+            stop = self.stop[1] if self.stop else None
+            # Robot state and stop come from the robot's clock: a state sent after the stop, enabled and
+            # not e-stopped, says the stop is over (whatever order the two arrived in).
+            if stop is not None and msg.operating_state == "ENABLED" and not msg.estop:
+                if msg.header.capture_time > stop.header.capture_time:
+                    self.stop_current = False
 
     def on_command(self, msg: m.RobotCommand) -> None:
         now = self._observe(tp.ROBOT_COMMAND, msg, bscan_seq=msg.bscan_seq)
@@ -136,6 +147,8 @@ class StateCache:
         with self._lock:
             prev = self.task[1] if self.task else None
             self.task = (now, msg)
+            if prev is not None and prev.state != msg.state and msg.state not in STOPPED_STATES:
+                self.stop_current = False  # the workflow moved on: the stop is history
         if prev is None or prev.state != msg.state:
             self.event(
                 "info", f"workflow: {msg.state}" + (f" (waiting for {msg.waiting_for})" if msg.waiting_for else "")
@@ -145,6 +158,7 @@ class StateCache:
         now = self._observe(tp.SUPERVISOR_STOP, msg)
         with self._lock:
             self.stop = (now, msg)
+            self.stop_current = True
         self.event("error", f"supervisor stop [{msg.code}]: {msg.message}")
 
     def on_calibration(self, msg: m.Calibration) -> None:
@@ -178,6 +192,8 @@ class StateCache:
 
     def event(self, level: str, text: str) -> None:
         """Add a line to the operator's event log."""
+        if len(text) > MAX_EVENT_CHARS:
+            text = text[: MAX_EVENT_CHARS - 1] + "…"
         with self._lock:
             now = self.now()
             if self.events and self.events[-1]["text"] == text and now - self.events[-1]["t"] < 1.0:
@@ -202,6 +218,11 @@ class StateCache:
                     return g.n_alines, g.n_depth
             f = self.previews[view].latest
             return (f.width, f.height) if f is not None else (0, 0)
+
+    def task_state(self) -> str | None:
+        """The workflow state the robot reported last (None before its first task state)."""
+        with self._lock:
+            return self.task[1].state if self.task is not None else None
 
     def perception_for(self, bscan_seq: int | None) -> m.BScanPerception | None:
         """The perception of that B-scan if still kept, else the latest one."""
@@ -247,6 +268,7 @@ class StateCache:
                 robot=self.robot,
                 task=self.task,
                 stop=self.stop,
+                stop_current=self.stop_current,
                 calibration=self.calibration,
                 trials=list(self.trials)[-UI_TRIALS:],
                 events=list(self.events)[-UI_EVENTS:],

@@ -14,6 +14,8 @@ import numpy as np
 from shared import messages as m
 from shared import topics as tp
 
+from .goals import click_hints
+
 if TYPE_CHECKING:
     from .state_cache import ScanInfo, Snapshot
 
@@ -110,7 +112,19 @@ def _perception(perc: tuple[float, m.BScanPerception] | None, now: float) -> dic
     }
 
 
-def _task(task: tuple[float, m.TaskState] | None, now: float) -> dict[str, Any] | None:
+def _tip_to_goal_px(det: tuple[float, m.ToolDetection] | None, goal_px: Any) -> float | None:
+    """Microscope px from the detected needle tip to the microscope goal (both in the detection's frame)."""
+    if det is None or not det[1].visible:
+        return None
+    tip, goal = np.asarray(det[1].tip_px, float), np.asarray(goal_px, float)
+    if tip.shape != (2,) or goal.shape != (2,) or not (np.isfinite(tip).all() and np.isfinite(goal).all()):
+        return None
+    return _f(float(np.hypot(*(goal - tip))), 1)
+
+
+def _task(
+    task: tuple[float, m.TaskState] | None, det: tuple[float, m.ToolDetection] | None, now: float
+) -> dict[str, Any] | None:
     if task is None:
         return None
     t_t, k = task
@@ -123,6 +137,7 @@ def _task(task: tuple[float, m.TaskState] | None, now: float) -> dict[str, Any] 
         "bscan_goal": _vec(k.bscan_goal_px, 2),
         "tip_to_ilm_um": _f(k.tip_to_ilm_m * 1e6, 1),
         "tip_to_goal_um": _f(k.tip_to_goal_m * 1e6, 1),
+        "tip_to_microscope_goal_px": _tip_to_goal_px(det, k.microscope_goal_px),
         "trial_id": k.trial_id,
         "durations_s": {a: _f(b, 2) for a, b in k.durations_s.items()},
         "age_s": _f(now - t_t, 3),
@@ -157,10 +172,23 @@ def _command(cmd: tuple[float, m.RobotCommand] | None, now: float) -> dict[str, 
     }
 
 
-def _stop(stop: tuple[float, m.SupervisorStop] | None, now: float) -> dict[str, Any] | None:
+def _stop(stop: tuple[float, m.SupervisorStop] | None, current: bool, now: float) -> dict[str, Any] | None:
     if stop is None:
         return None
-    return {"code": stop[1].code, "message": stop[1].message, "latched": stop[1].latched, "age_s": _f(now - stop[0], 3)}
+    s = stop[1]
+    return {
+        "code": s.code,
+        "message": s.message,
+        "latched": s.latched,
+        "current": current,
+        "age_s": _f(now - stop[0], 3),
+    }
+
+
+def _clicks(snap: Snapshot) -> dict[str, Any]:
+    state = snap.task[1].state if snap.task is not None else None
+    age = None if snap.perception is None else snap.t - snap.perception[0]
+    return {view: hint.body() for view, hint in click_hints(state, age).items()}
 
 
 def _calibration(cal: tuple[float, m.Calibration] | None) -> dict[str, Any] | None:
@@ -178,18 +206,32 @@ def _calibration(cal: tuple[float, m.Calibration] | None) -> dict[str, Any] | No
     }
 
 
+#: Per trial, the metrics (in the record's order) and the characters of its failure the state carries:
+#: a record at its bounds (256 metrics, 4096-character failure) would make every state update megabytes.
+UI_TRIAL_METRICS = 24
+UI_FAILURE_CHARS = 300
+
+
+def _clip(text: str, n: int) -> str:
+    return text if len(text) <= n else text[: n - 1] + "…"
+
+
 def _trials(trials: list[tuple[float, m.TrialRecord]]) -> list[dict[str, Any]]:
-    return [
-        {
-            "trial_id": r.trial_id,
-            "eye": r.eye,
-            "success": r.success,
-            "failure": r.failure,
-            "metrics": {a: _f(b, 6) for a, b in r.metrics.items()},
-            "t": t,
-        }
-        for t, r in trials
-    ]
+    out = []
+    for t, r in trials:
+        metrics = list(r.metrics.items())
+        out.append(
+            {
+                "trial_id": r.trial_id,
+                "eye": r.eye,
+                "success": r.success,
+                "failure": _clip(r.failure, UI_FAILURE_CHARS),
+                "metrics": {a: _f(b, 6) for a, b in metrics[:UI_TRIAL_METRICS]},
+                "metrics_omitted": max(0, len(metrics) - UI_TRIAL_METRICS),
+                "t": t,
+            }
+        )
+    return out
 
 
 def ui_state(snap: Snapshot, auth_required: bool) -> dict[str, Any]:
@@ -207,10 +249,11 @@ def ui_state(snap: Snapshot, auth_required: bool) -> dict[str, Any]:
         "tool": _tool(snap.detection, now),
         "scan": _scan(snap.scan, now),
         "perception": _perception(snap.perception, now),
-        "task": _task(snap.task, now),
+        "task": _task(snap.task, snap.detection, now),
         "robot": _robot(snap.robot, now),
         "command": _command(snap.command, now),
-        "stop": _stop(snap.stop, now),
+        "stop": _stop(snap.stop, snap.stop_current, now),
+        "clicks": _clicks(snap),
         "calibration": _calibration(snap.calibration),
         "services": snap.services,
         "models": snap.models,

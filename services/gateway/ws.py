@@ -18,7 +18,6 @@ import logging
 from typing import Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
-from fastapi.concurrency import run_in_threadpool
 
 from .core import GatewayCore
 from .deps import Core, Settings
@@ -129,7 +128,7 @@ async def ws_state(ws: WebSocket, core: Core, settings: Settings) -> None:
                 kind = None
             if kind == "estop":
                 reason = str(req.get("reason") or "operator (websocket)")[:200]
-                await run_in_threadpool(core.estop, reason)
+                core.commands.estop(reason)  # on the loop, as the HTTP e-stop: never behind the thread pool
                 reply = {"type": "ack", "action": "estop"}
             elif kind == "ping":
                 reply = {"type": "pong"}

@@ -184,16 +184,18 @@ class AssistedNode(RobotNodeBase):
 
     # ---- bus inputs (transport threads) ------------------------------------------------------
 
-    def _on_operator(self, msg: m.OperatorCommand) -> None:
+    def _apply_operator(self, msg: m.OperatorCommand) -> lt.CommandReply:
         reply = self.command(msg.action, msg.note)
         self._publish_task(force=True, message=reply.message)
+        return reply
 
     def _on_estop(self, msg: m.EStop) -> None:
         if not msg.engaged:
             return  # releasing is an explicit 'reset' operator command
+        n = self._halt(msg)
         with self.lock:
-            self.driver.hold()
             self.loop.estop(self.bus.clock.now(), msg.reason or "operator e-stop")
+        self._halt_latched(n)
         self._publish_task(force=True, message="e-stop engaged")
 
     def _on_goal(self, goal: m.Goal) -> m.GoalReply:
@@ -212,6 +214,7 @@ class AssistedNode(RobotNodeBase):
         now = self.bus.clock.now()
         det, bsc = self._read_inputs(now)
         with self.lock:
+            seen = self._estops_seen
             before = self.state
             if self._last_t is not None:
                 self.durations_s[before] = self.durations_s.get(before, 0.0) + max(0.0, now - self._last_t)
@@ -223,16 +226,15 @@ class AssistedNode(RobotNodeBase):
             if bsc is not None:
                 self._bscan = bsc
             out = self.loop.step(now, robot, det, bsc)
-            self.driver.servo_jv(out.command.qdot)
             after = self.state
+        self._drive(out, robot, seen, "assist", self.loop.p_rcm)
         self.last_output = out
-        self._publish(out, robot, before, after)
+        self._publish(before, after)
         return out
 
     # ---- outputs -----------------------------------------------------------------------------
 
-    def _publish(self, out: LoopOutput, robot: lt.RobotState, before: str, after: str) -> None:
-        self._publish_motion(out, robot, "assist", self.loop.p_rcm)
+    def _publish(self, before: str, after: str) -> None:
         if after == "assist_hold" and before != "assist_hold":
             self._request_volume("assist-v")
         changed = after != self._last_state

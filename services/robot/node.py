@@ -7,8 +7,12 @@ this host's clock), never by the sender's clock.  The same node runs in the Zeno
 at the control rate) and in the lockstep runtime (called by the scheduler).
 
 Operator commands and goal queries may arrive on transport threads; everything that touches the
-loop holds one lock.  An e-stop is applied the moment it arrives, and the driver is told to hold
-at once rather than at the next cycle.
+loop holds one lock.  An e-stop does not wait for it: the moment the e-stop arrives the driver is
+told to hold and a zero joint velocity command goes on the bus, under a second lock that only
+guards the driver and the motion messages (held for a driver call and two publications, never for
+a control step's solve); the loop then latches it.  A control step computed before the latch sends
+zero as well.  Operator commands come as messages (the trials harness) or as queries (the gateway),
+which are answered whether the command was taken and why not.
 """
 
 from __future__ import annotations
@@ -155,6 +159,9 @@ class RobotNodeBase:
         self.settings = settings or RobotSettings()
         self.kin = kinematics or Kinematics()
         self.lock = threading.RLock()
+        self._drive_lock = threading.Lock()  # the driver and the motion messages: never held for long
+        self._estops_seen = 0  # e-stops received; of them, latched by the loop:
+        self._estops_applied = 0
         self.last_output: LoopOutput | None = None
         self._make_loop()
         self.task_period_s = task_period_s
@@ -174,8 +181,9 @@ class RobotNodeBase:
         self.task_pub = bus.publisher(tp.TASK_STATE)
         self.stop_pub = bus.publisher(tp.SUPERVISOR_STOP)
         self.volume_pub = bus.publisher(tp.VOLUME_REQUEST)
-        bus.subscribe(tp.OPERATOR, self._on_operator)
         bus.subscribe(tp.ESTOP, self._on_estop)
+        bus.subscribe(tp.OPERATOR, self._on_operator)
+        bus.queryable(tp.OPERATOR, self._on_operator_query)
         bus.queryable(tp.GOAL, self._on_goal)
         self.driver.enable()
 
@@ -184,7 +192,7 @@ class RobotNodeBase:
     def _make_loop(self) -> None:
         raise NotImplementedError
 
-    def _on_operator(self, msg: m.OperatorCommand) -> None:
+    def _apply_operator(self, msg: m.OperatorCommand) -> lt.CommandReply:
         raise NotImplementedError
 
     def _on_estop(self, msg: m.EStop) -> None:
@@ -197,6 +205,15 @@ class RobotNodeBase:
         raise NotImplementedError
 
     # ---- shared pieces -----------------------------------------------------------------------
+
+    def _on_operator(self, msg: m.OperatorCommand) -> None:
+        """A published operator command (the trials harness, the lockstep runtime): applied, no one to answer."""
+        self._apply_operator(msg)
+
+    def _on_operator_query(self, msg: m.OperatorCommand) -> m.GoalReply:
+        """An operator command sent as a query (the gateway): applied, and answered taken or refused and why."""
+        reply = self._apply_operator(msg)
+        return m.GoalReply(accepted=reply.accepted, message=reply.message)
 
     def _read_inputs(self, now: float) -> tuple[lt.MicroscopeDetection | None, lt.BScanPerception | None]:
         """The newest detection and B-scan perception since the last cycle, as the logic's types."""
@@ -212,37 +229,59 @@ class RobotNodeBase:
                 self._last_bscan_msg = bscan_msg
         return det, bsc
 
+    def _halt(self, estop: m.EStop) -> int:
+        """Hold the driver and put a zero command on the bus now, ahead of the control cycle; this e-stop's number.
+        The command carries the e-stop's stamps (its way here), as a step's command carries its perception's."""
+        with self._drive_lock:
+            self._estops_seen += 1
+            self.driver.hold()
+            header = estop.header.derived("robot", 0)
+            header.stamp("robot:command", self.bus.clock.now())
+            self.cmd_pub.put(m.RobotCommand(header=header, qd=np.zeros(5), mode="hold"))
+            return self._estops_seen
+
+    def _halt_latched(self, n: int) -> None:
+        """The loop latched e-stop number ``n``: from now on its own commands are zero."""
+        with self._drive_lock:
+            self._estops_applied = max(self._estops_applied, n)
+
     def _measure(self, now: float) -> lt.RobotState:
-        js = self.driver.measured_js()
+        with self._drive_lock:
+            js = self.driver.measured_js()
         return lt.RobotState(now, np.asarray(js.position, float).copy(), np.asarray(js.velocity, float).copy())
 
-    def _publish_motion(self, out: LoopOutput, robot: lt.RobotState, mode: str, p_rcm: np.ndarray | None) -> None:
-        """The command (stamped with the perception it used), the robot state and any new supervisor stop."""
-        now = self.bus.clock.now()
-        src = self._last_bscan_msg or self._last_tool_msg
-        header = src.header.derived("robot", 0) if src is not None else m.Header()
-        header.stamp("robot:command", now)
-        self.cmd_pub.put(
-            m.RobotCommand(
-                header=header,
-                qd=np.asarray(out.command.qdot, float),
-                mode=mode,
-                bscan_seq=self._last_bscan_msg.bscan_seq if self._last_bscan_msg else -1,
-                frame_seq=self._last_tool_msg.frame_seq if self._last_tool_msg else -1,
-                solve_time_s=float(out.mpc.solve_time_s) if out.mpc else 0.0,
-            )
+    def _drive(self, out: LoopOutput, robot: lt.RobotState, seen: int, mode: str, p_rcm: np.ndarray | None) -> None:
+        """Send a step's command to the driver and the bus, then the robot state and any new supervisor stop.  The
+        command is zero if an e-stop came since the step began (``seen``: the e-stops received then) or is not
+        latched yet.  The messages are built before the driver lock is taken: the e-stop never waits for them."""
+        cmd = self._command_message(out, mode)
+        state = robot_state_message(
+            self.kin, robot, out.operating_state.value, mode, p_rcm, self.loop.supervisor.latched is not None
         )
-        self.state_pub.put(
-            robot_state_message(
-                self.kin, robot, out.operating_state.value, mode, p_rcm, self.loop.supervisor.latched is not None
-            )
-        )
+        with self._drive_lock:
+            halted = seen != self._estops_seen or self._estops_applied != self._estops_seen
+            cmd.qd = np.zeros(5) if halted else np.asarray(out.command.qdot, float)
+            self.driver.servo_jv(cmd.qd)
+            cmd.header.stamp("robot:command", self.bus.clock.now())
+            self.cmd_pub.put(cmd)
+        self.state_pub.put(state)
         if out.stop is not None and (self._last_stop is None or out.stop.code != self._last_stop.code):
             self._last_stop_text = f"{out.stop.code.value}: {out.stop.message}"
             self.stop_pub.put(
                 m.SupervisorStop(code=out.stop.code.value, message=out.stop.message, latched=out.stop.latched)
             )
         self._last_stop = out.stop
+
+    def _command_message(self, out: LoopOutput, mode: str) -> m.RobotCommand:
+        """A step's command message, stamped with the perception it used (its velocity is filled in when sent)."""
+        src = self._last_bscan_msg or self._last_tool_msg
+        return m.RobotCommand(
+            header=src.header.derived("robot", 0) if src is not None else m.Header(),
+            mode=mode,
+            bscan_seq=self._last_bscan_msg.bscan_seq if self._last_bscan_msg else -1,
+            frame_seq=self._last_tool_msg.frame_seq if self._last_tool_msg else -1,
+            solve_time_s=float(out.mpc.solve_time_s) if out.mpc else 0.0,
+        )
 
     def _request_volume(self, prefix: str = "v") -> None:
         self._volume_seq += 1
@@ -265,12 +304,13 @@ class RobotNode(RobotNodeBase):
 
     # ---- inputs from transport threads -------------------------------------------------------
 
-    def _on_operator(self, msg: m.OperatorCommand) -> None:
+    def _apply_operator(self, msg: m.OperatorCommand) -> lt.CommandReply:
         kind = _ACTIONS.get(msg.action)
         if kind is None:
             log.warning("unknown operator action %r ignored", msg.action)
-            self._publish_task(force=True, message=f"unknown command {msg.action!r} ignored")
-            return
+            text = f"unknown command {msg.action!r} ignored"
+            self._publish_task(force=True, message=text)
+            return lt.CommandReply(False, text)
         cmd = lt.OperatorCommand(
             kind,
             self.bus.clock.now(),
@@ -280,13 +320,15 @@ class RobotNode(RobotNodeBase):
         with self.lock:
             reply = self.loop.handle(cmd)
         self._publish_task(force=True, message=reply.message)
+        return reply
 
     def _on_estop(self, msg: m.EStop) -> None:
         if not msg.engaged:
             return  # releasing is an explicit, token-protected 'reset' operator command
+        n = self._halt(msg)
         with self.lock:
-            self.driver.hold()
             self.loop.handle(lt.OperatorCommand(lt.CommandKind.ESTOP, self.bus.clock.now(), note=msg.reason))
+        self._halt_latched(n)
         self._publish_task(force=True)
 
     def _on_goal(self, goal: m.Goal) -> m.GoalReply:
@@ -312,18 +354,19 @@ class RobotNode(RobotNodeBase):
         now = self.bus.clock.now()
         det, bsc = self._read_inputs(now)
         with self.lock:
+            seen = self._estops_seen
             robot = self._measure(now)
             out = self.loop.step(now, robot, det, bsc)
-            self.driver.servo_jv(out.command.qdot)
+        wf = out.workflow
+        self._drive(out, robot, seen, wf.target.mode.value if wf else "hold", wf.p_rcm if wf is not None else None)
         self.last_output = out
-        self._publish(out, robot)
+        self._publish(out)
         return out
 
     # ---- outputs -----------------------------------------------------------------------------
 
-    def _publish(self, out: LoopOutput, robot: lt.RobotState) -> None:
+    def _publish(self, out: LoopOutput) -> None:
         wf = out.workflow
-        self._publish_motion(out, robot, wf.target.mode.value if wf else "hold", wf.p_rcm if wf is not None else None)
         if wf is not None:
             for ev in wf.events:
                 if ev.kind == "volume_request":

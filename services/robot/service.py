@@ -13,6 +13,7 @@ camera and OCT in the other services.
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 import time
 from dataclasses import replace
@@ -28,6 +29,11 @@ from shared.service import run_service
 from shared.settings import DeviceSettings, ServiceSettings
 
 log = logging.getLogger(__name__)
+
+#: How long the control thread may keep the interpreter before a waiting thread (the e-stop's transport
+#: callback) gets it: Python's default is 5 ms, a quarter of a 50 Hz cycle.  The solver itself runs
+#: without holding it.
+SWITCH_INTERVAL_S = 0.001
 
 
 class RobotServiceSettings(ServiceSettings):
@@ -61,6 +67,7 @@ class RobotService:
         bus.info["driver"] = settings.robot.type
 
     def run(self, stop: threading.Event) -> None:
+        sys.setswitchinterval(SWITCH_INTERVAL_S)  # this process is the robot service's own
         next_t = time.monotonic()
         overruns = 0
         while not stop.is_set():

@@ -2,7 +2,10 @@
 it publishes what the camera, OCT, inference and robot services publish (previews, detections,
 B-scan geometry and perception, robot and task state, calibration, status) and follows the
 robot workflow's states (wait_entry -> wait_microscope_goal -> navigate -> wait_bscan_goal ->
-insert ...), answering goal queries, operator commands and the e-stop.
+insert ...), answering goal and operator-command queries (taken, or refused with the reason, as the
+robot answers) and the e-stop (latched, with the robot's supervisor stop; the task state's
+``last_stop`` keeps it afterwards, as the robot's does).  Like the robot, it reports the tip-goal
+distance only while inserting.
 
 Test-side only: the images are synthetic drawings, not the twin's renderings.
 """
@@ -45,6 +48,11 @@ class FakeRig:
         self.bscan_goal: np.ndarray | None = None
         self.estop = False
         self.paused_from: str | None = None
+        self.pause_reason = ""
+        self.last_stop = ""
+        self.new_stop: m.SupervisorStop | None = None  # sent after the next robot state, as the robot does
+        self.stale_bscan = False  # True: no B-scan perceptions (as if inference stalled)
+        self.no_layers = False  # True: perceptions without segmented layers (e.g. far from the retina)
         self.inserted_um = 0.0
         self.insert_total_um = 0.0
         self.t0 = time.time()
@@ -53,6 +61,7 @@ class FakeRig:
         self._speckle = [np.random.default_rng(i).normal(0, 1, (ND, NA)).astype(np.float32) for i in range(3)]
         robot = self.buses["robot"]
         robot.queryable(tp.GOAL, self._on_goal)
+        robot.queryable(tp.OPERATOR, self._on_operator_query)
         robot.subscribe(tp.OPERATOR, self._on_operator)
         robot.subscribe(tp.ESTOP, self._on_estop)
         self._thread = threading.Thread(target=self._loop, name="fake-rig", daemon=True)
@@ -69,7 +78,7 @@ class FakeRig:
             if self.bscan_goal is not None
             else "operator: click the subretinal goal in the B-scan",
             "estopped": "operator: reset the e-stop",
-            "paused": "operator: resume, retract or abort",
+            "paused": f"operator: resume, retract or abort ({self.pause_reason})",
             "done": "operator: new trial",
         }.get(self.state, "")
 
@@ -87,31 +96,53 @@ class FakeRig:
                 self.insert_total_um = float(d * 1e6)
         return m.GoalReply(accepted=True, message=f"{g.view} goal set")
 
-    def _on_operator(self, c: m.OperatorCommand) -> None:
+    def _on_operator_query(self, c: m.OperatorCommand) -> m.GoalReply:
+        ok, message = self._on_operator(c)
+        return m.GoalReply(accepted=ok, message=message)
+
+    def _on_operator(self, c: m.OperatorCommand) -> tuple[bool, str]:
         with self.lock:
-            a, st = c.action, self.state
-            if a == "confirm_entry" and st == "wait_entry":
-                self.state = "wait_microscope_goal"
-            elif a == "start" and st == "wait_microscope_goal" and self.goal is not None:
-                self.state = "navigate"
-            elif a == "start" and st == "wait_bscan_goal" and self.bscan_goal is not None:
-                self.state, self.inserted_um = "insert", 0.0
-            elif a == "pause" and st in ("navigate", "insert"):
-                self.paused_from, self.state = st, "paused"
-            elif a == "resume" and st == "paused" and self.paused_from:
-                self.state = self.paused_from
-            elif a == "abort":
-                self.state = "aborted"
-            elif a == "reset" and st == "estopped":
-                self.estop, self.state = False, "aborted"
-            elif a == "new_trial":
-                self.goal = self.bscan_goal = None
-                self.state = "wait_microscope_goal"
+            return self._apply(c.action)
+
+    def _apply(self, a: str) -> tuple[bool, str]:
+        st = self.state
+        if a == "reset":
+            if st != "estopped":
+                return False, "reset only clears an engaged e-stop"
+            self.estop, self.state = False, "aborted"
+            return True, "e-stop reset"
+        if st == "estopped":
+            return False, f"e-stop engaged: '{a}' refused until reset"
+        if a == "confirm_entry" and st == "wait_entry":
+            self.state = "wait_microscope_goal"
+        elif a == "start" and st == "wait_microscope_goal" and self.goal is not None:
+            self.state = "navigate"
+        elif a == "start" and st == "wait_bscan_goal" and self.bscan_goal is not None:
+            self.state, self.inserted_um = "insert", 0.0
+        elif a == "pause" and st in ("navigate", "insert"):
+            self.pause("paused by the operator")
+        elif a == "resume" and st == "paused" and self.paused_from:
+            self.state = self.paused_from
+        elif a == "abort" and st not in ("aborted", "wait_entry"):
+            self.state = "aborted"
+        elif a == "new_trial" and st in ("done", "aborted"):
+            self.goal = self.bscan_goal = None
+            self.state = "wait_microscope_goal"
+        else:
+            return False, f"nothing to {a.replace('_', ' ')} in state '{st}'"
+        return True, f"{a} done"
+
+    def pause(self, reason: str) -> None:
+        """Pause the motion, as the workflow does on the operator's pause or a stale perception."""
+        self.paused_from, self.state, self.pause_reason = self.state, "paused", reason
 
     def _on_estop(self, e: m.EStop) -> None:
         with self.lock:
             if e.engaged:
                 self.estop, self.state = True, "estopped"
+                text = f"e-stop: {e.reason or 'operator e-stop'}; motion disabled until reset"
+                self.last_stop = f"estop: {text}"
+                self.new_stop = m.SupervisorStop(code="estop", message=text, latched=True)
 
     def _advance(self, dt: float) -> float:
         """Move the stand-in needle; returns its speed (m/s)."""
@@ -252,6 +283,8 @@ class FakeRig:
                 height = self.height_um
                 waiting = self.waiting_for()
                 remaining = self.insert_total_um - self.inserted_um if state == "insert" else None
+                last_stop = self.last_stop
+                new_stop, self.new_stop = self.new_stop, None
             cam_t = t - 0.030  # as if captured 30 ms ago and detected since
             b["camera"].publish(
                 tp.CAMERA_PREVIEW, m.JpegImage(view="microscope", jpeg=self._microscope_jpeg(), width=W, height=H)
@@ -280,7 +313,9 @@ class FakeRig:
                 depth_spacing_m=DEPTH_M,
                 tracking=True,
             )
-            if k % 3 == 0:  # geometry-only B-scans for the scan line (the gateway never shows their pixels)
+            if (
+                k % 3 == 0 and not self.stale_bscan
+            ):  # geometry-only B-scans for the scan line (the gateway never shows their pixels)
                 bs = m.BScan(image=np.zeros((ND, NA), np.uint8), geometry=geo)
                 bs.header.capture_time = t - 0.008
                 bs.header.stamps = list(det.header.stamps)
@@ -296,7 +331,7 @@ class FakeRig:
                     tool_visible=True,
                     ilm_row=ilm,
                     rpe_row=ilm + 175.0,
-                    layer_valid=np.ones(NA, bool),
+                    layer_valid=np.full(NA, not self.no_layers),
                     geometry=geo,
                     bscan_seq=sent.header.seq,
                     model_version="fake-bscan",
@@ -322,12 +357,14 @@ class FakeRig:
                     q=q,
                     tip_m=q[:3].copy(),
                     twist=np.array([speed, 0, 0, 0, 0, 0]),
-                    operating_state="ENABLED",
+                    operating_state="FAULT" if estop else ("PAUSED" if state in ("paused", "aborted") else "ENABLED"),
                     mode="move" if speed > 0 else "hold",
                     rcm_error_m=4.2e-6 + 1e-6 * math.sin(t),
                     estop=estop,
                 ),
             )
+            if new_stop is not None:
+                b["robot"].publish(tp.SUPERVISOR_STOP, new_stop)
             if speed > 0 and perception_header is not None:
                 cmd = m.RobotCommand(qd=np.zeros(5), mode="move", bscan_seq=int(perception_header.seq))
                 cmd.header = perception_header.derived("", 0)
@@ -339,14 +376,11 @@ class FakeRig:
                         state=state,
                         waiting_for=waiting,
                         message="",
+                        last_stop=last_stop,
                         microscope_goal_px=goal if goal is not None else np.full(2, np.nan),
                         bscan_goal_px=bgoal if bgoal is not None else np.full(2, np.nan),
                         tip_to_ilm_m=height * 1e-6 if state not in ("insert", "done") else -1e-6,
-                        tip_to_goal_m=(
-                            remaining * 1e-6
-                            if remaining is not None
-                            else (float(np.hypot(*(goal - tip))) * UM_PER_PX * 1e-6 if goal is not None else math.nan)
-                        ),
+                        tip_to_goal_m=remaining * 1e-6 if remaining is not None else math.nan,
                         trial_id="trial-002",
                         durations_s={"navigation": round(time.time() - self.t0, 1)},
                     ),

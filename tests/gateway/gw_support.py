@@ -61,6 +61,28 @@ def perception(
     return p
 
 
+class Commands:
+    """The operator commands a test-side robot was asked to apply (as queries), and its answer."""
+
+    def __init__(self) -> None:
+        import queue
+
+        self.received: queue.Queue[m.OperatorCommand] = queue.Queue()
+        self.reply = m.GoalReply(accepted=True, message="done")
+
+    def handle(self, cmd: m.OperatorCommand) -> m.GoalReply:
+        self.received.put(cmd)
+        return self.reply
+
+    def recv(self, timeout: float) -> m.OperatorCommand | None:
+        import queue
+
+        try:
+            return self.received.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+
 class Rig:
     """Test-side services on the same LocalHub as the gateway."""
 
@@ -73,7 +95,8 @@ class Rig:
         self.trials = LocalBus("trials", hub)
         self.goal_replies: list[m.Goal] = []
         self.reply = m.GoalReply(accepted=True, message="goal set")
-        self.operator = self.robot.subscribe(tp.OPERATOR)
+        self.operator = Commands()
+        self.robot.queryable(tp.OPERATOR, self.operator.handle)
         self.estop = self.robot.subscribe(tp.ESTOP)
 
     def serve_goals(self) -> None:

@@ -66,6 +66,83 @@ def test_state_carries_overlays(client, rig):
     assert s["stop"]["code"] == "rcm" and "RCM" in s["stop"]["message"]
 
 
+def test_state_carries_the_tip_to_microscope_goal_distance(client, rig):
+    rig.detection()  # tip at (320, 240)
+    rig.robot.publish(tp.TASK_STATE, m.TaskState(state="navigate", microscope_goal_px=np.array([350.0, 280.0])))
+    s = until(lambda: (lambda j: j if j["task"] and j["tool"] else None)(client.get("/api/state").json()))
+    assert s["task"]["tip_to_microscope_goal_px"] == pytest.approx(50.0) and s["task"]["tip_to_goal_um"] is None
+    rig.robot.publish(tp.TASK_STATE, m.TaskState(state="wait_microscope_goal"))  # no goal: no distance
+    assert until(lambda: client.get("/api/state").json()["task"]["tip_to_microscope_goal_px"] is None)
+
+
+def _current(client, want: bool, timeout: float = 1.0) -> bool:
+    """Whether the state's stop comes to be current (``want``) or not within ``timeout`` (the state is cached for
+    20 ms)."""
+    return bool(until(lambda: client.get("/api/state").json()["stop"]["current"] is want, timeout=timeout))
+
+
+def test_a_stop_is_current_until_the_workflow_or_the_robot_moves_on(client, rig):
+    rig.robot.publish(tp.TASK_STATE, m.TaskState(state="navigate"))
+    rig.robot.publish(tp.SUPERVISOR_STOP, m.SupervisorStop(code="estop", message="e-stop: operator", latched=True))
+    rig.robot.publish(tp.TASK_STATE, m.TaskState(state="estopped"))
+    assert _current(client, True)
+    rig.robot.publish(tp.ROBOT_STATE, m.RobotState(operating_state="FAULT", estop=True))
+    assert not _current(client, False, timeout=0.2)
+    rig.robot.publish(tp.TASK_STATE, m.TaskState(state="aborted"))  # reset: the stop is history
+    assert _current(client, False) and client.get("/api/state").json()["stop"]["code"] == "estop"
+    rig.robot.publish(tp.SUPERVISOR_STOP, m.SupervisorStop(code="rcm", message="RCM error"))
+    rig.robot.publish(tp.TASK_STATE, m.TaskState(state="paused"))
+    assert _current(client, True)
+    rig.robot.publish(tp.ROBOT_STATE, m.RobotState(operating_state="PAUSED"))
+    assert not _current(client, False, timeout=0.2)
+    rig.robot.publish(tp.ROBOT_STATE, m.RobotState(operating_state="ENABLED"))  # moving again, sent after the stop
+    assert _current(client, False)
+
+
+@pytest.mark.parametrize(
+    "state, microscope, bscan",
+    [
+        ("wait_entry", False, False),
+        ("wait_microscope_goal", True, False),
+        ("navigate", True, False),
+        ("paused", False, False),
+        ("wait_bscan_goal", False, True),
+        ("insert", False, False),
+        ("estopped", False, False),
+    ],
+)
+def test_click_hints_are_lit_only_where_the_robot_takes_a_click(client, rig, state, microscope, bscan):
+    rig.inference.publish(tp.BSCAN_PERCEPTION, perception())
+    rig.robot.publish(tp.TASK_STATE, m.TaskState(state=state))
+    clicks = until(lambda: (lambda j: j["clicks"] if j["task"] else None)(client.get("/api/state").json()))
+    assert (clicks["microscope"]["accepts"], clicks["bscan"]["accepts"]) == (microscope, bscan)
+    assert clicks["microscope"]["text"] and clicks["bscan"]["text"]
+
+
+def test_no_bscan_hint_without_a_fresh_perception(client, rig):
+    core = client.app.state.core
+    rig.robot.publish(tp.TASK_STATE, m.TaskState(state="wait_bscan_goal"))
+    assert client.get("/api/state").json()["clicks"]["bscan"] == {
+        "accepts": False,
+        "text": "no B-scan perception yet: a subretinal goal needs one",
+    }
+    rig.inference.publish(tp.BSCAN_PERCEPTION, perception())
+    assert until(lambda: client.get("/api/state").json()["clicks"]["bscan"]["accepts"])
+    t = core.cache.clock.now() + 5.0
+    core.cache.clock = type("Later", (), {"now": lambda self: t})()
+    hint = until(lambda: (lambda h: None if h["accepts"] else h)(client.get("/api/state").json()["clicks"]["bscan"]))
+    assert not hint["accepts"] and hint["text"].endswith(" s old: wait for a fresh one")
+
+
+def test_trials_and_events_in_the_state_are_bounded_for_the_ui(client, rig):
+    metrics = {f"metric_{k:03d}": float(k) for k in range(m.MAX_ITEMS)}
+    rig.trials.publish(tp.TRIAL_RECORD, m.TrialRecord(trial_id="big", failure="f" * 4000, metrics=metrics))
+    s = client.get("/api/state").json()
+    t = s["trials"][-1]
+    assert len(t["metrics"]) == 24 and t["metrics_omitted"] == m.MAX_ITEMS - 24 and len(t["failure"]) == 300
+    assert all(len(e["text"]) <= 300 for e in s["events"])
+
+
 def test_trials_view(client, rig):
     rig.trials.publish(
         tp.TRIAL_RECORD, m.TrialRecord(trial_id="t1", eye="eye1", success=True, metrics={"insertion_error_m": 26e-6})
@@ -75,11 +152,30 @@ def test_trials_view(client, rig):
 
 
 @pytest.mark.parametrize("action", m.OPERATOR_ACTIONS)
-def test_operator_actions_are_published(client, rig, action):
+def test_operator_actions_reach_the_robot(client, rig, action):
     r = client.post(f"/api/command/{action}", json={"note": "n"})
-    assert r.status_code == 200 and r.json()["ok"]
+    assert r.status_code == 200 and r.json()["ok"] and r.json()["accepted"]
     got = rig.operator.recv(0.5)
     assert got.action == action and got.note == "n"
+
+
+def test_an_action_the_robot_refuses_says_so_and_why(client, rig):
+    rig.operator.reply = m.GoalReply(accepted=False, message="nothing to pause in state 'wait_entry'")
+    r = client.post("/api/command/pause")
+    assert r.status_code == 409
+    j = r.json()
+    assert j["ok"] is False and j["accepted"] is False and j["code"] == "refused_by_robot"
+    assert j["message"] == "pause refused by the robot: nothing to pause in state 'wait_entry'"
+    events = client.get("/api/state").json()["events"]
+    assert any("pause refused by the robot" in e["text"] and e["level"] == "warn" for e in events)
+
+
+def test_an_action_without_a_robot_is_not_reported_as_done(hub):
+    from gw_support import make_client
+
+    with make_client(hub, goal_timeout_s=0.2) as c:  # nothing answers operator queries on this hub
+        r = c.post("/api/command/start")
+    assert r.status_code == 503 and not r.json()["ok"] and "not confirmed" in r.json()["message"]
 
 
 def test_unknown_action_changes_nothing(client, rig):
@@ -175,6 +271,40 @@ def test_goal_when_workflow_is_not_waiting_is_refused_by_robot(client, rig):
     assert r.status_code == 409
     j = r.json()
     assert j["accepted"] is False and j["code"] == "refused_by_robot" and "not waiting" in j["message"]
+
+
+@pytest.mark.parametrize(
+    "state, view, says",
+    [
+        ("paused", "bscan", "B-scan goals are taken only while the workflow waits for the subretinal goal"),
+        ("navigate", "bscan", "state 'wait_bscan_goal'"),
+        (
+            "wait_bscan_goal",
+            "microscope",
+            "microscope goals are taken only while the workflow waits for the microscope",
+        ),
+        ("estopped", "bscan", "the e-stop is engaged"),
+    ],
+)
+def test_a_goal_in_the_wrong_phase_says_which_phase_takes_it(client, rig, state, view, says):
+    _ready(rig, client)
+    rig.robot.publish(tp.TASK_STATE, m.TaskState(state=state))
+    assert until(lambda: client.app.state.core.cache.task_state() == state)
+    px = [260.0, 600.0] if view == "bscan" else [100.0, 100.0]  # the B-scan point is below the RPE: phase first
+    r = client.post("/api/goal", json={"view": view, "px": px})
+    assert r.status_code == 409, r.json()
+    j = r.json()
+    assert j["code"] == "wrong_phase" and says in j["message"], j
+    assert state == "estopped" or f"it is now '{state}'" in j["message"], j
+    assert rig.goal_replies == []
+
+
+def test_goal_in_its_phase_is_checked_and_sent(client, rig):
+    _ready(rig, client)
+    rig.robot.publish(tp.TASK_STATE, m.TaskState(state="wait_bscan_goal"))
+    assert until(lambda: client.app.state.core.cache.task_state() == "wait_bscan_goal")
+    assert client.post("/api/goal", json={"view": "bscan", "px": [260.0, 600.0]}).json()["code"] == "below_rpe"
+    assert client.post("/api/goal", json={"view": "bscan", "px": [260.0, 310.0]}).status_code == 200
 
 
 def test_goal_without_robot_is_a_clear_error(client, rig):

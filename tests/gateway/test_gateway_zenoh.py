@@ -1,5 +1,5 @@
 """The gateway over real Zenoh: its own session from settings, service status and liveliness,
-goal queries answered by a robot on another session, commands and e-stop delivered."""
+goal and command queries answered by a robot on another session, the e-stop delivered."""
 
 from __future__ import annotations
 
@@ -38,7 +38,13 @@ def test_gateway_over_zenoh(zenoh_router, peer_factory):
         return m.GoalReply(accepted=True, message="goal set")
 
     robot.queryable(tp.GOAL, on_goal)
-    operator = robot.subscribe(tp.OPERATOR)
+    operator: list[m.OperatorCommand] = []
+
+    def on_operator(c: m.OperatorCommand) -> m.GoalReply:
+        operator.append(c)
+        return m.GoalReply(accepted=c.action != "pause", message="nothing to pause" if c.action == "pause" else "ok")
+
+    robot.queryable(tp.OPERATOR, on_operator)
     estop = robot.subscribe(tp.ESTOP)
     inference = ZenohBus(peer_factory(), "inference")
     app = create_app(settings)  # no bus injected: the lifespan opens the session from the settings
@@ -61,9 +67,11 @@ def test_gateway_over_zenoh(zenoh_router, peer_factory):
         assert r.status_code == 200 and r.json()["accepted"], r.json()
         assert len(goals) == 1 and np.allclose(goals[0].px, [100.0, 50.0])
 
-        assert c.post("/api/command/confirm_entry").status_code == 200
-        got = operator.recv(5.0)
-        assert got is not None and got.action == "confirm_entry"
+        r = c.post("/api/command/confirm_entry")
+        assert r.status_code == 200 and r.json()["accepted"], r.json()
+        assert [x.action for x in operator] == ["confirm_entry"]
+        r = c.post("/api/command/pause")  # refused: the robot's reason comes back
+        assert r.status_code == 409 and not r.json()["ok"] and "nothing to pause" in r.json()["message"]
         assert c.post("/api/estop", json={"reason": "zenoh test"}).status_code == 200
         e = estop.recv(5.0)
         assert e is not None and e.engaged and e.reason == "zenoh test"
@@ -74,6 +82,8 @@ def test_gateway_over_zenoh(zenoh_router, peer_factory):
         assert _until(lambda: not c.get("/api/status").json()["services"]["robot"]["liveliness"])
         r = c.post("/api/goal", json={"view": "microscope", "px": [100.0, 50.0]})
         assert r.status_code == 503 and "robot service not reachable" in r.json()["message"]
+        r = c.post("/api/command/start")
+        assert r.status_code == 503 and "not confirmed" in r.json()["message"]
         # The gateway publishes its own status, which the monitor lists.
         assert _until(lambda: "gateway" in c.get("/api/metrics").json()["services"])
     inference.close()

@@ -7,8 +7,8 @@
   const COLORS = { tool: "#2fd3c3", scan: "#f5b342", goal: "#3ddc84", ilm: "#7cc7ff", rpe: "#ff7a59", bad: "#ff4d4d" };
   const gw = (window.gw = {
     state: null, frames: { microscope: 0, bscan: 0 }, drawn: { microscope: 0, bscan: 0 },
-    token: null, click: null, lastGoal: null, estopAcks: 0, estopSent: 0, stateMsgs: 0,
-    overlays: { tool: true, scan: true, layers: true, goals: true, dist: true },
+    token: null, click: null, lastGoal: null, lastCommand: null, estopAcks: 0, estopSent: 0, stateMsgs: 0,
+    overlays: { tool: true, scan: true, layers: true, goals: true, dist: true }, info: { microscope: [], bscan: [] },
   });
 
   // ---------------------------------------------------------------- token (operator vs viewer)
@@ -179,6 +179,7 @@
     c.restore();
   }
   function infoBox(v, c, rows) {
+    gw.info[v.name] = rows.map((r) => r[0]);  // what the box says, for a person's tools and the browser tests
     if (!rows.length) return;
     c.save();
     c.font = `600 ${S(13)}px ui-monospace, monospace`;
@@ -190,6 +191,7 @@
     c.restore();
   }
   const um = (x) => (x === null || x === undefined ? "—" : `${x.toFixed(0)} µm`);
+  const px = (x) => (x === null || x === undefined ? "—" : `${x.toFixed(0)} px`);
 
   function drawAxis(v, c, base, tip, color) {
     const b = v.toCanvas(base), t = v.toCanvas(tip);
@@ -228,7 +230,7 @@
       cross(c, g, 14, COLORS.goal);
       label(c, g, "goal", COLORS.goal);
     }
-    if (o.dist && s.task) infoBox(v, c, [[`tip → goal  ${um(s.task.tip_to_goal_um)}`, COLORS.goal]]);
+    if (o.dist && s.task) infoBox(v, c, [[`tip → goal  ${px(s.task.tip_to_microscope_goal_px)}`, COLORS.goal]]);
   }
 
   function polyline(v, c, rows, color) {
@@ -323,8 +325,10 @@
     try {
       const r = await fetch(`/api/command/${action}`, { method: "POST", headers: authHeaders(), body: "{}" });
       const j = await r.json().catch(() => ({}));
+      gw.lastCommand = { action, status: r.status, ok: r.ok && j.accepted !== false, message: j.message || j.detail || "" };
       if (r.status === 401) { showMessage("operator token required to command", false); showTokenRow(); return; }
-      showMessage(j.message || j.detail || `${action}: ${r.status}`, r.ok);
+      // Green only for what the robot took; a refusal shows the robot's reason.
+      showMessage(gw.lastCommand.message || `${action}: HTTP ${r.status}`, gw.lastCommand.ok);
     } catch (err) {
       showMessage("gateway not reachable", false);
     }
@@ -386,16 +390,24 @@
     document.body.dataset.taskState = t ? t.state : "";
     const wait = t && t.waiting_for ? `waiting for: ${t.waiting_for.replace(/_/g, " ")}` : "";
     $("banner-waiting").textContent = [wait, t && t.message].filter(Boolean).join(" — ") || (t ? "" : "robot service has not reported yet");
+    // The banner shows a stop only while it is the current one; the workflow card keeps the last one.
+    const current = s.stop && s.stop.current ? `[${s.stop.code}] ${s.stop.message}` : "";
+    $("banner-stop").textContent = current ? `supervisor stop: ${current}` : "";
     const stopText = s.stop ? `[${s.stop.code}] ${s.stop.message}` : t && t.last_stop ? t.last_stop : "";
-    $("banner-stop").textContent = stopText ? `last supervisor stop: ${stopText}` : "";
     // workflow card
     $("task-waiting").textContent = t && t.waiting_for ? t.waiting_for.replace(/_/g, " ") : "—";
     $("task-ilm").textContent = t ? um(t.tip_to_ilm_um) : "—";
-    $("task-goal").textContent = t ? um(t.tip_to_goal_um) : "—";
+    // Inserting: the distance left to the subretinal goal; before that, to the microscope goal in the image.
+    const toMicroscopeGoal = t && t.tip_to_microscope_goal_px !== null ? `${px(t.tip_to_microscope_goal_px)} (microscope)` : "—";
+    $("task-goal").textContent = !t ? "—" : t.tip_to_goal_um !== null ? um(t.tip_to_goal_um) : toMicroscopeGoal;
     $("task-stop").textContent = stopText || "—";
     const w = ((t && t.waiting_for) || "").toLowerCase();
-    $("hint-microscope").classList.toggle("now", /microscope/.test(w));
-    $("hint-bscan").classList.toggle("now", /bscan|b-scan|subretinal/.test(w));
+    for (const name of ["microscope", "bscan"]) {  // lit only where the gateway says a click is taken now
+      const h = (s.clicks && s.clicks[name]) || { accepts: false, text: "" }, el = $("hint-" + name);
+      el.textContent = h.text;
+      el.classList.toggle("now", !!h.accepts);
+      el.classList.toggle("off", !h.accepts);
+    }
     document.querySelectorAll("[data-action]").forEach((b) => {
       const a = b.dataset.action;
       const sugg = (a === "confirm_entry" && /entry|sclera|confirm/.test(w)) || (a === "start" && /start (navigation|insertion)|^start|: start/.test(w)) ||
