@@ -35,6 +35,7 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import math
 import os
 import threading
 import time
@@ -82,13 +83,30 @@ PAYLOAD_LIMITS: dict[str, int] = {t.id: payload_limit(t.msg) for t in tp.ALL_TOP
 TRANSPORT_MAX_MESSAGE = max(PAYLOAD_LIMITS.values()) + (1 << 20)
 
 
+DROP_LOG_INTERVAL_S = 1.0
+_drop_log_state: dict[str, tuple[float, int]] = {}  # per topic: when it was last logged, drops since
+
+
+def log_drop(what: str, text: str) -> None:
+    """Log a dropped message at most once per ``DROP_LOG_INTERVAL_S`` per topic, with how many went unlogged:
+    a flood of bad messages is counted in full (``decode_errors``) but cannot fill the log or cost its I/O."""
+    now = time.monotonic()
+    last, quiet = _drop_log_state.get(what, (-math.inf, 0))
+    if now - last < DROP_LOG_INTERVAL_S:
+        _drop_log_state[what] = (last, quiet + 1)
+        return
+    _drop_log_state[what] = (now, 0)
+    more = f" ({quiet} more dropped since the last report)" if quiet else ""
+    log.warning("dropped %s%s", text, more)
+
+
 def _refuse_oversized(counter: Subscription[Any] | Watch, what: str, n: int, limit: int) -> bool:
     """True (and counted as a decode error, here and on the bus) when ``n`` bytes exceed ``limit``."""
     if n <= limit:
         return False
     counter.decode_errors += 1
     counter.bus.decode_errors += 1
-    log.warning("dropped a %d-byte %s payload: over the limit of %d bytes", n, what, limit)
+    log_drop(what, f"a {n}-byte {what} payload: over the limit of {limit} bytes")
     return True
 
 
@@ -201,7 +219,7 @@ class Subscription(Generic[M]):
         except m.DecodeError as exc:
             self.decode_errors += 1
             self.bus.decode_errors += 1
-            log.warning("dropped a bad %s message: %s", self.topic.id, exc)
+            log_drop(self.topic.id, f"a bad {self.topic.id} message: {exc}")
             return None
         msg.header.stamp(f"{self.bus.service}:{self.topic.name}:recv", t_recv)
         self.last_recv_time = t_recv
@@ -259,7 +277,7 @@ class Watch:
         except m.DecodeError as exc:
             self.decode_errors += 1
             self.bus.decode_errors += 1
-            log.warning("dropped a bad %s message: %s", self.what, exc)
+            log_drop(self.what, f"a bad {self.what} message: {exc}")
             return
         self._call(callback, msg)
 

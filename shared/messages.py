@@ -793,6 +793,16 @@ def _max_value_bytes(tp: Any, f: dataclasses.Field | None) -> int:
 M = typing.TypeVar("M", bound=Message)
 
 
+#: No container or string in any valid message is larger than these, so msgpack refuses a bigger one from its
+#: length prefix, before building it (a header with 100,000 stamps costs nothing to refuse).
+_UNPACK_LIMITS = {
+    "max_str_len": 4 * MAX_TEXT_CHARS,  # UTF-8 bytes
+    "max_bin_len": MAX_MESSAGE_BYTES,
+    "max_array_len": max(MAX_ITEMS, MAX_STAMPS, MAX_SLICES, MAX_ANY_NODES),
+    "max_map_len": max(MAX_ITEMS, MAX_INFO_ITEMS, MAX_ANY_NODES),
+}
+
+
 def decode(data: bytes | bytearray | memoryview, expected: type[M] | None = None) -> M:
     """Decode ``data``; with ``expected``, anything that is not that message kind is an error."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
@@ -805,7 +815,11 @@ def decode(data: bytes | bytearray | memoryview, expected: type[M] | None = None
             f"of a {expected.KIND!r} message"
         )
     try:
-        env = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True)
+        env = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True, **_UNPACK_LIMITS)
+    except ValueError as exc:
+        if "exceeds max_" in str(exc):
+            raise DecodeError(f"a string, list or map exceeds the limit of any valid message ({exc})") from None
+        raise DecodeError(f"not msgpack: {exc}") from None
     except Exception as exc:  # msgpack raises several unrelated types for bad bytes
         raise DecodeError(f"not msgpack: {exc}") from None
     if not isinstance(env, dict) or set(env) != {"k", "v", "m"}:

@@ -136,3 +136,18 @@ def test_the_transport_drops_a_message_over_its_reassembly_limit(zenoh_port):
     finally:
         tx.close()
         rx.close()
+
+
+def test_a_flood_of_bad_messages_is_counted_in_full_but_logged_once_a_second(caplog, monkeypatch):
+    bus = LocalBus("robot", LocalHub())
+    sub = bus.subscribe(tp.ESTOP)
+    monkeypatch.setattr(bus_mod, "_drop_log_state", {})
+    with caplog.at_level("WARNING", logger="shared.bus"):
+        for _ in range(500):
+            sub._decode(b"\xc1 not msgpack", 0.0)
+    assert sub.decode_errors == 500
+    assert len([r for r in caplog.records if "dropped" in r.getMessage()]) == 1
+    monkeypatch.setattr(bus_mod, "DROP_LOG_INTERVAL_S", 0.0)
+    with caplog.at_level("WARNING", logger="shared.bus"):
+        sub._decode(b"\xc1", 0.0)
+    assert "499 more dropped" in caplog.records[-1].getMessage()

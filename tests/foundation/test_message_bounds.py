@@ -240,3 +240,11 @@ def test_size_bounds_separate_bulk_data_from_control_messages():
     ):
         assert m.max_encoded_bytes(cls) < 128 * 1024, cls
     assert max(m.max_encoded_bytes(c) for c in m.ALL_MESSAGES) <= m.MAX_MESSAGE_BYTES
+
+
+def test_an_oversized_container_is_refused_from_its_length_prefix():
+    """msgpack refuses a list longer than any valid message holds from its length prefix, before building it."""
+    env = _env(m.EStop())
+    env["m"]["header"]["stamps"] = [["s", 1.0]] * 100_000
+    with pytest.raises(m.DecodeError, match=r"exceeds the limit of any valid message \(100000 exceeds max_array_len"):
+        m.decode(_pack(env))
