@@ -15,6 +15,7 @@ Bus callbacks run on transport threads; nothing here waits on a browser.
 from __future__ import annotations
 
 import json
+import threading
 import time
 from typing import Any
 
@@ -42,6 +43,7 @@ class GatewayCore:
         self.monitor = self.cache.monitor
         self.previews = self.cache.previews
         self._state_cache: tuple[float, str] | None = None
+        self._state_lock = threading.Lock()
 
     def start(self) -> None:
         self.wiring.start()
@@ -89,13 +91,16 @@ class GatewayCore:
 
     def state_json(self, max_age_s: float = 0.02) -> str:
         """``state()`` as JSON, shared by every client within ``max_age_s``."""
-        t = time.monotonic()
         cached = self._state_cache
-        if cached is not None and t - cached[0] < max_age_s:
+        if cached is not None and time.monotonic() - cached[0] < max_age_s:
             return cached[1]
-        text = json.dumps(self.state(), separators=(",", ":"), allow_nan=False)
-        self._state_cache = (t, text)
-        return text
+        with self._state_lock:  # one build at a time: a burst of requests waits for it and shares it
+            cached = self._state_cache
+            if cached is not None and time.monotonic() - cached[0] < max_age_s:
+                return cached[1]
+            text = json.dumps(self.state(), separators=(",", ":"), allow_nan=False)
+            self._state_cache = (time.monotonic(), text)
+            return text
 
     def metrics(self) -> dict[str, Any]:
         """The latency monitor (the gateway's own status included) and the preview totals."""
