@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 # This machine keeps a CPU build of torch in /opt/wheels; elsewhere pip uses the index as usual.
 FIND_LINKS := $(if $(wildcard /opt/wheels),--find-links /opt/wheels,)
 
-.PHONY: run test test-all check lint setup browser bench trials clean
+.PHONY: run test test-all check lint setup browser bench trials clean images deploy-tools test-deploy
 
 $(STAMP): requirements.txt pyproject.toml
 	test -d $(VENV) || $(PY) -m venv $(VENV)
@@ -40,6 +40,20 @@ check: setup
 
 test-all: setup browser
 	$(BIN)/python -m pytest
+
+# The deployment's images from Debian's packages and the Python index alone (deploy/build-images.sh);
+# TORCH=cu128 makes the CUDA image of the GPU overlay.
+images:
+	deploy/build-images.sh
+
+# Docker engine, Compose v2 and debootstrap from Debian's packages (root; deploy/install-docker.sh).
+deploy-tools:
+	deploy/install-docker.sh
+
+# Build the images, bring the stack up with compose, run a trial through the gateway, then the
+# three-host form (tests/deploy/); slow, so never part of `make test`.
+test-deploy: setup deploy-tools images
+	$(BIN)/python -m pytest -m deploy tests/deploy -v -s --durations=0
 
 bench: setup
 	$(BIN)/python -m bench.run

@@ -3,7 +3,8 @@
 # own topics; the router refuses sessions without a certificate from the lab CA.
 #
 #   deploy/zenoh/tls/gen-certs.sh                 # once: the lab CA and one certificate per identity
-#   docker compose -f docker-compose.yml -f deploy/compose.tls.yml --profile all up
+#   chown -R 10001 deploy/zenoh/tls/certs          # the image's user (the keys are mode 600)
+#   docker compose -f docker-compose.yml -f deploy/compose.tls.yml up
 #
 # On the paper's three computers, copy ca.pem and the host's own <name>.pem/.key into
 # deploy/zenoh/tls/certs/ on that host (the router's key stays on the robot computer) and set
@@ -12,19 +13,22 @@
 x-tls-certs: &certs ./deploy/zenoh/tls/certs:/app/deploy/zenoh/tls/certs:ro
 
 services:
-  zenohd:
+  router:
+    command: ["router", "--listen", "tls/0.0.0.0:7447", "--config", "deploy/zenoh/tls/router.json5"]
+    environment:
+      EYESURG_ZENOH__CONNECT: '["tls/localhost:7447"]'
+      EYESURG_ZENOH__CONFIG_FILE: deploy/zenoh/tls/observer.json5
     volumes:
-      - ./deploy/zenoh/tls/router.json5:/etc/zenoh/router.json5:ro
       - ./deploy/zenoh/tls/certs/ca.pem:/etc/zenoh/tls/ca.pem:ro
       - ./deploy/zenoh/tls/certs/router.pem:/etc/zenoh/tls/router.pem:ro
       - ./deploy/zenoh/tls/certs/router.key:/etc/zenoh/tls/router.key:ro
+      - *certs
 
   robot:
     environment:
       EYESURG_ZENOH__CONNECT: '["${ZENOH_ROUTER:-tls/zenohd:7447}"]'
       EYESURG_ZENOH__CONFIG_FILE: deploy/zenoh/tls/robot.json5
     volumes:
-      - ./calibration:/app/calibration
       - *certs
 
   oct:
@@ -32,7 +36,6 @@ services:
       EYESURG_ZENOH__CONNECT: '["${ZENOH_ROUTER:-tls/zenohd:7447}"]'
       EYESURG_ZENOH__CONFIG_FILE: deploy/zenoh/tls/oct.json5
     volumes:
-      - ./calibration:/app/calibration
       - *certs
 
   camera:
@@ -40,7 +43,6 @@ services:
       EYESURG_ZENOH__CONNECT: '["${ZENOH_ROUTER:-tls/zenohd:7447}"]'
       EYESURG_ZENOH__CONFIG_FILE: deploy/zenoh/tls/camera.json5
     volumes:
-      - ./calibration:/app/calibration
       - *certs
 
   inference:
@@ -48,7 +50,6 @@ services:
       EYESURG_ZENOH__CONNECT: '["${ZENOH_ROUTER:-tls/zenohd:7447}"]'
       EYESURG_ZENOH__CONFIG_FILE: deploy/zenoh/tls/inference.json5
     volumes:
-      - ./calibration:/app/calibration
       - *certs
 
   gateway:
@@ -56,5 +57,4 @@ services:
       EYESURG_ZENOH__CONNECT: '["${ZENOH_ROUTER:-tls/zenohd:7447}"]'
       EYESURG_ZENOH__CONFIG_FILE: deploy/zenoh/tls/gateway.json5
     volumes:
-      - ./calibration:/app/calibration
       - *certs

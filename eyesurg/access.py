@@ -8,13 +8,21 @@ bus; ``tests/reliability/test_acl.py`` builds the same configs in memory to chec
 
 Files with secrets are created with mode 0600 (never readable by anyone else, not even
 briefly) in a directory of mode 0700 that the caller removes when the stack stops.
+
+A compose deployment (``docker-compose.yml``) keeps its credentials for good instead: its init
+service runs ``python -m eyesurg.access init /secrets`` (``write_deployment``), which fills one
+directory per container (``DEPLOYMENT``), each a named volume that only that container mounts, on
+the first start and leaves them alone afterwards.  So a container holds its own password only, and
+the router the credentials file.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import secrets
+import sys
 import tempfile
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -135,3 +143,70 @@ def write_run_configs(
         clients[name] = directory / f"{name}.json5"
         _write_private(clients[name], str(client_config(name, endpoint, passwords[name], base, shared_memory)))
     return RunConfigs(directory, router, credentials, clients)
+
+
+#: A compose deployment: what each container's identity volume holds (``write_deployment``).  The
+#: router's also holds the observer's and the trials' files, for tools run next to the router.
+DEPLOYMENT: dict[str, tuple[str, ...]] = {
+    "router": ("credentials.txt", "router.json5", "observer.json5", "trials.json5"),
+    "robot": ("robot.json5",),
+    "oct": ("oct.json5",),
+    "camera": ("camera.json5",),
+    "inference": ("inference.json5",),
+    "gateway": ("gateway.json5", "operator-token"),
+}
+#: Where a container mounts its identity volume (the paths written into the router's config).
+MOUNTED_AT = Path("/run/eyesurg")
+#: The endpoint written into the clients' files (the services' settings override it).
+DEPLOYMENT_ENDPOINT = "tcp/zenohd:7447"
+
+
+def deployment_complete(root: Path) -> bool:
+    """Whether every file of a deployment is in ``root``'s identity directories."""
+    return all((root / box / f).is_file() for box, files in DEPLOYMENT.items() for f in files)
+
+
+def write_deployment(root: Path, endpoint: str = DEPLOYMENT_ENDPOINT, mounted_at: Path = MOUNTED_AT) -> bool:
+    """Credentials, configs and an operator token for a deployment, one directory each in ``root``.
+
+    Leaves a complete deployment as it is (returns False); otherwise (the first start, or a volume
+    was removed) makes everything anew, so every password the router knows is the one its client
+    has (returns True).  ``mounted_at`` is where the router finds its credentials file.
+    """
+    if deployment_complete(root):
+        return False
+    for box, files in DEPLOYMENT.items():
+        (root / box).mkdir(mode=0o700, parents=True, exist_ok=True)
+        for f in files:
+            (root / box / f).unlink(missing_ok=True)
+    passwords = new_passwords()
+    router = root / "router"
+    _write_private(router / "credentials.txt", credentials_text(passwords))
+    conf = router_config("tcp/0.0.0.0:7447", passwords, mounted_at / "credentials.txt")
+    _write_private(router / "router.json5", str(conf))
+    for name in IDENTITIES:
+        box = name if name in DEPLOYMENT else "router"
+        _write_private(root / box / f"{name}.json5", str(client_config(name, endpoint, passwords[name])))
+    _write_private(root / "gateway" / "operator-token", secrets.token_urlsafe(24))
+    return True
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m eyesurg.access init ROOT``: a compose deployment's credentials, made once."""
+    ap = argparse.ArgumentParser(prog="python -m eyesurg.access", description=main.__doc__)
+    ap.add_argument("command", choices=["init"])
+    ap.add_argument("root", type=Path, help="the directory holding one identity directory per container")
+    ap.add_argument("--endpoint", default=DEPLOYMENT_ENDPOINT, help="the router endpoint in the clients' files")
+    ap.add_argument(
+        "--mounted-at", type=Path, default=MOUNTED_AT, help="where the router container mounts its identity volume"
+    )
+    args = ap.parse_args(argv)
+    made = write_deployment(args.root, args.endpoint, args.mounted_at)
+    what = "made new credentials for" if made else "kept the credentials of"
+    print(f"eyesurg init: {what} this deployment ({', '.join(IDENTITIES)})", flush=True)
+    print("eyesurg init: the operator link is in the gateway's log (docker compose logs gateway)", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -15,7 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "up": ("eyesurg.launcher:main", "run the whole stack on the twin (what `make run` does)"),
     "router": ("eyesurg.cli:router_main", "a Zenoh router on this machine (stand-in for zenohd)"),
     "status": ("eyesurg.cli:status_main", "which services are alive, and the rate of each topic"),
-    "health": ("eyesurg.cli:health_main", "exit 0 if the named service is alive (container healthcheck)"),
+    "health": ("eyesurg.health:main", "exit 0 if the named service is alive and doing its job (healthcheck)"),
     "robot": ("services.robot.service:main", "the robot control service"),
     "oct": ("services.oct.service:main", "the OCT acquisition service (tool-tracking B-scans, volumes)"),
     "camera": ("services.camera.service:main", "the microscope camera service"),
@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "gate": ("services.inference.gate:main_gate", "compare a student network with its teacher; record the verdict"),
     "calibrate": ("services.oct.calibrate:main", "calibrate the galvo scanner (`eyesurg calibrate galvo`)"),
     "trials": ("eyesurg.trials.campaign:main", "run the paper's trial campaign on the twin"),
+    "agreement": ("eyesurg.trials.agreement:main", "do two campaigns on the same seeds agree (lockstep vs live)"),
     "record": ("shared.recording:record_main", "record all topics to an MCAP file"),
     "replay": ("shared.recording:replay_main", "play an MCAP recording back onto the bus"),
     "profile": ("eyesurg.profile:main", "measure this machine's deployment profile from the live stack"),
@@ -120,22 +121,6 @@ def status_main(argv: list[str] | None = None) -> int:
     for name in others:
         print(f"{name:10s} alive")
     return 0 if all(n in alive for n in SERVICES) else 1
-
-
-def health_main(argv: list[str] | None = None) -> int:
-    from shared.bus import alive_services, open_session, zenoh_config
-    from shared.settings import ServiceSettings, load_settings
-
-    ap = argparse.ArgumentParser(prog="eyesurg health")
-    ap.add_argument("service")
-    args = ap.parse_args(argv)
-    s = load_settings(ServiceSettings)
-    session = open_session(zenoh_config("client", s.zenoh.connect))
-    try:
-        time.sleep(0.3)
-        return 0 if args.service in alive_services(session, s.prefix, s.rig) else 1
-    finally:
-        session.close()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,18 @@
+#!/bin/sh
+# The image's entry point: `eyesurg ARGS`.  Where the deployment keeps an operator token
+# (EYESURG_OPERATOR_TOKEN_FILE, written by the init service), the gateway gets it from there, requires
+# it for every command and the log shows the operator link with it.  Everything else (the Zenoh
+# identity in EYESURG_ZENOH__CONFIG_FILE, the host's settings) comes from the environment as usual.
+set -eu
+if [ "${1:-}" = gateway ] && [ -n "${EYESURG_OPERATOR_TOKEN_FILE:-}" ]; then
+  if [ ! -s "$EYESURG_OPERATOR_TOKEN_FILE" ]; then
+    echo "entrypoint: no operator token in $EYESURG_OPERATOR_TOKEN_FILE (has the init service run?)" >&2
+    exit 3
+  fi
+  EYESURG_OPERATOR_TOKEN="$(cat "$EYESURG_OPERATOR_TOKEN_FILE")"
+  EYESURG_REQUIRE_TOKEN=true
+  export EYESURG_OPERATOR_TOKEN EYESURG_REQUIRE_TOKEN
+  echo "eyesurg-gateway: operator link ${EYESURG_UI_URL:-http://127.0.0.1:8000/}#token=$EYESURG_OPERATOR_TOKEN" \
+    "(commands need this token; without it the UI can only watch)"
+fi
+exec eyesurg "$@"
