@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from typing import Any, Literal
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field, field_validator
@@ -66,10 +66,21 @@ async def command(core: Core, action: str, body: CommandIn | None = None) -> JSO
     return JSONResponse(res.body(), status_code=res.status)
 
 
+def estop_reason(raw: bytes) -> str:
+    """The reason an e-stop request gives, if it gives a readable one; anything else still stops."""
+    if not raw.strip():
+        return "operator"
+    try:
+        return EStopIn.model_validate_json(raw).reason
+    except ValueError:
+        return "operator (request body not understood)"
+
+
 @router.post("/estop")
-async def estop(core: Core, body: EStopIn | None = None) -> dict[str, Any]:
-    """Engage the e-stop.  Never needs the token; releasing it (``reset``) does."""
-    core.commands.estop(body.reason if body else "operator")
+async def estop(core: Core, request: Request) -> dict[str, Any]:
+    """Engage the e-stop, whatever the body says: a malformed or invalid one stops too (its reason then says
+    so).  Never needs the token; releasing it (``reset``) does."""
+    core.commands.estop(estop_reason(await request.body()))
     return {"ok": True, "message": "e-stop engaged"}
 
 

@@ -190,6 +190,22 @@ def test_estop_is_published(client, rig):
     assert e.engaged and e.reason == "test"
 
 
+@pytest.mark.parametrize(
+    "body, reason",
+    [
+        (b"", "operator"),
+        (b"{not json", "operator (request body not understood)"),
+        (b'{"reason": 17}', "operator (request body not understood)"),
+        (b'{"reason": "' + b"x" * 300 + b'"}', "operator (request body not understood)"),  # over 200 characters
+    ],
+)
+def test_estop_stops_whatever_its_body_says(client, rig, body, reason):
+    r = client.post("/api/estop", content=body, headers={"content-type": "application/json"})
+    assert r.status_code == 200
+    e = rig.estop.recv(0.5)
+    assert e is not None and e.engaged and e.reason == reason
+
+
 # ---------------------------------------------------------------------------- goals
 
 
