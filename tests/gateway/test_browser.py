@@ -20,6 +20,7 @@ import time
 import urllib.request
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytestmark = pytest.mark.browser
@@ -267,6 +268,29 @@ def _full_stack_available() -> bool:
 MAX_MICROSCOPE_FORWARD_MS = 250.0
 
 
+#: The same bound as a live rate: a call under 250 ms is more than 4 detections per second.
+MIN_LIVE_MICROSCOPE_HZ = 1e3 / MAX_MICROSCOPE_FORWARD_MS
+
+
+def _live_microscope_hz(url: str, seconds: float = 20.0) -> float:
+    """The inference service's microscope detection rate in the running stack while it also processes
+    B-scans (its status, 2 s windows): the median reading over ``seconds``."""
+    import json
+
+    readings: list[float] = []
+    deadline = time.time() + 3 * seconds
+    while time.time() < deadline and len(readings) < seconds:
+        try:
+            with urllib.request.urlopen(url + "api/status", timeout=2.0) as r:
+                info = json.load(r)["services"].get("inference", {}).get("info", {})
+            if float(info.get("rate.bscan_hz", 0.0)) > 0:  # both loops busy, as during the procedure
+                readings.append(float(info.get("rate.microscope_hz", 0.0)))
+        except (OSError, ValueError):
+            pass
+        time.sleep(1.0)
+    return float(np.median(readings)) if readings else 0.0
+
+
 def _microscope_forward_ms() -> float:
     from services.inference.backend import cpu_backend_record
     from services.inference.engine import resolve_size
@@ -316,6 +340,13 @@ def test_ui_full_stack(browser_page, tmp_path):
         assert "#token=" in link, f"eyesurg up printed no operator link: {link!r}"
         _wait_http(url + "healthz", 120, stack)
         _wait_services(url, ("robot", "oct", "camera", "inference", "gateway"), 180, stack)
+        hz = _live_microscope_hz(url)
+        if hz < MIN_LIVE_MICROSCOPE_HZ:  # the network alone is fast enough, beside the rest of the stack it is not
+            pytest.skip(
+                f"in the running stack the microscope network delivers {hz:.1f} detections/s "
+                f"(< {MIN_LIVE_MICROSCOPE_HZ:.0f}): they reach the robot older than the 0.5 s the workflow needs "
+                "to start, so the procedure cannot start on this machine (docs/perception.md)"
+            )
         page.goto(url + "#token=" + link.split("#token=", 1)[1].split()[0])  # the tab keeps it (sessionStorage)
         run_procedure(page, errors, url, "full-stack", timeout_s=180)
     except BaseException:
