@@ -76,7 +76,12 @@ def estop_reason(raw: bytes) -> str:
         return "operator (request body not understood)"
 
 
-@router.post("/estop")
+@router.post(
+    "/estop",
+    openapi_extra={
+        "requestBody": {"content": {"application/json": {"schema": EStopIn.model_json_schema()}}, "required": False}
+    },
+)
 async def estop(core: Core, request: Request) -> dict[str, Any]:
     """Engage the e-stop, whatever the body says: a malformed or invalid one stops too (its reason then says
     so).  Never needs the token; releasing it (``reset``) does."""

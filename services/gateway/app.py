@@ -17,11 +17,10 @@ import secrets
 import sys
 from collections.abc import AsyncIterator
 from pathlib import Path
-from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse
+from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from shared.bus import BaseBus, ZenohBus
@@ -30,7 +29,7 @@ from shared.settings import SettingsError, load_settings
 from . import api_control, api_status, metrics, ws
 from .core import GatewayCore
 from .limits import MAX_WS_MESSAGE_BYTES, BodySizeLimit
-from .security import host_allowed
+from .security import LoopbackHostPin
 from .settings import GatewaySettings
 
 log = logging.getLogger(__name__)
@@ -79,12 +78,7 @@ def create_app(settings: GatewaySettings | None = None, bus: BaseBus | None = No
     app.state.token = token
     app.state.token_generated = generated
 
-    @app.middleware("http")
-    async def pin_loopback_host(request: Request, call_next: Any) -> Any:
-        if not host_allowed(settings, request.headers.get("host")):
-            return PlainTextResponse("this gateway only answers to a loopback host name", status_code=403)
-        return await call_next(request)
-
+    app.add_middleware(LoopbackHostPin, settings=settings)
     app.add_middleware(BodySizeLimit)  # added last: the outermost, before host pinning and every route
 
     @app.exception_handler(RequestValidationError)

@@ -21,6 +21,7 @@ from typing import Any, cast
 from urllib.parse import urlsplit
 
 from fastapi import HTTPException, Request, Response
+from fastapi.responses import PlainTextResponse
 from fastapi.routing import APIRoute
 
 from .settings import GatewaySettings, is_loopback
@@ -38,6 +39,24 @@ def host_allowed(settings: GatewaySettings, host_header: str | None) -> bool:
     if not is_loopback(settings.host):
         return True
     return bool(host_header) and is_loopback(host_name(host_header or ""))
+
+
+class LoopbackHostPin:
+    """ASGI middleware: bound to loopback, an HTTP request whose ``Host`` is not a loopback name gets 403
+    (DNS rebinding).  Plain ASGI, so every request costs one header lookup and no extra event-loop turns."""
+
+    def __init__(self, app: Any, settings: GatewaySettings) -> None:
+        self.app = app
+        self.settings = settings
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] == "http":
+            host = next((v.decode("latin-1") for k, v in scope.get("headers", ()) if k == b"host"), None)
+            if not host_allowed(self.settings, host):
+                refusal = PlainTextResponse("this gateway only answers to a loopback host name", status_code=403)
+                await refusal(scope, receive, send)
+                return
+        await self.app(scope, receive, send)
 
 
 def origin_allowed(settings: GatewaySettings, origin: str | None, host_header: str | None) -> bool:
