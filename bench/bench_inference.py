@@ -28,6 +28,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from bench.common import emit  # noqa: E402
 from services.inference import engine as eng  # noqa: E402
+from services.inference.backend import has_amx, select_backend  # noqa: E402
 from services.inference.nets import build_net  # noqa: E402
 
 FULL = {"microscope": (480, 640, 3), "bscan": (1024, 512), "layers": (1024, 512), "fused": (1024, 512)}
@@ -84,11 +85,11 @@ def main() -> int:
     ap.add_argument("--full-res", action="store_true")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    auto = eng.select_backend("auto", "auto", a.threads)
+    auto = select_backend("auto", "auto", a.threads)
     rng = np.random.default_rng(0)
     out: dict = {
         "threads": a.threads,
-        "amx": eng.has_amx(),
+        "amx": has_amx(),
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "auto_backend": {"device": auto.device, "precision": auto.precision, "channels_last": auto.channels_last},
         "nets": {},
