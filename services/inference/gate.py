@@ -3,20 +3,22 @@
 ``eyesurg gate NAME --val DIR`` evaluates the student ``NAME`` (e.g. ``microscope-student``) and its teacher
 (the paper-size net of the same kind) on the same held-out images through the same decoding, and writes the
 verdict into the student's card (``gate``): it ships only where every error is within 10 % of the teacher's
-and no failure rate is higher.  ``engine.student_ships`` reads that verdict; nothing else decides it.
+and no failure rate is higher.  ``engine.student_ships`` reads that verdict; nothing else decides it.  Exit
+status: 0 ships, 1 does not, 2 nothing to judge (a missing network or held-out set; no verdict written).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from typing import Any
 
 import torch
 
 from .backend import select_backend
 from .data import load_dataset
-from .engine import load_weights
+from .engine import WeightsError, load_weights
 from .nets import MODEL_NAMES
 from .train import DATA_KIND, _finite, evaluate, write_card
 
@@ -92,9 +94,13 @@ def main_gate(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
-    student, card, n = _metrics(a.net, a.models, a.val, a.val_limit, a.threads)
-    kind = str(card["arch_kind"])
-    teacher, _, _ = _metrics(kind, a.teacher_models, a.val, a.val_limit, a.threads)
+    try:
+        student, card, n = _metrics(a.net, a.models, a.val, a.val_limit, a.threads)
+        kind = str(card["arch_kind"])
+        teacher, _, _ = _metrics(kind, a.teacher_models, a.val, a.val_limit, a.threads)
+    except (WeightsError, OSError, ValueError, KeyError) as e:  # nothing to judge: no verdict is written
+        print(f"eyesurg gate: {e}", file=sys.stderr)
+        return 2
     gate = {**student_gate(kind, student, teacher), "val": a.val, "n": n, "teacher": kind}
     card["gate"] = gate
     write_card(a.models, a.net, card)

@@ -493,3 +493,11 @@ def test_auto_size_runs_a_student_only_where_its_gate_passed(tmp_path):
     assert eng.resolve_size("student", "cpu", str(tmp_path), "bscan") == "student"  # asked for explicitly
     with pytest.raises(ValueError):
         eng.resolve_size("tiny")
+
+
+def test_gate_without_a_student_or_held_out_set_says_so_and_writes_nothing(tmp_path, capsys):
+    from services.inference.gate import main_gate
+
+    assert main_gate(["bscan-student", "--val", str(tmp_path / "none"), "--models", str(tmp_path)]) == 2
+    assert "bscan-student.json is missing" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
