@@ -46,6 +46,8 @@ class Frame:
     image: np.ndarray  # (H, W, 3) uint8 RGB
     capture_time: float  # s, exposure midpoint on the driver's clock
     exposure_s: float = 0.0
+    # The microscope's zoom at capture, relative to its nominal setting (None: the driver cannot tell).
+    magnification: float | None = None
 
 
 @dataclass

@@ -143,6 +143,7 @@ class Message:
 @dataclass
 class CameraFrame(Message):
     KIND: ClassVar[str] = "camera_frame"
+    VERSION: ClassVar[int] = 2
     image: np.ndarray = arr(
         "uint8",
         None,
@@ -152,6 +153,7 @@ class CameraFrame(Message):
         default_factory=lambda: np.zeros((1, 1, 3), np.uint8),
     )
     exposure_s: float = 0.0
+    magnification: float = 0.0  # the zoom the camera driver reported (0: not reported)
 
 
 @dataclass
@@ -232,6 +234,7 @@ class ToolDetection(Message):
     """Needle tip and base in the microscope image (px, [u, v]) from the microscope network."""
 
     KIND: ClassVar[str] = "tool_detection"
+    VERSION: ClassVar[int] = 2
     tip_px: np.ndarray = arr("float64", 2, default_factory=lambda: np.zeros(2))
     base_px: np.ndarray = arr("float64", 2, default_factory=lambda: np.zeros(2))
     confidence: float = 0.0
@@ -240,6 +243,7 @@ class ToolDetection(Message):
     image_width: int = 640
     image_height: int = 480
     model_version: str = ""
+    magnification: float = 0.0  # the zoom of the frame it came from (0: not reported)
 
 
 @dataclass

@@ -52,6 +52,9 @@ class LockstepConfig:
     # stage delivers after a drawn compute time plus a hop, busy meanwhile.  None: rates only.
     profile: Any = None
     mode: str = "autonomous"  # or "robot-assisted": the simulated surgeon drives the robot
+    # Conditions of a robustness trial (shared.twin.conditions.Conditions): its rig overrides and its
+    # mid-trial events; None: the shipped rig.
+    conditions: Any = None
 
 
 def default_engine(models_dir: str | None = None, networks: str = "paper") -> Any:
@@ -130,7 +133,11 @@ class LockstepRig:
         self.clock = SimClock(0.0)
         self.hub = LocalHub()
         self.sched = Scheduler(self.clock)
-        self.rig = Rig(eye=cfg.eye)
+        cond = cfg.conditions
+        self.rig = Rig(cond.twin_config() if cond is not None else None, eye=cfg.eye)
+        self._events = list(cond.events) if cond is not None else []
+        self._nav_start: float | None = None
+        self.events_fired: list[str] = []
         self.robot_driver = cast(
             "SimRobot", make_robot("sim", clock=self.clock, seed=cfg.seed, eye=cfg.eye, rig=self.rig)
         )
@@ -200,13 +207,36 @@ class LockstepRig:
         else:
             self._latency_stages(cfg.profile)
         self.sched.every("control", 1.0 / cfg.control_hz, lambda t: self.robot.control_step(), phase=0.004)
+        if self._events:
+            self.sched.every("events", 0.05, lambda t: self._fire_events(), phase=0.005)
+
+    def _fire_events(self) -> None:
+        """Mid-trial events of the trial's conditions, timed from when navigation first started."""
+        now = self.clock.now()
+        if self._nav_start is None:
+            t = self._task_latest()
+            if t is None or t.state != "navigate":
+                return
+            self._nav_start = now
+        for e in [e for e in self._events if now >= self._nav_start + e.after_start_s]:
+            self._events.remove(e)
+            if e.kind == "magnification":
+                lo, hi = self.rig.cfg.camera.mag_range
+                mag = float(np.clip(self.rig.magnification * e.values["factor"], lo, hi))
+                self.rig.set_magnification(mag)
+                self.events_fired.append(f"t={now:.2f}s zoom to {mag:.3f}")
+            elif e.kind == "breathing":
+                self.rig.eye.set_breathing(now, e.values["amp_m"], e.values["hz"])
+                self.events_fired.append(
+                    f"t={now:.2f}s breathing {e.values['amp_m'] * 1e6:.0f} um at {e.values['hz']:.2f} Hz"
+                )
 
     def _calibrate(self, settings: Any, path: Path) -> None:
         """The galvo calibration a lab runs once per rig set-up (``eyesurg calibrate galvo``), with the
         viewing card in the field and the needle not yet in the eye."""
         import time
 
-        from services.oct.calibrate import sweep_and_fit
+        from services.oct.calibrate import DeviceGrab, sweep_and_fit
         from shared.devices import make_camera
 
         q_out = self.rig.cfg.start_q_array() + np.array([0.0, 0.0, 0.02, 0.0, 0.0])  # tool 20 mm up
@@ -214,14 +244,7 @@ class LockstepRig:
         cam = make_camera(
             "sim", clock=self.clock, seed=self.cfg.seed, eye=self.cfg.eye, rig=self.rig, truth=lambda t: out_of_view
         )
-
-        def grab(after: float) -> np.ndarray:
-            while True:
-                f = cam.read()
-                if f.capture_time >= after:
-                    return f.image
-
-        cal = sweep_and_fit(self.scanner, grab, settings.calibration, settings.rig, clock=self.clock.now)
+        cal = sweep_and_fit(self.scanner, DeviceGrab(cam), settings.calibration, settings.rig, clock=self.clock.now)
         cal.created_unix = time.time()
         cal.save(path)
 
@@ -307,6 +330,11 @@ class LockstepRig:
 
     def samples(self) -> list[tuple[float, str, m.RobotState]]:
         return self._samples
+
+    def glare_map(self) -> np.ndarray | None:
+        """The twin's specular reflections in the image (what the operator sees as glare)."""
+        spec = getattr(getattr(self.camera_driver, "renderer", None), "_spec", None)
+        return None if spec is None else np.asarray(spec)[..., 0]
 
     def close(self) -> None:
         self.oct.close()

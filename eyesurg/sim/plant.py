@@ -99,13 +99,20 @@ class SyntheticCamera:
         noise_px: float = 0.0,
         rng: np.random.Generator | None = None,
         confidence: float = 0.95,
+        magnification: float = 0.0,
     ) -> MicroscopeDetection:
         px = self.project(p_tip)
         if noise_px > 0 and rng is not None:
             px = px + rng.normal(0.0, noise_px, 2)
         base = px + np.array([-50.0, 0.0])
         return MicroscopeDetection(
-            received_t, (float(px[0]), float(px[1])), (float(base[0]), float(base[1])), confidence, 0.0, self.size
+            received_t,
+            (float(px[0]), float(px[1])),
+            (float(base[0]), float(base[1])),
+            confidence,
+            0.0,
+            self.size,
+            magnification,
         )
 
 

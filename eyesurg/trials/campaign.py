@@ -22,6 +22,8 @@ from eyesurg.trials.harness import ASSISTED, AUTONOMOUS, OperatorConfig, TrialPr
 from eyesurg.trials.report import TrialResult, figures, load_records, markdown_report, write_records
 
 PAPER_EYES = ("eye1", "eye2", "eye3")
+#: Robustness trials' seeds start here unless --seed says otherwise: never those of the shipped campaigns.
+CONDITIONS_SEED0 = 10_000
 
 
 def parse(argv: list[str] | None) -> argparse.Namespace:
@@ -30,7 +32,9 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--eyes", type=int, default=3, help="number of eyes, cycled over eye1..eyeM")
     ap.add_argument("--runtime", choices=("lockstep", "live"), default="lockstep")
     ap.add_argument("--mode", choices=("autonomous", "robot-assisted"), default="autonomous")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--seed", type=int, default=None, help=f"first trial's seed (default 0; {CONDITIONS_SEED0} with --family)"
+    )
     ap.add_argument("--out", type=Path, default=None, help="results folder (default results/trials-<time>)")
     ap.add_argument(
         "--bscan-hz",
@@ -63,6 +67,20 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         help="lockstep: the paper's networks or the students (services/inference/nets.py SIZES)",
     )
     ap.add_argument(
+        "--conditions",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="lockstep: condition families (default with --family: shared/twin/config/conditions.yaml)",
+    )
+    ap.add_argument(
+        "--family",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help="lockstep: run --n trials of each named family (repeatable; 'all': every family in the file)",
+    )
+    ap.add_argument(
         "--combine",
         type=Path,
         nargs="+",
@@ -75,6 +93,26 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         args.n = 30 if args.mode == "autonomous" else 10
     if args.n < 1:
         ap.error("--n must be at least 1")
+    if args.conditions is not None or args.family:
+        from shared.twin.conditions import load_families
+
+        if args.runtime != "lockstep":
+            ap.error("--conditions/--family run on the lockstep runtime")
+        try:
+            known = load_families(args.conditions)
+        except (OSError, ValueError) as exc:
+            ap.error(f"--conditions: {exc}")
+        names = args.family or ["all"]
+        if "all" in names:
+            names = list(known)
+        bad = [n for n in names if n not in known]
+        if bad:
+            ap.error(f"--family: unknown {bad} (known: {', '.join(known)})")
+        args.families = [known[n] for n in names]
+    else:
+        args.families = None
+    if args.seed is None:
+        args.seed = CONDITIONS_SEED0 if args.families is not None else 0
     if not 1 <= args.eyes <= 9:
         ap.error("--eyes must be between 1 and 9")
     if args.bscan_hz is not None and not 0 < args.bscan_hz <= 1000:
@@ -123,20 +161,24 @@ def lockstep_config(args: argparse.Namespace, **kw: Any) -> Any:
     return cfg
 
 
-def run_lockstep_trial(eye: str, seed: int, args: argparse.Namespace, engine: Any, cal_dir: str) -> TrialResult:
+def run_lockstep_trial(
+    eye: str, seed: int, args: argparse.Namespace, engine: Any, cal_dir: str, conditions: Any = None
+) -> TrialResult:
     from eyesurg.runtime.lockstep import LockstepRig
 
     mode = args.mode
-    cfg = lockstep_config(args, eye=eye, seed=seed, engine=engine, calibration_dir=cal_dir)
+    cfg = lockstep_config(args, eye=eye, seed=seed, engine=engine, calibration_dir=cal_dir, conditions=conditions)
     t0 = time.perf_counter()
     rig = LockstepRig(cfg)
     try:
         states = ASSISTED if mode == "robot-assisted" else AUTONOMOUS
         out = TrialProcedure(rig, seed, OperatorConfig(), states).run()
+        fired = list(rig.events_fired)
     finally:
         rig.close()
+    prefix = f"{conditions.family}-" if conditions is not None else ""
     return TrialResult(
-        f"{mode[:4]}-{eye}-{seed}",
+        f"{prefix}{mode[:4]}-{eye.replace(':', '')}-{seed}",
         eye,
         mode,
         seed,
@@ -147,8 +189,87 @@ def run_lockstep_trial(eye: str, seed: int, args: argparse.Namespace, engine: An
         out.goals,
         out.trajectory,
         time.perf_counter() - t0,
-        out.notes,
+        out.notes + fired,
+        conditions.to_dict() if conditions is not None else {},
     )
+
+
+def calibration_dir_for(out: Path, conditions: Any) -> str:
+    """One galvo calibration per camera set-up (a lab calibrates each): keyed by the camera's overrides."""
+    import hashlib
+
+    camera = (conditions.rig or {}).get("camera", {}) if conditions is not None else {}
+    if not camera:
+        return str(out / "calibration")
+    key = hashlib.sha1(json.dumps(camera, sort_keys=True).encode()).hexdigest()[:10]
+    return str(out / "calibration" / key)
+
+
+def run_conditions(args: argparse.Namespace, eyes: list[str], out: Path) -> list[TrialResult]:
+    """``--n`` lockstep trials per family, each under conditions drawn for its seed."""
+    from eyesurg.runtime.lockstep import default_engine
+    from shared.twin.conditions import sample
+
+    engine = default_engine(args.models, args.networks)
+    seed0 = args.seed
+    results: list[TrialResult] = []
+    jobs = [(fam, i) for fam in args.families for i in range(args.n)]
+    bar = tqdm(jobs, desc="robustness trials", unit="trial")
+    for fam, i in bar:
+        seed = seed0 + i
+        cond = sample(fam, seed, tuple(eyes), index=i)
+        r = run_lockstep_trial(cond.eye, seed, args, engine, calibration_dir_for(out, cond), cond)
+        results.append(r)
+        bar.set_postfix(family=fam.name, ok=sum(x.success for x in results), last="ok" if r.success else r.failure[:30])
+        write_records(results, out)
+    return results
+
+
+def family_table(results: list[TrialResult]) -> dict[str, dict[str, Any]]:
+    """Per condition family: successes and the means of the issue's metrics over successful trials."""
+    import math
+
+    fams: dict[str, list[TrialResult]] = {}
+    for r in results:
+        fams.setdefault(str(r.conditions.get("family", "default")), []).append(r)
+
+    def mean(rs: list[TrialResult], k: str) -> float:
+        v = [r.metrics[k] for r in rs if r.success and math.isfinite(r.metrics.get(k, math.nan))]
+        return float(sum(v) / len(v)) if v else math.nan
+
+    return {
+        name: {
+            "n": len(rs),
+            "successful": sum(r.success for r in rs),
+            "interventions": sum(r.interventions for r in rs),
+            "insertion_um": mean(rs, "insertion_um"),
+            "nav_l2_um": mean(rs, "nav_l2_um"),
+            "total_s": mean(rs, "total_s"),
+            "failures": [r.failure for r in rs if not r.success],
+        }
+        for name, rs in fams.items()
+    }
+
+
+def family_markdown(table: dict[str, dict[str, Any]], command: str) -> str:
+    lines = [
+        "# Robustness campaign",
+        "",
+        f"Command: `{command}`",
+        "",
+        "| family | successful | operator actions | insertion error mean (µm) | navigation L2 mean (µm) | duration (s) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, t in table.items():
+        lines.append(
+            f"| {name} | {t['successful']}/{t['n']} | {t['interventions']} | {t['insertion_um']:.1f} | "
+            f"{t['nav_l2_um']:.1f} | {t['total_s']:.1f} |"
+        )
+    lines += ["", "Targets (issue): per family >= 9/10, insertion <= 15 µm, navigation L2 <= 25 µm.", ""]
+    for name, t in table.items():
+        for f in t["failures"]:
+            lines.append(f"- {name}: {f}")
+    return "\n".join(lines) + "\n"
 
 
 def combine(dirs: list[Path], out: Path, command: str) -> int:
@@ -179,6 +300,22 @@ def main(argv: list[str] | None = None) -> int:
     eyes = eye_names(args.eyes)
     out.mkdir(parents=True, exist_ok=True)
     results: list[TrialResult] = []
+    if args.families is not None:
+        results = run_conditions(args, eyes, out)
+        table = family_table(results)
+        (out / "report.md").write_text(family_markdown(table, command))
+        summary = {
+            "n": len(results),
+            "successful": sum(r.success for r in results),
+            "runtime": "lockstep",
+            "families": table,
+            "conditions": str(args.conditions or "shared/twin/config/conditions.yaml"),
+            "command": command,
+            **provenance(),
+        }
+        (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+        print((out / "report.md").read_text())
+        return 0
     if args.runtime == "lockstep":
         from eyesurg.runtime.lockstep import default_engine
 

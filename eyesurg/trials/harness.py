@@ -11,6 +11,7 @@ process, simulated clock) and the live runtime (the real services over Zenoh).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol, cast
 
@@ -61,6 +62,7 @@ class OperatorConfig:
     goal_above_rpe_um: tuple[float, float] = (15.0, 35.0)  # subretinal goal height above the RPE
     think_s: float = 1.0  # time "thinking" before a click (excluded from task durations)
     max_interventions: int = 3
+    avoid_hazards: bool = True  # goals as a surgeon clicks them: not across the optic disc or a glare
     nav_timeout_s: float = 150.0
     insert_timeout_s: float = 60.0
     retract_timeout_s: float = 30.0
@@ -96,16 +98,54 @@ def _state(rig: TrialRig) -> str:
 
 
 def choose_microscope_goal(
-    rng: np.random.Generator, tip_px: np.ndarray, cfg: OperatorConfig, size: tuple[int, int] = (640, 480)
+    rng: np.random.Generator,
+    tip_px: np.ndarray,
+    cfg: OperatorConfig,
+    size: tuple[int, int] = (640, 480),
+    avoid: Callable[[np.ndarray, np.ndarray], bool] | None = None,
 ) -> np.ndarray:
+    """A goal ``goal_offset_px`` from the tip, inside the margins and, as a surgeon would choose it, not
+    where ``avoid(tip, goal)`` says the way there crosses the optic disc or a glare."""
     w, h = size
-    for _ in range(100):
+    fallback = None
+    for _ in range(200):
         r = rng.uniform(*cfg.goal_offset_px)
         a = rng.uniform(0, 2 * np.pi)
         g = tip_px + r * np.array([np.cos(a), np.sin(a)])
         if cfg.margin_px <= g[0] <= w - cfg.margin_px and cfg.margin_px <= g[1] <= h - cfg.margin_px:
-            return g
+            if avoid is None or not avoid(tip_px, g):
+                return g
+            fallback = g if fallback is None else fallback
+    if fallback is not None:
+        return fallback
     return np.clip(tip_px, cfg.margin_px, [w - cfg.margin_px, h - cfg.margin_px])
+
+
+def surgeon_avoids(
+    twin: Any, glare: np.ndarray | None, margin_px: float = 25.0
+) -> Callable[[np.ndarray, np.ndarray], bool]:
+    """Whether the way from the tip to a goal crosses what a surgeon steers clear of: the optic disc (with its
+    pale ring) and specular glare.  Reads the twin, standing in for the surgeon's eyes."""
+    pose = twin.camera_pose()
+    p = twin.eye_params
+    a = np.deg2rad(p.disc_angle_deg)
+    disc_xy = twin.eye.origin0[:2] + p.disc_dist_m * np.array([np.cos(a), np.sin(a)])
+    disc_px = pose.project(np.array([disc_xy[0], disc_xy[1], twin.eye.origin0[2]]))
+    disc_r_px = 1.4 * p.disc_radius_m * pose.f_px / pose.wd + margin_px
+
+    def avoid(tip: np.ndarray, goal: np.ndarray) -> bool:
+        pts = np.asarray(tip, float)[None, :] + np.linspace(0.0, 1.0, 24)[:, None] * (goal - tip)[None, :]
+        if float(np.min(np.linalg.norm(pts - disc_px, axis=1))) < disc_r_px:
+            return True
+        if glare is not None:
+            h, w = glare.shape[:2]
+            u = np.clip(np.round(pts[:, 0]).astype(int), 0, w - 1)
+            v = np.clip(np.round(pts[:, 1]).astype(int), 0, h - 1)
+            if float(glare[v, u].max()) > 30.0:
+                return True
+        return False
+
+    return avoid
 
 
 def choose_bscan_goal(
@@ -162,6 +202,7 @@ class TrialProcedure:
         self.notes: list[str] = []
         self._planned_insertion_m = math.nan
         self._goal_geometry: m.ScanGeometry | None = None
+        self._click_mag = 1.0
         self._t0 = rig.now()  # notes give times since the trial started (the live clock is the wall clock)
 
     # -- helpers ---------------------------------------------------------------------------------
@@ -221,14 +262,17 @@ class TrialProcedure:
             self.rig.advance(self.cfg.think_s)
             truth = cast(ToolTruth, self.rig.truth())  # trials run on the twin, whose truth is known
             lab = microscope_label(self.rig.rig, truth)
+            glare = getattr(self.rig, "glare_map", lambda: None)()
+            avoid = surgeon_avoids(self.rig.rig, glare) if self.cfg.avoid_hazards else None
             for _ in range(5):
-                g = choose_microscope_goal(self.rng, lab.tip_px, self.cfg)
+                g = choose_microscope_goal(self.rng, lab.tip_px, self.cfg, avoid=avoid)
                 reply = self.rig.goal("microscope", g)
                 if reply.accepted:
                     break
             else:
                 raise TrialFailed(f"microscope goal refused: {reply.message}")
             goals["microscope_px"] = [float(g[0]), float(g[1])]
+            self._click_mag = float(getattr(self.rig.rig, "magnification", 1.0))
             if self.states.needs_start:
                 self.rig.command("start")
             self._run_phase(
@@ -266,7 +310,14 @@ class TrialProcedure:
     def _navigation_metrics(self, goal_px: np.ndarray) -> dict[str, float]:
         truth = cast(ToolTruth, self.rig.truth())
         lab = microscope_label(self.rig.rig, truth)
-        nav2d = mt.nav_error_2d_um(goal_px, lab.tip_px)
+        # After a zoom the clicked pixel names its retinal point where the zoom (about the true principal
+        # point) moved it, and a pixel is magnification times smaller.
+        mag = float(getattr(self.rig.rig, "magnification", 1.0))
+        r = mag / self._click_mag
+        if r != 1.0:
+            pp = self.rig.rig.camera_pose().pp
+            goal_px = pp + r * (np.asarray(goal_px, float) - pp)
+        nav2d = mt.nav_error_2d_um(goal_px, lab.tip_px) / mag
         geo = self.rig.last_bscan_geometry()
         out = {"nav_2d_um": nav2d}
         if geo is not None:

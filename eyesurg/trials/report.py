@@ -58,6 +58,7 @@ class TrialResult:
     trajectory: dict[str, list[list[float]]] = field(default_factory=dict)  # insertion path, for figures
     wall_s: float = 0.0
     notes: list[str] = field(default_factory=list)  # intervention reasons
+    conditions: dict[str, Any] = field(default_factory=dict)  # a robustness trial's sampled conditions
 
     def row(self) -> dict[str, Any]:
         r = {

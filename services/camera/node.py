@@ -13,6 +13,7 @@ the full-rate path.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 
 from services.camera.settings import CameraSettings
@@ -57,7 +58,12 @@ class CameraNode:
         frame = self.driver.read()
         if self.paused.is_set():
             return None
-        msg = m.CameraFrame(image=frame.image, exposure_s=float(frame.exposure_s))
+        mag = frame.magnification
+        msg = m.CameraFrame(
+            image=frame.image,
+            exposure_s=float(frame.exposure_s),
+            magnification=float(mag) if mag is not None and math.isfinite(mag) and mag > 0 else 0.0,
+        )
         msg.header.capture_time = float(frame.capture_time)
         msg.header.stamp("camera:captured", float(frame.capture_time))
         self._pub.put(msg)

@@ -84,6 +84,7 @@ class InferenceNode:
                 image_width=w,
                 image_height=h,
                 model_version=self.config.model_version,
+                magnification=float(frame.magnification),
             )
         )
         self.rates["microscope"].tick()

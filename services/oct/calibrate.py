@@ -42,6 +42,7 @@ class SweepResult:
     points_px: np.ndarray  # (N, 2)
     missing: list[list[float]] = field(default_factory=list)  # grid points without a spot
     prominence: list[float] = field(default_factory=list)
+    image_size: tuple[int, int] = (0, 0)  # (width, height) of the images
 
 
 def sweep(
@@ -87,7 +88,21 @@ def sweep(
         found_x.append(spot.x_px)
         prom.append(spot.prominence)
         log(f"  point {i:2d}  V = [{v[0]:+.3f}, {v[1]:+.3f}]  spot at ({spot.x_px[0]:7.2f}, {spot.x_px[1]:7.2f}) px")
-    return SweepResult(np.array(found_v).reshape(-1, 2), np.array(found_x).reshape(-1, 2), missing, prom)
+    size = (int(images[0].shape[1]), int(images[0].shape[0])) if images else (0, 0)
+    return SweepResult(np.array(found_v).reshape(-1, 2), np.array(found_x).reshape(-1, 2), missing, prom, size)
+
+
+MIN_FIT_POINTS = 6
+
+
+def central_points(res: SweepResult, max_radius_px: float) -> tuple[np.ndarray, list[list[float]]]:
+    """Which found spots to fit: those within ``max_radius_px`` of the image centre, unless fewer than
+    ``MIN_FIT_POINTS`` are (then all); and the voltages of the ones left out."""
+    centre = (np.asarray(res.image_size, float) - 1.0) / 2.0
+    keep = np.linalg.norm(res.points_px - centre, axis=1) <= max_radius_px
+    if int(keep.sum()) < MIN_FIT_POINTS:
+        keep[:] = True
+    return keep, res.voltages[~keep].tolist()
 
 
 def sweep_and_fit(
@@ -116,8 +131,15 @@ def sweep_and_fit(
             f"no aiming spot in {len(res.missing)} of {len(grid)} images: check that the laser viewing card is in "
             "the field and in focus, the aiming beam is on, and the voltage grid keeps the spot inside the image"
         )
-    cal = calibrate(res.voltages, res.points_px, rig_id, clock(), settings.limits())
+    keep, outer = central_points(res, settings.max_spot_radius_px)
+    cal = calibrate(res.voltages[keep], res.points_px[keep], rig_id, clock(), settings.limits())
     cal.notes.update(missing_points=res.missing, grid_points=int(len(grid)))
+    if outer:
+        cal.notes["outer_points"] = outer
+        log(f"  {len(outer)} spots beyond {settings.max_spot_radius_px:g} px of the image centre left out of the fit")
+    mag = getattr(grab, "magnification", None)
+    if mag:
+        cal.notes["magnification"] = float(mag)
     return cal
 
 
@@ -138,24 +160,29 @@ def report(cal: GalvoCalibration) -> str:
     return "\n".join(lines)
 
 
-class _DeviceGrab:
+class DeviceGrab:
+    """Frames from a camera driver (newer than a time), remembering the zoom it reported."""
+
     def __init__(self, camera: Any) -> None:
         self.camera = camera
+        self.magnification: float | None = None  # the zoom the camera reported with the latest frame
 
     def __call__(self, after: float) -> np.ndarray:
         for _ in range(100):
             f = self.camera.read()
             if f.capture_time >= after:
+                self.magnification = f.magnification
                 return f.image
         raise RuntimeError("the camera delivers no frame newer than the beam move")
 
 
-class _BusGrab:
+class BusGrab:
     def __init__(self, bus: Any, timeout: float = 2.0) -> None:
         from shared import topics as tp
 
         self.sub = bus.subscribe(tp.CAMERA_FRAME)
         self.timeout = timeout
+        self.magnification: float | None = None
 
     def __call__(self, after: float) -> np.ndarray:
         deadline = time.monotonic() + 10 * self.timeout
@@ -164,6 +191,7 @@ class _BusGrab:
             if msg is None:
                 raise RuntimeError("no camera frames on the bus (is the camera node running?)")
             if msg.header.capture_time >= after:
+                self.magnification = float(msg.magnification) or None
                 return np.asarray(msg.image)
         raise RuntimeError("no camera frame newer than the beam move")
 
@@ -177,11 +205,11 @@ def open_devices(s: OctSettings, camera_source: str, bus: Any = None) -> tuple[O
     scanner = make_scanner(s.scanner.type, context, **s.scanner.options)
     closers: list[Any] = [scanner]
     if camera_source == "bus":
-        return scanner, _BusGrab(bus), closers
+        return scanner, BusGrab(bus), closers
     dev = s.calibration.camera
     camera = make_camera(dev.type, context, **dev.options)
     closers.append(camera)
-    return scanner, _DeviceGrab(camera), closers
+    return scanner, DeviceGrab(camera), closers
 
 
 #: The command-line option that sets each calibration setting, for error messages.

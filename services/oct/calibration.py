@@ -23,7 +23,7 @@ import json
 import math
 import os
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, cast
 
@@ -131,6 +131,17 @@ class GalvoCalibration:
     def voltage_for(self, x_px: np.ndarray) -> np.ndarray:
         """V = R⁻¹ (X - T): voltages that put the beam at image position ``x_px``."""
         return self._R_inv @ (np.asarray(x_px, dtype=float) - self.T)
+
+    @property
+    def magnification(self) -> float | None:
+        """The zoom the camera reported while the calibration was made (None: not reported)."""
+        mag = self.notes.get("magnification")
+        return float(mag) if isinstance(mag, (int, float)) and mag > 0 else None
+
+    def zoomed(self, r: float, centre_px: np.ndarray) -> GalvoCalibration:
+        """The calibration of the image zoomed by ``r`` about ``centre_px``: R' = r R, T' = c + r (T - c)."""
+        c = np.asarray(centre_px, float)
+        return replace(self, R=r * self.R, T=c + r * (self.T - c))
 
     def delta_voltage_for(self, dx_px: np.ndarray) -> np.ndarray:
         """ΔV = R⁻¹ ΔX: the voltage tangent of an image-plane tangent."""

@@ -27,17 +27,19 @@ import logging
 import math
 import threading
 import time
+from dataclasses import replace
 from typing import Any, cast
 
 import numpy as np
 
-from services.oct.calibrate import sweep_and_fit
+from services.oct.calibrate import DeviceGrab, sweep_and_fit
 from services.oct.calibration import Assessment, CalibrationError, GalvoCalibration, load_and_assess
-from services.oct.scan_planner import Detection, ScanPlan, ScanPlanner, geometry_for
+from services.oct.scan_planner import Detection, PlannerConfig, ScanPlan, ScanPlanner, geometry_for
 from services.oct.settings import OctSettings
 from services.oct.volume import NextScan, ScanScheduler, VolumeRequestError
 from shared import messages as m
 from shared import topics as tp
+from shared import zoom
 from shared.bus import BaseBus, Slot
 from shared.clock import Clock, RealClock
 from shared.devices import DeviceContext, OCTScanner, ScanCommand, make_camera, make_scanner
@@ -46,6 +48,13 @@ from shared.preview import PreviewWorker
 from shared.service import run_service
 
 log = logging.getLogger(__name__)
+
+
+def planner_config(settings: OctSettings, cal: GalvoCalibration) -> PlannerConfig:
+    """The planner works in the calibration's image, whose pixels are ``magnification`` times smaller."""
+    cfg = settings.planner.config()
+    mag = cal.magnification
+    return cfg if mag is None else replace(cfg, microscope_px_m=cfg.microscope_px_m / mag)
 
 
 def to_uint8(image: np.ndarray) -> np.ndarray:
@@ -138,6 +147,10 @@ class OctService:
         self._threads: list[threading.Thread] = []
         self.last_plan: ScanPlan | None = None
         self._bscan_half_s = 0.0  # half the duration of the last B-scan: where its middle will be
+        # The microscope's zoom relative to the calibration's, from the latest detection: the planner works in
+        # the calibration's image frame, B-scan geometries are published in the image as it is now.
+        self.zoom = 1.0
+        self._zoom_centre = zoom.image_centre(640, 480)
 
     # ------------------------------------------------------------------ calibration
     def _set_calibration(self, a: Assessment) -> None:
@@ -149,7 +162,7 @@ class OctService:
                     cast(GalvoCalibration, a.calibration),  # usable: a calibration is there
                     self.v_min,
                     self.v_max,
-                    self.s.planner.config(),
+                    planner_config(self.s, cast(GalvoCalibration, a.calibration)),
                 )
                 if a.usable
                 else None
@@ -173,16 +186,8 @@ class OctService:
         log.info("no usable galvo calibration (%s): calibrating the simulated rig", self.assessment.status)
         dev = self.s.calibration.camera
         cam = make_camera(dev.type, self.context, **dev.options)
-
-        def grab(after: float) -> np.ndarray:
-            for _ in range(100):
-                f = cam.read()
-                if f.capture_time >= after:
-                    return f.image
-            raise RuntimeError("camera frames do not advance")
-
         try:
-            cal = sweep_and_fit(self.scanner, grab, self.s.calibration, self.s.rig, clock=self.clock.now)
+            cal = sweep_and_fit(self.scanner, DeviceGrab(cam), self.s.calibration, self.s.rig, clock=self.clock.now)
             cal.notes["auto"] = "twin self-calibration at service start"
             cal.save(self.cal_path)
             self._load_calibration()
@@ -246,10 +251,12 @@ class OctService:
             self._det_header[det.header.seq] = det.header
             if len(self._det_header) > 64:
                 self._det_header.pop(next(iter(self._det_header)))
+            self._follow_zoom(det)
+            back = 1.0 / self.zoom  # image now -> the calibration's image
             self.planner.update(
                 Detection(
-                    np.asarray(det.tip_px, float),
-                    np.asarray(det.base_px, float),
+                    zoom.rescale(np.asarray(det.tip_px, float), back, self._zoom_centre),
+                    zoom.rescale(np.asarray(det.base_px, float), back, self._zoom_centre),
                     float(det.confidence),
                     bool(det.visible),
                     now,
@@ -257,6 +264,25 @@ class OctService:
                     capture_time=float(det.header.capture_time) or math.nan,
                 )
             )
+
+    def _follow_zoom(self, det: m.ToolDetection) -> None:
+        """The zoom of the detection's frame against the calibration's (a calibration made without a
+        reported zoom counts as made at the nominal one)."""
+        if self.cal is None or not zoom.known(det.magnification):
+            return
+        w, h = int(det.image_width), int(det.image_height)
+        if 0 < w <= 65536 and 0 < h <= 65536:
+            self._zoom_centre = zoom.image_centre(w, h)
+        r = zoom.ratio(float(det.magnification), self.cal.magnification or 1.0)
+        if r != self.zoom:
+            log.info("microscope zoom %.3f x the calibration's: scan planning follows it", r)
+            self.zoom = r
+
+    def image_calibration(self) -> GalvoCalibration | None:
+        """The galvo calibration of the microscope image as it is now (zoom followed)."""
+        with self._lock:
+            cal, r = self.cal, self.zoom
+        return cal if cal is None or r == 1.0 else cal.zoomed(r, self._zoom_centre)
 
     def _on_perception(self, p: m.BScanPerception) -> None:
         with self._lock:
@@ -316,8 +342,7 @@ class OctService:
         self._bscan_half_s = 0.5 * max(raw.end_time - raw.start_time, 0.0)
         self.counts["bscans"] += 1
         self.last_plan = plan
-        with self._lock:
-            cal = self.cal
+        cal = self.image_calibration()
         image = to_uint8(raw.image)
         slice_offset = 0.0
         if nxt.kind == "slice" and nxt.job is not None:

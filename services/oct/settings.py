@@ -43,6 +43,9 @@ class CalibrationSettings(BaseModel):
     max_condition: float = Field(1e3, gt=1)
     max_rms_px: float = Field(1.5, gt=0)
     max_point_px: float = Field(4.0, gt=0)
+    # Spots farther than this from the image centre are left out of the fit (the lens distortion grows with
+    # the radius squared: at a high zoom the grid reaches the image corners), as long as 6 points remain.
+    max_spot_radius_px: float = Field(240.0, gt=0)
 
     @field_validator("grid_v_max")
     @classmethod

@@ -78,6 +78,7 @@ def to_detection(msg: m.ToolDetection, received: float) -> lt.MicroscopeDetectio
         confidence=float(msg.confidence) if visible else 0.0,
         latency_s=_latency(msg, received),
         image_size=(w, h) if sane else (640, 480),
+        magnification=float(msg.magnification) if 0.0 < msg.magnification < 100.0 else 0.0,
     )
 
 

@@ -66,6 +66,8 @@ class CameraConfig:
     light_azimuth_deg: float = 110.0
     shadow_strength: float = 0.35
     magnification: float = 1.0
+    mirror: bool = False  # image mirrored left-right (a beam-splitter port); unknown to the system
+    report_magnification: bool = True  # the driver reports the zoom with each frame (a motorised zoom's encoder)
     mag_range: list[float] = field(default_factory=lambda: [0.6, 2.0])
 
 
@@ -113,6 +115,8 @@ class EyeMotionConfig:
     breathing_hz: float = 0.25
     drift_amp_m: float = 120e-6  # lateral; a quarter of it vertically
     drift_hz_max: float = 0.02
+    heartbeat_amp_m: float = 0.0  # ocular pulse, along the breathing direction
+    heartbeat_hz: float = 1.2
 
 
 @dataclass

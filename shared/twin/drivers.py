@@ -300,7 +300,9 @@ class SimCamera(CameraDriver):
                     "truth": truth.to_dict(),
                 }
             )
-        return Frame(image=img, capture_time=t_cap, exposure_s=exp)
+        cam = self.rig.cfg.camera
+        mag = self.rig.magnification if cam.report_magnification else None
+        return Frame(image=img, capture_time=t_cap, exposure_s=exp, magnification=mag)
 
     def close(self) -> None:
         _release(self.context)

@@ -77,6 +77,9 @@ class EyeGeometry:
         bdir = np.array([rng.normal(0, 0.25), rng.normal(0, 0.25), 1.0])
         self._bdir = bdir / np.linalg.norm(bdir)
         self._bph = rng.uniform(0, 2 * np.pi)
+        self.heart_amp = float(mc.heartbeat_amp_m)
+        self.heart_hz = float(mc.heartbeat_hz)
+        self._hph = float(np.random.default_rng([31338, params.seed]).uniform(0, 2 * np.pi))  # own stream
         k = 3
         self._df = rng.uniform(mc.drift_hz_max / 8, mc.drift_hz_max, (3, k))
         self._dph = rng.uniform(0, 2 * np.pi, (3, k))
@@ -113,9 +116,16 @@ class EyeGeometry:
     # ---- motion ----
     def offset(self, t: float) -> np.ndarray:
         """Eye displacement (m, robot frame) at time t: breathing plus slow drift."""
-        b = self.breath_amp * np.sin(2 * np.pi * self.breath_hz * t + self._bph) * self._bdir
+        wave = self.breath_amp * np.sin(2 * np.pi * self.breath_hz * t + self._bph)
+        if self.heart_amp:
+            wave += self.heart_amp * np.sin(2 * np.pi * self.heart_hz * t + self._hph)
         d = (self._damp * np.sin(2 * np.pi * self._df * t + self._dph)).sum(axis=1)
-        return b + d
+        return wave * self._bdir + d
+
+    def set_breathing(self, t: float, amp_m: float, hz: float) -> None:
+        """Change the breathing from time ``t`` on (phase-continuous: no jump at ``t``)."""
+        self._bph += 2 * np.pi * (self.breath_hz - hz) * t
+        self.breath_amp, self.breath_hz = float(amp_m), float(hz)
 
     def origin(self, t: float) -> np.ndarray:
         return self.origin0 + self.offset(t)

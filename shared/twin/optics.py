@@ -98,6 +98,8 @@ def camera_rotation(cfg: TwinConfig, yaw_deg: float | None = None) -> np.ndarray
     yaw = np.deg2rad(c.yaw_deg if yaw_deg is None else yaw_deg)
     base = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]]).T  # columns x_c, y_c, z_c
     R = rot_z(yaw) @ base
+    if c.mirror:  # a mirrored image: the image columns run the other way
+        R = R @ np.diag([-1.0, 1.0, 1.0])
     az = np.deg2rad(c.tilt_azimuth_deg)
     tilt = _axis_angle(np.array([np.cos(az), np.sin(az), 0.0]), np.deg2rad(c.tilt_deg))
     return tilt @ R

@@ -76,12 +76,13 @@ class Rig:
         return self.ui.query(tp.GOAL, m.Goal(view=view, px=np.asarray(px, float)), m.GoalReply)
 
     def navigating(self) -> None:
-        self.step(GOAL + 30.0)
+        start = GOAL + 8.0  # close enough that later detections at the goal agree with the (still) robot
+        self.step(start)
         assert self.node.command("confirm_entry").accepted
         assert self.goal("microscope", GOAL).accepted
-        self.step(GOAL + 30.0)
+        self.step(start)
         assert self.node.command("start").accepted
-        self.step(GOAL + 30.0)
+        self.step(start)
         assert self.task.state == "navigate"
 
 

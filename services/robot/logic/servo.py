@@ -8,7 +8,8 @@ the change of its pixel position in the microscope image.  It starts as any non-
 
 whenever the tip has moved more than ``update_min_px`` in the image *and* ``update_min_m`` in
 the robot since the last update (the "anchor").  No other robot-camera calibration exists, so a
-change of magnification or of the microscope's position is absorbed by later updates.  Two
+change of the microscope's position is absorbed by later updates, and so is a change of magnification
+that the camera does not report (a reported one rescales ``J`` at once: ``rescale``).  Two
 guards keep bad pairs out: the anchor is dropped when the robot moved along Z (that image
 motion is not explained by XY), and when the image moved with the robot still (the microscope
 moved, or a detection jumped).  Each new detection yields the XY waypoint
@@ -79,6 +80,12 @@ class BroydenJacobian:
             self._set_anchor(tip_px, tip_p)
             return updated
         return False
+
+    def rescale(self, r: float) -> None:
+        """The image zoomed by ``r``: every pixel distance is ``r`` times longer; the anchor (at the old
+        zoom) is dropped."""
+        self.J = r * self.J
+        self._anchor_px = self._anchor_p = None
 
     def _set_anchor(self, tip_px: np.ndarray, tip_p: np.ndarray) -> None:
         self._anchor_px = tip_px.copy()

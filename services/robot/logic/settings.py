@@ -108,10 +108,31 @@ class PerceptionSettings:
 
 
 @dataclass(frozen=True)
+class MotionCheckSettings:
+    """When a microscope detection contradicts the robot's own motion (``motion_check``).
+
+    Between two detections the tip can move in the image by at most ``motion_factor`` times the largest
+    image scale (the nominal one at the reported zoom, or the image Jacobian's largest singular value) times
+    the robot's XY motion, plus ``floor_px`` (the network's error) and ``drift_px_s`` per second since the
+    reference (the eye drifts under a still needle).  The bound holds for any camera rotation or mirroring.
+    """
+
+    enabled: bool = True
+    floor_px: float = 15.0
+    motion_factor: float = 3.0
+    drift_px_s: float = 40.0
+    nominal_px_per_m: float = 1.0 / 13.6e-6  # the paper's microscope conversion factor at the nominal zoom
+    # A run of this many rejected detections that agree with each other (the same bound, chained) is the
+    # needle seen anew, not a false one: it becomes the reference.  Alternating true and false ones never are.
+    reacquire_frames: int = 4
+
+
+@dataclass(frozen=True)
 class WorkflowSettings:
     navigation: NavigationSettings = field(default_factory=NavigationSettings)
     insertion: InsertionSettings = field(default_factory=InsertionSettings)
     perception: PerceptionSettings = field(default_factory=PerceptionSettings)
+    motion_check: MotionCheckSettings = field(default_factory=MotionCheckSettings)
     servo: ServoSettings = field(default_factory=ServoSettings)
     auto_start: bool = False  # start a phase as soon as its goal is accepted (no 'start' needed)
     # At 'confirm entry' the sclera point is this far behind the tip along the shaft (the twin's

@@ -42,6 +42,7 @@ class MicroscopeDetection:
     confidence: float
     latency_s: float = 0.0  # capture -> receipt estimate (>= 0 used)
     image_size: tuple[int, int] = (640, 480)  # (width, height)
+    magnification: float = 0.0  # the microscope's zoom at capture as the camera reported it (0: unknown)
 
     @property
     def capture_t(self) -> float:

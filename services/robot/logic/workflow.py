@@ -38,6 +38,7 @@ clock), outputs are the MPC's motion target, the state, what it waits for and ev
                          motion or pause it
 ``workflow_navigation``  the microscope goal, align and lower phases, the navigation waypoint
 ``workflow_insertion``   the B-scan goal, insertion along the needle axis and retraction
+``workflow_zoom``        a zoom the camera reports: goal, image Jacobian and motion check follow it
 ``workflow_commands``    operator commands and their checks (B-scan goals by ``shared.goals``)
 ``workflow_output``      ``WorkflowOutput`` and what the workflow asks of the operator
 """
@@ -66,6 +67,7 @@ from services.robot.logic.workflow_insertion import Insertion
 from services.robot.logic.workflow_navigation import Navigation
 from services.robot.logic.workflow_output import WorkflowOutput, waiting_for
 from services.robot.logic.workflow_trust import PerceptionTrust
+from services.robot.logic.workflow_zoom import ZoomFollower
 
 __all__ = ["MOTION_STATES", "NavPhase", "TaskState", "Workflow", "WorkflowOutput"]
 
@@ -102,6 +104,8 @@ class Workflow:
         self.nav = Navigation(self.core, self.trust)
         self.insertion = Insertion(self.core, self.trust)
         self.commands = Commands(self.core, self.trust, self.nav, self.insertion)
+        self.trust.jacobian = lambda: self.nav.servo.jacobian.J
+        self.zoom = ZoomFollower(self.core, self.trust, self.nav)
         self._replies: list[CommandReply] = []
 
     # ---- inputs ------------------------------------------------------------------------------
@@ -132,6 +136,8 @@ class Workflow:
     ) -> WorkflowOutput:
         """One cycle: take the new inputs (``None``: nothing new), apply ``commands``, advance."""
         self.core.begin_cycle(t, robot)
+        if detection is not None:
+            self.zoom.follow(detection)
         new_det, new_bscan = self.trust.take(detection, bscan)
         self._replies = [self.handle(cmd) for cmd in commands]
         state = self.core.state

@@ -15,6 +15,9 @@ Ages are judged on the control clock from receipt and the estimated capture late
   operator yet; the motion stands still where it is, before the supervisor's staleness limits would
   stop it, until a fresh one arrives or it is ``late_pause_s`` old.
 
+A microscope detection that jumped further than the robot's own motion explains
+(``motion_check.MotionCheck``) is not trusted either, so it never reaches the servo or its Broyden update.
+
 Far from the retina (the trusted B-scan's ILM clearance, carried forward by the robot's own motion
 since its capture, is at least ``far_clearance_m``) a B-scan stays good for longer: the scan plane
 lags a fast lateral move.
@@ -23,10 +26,12 @@ lags a fast lateral move.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import cast
 
 import numpy as np
 
+from services.robot.logic.motion_check import MotionCheck
 from services.robot.logic.supervisor import data_age
 from services.robot.logic.types import BScanPerception, MicroscopeDetection
 from services.robot.logic.workflow_core import WorkflowCore
@@ -43,6 +48,9 @@ class PerceptionTrust:
         self.bscan: BScanPerception | None = None
         self.det_latest: MicroscopeDetection | None = None  # newest of any kind
         self.bscan_latest: BScanPerception | None = None
+        self.motion = MotionCheck(core.s.motion_check)
+        self.jacobian: Callable[[], np.ndarray] | None = None  # the servo's image Jacobian, for the motion check
+        self._jumped: tuple[MicroscopeDetection, str] | None = None  # the newest detection the check refused
 
     def take(self, detection: MicroscopeDetection | None, bscan: BScanPerception | None) -> tuple[bool, bool]:
         """Take this cycle's new perceptions (``None``: nothing new); whether each brought a trusted one."""
@@ -52,6 +60,11 @@ class PerceptionTrust:
             self.det_latest = detection
             new_det = self.untrusted(detection, "microscope view") is None
             if new_det:
+                why = self._contradicts_motion(detection)
+                if why is not None:
+                    self._jumped = (detection, why)
+                    new_det = False
+            if new_det:
                 self.det = detection
         if bscan is not None:
             self.bscan_latest = bscan
@@ -60,8 +73,17 @@ class PerceptionTrust:
                 self.bscan = bscan
         return new_det, new_bscan
 
+    def _contradicts_motion(self, det: MicroscopeDetection) -> str | None:
+        p = self.core.history.at(det.capture_t)
+        if p is None or det.tip_px is None:
+            return None
+        J = self.jacobian() if self.jacobian is not None else None
+        return self.motion.check(np.asarray(det.tip_px, float), p, det.capture_t, J)
+
     def untrusted(self, p: Perception, view: str) -> str | None:
         """Why a perception is not trusted, or None."""
+        if self._jumped is not None and p is self._jumped[0]:
+            return self._jumped[1]
         min_confidence = self.core.s.perception.min_confidence
         if p.tip_px is None:
             return f"needle not detected in the {view}"

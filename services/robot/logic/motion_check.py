@@ -1,0 +1,89 @@
+"""Trust only microscope detections that the robot's own motion can explain.
+
+A false detection (the optic disc's rim, a glare on a vessel, a shadow) may come with a confidence
+above the trust threshold; taken into the Broyden update it corrupts the image Jacobian, and taken
+as the tip it sends the servo away.  The needle is held by the robot, so between two frames its
+image can only move as far as the robot moved it (times the image scale), plus the network's error
+and the eye's slow drift.  ``MotionCheck`` keeps the last accepted detection with the robot's tip
+position at its capture and refuses a new one that jumped further than that bound
+(``MotionCheckSettings``).  The bound uses only the largest image scale, never the Jacobian's
+direction, so it holds for any camera rotation or a mirrored image, and before the Jacobian has
+learned anything.  A needle that really is somewhere else (the microscope moved, the reference was
+itself false) shows up as a run of rejected detections that agree with each other: after
+``reacquire_frames`` of them the newest becomes the reference.
+
+Plain Python and numpy; no I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.robot.logic.settings import MotionCheckSettings
+from shared import zoom
+
+
+@dataclass(frozen=True)
+class _Seen:
+    tip_px: np.ndarray
+    p_m: np.ndarray  # robot tip position at capture
+    t: float  # capture time
+
+
+class MotionCheck:
+    def __init__(self, settings: MotionCheckSettings | None = None) -> None:
+        self.s = settings or MotionCheckSettings()
+        self.zoom = 1.0  # reported magnification relative to nominal (1 when not reported)
+        self.rejected = 0
+        self.reacquired = 0
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the reference (a new trial, or the needle lost for long)."""
+        self._ref: _Seen | None = None
+        self._run: list[_Seen] = []
+
+    def set_zoom(self, magnification: float, r: float, centre_px: np.ndarray) -> None:
+        """The image zoomed by ``r`` about ``centre_px``: the reference moves with it."""
+        self.zoom = magnification if zoom.known(magnification) else self.zoom
+        if self._ref is not None:
+            self._ref = _Seen(zoom.rescale(self._ref.tip_px, r, centre_px), self._ref.p_m, self._ref.t)
+        self._run = [_Seen(zoom.rescale(x.tip_px, r, centre_px), x.p_m, x.t) for x in self._run]
+
+    def bound_px(self, a: _Seen, p_m: np.ndarray, t: float, jacobian: np.ndarray | None) -> float:
+        s = self.s
+        scale = s.nominal_px_per_m * self.zoom
+        if jacobian is not None and np.all(np.isfinite(jacobian)):
+            scale = max(scale, float(np.linalg.norm(jacobian, 2)))
+        moved = float(np.linalg.norm((np.asarray(p_m, float) - a.p_m)[:2]))
+        return s.floor_px + s.motion_factor * scale * moved + s.drift_px_s * max(0.0, t - a.t)
+
+    def check(self, tip_px: np.ndarray, p_m: np.ndarray, t: float, jacobian: np.ndarray | None = None) -> str | None:
+        """Why the detection at ``tip_px`` (captured at ``t`` with the robot's tip at ``p_m``) contradicts the
+        robot's motion, or None (it becomes the reference)."""
+        seen = _Seen(np.asarray(tip_px, float).copy(), np.asarray(p_m, float).copy(), float(t))
+        if not self.s.enabled or self._ref is None:
+            self._accept(seen)
+            return None
+        jump = float(np.linalg.norm(seen.tip_px - self._ref.tip_px))
+        bound = self.bound_px(self._ref, seen.p_m, seen.t, jacobian)
+        if jump <= bound:
+            self._accept(seen)
+            return None
+        if self._run:
+            last = self._run[-1]
+            if float(np.linalg.norm(seen.tip_px - last.tip_px)) > self.bound_px(last, seen.p_m, seen.t, jacobian):
+                self._run = []
+        self._run.append(seen)
+        if len(self._run) >= self.s.reacquire_frames:
+            self.reacquired += 1
+            self._accept(seen)
+            return None
+        self.rejected += 1
+        return f"microscope tip jumped {jump:.0f} px where the robot's motion explains at most {bound:.0f} px"
+
+    def _accept(self, seen: _Seen) -> None:
+        self._ref = seen
+        self._run = []

@@ -1,0 +1,39 @@
+"""The microscope's zoom as a live quantity: image positions at one magnification seen at another.
+
+A zoom scales the image about the principal point, which lies within a few pixels of the image
+centre on a surgical microscope; a point at ``x`` at magnification ``m0`` appears at
+``c + (m1 / m0) (x - c)`` at ``m1``.  Camera drivers that read the zoom encoder report the
+magnification with each frame (``CameraFrame.magnification``, passed on in ``ToolDetection``); 0 means
+not reported, and then nothing is rescaled here (the robot's Broyden update absorbs the change).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: Ratios closer to 1 than this are no zoom change (encoder noise).
+ZOOM_EPS = 1e-3
+
+
+def known(magnification: float | None) -> bool:
+    return magnification is not None and math.isfinite(magnification) and magnification > 0
+
+
+def ratio(now: float | None, then: float | None) -> float:
+    """``now / then`` when both magnifications are known, else 1 (nothing to rescale)."""
+    if not (known(now) and known(then)):
+        return 1.0
+    r = float(now) / float(then)  # type: ignore[arg-type]
+    return 1.0 if abs(r - 1.0) < ZOOM_EPS else r
+
+
+def image_centre(width: int, height: int) -> np.ndarray:
+    return np.array([(width - 1) / 2.0, (height - 1) / 2.0])
+
+
+def rescale(x_px: np.ndarray, r: float, centre_px: np.ndarray) -> np.ndarray:
+    """Where a point seen at ``x_px`` appears after the image zoomed by ``r`` about ``centre_px``."""
+    c = np.asarray(centre_px, float)
+    return c + r * (np.asarray(x_px, float) - c)

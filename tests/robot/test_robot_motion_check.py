@@ -1,0 +1,114 @@
+"""Detections that contradict the robot's motion are not trusted; a reported zoom is followed."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.robot.logic.motion_check import MotionCheck
+from services.robot.logic.settings import MotionCheckSettings
+from services.robot.logic.servo import BroydenJacobian
+from shared import zoom
+
+SCALE = 1.0 / 13.6e-6  # px per m at the nominal zoom
+
+
+def test_a_jump_the_robot_did_not_make_is_refused_at_any_camera_rotation():
+    for angle in np.linspace(0.0, 2 * np.pi, 7):
+        c, s = np.cos(angle), np.sin(angle)
+        J = SCALE * np.array([[c, -s], [s, c]]) @ np.diag([1.0, -1.0 if angle > 3 else 1.0])  # mirrored, too
+        mc = MotionCheck()
+        p = np.zeros(3)
+        tip = np.array([300.0, 200.0])
+        for k in range(30):  # the robot moves 30 µm per frame; the image follows through J
+            p = p + np.array([30e-6, 10e-6, 0.0])
+            tip = tip + J @ np.array([30e-6, 10e-6])
+            assert mc.check(tip, p, k / 30.0) is None
+        false = tip + np.array([70.0, -40.0])  # the optic disc's rim, 80 px away
+        why = mc.check(false, p, 1.0)
+        assert why is not None and "jumped" in why
+        assert mc.check(tip + J @ np.array([30e-6, 0.0]), p + [30e-6, 0, 0], 1.03) is None  # the true one again
+
+
+def test_alternating_false_detections_never_become_the_reference_but_a_consistent_run_does():
+    s = MotionCheckSettings()
+    mc = MotionCheck(s)
+    p = np.zeros(3)
+    tip, false = np.array([300.0, 200.0]), np.array([400.0, 300.0])
+    assert mc.check(tip, p, 0.0) is None
+    t = 0.0
+    for _ in range(10):  # true, false, true, false ...: the false ones stay refused
+        t += 1 / 30
+        assert mc.check(false, p, t) is not None
+        t += 1 / 30
+        assert mc.check(tip, p, t) is None
+    verdicts = []
+    for _ in range(s.reacquire_frames):  # the needle really is elsewhere now (the microscope moved)
+        t += 1 / 30
+        verdicts.append(mc.check(false, p, t))
+    assert all(v is not None for v in verdicts[:-1]) and verdicts[-1] is None
+    assert mc.check(false + 1.0, p, t + 1 / 30) is None and mc.reacquired == 1
+
+
+def test_the_eye_may_drift_under_a_still_needle():
+    mc = MotionCheck()
+    p = np.zeros(3)
+    assert mc.check(np.array([300.0, 200.0]), p, 0.0) is None
+    assert mc.check(np.array([335.0, 200.0]), p, 1.0) is None  # 35 px in 1 s: floor + drift allow 55
+
+
+def test_a_reported_zoom_moves_the_reference():
+    mc = MotionCheck()
+    p = np.zeros(3)
+    tip = np.array([500.0, 400.0])
+    assert mc.check(tip, p, 0.0) is None
+    c = zoom.image_centre(640, 480)
+    mc.set_zoom(1.5, 1.5, c)
+    assert mc.check(zoom.rescale(tip, 1.5, c), p, 0.03) is None  # 1.5x further out: 135 px, explained
+
+
+def test_broyden_rescale_keeps_the_jacobian_right_after_a_zoom():
+    b = BroydenJacobian(J0=SCALE * np.eye(2))
+    b.observe(np.array([300.0, 200.0]), np.zeros(3))
+    b.rescale(1.3)
+    np.testing.assert_allclose(b.J, 1.3 * SCALE * np.eye(2))
+    assert not b.observe(np.array([500.0, 200.0]), np.array([1e-4, 0, 0]))  # the anchor at the old zoom is gone
+
+
+def test_a_reported_zoom_during_navigation_keeps_the_goal_on_its_retinal_point():
+    from scipy.optimize import least_squares
+    from test_robot_workflow import GOAL_PX, World, cmd
+
+    from services.robot.logic.types import CommandKind as K
+    from services.robot.logic.workflow import TaskState
+
+    w = World(seed=5)
+    mag = {"m": 1.0}
+    sense = w.sense
+
+    def sense_with_zoom():
+        det, b = sense()
+        if det is not None:
+            det = det.__class__(**{**det.__dict__, "magnification": mag["m"]})
+        return det, b
+
+    w.sense = sense_with_zoom
+    t = lambda: w.plant.t  # noqa: E731
+    w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
+    w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
+    w.step([cmd(K.START, t())])
+    for _ in range(60):
+        w.step()
+    before = w.cam.scale_px_per_m
+    J_before = w.loop.workflow.servo.jacobian.J.copy()
+    w.cam.scale_px_per_m = 1.3 * before
+    mag["m"] = 1.3
+    w.step()
+    w.step()
+    np.testing.assert_allclose(w.loop.workflow.servo.jacobian.J, 1.3 * J_before, rtol=1e-9)  # at once
+    assert any(e.kind == "zoom" for e in w.events)
+    w.run_until(TaskState.WAIT_BSCAN_GOAL, 1500)
+    w.cam.scale_px_per_m = before  # where the clicked pixel pointed before the zoom, at the hover height
+    z = float(w.plant.tip[2])
+    goal_xy = least_squares(lambda xy: w.cam.project(np.array([xy[0], xy[1], z])) - GOAL_PX, w.plant.tip[:2]).x
+    miss_um = float(np.linalg.norm(w.plant.tip[:2] - goal_xy)) * 1e6
+    assert miss_um < 10.0, f"tip {miss_um:.1f} µm from the clicked retinal point"
