@@ -10,7 +10,6 @@ from services.oct.calibration import calibrate, voltage_grid
 from services.oct.service import OctService
 from services.oct.settings import CalibrationSettings, OctSettings
 from shared import messages as m
-from shared import topics as tp
 from shared import zoom
 from shared.bus import LocalBus, LocalHub
 from shared.geometry import point_line_distance
@@ -78,5 +77,10 @@ def test_the_fit_leaves_out_spots_near_the_image_corners():
     assert np.all(r[keep] <= np.median(r))
     keep_all, none = central_points(res, 1.0)  # fewer than 6 would remain: all are kept
     assert keep_all.all() and none == []
-    cal = sweep_and_fit(sc, lambda after: cam.read().image, CalibrationSettings(settle_frames=0, frames_per_point=1, max_spot_radius_px=float(np.median(r))), "rig0")
+    cal = sweep_and_fit(
+        sc,
+        lambda after: cam.read().image,
+        CalibrationSettings(settle_frames=0, frames_per_point=1, max_spot_radius_px=float(np.median(r))),
+        "rig0",
+    )
     assert cal.notes["outer_points"] and np.allclose(cal.R, R_FAKE, atol=0.3)

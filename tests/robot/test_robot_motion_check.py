@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from services.robot.logic.motion_check import MotionCheck
-from services.robot.logic.settings import MotionCheckSettings
 from services.robot.logic.servo import BroydenJacobian
+from services.robot.logic.settings import MotionCheckSettings
 from shared import zoom
 
 SCALE = 1.0 / 13.6e-6  # px per m at the nominal zoom
