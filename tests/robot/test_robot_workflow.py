@@ -297,6 +297,7 @@ def test_insertion_holds_while_breathing_lifts_the_retina_to_the_tip(trial):
     the next deeper step) and goes on once it is rpe_hold_hysteresis_m further away; held rpe_hold_max_s
     it pauses for the operator."""
     wf, robot, b = _inserting(trial)
+    wf.trust.retina.min_samples = 10**6  # the carried-forward clearance alone (the prediction: tests below)
     ins = wf.s.insertion
     t = robot.t
 
@@ -311,7 +312,7 @@ def test_insertion_holds_while_breathing_lifts_the_retina_to_the_tip(trial):
 
     out = step(40e-6)
     assert out.state is TaskState.INSERT and out.target.mode is MotionMode.INSERT
-    out = step(ins.rpe_hold_m - 2e-6)
+    out = step(ins.rpe_hold_m - 1e-6)  # in the hold band, above the back-off one
     assert out.state is TaskState.INSERT and out.target.mode is MotionMode.HOLD
     assert "above the RPE (the retina came up)" in out.message
     out = step(ins.rpe_hold_m + ins.rpe_hold_hysteresis_m - 1e-6)  # within the hysteresis: still holding
@@ -319,17 +320,64 @@ def test_insertion_holds_while_breathing_lifts_the_retina_to_the_tip(trial):
     out = step(ins.rpe_hold_m + ins.rpe_hold_hysteresis_m + 1e-6)
     assert out.state is TaskState.INSERT and out.target.mode is MotionMode.INSERT
     waits = wf.waits
-    out = step(ins.rpe_hold_m - 4e-6)
+    out = step(ins.rpe_hold_m - 1.5e-6)
     assert out.target.mode is MotionMode.HOLD and wf.waits == waits + 1
     t_hold = t
     while t - t_hold <= ins.rpe_hold_max_s:
-        out = step(ins.rpe_hold_m - 4e-6)
+        out = step(ins.rpe_hold_m - 1.5e-6)
         if out.state is TaskState.PAUSED:
             break
         assert out.target.mode is MotionMode.HOLD
     assert out.state is TaskState.PAUSED and "above the RPE" in out.message
     assert ins.rpe_hold_max_s < t - t_hold <= ins.rpe_hold_max_s + 0.1
     assert wf.waits == waits + 1  # one hold, not one per cycle
+
+
+def _rising(trial, to_rpe_um):
+    """Feed the inserting workflow B-scans (every 40 ms) whose RPE lies ``to_rpe_um`` below the still tip."""
+    wf, robot, b = _inserting(trial)
+    wf.trust.retina.reset()
+    t, outs = robot.t, []
+    for v in to_rpe_um:
+        t = round(t + 0.04, 6)
+        rows = b.rpe_row - (b.tip_to_rpe_m() - v * 1e-6) / b.geometry.depth_spacing_m
+        seen = replace(b, rpe_row=rows, received_t=t, latency_s=0.0)
+        outs.append(wf.step(t, replace(robot, t=t), None, seen))
+    if outs:  # the newest B-scan arrives 60 ms after its capture, as live
+        late = replace(seen, received_t=t + 0.06, latency_s=0.06)
+        outs.append(wf.step(t + 0.06, replace(robot, t=t + 0.06), None, late))
+    return wf, outs
+
+
+def test_a_rising_retina_is_judged_where_it_is_predicted_now(trial):
+    """The retina rises 2 µm per B-scan: the clearance counts the rise over the B-scan's latency too."""
+    wf, outs = _rising(trial, [30.0, 28.0, 26.0, 24.0, 22.0])
+    now = wf.trust.rpe_clearance_now()
+    b = wf.trust.bscan
+    carried = wf.trust.carried_forward(b, b.tip_to_rpe_m())
+    assert now is not None and carried is not None and now < carried
+    assert wf.trust.retina.velocity() == pytest.approx(50e-6, rel=0.05)  # 2 µm per 40 ms
+
+
+def test_tissue_rising_onto_the_needle_makes_it_back_off_along_its_axis(trial):
+    ins = InsertionSettings()
+    wf, outs = _rising(trial, [30.0, 24.0, 18.0, 13.0, 10.0])
+    last = outs[-1]
+    assert last.state is TaskState.INSERT and last.target.mode is MotionMode.INSERT
+    assert "backing off" in last.message and wf.insertion.backoffs == 1
+    progress = float((wf.core.p - wf.insertion.line_o) @ wf.insertion.line_u)
+    assert wf.insertion.backoff_to < progress  # the target lies behind the tip on the insertion line
+    assert any(e.kind == "backoff" for o in outs for e in o.events)
+    # Once the retina went back down, the insertion goes on towards the goal.
+    wf2, outs2 = _rising(trial, [30.0, 24.0, 18.0, 13.0, 10.0, 20.0, 30.0, 40.0, 40.0, 40.0])
+    assert wf2.insertion.backoff_to is None and outs2[-1].target.mode is MotionMode.INSERT
+    assert outs2[-1].target.position is not None
+    assert ins.rpe_backoff_m < ins.rpe_hold_m
+
+
+def test_settings_refuse_a_backoff_band_outside_the_supervisors_margin():
+    with pytest.raises(ValueError, match="rpe_backoff_m"):
+        RobotSettings(workflow=WorkflowSettings(insertion=InsertionSettings(rpe_backoff_m=9e-6)))
 
 
 def test_settings_refuse_an_rpe_hold_inside_the_supervisors_margin():

@@ -65,6 +65,9 @@ class InsertionSettings:
     # a breath), it pauses for the operator.
     rpe_hold_m: float = 14e-6
     rpe_hold_hysteresis_m: float = 4e-6
+    # Tissue closer than this to the tip (by the clearance predicted now) makes the needle back off along its
+    # axis to rpe_hold_m + rpe_hold_hysteresis_m, while inserting or holding for the injection.
+    rpe_backoff_m: float = 12e-6
     rpe_hold_max_s: float = 6.0
     retract_clearance_m: float = 500e-6  # retract this much beyond the insertion start point
     min_retract_m: float = 500e-6  # shortest retraction when nothing was inserted
@@ -281,4 +284,10 @@ class RobotSettings:
             raise ValueError(
                 f"workflow.insertion.rpe_hold_m ({hold * 1e6:.0f} µm) must exceed supervisor.rpe_margin_m "
                 f"({margin * 1e6:.0f} µm): the insertion would hold only after the supervisor stopped it"
+            )
+        backoff = self.workflow.insertion.rpe_backoff_m
+        if not margin < backoff <= hold:
+            raise ValueError(
+                f"workflow.insertion.rpe_backoff_m ({backoff * 1e6:.0f} µm) must lie above supervisor.rpe_margin_m "
+                f"({margin * 1e6:.0f} µm) and not above rpe_hold_m ({hold * 1e6:.0f} µm)"
             )

@@ -145,6 +145,8 @@ class Workflow:
             self.nav.step(new_det, new_bscan)
         elif state is TaskState.INSERT:
             self.insertion.step()
+        elif state is TaskState.INJECT:
+            self.insertion.inject_step()
         elif state is TaskState.RETRACT:
             self.insertion.retract_step()
         return self.output(mark_delivered=True)
@@ -157,7 +159,7 @@ class Workflow:
             return MotionTarget.hold(cast(np.ndarray, core.hold_p), core.p_rcm, direction=core.hold_d)
         if st is TaskState.NAVIGATE:
             return self.nav.target()
-        if st is TaskState.INSERT:
+        if st is TaskState.INSERT or (st is TaskState.INJECT and self.insertion.backing_off()):
             return self.insertion.insert_target()
         if st is TaskState.RETRACT:
             return self.insertion.retract_target()

@@ -12,7 +12,12 @@ makes the motion hold (perception trust).  Breathing lifts the retina under an i
 while the tip, by the latest trusted B-scan carried forward by the motion since, is within
 ``rpe_hold_m`` of the RPE, the insertion holds still, before the supervisor's depth guard would stop
 it, and goes on once the tip is ``rpe_hold_hysteresis_m`` further away; held longer than
-``rpe_hold_max_s``, it pauses for the operator.
+``rpe_hold_max_s``, it pauses for the operator.  The clearance is judged where the retina is now:
+the trusted B-scan's, carried forward by the motion since, or lower if the retina has been rising
+(``RetinaMotion``, predicted over the pipeline's latency).  When the tissue comes up closer than
+``rpe_backoff_m`` onto the needle, during the insertion or while it holds for the injection, the
+needle backs off along its own axis until the tip is ``rpe_hold_m + rpe_hold_hysteresis_m`` above the
+RPE again, and the insertion goes on from there once the retina moves back.
 """
 
 from __future__ import annotations
@@ -43,6 +48,8 @@ class Insertion:
         self.retract_u: np.ndarray | None = None
         self.retract_dist = 0.0
         self.inserted = False  # the needle went in along the insertion line and is not yet retracted
+        self.backoff_to: float | None = None  # while backing off: the distance along the line to back off to
+        self.backoffs = 0  # how often this trial backed off from rising tissue
 
     def set_goal(self, col: float, row: float, distance_m: float) -> None:
         self.bscan_goal = np.array([col, row])
@@ -62,13 +69,19 @@ class Insertion:
     def step(self) -> None:
         """One insertion cycle: hold, pause, or arrive at the goal and hold for the injection."""
         core, trust = self.core, self.trust
-        hold = trust.bscan_hold(inserting=True) or self._rpe_hold()
+        late = trust.bscan_hold(inserting=True)
+        rpe = self._rpe_hold()
+        self._plan_backoff(None if late is not None else self._rpe_clearance())
+        hold = late or rpe
         if (
             hold is not None
             and core.rpe_hold_since is not None
             and core.t - core.rpe_hold_since > core.s.insertion.rpe_hold_max_s
         ):
             core.pause(f"insertion paused: {hold} for {core.t - core.rpe_hold_since:.1f} s")
+            return
+        if self.backoff_to is not None:  # moving back along the axis, not holding
+            core.waiting = None
             return
         if core.hold_for_late(hold):
             return
@@ -79,12 +92,46 @@ class Insertion:
             core.go(TaskState.INJECT, "subretinal goal reached; holding for injection")
             core.event("volume_request", "volume scan for the insertion error")
 
+    def _rpe_clearance(self) -> float | None:
+        """The tip's height above the RPE now, from a fresh trusted B-scan (None: none to judge by)."""
+        if self.trust.bscan_problem(need_ilm=False, inserting=True) is not None:
+            return None
+        return self.trust.rpe_clearance_now()
+
+    def _plan_backoff(self, to_rpe_now: float | None) -> None:
+        """Back off along the axis when the tissue came closer than ``rpe_backoff_m`` (and until the tip is
+        ``rpe_hold_m + rpe_hold_hysteresis_m`` above the RPE); stop backing off once it is."""
+        core, ins = self.core, self.core.s.insertion
+        if self.line_o is None or to_rpe_now is None:
+            return
+        u = cast(np.ndarray, self.line_u)
+        progress = float((cast(np.ndarray, core.p) - self.line_o) @ u)
+        want = ins.rpe_hold_m + ins.rpe_hold_hysteresis_m
+        if to_rpe_now >= want:
+            if self.backoff_to is not None and core.state is TaskState.INJECT:
+                core.hold_p = cast(np.ndarray, core.p).copy()  # hold for the injection where it backed off to
+            self.backoff_to = None
+            return
+        if self.backoff_to is None and to_rpe_now >= ins.rpe_backoff_m:
+            return
+        rise_per_m = max(abs(float(u[2])), 0.2)  # backing off by s raises the tip by s |u_z|
+        # Behind the insertion start if need be (the tissue rose before the needle went in), never further
+        # back than a retraction would go.
+        target = max(-ins.retract_clearance_m, progress - (want - to_rpe_now) / rise_per_m)
+        if self.backoff_to is None:
+            self.backoffs += 1
+            core.message = f"backing off along the axis: the tissue came up to {to_rpe_now * 1e6:.0f} µm above the RPE"
+            core.event("backoff", core.message, to_rpe_m=to_rpe_now)
+            self.backoff_to = target
+        else:
+            self.backoff_to = min(self.backoff_to, target)
+
     def _rpe_hold(self) -> str | None:
         """Why to hold the insertion for the retina to move back: the tip is within ``rpe_hold_m`` of the
-        RPE in the latest trusted B-scan (fresh, and carried forward by the motion since), short of the end."""
+        RPE in the latest trusted B-scan (fresh, and carried forward by the motion since, or where the rising
+        retina is predicted now), short of the end."""
         core, trust, ins = self.core, self.trust, self.core.s.insertion
-        b = trust.bscan
-        to_rpe_now = trust.carried_forward(b, b.tip_to_rpe_m() if b is not None else None)
+        to_rpe_now = trust.rpe_clearance_now()
         if (
             to_rpe_now is None
             or trust.bscan_problem(need_ilm=False, inserting=True) is not None
@@ -99,6 +146,10 @@ class Insertion:
         if core.rpe_hold_since is None:
             core.rpe_hold_since = core.t
         return f"holding: the tip is {to_rpe_now * 1e6:.0f} µm above the RPE (the retina came up)"
+
+    def inject_step(self) -> None:
+        """Holding for the injection: back off along the axis if the tissue rises onto the still needle."""
+        self._plan_backoff(self._rpe_clearance())
 
     def plan_retract(self) -> float:
         """Set the retraction line from where the tip is now; how far it retracts."""
@@ -138,14 +189,18 @@ class Insertion:
         return float(self.distance_m - (self.core.p - self.line_o) @ self.line_u)
 
     def insert_target(self) -> MotionTarget:
+        dist = cast(float, self.distance_m) if self.backoff_to is None else self.backoff_to
         return MotionTarget.along_line(
             MotionMode.INSERT,
             cast(np.ndarray, self.line_o),
             cast(np.ndarray, self.line_u),
-            cast(float, self.distance_m),
+            dist,
             self.core.p_rcm,
             self.depth_limit(),
         )
+
+    def backing_off(self) -> bool:
+        return self.backoff_to is not None
 
     def retract_target(self) -> MotionTarget:
         return MotionTarget.along_line(

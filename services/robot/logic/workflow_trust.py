@@ -32,6 +32,7 @@ from typing import cast
 import numpy as np
 
 from services.robot.logic.motion_check import MotionCheck
+from services.robot.logic.retina_motion import RetinaMotion
 from services.robot.logic.supervisor import data_age
 from services.robot.logic.types import BScanPerception, MicroscopeDetection
 from services.robot.logic.workflow_core import WorkflowCore
@@ -51,6 +52,7 @@ class PerceptionTrust:
         self.motion = MotionCheck(core.s.motion_check)
         self.jacobian: Callable[[], np.ndarray] | None = None  # the servo's image Jacobian, for the motion check
         self._jumped: tuple[MicroscopeDetection, str] | None = None  # the newest detection the check refused
+        self.retina = RetinaMotion()  # the RPE's height under the tip, from the trusted B-scans
 
     def take(self, detection: MicroscopeDetection | None, bscan: BScanPerception | None) -> tuple[bool, bool]:
         """Take this cycle's new perceptions (``None``: nothing new); whether each brought a trusted one."""
@@ -71,7 +73,23 @@ class PerceptionTrust:
             new_bscan = self.untrusted(bscan, "B-scan") is None
             if new_bscan:
                 self.bscan = bscan
+                self._observe_retina(bscan)
         return new_det, new_bscan
+
+    def _observe_retina(self, b: BScanPerception) -> None:
+        to_rpe, p = b.tip_to_rpe_m(), self.core.history.at(b.capture_t)
+        if to_rpe is not None and p is not None:
+            self.retina.observe(b.capture_t, float(p[2]) - to_rpe)
+
+    def rpe_clearance_now(self) -> float | None:
+        """The tip's height above the RPE now: the trusted B-scan's, carried forward by the robot's motion
+        since, and lower still if the retina has been rising (predicted over the pipeline's latency)."""
+        b = self.bscan
+        carried = self.carried_forward(b, b.tip_to_rpe_m() if b is not None else None)
+        z = self.retina.rpe_z(self.core.t)
+        if carried is None or z is None or self.core.p is None:
+            return carried
+        return min(carried, float(self.core.p[2]) - z)
 
     def _contradicts_motion(self, det: MicroscopeDetection) -> str | None:
         p = self.core.history.at(det.capture_t)
