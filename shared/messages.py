@@ -360,6 +360,7 @@ class SupervisorStop(Message):
 @dataclass
 class TaskState(Message):
     KIND: ClassVar[str] = "task_state"
+    VERSION: ClassVar[int] = 2
     state: str = "idle"
     waiting_for: str = ""
     message: str = text()
@@ -370,6 +371,7 @@ class TaskState(Message):
     tip_to_goal_m: float = nan_ok(default=math.nan)
     trial_id: str = ""
     durations_s: dict[str, float] = field(default_factory=dict)
+    recoveries: dict[str, int] = field(default_factory=dict)  # what the workflow recovered from this trial, by kind
 
 
 @dataclass

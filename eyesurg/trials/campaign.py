@@ -93,24 +93,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         args.n = 30 if args.mode == "autonomous" else 10
     if args.n < 1:
         ap.error("--n must be at least 1")
-    if args.conditions is not None or args.family:
-        from shared.twin.conditions import load_families
-
-        if args.runtime != "lockstep":
-            ap.error("--conditions/--family run on the lockstep runtime")
-        try:
-            known = load_families(args.conditions)
-        except (OSError, ValueError) as exc:
-            ap.error(f"--conditions: {exc}")
-        names = args.family or ["all"]
-        if "all" in names:
-            names = list(known)
-        bad = [n for n in names if n not in known]
-        if bad:
-            ap.error(f"--family: unknown {bad} (known: {', '.join(known)})")
-        args.families = [known[n] for n in names]
-    else:
-        args.families = None
+    args.families = _families(ap, args)
     if args.seed is None:
         args.seed = CONDITIONS_SEED0 if args.families is not None else 0
     if not 1 <= args.eyes <= 9:
@@ -130,6 +113,27 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         if not (d / "trials.json").is_file():
             ap.error(f"--combine: {d} holds no trials.json (is it a campaign's results folder?)")
     return args
+
+
+def _families(ap: argparse.ArgumentParser, args: argparse.Namespace) -> list[Any] | None:
+    """The condition families ``--conditions``/``--family`` ask for (None: a plain campaign)."""
+    if args.conditions is None and not args.family:
+        return None
+    from shared.twin.conditions import load_families
+
+    if args.runtime != "lockstep":
+        ap.error("--conditions/--family run on the lockstep runtime")
+    try:
+        known = load_families(args.conditions)
+    except (OSError, ValueError) as exc:
+        ap.error(f"--conditions: {exc}")
+    names = args.family or ["all"]
+    if "all" in names:
+        names = list(known)
+    bad = [n for n in names if n not in known]
+    if bad:
+        ap.error(f"--family: unknown {bad} (known: {', '.join(known)})")
+    return [known[n] for n in names]
 
 
 def eye_names(m: int) -> list[str]:

@@ -299,12 +299,14 @@ class TrialProcedure:
                 metrics["navigation_s"] = float(t.durations_s.get(self.states.navigate, math.nan))
                 metrics["insertion_s"] = float(t.durations_s.get(self.states.insert, math.nan))
                 metrics["total_s"] = metrics["navigation_s"] + metrics["insertion_s"]
+            metrics.update(self._recovery_metrics())
             self.rig.command("retract")
             self._run_phase(("done",), self.cfg.retract_timeout_s)
             metrics.update(self._rcm_metrics())
             return TrialOutcome(True, "", self.interventions, metrics, goals, traj, self.notes)
         except TrialFailed as exc:
             metrics.update(self._rcm_metrics())
+            metrics.update(self._recovery_metrics())
             return TrialOutcome(False, str(exc), self.interventions, metrics, goals, traj, self.notes)
 
     def _navigation_metrics(self, goal_px: np.ndarray) -> dict[str, float]:
@@ -403,6 +405,11 @@ class TrialProcedure:
         out["below_rpe"] = float(truth.below_rpe)
         out["punctured"] = float(truth.punctured)
         return out
+
+    def _recovery_metrics(self) -> dict[str, float]:
+        """What the workflow recovered from by itself (backing off, refusing a jump, following a zoom)."""
+        t = self.rig.task()
+        return {f"recoveries_{k}": float(v) for k, v in (t.recoveries if t is not None else {}).items()}
 
     def _rcm_metrics(self) -> dict[str, float]:
         errs = [s.rcm_error_m for _, _, s in self.rig.samples() if math.isfinite(s.rcm_error_m)]

@@ -403,5 +403,6 @@ class RobotNode(RobotNodeBase):
                 tip_to_ilm_m=num(wf.tip_to_ilm_m),
                 tip_to_goal_m=num(wf.tip_to_goal_m),
                 durations_s={k: float(v) for k, v in wf.durations_s.items()},
+                recoveries={k: int(v) for k, v in wf.recoveries.items()},
             )
         )

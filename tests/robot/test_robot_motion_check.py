@@ -112,3 +112,67 @@ def test_a_reported_zoom_during_navigation_keeps_the_goal_on_its_retinal_point()
     goal_xy = least_squares(lambda xy: w.cam.project(np.array([xy[0], xy[1], z])) - GOAL_PX, w.plant.tip[:2]).x
     miss_um = float(np.linalg.norm(w.plant.tip[:2] - goal_xy)) * 1e6
     assert miss_um < 10.0, f"tip {miss_um:.1f} µm from the clicked retinal point"
+
+
+def _navigating_world(seed=7):
+    from test_robot_workflow import GOAL_PX, World, cmd
+
+    from services.robot.logic.types import CommandKind as K
+
+    w = World(seed=seed)
+    hide = {"on": False}
+    sense = w.sense
+
+    def sense_hidden():  # a glare: the network sees something, not confidently
+        det, b = sense()
+        if hide["on"] and det is not None:
+            det = det.__class__(**{**det.__dict__, "confidence": 0.1})
+        return det, b
+
+    w.sense = sense_hidden
+    t = lambda: w.plant.t  # noqa: E731
+    w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
+    w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
+    w.step([cmd(K.START, t())])
+    for _ in range(40):
+        w.step()
+    return w, hide
+
+
+def test_a_lost_microscope_needle_is_looked_for_again_before_asking_the_operator():
+    from services.robot.logic.types import MotionMode
+    from services.robot.logic.workflow import NavPhase, TaskState
+
+    w, hide = _navigating_world()
+    hide["on"] = True
+    phases, started = [], None
+    for _ in range(60):  # 1.2 s without a trusted detection
+        out = w.step()
+        phases.append(out.workflow.phase)
+        if started is None and out.workflow.phase == "recover":
+            started = (w.loop.workflow.core.p.copy(), w.loop.workflow.core.d.copy())
+        assert out.workflow.state is TaskState.NAVIGATE, out.workflow.message
+    assert "recover" in phases and out.workflow.target.mode is MotionMode.MOVE
+    p0, d0 = started
+    back = float((p0 - w.plant.tip) @ d0)
+    off_axis = float(np.linalg.norm((p0 - w.plant.tip) - back * d0))
+    assert back > 50e-6 and off_axis < 10e-6 and w.plant.tip[2] > p0[2]  # straight back along the axis, up
+    assert not out.workflow.requires_microscope
+    hide["on"] = False
+    for _ in range(20):
+        out = w.step()
+    assert out.workflow.state is TaskState.NAVIGATE and w.loop.workflow.nav.phase is not NavPhase.RECOVER
+    assert out.workflow.recoveries.get("microscope_backoff") == 1
+
+
+def test_a_needle_that_stays_lost_pauses_after_looking_again():
+    from services.robot.logic.workflow import TaskState
+
+    w, hide = _navigating_world()
+    hide["on"] = True
+    s = w.settings.workflow.navigation
+    for _ in range(int((s.recover_timeout_s + 2.0) / w.dt)):
+        out = w.step()
+        if out.workflow.state is TaskState.PAUSED:
+            break
+    assert out.workflow.state is TaskState.PAUSED and "looked again" in out.workflow.message

@@ -155,9 +155,12 @@ def test_stale_detections_hold_then_pause_navigation_on_the_receivers_clock():
     for _ in range(30):  # 0.6 s without a detection: a slow pipeline, so hold still and wait
         r.step(None)
     assert r.task.state == "navigate" and "holding for a fresh microscope detection" in r.task.message
-    for _ in range(50):  # 1.6 s: pause for the operator
+    for _ in range(50):  # 1.6 s: back off along the needle and look again
         r.step(None)
-    assert r.task.state == "paused" and "old" in r.task.message
+    assert r.task.state == "navigate" and "backing off" in r.task.message
+    for _ in range(110):  # nothing within recover_timeout_s: pause for the operator
+        r.step(None)
+    assert r.task.state == "paused" and "old" in r.task.message and "looked again" in r.task.message
     assert "resume" in r.task.waiting_for
 
 

@@ -561,8 +561,11 @@ def test_entry_goal_and_start_transitions():
     assert not wf.handle(cmd(K.BSCAN_GOAL, 0.06, (10.0, 10.0))).accepted  # wrong state
 
 
-def _navigating(t0=0.0):
-    wf = Workflow()
+NO_RECOVERY = WorkflowSettings(navigation=replace(WorkflowSettings().navigation, max_recoveries=0))
+
+
+def _navigating(t0=0.0, settings=None):
+    wf = Workflow(settings)
     wf.step(t0, _robot(t0), commands=[cmd(K.CONFIRM_ENTRY, t0)])
     wf.step(
         t0 + 0.02,
@@ -588,8 +591,9 @@ def test_xy_alignment_puts_a_floor_just_below_the_waypoint():
 
 def test_low_confidence_pauses_navigation_and_resume_needs_good_perception():
     """One untrusted frame among good ones is no new information, not a reason to stop; nothing trusted
-    for longer than the staleness limit (0.5 s) pauses, and resuming needs a trusted detection now."""
-    wf = _navigating()
+    for longer than the staleness limit (0.5 s) pauses (once the back-offs to look again are used up: none
+    here), and resuming needs a trusted detection now."""
+    wf = _navigating(settings=NO_RECOVERY)
     out = wf.step(0.04, _robot(0.04), _det(0.04, conf=0.2))
     assert out.state is TaskState.NAVIGATE  # the trusted detection of t=0.02 is still fresh
     t = 0.04
@@ -611,12 +615,13 @@ def test_low_confidence_pauses_navigation_and_resume_needs_good_perception():
 
 
 def test_lost_needle_and_stale_detections_pause_navigation():
-    wf = _navigating()
+    """With the back-offs to look again used up (none here), a lost needle pauses."""
+    wf = _navigating(settings=NO_RECOVERY)
     out = wf.step(0.04, _robot(0.04), _det(0.04, tip=None))
     assert out.state is TaskState.NAVIGATE  # one frame without the needle: the last trusted one is fresh
     out = wf.step(0.6, _robot(0.6), _det(0.6, tip=None))
     assert out.state is TaskState.PAUSED and "not detected" in out.message
-    wf = _navigating()
+    wf = _navigating(settings=NO_RECOVERY)
     out = wf.step(0.3, _robot(0.3))
     assert out.state is TaskState.NAVIGATE
     out = wf.step(0.6, _robot(0.6))  # last detection at 0.02: 580 ms old, nothing newer - a slow pipeline

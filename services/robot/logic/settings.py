@@ -49,6 +49,12 @@ class NavigationSettings:
     # While aligning in XY the tip may not sink more than this below its waypoint's height: the MPC
     # pivots the needle about the RCM, and without a floor its tracking transient dipped the tip ~3 µm.
     align_floor_m: float = 1e-6
+    # Recover instead of pause: when the microscope view loses the needle (glare, defocus, a false detection
+    # refused), back off along the needle's axis by recover_backoff_m and look again for recover_timeout_s
+    # before asking the operator; at most max_recoveries times per trial.
+    recover_backoff_m: float = 100e-6
+    recover_timeout_s: float = 2.0
+    max_recoveries: int = 2
 
 
 @dataclass(frozen=True)

@@ -191,7 +191,8 @@ class Workflow:
             message=core.message,
             target=self._target(),
             events=tuple(core.events),
-            requires_microscope=st is TaskState.NAVIGATE and core.waiting is None,
+            # Backing off to look again is no visual servoing (the depth guard still judges every motion).
+            requires_microscope=st is TaskState.NAVIGATE and core.waiting is None and nav.phase is not NavPhase.RECOVER,
             allow_below_ilm=bool(inside),
             p_rcm=None if core.p_rcm is None else core.p_rcm.copy(),
             microscope_goal_px=None if nav.goal_px is None else nav.goal_px.copy(),
@@ -201,6 +202,7 @@ class Workflow:
             tip_to_goal_m=ins.remaining() if st is TaskState.INSERT else None,
             insertion_distance_m=ins.distance_m,
             durations_s=dict(core.durations_s),
+            recoveries=dict(core.recoveries),
             jacobian_px_per_m=nav.servo.jacobian.J.copy(),
             replies=tuple(self._replies),
         )

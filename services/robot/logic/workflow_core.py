@@ -48,6 +48,7 @@ class TaskState(str, enum.Enum):
 class NavPhase(str, enum.Enum):
     ALIGN = "align"
     LOWER = "lower"
+    RECOVER = "recover"  # backing off along the axis to find the needle again in the microscope view
 
 
 MOTION_STATES = (TaskState.NAVIGATE, TaskState.INSERT, TaskState.RETRACT)
@@ -78,11 +79,16 @@ class WorkflowCore:
         self.rpe_hold_since: float | None = None  # inserting: holding since then for the retina to move back
         self.waits = 0  # how often this trial held for a late perception
         self.durations_s: dict[str, float] = {}
+        self.recoveries: dict[str, int] = {}  # what the workflow recovered from by itself this trial, by kind
 
     def new_trial(self) -> None:
         self.durations_s = {}
         self.waiting = None
         self.waits = 0
+        self.recoveries = {}
+
+    def count(self, kind: str) -> None:
+        self.recoveries[kind] = self.recoveries.get(kind, 0) + 1
 
     def begin_cycle(self, t: float, robot: RobotState) -> None:
         """Drop the delivered events, advance the clock, book the time spent, take the measured pose."""

@@ -120,6 +120,7 @@ class Insertion:
         target = max(-ins.retract_clearance_m, progress - (want - to_rpe_now) / rise_per_m)
         if self.backoff_to is None:
             self.backoffs += 1
+            core.count("tissue_backoff")
             core.message = f"backing off along the axis: the tissue came up to {to_rpe_now * 1e6:.0f} µm above the RPE"
             core.event("backoff", core.message, to_rpe_m=to_rpe_now)
             self.backoff_to = target

@@ -10,6 +10,11 @@ Two phases (paper, Sec. III):
            above ``realign_px`` goes back to aligning, until it is back under
            ``realign_px - realign_hysteresis_px``.
 
+``recover`` the microscope view lost the needle (glare, defocus, a detection refused for contradicting
+           the robot's motion): back off ``recover_backoff_m`` along the needle's axis and look again;
+           a trusted detection captured after the back-off began resumes aligning from there, none
+           within ``recover_timeout_s`` pauses for the operator (at most ``max_recoveries`` per trial).
+
 Each cycle first asks perception trust whether to hold for a late perception or pause; aligning
 needs no B-scan, but once its trusted B-scan is past what the hold covers, the next slightly
 deeper step would be stopped by the supervisor, so navigation pauses instead.  The depth limit
@@ -49,6 +54,9 @@ class Navigation:
         self.arrived_t: float | None = None  # when the tip settled at the current lowering waypoint
         self.err_px: float | None = None
         self.realigning = False  # aligning again after the error passed realign_px while lowering
+        self.recoveries = 0
+        self.recover_since = -math.inf
+        self.recover_reason = ""
 
     def set_goal(self, u: float, v: float) -> None:
         self.goal_px = np.array([u, v])
@@ -70,6 +78,9 @@ class Navigation:
     def step(self, new_det: bool, new_bscan: bool) -> None:
         """One navigation cycle; ``new_det``/``new_bscan``: a trusted perception arrived this cycle."""
         trust = self.trust
+        if self.phase is NavPhase.RECOVER:
+            self._recover_step(new_det)
+            return
         late = trust.detection_hold()
         if late is None:  # in either phase: the supervisor judges every deeper step, aligning ones too
             late = trust.bscan_hold(moving_since=self.moving_since)
@@ -77,7 +88,11 @@ class Navigation:
             return
         problem = self._problem()
         if problem is not None:
-            self.core.pause(f"navigation paused: {problem}")
+            lost = trust.detection_problem()
+            if lost is not None and self.recoveries < self.core.s.navigation.max_recoveries:
+                self._start_recover(lost)
+            else:
+                self.core.pause(f"navigation paused: {problem}")
             return
         if new_det:
             self._servo(cast(MicroscopeDetection, trust.det))  # new_det: a trusted one arrived
@@ -99,6 +114,35 @@ class Navigation:
             # the hold covers, the supervisor would stop the next slightly deeper step; pause instead.
             problem = trust.bscan_problem(need_ilm=False)
         return problem
+
+    def _start_recover(self, reason: str) -> None:
+        core, nav = self.core, self.core.s.navigation
+        self.phase = NavPhase.RECOVER
+        self.recoveries += 1
+        core.count("microscope_backoff")
+        self.recover_since, self.recover_reason = core.t, reason
+        self.wp = cast(np.ndarray, core.p) - nav.recover_backoff_m * cast(np.ndarray, core.d)
+        core.message = f"{reason}: backing off {nav.recover_backoff_m * 1e6:.0f} µm along the needle to look again"
+        core.event("recover", core.message)
+
+    def _recover_step(self, new_det: bool) -> None:
+        core, nav = self.core, self.core.s.navigation
+        det = self.trust.det
+        if new_det and det is not None and det.capture_t >= self.recover_since:
+            self.realign()
+            self.wp = cast(np.ndarray, core.p).copy()
+            self.arrived_t = None
+            self.moving_since = core.t
+            core.message = "found the needle again in the microscope view; aligning"
+            core.event("info", core.message)
+            self._servo(det)
+            return
+        if core.t - self.recover_since > nav.recover_timeout_s:
+            core.pause(
+                f"navigation paused: {self.recover_reason} (backed off {nav.recover_backoff_m * 1e6:.0f} µm "
+                f"and looked again for {nav.recover_timeout_s:.1f} s)"
+            )
+            self.realign()  # resuming starts with aligning
 
     def _servo(self, det: MicroscopeDetection) -> None:
         """A trusted detection: update the image Jacobian and the XY waypoint, switch phase on the error."""
@@ -185,6 +229,8 @@ class Navigation:
         return None
 
     def target(self) -> MotionTarget:
+        if self.phase is NavPhase.RECOVER:  # straight back along the axis: away from the retina
+            return MotionTarget(MotionMode.MOVE, cast(np.ndarray, self.wp).copy(), self.core.p_rcm)
         return MotionTarget(
             MotionMode.MOVE, cast(np.ndarray, self.wp).copy(), self.core.p_rcm, depth_limit=self.depth_limit()
         )

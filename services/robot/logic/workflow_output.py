@@ -29,6 +29,7 @@ class WorkflowOutput:
     tip_to_goal_m: float | None  # remaining insertion distance along the axis
     insertion_distance_m: float | None
     durations_s: dict[str, float] = field(default_factory=dict)
+    recoveries: dict[str, int] = field(default_factory=dict)  # what the workflow recovered from, by kind
     jacobian_px_per_m: np.ndarray | None = None
     replies: tuple[CommandReply, ...] = ()  # one per command handled in this step, in order
 

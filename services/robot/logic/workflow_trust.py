@@ -65,6 +65,7 @@ class PerceptionTrust:
                 why = self._contradicts_motion(detection)
                 if why is not None:
                     self._jumped = (detection, why)
+                    self.core.count("detection_refused")
                     new_det = False
             if new_det:
                 self.det = detection

@@ -46,6 +46,7 @@ class ZoomFollower:
             return
         self.magnification = det.magnification
         self.changes += 1
+        self.core.count("zoom_followed")
         centre = zoom.image_centre(*det.image_size)
         old_goal = self.nav.goal_px
         if old_goal is not None:
