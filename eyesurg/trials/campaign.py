@@ -297,6 +297,7 @@ def combine(dirs: list[Path], out: Path, command: str) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
+    prov = provenance()  # the code as it was when the campaign started (the tree may change while it runs)
     out = args.out or Path("results") / time.strftime("trials-%Y%m%d-%H%M%S")
     command = "eyesurg trials " + " ".join(sys.argv[2:] if argv is None else argv)
     if args.combine:
@@ -315,7 +316,7 @@ def main(argv: list[str] | None = None) -> int:
             "families": table,
             "conditions": str(args.conditions or "shared/twin/config/conditions.yaml"),
             "command": command,
-            **provenance(),
+            **prov,
         }
         (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
         print((out / "report.md").read_text())
@@ -352,7 +353,7 @@ def main(argv: list[str] | None = None) -> int:
         "mode": args.mode,
         "profile": args.profile or ("rates-only" if args.runtime == "lockstep" else "live"),
         "command": command,
-        **provenance(),
+        **prov,
     }
     if args.runtime == "lockstep":
         from eyesurg.runtime.lockstep import resolved_settings

@@ -7,7 +7,8 @@ consumers do not care which host publishes.
 
 Full-rate frames go out from the capture thread with their capture timestamps; the JPEG preview
 is encoded in a second thread from the latest frame only, so the browser's stream never delays
-the full-rate path.
+the full-rate path.  Each frame carries the zoom the driver reports or, when it cannot tell, the one
+estimated from the images (``zoom_estimate``; setting ``zoom_estimate: off`` reports none).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import math
 import threading
 
 from services.camera.settings import CameraSettings
+from services.camera.zoom_estimate import ZoomEstimator
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import BaseBus
@@ -52,6 +54,7 @@ class CameraNode:
         self.frames = 0
         self.errors = 0
         self.paused = threading.Event()  # set: frames are read but not published (calibration owns them)
+        self.zoom = ZoomEstimator() if settings.zoom_estimate == "auto" else None
 
     def step(self) -> m.CameraFrame | None:
         """Read one frame and publish it (and offer it to the preview)."""
@@ -59,6 +62,8 @@ class CameraNode:
         if self.paused.is_set():
             return None
         mag = frame.magnification
+        if mag is None and self.zoom is not None:  # the driver cannot tell: estimate it from the images
+            mag = self.zoom.update(frame.image, float(frame.capture_time))
         msg = m.CameraFrame(
             image=frame.image,
             exposure_s=float(frame.exposure_s),

@@ -5,6 +5,8 @@ Environment examples: ``EYESURG_DEVICE__TYPE=mylab_camera``, ``EYESURG_PREVIEW_H
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, Field
 
 from shared.settings import STRICT, DeviceSettings, ServiceSettings
@@ -16,6 +18,8 @@ class CameraSettings(BaseModel):
     preview_hz: float = Field(12.0, gt=0, le=60)
     jpeg_quality: int = Field(80, ge=10, le=100)
     preview_max_width: int = Field(640, ge=64)
+    # "auto": when the driver does not report the zoom, estimate it from the images (zoom_estimate.py)
+    zoom_estimate: Literal["auto", "off"] = "auto"
 
 
 # pydantic merges the bases' model_config; mypy sees a SettingsConfigDict against a ConfigDict
