@@ -34,7 +34,7 @@ class ZoomEstimateConfig:
 class ZoomEstimator:
     def __init__(self, config: ZoomEstimateConfig | None = None) -> None:
         self.c = config or ZoomEstimateConfig()
-        self._orb = cv2.ORB_create(nfeatures=self.c.n_features, fastThreshold=5)
+        self._orb = cv2.ORB.create(nfeatures=self.c.n_features, fastThreshold=5)
         self._clahe = cv2.createCLAHE(2.0, (8, 8))
         self._bf = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True)
         self.magnification = 1.0
