@@ -32,7 +32,8 @@ makes that usable on a live stream:
   it.  The offsets lie on a grid beside the detected tip (``0, +-s, +-2s``, never further), visited
   nearest the locked offset first (from ``0``: ``+s, -s, +2s, -2s``; from ``+s``: ``0, +2s, -s, -2s``),
   so a tip that drifts off the plane (the parallax shrinks as the needle is lowered) is found again at
-  the neighbouring offset within one or two steps.  The grid bounds the offset, so a moving needle and
+  the neighbouring offset within one or two steps.  A whole sweep without a hit widens the grid by two
+  steps (up to ``plane_search_max_steps``), back to the first ring on a new track or a dropped lock.  The grid bounds the offset, so a moving needle and
   false hits cannot walk the plane away; the lock is dropped once the detected tip has moved
   ``plane_lock_move_px`` from where the plane last hit (the error it absorbed belonged to that place), and a
   new track starts at 0.  Only B-scans acquired after the last step count, so the search waits for the
@@ -85,8 +86,11 @@ class PlannerConfig:
     max_predict_s: float = 0.15
     plane_search: bool = True
     plane_step_m: float = 12e-6  # sideways step of the plane search (about half the visible band)
-    plane_search_steps: int = 2  # search out to +- this many steps beside the detected tip
-    plane_max_offset_m: float = 48e-6  # the offset never leaves +- this
+    plane_search_steps: int = 2  # search out to +- this many steps beside the detected tip ...
+    # ... and, after a whole sweep without a hit, two steps further each sweep, up to this many (the
+    # microscope's tip may be biased further than the first ring reaches, e.g. at a defocused start)
+    plane_search_max_steps: int = 8
+    plane_max_offset_m: float = 96e-6  # the offset never leaves +- this
     plane_min_confidence: float = MIN_CONFIDENCE  # a B-scan tip at least this confident counts as a hit ...
     # ... unless it lies more than this behind where the scan put the tip: a plane beside the needle shows
     # a shaft ending short of the tip, which the B-scan net may still report.  On live twin trials real
@@ -210,6 +214,8 @@ class ScanPlanner:
         self._locked_m = 0.0  # the offset that last showed the tip: the search visits its neighbours first
         self._lock_tip: np.ndarray | None = None  # the detected tip when the lock was set
         self._search_i = 0  # index into _candidates() of the offset in use
+        self._ring = config.plane_search_steps  # how many steps out the search reaches now
+        self.n_widened = 0
         self._changed_at = -math.inf  # B-scans started before this used an older offset
         self._misses = 0  # consecutive misses at the current offset
         self.n_plane_steps = 0
@@ -323,12 +329,14 @@ class ScanPlanner:
         if fresh_start:
             self._history.clear()
             self._offset_m, self._search_i, self._misses = 0.0, 0, 0  # a new track: the old offset means nothing
+            self._ring = self.config.plane_search_steps
             self._locked_m, self._lock_tip = 0.0, None
             self._tip_height_m = None  # until a B-scan of this track shows the tip
         elif (
             self._lock_tip is not None and float(np.linalg.norm(tip - self._lock_tip)) > self.config.plane_lock_move_px
         ):
             self._locked_m, self._lock_tip = 0.0, None  # search around the detected tip again
+            self._ring = self.config.plane_search_steps
             cands = self._candidates()
             self._search_i = cands.index(self._offset_m) if self._offset_m in cands else 0
         t_cap = det.capture_time if math.isfinite(det.capture_time) else det.time
@@ -396,6 +404,12 @@ class ScanPlanner:
         self._misses = 0
         cands = self._candidates()
         self._search_i = (self._search_i + 1) % len(cands)
+        if self._search_i == 0 and self._ring < c.plane_search_max_steps:  # a whole sweep without a hit: widen
+            self._ring = min(self._ring + 2, c.plane_search_max_steps)
+            self.n_widened += 1
+            wider = self._candidates()
+            self._search_i = next((i for i, o in enumerate(wider) if o not in cands), 0)
+            cands = wider
         self._offset_m = cands[self._search_i]
         self._changed_at = now
         self.n_plane_steps += 1
@@ -415,7 +429,7 @@ class ScanPlanner:
         c = self.config
         grid = [
             float(np.clip(k * c.plane_step_m, -c.plane_max_offset_m, c.plane_max_offset_m))
-            for k in range(-c.plane_search_steps, c.plane_search_steps + 1)
+            for k in range(-self._ring, self._ring + 1)
         ]
         grid = list(dict.fromkeys(grid))  # the cap may merge grid points
         return sorted(grid, key=lambda o: (round(abs(o - self._locked_m), 12), abs(o), -o))

@@ -79,7 +79,8 @@ class PlannerSettings(BaseModel):
     plane_search: bool = True  # step the line sideways when B-scans stop showing the tip
     plane_step_m: float = Field(12e-6, gt=0, le=1e-4)
     plane_search_steps: int = Field(2, ge=0, le=8)
-    plane_max_offset_m: float = Field(48e-6, ge=0, le=5e-4)
+    plane_search_max_steps: int = Field(8, ge=0, le=16)  # widened after each fruitless sweep, up to this
+    plane_max_offset_m: float = Field(96e-6, ge=0, le=5e-4)
     plane_min_confidence: float = Field(MIN_CONFIDENCE, ge=0, le=1)
     plane_max_behind_m: float = Field(26e-6, gt=0, le=1e-3)  # a tip further behind than this is no hit
     plane_misses_to_step: int = Field(2, ge=1, le=20)

@@ -182,7 +182,7 @@ def _perp_offset_m(planner, plan, tip):
 
 
 def test_plane_search_steps_sideways_on_misses_and_keeps_the_offset_that_hits():
-    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=1)
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=1, plane_search_max_steps=2)
     planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
     tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])
     t = 0.0
@@ -248,9 +248,40 @@ def test_plane_search_lock_is_dropped_when_the_tip_moves_away():
     assert planner.plane_offset_m == pytest.approx(2 * cfg.plane_step_m)
 
 
+def test_a_fruitless_sweep_widens_the_search_until_it_finds_a_needle_far_off_and_a_new_track_narrows_it():
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=1, detection_timeout_s=0.3)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])
+    true_off = -7 * cfg.plane_step_m  # the microscope's tip is biased 84 µm beside the needle
+    t, visited = 0.0, []
+    for _ in range(60):
+        t += 0.01
+        planner.update(_det(tip, base, t))
+        found = abs(planner.plane_offset_m - true_off) < 0.5 * cfg.plane_step_m
+        planner.observe(scan_start=t, tip_found=found, confidence=0.9 if found else 0.0, tracking=True, now=t)
+        visited.append(planner.plane_offset_m)
+        if found:
+            break
+    assert planner.plane_offset_m == pytest.approx(true_off) and planner.n_widened >= 2
+    assert max(abs(o) for o in visited) <= cfg.plane_search_max_steps * cfg.plane_step_m + 1e-12
+    for _ in range(5):  # it stays on the needle
+        t += 0.01
+        planner.update(_det(tip, base, t))
+        planner.observe(scan_start=t, tip_found=True, confidence=0.9, tracking=True, now=t)
+    assert planner.plane_offset_m == pytest.approx(true_off)
+    planner.update(_det(tip, base, t + 1.0))  # a new track: back to the first ring, at 0
+    assert planner.plane_offset_m == 0.0
+    for _ in range(4):  # within one sweep of the first ring
+        t += 0.01
+        planner.observe(scan_start=t + 1.0, tip_found=False, confidence=0.0, tracking=True, now=t + 1.0)
+        assert abs(planner.plane_offset_m) <= cfg.plane_search_steps * cfg.plane_step_m + 1e-12
+
+
 def test_plane_search_cannot_walk_away_and_restarts_with_a_new_track():
     """False hits and a moving needle must not ratchet the plane outwards; a new track starts at 0."""
-    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=1, detection_timeout_s=0.3)
+    cfg = PlannerConfig(
+        angle_tau_s=0.0, predict=False, plane_misses_to_step=1, detection_timeout_s=0.3, plane_search_max_steps=2
+    )
     planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
     tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])
     rng = np.random.default_rng(3)
