@@ -15,6 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol, cast
 
+import cv2
 import numpy as np
 
 from eyesurg.trials import metrics as mt
@@ -124,8 +125,8 @@ def choose_microscope_goal(
 def surgeon_avoids(
     twin: Any, glare: np.ndarray | None, margin_px: float = 25.0
 ) -> Callable[[np.ndarray, np.ndarray], bool]:
-    """Whether the way from the tip to a goal crosses what a surgeon steers clear of: the optic disc (with its
-    pale ring) and specular glare.  Reads the twin, standing in for the surgeon's eyes."""
+    """Whether the way from the tip to a goal passes within ``margin_px`` of what a surgeon steers clear of:
+    the optic disc (with its pale ring) and specular glare.  Reads the twin, standing in for the surgeon's eyes."""
     pose = twin.camera_pose()
     p = twin.eye_params
     a = np.deg2rad(p.disc_angle_deg)
@@ -133,15 +134,21 @@ def surgeon_avoids(
     disc_px = pose.project(np.array([disc_xy[0], disc_xy[1], twin.eye.origin0[2]]))
     disc_r_px = 1.4 * p.disc_radius_m * pose.f_px / pose.wd + margin_px
 
+    near_glare = None
+    if glare is not None:  # a surgeon keeps the needle's way and goal a margin away from a glare, too
+        k = 2 * int(margin_px) + 1
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+        near_glare = cv2.dilate((np.asarray(glare) > 30.0).astype(np.uint8), kernel) > 0
+
     def avoid(tip: np.ndarray, goal: np.ndarray) -> bool:
         pts = np.asarray(tip, float)[None, :] + np.linspace(0.0, 1.0, 24)[:, None] * (goal - tip)[None, :]
         if float(np.min(np.linalg.norm(pts - disc_px, axis=1))) < disc_r_px:
             return True
-        if glare is not None:
-            h, w = glare.shape[:2]
+        if near_glare is not None:
+            h, w = near_glare.shape[:2]
             u = np.clip(np.round(pts[:, 0]).astype(int), 0, w - 1)
             v = np.clip(np.round(pts[:, 1]).astype(int), 0, h - 1)
-            if float(glare[v, u].max()) > 30.0:
+            if bool(near_glare[v, u].any()):
                 return True
         return False
 

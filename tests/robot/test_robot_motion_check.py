@@ -152,7 +152,7 @@ def test_a_lost_microscope_needle_is_looked_for_again_before_asking_the_operator
         if started is None and out.workflow.phase == "recover":
             started = (w.loop.workflow.core.p.copy(), w.loop.workflow.core.d.copy())
         assert out.workflow.state is TaskState.NAVIGATE, out.workflow.message
-    assert "recover" in phases and out.workflow.target.mode is MotionMode.MOVE
+    assert "recover" in phases and out.workflow.target.mode is MotionMode.RETRACT and not w.stops
     p0, d0 = started
     back = float((p0 - w.plant.tip) @ d0)
     off_axis = float(np.linalg.norm((p0 - w.plant.tip) - back * d0))

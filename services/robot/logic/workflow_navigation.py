@@ -57,6 +57,7 @@ class Navigation:
         self.recoveries = 0
         self.recover_since = -math.inf
         self.recover_reason = ""
+        self.recover_from: tuple[np.ndarray, np.ndarray] = (np.zeros(3), np.zeros(3))  # line start, direction
 
     def set_goal(self, u: float, v: float) -> None:
         self.goal_px = np.array([u, v])
@@ -121,7 +122,7 @@ class Navigation:
         self.recoveries += 1
         core.count("microscope_backoff")
         self.recover_since, self.recover_reason = core.t, reason
-        self.wp = cast(np.ndarray, core.p) - nav.recover_backoff_m * cast(np.ndarray, core.d)
+        self.recover_from = (cast(np.ndarray, core.p).copy(), -cast(np.ndarray, core.d))
         core.message = f"{reason}: backing off {nav.recover_backoff_m * 1e6:.0f} µm along the needle to look again"
         core.event("recover", core.message)
 
@@ -229,8 +230,11 @@ class Navigation:
         return None
 
     def target(self) -> MotionTarget:
-        if self.phase is NavPhase.RECOVER:  # straight back along the axis: away from the retina
-            return MotionTarget(MotionMode.MOVE, cast(np.ndarray, self.wp).copy(), self.core.p_rcm)
+        if self.phase is NavPhase.RECOVER:  # straight back along the axis, on the line: away from the retina
+            o, u = self.recover_from
+            return MotionTarget.along_line(
+                MotionMode.RETRACT, o, u, self.core.s.navigation.recover_backoff_m, self.core.p_rcm
+            )
         return MotionTarget(
             MotionMode.MOVE, cast(np.ndarray, self.wp).copy(), self.core.p_rcm, depth_limit=self.depth_limit()
         )
