@@ -816,3 +816,15 @@ def test_events_are_delivered_once():
     out = wf.step(0.02, _robot(0.02))
     assert [e.kind for e in out.events] == ["goal", "accepted"]
     assert wf.step(0.04, _robot(0.04)).events == ()
+
+
+def test_the_insertion_slows_before_the_rpe_instead_of_meeting_the_supervisors_look_ahead(trial):
+    """The MPC's depth limit along the line stops the tip where it would be rpe_hold_m above the RPE."""
+    ins = InsertionSettings()
+    wf, outs = _rising(trial, [40.0, 40.0, 40.0, 30.0])
+    lim = outs[-1].target.depth_limit
+    u, o = wf.insertion.line_u, wf.insertion.line_o
+    progress = float((wf.core.p - o) @ u)
+    room = (wf.trust.rpe_clearance_now() - ins.rpe_hold_m) / max(abs(float(u[2])), 0.2)
+    assert lim is not None and lim.offset == pytest.approx(float(u @ o) + progress + room)
+    assert progress + room < wf.insertion.distance_m  # short of the goal: the tissue is closer than it

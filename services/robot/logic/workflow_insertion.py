@@ -176,12 +176,20 @@ class Insertion:
     # ---- outputs -----------------------------------------------------------------------------
 
     def depth_limit(self) -> HalfSpace | None:
-        """Just past the insertion end point, along the insertion line."""
+        """Along the insertion line: just past its end point, and no further than where the tip would be
+        ``rpe_hold_m`` above the RPE (predicted now), so the MPC slows down before the tissue rather than the
+        supervisor's look-ahead stopping it."""
         if self.line_o is None:
             return None
+        ins = self.core.s.insertion
         line_u = cast(np.ndarray, self.line_u)  # set with line_o, as the distance is
-        end = cast(float, self.distance_m) + self.core.s.insertion.reach_tol_m
-        return HalfSpace(line_u.copy(), float(line_u @ self.line_o) + end)
+        reach = cast(float, self.distance_m) + ins.reach_tol_m
+        to_rpe = self._rpe_clearance() if self.core.p is not None else None
+        if to_rpe is not None:
+            progress = float((cast(np.ndarray, self.core.p) - self.line_o) @ line_u)
+            room = max(0.0, (to_rpe - ins.rpe_hold_m) / max(abs(float(line_u[2])), 0.2))
+            reach = min(reach, progress + room)
+        return HalfSpace(line_u.copy(), float(line_u @ self.line_o) + reach)
 
     def remaining(self) -> float | None:
         """Remaining insertion distance along the axis."""
