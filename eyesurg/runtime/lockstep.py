@@ -333,8 +333,8 @@ class LockstepRig:
 
     def glare_map(self) -> np.ndarray | None:
         """The twin's specular reflections in the image (what the operator sees as glare)."""
-        spec = getattr(getattr(self.camera_driver, "renderer", None), "_spec", None)
-        return None if spec is None else np.asarray(spec)[..., 0]
+        renderer = getattr(self.camera_driver, "renderer", None)
+        return None if renderer is None else renderer.specular_map
 
     def close(self) -> None:
         self.oct.close()

@@ -135,6 +135,11 @@ class MicroscopeRenderer:
         self._card = self._make_card(rng)
 
     # ---- fixed overlays ----
+    @property
+    def specular_map(self) -> np.ndarray:
+        """The camera-side specular reflections (grey, image space) drawn over every frame."""
+        return self._spec[..., 0]
+
     def _make_specular(self, rng: np.random.Generator) -> np.ndarray:
         img = np.zeros((self.H, self.W), np.float32)
         yy, xx = np.mgrid[0 : self.H, 0 : self.W].astype(np.float32)
