@@ -146,13 +146,17 @@ def test_a_lost_microscope_needle_is_looked_for_again_before_asking_the_operator
     w, hide = _navigating_world()
     hide["on"] = True
     phases, started = [], None
+    modes = []
     for _ in range(60):  # 1.2 s without a trusted detection
         out = w.step()
         phases.append(out.workflow.phase)
+        modes.append(out.workflow.target.mode)
         if started is None and out.workflow.phase == "recover":
             started = (w.loop.workflow.core.p.copy(), w.loop.workflow.core.d.copy())
         assert out.workflow.state is TaskState.NAVIGATE, out.workflow.message
-    assert "recover" in phases and out.workflow.target.mode is MotionMode.RETRACT and not w.stops
+    assert "recover" in phases and out.workflow.target.mode is MotionMode.HOLD and not w.stops  # backed off
+    assert np.allclose(out.command.qdot, 0.0)  # standing still while it looks: no deeper motion on an old B-scan
+    assert MotionMode.RETRACT in modes  # on the needle's line first
     p0, d0 = started
     back = float((p0 - w.plant.tip) @ d0)
     off_axis = float(np.linalg.norm((p0 - w.plant.tip) - back * d0))

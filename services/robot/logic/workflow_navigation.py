@@ -58,6 +58,7 @@ class Navigation:
         self.recover_since = -math.inf
         self.recover_reason = ""
         self.recover_from: tuple[np.ndarray, np.ndarray] = (np.zeros(3), np.zeros(3))  # line start, direction
+        self.recover_held = False  # the back-off reached its end: holding still there
 
     def set_goal(self, u: float, v: float) -> None:
         self.goal_px = np.array([u, v])
@@ -123,6 +124,7 @@ class Navigation:
         core.count("microscope_backoff")
         self.recover_since, self.recover_reason = core.t, reason
         self.recover_from = (cast(np.ndarray, core.p).copy(), -cast(np.ndarray, core.d))
+        self.recover_held = False
         core.message = f"{reason}: backing off {nav.recover_backoff_m * 1e6:.0f} µm along the needle to look again"
         core.event("recover", core.message)
 
@@ -138,6 +140,9 @@ class Navigation:
             core.event("info", core.message)
             self._servo(det)
             return
+        o, u = self.recover_from
+        if not self.recover_held and core.settled_at(o + nav.recover_backoff_m * u):
+            self.recover_held = True  # backed off: stand still (no servo corrections) while looking
         if core.t - self.recover_since > nav.recover_timeout_s:
             core.pause(
                 f"navigation paused: {self.recover_reason} (backed off {nav.recover_backoff_m * 1e6:.0f} µm "
@@ -232,9 +237,10 @@ class Navigation:
     def target(self) -> MotionTarget:
         if self.phase is NavPhase.RECOVER:  # straight back along the axis, on the line: away from the retina
             o, u = self.recover_from
-            return MotionTarget.along_line(
-                MotionMode.RETRACT, o, u, self.core.s.navigation.recover_backoff_m, self.core.p_rcm
-            )
+            end = self.core.s.navigation.recover_backoff_m
+            if self.recover_held:
+                return MotionTarget.hold(o + end * u, self.core.p_rcm, direction=-u)
+            return MotionTarget.along_line(MotionMode.RETRACT, o, u, end, self.core.p_rcm)
         return MotionTarget(
             MotionMode.MOVE, cast(np.ndarray, self.wp).copy(), self.core.p_rcm, depth_limit=self.depth_limit()
         )
