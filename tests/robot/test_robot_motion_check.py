@@ -76,32 +76,15 @@ def test_broyden_rescale_keeps_the_jacobian_right_after_a_zoom():
 
 def test_a_reported_zoom_during_navigation_keeps_the_goal_on_its_retinal_point():
     from scipy.optimize import least_squares
-    from test_robot_workflow import GOAL_PX, World, cmd
+    from test_robot_workflow import GOAL_PX
 
-    from services.robot.logic.types import CommandKind as K
     from services.robot.logic.workflow import TaskState
 
-    w = World(seed=5)
-    mag = {"m": 1.0}
-    sense = w.sense
-
-    def sense_with_zoom():
-        det, b = sense()
-        if det is not None:
-            det = det.__class__(**{**det.__dict__, "magnification": mag["m"]})
-        return det, b
-
-    w.sense = sense_with_zoom
-    t = lambda: w.plant.t  # noqa: E731
-    w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
-    w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
-    w.step([cmd(K.START, t())])
-    for _ in range(60):
-        w.step()
+    w, seen = _navigating_world(seed=5, steps=60, magnification=1.0)
     before = w.cam.scale_px_per_m
     J_before = w.loop.workflow.servo.jacobian.J.copy()
     w.cam.scale_px_per_m = 1.3 * before
-    mag["m"] = 1.3
+    seen["magnification"] = 1.3
     w.step()
     w.step()
     np.testing.assert_allclose(w.loop.workflow.servo.jacobian.J, 1.3 * J_before, rtol=1e-9)  # at once
@@ -114,37 +97,38 @@ def test_a_reported_zoom_during_navigation_keeps_the_goal_on_its_retinal_point()
     assert miss_um < 10.0, f"tip {miss_um:.1f} µm from the clicked retinal point"
 
 
-def _navigating_world(seed=7):
+def _navigating_world(seed=7, steps=40, **seen):
+    """A World navigating for ``steps`` cycles; ``seen`` (a dict, changed by the test) overrides fields of
+    each microscope detection from then on (e.g. ``confidence`` for a glare, ``magnification`` for a zoom)."""
     from test_robot_workflow import GOAL_PX, World, cmd
 
     from services.robot.logic.types import CommandKind as K
 
     w = World(seed=seed)
-    hide = {"on": False}
     sense = w.sense
 
-    def sense_hidden():  # a glare: the network sees something, not confidently
+    def sense_overridden():
         det, b = sense()
-        if hide["on"] and det is not None:
-            det = det.__class__(**{**det.__dict__, "confidence": 0.1})
+        if seen and det is not None:
+            det = det.__class__(**{**det.__dict__, **seen})
         return det, b
 
-    w.sense = sense_hidden
+    w.sense = sense_overridden
     t = lambda: w.plant.t  # noqa: E731
     w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
     w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
     w.step([cmd(K.START, t())])
-    for _ in range(40):
+    for _ in range(steps):
         w.step()
-    return w, hide
+    return w, seen
 
 
 def test_a_lost_microscope_needle_is_looked_for_again_before_asking_the_operator():
     from services.robot.logic.types import MotionMode
     from services.robot.logic.workflow import NavPhase, TaskState
 
-    w, hide = _navigating_world()
-    hide["on"] = True
+    w, seen = _navigating_world()
+    seen["confidence"] = 0.1  # a glare: the network sees something, not confidently
     phases, started = [], None
     modes = []
     for _ in range(60):  # 1.2 s without a trusted detection
@@ -162,7 +146,7 @@ def test_a_lost_microscope_needle_is_looked_for_again_before_asking_the_operator
     off_axis = float(np.linalg.norm((p0 - w.plant.tip) - back * d0))
     assert back > 50e-6 and off_axis < 10e-6 and w.plant.tip[2] > p0[2]  # straight back along the axis, up
     assert not out.workflow.requires_microscope
-    hide["on"] = False
+    del seen["confidence"]
     for _ in range(20):
         out = w.step()
     assert out.workflow.state is TaskState.NAVIGATE and w.loop.workflow.nav.phase is not NavPhase.RECOVER
@@ -172,8 +156,8 @@ def test_a_lost_microscope_needle_is_looked_for_again_before_asking_the_operator
 def test_a_needle_that_stays_lost_pauses_after_looking_again():
     from services.robot.logic.workflow import TaskState
 
-    w, hide = _navigating_world()
-    hide["on"] = True
+    w, seen = _navigating_world()
+    seen["confidence"] = 0.1  # a glare: the network sees something, not confidently
     s = w.settings.workflow.navigation
     for _ in range(int((s.recover_timeout_s + 2.0) / w.dt)):
         out = w.step()
