@@ -84,3 +84,30 @@ def test_the_fit_leaves_out_spots_near_the_image_corners():
         "rig0",
     )
     assert cal.notes["outer_points"] and np.allclose(cal.R, R_FAKE, atol=0.3)
+
+
+def _twin_sweep(mag, settings):
+    from services.oct.calibrate import DeviceGrab
+    from shared.clock import SimClock
+    from shared.devices import make_camera, make_scanner
+    from shared.twin.conditions import apply_overrides
+    from shared.twin.config import load_twin_config
+    from shared.twin.rig import Rig
+
+    rig = Rig(apply_overrides(load_twin_config(), {"camera": {"magnification": mag}}), eye="eye1")
+    clock = SimClock(0.0)
+    out = rig.static_truth(rig.cfg.start_q_array() + np.array([0.0, 0.0, 0.02, 0.0, 0.0]))  # tool out of view
+    cam = make_camera("sim", clock=clock, seed=0, eye="eye1", rig=rig, truth=lambda t: out)
+    sc = make_scanner("sim", clock=clock, seed=1, eye="eye1", rig=rig, truth=lambda t: out)
+    return sweep_and_fit(sc, DeviceGrab(cam), settings, "rig0", clock=clock.now)
+
+
+def test_the_twin_calibrates_at_a_high_zoom_and_records_it():
+    import pytest
+
+    from services.oct.calibration import CalibrationError
+
+    cal = _twin_sweep(1.3, CalibrationSettings())
+    assert cal.max_px < 1.5 and cal.notes["outer_points"] and cal.magnification == 1.3
+    with pytest.raises(CalibrationError, match="residuals too large"):  # the corners' distortion, without the radius
+        _twin_sweep(1.3, CalibrationSettings(max_spot_radius_px=1e4))
