@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from services.robot.logic.motion_check import MotionCheck
 from services.robot.logic.servo import BroydenJacobian
@@ -74,7 +75,8 @@ def test_broyden_rescale_keeps_the_jacobian_right_after_a_zoom():
     assert not b.observe(np.array([500.0, 200.0]), np.array([1e-4, 0, 0]))  # the anchor at the old zoom is gone
 
 
-def test_a_reported_zoom_during_navigation_keeps_the_goal_on_its_retinal_point():
+@pytest.mark.parametrize("late_cycles", [0, 25])  # 25: a zoom estimated from the images, reported 0.5 s late
+def test_a_reported_zoom_during_navigation_keeps_the_goal_on_its_retinal_point(late_cycles):
     from scipy.optimize import least_squares
     from test_robot_workflow import GOAL_PX
 
@@ -84,10 +86,16 @@ def test_a_reported_zoom_during_navigation_keeps_the_goal_on_its_retinal_point()
     before = w.cam.scale_px_per_m
     J_before = w.loop.workflow.servo.jacobian.J.copy()
     w.cam.scale_px_per_m = 1.3 * before
+    for _ in range(late_cycles):
+        w.step()
+    J_late = w.loop.workflow.servo.jacobian.J.copy()
     seen["magnification"] = 1.3
     w.step()
     w.step()
-    np.testing.assert_allclose(w.loop.workflow.servo.jacobian.J, 1.3 * J_before, rtol=1e-9)  # at once
+    if not late_cycles:
+        np.testing.assert_allclose(w.loop.workflow.servo.jacobian.J, 1.3 * J_before, rtol=1e-9)  # at once
+    else:
+        np.testing.assert_allclose(w.loop.workflow.servo.jacobian.J, 1.3 * J_late, rtol=0.05)
     assert any(e.kind == "zoom" for e in w.events)
     w.run_until(TaskState.WAIT_BSCAN_GOAL, 1500)
     w.cam.scale_px_per_m = before  # where the clicked pixel pointed before the zoom, at the hover height
