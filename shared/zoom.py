@@ -15,10 +15,13 @@ import numpy as np
 
 #: Ratios closer to 1 than this are no zoom change (encoder noise).
 ZOOM_EPS = 1e-3
+#: No surgical microscope zooms outside this range of its nominal setting: anything else is bad input.
+MAG_RANGE = (0.05, 50.0)
 
 
 def known(magnification: float | None) -> bool:
-    return magnification is not None and math.isfinite(magnification) and magnification > 0
+    """A reported magnification to act on: finite and within ``MAG_RANGE`` (0 means not reported)."""
+    return magnification is not None and math.isfinite(magnification) and MAG_RANGE[0] <= magnification <= MAG_RANGE[1]
 
 
 def ratio(now: float | None, then: float | None) -> float:

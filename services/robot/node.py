@@ -30,6 +30,7 @@ from services.robot.logic.loop import AssistedLoop, AutonomyLoop, LoopOutput
 from services.robot.logic.settings import RobotSettings
 from shared import messages as m
 from shared import topics as tp
+from shared import zoom
 from shared.bus import BaseBus
 from shared.devices import RobotDriver
 from shared.goals import tool_points, usable_layers
@@ -78,7 +79,7 @@ def to_detection(msg: m.ToolDetection, received: float) -> lt.MicroscopeDetectio
         confidence=float(msg.confidence) if visible else 0.0,
         latency_s=_latency(msg, received),
         image_size=(w, h) if sane else (640, 480),
-        magnification=float(msg.magnification) if 0.0 < msg.magnification < 100.0 else 0.0,
+        magnification=float(msg.magnification) if zoom.known(msg.magnification) else 0.0,
     )
 
 

@@ -111,3 +111,10 @@ def test_the_twin_calibrates_at_a_high_zoom_and_records_it():
     assert cal.max_px < 1.5 and cal.notes["outer_points"] and cal.magnification == 1.3
     with pytest.raises(CalibrationError, match="residuals too large"):  # the corners' distortion, without the radius
         _twin_sweep(1.3, CalibrationSettings(max_spot_radius_px=1e4))
+
+
+def test_an_absurd_magnification_is_ignored(tmp_path):
+    svc, _ = _service(tmp_path, magnification=1.0)
+    for mag in (1e6, -2.0, float("nan"), float("inf"), 1e-9):
+        _detect(svc, [360.0, 250.0], [300.0, 290.0], mag)
+        assert svc.zoom == 1.0
