@@ -364,7 +364,7 @@ def test_tissue_rising_onto_the_needle_makes_it_back_off_along_its_axis(trial):
     wf, outs = _rising(trial, [30.0, 24.0, 18.0, 13.0, 10.0])
     last = outs[-1]
     assert last.state is TaskState.INSERT and last.target.mode is MotionMode.INSERT
-    assert "backing off" in last.message and wf.insertion.backoffs == 1
+    assert "backing off" in last.message and wf.core.recoveries.get("tissue_backoff") == 1
     progress = float((wf.core.p - wf.insertion.line_o) @ wf.insertion.line_u)
     assert wf.insertion.backoff_to < progress  # the target lies behind the tip on the insertion line
     assert any(e.kind == "backoff" for o in outs for e in o.events)

@@ -49,7 +49,6 @@ class Insertion:
         self.retract_dist = 0.0
         self.inserted = False  # the needle went in along the insertion line and is not yet retracted
         self.backoff_to: float | None = None  # while backing off: the distance along the line to back off to
-        self.backoffs = 0  # how often this trial backed off from rising tissue
 
     def set_goal(self, col: float, row: float, distance_m: float) -> None:
         self.bscan_goal = np.array([col, row])
@@ -119,7 +118,6 @@ class Insertion:
         # back than a retraction would go.
         target = max(-ins.retract_clearance_m, progress - (want - to_rpe_now) / rise_per_m)
         if self.backoff_to is None:
-            self.backoffs += 1
             core.count("tissue_backoff")
             core.message = f"backing off along the axis: the tissue came up to {to_rpe_now * 1e6:.0f} µm above the RPE"
             core.event("backoff", core.message, to_rpe_m=to_rpe_now)

@@ -25,7 +25,6 @@ class ZoomFollower:
         self.trust = trust
         self.nav = nav
         self.magnification: float | None = None  # the last reported zoom
-        self.changes = 0
 
     def follow(self, det: MicroscopeDetection) -> None:
         if not zoom.known(det.magnification):
@@ -38,7 +37,6 @@ class ZoomFollower:
         if r == 1.0:
             return
         self.magnification = det.magnification
-        self.changes += 1
         self.core.count("zoom_followed")
         centre = zoom.image_centre(*det.image_size)
         goal = self.nav.goal_px
