@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from eyesurg.trials.harness import OperatorConfig, TrialProcedure
-from eyesurg.trials.report import TrialResult
+from eyesurg.trials.report import TrialResult, trial_plan
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import ZenohBus, open_session, zenoh_config
@@ -162,8 +162,7 @@ def run_live_campaign(args: argparse.Namespace, eyes: list[str], out: Path) -> l
     from eyesurg.launcher import free_port, spawn, stack_env, stop_all
 
     results: list[TrialResult] = []
-    for i in range(args.n):
-        eye, seed = eyes[i % len(eyes)], args.seed + i
+    for i, (eye, seed) in enumerate(trial_plan(args.n, eyes, args.seed)):
         procs = []
         connect = args.connect
         if connect is None:

@@ -19,7 +19,7 @@ from typing import Any
 from tqdm import tqdm
 
 from eyesurg.trials.harness import ASSISTED, AUTONOMOUS, OperatorConfig, TrialProcedure
-from eyesurg.trials.report import TrialResult, figures, load_records, markdown_report, write_records
+from eyesurg.trials.report import TrialResult, figures, load_records, markdown_report, trial_plan, write_records
 
 PAPER_EYES = ("eye1", "eye2", "eye3")
 #: Robustness trials' seeds start here unless --seed says otherwise: never those of the shipped campaigns.
@@ -326,10 +326,9 @@ def main(argv: list[str] | None = None) -> int:
 
         engine = default_engine(args.models, args.networks)
         cal_dir = str(out / "calibration")
-        bar = tqdm(range(args.n), desc=f"{args.mode} trials", unit="trial")
-        for i in bar:
-            eye = eyes[i % len(eyes)]
-            r = run_lockstep_trial(eye, args.seed + i, args, engine, cal_dir)
+        bar = tqdm(trial_plan(args.n, eyes, args.seed), desc=f"{args.mode} trials", unit="trial")
+        for eye, seed in bar:
+            r = run_lockstep_trial(eye, seed, args, engine, cal_dir)
             results.append(r)
             bar.set_postfix(ok=sum(x.success for x in results), last=("ok" if r.success else r.failure[:30]))
             write_records(results, out)

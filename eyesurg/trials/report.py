@@ -44,6 +44,11 @@ LABELS = {
 }
 
 
+def trial_plan(n: int, eyes: list[str], seed0: int) -> list[tuple[str, int]]:
+    """A campaign's trials in order: (eye, seed), the eyes cycled, one seed per trial from ``seed0``."""
+    return [(eyes[i % len(eyes)], seed0 + i) for i in range(n)]
+
+
 @dataclass
 class TrialResult:
     trial_id: str

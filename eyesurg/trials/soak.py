@@ -5,8 +5,11 @@ for ``--minutes``, and samples every service once a second: resident memory (fro
 rates and subscriber drops it reports in its ServiceStatus, and its liveliness.  At the end it
 prints the figures and checks them against stated bounds: memory growth per service after warm-up,
 no subscriber backlog (latest-only slots cannot grow; FIFO command queues must stay empty), and
-no drop of the achieved rates between the first and the last minute.  Exit code 1 if a bound is
-broken.
+no drop of the achieved rates between the first and the last part of the run.  On a machine where the
+networks use all the cores, what a service achieves depends on what the procedure is doing (navigation
+loads the B-scan networks, a paused stack does not), so a rate is compared between samples taken in
+the same workflow state, each at least one rate window after the state changed.  Exit code 1 if a
+bound is broken.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ class Bounds:
     # this many messages per window is within what the count can resolve, at any bound.
     rate_window_s: float = 2.0
     rate_resolution_msgs: float = 2.0
+    rate_min_samples: int = 5  # per window and workflow state, for a rate to be compared at all
     warmup_s: float = 60.0
 
 
@@ -43,6 +47,7 @@ class Sampler:
     pids: dict[str, int]
     samples: list[dict[str, Any]] = field(default_factory=list)
     _status: dict[str, m.ServiceStatus] = field(default_factory=dict)
+    _task_state: str = ""
 
     def start(self) -> None:
         def on(sample: Any) -> None:
@@ -52,10 +57,17 @@ class Sampler:
                 return
             self._status[st.service] = st
 
+        def on_task(sample: Any) -> None:
+            try:
+                self._task_state = m.decode(sample.payload.to_bytes(), m.TaskState).state
+            except m.DecodeError:
+                return
+
         self._sub = self.session.declare_subscriber(tp.status_pattern(), on)
+        self._task_sub = self.session.declare_subscriber(tp.TASK_STATE.key(), on_task)
 
     def sample(self, t: float) -> None:
-        row: dict[str, Any] = {"t": t}
+        row: dict[str, Any] = {"t": t, "state": self._task_state}
         for name, pid in self.pids.items():
             row[f"{name}.rss_mb"] = rss_mb(pid)
             st = self._status.get(name)
@@ -67,6 +79,7 @@ class Sampler:
 
     def stop(self) -> None:
         self._sub.undeclare()
+        self._task_sub.undeclare()
 
 
 def rss_mb(pid: int) -> float:
@@ -85,10 +98,11 @@ def evaluate(samples: list[dict[str, Any]], bounds: Bounds) -> tuple[dict[str, A
         return {}, ["no samples"]
     t0 = samples[0]["t"]
     warm = [s for s in samples if s["t"] - t0 >= bounds.warmup_s] or samples
-    keys = sorted({k for s in samples for k in s if k != "t"})
+    keys = sorted({k for s in samples for k in s if k not in ("t", "state")})
     figures: dict[str, Any] = {"duration_s": samples[-1]["t"] - t0, "samples": len(samples)}
     broken: list[str] = []
     window = max(1, len(warm) // 5)
+    by_state = settled_by_state(warm, bounds.rate_window_s)
     for k in keys:
         first = [s[k] for s in warm[:window] if k in s and np.isfinite(s[k])]
         last = [s[k] for s in warm[-window:] if k in s and np.isfinite(s[k])]
@@ -98,12 +112,47 @@ def evaluate(samples: list[dict[str, Any]], bounds: Bounds) -> tuple[dict[str, A
         figures[k] = {"first": round(a, 2), "last": round(b, 2)}
         if k.endswith(".rss_mb") and b - a > bounds.memory_growth_mb:
             broken.append(f"{k}: grew {b - a:.1f} MB (bound {bounds.memory_growth_mb} MB)")
-        resolvable = (a - b) * bounds.rate_window_s >= bounds.rate_resolution_msgs
-        if ".pub." in k and a > 1.0 and b < (1.0 - bounds.rate_drop_fraction) * a and resolvable:
-            broken.append(f"{k}: rate fell from {a:.1f} to {b:.1f} Hz")
+        if ".pub." in k:
+            drop = rate_drop(k, by_state, bounds)
+            if drop is not None:
+                figures[k]["compared_in"] = drop[0]
+                if drop[1]:
+                    broken.append(drop[1])
         if k.endswith(".drops") and k.startswith("robot.") and b > a:
             broken.append(f"{k}: the robot's command queue dropped messages")
     return figures, broken
+
+
+def settled_by_state(samples: list[dict[str, Any]], settle_s: float) -> dict[str, list[dict[str, Any]]]:
+    """Samples grouped by workflow state, leaving out those within ``settle_s`` of a state change (the
+    services' sliding-window rates still count the previous state's messages there)."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    changed_at = -np.inf
+    prev: str | None = None
+    for s in samples:
+        state = str(s.get("state", ""))
+        if state != prev:
+            changed_at, prev = s["t"], state
+        if s["t"] - changed_at >= settle_s:
+            groups.setdefault(state, []).append(s)
+    return groups
+
+
+def rate_drop(k: str, by_state: dict[str, list[dict[str, Any]]], bounds: Bounds) -> tuple[str, str] | None:
+    """(the state compared in, the broken bound or "") for the state with the most samples that has a
+    first and a last window of ``rate_min_samples`` each; None when no state has."""
+    for state, rows in sorted(by_state.items(), key=lambda kv: -len(kv[1])):
+        vals = [float(r[k]) for r in rows if k in r and np.isfinite(r[k])]
+        if len(vals) < 2 * bounds.rate_min_samples:
+            continue
+        w = max(bounds.rate_min_samples, len(vals) // 5)
+        a, b = float(np.median(vals[:w])), float(np.median(vals[-w:]))
+        resolvable = (a - b) * bounds.rate_window_s >= bounds.rate_resolution_msgs
+        label = state or "any"
+        if a > 1.0 and b < (1.0 - bounds.rate_drop_fraction) * a and resolvable:
+            return label, f"{k}: rate fell from {a:.1f} to {b:.1f} Hz (state {label})"
+        return label, ""
+    return None
 
 
 def wait_until_perceiving(session: Any, timeout_s: float) -> bool:

@@ -1,7 +1,7 @@
 """A short campaign on the lockstep runtime with the real networks: metrics computed and sane.
 
-The full 30-trial campaign is `eyesurg trials` (results committed under results/); this runs two
-trials so CI exercises the whole closed loop: twin -> camera/OCT -> CNNs -> workflow/MPC/supervisor.
+The full 30-trial campaign is `eyesurg trials` (results committed under results/); this runs one
+trial so CI exercises the whole closed loop: twin -> camera/OCT -> CNNs -> workflow/MPC/supervisor.
 """
 
 from __future__ import annotations
@@ -14,14 +14,14 @@ import pytest
 from eyesurg.trials.campaign import main
 
 # The networks keep up at 5 Hz, as on a 2-core CPU without AVX-512 (where they cost 0.3-0.8 s a call):
-# two trials then cost minutes of CPU on any machine, and the whole loop still runs as in a campaign.
+# a trial then costs about two minutes of such a core, and the whole loop still runs as in a campaign.
 PERCEPTION_HZ = "5"
 
 
 @pytest.fixture(scope="module")
 def campaign(tmp_path_factory):
     out = tmp_path_factory.mktemp("campaign")
-    assert main(["--n", "2", "--eyes", "2", "--seed", "7", "--perception-hz", PERCEPTION_HZ, "--out", str(out)]) == 0
+    assert main(["--n", "1", "--eyes", "2", "--seed", "7", "--perception-hz", PERCEPTION_HZ, "--out", str(out)]) == 0
     return out
 
 
@@ -30,8 +30,8 @@ pytestmark = pytest.mark.timeout(2400)
 
 def test_records_report_and_figures_are_written(campaign):
     trials = json.loads((campaign / "trials.json").read_text())
-    assert len(trials) == 2  # failed trials are kept, never dropped
-    assert {t["eye"] for t in trials} == {"eye1", "eye2"}
+    assert len(trials) == 1  # failed trials are kept, never dropped
+    assert [t["eye"] for t in trials] == ["eye1"]
     md = (campaign / "report.md").read_text()
     assert "| Needle insertion error (µm)" in md and "26.0 ± 12.0" in md
     for png in ("metrics.png", "durations.png", "trajectories.png", "ade_fde.png"):
@@ -57,6 +57,6 @@ def test_metrics_are_within_sane_bounds(campaign):
 
 def test_summary_records_what_ran(campaign):
     s = json.loads((campaign / "summary.json").read_text())
-    assert s["runtime"] == "lockstep" and s["n"] == 2 and s["commit"] and s["cpu"]
+    assert s["runtime"] == "lockstep" and s["n"] == 1 and s["commit"] and s["cpu"]
     assert s["settings"]["lockstep"]["infer_microscope_hz"] == float(PERCEPTION_HZ)
     assert s["settings"]["robot"]["mpc"]["rate_hz"] == 50.0 and "planner" in s["settings"]["oct"]

@@ -101,3 +101,9 @@ def test_combine_refuses_a_folder_without_records(tmp_path, capsys):
         main(["--combine", str(tmp_path / "nope"), "--out", str(tmp_path / "x")])
     assert e.value.code == 2 and "holds no trials.json" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_a_campaign_cycles_its_eyes_and_gives_each_trial_its_own_seed():
+    from eyesurg.trials.report import trial_plan
+
+    assert trial_plan(5, ["eye1", "eye2"], 7) == [("eye1", 7), ("eye2", 8), ("eye1", 9), ("eye2", 10), ("eye1", 11)]

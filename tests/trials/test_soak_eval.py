@@ -1,6 +1,6 @@
 """The soak's bound checks on hand-made samples."""
 
-from eyesurg.trials.soak import Bounds, evaluate
+from eyesurg.trials.soak import Bounds, evaluate, settled_by_state
 
 
 def _samples(rss_end: float, rate_end: float, drops_end: int = 0):
@@ -42,3 +42,24 @@ def test_a_rate_drop_is_judged_only_where_the_rate_window_can_resolve_it():
     # 4 -> 2.5 Hz is three fewer per window, and more than 25 %: a drop.
     assert evaluate(samples(4.0, 2.5), Bounds(warmup_s=20))[1]
     assert evaluate(samples(20.0, 14.0), Bounds(warmup_s=20))[1]
+
+
+def test_a_rate_is_compared_only_between_samples_in_the_same_workflow_state():
+    # Navigation loads the CPU (2.5 Hz), a paused stack does not (4 Hz): the rate follows the state.
+    def row(i: int, state: str, hz: float):
+        return {"t": float(i), "state": state, "inference.pub.inference/tool": hz}
+
+    phases = [row(i, "navigate", 2.5) for i in range(60)] + [row(60 + i, "paused", 4.0) for i in range(60)]
+    mixed = phases[60:] + phases[:60]  # paused first, navigating last: 4 -> 2.5 Hz over the run
+    figs, broken = evaluate([{**r, "t": float(i)} for i, r in enumerate(mixed)], Bounds(warmup_s=0))
+    assert broken == [] and figs["inference.pub.inference/tool"]["compared_in"] in ("navigate", "paused")
+    # The same state getting slower is a drop.
+    slower = [row(i, "paused", 4.0 if i < 60 else 2.0) for i in range(120)]
+    assert evaluate(slower, Bounds(warmup_s=0))[1]
+
+
+def test_samples_just_after_a_state_change_are_left_out():
+    rows = [{"t": float(i), "state": "a" if i < 10 else "b"} for i in range(20)]
+    groups = settled_by_state(rows, 2.0)
+    assert [r["t"] for r in groups["a"]] == [float(i) for i in range(2, 10)]
+    assert [r["t"] for r in groups["b"]] == [float(i) for i in range(12, 20)]
