@@ -2,7 +2,9 @@
 
 A ``PreviewWorker`` is offered every image from a full-rate thread (cheap: it keeps one only when a
 preview is due) and encodes the latest kept one in its own thread, so the browser's stream never
-delays acquisition; the camera node and the OCT service each run one.
+delays acquisition; the camera node and the OCT service each run one.  Nothing is encoded while no
+subscriber (a gateway, a recorder) matches the preview topic: a stack running trials or a benchmark
+without a UI spends no CPU on JPEGs.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import numpy as np
 
 from shared import messages as m
 from shared import topics as tp
-from shared.bus import BaseBus, Slot
+from shared.bus import BaseBus, Publisher, Slot
 from shared.clock import Clock, RealClock
 
 log = logging.getLogger(__name__)
@@ -60,6 +62,7 @@ class PreviewWorker:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self.published = 0
+        self.unwatched = 0  # previews due while nobody subscribed, not encoded
 
     def offer(self, image: np.ndarray, header: m.Header) -> None:
         """Cheap: called from the full-rate thread; keeps the image only when a preview is due."""
@@ -78,14 +81,20 @@ class PreviewWorker:
             item = self.slot.pop(0.2)
             if item is None:
                 continue
-            image, header = item
             try:
-                jpeg, w, h = encode_jpeg(image, self.quality, self.max_width, rgb=image.ndim == 3)
-                msg = m.JpegImage(header=header.derived("", 0), view=self.view, jpeg=jpeg, width=w, height=h)
-                pub.put(msg)
-                self.published += 1
+                self.publish(pub, *item)
             except Exception:
                 log.exception("%s preview failed", self.view)
+
+    def publish(self, pub: Publisher[m.JpegImage], image: np.ndarray, header: m.Header) -> bool:
+        """Encode and publish one preview, unless nobody subscribes to it (then False)."""
+        if not pub.has_subscribers():
+            self.unwatched += 1
+            return False
+        jpeg, w, h = encode_jpeg(image, self.quality, self.max_width, rgb=image.ndim == 3)
+        pub.put(m.JpegImage(header=header.derived("", 0), view=self.view, jpeg=jpeg, width=w, height=h))
+        self.published += 1
+        return True
 
     def stop(self) -> None:
         self._stop.set()

@@ -74,6 +74,19 @@ def test_preview_is_rate_limited_and_jpeg_decodes():
     assert dec[75, 175, 2] > 200 and dec[75, 175, 0] < 60  # red stays red
 
 
+def test_no_preview_is_encoded_while_nobody_subscribes():
+    hub = LocalHub()
+    bus, other = LocalBus("camera", hub), LocalBus("gateway", hub)
+    pw = PreviewWorker(bus, tp.CAMERA_PREVIEW, "microscope", rate_hz=10.0, quality=80)
+    pub = bus.publisher(tp.CAMERA_PREVIEW)
+    img = CountingCamera().read().image
+    assert not pw.publish(pub, img, m.Header(capture_time=1.0)) and (pw.published, pw.unwatched) == (0, 1)
+    got: list[m.JpegImage] = []
+    other.subscribe(tp.CAMERA_PREVIEW, got.append)
+    assert pw.publish(pub, img, m.Header(capture_time=2.0)) and pw.published == 1
+    assert len(got) == 1 and got[0].width == 640
+
+
 def test_truth_tracker_extrapolates_with_velocity():
     model = RobotModel()
     tr = TruthTracker(model, max_extrapolation_s=0.1)
