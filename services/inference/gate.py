@@ -25,6 +25,9 @@ from .train import DATA_KIND, _finite, evaluate, write_card
 ERROR_TOLERANCE = 0.10  # a student's error may exceed its teacher's by this fraction
 
 #: Per kind: the errors (px) held to within ``ERROR_TOLERANCE`` and the failure rates held to no higher.
+#: A layer network is taught to report "no layer" on A-lines in the needle's shadow, so its failures are lit
+#: A-lines it missed, layers it claimed in the shadow and rows off by more than ``train.FAIL_PX``; the rate of
+#: all labelled A-lines reported empty (``layer_missed_rate``) counts those shadowed ones too.
 ERRORS = {
     "microscope": ("tip_median_px", "tip_p95_px", "base_median_px", "base_p95_px"),
     "bscan": ("tip_median_px", "tip_p95_px", "base_median_px", "base_p95_px", "tip_depth_median_px"),
@@ -33,7 +36,7 @@ ERRORS = {
 FAILURES = {
     "microscope": ("tip_fail_rate", "tip_unflagged_fail_rate", "good_rejected_rate", "not_visible_false_alarm"),
     "bscan": ("tip_fail_rate", "tip_unflagged_fail_rate", "good_rejected_rate", "not_visible_false_alarm"),
-    "layers": ("layer_missed_rate", "layer_outlier_rate"),
+    "layers": ("layer_missed_rate_unshadowed", "layer_shadow_claimed_valid_rate", "layer_outlier_rate"),
 }
 
 

@@ -501,3 +501,19 @@ def test_gate_without_a_student_or_held_out_set_says_so_and_writes_nothing(tmp_p
     assert main_gate(["bscan-student", "--val", str(tmp_path / "none"), "--models", str(tmp_path)]) == 2
     assert "bscan-student.json is missing" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
+
+
+def test_a_layer_student_is_judged_on_the_failures_of_a_layer_network():
+    """Reporting "no layer" in the needle's shadow is what a layer network is taught: not a failure; lit
+    A-lines missed, a layer claimed in the shadow and far-off rows are."""
+    from services.inference.gate import student_gate
+
+    teacher = {"ilm_mae_px": 0.3, "rpe_mae_px": 0.38, "ilm_p95_px": 0.8, "rpe_p95_px": 0.9}
+    teacher |= {"layer_missed_rate": 0.393, "layer_missed_rate_unshadowed": 0.0018}
+    teacher |= {"layer_shadow_claimed_valid_rate": 0.02, "layer_outlier_rate": 0.003}
+    student = {**teacher, "ilm_mae_px": 0.32, "layer_missed_rate": 0.396}  # a few more shadowed A-lines empty
+    assert student_gate("layers", student, teacher)["ships"]
+    for failure in ("layer_missed_rate_unshadowed", "layer_shadow_claimed_valid_rate", "layer_outlier_rate"):
+        worse = {**student, failure: teacher[failure] * 1.5}
+        assert not student_gate("layers", worse, teacher)["ships"], failure
+    assert not student_gate("layers", {**student, "ilm_mae_px": 0.34}, teacher)["ships"]
