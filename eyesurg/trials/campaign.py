@@ -57,6 +57,13 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         help="lockstep: a deployment profile (deploy/profiles/NAME.latency.json): its rates, and each "
         "network's compute time and the hops between hosts as latency",
     )
+    ap.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        metavar="N",
+        help="lockstep: run the trials on N processes (same records, in the same order; the cores split between them)",
+    )
     ap.add_argument("--connect", default=None, help="live: router endpoint (default tcp/127.0.0.1:7447)")
     ap.add_argument("--record", action="store_true", help="live: record every trial to MCAP")
     ap.add_argument("--models", default=None, help="lockstep: weights directory (default models/)")
@@ -107,6 +114,10 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
             load_profile(args.profile)
         except (OSError, ValueError, KeyError) as exc:
             ap.error(f"--profile: {exc}")
+    if not 1 <= args.workers <= 256:
+        ap.error("--workers must be between 1 and 256")
+    if args.workers > 1 and args.runtime != "lockstep":
+        ap.error("--workers runs lockstep trials (a live campaign runs one stack at a time)")
     if args.perception_hz is not None and not 0.5 <= args.perception_hz <= 100:
         ap.error("--perception-hz must be in [0.5, 100]")
     for d in args.combine or []:
@@ -209,24 +220,76 @@ def calibration_dir_for(out: Path, conditions: Any) -> str:
     return str(out / "calibration" / key)
 
 
+#: One lockstep trial: (eye, seed, the campaign's options, its calibration folder, its conditions or None).
+Job = tuple[str, int, argparse.Namespace, str, Any]
+
+
+def lockstep_job(job: Job) -> TrialResult:
+    """One trial in this process (a worker's or the campaign's own), on this process's engine."""
+    from eyesurg.trials import pool
+
+    eye, seed, args, cal_dir, cond = job
+    return run_lockstep_trial(eye, seed, args, pool.engine(args.models, args.networks), cal_dir, cond)
+
+
+def prepare_calibrations(jobs: list[Job]) -> None:
+    """Make each calibration folder's galvo calibration as the first trial using it would in a serial
+    run, before workers share the folder."""
+    from eyesurg.runtime.lockstep import LockstepRig
+    from eyesurg.trials import pool
+
+    done: set[str] = set()
+    for eye, seed, args, cal_dir, cond in jobs:
+        if cal_dir in done:
+            continue
+        done.add(cal_dir)
+        cfg = lockstep_config(
+            args,
+            eye=eye,
+            seed=seed,
+            engine=pool.engine(args.models, args.networks),
+            calibration_dir=cal_dir,
+            conditions=cond,
+        )
+        LockstepRig(cfg).close()
+
+
+def run_jobs(jobs: list[Job], args: argparse.Namespace, out: Path, desc: str) -> list[TrialResult]:
+    """The trials, on ``--workers`` processes, with a progress bar and the records rewritten after each."""
+    from eyesurg.trials import pool
+
+    if args.workers > 1:
+        prepare_calibrations(jobs)
+    results: list[TrialResult] = []
+    bar = tqdm(total=len(jobs), desc=desc, unit="trial")
+
+    def done(r: TrialResult) -> None:
+        results.append(r)
+        bar.update(1)
+        fam = r.conditions.get("family") if r.conditions else None
+        bar.set_postfix(**({"family": fam} if fam else {}), ok=sum(x.success for x in results), last=_last(r))
+        write_records(results, out)
+
+    pool.run_all(jobs, lockstep_job, args.workers, done)
+    bar.close()
+    return results
+
+
+def _last(r: TrialResult) -> str:
+    return "ok" if r.success else r.failure[:30]
+
+
 def run_conditions(args: argparse.Namespace, eyes: list[str], out: Path) -> list[TrialResult]:
     """``--n`` lockstep trials per family, each under conditions drawn for its seed."""
-    from eyesurg.runtime.lockstep import default_engine
     from shared.twin.conditions import sample
 
-    engine = default_engine(args.models, args.networks)
-    seed0 = args.seed
-    results: list[TrialResult] = []
-    jobs = [(fam, i) for fam in args.families for i in range(args.n)]
-    bar = tqdm(jobs, desc="robustness trials", unit="trial")
-    for fam, i in bar:
-        seed = seed0 + i
-        cond = sample(fam, seed, tuple(eyes), index=i)
-        r = run_lockstep_trial(cond.eye, seed, args, engine, calibration_dir_for(out, cond), cond)
-        results.append(r)
-        bar.set_postfix(family=fam.name, ok=sum(x.success for x in results), last="ok" if r.success else r.failure[:30])
-        write_records(results, out)
-    return results
+    jobs: list[Job] = []
+    for fam in args.families:
+        for i in range(args.n):
+            seed = args.seed + i
+            cond = sample(fam, seed, tuple(eyes), index=i)
+            jobs.append((cond.eye, seed, args, calibration_dir_for(out, cond), cond))
+    return run_jobs(jobs, args, out, "robustness trials")
 
 
 def family_table(results: list[TrialResult]) -> dict[str, dict[str, Any]]:
@@ -322,16 +385,9 @@ def main(argv: list[str] | None = None) -> int:
         print((out / "report.md").read_text())
         return 0
     if args.runtime == "lockstep":
-        from eyesurg.runtime.lockstep import default_engine
-
-        engine = default_engine(args.models, args.networks)
         cal_dir = str(out / "calibration")
-        bar = tqdm(trial_plan(args.n, eyes, args.seed), desc=f"{args.mode} trials", unit="trial")
-        for eye, seed in bar:
-            r = run_lockstep_trial(eye, seed, args, engine, cal_dir)
-            results.append(r)
-            bar.set_postfix(ok=sum(x.success for x in results), last=("ok" if r.success else r.failure[:30]))
-            write_records(results, out)
+        jobs: list[Job] = [(eye, seed, args, cal_dir, None) for eye, seed in trial_plan(args.n, eyes, args.seed)]
+        results = run_jobs(jobs, args, out, f"{args.mode} trials")
     else:
         from eyesurg.runtime.live import run_live_campaign
 
@@ -359,8 +415,12 @@ def main(argv: list[str] | None = None) -> int:
 
         cfg = lockstep_config(args, calibration_dir=str(out / "calibration"))
         summary["settings"] = resolved_settings(cfg)
+        from eyesurg.trials import pool
+
+        engine = pool.engine(args.models, args.networks)
         summary["inference_backend"] = str(getattr(engine, "backend", ""))
         summary["networks"] = dict(getattr(engine, "sizes", {}))
+        summary["workers"] = args.workers
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     return 0
 
