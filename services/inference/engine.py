@@ -56,6 +56,15 @@ class WeightsError(RuntimeError):
     """Weights missing, unreadable or not matching their card's sha256."""
 
 
+#: Each student's training runs, in order (each later one from the weights the one before left in models/).
+STUDENT_STAGES: dict[str, tuple[str, ...]] = {
+    "microscope": ("--lr 1e-3 --max-minutes 130", "--init-from models --lr 5e-4 --max-minutes 75"),
+    "layers": ("--lr 1e-3 --max-minutes 25", "--init-from models --lr 3e-4 --max-minutes 30"),
+    "bscan": ("--lr 1e-3 --max-minutes 50",),
+    "fused": ("--lr 1e-3 --max-minutes 130",),
+}
+
+
 def _student_command(net: str) -> str:
     """How a student is trained on its teacher's data and judged against it on its held-out set."""
     kind = net.removesuffix("-student")
@@ -70,10 +79,11 @@ def _student_command(net: str) -> str:
     else:
         val = "data/bscan_tracking_test"
         args = "--data data/bscan_train data/bscan_approach data/bscan_tracking data/bscan_tracking_approach --crop 256 256"
-    return (
-        f"{teacher} && eyesurg train {kind} --size student {args} --val {val} --epochs 40 --max-minutes 130 --lr 1e-3 "
-        f"&& eyesurg gate {net} --val {val}"
+    runs = " && ".join(
+        f"eyesurg train {kind} --size student {args} --val {val} --epochs 40 {stage}" for stage in STUDENT_STAGES[kind]
     )
+    # The gate judges on the whole held-out set (the microscope's 2000 images; epochs are scored on 300 of them).
+    return f"{teacher} && {runs} && eyesurg gate {net} --val {val.split()[0]}"
 
 
 def retrain_command(net: str) -> str:
