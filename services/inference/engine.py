@@ -59,7 +59,7 @@ class WeightsError(RuntimeError):
 #: Each student's training runs, in order (each later one from the weights the one before left in models/).
 STUDENT_STAGES: dict[str, tuple[str, ...]] = {
     "microscope": ("--lr 1e-3 --max-minutes 130", "--init-from models --lr 5e-4 --max-minutes 75"),
-    "layers": ("--lr 1e-3 --max-minutes 25", "--init-from models --lr 3e-4 --max-minutes 30"),
+    "layers": ("--lr 1e-3 --max-minutes 25",),
     "bscan": ("--lr 1e-3 --max-minutes 50",),
     "fused": ("--lr 1e-3 --max-minutes 130",),
 }
