@@ -168,6 +168,8 @@ def run_live_campaign(args: argparse.Namespace, eyes: list[str], out: Path) -> l
         if connect is None:
             port = free_port()
             env = stack_env(port, {"EYESURG_EYE": eye, "EYESURG_SEED": str(seed), "EYESURG_LOG_LEVEL": "WARNING"})
+            if getattr(args, "networks", None):
+                env["EYESURG_NETWORKS"] = args.networks
             if args.bscan_hz:
                 # Zenoh downsampling on the sessions' ingress, as in the paper-11hz deploy profile.
                 env["EYESURG_ZENOH__CONFIG_FILE"] = str(bscan_limit_profile(args.bscan_hz, out))

@@ -70,8 +70,9 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument(
         "--networks",
         choices=("paper", "student"),
-        default="paper",
-        help="lockstep: the paper's networks or the students (services/inference/nets.py SIZES)",
+        default=None,
+        help="the paper's networks or the students (services/inference/nets.py SIZES); default: lockstep "
+        "the paper's, live the inference service's own choice (`networks: auto`)",
     )
     ap.add_argument(
         "--conditions",
@@ -114,6 +115,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
             load_profile(args.profile)
         except (OSError, ValueError, KeyError) as exc:
             ap.error(f"--profile: {exc}")
+    if args.networks is None and args.runtime == "lockstep":
+        args.networks = "paper"
     if not 1 <= args.workers <= 256:
         ap.error("--workers must be between 1 and 256")
     if args.workers > 1 and args.runtime != "lockstep":
@@ -410,6 +413,8 @@ def main(argv: list[str] | None = None) -> int:
         "command": command,
         **prov,
     }
+    if args.runtime == "live":
+        summary["networks"] = args.networks or "auto"
     if args.runtime == "lockstep":
         from eyesurg.runtime.lockstep import resolved_settings
 

@@ -32,3 +32,11 @@ def test_workers_are_a_lockstep_option():
     for bad in (["--workers", "0"], ["--runtime", "live", "--workers", "2"]):
         with pytest.raises(SystemExit):
             parse(bad)
+
+
+def test_the_network_size_defaults_to_the_papers_in_lockstep_and_to_the_services_choice_live():
+    from eyesurg.trials.campaign import parse
+
+    assert parse([]).networks == "paper"
+    assert parse(["--runtime", "live"]).networks is None
+    assert parse(["--runtime", "live", "--networks", "student"]).networks == "student"
