@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from eyesurg.trials.harness import OperatorConfig, TrialProcedure
-from eyesurg.trials.report import TrialResult, trial_plan
+from eyesurg.trials.report import TrialResult, trial_plan, write_records
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import ZenohBus, open_session, zenoh_config
@@ -235,6 +235,7 @@ def run_live_campaign(args: argparse.Namespace, eyes: list[str], out: Path) -> l
                     outc.notes,
                 )
             )
+            write_records(results, out)  # after every trial, so a campaign cut short keeps what it ran
             print(
                 f"trial {len(results)}/{args.n} {eye} seed {seed}: {'ok' if outc.success else outc.failure}", flush=True
             )
