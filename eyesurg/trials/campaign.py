@@ -27,6 +27,11 @@ CONDITIONS_SEED0 = 10_000
 
 
 def parse(argv: list[str] | None) -> argparse.Namespace:
+    ap = _parser()
+    return _validated(ap, ap.parse_args(argv))
+
+
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="eyesurg trials", description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=None, help="number of trials (default 30; 10 robot-assisted)")
     ap.add_argument("--eyes", type=int, default=3, help="number of eyes, cycled over eye1..eyeM")
@@ -96,7 +101,10 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         metavar="DIR",
         help="run nothing: one report (tables, t-test, figures) from these campaigns' trials.json",
     )
-    args = ap.parse_args(argv)
+    return ap
+
+
+def _validated(ap: argparse.ArgumentParser, args: argparse.Namespace) -> argparse.Namespace:
     if args.n is None:
         args.n = 30 if args.mode == "autonomous" else 10
     if args.n < 1:
