@@ -134,6 +134,9 @@ services:
     environment:
       <<: *env
       EYESURG_ZENOH__CONFIG_FILE: /run/eyesurg/inference.json5
+      # auto: the paper's networks (on a CPU, a student only where it passed its gate); student: the
+      # lighter networks by choice, for a CPU too slow for the paper's (docs/perception.md)
+      EYESURG_NETWORKS: ${EYESURG_NETWORKS:-auto}
     cpu_shares: 256
     volumes:
       - id-inference:/run/eyesurg:ro

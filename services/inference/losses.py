@@ -53,11 +53,14 @@ def keypoint_loss(
     sigma: float = 1.0,
     spacing_net_px: float | None = None,
     spacing_weight: float = 0.1,
+    hard_weight: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Cross-entropy (+ spacing MSE) for (B, 2, H, W) logits, targets ``xy`` (B, 2, 2) and ``visible``.
 
     ``visible`` is (B,) for the whole sample or (B, K) per keypoint (a base outside the image is "no keypoint"
-    for that map only); the spacing term uses samples where both keypoints are visible.
+    for that map only); the spacing term uses samples where both keypoints are visible.  ``hard_weight`` adds
+    that multiple of the mean cross-entropy of the batch's hardest quarter of samples: the few frames a
+    network misses or claims a tip on are what its failure rates count, and the mean alone dilutes them.
     """
     b, k, h, w = logits.shape
     vis_k = visible[:, None].expand(b, k) if visible.ndim == 1 else visible
@@ -66,9 +69,14 @@ def keypoint_loss(
     target[..., :-1] = gaussian_targets(xy, h, w, sigma) * vis_k[..., None].float()
     target[..., -1] = (~vis_k).float()
     visible = vis_k.all(dim=1)
-    ce = -(target * lp).sum(-1).mean()
+    ce_sample = -(target * lp).sum(-1).mean(-1)  # (B,)
+    ce = ce_sample.mean()
     total = ce
     parts = {"ce": float(ce.detach())}
+    if hard_weight > 0:
+        hard = torch.topk(ce_sample, max(1, b // 4)).values.mean()
+        total = total + hard_weight * hard
+        parts["hard"] = float(hard.detach())
     if spacing_net_px is not None and spacing_weight > 0 and bool(visible.any()):
         pts = soft_argmax(logits[visible])
         d = torch.linalg.norm(pts[:, 0] - pts[:, 1], dim=-1)

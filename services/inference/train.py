@@ -137,7 +137,13 @@ def _to_input(x: np.ndarray, device: str, channels_last: bool) -> torch.Tensor:
 
 
 def compute_loss(
-    net: str, out: torch.Tensor, batch: dict[str, np.ndarray], scale: float, sigma: float, spacing_weight: float
+    net: str,
+    out: torch.Tensor,
+    batch: dict[str, np.ndarray],
+    scale: float,
+    sigma: float,
+    spacing_weight: float,
+    hard_weight: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     total = torch.zeros((), device=out.device)
     parts: dict[str, float] = {}
@@ -145,7 +151,7 @@ def compute_loss(
         xy = torch.from_numpy(np.stack([batch["tip"], batch["base"]], axis=1)).float().to(out.device)
         vis = torch.from_numpy(_keypoint_visibility(batch)).to(out.device)
         spacing = TIP_BASE_SPACING_PX[DATA_KIND[net]] / scale
-        l, p = keypoint_loss(out[:, :2], xy, vis, sigma, spacing, spacing_weight)
+        l, p = keypoint_loss(out[:, :2], xy, vis, sigma, spacing, spacing_weight, hard_weight)
         total = total + l
         parts.update({f"kp_{k}": v for k, v in p.items()})
     if net in ("layers", "fused"):
@@ -447,7 +453,9 @@ def write_card(out_dir: str, net: str, card: dict[str, Any]) -> None:
         f"- Held-out data: {_data_line(card['val_data'])}",
         f"- Training: {card['epochs_run']} epochs, {card['steps']} steps, batch {card['batch_size']}, "
         f"Adam lr {card['lr']}, seed {card['seed']}, precision {card['train_precision']}, "
-        f"best epoch {card['best_epoch']}" + (_warm_line(net, card["init_from"]) if card.get("init_from") else ""),
+        f"best epoch {card['best_epoch']}"
+        + (f", hard-example weight {card['hard_weight']}" if card.get("hard_weight") else "")
+        + (_warm_line(net, card["init_from"]) if card.get("init_from") else ""),
         f"- Training time: {card['train_seconds'] / 60:.1f} min on {card['machine']}",
         f"- Retrain: `{card['retrain']}`",
         "",
@@ -534,6 +542,12 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--scale", type=float, default=2.0, help="full-res px per network px (2 = half resolution)")
     p.add_argument("--sigma", type=float, default=1.0, help="Gaussian target sigma, network px")
     p.add_argument("--spacing-weight", type=float, default=0.1)
+    p.add_argument(
+        "--hard-weight",
+        type=float,
+        default=0.0,
+        help="keypoints: add this multiple of the loss of each batch's hardest quarter of images (0: off)",
+    )
     p.add_argument(
         "--crop",
         type=int,
@@ -731,7 +745,7 @@ def _train_step(run: _Run, train: Dataset, idx: np.ndarray) -> tuple[float, dict
     x = _to_input(_augment(batch["images"], rng), run.device, run.channels_last)
     with torch.autocast(run.device, dtype=run.amp, enabled=run.amp is not None):
         out = run.model(x)
-    loss, parts = compute_loss(a.net, out, batch, a.scale, a.sigma, a.spacing_weight)
+    loss, parts = compute_loss(a.net, out, batch, a.scale, a.sigma, a.spacing_weight, a.hard_weight)
     run.opt.zero_grad(set_to_none=True)
     if run.scaler is not None:
         run.scaler.scale(loss).backward()
@@ -867,6 +881,7 @@ def _model_card(run: _Run, train: Dataset, val: Dataset, kind: str, w_path: str,
         "weight_storage": "int8 per output channel" if a.int8_weights else "fp16",
         "sigma_net_px": a.sigma,
         "spacing_weight": a.spacing_weight,
+        "hard_weight": a.hard_weight,
         "train_crop_net_px": a.crop,
         "train_precision": str(amp or "fp32"),
         "train_seconds": round(total, 1),

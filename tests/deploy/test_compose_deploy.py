@@ -38,6 +38,9 @@ pytestmark = [pytest.mark.deploy, pytest.mark.slow, pytest.mark.timeout(3600)]
 ROOT = Path(__file__).resolve().parents[2]
 VERSION = re.search(r'^version = "(.+)"', (ROOT / "pyproject.toml").read_text(), re.M).group(1)  # type: ignore[union-attr]
 HEALTHY_S = float(os.environ.get("EYESURG_DEPLOY_HEALTHY_S", "1200"))  # a loaded 2-core machine is slow
+# The images hold CPU torch: on a small CPU the paper's networks deliver microscope detections older than
+# the robot accepts, so the one-machine trial runs the inference service's students (`networks: student`).
+NETWORKS = os.environ.get("EYESURG_DEPLOY_NETWORKS", "student")
 SERVICES = ("robot", "oct", "camera", "inference", "gateway")
 
 
@@ -150,7 +153,9 @@ def test_one_machine_compose_up_healthy_ui_and_a_trial_through_the_gateway(tmp_p
         "build the image first: make images"
     )
     zport, http = free_port(), free_port()
-    project = Project("eyesurg-deploytest", ZENOH_PUBLISH=str(zport), EYESURG_HTTP_PUBLISH=str(http))
+    project = Project(
+        "eyesurg-deploytest", ZENOH_PUBLISH=str(zport), EYESURG_HTTP_PUBLISH=str(http), EYESURG_NETWORKS=NETWORKS
+    )
     project.down()
     t0 = time.monotonic()
     try:
@@ -170,7 +175,7 @@ def test_one_machine_compose_up_healthy_ui_and_a_trial_through_the_gateway(tmp_p
             t_trial = time.monotonic()
             outcome = TrialProcedure(rig, seed=0).run()
             print(
-                f"deploy: trial {'succeeded' if outcome.success else 'FAILED: ' + outcome.failure} in "
+                f"deploy: trial ({NETWORKS} networks) {'succeeded' if outcome.success else 'FAILED: ' + outcome.failure} in "
                 f"{time.monotonic() - t_trial:.0f} s; metrics {json.dumps(outcome.metrics, default=str)[:600]}; "
                 f"refused by the robot: {rig.refusals}",
                 flush=True,

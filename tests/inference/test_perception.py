@@ -120,6 +120,20 @@ def test_keypoint_loss_targets_null_bin_when_not_visible():
     assert float(low) < 0.01 < float(high)
 
 
+def test_hard_example_term_weighs_the_batch_s_worst_images():
+    # Eight images without a needle: seven the net reads as empty, one it claims a tip on.
+    logits = torch.full((8, 2, 20, 20), -20.0)
+    logits[3] += 25.0
+    xy = torch.zeros((8, 2, 2))
+    vis = torch.zeros(8, dtype=torch.bool)
+    plain, parts = keypoint_loss(logits, xy, vis)
+    hard, hparts = keypoint_loss(logits, xy, vis, hard_weight=1.0)
+    assert "hard" not in parts
+    # The quarter of the batch (two images) holds the false claim: its mean is four times the batch's.
+    assert hparts["hard"] == pytest.approx(4 * parts["ce"], rel=1e-3)
+    assert float(hard) == pytest.approx(float(plain) + hparts["hard"], rel=1e-5)
+
+
 def test_soft_argmax_and_spacing_term():
     maps = torch.from_numpy(
         np.log(np.stack([gaussian_heatmap(40, 40, (10, 20), 1.0), gaussian_heatmap(40, 40, (30, 20), 1.0)]) + 1e-12)
