@@ -104,13 +104,15 @@ def _inference_backend(session: Any) -> str:
     return str(st.info.get("backend", "")) if st is not None else ""
 
 
-def measure(seconds: float, logs: Path | None) -> dict[str, Any]:
+def measure(seconds: float, logs: Path | None, networks: str | None = None) -> dict[str, Any]:
     from eyesurg.hosts import thread_env
     from eyesurg.launcher import free_port, spawn, stack_env, stop_all, twin_env
     from shared.bus import open_session, zenoh_config
 
     port = free_port()
     env = stack_env(port, {"EYESURG_LOG_LEVEL": "WARNING", "EYESURG_START_LATCHED": "false", **twin_env()})
+    if networks is not None:
+        env["EYESURG_NETWORKS"] = networks
     names = ("robot", "oct", "camera", "inference")
     procs = [
         spawn([sys.executable, "-m", "eyesurg.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"], env, logs, "router")
@@ -154,16 +156,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=40.0, help="how long to listen once the pipeline runs")
     ap.add_argument("--out", type=Path, default=PROFILES_DIR, help="folder for the profile")
     ap.add_argument("--logs", type=Path, default=None, help="write each service's output to DIR/NAME.log")
+    ap.add_argument(
+        "--networks",
+        choices=("paper", "student"),
+        default=None,
+        help="the inference service's networks (default: its own choice, `networks: auto`)",
+    )
     args = ap.parse_args(argv)
     if not 5 <= args.seconds <= 3600:
         ap.error("--seconds must be in [5, 3600]")
-    m = measure(args.seconds, args.logs)
+    m = measure(args.seconds, args.logs, args.networks)
     prov = provenance()
     source = {
         "cpu": prov["cpu"],
         "cores": os.cpu_count(),
         "inference_backend": m.pop("backend"),
         "threads": m.pop("threads"),
+        "networks": args.networks or "auto",
         "commit": prov["commit"],
         "measured": time.strftime("%Y-%m-%d"),
         "command": "eyesurg profile " + " ".join(sys.argv[2:] if argv is None else argv),

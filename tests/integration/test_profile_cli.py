@@ -17,7 +17,20 @@ ROOT = Path(__file__).resolve().parents[2]
 @pytest.mark.timeout(900)
 def test_profile_measures_the_live_stack(tmp_path):
     r = subprocess.run(
-        [sys.executable, "-m", "eyesurg.cli", "profile", "--name", "probe", "--seconds", "8", "--out", str(tmp_path)],
+        [
+            sys.executable,
+            "-m",
+            "eyesurg.cli",
+            "profile",
+            "--name",
+            "probe",
+            "--seconds",
+            "8",
+            "--networks",
+            "student",
+            "--out",
+            str(tmp_path),
+        ],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -26,6 +39,7 @@ def test_profile_measures_the_live_stack(tmp_path):
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     p = load_profile(str(tmp_path / "probe.latency.json"))
     assert p.status == "measured" and p.source["cpu"] and p.source["inference_backend"]
+    assert p.source["networks"] == "student"
     assert p.camera_hz > 1 and p.bscan_hz > 1 and p.control_hz > 10
     assert 0 < p.microscope.median_s <= p.microscope.p90_s and 0 < p.bscan.median_s
 
@@ -39,3 +53,14 @@ def test_profile_options_are_checked():
         timeout=120,
     )
     assert r.returncode == 2 and "--seconds" in r.stderr
+
+
+def test_profile_networks_are_checked():
+    r = subprocess.run(
+        [sys.executable, "-m", "eyesurg.cli", "profile", "--networks", "tiny"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 2 and "--networks" in r.stderr
