@@ -33,7 +33,10 @@ makes that usable on a live stream:
   nearest the locked offset first (from ``0``: ``+s, -s, +2s, -2s``; from ``+s``: ``0, +2s, -s, -2s``),
   so a tip that drifts off the plane (the parallax shrinks as the needle is lowered) is found again at
   the neighbouring offset within one or two steps.  A whole sweep without a hit widens the grid by two
-  steps (up to ``plane_search_max_steps``), back to the first ring on a new track or a dropped lock.  The grid bounds the offset, so a moving needle and
+  steps (up to ``plane_search_max_steps``); the wider grid is swept whole (its new offsets first, then
+  the inner ones again) before it widens further.  The search goes back to the first ring on a new
+  track, a dropped lock, or once the detected tip has moved ``plane_lock_move_px`` since the sweep began
+  (a plane lagging a moving needle misses wherever it sits).  The grid bounds the offset, so a moving needle and
   false hits cannot walk the plane away; the lock is dropped once the detected tip has moved
   ``plane_lock_move_px`` from where the plane last hit (the error it absorbed belonged to that place), and a
   new track starts at 0.  Only B-scans acquired after the last step count, so the search waits for the
@@ -215,6 +218,8 @@ class ScanPlanner:
         self._lock_tip: np.ndarray | None = None  # the detected tip when the lock was set
         self._search_i = 0  # index into _candidates() of the offset in use
         self._ring = config.plane_search_steps  # how many steps out the search reaches now
+        self._swept = 1  # offsets of the current grid visited in this sweep (the one in use counts)
+        self._sweep_tip: np.ndarray | None = None  # the detected tip when this sweep began
         self.n_widened = 0
         self._changed_at = -math.inf  # B-scans started before this used an older offset
         self._misses = 0  # consecutive misses at the current offset
@@ -326,19 +331,20 @@ class ScanPlanner:
         elif self._axis is None:
             self.n_rejected += 1
             return self._held(f"tip and base only {length:.1f} px apart")
+        moved = self.config.plane_lock_move_px
         if fresh_start:
             self._history.clear()
             self._offset_m, self._search_i, self._misses = 0.0, 0, 0  # a new track: the old offset means nothing
-            self._ring = self.config.plane_search_steps
             self._locked_m, self._lock_tip = 0.0, None
+            self._restart_sweep(tip)
             self._tip_height_m = None  # until a B-scan of this track shows the tip
-        elif (
-            self._lock_tip is not None and float(np.linalg.norm(tip - self._lock_tip)) > self.config.plane_lock_move_px
-        ):
+        elif self._lock_tip is not None and float(np.linalg.norm(tip - self._lock_tip)) > moved:
             self._locked_m, self._lock_tip = 0.0, None  # search around the detected tip again
-            self._ring = self.config.plane_search_steps
-            cands = self._candidates()
-            self._search_i = cands.index(self._offset_m) if self._offset_m in cands else 0
+            self._restart_sweep(tip)
+        elif self._sweep_tip is not None and float(np.linalg.norm(tip - self._sweep_tip)) > moved:
+            # The misses of this sweep were a moving needle's (the plane lags it): they say nothing of
+            # where the plane must sit, so the search starts again beside the detected tip.
+            self._restart_sweep(tip)
         t_cap = det.capture_time if math.isfinite(det.capture_time) else det.time
         self._history.append((t_cap, tip))
         self._last_good = det
@@ -397,6 +403,7 @@ class ScanPlanner:
             self._misses = 0  # keep the offset that shows the tip, and search around it next time
             self._locked_m, self._search_i = self._offset_m, 0
             self._lock_tip = np.asarray(self._last_good.tip_px, float) if self._last_good is not None else None
+            self._swept, self._sweep_tip = 1, self._lock_tip
             return
         self._misses += 1
         if self._misses < c.plane_misses_to_step:
@@ -404,11 +411,15 @@ class ScanPlanner:
         self._misses = 0
         cands = self._candidates()
         self._search_i = (self._search_i + 1) % len(cands)
-        if self._search_i == 0 and self._ring < c.plane_search_max_steps:  # a whole sweep without a hit: widen
+        self._swept += 1
+        if self._swept > len(cands) and self._ring < c.plane_search_max_steps:  # a whole sweep without a hit: widen
             self._ring = min(self._ring + 2, c.plane_search_max_steps)
             self.n_widened += 1
             wider = self._candidates()
+            # The new offsets first, then the inner ones again (the needle may have settled onto one of
+            # them since): the wider grid is swept whole before it widens again.
             self._search_i = next((i for i, o in enumerate(wider) if o not in cands), 0)
+            self._swept = 1
             cands = wider
         self._offset_m = cands[self._search_i]
         self._changed_at = now
@@ -423,6 +434,13 @@ class ScanPlanner:
                 centre_is_tip=True,
                 reason="tracking (plane search)",
             )
+
+    def _restart_sweep(self, tip: np.ndarray) -> None:
+        """A new sweep on the first ring around the locked offset, from the offset in use."""
+        self._ring = self.config.plane_search_steps
+        cands = self._candidates()
+        self._search_i = cands.index(self._offset_m) if self._offset_m in cands else 0
+        self._swept, self._sweep_tip = 1, np.asarray(tip, float)
 
     def _candidates(self) -> list[float]:
         """The offsets the search visits, nearest the locked one first (ties: nearer the detected tip)."""

@@ -277,6 +277,41 @@ def test_a_fruitless_sweep_widens_the_search_until_it_finds_a_needle_far_off_and
         assert abs(planner.plane_offset_m) <= cfg.plane_search_steps * cfg.plane_step_m + 1e-12
 
 
+def test_a_widened_sweep_visits_the_inner_offsets_again_before_widening_further():
+    """A needle that settles onto an inner offset after the first sweep missed it (it was still moving)
+    is found on the wider sweep, not left behind while the search runs outwards."""
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=1, detection_timeout_s=0.3)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])
+    t, visited = 0.0, [planner.plane_offset_m]
+    while planner.n_widened < 2:
+        t += 0.01
+        planner.update(_det(tip, base, t))
+        planner.observe(scan_start=t, tip_found=False, confidence=0.0, tracking=True, now=t)
+        visited.append(planner.plane_offset_m)
+    s = cfg.plane_step_m
+    first, wide = visited[:5], visited[5:-1]  # the first ring's sweep, then the second ring's
+    assert sorted(first) == pytest.approx(sorted([0.0, s, -s, 2 * s, -2 * s]))
+    assert sorted(wide) == pytest.approx(sorted(k * s for k in range(-4, 5)))  # every offset once
+    assert wide[:4] == pytest.approx([3 * s, -3 * s, 4 * s, -4 * s])  # the new ones first
+
+
+def test_misses_while_the_needle_moves_restart_the_sweep_beside_it():
+    """The plane lags a moving needle: its misses then say nothing about the offset, so the search
+    stays on the first ring instead of widening."""
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=1, detection_timeout_s=0.3)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])
+    t = 0.0
+    for i in range(40):
+        t += 0.01
+        shift = np.array([0.0, 4.0 * i])  # 4 px per B-scan across the needle's axis
+        planner.update(_det(tip + shift, base + shift, t))
+        planner.observe(scan_start=t, tip_found=False, confidence=0.0, tracking=True, now=t)
+        assert abs(planner.plane_offset_m) <= cfg.plane_search_steps * cfg.plane_step_m + 1e-12
+    assert planner.n_widened == 0
+
+
 def test_plane_search_cannot_walk_away_and_restarts_with_a_new_track():
     """False hits and a moving needle must not ratchet the plane outwards; a new track starts at 0."""
     cfg = PlannerConfig(
