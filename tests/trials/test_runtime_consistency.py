@@ -1,7 +1,7 @@
 """Both runtimes drive the same logic: a few trials on each give statistically consistent results.
 
-Lockstep (one process, simulated clock) and live (the real services over Zenoh, wall clock) run
-the same operator script with the same seeds on the same eye.  They are not bit-identical (the live
+Lockstep (one process, simulated clock, the measured latency profile) and live (the real services over
+Zenoh, wall clock) run the same operator script with the same seeds on the same eye.  They are not bit-identical (the live
 system's rates and latencies depend on the machine), so the check is statistical: every trial
 succeeds on both, and the navigation and insertion errors do not differ significantly (Welch's
 t-test) nor by more than the paper's own spread.
@@ -25,9 +25,16 @@ N = 3
 SEED = 21
 
 
+# The students: with the paper's networks a 2-core CPU cannot run the live procedure at all; the lockstep
+# runtime takes the live stack's latencies from the profile measured with them (docs/runtimes.md).
+NETWORKS = ["--networks", "student"]
+PROFILE = {"lockstep": ["--profile", "amd-epyc-2core-students"], "live": []}
+
+
 def _run(tmp_path_factory, runtime: str) -> list[dict]:
     out = tmp_path_factory.mktemp(runtime)
-    assert main(["--n", str(N), "--eyes", "1", "--seed", str(SEED), "--runtime", runtime, "--out", str(out)]) == 0
+    argv = ["--n", str(N), "--eyes", "1", "--seed", str(SEED), "--runtime", runtime, "--out", str(out)]
+    assert main(argv + NETWORKS + PROFILE[runtime]) == 0
     return json.loads((out / "trials.json").read_text())
 
 
