@@ -44,23 +44,13 @@ def test_profile_measures_the_live_stack(tmp_path):
     assert 0 < p.microscope.median_s <= p.microscope.p90_s and 0 < p.bscan.median_s
 
 
-def test_profile_options_are_checked():
+@pytest.mark.parametrize("argv, option", [(["--seconds", "1"], "--seconds"), (["--networks", "tiny"], "--networks")])
+def test_profile_options_are_checked(argv, option):
     r = subprocess.run(
-        [sys.executable, "-m", "eyesurg.cli", "profile", "--seconds", "1"],
+        [sys.executable, "-m", "eyesurg.cli", "profile", *argv],
         cwd=ROOT,
         capture_output=True,
         text=True,
         timeout=120,
     )
-    assert r.returncode == 2 and "--seconds" in r.stderr
-
-
-def test_profile_networks_are_checked():
-    r = subprocess.run(
-        [sys.executable, "-m", "eyesurg.cli", "profile", "--networks", "tiny"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert r.returncode == 2 and "--networks" in r.stderr
+    assert r.returncode == 2 and option in r.stderr
