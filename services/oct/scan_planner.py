@@ -331,17 +331,17 @@ class ScanPlanner:
         elif self._axis is None:
             self.n_rejected += 1
             return self._held(f"tip and base only {length:.1f} px apart")
-        moved = self.config.plane_lock_move_px
+        move_px = self.config.plane_lock_move_px
         if fresh_start:
             self._history.clear()
-            self._offset_m, self._search_i, self._misses = 0.0, 0, 0  # a new track: the old offset means nothing
+            self._offset_m, self._misses = 0.0, 0  # a new track: the old offset means nothing
             self._locked_m, self._lock_tip = 0.0, None
             self._restart_sweep(tip)
             self._tip_height_m = None  # until a B-scan of this track shows the tip
-        elif self._lock_tip is not None and float(np.linalg.norm(tip - self._lock_tip)) > moved:
+        elif self._lock_tip is not None and float(np.linalg.norm(tip - self._lock_tip)) > move_px:
             self._locked_m, self._lock_tip = 0.0, None  # search around the detected tip again
             self._restart_sweep(tip)
-        elif self._sweep_tip is not None and float(np.linalg.norm(tip - self._sweep_tip)) > moved:
+        elif self._sweep_tip is not None and float(np.linalg.norm(tip - self._sweep_tip)) > move_px:
             # The misses of this sweep were a moving needle's (the plane lags it): they say nothing of
             # where the plane must sit, so the search starts again beside the detected tip.
             self._restart_sweep(tip)

@@ -269,7 +269,7 @@ class RobotNodeBase:
         self.state_pub.put(state)
         if out.stop is not None and (self._last_stop is None or out.stop.code != self._last_stop.code):
             self._last_stop_text = f"{out.stop.code.value}: {out.stop.message}"
-            if out.mpc is not None and out.stop.code.value == "SOLVER_FAILED":
+            if out.mpc is not None and out.stop.code is lt.StopCode.SOLVER_FAILED:
                 # Why the optimizer gave no plan (late against the cycle's time limit, or not solved).
                 log.warning(
                     "%s: last solve %s, %.1f ms, %d iterations",
