@@ -583,7 +583,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         "held-out metrics are re-measured on the stored weights)",
     )
     p.add_argument("--no-progress", action="store_true")
-    return p.parse_args(argv)
+    a = p.parse_args(argv)
+    if not 0.0 <= a.hard_weight <= 100.0:
+        p.error("--hard-weight must be in [0, 100]")
+    return a
 
 
 def _warm_line(net: str, init_from: str) -> str:

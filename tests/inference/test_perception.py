@@ -134,6 +134,14 @@ def test_hard_example_term_weighs_the_batch_s_worst_images():
     assert float(hard) == pytest.approx(float(plain) + hparts["hard"], rel=1e-5)
 
 
+def test_a_negative_hard_example_weight_is_refused(capsys):
+    from services.inference.train import parse_args
+
+    with pytest.raises(SystemExit) as exc:
+        parse_args(["bscan", "--data", "d", "--hard-weight", "-1"])
+    assert exc.value.code == 2 and "--hard-weight" in capsys.readouterr().err
+
+
 def test_soft_argmax_and_spacing_term():
     maps = torch.from_numpy(
         np.log(np.stack([gaussian_heatmap(40, 40, (10, 20), 1.0), gaussian_heatmap(40, 40, (30, 20), 1.0)]) + 1e-12)
