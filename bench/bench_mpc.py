@@ -1,8 +1,10 @@
 """Benchmark of the RCM MPC: Clarabel solve time and whole-cycle time, printed as JSON.
 
 Closed loop on the kinematic plant (noise, one step of delay) for a 2 mm move and a 200 µm
-insertion, at each horizon.  ``solve`` is Clarabel's own solve time; ``cycle`` is the whole
-``MPCController.step`` (matrix assembly, solve, joint mapping) measured with ``perf_counter``.
+insertion, at each horizon, with the shipped settings (no iterative refinement) and, in the same run,
+with Clarabel's iterative refinement on (``refined``, and the ratio of the medians).  ``solve`` is
+Clarabel's own solve time; ``cycle`` is the whole ``MPCController.step`` (matrix assembly, solve,
+joint mapping) measured with ``perf_counter``.
 
     python bench/bench_mpc.py [--horizons 15 20] [--steps 250]
 """
@@ -35,9 +37,9 @@ def _stats(x: list[float]) -> dict[str, float]:
     }
 
 
-def run(horizon: int, scenario: str, steps: int) -> dict:
+def run(horizon: int, scenario: str, steps: int, refine: bool = False) -> dict:
     kin = Kinematics()
-    s = MPCSettings(horizon=horizon)
+    s = MPCSettings(horizon=horizon, iterative_refinement=refine)
     q0 = np.array([0.001, -0.002, 0.001, 0.05, -0.08])
     p0, d0 = kin.tip(q0), kin.needle_direction(q0)
     rcm = p0 - 0.015 * d0
@@ -76,7 +78,13 @@ def main() -> None:
     ap.add_argument("--horizons", type=int, nargs="+", default=[15, 20])
     ap.add_argument("--steps", type=int, default=250)
     args = ap.parse_args()
-    results = [run(n, sc, args.steps) for n in args.horizons for sc in ("move_2mm", "insert_200um")]
+    results = []
+    for n in args.horizons:
+        for sc in ("move_2mm", "insert_200um"):
+            shipped, refined = run(n, sc, args.steps), run(n, sc, args.steps, refine=True)
+            shipped["refined"] = {k: refined[k] for k in ("solve", "cycle", "iterations_median", "failures")}
+            shipped["refined_over_shipped_cycle"] = round(refined["cycle"]["median_ms"] / shipped["cycle"]["median_ms"], 2)
+            results.append(shipped)
     emit("mpc", {"rate_hz": MPCSettings().rate_hz, "results": results})
 
 

@@ -91,7 +91,7 @@ class _Pattern:
 
 
 class _Blocks:
-    """Collects dense blocks of a sparse matrix in a deterministic order.
+    """Collects batches of equally shaped dense blocks of a sparse matrix in a deterministic order.
 
     With ``index=False`` only the values are collected (the pattern is already cached), which
     keeps the per-cycle Python work small.
@@ -103,21 +103,31 @@ class _Blocks:
         self.cols: list[np.ndarray] = []
         self.vals: list[np.ndarray] = []
 
-    def add(self, r0: int, c0: int, block: np.ndarray) -> None:
-        block = np.atleast_2d(block)
-        self.vals.append(block.ravel())
+    def add(self, r0: np.ndarray | int, c0: np.ndarray | int, blocks: np.ndarray) -> None:
+        """Blocks ``blocks[i]`` (K x nr x nc, or one nr x nc block for all K) with top-left corners
+        ``(r0[i], c0[i])``."""
+        r0, c0 = np.atleast_1d(r0), np.atleast_1d(c0)
+        blocks = np.asarray(blocks, dtype=float)
+        if blocks.ndim == 2:
+            blocks = np.broadcast_to(blocks, (len(r0), *blocks.shape))
+        self.vals.append(blocks.ravel())
         if self.index:
-            nr, nc = block.shape
-            self.rows.append(np.repeat(np.arange(nr) + r0, nc))
-            self.cols.append(np.tile(np.arange(nc) + c0, nr))
+            _, nr, nc = blocks.shape
+            shape = blocks.shape
+            self.rows.append(np.broadcast_to(r0[:, None, None] + np.arange(nr)[None, :, None], shape).ravel())
+            self.cols.append(np.broadcast_to(c0[:, None, None] + np.arange(nc)[None, None, :], shape).ravel())
 
-    def diag(self, r0: int, c0: int, values: np.ndarray) -> None:
+    def diag(self, r0: np.ndarray | int, c0: np.ndarray | int, values: np.ndarray) -> None:
+        """Diagonal blocks ``diag(values[i])`` (K x n, or one length-n vector for all K) at ``(r0[i], c0[i])``."""
+        r0, c0 = np.atleast_1d(r0), np.atleast_1d(c0)
         values = np.asarray(values, dtype=float)
-        self.vals.append(values)
+        if values.ndim == 1:
+            values = np.broadcast_to(values, (len(r0), len(values)))
+        self.vals.append(values.ravel())
         if self.index:
-            idx = np.arange(len(values))
-            self.rows.append(idx + r0)
-            self.cols.append(idx + c0)
+            idx = np.arange(values.shape[1])[None, :]
+            self.rows.append(np.broadcast_to(r0[:, None] + idx, values.shape).ravel())
+            self.cols.append(np.broadcast_to(c0[:, None] + idx, values.shape).ravel())
 
     def values(self) -> np.ndarray:
         return np.concatenate(self.vals)
@@ -127,6 +137,7 @@ class _Blocks:
 
 
 # ---- QP assembly: one block of constraint rows each, written into A and b from ``row`` on -----------
+# Every block family is added for all horizon steps at once (step index k along the first axis).
 
 
 def _rollout(pose0, nominal: np.ndarray, N: int, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -147,24 +158,28 @@ def _dynamics_rows(
     A: _Blocks, bvec: np.ndarray, Rb: np.ndarray, pb: np.ndarray, db: np.ndarray, nominal: np.ndarray, N: int, dt: float
 ) -> int:
     """Dynamics: x_{k+1} - x_k - B_k u_k = c_k, from row 0; returns the next free row."""
-    x0 = np.concatenate([pb[0], db[0]])
-    row = 0
-    I6 = np.eye(6)
-    for k in range(N):
-        R = Rb[k]
-        xo = k * NX
-        uo = NX * N + NU * k
-        A.add(row, xo, I6)
-        if k >= 1:
-            A.add(row, xo - NX, -I6)
-        A.add(row, uo, -dt * R)  # p rows, nu columns
-        Bw = dt * np.column_stack([R[:, 1], -R[:, 0]])
-        A.add(row + 3, uo + 3, -Bw)  # d rows, omega columns
-        c = np.zeros(6)
-        c[3:] = db[k + 1] - db[k] - Bw @ nominal[k, 3:]
-        bvec[row : row + 6] = c + (x0 if k == 0 else 0.0)
-        row += 6
-    return row
+    k = np.arange(N)
+    rows, xo, uo = NX * k, NX * k, NX * N + NU * k
+    R = Rb[:N]
+    A.diag(rows, xo, np.ones(NX))
+    A.diag(rows[1:], xo[1:] - NX, -np.ones(NX))
+    A.add(rows, uo, -dt * R)  # p rows, nu columns
+    Bw = dt * np.stack([R[:, :, 1], -R[:, :, 0]], axis=2)  # (N, 3, 2): d rows, omega columns
+    A.add(rows + 3, uo + 3, -Bw)
+    c = np.zeros((N, NX))
+    c[:, 3:] = db[1:] - db[:-1] - np.einsum("kij,kj->ki", Bw, nominal[:, 3:])
+    c[0] += np.concatenate([pb[0], db[0]])
+    bvec[: NX * N] = c.ravel()
+    return NX * N
+
+
+def _elastic_rows(A: _Blocks, row: int, elastic: int, N: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """Two equality rows per step k = 1..N, each with its own elastic variable: their first rows, the
+    steps' state columns, and the next free elastic variable."""
+    k = np.arange(N)
+    rows = row + 2 * k
+    A.diag(rows, elastic + 2 * k, -np.ones(2))
+    return rows, NX * k, elastic + 2 * N
 
 
 def _rcm_rows(
@@ -182,22 +197,21 @@ def _rcm_rows(
     """RCM at ``c_mm``: G^T (e_bar + Ep dp + Ed dd) = rho^k G^T e0, each row with an elastic variable;
     returns the next free row and elastic variable."""
     e0 = axis_offset(c_mm, pb[0], db[0])
-    I3 = np.eye(3)
-    for k in range(1, N + 1):
-        d, p = db[k], pb[k]
-        r = c_mm - p
-        e_bar = r - np.dot(r, d) * d
-        Ep = -(I3 - np.outer(d, d))
-        Ed = -(np.outer(d, r) + np.dot(r, d) * I3)
-        G = Rb[k][:, :2]
-        xo = (k - 1) * NX
-        A.add(row, xo, G.T @ Ep)
-        A.add(row, xo + 3, G.T @ Ed)
-        A.diag(row, elastic, -np.ones(2))
-        elastic += 2
-        bvec[row : row + 2] = rho**k * (G.T @ e0) - G.T @ (e_bar - Ep @ p - Ed @ d)
-        row += 2
-    return row, elastic
+    d, p = db[1:], pb[1:]
+    r = c_mm - p
+    rd = np.einsum("ki,ki->k", r, d)
+    e_bar = r - rd[:, None] * d
+    eye = np.eye(3)[None]
+    Ep = -(eye - d[:, :, None] * d[:, None, :])
+    Ed = -(d[:, :, None] * r[:, None, :] + rd[:, None, None] * eye)
+    Gt = Rb[1:, :, :2].transpose(0, 2, 1)  # (N, 2, 3)
+    rows, xo, elastic = _elastic_rows(A, row, elastic, N)
+    A.add(rows, xo, Gt @ Ep)
+    A.add(rows, xo + 3, Gt @ Ed)
+    lin = e_bar - np.einsum("kij,kj->ki", Ep, p) - np.einsum("kij,kj->ki", Ed, d)
+    rho_k = rho ** np.arange(1, N + 1)
+    bvec[row : row + 2 * N] = (rho_k[:, None] * (Gt @ e0) - np.einsum("kij,kj->ki", Gt, lin)).ravel()
+    return row + 2 * N, elastic
 
 
 def _line_rows(
@@ -216,13 +230,11 @@ def _line_rows(
     o = np.asarray(origin, float) * MM
     F = perpendicular_basis(np.asarray(direction, float))
     f0 = F.T @ (pb[0] - o)
-    for k in range(1, N + 1):
-        A.add(row, (k - 1) * NX, F.T)
-        A.diag(row, elastic, -np.ones(2))
-        elastic += 2
-        bvec[row : row + 2] = F.T @ o + rho**k * f0
-        row += 2
-    return row, elastic
+    rows, xo, elastic = _elastic_rows(A, row, elastic, N)
+    A.add(rows, xo, F.T)
+    rho_k = rho ** np.arange(1, N + 1)
+    bvec[row : row + 2 * N] = (F.T @ o + rho_k[:, None] * f0).ravel()
+    return row + 2 * N, elastic
 
 
 def _input_rows(
@@ -238,28 +250,30 @@ def _input_rows(
     qd_max: np.ndarray,
 ) -> int:
     """Tool-frame velocity and acceleration boxes per step (the first against ``u_prev``), joint velocity
-    limits over the first ``nj`` steps; returns the next free row."""
-    for k in range(N):
-        uo = NX * N + NU * k
-        A.diag(row, uo, np.ones(NU))
-        A.diag(row + NU, uo, -np.ones(NU))
-        bvec[row : row + 2 * NU] = np.concatenate([umax, umax])
-        row += 2 * NU
-        A.diag(row, uo, np.ones(NU))
-        A.diag(row + NU, uo, -np.ones(NU))
-        if k == 0:
-            bvec[row : row + 2 * NU] = np.concatenate([dumax + u_prev, dumax - u_prev])
-        else:
-            A.diag(row, uo - NU, -np.ones(NU))
-            A.diag(row + NU, uo - NU, np.ones(NU))
-            bvec[row : row + 2 * NU] = np.concatenate([dumax, dumax])
-        row += 2 * NU
-        if k < nj:
-            A.add(row, uo, M_qp)
-            A.add(row + NU, uo, -M_qp)
-            bvec[row : row + 2 * NU] = np.concatenate([qd_max, qd_max])
-            row += 2 * NU
-    return row
+    limits over the first ``nj`` steps; returns the next free row.  Step k's rows: velocity box (+, -),
+    acceleration box (+, -), then for k < nj joint limits (+, -), NU rows each."""
+    k = np.arange(N)
+    off = row + 4 * NU * k + 2 * NU * np.minimum(k, nj)
+    uo = NX * N + NU * k
+    one = np.ones(NU)
+    A.diag(off, uo, one)
+    A.diag(off + NU, uo, -one)
+    A.diag(off + 2 * NU, uo, one)
+    A.diag(off + 3 * NU, uo, -one)
+    A.diag(off[1:] + 2 * NU, uo[1:] - NU, -one)
+    A.diag(off[1:] + 3 * NU, uo[1:] - NU, one)
+    A.add(off[:nj] + 4 * NU, uo[:nj], M_qp)
+    A.add(off[:nj] + 5 * NU, uo[:nj], -M_qp)
+    b = np.zeros((N, 6 * NU))
+    b[:, : 2 * NU] = np.concatenate([umax, umax])
+    b[:, 2 * NU : 4 * NU] = np.concatenate([dumax, dumax])
+    b[0, 2 * NU : 4 * NU] += np.concatenate([u_prev, -u_prev])
+    b[:nj, 4 * NU :] = np.concatenate([qd_max, qd_max])
+    width = 4 * NU + 2 * NU * (k < nj)
+    mask = np.arange(6 * NU)[None, :] < width[:, None]
+    end = row + 4 * NU * N + 2 * NU * nj
+    bvec[row:end] = b[mask]
+    return end
 
 
 def _depth_rows(A: _Blocks, bvec: np.ndarray, row: int, N: int, depth_limit: HalfSpace | None) -> int:
@@ -270,15 +284,14 @@ def _depth_rows(A: _Blocks, bvec: np.ndarray, row: int, N: int, depth_limit: Hal
         c_lim = depth_limit.offset * MM
     else:
         n_vec, c_lim = np.array([0.0, 0.0, -1.0]), _FAR_MM
-    for k in range(1, N + 1):
-        so = 11 * N + (k - 1)
-        A.add(row, (k - 1) * NX, n_vec[None, :])
-        A.add(row, so, np.array([[-1.0]]))
-        bvec[row] = c_lim
-        A.add(row + 1, so, np.array([[-1.0]]))
-        bvec[row + 1] = 0.0
-        row += 2
-    return row
+    k = np.arange(N)
+    rows, so = row + 2 * k, 11 * N + k
+    A.add(rows, NX * k, n_vec[None, :])
+    A.diag(rows, so, -np.ones(1))
+    A.diag(rows + 1, so, -np.ones(1))
+    bvec[row : row + 2 * N : 2] = c_lim
+    bvec[row + 1 : row + 2 * N : 2] = 0.0
+    return row + 2 * N
 
 
 class MPCController:
@@ -519,6 +532,7 @@ class MPCController:
         settings.verbose = False
         settings.static_regularization_constant = s.static_regularization
         settings.max_iter = s.max_iter
+        settings.iterative_refinement_enable = s.iterative_refinement
         if s.solve_time_limit_s is not None:
             settings.time_limit = s.solve_time_limit_s
         self._cones = [clarabel.ZeroConeT(n_eq), clarabel.NonnegativeConeT(n_in)]

@@ -182,6 +182,10 @@ class MPCSettings:
     max_fallback_steps: int = 3  # shifted previous plan used this many cycles, then stop
     solve_time_limit_s: float | None = None  # Clarabel time limit (real-time shells set ~0.8/rate)
     static_regularization: float = 1e-7
+    # Clarabel's iterative refinement of each Newton step: the interior-point iterations correct the
+    # regularised steps anyway and the termination tolerances are checked on the true residuals, so
+    # it only buys fewer iterations on ill-conditioned problems, at about a third of the solve time.
+    iterative_refinement: bool = False
     max_iter: int = 60
 
     def __post_init__(self) -> None:
