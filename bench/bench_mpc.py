@@ -83,7 +83,9 @@ def main() -> None:
         for sc in ("move_2mm", "insert_200um"):
             shipped, refined = run(n, sc, args.steps), run(n, sc, args.steps, refine=True)
             shipped["refined"] = {k: refined[k] for k in ("solve", "cycle", "iterations_median", "failures")}
-            shipped["refined_over_shipped_cycle"] = round(refined["cycle"]["median_ms"] / shipped["cycle"]["median_ms"], 2)
+            shipped["refined_over_shipped_cycle"] = round(
+                refined["cycle"]["median_ms"] / shipped["cycle"]["median_ms"], 2
+            )
             results.append(shipped)
     emit("mpc", {"rate_hz": MPCSettings().rate_hz, "results": results})
 

@@ -2,7 +2,10 @@
 
 Starts the router and the robot, OCT, camera and inference services on loopback (each with the host's
 thread plan), waits until the whole perception pipeline runs, listens for ``--seconds`` and reads the
-messages' own header stamps: one microscope-network call (``inference:microscope:start`` ->
+messages' own header stamps.  With ``--trials N`` it listens instead during N live trials, each on a
+fresh stack exactly as ``eyesurg trials --runtime live`` runs them (``spawn_trial_stack``): the stages
+then share the cores with a robot that plans every cycle, as they do in a campaign, which an idle
+stack does not show.  The stamps: one microscope-network call (``inference:microscope:start`` ->
 ``done``), one B-scan perception call (``inference:bscan:start`` -> ``done``), one hop (``done`` ->
 the robot's receipt, ``robot:bscan:recv``), and the rates of camera frames, B-scans and robot
 commands.  Writes ``deploy/profiles/NAME.latency.json`` with status "measured" and the machine (CPU
@@ -104,6 +107,65 @@ def _inference_backend(session: Any) -> str:
     return str(st.info.get("backend", "")) if st is not None else ""
 
 
+def _figures(lis: _Listener, dt: float, backend: str, names: tuple[str, ...]) -> dict[str, Any]:
+    from eyesurg.hosts import thread_env
+
+    with lis.lock:
+        link = lis.link or [0.0]
+        return {
+            "camera_hz": round(lis.counts["frame"] / dt, 2),
+            "bscan_hz": round(lis.counts["bscan"] / dt, 2),
+            "control_hz": round(lis.counts["command"] / dt, 2),
+            "microscope": _stage(lis.micro),
+            "bscan": _stage(lis.bscan),
+            "link": _stage(link),
+            "backend": backend,
+            "threads": {n: thread_env(n, names)["EYESURG_THREADS"] for n in names},
+        }
+
+
+def measure_trials(n: int, logs: Path | None, networks: str | None = None) -> dict[str, Any]:
+    """The stages and rates over ``n`` live trials (the campaign's first ``n`` eyes and seeds), each listened
+    to from its start to its end, pooled."""
+    from eyesurg.launcher import stop_all
+    from eyesurg.runtime.live import LiveRig, spawn_trial_stack
+    from eyesurg.trials.harness import OperatorConfig, TrialProcedure
+    from eyesurg.trials.report import trial_plan
+    from shared.bus import open_session, zenoh_config
+
+    pool: _Listener | None = None
+    dt, backend = 0.0, ""
+    for eye, seed in trial_plan(n, ["eye1", "eye2", "eye3"], 0):
+        procs, connect = spawn_trial_stack(eye, seed, logs, networks)
+        session = open_session(zenoh_config("peer", [connect]))
+        try:
+            lis = _Listener(session)
+            rig = LiveRig(session, eye)
+            try:
+                lis.recording = True
+                t0 = time.time()
+                TrialProcedure(rig, seed, OperatorConfig()).run()
+                dt += time.time() - t0
+                lis.recording = False
+                backend = backend or _inference_backend(session)
+            finally:
+                rig.close()
+        finally:
+            session.close()
+            stop_all(procs)
+        if pool is None:
+            pool = lis
+        else:
+            with lis.lock:
+                pool.micro += lis.micro
+                pool.bscan += lis.bscan
+                pool.link += lis.link
+                for k, v in lis.counts.items():
+                    pool.counts[k] += v
+    assert pool is not None
+    return _figures(pool, dt, backend, ("robot", "oct", "camera", "inference"))
+
+
 def measure(seconds: float, logs: Path | None, networks: str | None = None) -> dict[str, Any]:
     from eyesurg.hosts import thread_env
     from eyesurg.launcher import free_port, spawn, stack_env, stop_all, twin_env
@@ -129,19 +191,7 @@ def measure(seconds: float, logs: Path | None, networks: str | None = None) -> d
         time.sleep(seconds)
         lis.recording = False
         dt = time.time() - t0
-        backend = _inference_backend(session)
-        with lis.lock:
-            link = lis.link or [0.0]
-            return {
-                "camera_hz": round(lis.counts["frame"] / dt, 2),
-                "bscan_hz": round(lis.counts["bscan"] / dt, 2),
-                "control_hz": round(lis.counts["command"] / dt, 2),
-                "microscope": _stage(lis.micro),
-                "bscan": _stage(lis.bscan),
-                "link": _stage(link),
-                "backend": backend,
-                "threads": {n: thread_env(n, names)["EYESURG_THREADS"] for n in names},
-            }
+        return _figures(lis, dt, _inference_backend(session), names)
     finally:
         session.close()
         stop_all(procs)
@@ -162,10 +212,21 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="the inference service's networks (default: its own choice, `networks: auto`)",
     )
+    ap.add_argument(
+        "--trials",
+        type=int,
+        default=0,
+        help="listen during this many live trials (fresh stack each, as a live campaign) instead of an idle stack",
+    )
     args = ap.parse_args(argv)
     if not 5 <= args.seconds <= 3600:
         ap.error("--seconds must be in [5, 3600]")
-    m = measure(args.seconds, args.logs, args.networks)
+    if not 0 <= args.trials <= 30:
+        ap.error("--trials must be in [0, 30]")
+    if args.trials:
+        m = measure_trials(args.trials, args.logs, args.networks)
+    else:
+        m = measure(args.seconds, args.logs, args.networks)
     prov = provenance()
     source = {
         "cpu": prov["cpu"],
@@ -173,6 +234,7 @@ def main(argv: list[str] | None = None) -> int:
         "inference_backend": m.pop("backend"),
         "threads": m.pop("threads"),
         "networks": args.networks or "auto",
+        "load": f"{args.trials} live trials" if args.trials else "idle stack",
         "commit": prov["commit"],
         "measured": time.strftime("%Y-%m-%d"),
         "command": "eyesurg profile " + " ".join(sys.argv[2:] if argv is None else argv),
@@ -183,7 +245,8 @@ def main(argv: list[str] | None = None) -> int:
         "status": "measured",
         "source": source,
         "description": f"The live stack on one {source['cpu']} machine with {source['cores']} cores: every service "
-        "and the twin sharing its cores.",
+        "and the twin sharing its cores"
+        + (f", measured during {args.trials} live trials." if args.trials else ", measured idle."),
         **m,
     }
     profile = DeploymentProfile.from_dict(d)

@@ -155,48 +155,57 @@ def bscan_limit_profile(hz: float, out: Path) -> Path:
     return path
 
 
+def spawn_trial_stack(
+    eye: str, seed: int, logs: Path | None, networks: str | None = None, zenoh_config_file: Path | None = None
+) -> tuple[list, str]:
+    """A private stack for one trial (router, robot, OCT, camera, inference under ``eyesurg up``), its twin seeded
+    with the trial's eye and seed: its processes and the endpoint to connect to."""
+    import sys
+
+    from eyesurg.launcher import free_port, spawn, stack_env
+
+    port = free_port()
+    env = stack_env(port, {"EYESURG_EYE": eye, "EYESURG_SEED": str(seed), "EYESURG_LOG_LEVEL": "WARNING"})
+    if networks:
+        env["EYESURG_NETWORKS"] = networks
+    if zenoh_config_file is not None:
+        # Zenoh downsampling on the sessions' ingress, as in the paper-11hz deploy profile.
+        env["EYESURG_ZENOH__CONFIG_FILE"] = str(zenoh_config_file)
+    proc = spawn(
+        [
+            sys.executable,
+            "-m",
+            "eyesurg.cli",
+            "up",
+            "--port",
+            str(port),
+            "--services",
+            "robot,oct,camera,inference",
+            "--http-port",
+            "0",
+            "--open",  # a private stack: the rig clicks goals and commands as the operator would
+        ],
+        env,
+        logs,
+        f"stack-{eye}-{seed}",
+    )
+    time.sleep(2.0)
+    return [proc], f"tcp/127.0.0.1:{port}"
+
+
 def run_live_campaign(args: argparse.Namespace, eyes: list[str], out: Path) -> list[TrialResult]:
     """Trials against running services.  Without ``--connect`` each trial gets a fresh stack whose twin is
     seeded with the trial's seed, so trial i starts where lockstep trial i starts; against an external
     stack (``--connect``) the trials follow one another, each from where the last one left the needle."""
-    from eyesurg.launcher import free_port, spawn, stack_env, stop_all
+    from eyesurg.launcher import stop_all
 
     results: list[TrialResult] = []
     for i, (eye, seed) in enumerate(trial_plan(args.n, eyes, args.seed)):
-        procs = []
+        procs: list = []
         connect = args.connect
         if connect is None:
-            port = free_port()
-            env = stack_env(port, {"EYESURG_EYE": eye, "EYESURG_SEED": str(seed), "EYESURG_LOG_LEVEL": "WARNING"})
-            if getattr(args, "networks", None):
-                env["EYESURG_NETWORKS"] = args.networks
-            if args.bscan_hz:
-                # Zenoh downsampling on the sessions' ingress, as in the paper-11hz deploy profile.
-                env["EYESURG_ZENOH__CONFIG_FILE"] = str(bscan_limit_profile(args.bscan_hz, out))
-            import sys
-
-            procs.append(
-                spawn(
-                    [
-                        sys.executable,
-                        "-m",
-                        "eyesurg.cli",
-                        "up",
-                        "--port",
-                        str(port),
-                        "--services",
-                        "robot,oct,camera,inference",
-                        "--http-port",
-                        "0",
-                        "--open",  # a private stack: the rig clicks goals and commands as the operator would
-                    ],
-                    env,
-                    out / "logs",
-                    f"stack-{eye}-{seed}",
-                )
-            )
-            connect = f"tcp/127.0.0.1:{port}"
-            time.sleep(2.0)
+            bscan_cfg = bscan_limit_profile(args.bscan_hz, out) if args.bscan_hz else None
+            procs, connect = spawn_trial_stack(eye, seed, out / "logs", getattr(args, "networks", None), bscan_cfg)
         session = open_session(zenoh_config("peer", [connect]))
         rig = LiveRig(session, eye)
         try:

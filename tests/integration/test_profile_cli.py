@@ -44,7 +44,10 @@ def test_profile_measures_the_live_stack(tmp_path):
     assert 0 < p.microscope.median_s <= p.microscope.p90_s and 0 < p.bscan.median_s
 
 
-@pytest.mark.parametrize("argv, option", [(["--seconds", "1"], "--seconds"), (["--networks", "tiny"], "--networks")])
+@pytest.mark.parametrize(
+    "argv, option",
+    [(["--seconds", "1"], "--seconds"), (["--networks", "tiny"], "--networks"), (["--trials", "31"], "--trials")],
+)
 def test_profile_options_are_checked(argv, option):
     r = subprocess.run(
         [sys.executable, "-m", "eyesurg.cli", "profile", *argv],
