@@ -9,8 +9,10 @@ the wall clock, as in the services.
 from __future__ import annotations
 
 import argparse
+import bisect
 import threading
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +23,8 @@ from eyesurg.trials.report import TrialResult, trial_plan, write_records
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import ZenohBus, open_session, zenoh_config
+
+TRUTH_HISTORY = 1000  # truths kept for truth_at: 20 s at the 50 Hz control rate
 
 
 class LiveRig:
@@ -41,7 +45,8 @@ class LiveRig:
         self.bus.subscribe(tp.BSCAN_PERCEPTION, lambda x: self._set("perc", x))
         self.bus.subscribe(tp.BSCAN, lambda x: self._set("geo", x.geometry))
         self.bus.subscribe(tp.CSCAN, lambda v: self._volumes.append((time.time(), v)))
-        self.bus.subscribe(tp.SIM_TRUTH, lambda x: self._set("truth", x))
+        self._truths: deque[tuple[float, Any]] = deque(maxlen=TRUTH_HISTORY)  # (truth time, message)
+        self.bus.subscribe(tp.SIM_TRUTH, self._on_truth)
         self._op = self.bus.publisher(tp.OPERATOR)
         self._op.wait_for_subscribers(10.0)
 
@@ -52,6 +57,13 @@ class LiveRig:
     def _get(self, k: str) -> Any:
         with self._lock:
             return self._last.get(k)
+
+    def _on_truth(self, x: Any) -> None:
+        with self._lock:
+            self._last["truth"] = x
+            t = float(x.payload.get("time", 0.0)) if isinstance(x.payload, dict) else 0.0
+            if not self._truths or t > self._truths[-1][0]:
+                self._truths.append((t, x))
 
     def _on_state(self, s: m.RobotState) -> None:
         t = self._get("task")
@@ -87,6 +99,18 @@ class LiveRig:
     def truth(self) -> Any:
         msg = self._get("truth")
         return None if msg is None else self._ToolTruth.from_dict(msg.payload)
+
+    def truth_at(self, t: float) -> Any:
+        """The twin's truth nearest in time to ``t`` among those received (the robot publishes one every
+        control cycle), or None."""
+        with self._lock:
+            if not self._truths:
+                return None
+            times = [a for a, _ in self._truths]
+            i = bisect.bisect_left(times, t)
+            near = min((j for j in (i - 1, i) if 0 <= j < len(times)), key=lambda j: abs(times[j] - t))
+            msg = self._truths[near][1]
+        return self._ToolTruth.from_dict(msg.payload)
 
     def goal(self, view: str, px: np.ndarray) -> m.GoalReply:
         r = self.bus.query(tp.GOAL, m.Goal(view=view, px=np.asarray(px, float)), m.GoalReply, timeout=3.0)

@@ -315,6 +315,9 @@ class LockstepRig:
     def truth(self) -> Any:
         return self.robot_driver.truth_now()
 
+    def truth_at(self, t: float) -> Any:
+        return self.robot_driver.truth_at(t)
+
     def goal(self, view: str, px: np.ndarray) -> m.GoalReply:
         reply = self.obs.query(tp.GOAL, m.Goal(view=view, px=np.asarray(px, float)), m.GoalReply)
         return reply or m.GoalReply(accepted=False, message="robot not reachable")

@@ -439,7 +439,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def provenance() -> dict[str, Any]:
-    """The code a campaign ran (commit, and whether the tree had changes) and the machine it ran on."""
+    """The code a campaign ran (commit, and whether the tree had changes outside ``results/``, where campaigns
+    write their own output) and the machine it ran on."""
     import platform
     import subprocess
 
@@ -465,7 +466,7 @@ def provenance() -> dict[str, Any]:
         pass
     return {
         "commit": git("rev-parse", "HEAD"),
-        "tree_modified": bool(git("status", "--porcelain", "--untracked-files=no")),
+        "tree_modified": bool(git("status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)results")),
         "cpu": cpu or platform.processor(),
         "threads": os.environ.get("OMP_NUM_THREADS", ""),
     }

@@ -47,6 +47,8 @@ class TrialRig(Protocol):
 
     def truth(self) -> ToolTruth | None: ...
 
+    def truth_at(self, t: float) -> ToolTruth | None: ...
+
     def goal(self, view: str, px: np.ndarray) -> m.GoalReply: ...
 
     def command(self, action: str) -> None: ...
@@ -393,13 +395,15 @@ class TrialProcedure:
         if vol is None or not vol.geometries:
             out["volume_missing"] = 1.0
             return out
-        truth = cast(ToolTruth, self.rig.truth())
+        # Each slice is labelled with the truth of when it was acquired: the needle may move (back off from
+        # rising tissue) while the volume is acquired and sent, and the volume shows it where it was.
         best = None
         for i, g in enumerate(vol.geometries):
+            truth = self.rig.truth_at(0.5 * (g.start_time + g.end_time)) or cast(ToolTruth, self.rig.truth())
             bl = bscan_label(self.rig.rig, truth, g.v0, g.dv, g.n_alines)
             if best is None or bl.plane_distance_m < best[1].plane_distance_m:
-                best = (i, bl)
-        i_act, bl = cast(tuple[int, BScanLabel], best)  # vol.geometries is not empty
+                best = (i, bl, truth)
+        i_act, bl, truth = cast(tuple[int, BScanLabel, ToolTruth], best)  # vol.geometries is not empty
         gg = self._goal_geometry
         if gg is not None:
             goal_v, gt_slice = mt.goal_in_volume(

@@ -36,7 +36,7 @@ class RobotSimConfig:
     encoder_res_rad: float = 1.0e-5  # quantization of the roll/tilt encoders
     watchdog_s: float = 0.25  # with no command for this long the robot stops
     substep_s: float = 0.001  # physics substep
-    history_s: float = 2.0  # how far back truth_at(t) can look
+    history_s: float = 5.0  # how far back truth_at(t) can look (a volume's slices, labelled after it arrives)
 
 
 @dataclass
