@@ -361,6 +361,8 @@ class SupervisorStop(Message):
 class TaskState(Message):
     KIND: ClassVar[str] = "task_state"
     VERSION: ClassVar[int] = 2
+    #: The states in which the robot moves the needle only along its own axis (the OCT holds its scan line).
+    AXIAL_STATES: ClassVar[frozenset[str]] = frozenset({"insert", "inject", "retract"})
     state: str = "idle"
     waiting_for: str = ""
     message: str = text()

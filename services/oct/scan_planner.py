@@ -35,12 +35,18 @@ makes that usable on a live stream:
   the neighbouring offset within one or two steps.  A whole sweep without a hit widens the grid by two
   steps (up to ``plane_search_max_steps``); the wider grid is swept whole (its new offsets first, then
   the inner ones again) before it widens further.  The search goes back to the first ring on a new
-  track, a dropped lock, or once the detected tip has moved ``plane_lock_move_px`` since the sweep began
-  (a plane lagging a moving needle misses wherever it sits).  The grid bounds the offset, so a moving needle and
-  false hits cannot walk the plane away; the lock is dropped once the detected tip has moved
-  ``plane_lock_move_px`` from where the plane last hit (the error it absorbed belonged to that place), and a
-  new track starts at 0.  Only B-scans acquired after the last step count, so the search waits for the
+  track, a dropped lock, or once the detected tip has moved since the sweep began (a plane lagging a
+  moving needle misses wherever it sits).  The grid bounds the offset, so a moving needle and false hits
+  cannot walk the plane away; the lock is dropped once the detected tip has moved from where the plane last
+  hit (the error it absorbed belonged to that place), and a new track starts at 0.  "Moved" is
+  ``plane_lock_move_px`` across the needle's axis, or the longer ``plane_lock_along_px`` along it: a needle
+  sliding along its own axis (an insertion) stays in the plane that showed it.  Only B-scans acquired after the last step count, so the search waits for the
   evidence of its own move.
+* held line: while the robot moves the needle only along its own axis (``hold_line``: inserting,
+  holding for the injection, retracting; the OCT service follows the robot's task state), the scan
+  line stays where the needle was and each detection only slides the tip along it.  The microscope's
+  tip estimate wanders by about a pixel across the axis as the tip enters the tissue; a plane that
+  followed it would sit 15-20 µm off a tip that is nearing the RPE.
 
 ``ScanPlan`` carries both the image-frame line (x0_px, dx_px) and the voltages; ``geometry_for``
 turns the voltages a scanner actually applied back into a ``ScanGeometry`` for publishing.
@@ -52,6 +58,7 @@ from __future__ import annotations
 import collections
 import math
 from dataclasses import dataclass, field, replace
+from typing import cast
 
 import numpy as np
 
@@ -100,7 +107,11 @@ class PlannerConfig:
     # hits lay within 2 A-lines behind (95 %), grazing planes' a median 7.8 A-lines (41 µm) behind.
     plane_max_behind_m: float = 26e-6
     plane_misses_to_step: int = 2  # consecutive misses at one offset before stepping (nets miss now and then)
-    plane_lock_move_px: float = 10.0  # the lock is dropped once the detected tip moves this far from its last hit
+    # The lock is dropped once the detected tip moves this far sideways (across the needle's axis) from its
+    # last hit, or plane_lock_along_px along the axis: the needle sliding along its own axis (an insertion,
+    # a back-off) stays in the plane that showed it, and that offset must stay.
+    plane_lock_move_px: float = 10.0
+    plane_lock_along_px: float = 40.0
     # Parallax correction (see the module docstring): the camera's centre of projection above the focal
     # plane, and its principal point (None: the image centre).  None turns the correction off.
     camera_distance_m: float | None = None
@@ -225,6 +236,7 @@ class ScanPlanner:
         self._misses = 0  # consecutive misses at the current offset
         self.n_plane_steps = 0
         self._tip_height_m: float | None = None  # tip above the ILM, from the latest B-scan that showed it
+        self._line: tuple[np.ndarray, np.ndarray] | None = None  # (point, unit axis) held while the needle slides
         pp = config.camera_principal_px if config.camera_principal_px is not None else config.default_center_px
         self._pp = np.asarray(pp, dtype=float)
         if config.mode == "fixed" and config.fixed_center_px is not None:
@@ -307,6 +319,24 @@ class ScanPlanner:
             return "non-finite detection"
         return ""
 
+    def hold_line(self, on: bool) -> None:
+        """While the robot moves the needle only along its own axis (inserting, holding for the injection,
+        retracting), the needle's line in the image does not move: hold the scan line where the needle was
+        (the mean of the recent detections across the axis, the current axis) and take from each detection
+        only how far along that line its tip lies.  The microscope's tip estimate wanders by a pixel across
+        the axis as the tip enters the tissue, which moves a tracking plane off a tip it must not lose."""
+        if not on:
+            self._line = None
+        elif self._line is None and self._axis is not None and self._history:
+            tips = np.array([x for _, x in self._history])
+            t_last = self._history[-1][0]
+            recent = np.array([x for t, x in self._history if t >= t_last - self.config.predict_window_s])
+            self._line = ((recent if len(recent) else tips).mean(axis=0), self._axis.copy())
+
+    @property
+    def holding_line(self) -> bool:
+        return self._line is not None
+
     def update(self, det: Detection) -> ScanPlan:
         """Take a detection into account and return the plan to scan from now on."""
         why = self._usable(det)
@@ -316,6 +346,8 @@ class ScanPlanner:
         if self.config.mode == "fixed" and self._good is not None:
             return self._good
         tip = np.asarray(det.tip_px, dtype=float)
+        if self._line is not None:
+            return self._update_on_line(det, tip)
         d = tip - np.asarray(det.base_px, dtype=float)
         length = float(np.linalg.norm(d))
         fresh_start = self._last_good is None or (det.time - self._last_good.time) > self.config.detection_timeout_s
@@ -331,17 +363,16 @@ class ScanPlanner:
         elif self._axis is None:
             self.n_rejected += 1
             return self._held(f"tip and base only {length:.1f} px apart")
-        move_px = self.config.plane_lock_move_px
         if fresh_start:
             self._history.clear()
             self._offset_m, self._misses = 0.0, 0  # a new track: the old offset means nothing
             self._locked_m, self._lock_tip = 0.0, None
             self._restart_sweep(tip)
             self._tip_height_m = None  # until a B-scan of this track shows the tip
-        elif self._lock_tip is not None and float(np.linalg.norm(tip - self._lock_tip)) > move_px:
+        elif self._lock_tip is not None and self._moved(tip, self._lock_tip):
             self._locked_m, self._lock_tip = 0.0, None  # search around the detected tip again
             self._restart_sweep(tip)
-        elif self._sweep_tip is not None and float(np.linalg.norm(tip - self._sweep_tip)) > move_px:
+        elif self._sweep_tip is not None and self._moved(tip, self._sweep_tip):
             # The misses of this sweep were a moving needle's (the plane lags it): they say nothing of
             # where the plane must sit, so the search starts again beside the detected tip.
             self._restart_sweep(tip)
@@ -358,6 +389,20 @@ class ScanPlanner:
             det=det,
             centre_is_tip=True,
             reason="fixed scan" if fixed else "tracking",
+        )
+        return self._good
+
+    def _update_on_line(self, det: Detection, tip: np.ndarray) -> ScanPlan:
+        """``update`` while the line is held: the tip slides along it; the plane offset and its search stay."""
+        point, axis = cast(tuple[np.ndarray, np.ndarray], self._line)
+        tip = point + float((tip - point) @ axis) * axis
+        det = replace(det, tip_px=tip)  # what the plane search and the prediction go on from
+        t_cap = det.capture_time if math.isfinite(det.capture_time) else det.time
+        self._history.append((t_cap, tip))
+        self._last_good = det
+        self.n_updates += 1
+        self._good = self._make(
+            tip, axis, tracking=True, stale=False, det=det, centre_is_tip=True, reason="tracking along the held line"
         )
         return self._good
 
@@ -434,6 +479,16 @@ class ScanPlanner:
                 centre_is_tip=True,
                 reason="tracking (plane search)",
             )
+
+    def _moved(self, tip: np.ndarray, ref: np.ndarray) -> bool:
+        """Has the detected tip moved from ``ref`` far enough that the plane's offset means nothing there:
+        ``plane_lock_move_px`` across the axis, or ``plane_lock_along_px`` along it."""
+        c, d = self.config, np.asarray(tip, float) - np.asarray(ref, float)
+        if self._axis is None:
+            return float(np.linalg.norm(d)) > c.plane_lock_move_px
+        along = float(d @ self._axis)
+        across = float(abs(d[0] * self._axis[1] - d[1] * self._axis[0]))
+        return across > c.plane_lock_move_px or abs(along) > c.plane_lock_along_px
 
     def _restart_sweep(self, tip: np.ndarray) -> None:
         """A new sweep on the first ring around the locked offset, from the offset in use."""

@@ -144,6 +144,7 @@ class OctService:
         self.det_sub = bus.subscribe(tp.TOOL_DETECTION, self._on_detection)
         self.vol_sub = bus.subscribe(tp.VOLUME_REQUEST, self._on_volume_request)
         self.perc_sub = bus.subscribe(tp.BSCAN_PERCEPTION, self._on_perception)
+        self.task_sub = bus.subscribe(tp.TASK_STATE, self._on_task)
         self._threads: list[threading.Thread] = []
         self.last_plan: ScanPlan | None = None
         self._bscan_half_s = 0.0  # half the duration of the last B-scan: where its middle will be
@@ -283,6 +284,12 @@ class OctService:
         with self._lock:
             cal, r = self.cal, self.zoom
         return cal if cal is None or r == 1.0 else cal.zoomed(r, self._zoom_centre)
+
+    def _on_task(self, t: m.TaskState) -> None:
+        """The robot's phase: while it moves the needle only along its axis, the scan line is held."""
+        with self._lock:
+            if self.planner is not None:
+                self.planner.hold_line(t.state in m.TaskState.AXIAL_STATES)
 
     def _on_perception(self, p: m.BScanPerception) -> None:
         with self._lock:

@@ -84,7 +84,8 @@ class PlannerSettings(BaseModel):
     plane_min_confidence: float = Field(MIN_CONFIDENCE, ge=0, le=1)
     plane_max_behind_m: float = Field(26e-6, gt=0, le=1e-3)  # a tip further behind than this is no hit
     plane_misses_to_step: int = Field(2, ge=1, le=20)
-    plane_lock_move_px: float = Field(10.0, gt=0, le=640)
+    plane_lock_move_px: float = Field(10.0, gt=0, le=640)  # a move across the needle's axis that drops the lock
+    plane_lock_along_px: float = Field(40.0, gt=0, le=640)  # ... and one along it
     # Parallax correction: the microscope camera's centre of projection above the focal plane (about the
     # objective's working distance; 0.15 m is the twin's) and its principal point (None: the image centre).
     # Off (None) by default: with 0.15 m on the twin, the live closed-loop benchmark trial (eye1, seed 0)

@@ -242,10 +242,30 @@ def test_plane_search_lock_is_dropped_when_the_tip_moves_away():
     planner.observe(scan_start=0.01, tip_found=False, confidence=0.0, tracking=True, now=0.01)  # -> +s
     planner.observe(scan_start=0.02, tip_found=False, confidence=0.0, tracking=True, now=0.02)  # -> -s
     planner.observe(scan_start=0.03, tip_found=True, confidence=0.9, tracking=True, now=0.03)  # lock -s
-    planner.update(_det(tip + [cfg.plane_lock_move_px + 1.0, 0.0], base + [cfg.plane_lock_move_px + 1.0, 0.0], 0.04))
+    across = np.array([0.0, cfg.plane_lock_move_px + 1.0])  # the axis runs along x
+    planner.update(_det(tip + across, base + across, 0.04))
     planner.observe(scan_start=0.05, tip_found=False, confidence=0.0, tracking=True, now=0.05)
     # Around the detected tip again: from -s the order of the 0-centred sweep goes on (+2s), not back to 0.
     assert planner.plane_offset_m == pytest.approx(2 * cfg.plane_step_m)
+
+
+@pytest.mark.parametrize("along_px, kept", [(25.0, True), (45.0, False)])
+def test_a_needle_sliding_along_its_axis_keeps_the_lock(along_px, kept):
+    """An insertion moves the detected tip along the needle's own axis: the offset that showed the needle
+    still does, so a miss then searches around it; far along the axis the lock goes as a sideways move's does."""
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=1)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])
+    planner.update(_det(tip, base, 0.0))
+    planner.observe(scan_start=0.01, tip_found=False, confidence=0.0, tracking=True, now=0.01)  # -> +s
+    planner.observe(scan_start=0.02, tip_found=False, confidence=0.0, tracking=True, now=0.02)  # -> -s
+    planner.observe(scan_start=0.03, tip_found=True, confidence=0.9, tracking=True, now=0.03)  # lock -s
+    along = np.array([along_px, 0.0])
+    planner.update(_det(tip + along, base + along, 0.04))
+    assert planner.plane_offset_m == pytest.approx(-cfg.plane_step_m)  # the locked offset is in use
+    planner.observe(scan_start=0.05, tip_found=False, confidence=0.0, tracking=True, now=0.05)
+    # Kept: the neighbours of -s, the one nearer 0 first (0); dropped: the 0-centred sweep goes on from -s (+2s).
+    assert planner.plane_offset_m == pytest.approx(0.0 if kept else 2 * cfg.plane_step_m)
 
 
 def test_a_fruitless_sweep_widens_the_search_until_it_finds_a_needle_far_off_and_a_new_track_narrows_it():
@@ -452,3 +472,29 @@ def test_plane_search_does_not_lock_onto_a_grazing_plane():
     placed = -0.25 * shifted.config.scan_length_m  # the tip sits a quarter of the line behind the centre
     shifted.observe(scan_start=0.01, tip_found=True, confidence=0.9, tracking=True, now=0.01, tip_along_m=placed)
     assert shifted.plane_offset_m == 0.0
+
+
+def test_a_held_line_takes_only_the_slide_along_the_axis_from_detections():
+    """Inserting, the needle moves along its own axis: the scan line stays where the needle was, however the
+    microscope's tip estimate wanders across the axis, and follows the detections again once released."""
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_search=False)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])  # the axis runs along x
+    for i in range(5):
+        planner.update(_det(tip, base, 0.01 * i))
+    planner.hold_line(True)
+    assert planner.holding_line
+    wander = np.array([15.0, 1.5])  # 15 px along the axis, 1.5 px (~20 µm) across it
+    plan = planner.update(_det(tip + wander, base + wander, 0.06))
+    assert plan.tracking and not plan.stale
+    assert plan.tip_px == pytest.approx(tip + [15.0, 0.0])  # slid along the held line, not across
+    assert _perp_offset_m(planner, plan, tip) == pytest.approx(0.0, abs=1e-9)
+    planner.hold_line(False)
+    plan = planner.update(_det(tip + wander, base + wander, 0.07))
+    assert plan.tip_px == pytest.approx(tip + wander)
+
+
+def test_holding_the_line_before_any_detection_holds_nothing():
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, PlannerConfig(angle_tau_s=0.0, predict=False))
+    planner.hold_line(True)
+    assert not planner.holding_line
