@@ -828,3 +828,11 @@ def test_the_insertion_slows_before_the_rpe_instead_of_meeting_the_supervisors_l
     room = (wf.trust.rpe_clearance_now() - ins.rpe_hold_m) / max(abs(float(u[2])), 0.2)
     assert lim is not None and lim.offset == pytest.approx(float(u @ o) + progress + room)
     assert progress + room < wf.insertion.distance_m  # short of the goal: the tissue is closer than it
+
+
+def test_the_axial_task_states_the_oct_holds_its_line_in_are_workflow_states():
+    """The OCT service holds its scan line in ``TaskState.AXIAL_STATES`` (shared), named by the robot's workflow."""
+    from services.robot.logic.workflow_core import TaskState as WorkflowState
+    from shared.messages import TaskState as TaskStateMessage
+
+    assert TaskStateMessage.AXIAL_STATES <= {s.value for s in WorkflowState}
