@@ -178,6 +178,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--out", type=Path, default=Path("results") / "soak")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--networks",
+        choices=("paper", "student"),
+        default=None,
+        help="the inference service's networks (default: its own choice, `networks: auto`)",
+    )
     args = ap.parse_args(argv)
     if args.minutes <= 0:
         ap.error("--minutes must be positive")
@@ -190,6 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     port = free_port()
     env = stack_env(port, {"EYESURG_LOG_LEVEL": "WARNING", "EYESURG_HTTP_PORT": str(free_port()), **twin_env()})
+    if args.networks is not None:
+        env["EYESURG_NETWORKS"] = args.networks
     router = spawn(
         [sys.executable, "-m", "eyesurg.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
         env,
@@ -234,7 +242,14 @@ def main(argv: list[str] | None = None) -> int:
         th.join(3)
         sampler.stop()
         figures, broken = evaluate(sampler.samples, Bounds(warmup_s=min(60.0, args.minutes * 15)))
-        report = {"minutes": args.minutes, "trials": results, "figures": figures, "broken_bounds": broken}
+        report = {
+            "minutes": args.minutes,
+            "networks": args.networks or "auto",
+            "successful": sum(1 for r in results if r["success"]),
+            "trials": results,
+            "figures": figures,
+            "broken_bounds": broken,
+        }
         (args.out / "soak.json").write_text(json.dumps(report, indent=1))
         print(json.dumps(report, indent=1))
         return 1 if broken else 0
