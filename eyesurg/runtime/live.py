@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import bisect
+import math
 import threading
 import time
 from collections import deque
@@ -136,23 +137,39 @@ class LiveRig:
 
 def ready_for_next_trial(rig: LiveRig, timeout_s: float = 60.0) -> None:
     """As an operator between trials on one stack: abort what is left of the last one, retract the needle
-    if it is still in, then start a new trial."""
+    if it is still in, then start a new trial.  Each command is sent once the robot's published task state
+    shows the last one taken (the state reaches the rig a task-state period late), and again if it was not.
+    """
 
     def state() -> str:
         t = rig.task()
         return t.state if t is not None else ""
 
-    if state() not in ("done", "aborted", "wait_entry", "wait_microscope_goal"):
-        rig.command("abort")
-        rig.advance(0.5)
-    if state() == "aborted":
-        rig.command("retract")
-        deadline = time.time() + timeout_s
-        while time.time() < deadline and state() not in ("done", "aborted"):
-            rig.advance(0.2)
-    if state() in ("done", "aborted"):
-        rig.command("new_trial")
-        rig.advance(1.0)
+    deadline = time.time() + timeout_s
+    sent: dict[str, float] = {}  # command -> when it was last sent
+
+    def send(action: str, retry_s: float = 1.0) -> None:
+        if time.time() - sent.get(action, -math.inf) >= retry_s:
+            rig.command(action)
+            sent[action] = time.time()
+
+    while time.time() < deadline:
+        s = state()
+        if s in ("wait_entry", "wait_microscope_goal"):
+            return
+        if s == "done":
+            send("new_trial")
+        elif s == "aborted":
+            # Retract first; a retract refused (nothing is in) leaves the state aborted, and the new trial
+            # is taken from here.
+            since = time.time() - sent.get("retract", -math.inf)
+            if since >= 4.0:
+                send("retract", retry_s=4.0)
+            elif since >= 1.5:
+                send("new_trial", retry_s=4.0)
+        elif s != "retract":  # mid-trial, paused (a retract that paused too), estopped: abort it
+            send("abort")
+        rig.advance(0.2)
 
 
 def bscan_limit_profile(hz: float, out: Path) -> Path:

@@ -75,11 +75,21 @@ class Sampler:
                 for k, v in st.pub_hz.items():
                     row[f"{name}.pub.{k}"] = v
                 row[f"{name}.drops"] = sum(st.drops.values())
+                row[f"{name}.queue_drops"] = sum(n for topic, n in st.drops.items() if _is_queue(topic))
         self.samples.append(row)
 
     def stop(self) -> None:
         self._sub.undeclare()
         self._task_sub.undeclare()
+
+
+def _is_queue(topic_id: str) -> bool:
+    """Is ``topic_id`` received through a FIFO queue (commands), whose drops lose messages?  Latest-only
+    subscriptions (frames, B-scans, detections, states) overwrite what was not read yet by design."""
+    from shared.bus import QOS
+
+    topic = tp.BY_ID.get(topic_id)
+    return topic is not None and not QOS[topic.qos].latest_only
 
 
 def rss_mb(pid: int) -> float:
@@ -118,8 +128,8 @@ def evaluate(samples: list[dict[str, Any]], bounds: Bounds) -> tuple[dict[str, A
                 figures[k]["compared_in"] = drop[0]
                 if drop[1]:
                     broken.append(drop[1])
-        if k.endswith(".drops") and k.startswith("robot.") and b > a:
-            broken.append(f"{k}: the robot's command queue dropped messages")
+        if k.endswith(".queue_drops") and b > a:
+            broken.append(f"{k}: a command queue dropped messages")
     return figures, broken
 
 

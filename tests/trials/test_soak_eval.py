@@ -12,7 +12,8 @@ def _samples(rss_end: float, rate_end: float, drops_end: int = 0):
                 "t": float(i),
                 "oct.rss_mb": 300 + f * (rss_end - 300),
                 "oct.pub.oct/bscan": 100 + f * (rate_end - 100),
-                "robot.drops": int(f * drops_end),
+                "robot.drops": int(f * drops_end) + i,  # latest-only slots overwritten: by design
+                "robot.queue_drops": int(f * drops_end),
             }
         )
     return out
@@ -26,7 +27,8 @@ def test_steady_run_passes():
 def test_memory_growth_rate_drop_and_command_drops_are_reported():
     _, broken = evaluate(_samples(500, 40, drops_end=3), Bounds(warmup_s=20))
     text = " ".join(broken)
-    assert "oct.rss_mb" in text and "oct.pub.oct/bscan" in text and "robot.drops" in text
+    assert "oct.rss_mb" in text and "oct.pub.oct/bscan" in text and "robot.queue_drops" in text
+    assert "robot.drops" not in text
 
 
 def test_no_samples_is_a_failure():
