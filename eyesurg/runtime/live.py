@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from eyesurg.trials.harness import OperatorConfig, TrialProcedure
+from eyesurg.trials.harness import OperatorConfig, TrialProcedure, TrialRig
 from eyesurg.trials.report import TrialResult, trial_plan, write_records
 from shared import messages as m
 from shared import topics as tp
@@ -135,7 +135,7 @@ class LiveRig:
         self.bus.close()
 
 
-def ready_for_next_trial(rig: LiveRig, timeout_s: float = 60.0) -> None:
+def ready_for_next_trial(rig: TrialRig, timeout_s: float = 60.0) -> None:
     """As an operator between trials on one stack: abort what is left of the last one, retract the needle
     if it is still in, then start a new trial.  Each command is sent once the robot's published task state
     shows the last one taken (the state reaches the rig a task-state period late), and again if it was not.
@@ -145,15 +145,15 @@ def ready_for_next_trial(rig: LiveRig, timeout_s: float = 60.0) -> None:
         t = rig.task()
         return t.state if t is not None else ""
 
-    deadline = time.time() + timeout_s
+    deadline = rig.now() + timeout_s
     sent: dict[str, float] = {}  # command -> when it was last sent
 
     def send(action: str, retry_s: float = 1.0) -> None:
-        if time.time() - sent.get(action, -math.inf) >= retry_s:
+        if rig.now() - sent.get(action, -math.inf) >= retry_s:
             rig.command(action)
-            sent[action] = time.time()
+            sent[action] = rig.now()
 
-    while time.time() < deadline:
+    while rig.now() < deadline:
         s = state()
         if s in ("wait_entry", "wait_microscope_goal"):
             return
@@ -162,7 +162,7 @@ def ready_for_next_trial(rig: LiveRig, timeout_s: float = 60.0) -> None:
         elif s == "aborted":
             # Retract first; a retract refused (nothing is in) leaves the state aborted, and the new trial
             # is taken from here.
-            since = time.time() - sent.get("retract", -math.inf)
+            since = rig.now() - sent.get("retract", -math.inf)
             if since >= 4.0:
                 send("retract", retry_s=4.0)
             elif since >= 1.5:
