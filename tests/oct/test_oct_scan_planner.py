@@ -234,7 +234,8 @@ def test_plane_search_follows_a_tip_drifting_off_the_plane():
     assert planner.plane_offset_m == pytest.approx(0.0)
 
 
-def test_plane_search_lock_is_dropped_when_the_tip_moves_away():
+def _locked_at_minus_one_step():
+    """A planner whose search found the needle at -s (a needle along x, one miss per step)."""
     cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=1)
     planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
     tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])
@@ -242,6 +243,11 @@ def test_plane_search_lock_is_dropped_when_the_tip_moves_away():
     planner.observe(scan_start=0.01, tip_found=False, confidence=0.0, tracking=True, now=0.01)  # -> +s
     planner.observe(scan_start=0.02, tip_found=False, confidence=0.0, tracking=True, now=0.02)  # -> -s
     planner.observe(scan_start=0.03, tip_found=True, confidence=0.9, tracking=True, now=0.03)  # lock -s
+    return cfg, planner, tip, base
+
+
+def test_plane_search_lock_is_dropped_when_the_tip_moves_away():
+    cfg, planner, tip, base = _locked_at_minus_one_step()
     across = np.array([0.0, cfg.plane_lock_move_px + 1.0])  # the axis runs along x
     planner.update(_det(tip + across, base + across, 0.04))
     planner.observe(scan_start=0.05, tip_found=False, confidence=0.0, tracking=True, now=0.05)
@@ -253,13 +259,7 @@ def test_plane_search_lock_is_dropped_when_the_tip_moves_away():
 def test_a_needle_sliding_along_its_axis_keeps_the_lock(along_px, kept):
     """An insertion moves the detected tip along the needle's own axis: the offset that showed the needle
     still does, so a miss then searches around it; far along the axis the lock goes as a sideways move's does."""
-    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=1)
-    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
-    tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])
-    planner.update(_det(tip, base, 0.0))
-    planner.observe(scan_start=0.01, tip_found=False, confidence=0.0, tracking=True, now=0.01)  # -> +s
-    planner.observe(scan_start=0.02, tip_found=False, confidence=0.0, tracking=True, now=0.02)  # -> -s
-    planner.observe(scan_start=0.03, tip_found=True, confidence=0.9, tracking=True, now=0.03)  # lock -s
+    cfg, planner, tip, base = _locked_at_minus_one_step()
     along = np.array([along_px, 0.0])
     planner.update(_det(tip + along, base + along, 0.04))
     assert planner.plane_offset_m == pytest.approx(-cfg.plane_step_m)  # the locked offset is in use
