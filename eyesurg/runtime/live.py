@@ -62,8 +62,9 @@ class LiveRig:
     def _on_truth(self, x: Any) -> None:
         with self._lock:
             self._last["truth"] = x
-            t = float(x.payload.get("time", 0.0)) if isinstance(x.payload, dict) else 0.0
-            if not self._truths or t > self._truths[-1][0]:
+            raw = x.payload.get("time") if isinstance(x.payload, dict) else None
+            t = float(raw) if isinstance(raw, (int, float)) and not isinstance(raw, bool) else math.nan
+            if math.isfinite(t) and (not self._truths or t > self._truths[-1][0]):  # time order, for truth_at
                 self._truths.append((t, x))
 
     def _on_state(self, s: m.RobotState) -> None:

@@ -328,10 +328,9 @@ class ScanPlanner:
         if not on:
             self._line = None
         elif self._line is None and self._axis is not None and self._history:
-            tips = np.array([x for _, x in self._history])
-            t_last = self._history[-1][0]
+            t_last = self._history[-1][0]  # the newest is always among the recent ones
             recent = np.array([x for t, x in self._history if t >= t_last - self.config.predict_window_s])
-            self._line = ((recent if len(recent) else tips).mean(axis=0), self._axis.copy())
+            self._line = (recent.mean(axis=0), self._axis.copy())
 
     @property
     def holding_line(self) -> bool:

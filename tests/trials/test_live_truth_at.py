@@ -11,6 +11,7 @@ import time
 import numpy as np
 
 from eyesurg.runtime.live import LiveRig
+from shared import messages as m
 from shared import topics as tp
 from shared.bus import ZenohBus
 from shared.twin.feed import truth_message
@@ -37,6 +38,25 @@ def test_truth_at_picks_the_truth_nearest_in_time(peer_factory):
         assert np.isclose(rig.truth_at(9.0).time, 10.00)
         assert np.isclose(rig.truth_at(11.0).time, 10.06)
         assert np.isclose(rig.truth_at(10.04).indentation, 2e-6)
+    finally:
+        rig.close()
+        twin.close()
+
+
+def test_a_truth_without_a_usable_time_is_not_kept_for_truth_at(peer_factory):
+    twin = ZenohBus(peer_factory(), "robot", alive=False)
+    twin.subscribe(tp.OPERATOR, lambda _m: None)
+    rig = LiveRig(peer_factory(), "eye1")
+    try:
+        pub = twin.publisher(tp.SIM_TRUTH)
+        assert pub.wait_for_subscribers(10.0)
+        base = Rig(eye="eye1").static_truth()
+        for t in (float("nan"), "soon", 10.0):
+            pub.put(m.SimTruth(payload={**base.to_dict(), "time": t}))
+        deadline = time.time() + 5.0
+        while time.time() < deadline and (rig.truth() is None or rig.truth().time != 10.0):
+            time.sleep(0.02)
+        assert np.isclose(rig.truth_at(0.0).time, 10.0)  # the NaN and the string never entered the history
     finally:
         rig.close()
         twin.close()
