@@ -11,9 +11,18 @@ import pytest
 from eyesurg.sim.plant import KinematicPlant, PlanarRetina, SyntheticCamera
 from services.robot.logic.kinematics import Kinematics
 from services.robot.logic.loop import AutonomyLoop
+from services.robot.logic.retina_motion import RetinaMotion
 from services.robot.logic.settings import InsertionSettings, PerceptionSettings, RobotSettings, WorkflowSettings
+from services.robot.logic.types import (
+    BScanGeometry,
+    BScanPerception,
+    MotionMode,
+    OperatorCommand,
+    RobotState,
+    Stop,
+    StopCode,
+)
 from services.robot.logic.types import CommandKind as K
-from services.robot.logic.types import MotionMode, OperatorCommand, RobotState, Stop, StopCode
 from services.robot.logic.workflow import TaskState, Workflow
 
 KIN = Kinematics()
@@ -357,6 +366,61 @@ def test_a_rising_retina_is_judged_where_it_is_predicted_now(trial):
     carried = wf.trust.carried_forward(b, b.tip_to_rpe_m())
     assert now is not None and carried is not None and now < carried
     assert wf.trust.retina.velocity() == pytest.approx(50e-6, rel=0.05)  # 2 µm per 40 ms
+
+
+def test_the_dimple_springing_back_under_the_tip_is_not_the_retina_rising(trial):
+    """Past the puncture the RPE under the tip springs back up (the needle's dimple relaxes) while the retina
+    ahead of the tip stays put: the clearance is the latest B-scan's, carried forward, with no rise on top."""
+    wf, robot, b = _inserting(trial)
+    wf.trust.retina.reset()
+    cols = np.arange(b.geometry.n_alines)
+    near = np.abs(cols - b.tip_px[0]) * b.geometry.aline_spacing_m < 0.3e-3
+    t = robot.t
+    for v in [30.0, 28.0, 24.0, 20.0, 18.0]:  # under the tip only
+        t = round(t + 0.04, 6)
+        rows = b.rpe_row.copy()
+        rows[near] -= (b.tip_to_rpe_m() - v * 1e-6) / b.geometry.depth_spacing_m
+        wf.step(t, replace(robot, t=t), None, replace(b, rpe_row=rows, received_t=t, latency_s=0.0))
+    late = replace(wf.trust.bscan, received_t=t + 0.06, latency_s=0.06)
+    wf.step(t + 0.06, replace(robot, t=t + 0.06), None, late)
+    carried = wf.trust.carried_forward(wf.trust.bscan, wf.trust.bscan.tip_to_rpe_m())
+    assert wf.trust.retina.velocity() == pytest.approx(0.0, abs=1e-6)
+    assert wf.trust.rpe_clearance_now() == pytest.approx(carried)
+
+
+def test_the_retina_is_measured_ahead_of_the_tip_away_from_the_shaft(trial):
+    """The reference RPE lies beyond the dimple on the side away from the needle's base; a B-scan whose
+    stretch there is unsegmented gives no reference."""
+    _, _, b = _inserting(trial)
+    rm = RetinaMotion()
+    ref = rm.reference(b)
+    assert ref is not None
+    dz = b.geometry.depth_spacing_m
+    cols = np.arange(b.geometry.n_alines)
+    ahead = (cols - b.tip_px[0]) * np.sign(b.tip_px[0] - b.base_px[0])
+    behind_rows = np.where(ahead < 0, b.rpe_row - 40.0, b.rpe_row)  # the shaft's side: ignored
+    assert rm.reference(replace(b, rpe_row=behind_rows)) == pytest.approx(ref)
+    up = np.where(ahead > 0, b.rpe_row - 4.0, b.rpe_row)  # 4 rows higher ahead of the tip
+    assert rm.reference(replace(b, rpe_row=up)) == pytest.approx((ref[0] + 4 * dz, ref[1]))
+    unsegmented = b.layer_valid & (ahead <= 0)
+    assert rm.reference(replace(b, layer_valid=unsegmented)) is None
+
+
+def test_a_sloped_retina_sliding_under_a_moving_needle_is_not_its_own_motion():
+    """The tip advances 100 µm per B-scan over an RPE rising 0.2 µm per µm ahead: the reference stretch rises
+    with it, yet the retina itself stands still; the rise under the tip is the slope times the tip's move."""
+    g = BScanGeometry(5.3e-6, 2.6e-6, 512, 1024)
+    cols = np.arange(g.n_alines)
+    rm = RetinaMotion()
+    for i in range(6):
+        along = 100e-6 * i
+        lateral = along + (cols - 256.0) * g.aline_spacing_m
+        rpe = 800.0 - 0.2 * lateral / g.depth_spacing_m
+        b = BScanPerception(0.04 * i, (256.0, 600.0), (156.0, 560.0), 0.9, rpe - 80.0, rpe, np.ones(512, bool), g)
+        rm.observe(b, along)
+    assert rm.velocity() == pytest.approx(0.0, abs=1e-9)
+    assert rm.rise(0.2, 0.3, moved_along_m=50e-6) == pytest.approx(10e-6, rel=1e-6)
+    assert rm.rise(0.2, 0.3) == pytest.approx(0.0, abs=1e-12)
 
 
 def test_tissue_rising_onto_the_needle_makes_it_back_off_along_its_axis(trial):

@@ -14,8 +14,8 @@ while the tip, by the latest trusted B-scan carried forward by the motion since,
 it, and goes on once the tip is ``rpe_hold_hysteresis_m`` further away; held longer than
 ``rpe_hold_max_s``, it pauses for the operator.  The clearance is judged where the retina is now:
 the trusted B-scan's, carried forward by the motion since, or lower if the retina has been rising
-(``RetinaMotion``, predicted over the pipeline's latency).  When the tissue comes up closer than
-``rpe_backoff_m`` onto the needle, during the insertion or while it holds for the injection, the
+(``RetinaMotion``: measured ahead of the tip, beyond its dimple, and predicted over the pipeline's
+latency).  When the tissue comes up closer than ``rpe_backoff_m`` onto the needle, during the insertion or while it holds for the injection, the
 needle backs off along its own axis until the tip is ``rpe_hold_m + rpe_hold_hysteresis_m`` above the
 RPE again, and the insertion goes on from there once the retina moves back.
 """

@@ -52,7 +52,7 @@ class PerceptionTrust:
         self.motion = MotionCheck(core.s.motion_check)
         self.jacobian: Callable[[], np.ndarray] | None = None  # the servo's image Jacobian, for the motion check
         self._jumped: tuple[MicroscopeDetection, str] | None = None  # the newest detection the check refused
-        self.retina = RetinaMotion()  # the RPE's height under the tip, from the trusted B-scans
+        self.retina = RetinaMotion()  # the retina's height ahead of the tip, from the trusted B-scans
 
     def take(self, detection: MicroscopeDetection | None, bscan: BScanPerception | None) -> tuple[bool, bool]:
         """Take this cycle's new perceptions (``None``: nothing new); whether each brought a trusted one."""
@@ -77,20 +77,28 @@ class PerceptionTrust:
                 self._observe_retina(bscan)
         return new_det, new_bscan
 
+    def _along(self, p: np.ndarray) -> float:
+        """Position ``p`` along the needle's axis seen from above (the B-scan's lateral direction)."""
+        d = self.core.d
+        n = 0.0 if d is None else float(np.hypot(d[0], d[1]))
+        return 0.0 if d is None or n < 1e-9 else float(p[:2] @ d[:2]) / n
+
     def _observe_retina(self, b: BScanPerception) -> None:
-        to_rpe, p = b.tip_to_rpe_m(), self.core.history.at(b.capture_t)
-        if to_rpe is not None and p is not None:
-            self.retina.observe(b.capture_t, float(p[2]) - to_rpe)
+        p = self.core.history.at(b.capture_t)
+        if p is not None:
+            self.retina.observe(b, self._along(p))
 
     def rpe_clearance_now(self) -> float | None:
         """The tip's height above the RPE now: the trusted B-scan's, carried forward by the robot's motion
-        since, and lower still if the retina has been rising (predicted over the pipeline's latency)."""
-        b = self.bscan
+        since, and lower still by how far the retina rose since that B-scan's capture (predicted over the
+        pipeline's latency)."""
+        b, core = self.bscan, self.core
         carried = self.carried_forward(b, b.tip_to_rpe_m() if b is not None else None)
-        z = self.retina.rpe_z(self.core.t)
-        if carried is None or z is None or self.core.p is None:
+        if carried is None or b is None or core.p is None:
             return carried
-        return min(carried, float(self.core.p[2]) - z)
+        moved = self._along(core.p) - self._along(cast(np.ndarray, core.history.at(b.capture_t)))  # carried: covered
+        rise = self.retina.rise(b.capture_t, core.t, moved)
+        return carried if rise is None else carried - max(0.0, rise)
 
     def _contradicts_motion(self, det: MicroscopeDetection) -> str | None:
         p = self.core.history.at(det.capture_t)
