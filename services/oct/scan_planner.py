@@ -42,6 +42,13 @@ makes that usable on a live stream:
   ``plane_lock_move_px`` across the needle's axis, or the longer ``plane_lock_along_px`` along it: a needle
   sliding along its own axis (an insertion) stays in the plane that showed it.  Only B-scans acquired after the last step count, so the search waits for the
   evidence of its own move.
+* cross-scans: a defocused microscope estimate can sit 100 µm or more beside the needle, beyond the
+  grid.  After ``cross_scan_after_misses`` B-scans in a row missed the tip, ``cross_plan`` asks for B-scans
+  across the axis (through the detected tip, then ``cross_scan_behind_m`` behind and ahead of it: a steep
+  needle leaves the B-scan's top a few hundred µm behind its tip, and an estimate ahead of the true tip
+  has no shaft under it); ``observe_cross`` takes where one met the needle (``cross_scan.needle_aline``:
+  its shadow), and the grid then centres on that offset until the detected tip moves on.  A base the net
+  reports on the other side of the tip is the same line: the axis keeps its sign.
 * held line: while the robot moves the needle only along its own axis (``hold_line``: inserting,
   holding for the injection, retracting; the OCT service follows the robot's task state), the scan
   line stays where the needle was and each detection only slides the tip along it.  The microscope's
@@ -112,6 +119,16 @@ class PlannerConfig:
     # a back-off) stays in the plane that showed it, and that offset must stay.
     plane_lock_move_px: float = 10.0
     plane_lock_along_px: float = 40.0
+    # Cross-scan: after this many B-scans in a row missed the tip, B-scans across the needle's axis (through
+    # the detected tip, then cross_scan_behind_m behind and ahead of it: a steep needle leaves the top of the
+    # B-scan a few hundred µm behind its tip) measure where the needle lies beside the line; the plane search
+    # then centres there (within cross_scan_max_offset_m).  A defocused tip estimate can sit 100 µm or more
+    # beside the needle, beyond the plane search's grid.
+    cross_scan: bool = True
+    cross_scan_after_misses: int = 6
+    cross_scan_length_m: float = 0.8e-3
+    cross_scan_behind_m: float = 0.1e-3
+    cross_scan_max_offset_m: float = 0.3e-3
     # Parallax correction (see the module docstring): the camera's centre of projection above the focal
     # plane, and its principal point (None: the image centre).  None turns the correction off.
     camera_distance_m: float | None = None
@@ -237,6 +254,12 @@ class ScanPlanner:
         self.n_plane_steps = 0
         self._tip_height_m: float | None = None  # tip above the ILM, from the latest B-scan that showed it
         self._line: tuple[np.ndarray, np.ndarray] | None = None  # (point, unit axis) held while the needle slides
+        self._base_m = 0.0  # where the search grid is centred: the detected tip, or the latest cross-scan's needle
+        self._cross_misses = 0  # B-scans in a row that missed the tip, since the last hit or cross-scan
+        self._cross: tuple[np.ndarray, np.ndarray] | None = None  # the cross-scan out: (centre px, unit normal)
+        self._cross_along: list[float] = []  # cross-scans still to run: where along the axis, in behind_m
+        self.n_cross_scans = 0
+        self.n_cross_found = 0
         pp = config.camera_principal_px if config.camera_principal_px is not None else config.default_center_px
         self._pp = np.asarray(pp, dtype=float)
         if config.mode == "fixed" and config.fixed_center_px is not None:
@@ -352,6 +375,10 @@ class ScanPlanner:
         fresh_start = self._last_good is None or (det.time - self._last_good.time) > self.config.detection_timeout_s
         if length >= self.config.min_axis_px:
             raw = d / length
+            # A needle cannot turn round in the image: a base reported on the other side of the tip is the same
+            # line (a net's base flips now and then at a defocused pose), not a reversed needle to blend with.
+            if self._axis is not None and not fresh_start and float(raw @ self._axis) < 0.0:
+                raw = -raw
             if self._axis is None or fresh_start or self.config.angle_tau_s <= 0.0:
                 self._axis = raw
             else:
@@ -366,10 +393,14 @@ class ScanPlanner:
             self._history.clear()
             self._offset_m, self._misses = 0.0, 0  # a new track: the old offset means nothing
             self._locked_m, self._lock_tip = 0.0, None
+            self._base_m, self._cross_misses = 0.0, 0
             self._restart_sweep(tip)
             self._tip_height_m = None  # until a B-scan of this track shows the tip
         elif self._lock_tip is not None and self._moved(tip, self._lock_tip):
             self._locked_m, self._lock_tip = 0.0, None  # search around the detected tip again
+            if self._base_m != 0.0:  # a cross-scan's offset, too, belonged to where it was measured
+                self._base_m = 0.0
+                self._offset_m, self._changed_at = 0.0, det.time
             self._restart_sweep(tip)
         elif self._sweep_tip is not None and self._moved(tip, self._sweep_tip):
             # The misses of this sweep were a moving needle's (the plane lags it): they say nothing of
@@ -444,12 +475,13 @@ class ScanPlanner:
         if self._good is None or not self._good.tracking:
             return  # no fresh microscope detection: a miss says nothing about the plane
         if tip_found and confidence >= c.plane_min_confidence:
-            self._misses = 0  # keep the offset that shows the tip, and search around it next time
+            self._misses = self._cross_misses = 0  # keep the offset that shows the tip, and search around it next time
             self._locked_m, self._search_i = self._offset_m, 0
             self._lock_tip = np.asarray(self._last_good.tip_px, float) if self._last_good is not None else None
             self._swept, self._sweep_tip = 1, self._lock_tip
             return
         self._misses += 1
+        self._cross_misses += 1
         if self._misses < c.plane_misses_to_step:
             return
         self._misses = 0
@@ -468,6 +500,10 @@ class ScanPlanner:
         self._offset_m = cands[self._search_i]
         self._changed_at = now
         self.n_plane_steps += 1
+        self._replan("tracking (plane search)")
+
+    def _replan(self, reason: str) -> None:
+        """The tracking plan again from the last detection, with the offset now in use."""
         if self._last_good is not None and self._axis is not None:
             self._good = self._make(
                 np.asarray(self._last_good.tip_px, float),
@@ -476,8 +512,68 @@ class ScanPlanner:
                 stale=False,
                 det=self._last_good,
                 centre_is_tip=True,
-                reason="tracking (plane search)",
+                reason=reason,
             )
+
+    def cross_plan(self) -> ScanPlan | None:
+        """A B-scan across the needle's axis, when the search asks for one (``cross_scan_after_misses``
+        B-scans in a row missed the tip); its result goes to ``observe_cross``.  None: none is due."""
+        c = self.config
+        usable = c.cross_scan and c.plane_search and c.mode == "track" and self._line is None
+        if not usable or self._last_good is None or self._axis is None or self._good is None or not self._good.tracking:
+            self._cross_along = []
+            return None
+        if not self._cross_along:
+            if self._cross_misses < c.cross_scan_after_misses:
+                return None
+            self._cross_misses = 0
+            # Through the detected tip, then behind it and ahead: an estimate ahead of the true tip has no
+            # shaft under it, and a net's base (the axis's sign) may be flipped.
+            self._cross_along = [0.0, 1.0, -1.0]
+        side = self._cross_along.pop(0)
+        axis = self._axis
+        normal = np.array([-axis[1], axis[0]])
+        tip = self.beam_point(np.asarray(self._last_good.tip_px, float))
+        centre = tip - side * (c.cross_scan_behind_m / c.microscope_px_m) * axis
+        dx = (0.5 * c.cross_scan_length_m / c.microscope_px_m) * normal
+        v0, dv, clamped = clip_scan(
+            self.cal.voltage_for(centre), self.cal.delta_voltage_for(dx), self.v_min, self.v_max
+        )
+        self._cross = (centre, normal)
+        self.n_cross_scans += 1
+        return ScanPlan(
+            x0_px=centre,
+            dx_px=dx,
+            v0=v0,
+            dv=dv,
+            tracking=False,
+            stale=False,
+            clamped=clamped,
+            detection_seq=self._last_good.seq,
+            detection_time=self._last_good.time,
+            tip_px=np.asarray(self._last_good.tip_px, float),
+            reason="cross-scan",
+        )
+
+    def observe_cross(self, needle_v: np.ndarray | None, now: float) -> None:
+        """The cross-scan's verdict: the galvo voltages at which its beam met the needle (None: it did not).
+        The search then centres on the needle's offset beside the detected tip and starts there."""
+        cross, self._cross = self._cross, None
+        if cross is None or needle_v is None:
+            return
+        centre, normal = cross
+        c = self.config
+        across_m = float((self.cal.pixel_for(needle_v) - centre) @ normal) * c.microscope_px_m
+        if not math.isfinite(across_m) or abs(across_m) > c.cross_scan_max_offset_m:
+            return
+        self.n_cross_found += 1
+        self._cross_along = []
+        self._base_m = self._offset_m = self._locked_m = across_m
+        self._lock_tip = np.asarray(self._last_good.tip_px, float) if self._last_good is not None else None
+        self._misses = 0
+        self._restart_sweep(self._lock_tip if self._lock_tip is not None else centre)
+        self._changed_at = now
+        self._replan("tracking (cross-scan)")
 
     def _moved(self, tip: np.ndarray, ref: np.ndarray) -> bool:
         """Has the detected tip moved from ``ref`` far enough that the plane's offset means nothing there:
@@ -499,12 +595,13 @@ class ScanPlanner:
     def _candidates(self) -> list[float]:
         """The offsets the search visits, nearest the locked one first (ties: nearer the detected tip)."""
         c = self.config
+        b = self._base_m
         grid = [
-            float(np.clip(k * c.plane_step_m, -c.plane_max_offset_m, c.plane_max_offset_m))
+            float(np.clip(b + k * c.plane_step_m, b - c.plane_max_offset_m, b + c.plane_max_offset_m))
             for k in range(-self._ring, self._ring + 1)
         ]
         grid = list(dict.fromkeys(grid))  # the cap may merge grid points
-        return sorted(grid, key=lambda o: (round(abs(o - self._locked_m), 12), abs(o), -o))
+        return sorted(grid, key=lambda o: (round(abs(o - self._locked_m), 12), round(abs(o - b), 12), -o))
 
     @property
     def plane_offset_m(self) -> float:

@@ -86,6 +86,11 @@ class PlannerSettings(BaseModel):
     plane_misses_to_step: int = Field(2, ge=1, le=20)
     plane_lock_move_px: float = Field(10.0, gt=0, le=640)  # a move across the needle's axis that drops the lock
     plane_lock_along_px: float = Field(40.0, gt=0, le=640)  # ... and one along it
+    cross_scan: bool = True  # a B-scan across the needle's axis when the plane search keeps missing
+    cross_scan_after_misses: int = Field(6, ge=1, le=100)
+    cross_scan_length_m: float = Field(0.8e-3, gt=0, le=5e-3)
+    cross_scan_behind_m: float = Field(0.1e-3, ge=0, le=3e-3)
+    cross_scan_max_offset_m: float = Field(0.3e-3, ge=0, le=2.5e-3)
     # Parallax correction: the microscope camera's centre of projection above the focal plane (about the
     # objective's working distance; 0.15 m is the twin's) and its principal point (None: the image centre).
     # Off (None) by default: with 0.15 m on the twin, the live closed-loop benchmark trial (eye1, seed 0)

@@ -498,3 +498,87 @@ def test_holding_the_line_before_any_detection_holds_nothing():
     planner = ScanPlanner(CAL, V_MIN, V_MAX, PlannerConfig(angle_tau_s=0.0, predict=False))
     planner.hold_line(True)
     assert not planner.holding_line
+
+
+def _missed(planner, tip, base, t, n):
+    for _ in range(n):
+        t += 0.01
+        planner.update(_det(tip, base, t))
+        planner.observe(scan_start=t, tip_found=False, confidence=0.0, tracking=True, now=t)
+    return t
+
+
+def test_b_scans_that_keep_missing_ask_for_cross_scans_through_behind_and_ahead_of_the_tip():
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, cross_scan_after_misses=4)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])  # the axis runs along +x
+    planner.update(_det(tip, base, 0.0))
+    t = _missed(planner, tip, base, 0.0, 3)
+    assert planner.cross_plan() is None
+    t = _missed(planner, tip, base, t, 1)
+    behind_px = cfg.cross_scan_behind_m / cfg.microscope_px_m
+    centres = []
+    for _ in range(3):
+        plan = planner.cross_plan()
+        assert plan is not None and plan.reason == "cross-scan"
+        assert abs(plan.dx_px[0]) < 1e-9  # across the axis
+        assert 2 * np.linalg.norm(plan.dx_px) * cfg.microscope_px_m == pytest.approx(cfg.cross_scan_length_m)
+        centres.append(round(float(plan.x0_px[0] - tip[0]) / behind_px, 9))
+        planner.observe_cross(None, t)  # nothing there
+    assert centres == [0.0, -1.0, 1.0]  # through the tip, behind it (towards the base), ahead
+    assert planner.cross_plan() is None  # until the next misses
+    assert planner.n_cross_scans == 3 and planner.n_cross_found == 0
+
+
+def test_a_cross_scan_that_finds_the_needle_moves_the_plane_there_beyond_the_search_grid():
+    """The microscope's tip is 150 µm beside the needle (a defocused start), further than the plane search
+    reaches: the cross-scan measures it, the tracking line moves there and searches around it; once the
+    detected tip moves on, the offset goes (it was that place's)."""
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, cross_scan_after_misses=2)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])
+    planner.update(_det(tip, base, 0.0))
+    t = _missed(planner, tip, base, 0.0, 2)
+    plan = planner.cross_plan()
+    assert plan is not None
+    true_off = -150e-6
+    needle_px = plan.x0_px + np.array([0.0, true_off / cfg.microscope_px_m])  # the planner's normal is +y here
+    planner.observe_cross(CAL.voltage_for(needle_px), t)
+    assert planner.n_cross_found == 1 and planner.plane_offset_m == pytest.approx(true_off)
+    assert abs(true_off) > cfg.plane_max_offset_m
+    track = planner.plan(t + 0.01)
+    assert _perp_offset_m(planner, track, tip) == pytest.approx(true_off)
+    assert track.reason == "tracking (cross-scan)"
+    t = _missed(planner, tip, base, t + 0.01, cfg.plane_misses_to_step)  # a miss there: its neighbours
+    assert abs(planner.plane_offset_m - true_off) == pytest.approx(cfg.plane_step_m)
+    moved = np.array([0.0, cfg.plane_lock_move_px + 1.0])
+    planner.observe(scan_start=t, tip_found=True, confidence=0.9, tracking=True, now=t)  # lock it
+    planner.update(_det(tip + moved, base + moved, t + 0.01))
+    assert planner.plane_offset_m == 0.0
+
+
+def test_a_cross_scan_outside_its_reach_or_a_held_line_changes_nothing():
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, cross_scan_after_misses=1)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])
+    planner.update(_det(tip, base, 0.0))
+    t = _missed(planner, tip, base, 0.0, 1)
+    plan = planner.cross_plan()
+    assert plan is not None
+    far = plan.x0_px + np.array([0.0, 1.2 * cfg.cross_scan_max_offset_m / cfg.microscope_px_m])
+    before = planner.plane_offset_m
+    planner.observe_cross(CAL.voltage_for(far), t)
+    assert planner.plane_offset_m == before and planner.n_cross_found == 0
+    planner.hold_line(True)  # inserting: the line stays, no cross-scans
+    _missed(planner, tip, base, t, 3)
+    assert planner.cross_plan() is None
+
+
+def test_a_base_reported_behind_the_tip_and_then_ahead_of_it_keeps_the_axis():
+    cfg = PlannerConfig(angle_tau_s=0.08, predict=False)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])
+    planner.update(_det(tip, base, 0.0))
+    plan = planner.update(_det(tip, 2 * tip - base, 0.03))  # the net's base flipped to the other side
+    u = plan.dx_px / np.linalg.norm(plan.dx_px)
+    assert u @ (tip - base) / np.linalg.norm(tip - base) == pytest.approx(1.0)
