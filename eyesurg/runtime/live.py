@@ -235,14 +235,28 @@ def spawn_trial_stack(
     return [proc], f"tcp/127.0.0.1:{port}"
 
 
-def run_live_campaign(args: argparse.Namespace, eyes: list[str], out: Path) -> list[TrialResult]:
+def run_live_campaign(
+    args: argparse.Namespace, eyes: list[str], out: Path, held: list[TrialResult] | None = None
+) -> list[TrialResult]:
     """Trials against running services.  Without ``--connect`` each trial gets a fresh stack whose twin is
     seeded with the trial's seed, so trial i starts where lockstep trial i starts; against an external
-    stack (``--connect``) the trials follow one another, each from where the last one left the needle."""
-    from eyesurg.launcher import stop_all
+    stack (``--connect``) the trials follow one another, each from where the last one left the needle.
+    Trials ``held`` (a resumed folder's) are not run again."""
+    from tqdm import tqdm
 
-    results: list[TrialResult] = []
-    for i, (eye, seed) in enumerate(trial_plan(args.n, eyes, args.seed)):
+    from eyesurg.launcher import stop_all
+    from eyesurg.trials.resume import in_plan_order
+
+    plan = trial_plan(args.n, eyes, args.seed)
+    ids = [f"live-{eye}-{seed}" for eye, seed in plan]
+    results: list[TrialResult] = [r for r in held or [] if r.trial_id in ids]
+    have = {r.trial_id for r in results}
+    bar = tqdm(total=len(plan), initial=len(results), desc="live trials", unit="trial")
+    ran = 0
+    for (eye, seed), tid in zip(plan, ids, strict=True):
+        if tid in have:
+            continue
+        i, ran = ran, ran + 1
         procs: list = []
         connect = args.connect
         if connect is None:
@@ -251,7 +265,7 @@ def run_live_campaign(args: argparse.Namespace, eyes: list[str], out: Path) -> l
         session = open_session(zenoh_config("peer", [connect]))
         rig = LiveRig(session, eye)
         try:
-            if args.connect is not None and i > 0:
+            if args.connect is not None and (i > 0 or len(results) > 0):
                 ready_for_next_trial(rig)
             rig.reset_samples()
             recorder_stop, rec = None, None
@@ -272,7 +286,7 @@ def run_live_campaign(args: argparse.Namespace, eyes: list[str], out: Path) -> l
                 rec.join(10)
             results.append(
                 TrialResult(
-                    f"live-{eye}-{seed}",
+                    tid,
                     eye,
                     "autonomous",
                     seed,
@@ -286,12 +300,12 @@ def run_live_campaign(args: argparse.Namespace, eyes: list[str], out: Path) -> l
                     outc.notes,
                 )
             )
-            write_records(results, out)  # after every trial, so a campaign cut short keeps what it ran
-            print(
-                f"trial {len(results)}/{args.n} {eye} seed {seed}: {'ok' if outc.success else outc.failure}", flush=True
-            )
+            write_records(in_plan_order(results, ids), out)  # after every trial: a campaign cut short can resume
+            bar.update(1)
+            bar.set_postfix(ok=sum(r.success for r in results), last="ok" if outc.success else outc.failure[:30])
         finally:
             rig.close()
             session.close()
             stop_all(procs)
-    return results
+    bar.close()
+    return in_plan_order(results, ids)

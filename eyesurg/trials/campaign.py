@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from eyesurg.trials.harness import ASSISTED, AUTONOMOUS, OperatorConfig, TrialProcedure
 from eyesurg.trials.report import TrialResult, figures, load_records, markdown_report, trial_plan, write_records
+from eyesurg.trials.resume import ResumeError, in_plan_order, open_campaign
 
 PAPER_EYES = ("eye1", "eye2", "eye3")
 #: Robustness trials' seeds start here unless --seed says otherwise: never those of the shipped campaigns.
@@ -92,6 +93,12 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         metavar="NAME",
         help="lockstep: run --n trials of each named family (repeatable; 'all': every family in the file)",
+    )
+    ap.add_argument(
+        "--resume",
+        action="store_true",
+        help="go on with the campaign in --out: run only the trials it does not hold yet (same options, same "
+        "commit; eyesurg/trials/resume.py)",
     )
     ap.add_argument(
         "--combine",
@@ -187,6 +194,11 @@ def lockstep_config(args: argparse.Namespace, **kw: Any) -> Any:
     return cfg
 
 
+def lockstep_trial_id(mode: str, eye: str, seed: int, conditions: Any = None) -> str:
+    prefix = f"{conditions.family}-" if conditions is not None else ""
+    return f"{prefix}{mode[:4]}-{eye.replace(':', '')}-{seed}"
+
+
 def run_lockstep_trial(
     eye: str, seed: int, args: argparse.Namespace, engine: Any, cal_dir: str, conditions: Any = None
 ) -> TrialResult:
@@ -202,9 +214,8 @@ def run_lockstep_trial(
         fired = list(rig.events_fired)
     finally:
         rig.close()
-    prefix = f"{conditions.family}-" if conditions is not None else ""
     return TrialResult(
-        f"{prefix}{mode[:4]}-{eye.replace(':', '')}-{seed}",
+        lockstep_trial_id(mode, eye, seed, conditions),
         eye,
         mode,
         seed,
@@ -265,32 +276,40 @@ def prepare_calibrations(jobs: list[Job]) -> None:
         LockstepRig(cfg).close()
 
 
-def run_jobs(jobs: list[Job], args: argparse.Namespace, out: Path, desc: str) -> list[TrialResult]:
-    """The trials, on ``--workers`` processes, with a progress bar and the records rewritten after each."""
+def run_jobs(
+    jobs: list[Job], args: argparse.Namespace, out: Path, desc: str, held: list[TrialResult] | None = None
+) -> list[TrialResult]:
+    """The trials, on ``--workers`` processes, with a progress bar and the records rewritten after each;
+    those ``held`` (a resumed folder's) are not run again."""
     from eyesurg.trials import pool
 
+    ids = [lockstep_trial_id(j[2].mode, j[0], j[1], j[4]) for j in jobs]
+    results: list[TrialResult] = [r for r in held or [] if r.trial_id in ids]
+    have = {r.trial_id for r in results}
+    todo = [j for j, tid in zip(jobs, ids, strict=True) if tid not in have]
     if args.workers > 1:
-        prepare_calibrations(jobs)
-    results: list[TrialResult] = []
-    bar = tqdm(total=len(jobs), desc=desc, unit="trial")
+        prepare_calibrations(todo)
+    bar = tqdm(total=len(jobs), initial=len(results), desc=desc, unit="trial")
 
     def done(r: TrialResult) -> None:
         results.append(r)
         bar.update(1)
         fam = r.conditions.get("family") if r.conditions else None
         bar.set_postfix(**({"family": fam} if fam else {}), ok=sum(x.success for x in results), last=_last(r))
-        write_records(results, out)
+        write_records(in_plan_order(results, ids), out)
 
-    pool.run_all(jobs, lockstep_job, args.workers, done)
+    pool.run_all(todo, lockstep_job, args.workers, done)
     bar.close()
-    return results
+    return in_plan_order(results, ids)
 
 
 def _last(r: TrialResult) -> str:
     return "ok" if r.success else r.failure[:30]
 
 
-def run_conditions(args: argparse.Namespace, eyes: list[str], out: Path) -> list[TrialResult]:
+def run_conditions(
+    args: argparse.Namespace, eyes: list[str], out: Path, held: list[TrialResult] | None = None
+) -> list[TrialResult]:
     """``--n`` lockstep trials per family, each under conditions drawn for its seed."""
     from shared.twin.conditions import sample
 
@@ -300,7 +319,7 @@ def run_conditions(args: argparse.Namespace, eyes: list[str], out: Path) -> list
             seed = args.seed + i
             cond = sample(fam, seed, tuple(eyes), index=i)
             jobs.append((cond.eye, seed, args, calibration_dir_for(out, cond), cond))
-    return run_jobs(jobs, args, out, "robustness trials")
+    return run_jobs(jobs, args, out, "robustness trials", held)
 
 
 def family_table(results: list[TrialResult]) -> dict[str, dict[str, Any]]:
@@ -376,11 +395,18 @@ def main(argv: list[str] | None = None) -> int:
     command = "eyesurg trials " + " ".join(sys.argv[2:] if argv is None else argv)
     if args.combine:
         return combine(args.combine, out, command)
+    if args.resume and args.out is None:
+        print("eyesurg trials: --resume needs --out (the results folder to go on with)", file=sys.stderr)
+        return 2
     eyes = eye_names(args.eyes)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        held = open_campaign(out, args, prov)
+    except ResumeError as exc:
+        print(f"eyesurg trials: {exc}", file=sys.stderr)
+        return 2
     results: list[TrialResult] = []
     if args.families is not None:
-        results = run_conditions(args, eyes, out)
+        results = run_conditions(args, eyes, out, held)
         table = family_table(results)
         (out / "report.md").write_text(family_markdown(table, command))
         summary = {
@@ -390,6 +416,7 @@ def main(argv: list[str] | None = None) -> int:
             "families": table,
             "conditions": str(args.conditions or "shared/twin/config/conditions.yaml"),
             "command": command,
+            "resumed_with": len(held),
             **prov,
         }
         (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
@@ -398,11 +425,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.runtime == "lockstep":
         cal_dir = str(out / "calibration")
         jobs: list[Job] = [(eye, seed, args, cal_dir, None) for eye, seed in trial_plan(args.n, eyes, args.seed)]
-        results = run_jobs(jobs, args, out, f"{args.mode} trials")
+        results = run_jobs(jobs, args, out, f"{args.mode} trials", held)
     else:
         from eyesurg.runtime.live import run_live_campaign
 
-        results = run_live_campaign(args, eyes, out)
+        results = run_live_campaign(args, eyes, out, held)
     write_records(results, out)
     md = markdown_report(
         results, command, {"runtime": args.runtime, "seed": args.seed, "bscan_hz_limit": args.bscan_hz or "none"}
@@ -419,6 +446,7 @@ def main(argv: list[str] | None = None) -> int:
         "mode": args.mode,
         "profile": args.profile or ("rates-only" if args.runtime == "lockstep" else "live"),
         "command": command,
+        "resumed_with": len(held),
         **prov,
     }
     if args.runtime == "live":

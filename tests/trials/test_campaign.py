@@ -60,3 +60,21 @@ def test_summary_records_what_ran(campaign):
     assert s["runtime"] == "lockstep" and s["n"] == 1 and s["commit"] and s["cpu"]
     assert s["settings"]["lockstep"]["infer_microscope_hz"] == float(PERCEPTION_HZ)
     assert s["settings"]["robot"]["mpc"]["rate_hz"] == 50.0 and "planner" in s["settings"]["oct"]
+
+
+ARGS = ["--n", "1", "--eyes", "2", "--seed", "7", "--perception-hz", PERCEPTION_HZ]
+
+
+def test_a_resumed_campaign_runs_only_the_trials_it_lacks_and_refuses_other_options(campaign, tmp_path, capsys):
+    before = json.loads((campaign / "trials.json").read_text())
+    assert main([*ARGS, "--out", str(campaign), "--resume", "--workers", "2"]) == 0  # holds them all: runs none
+    assert json.loads((campaign / "trials.json").read_text()) == before
+    assert json.loads((campaign / "summary.json").read_text())["resumed_with"] == 1
+    capsys.readouterr()
+    assert main([*ARGS[:-1], "7", "--out", str(campaign), "--resume"]) == 2
+    assert "perception_hz: 5.0 then, 7.0 now" in capsys.readouterr().err
+    assert main(["--n", "1", "--eyes", "2", "--seed", "8", "--out", str(campaign), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "other options" in err and "seed: 7 then, 8 now" in err
+    assert main([*ARGS, "--out", str(tmp_path / "empty"), "--resume"]) == 2
+    assert "no campaign to resume" in capsys.readouterr().err
