@@ -47,7 +47,9 @@ makes that usable on a live stream:
   across the axis (through the detected tip, then ``cross_scan_behind_m`` behind and ahead of it: a steep
   needle leaves the B-scan's top a few hundred µm behind its tip, and an estimate ahead of the true tip
   has no shaft under it); ``observe_cross`` takes where one met the needle (``cross_scan.needle_aline``:
-  its shadow), and the grid then centres on that offset until the detected tip moves on.  A base the net
+  its shadow), and the grid then centres on that offset until the detected tip moves on.  Once the
+  detected tip stands still, one cross-scan also refines a lock (``cross_refine``): a plane 10 µm beside
+  the needle still shows the tip, and a goal clicked on it lies that far off the needle's path.  A base the net
   reports on the other side of the tip is the same line: the axis keeps its sign.
 * held line: while the robot moves the needle only along its own axis (``hold_line``: inserting,
   holding for the injection, retracting; the OCT service follows the robot's task state), the scan
@@ -129,6 +131,17 @@ class PlannerConfig:
     cross_scan_length_m: float = 0.8e-3
     cross_scan_behind_m: float = 0.1e-3
     cross_scan_max_offset_m: float = 0.3e-3
+    # Refinement: a plane within the visible band (~25 µm) of the needle shows the tip and holds the lock, so
+    # the grid's first hit may sit 10 µm beside the needle, and a B-scan goal clicked there lies that far
+    # off the needle's path.  Once the detected tip has stood still (within cross_refine_still_px for
+    # cross_refine_still_s), one cross-scan behind the tip measures the needle's offset and the plane moves
+    # onto it, if that lies within cross_refine_max_m of the lock.
+    cross_refine: bool = True
+    cross_refine_still_px: float = 1.5
+    cross_refine_still_s: float = 0.3
+    cross_refine_max_m: float = 24e-6
+    cross_refine_again_px: float = 4.0  # ... and again once the tip stands still this far from the last one,
+    cross_refine_again_m: float = 0.1e-3  # or this far above or below it (the parallax changes the offset)
     # Parallax correction (see the module docstring): the camera's centre of projection above the focal
     # plane, and its principal point (None: the image centre).  None turns the correction off.
     camera_distance_m: float | None = None
@@ -258,6 +271,11 @@ class ScanPlanner:
         self._cross_misses = 0  # B-scans in a row that missed the tip, since the last hit or cross-scan
         self._cross: tuple[np.ndarray, np.ndarray] | None = None  # the cross-scan out: (centre px, unit normal)
         self._cross_along: list[float] = []  # cross-scans still to run: where along the axis, in behind_m
+        self._refining = False  # the cross-scan out refines a lock (rather than looks for a lost needle)
+        self._refined = False  # the lock in place was refined (or tried) ...
+        self._refined_tip: np.ndarray | None = None  # ... with the detected tip here
+        self._refined_height: float | None = None  # ... and this high above the ILM
+        self.n_refined = 0
         self.n_cross_scans = 0
         self.n_cross_found = 0
         pp = config.camera_principal_px if config.camera_principal_px is not None else config.default_center_px
@@ -393,7 +411,7 @@ class ScanPlanner:
             self._history.clear()
             self._offset_m, self._misses = 0.0, 0  # a new track: the old offset means nothing
             self._locked_m, self._lock_tip = 0.0, None
-            self._base_m, self._cross_misses = 0.0, 0
+            self._base_m, self._cross_misses, self._refined = 0.0, 0, False
             self._restart_sweep(tip)
             self._tip_height_m = None  # until a B-scan of this track shows the tip
         elif self._lock_tip is not None and self._moved(tip, self._lock_tip):
@@ -475,6 +493,8 @@ class ScanPlanner:
         if self._good is None or not self._good.tracking:
             return  # no fresh microscope detection: a miss says nothing about the plane
         if tip_found and confidence >= c.plane_min_confidence:
+            if self._lock_tip is None or self._offset_m != self._locked_m:
+                self._refined = False  # a new lock: refine it once the needle stands still
             self._misses = self._cross_misses = 0  # keep the offset that shows the tip, and search around it next time
             self._locked_m, self._search_i = self._offset_m, 0
             self._lock_tip = np.asarray(self._last_good.tip_px, float) if self._last_good is not None else None
@@ -524,12 +544,18 @@ class ScanPlanner:
             self._cross_along = []
             return None
         if not self._cross_along:
-            if self._cross_misses < c.cross_scan_after_misses:
+            if self._cross_misses >= c.cross_scan_after_misses:
+                self._cross_misses, self._refining = 0, False
+                # Through the detected tip, then behind it and ahead: an estimate ahead of the true tip has no
+                # shaft under it, and a net's base (the axis's sign) may be flipped.
+                self._cross_along = [0.0, 1.0, -1.0]
+            elif c.cross_refine and self._lock_tip is not None and self._refine_due() and self._still():
+                self._refined, self._refining = True, True
+                self._refined_tip = np.asarray(self._last_good.tip_px, float).copy()
+                self._refined_height = self._tip_height_m
+                self._cross_along = [1.0]
+            else:
                 return None
-            self._cross_misses = 0
-            # Through the detected tip, then behind it and ahead: an estimate ahead of the true tip has no
-            # shaft under it, and a net's base (the axis's sign) may be flipped.
-            self._cross_along = [0.0, 1.0, -1.0]
         side = self._cross_along.pop(0)
         axis = self._axis
         normal = np.array([-axis[1], axis[0]])
@@ -555,6 +581,28 @@ class ScanPlanner:
             reason="cross-scan",
         )
 
+    def _refine_due(self) -> bool:
+        if not self._refined or self._refined_tip is None or self._last_good is None:
+            return True
+        c = self.config
+        moved = float(np.linalg.norm(np.asarray(self._last_good.tip_px, float) - self._refined_tip))
+        h0, h = self._refined_height, self._tip_height_m
+        lowered = h0 is not None and h is not None and abs(h - h0) > c.cross_refine_again_m
+        return moved > c.cross_refine_again_px or lowered
+
+    def _still(self) -> bool:
+        """The detected tip has stood within ``cross_refine_still_px`` for ``cross_refine_still_s``."""
+        c = self.config
+        if not self._history:
+            return False
+        t_last = self._history[-1][0]
+        pts = [x for t, x in self._history if t >= t_last - c.cross_refine_still_s]
+        span = t_last - min(t for t, _ in self._history if t >= t_last - c.cross_refine_still_s)
+        if len(pts) < 3 or span < 0.8 * c.cross_refine_still_s:
+            return False
+        a = np.asarray(pts)
+        return float(np.max(np.linalg.norm(a - a.mean(axis=0), axis=1))) <= c.cross_refine_still_px
+
     def observe_cross(self, needle_v: np.ndarray | None, now: float) -> None:
         """The cross-scan's verdict: the galvo voltages at which its beam met the needle (None: it did not).
         The search then centres on the needle's offset beside the detected tip and starts there."""
@@ -566,8 +614,11 @@ class ScanPlanner:
         across_m = float((self.cal.pixel_for(needle_v) - centre) @ normal) * c.microscope_px_m
         if not math.isfinite(across_m) or abs(across_m) > c.cross_scan_max_offset_m:
             return
+        if self._refining and abs(across_m - self._locked_m) > c.cross_refine_max_m:
+            return  # not the needle the lock shows
         self.n_cross_found += 1
-        self._cross_along = []
+        self.n_refined += int(self._refining)
+        self._cross_along, self._refined = [], True
         self._base_m = self._offset_m = self._locked_m = across_m
         self._lock_tip = np.asarray(self._last_good.tip_px, float) if self._last_good is not None else None
         self._misses = 0

@@ -91,6 +91,12 @@ class PlannerSettings(BaseModel):
     cross_scan_length_m: float = Field(0.8e-3, gt=0, le=5e-3)
     cross_scan_behind_m: float = Field(0.1e-3, ge=0, le=3e-3)
     cross_scan_max_offset_m: float = Field(0.3e-3, ge=0, le=2.5e-3)
+    cross_refine: bool = True  # once the needle stands still, a cross-scan moves a locked plane onto it
+    cross_refine_still_px: float = Field(1.5, gt=0, le=50)
+    cross_refine_still_s: float = Field(0.3, gt=0, le=5)
+    cross_refine_max_m: float = Field(24e-6, ge=0, le=2e-4)
+    cross_refine_again_px: float = Field(4.0, gt=0, le=100)
+    cross_refine_again_m: float = Field(0.1e-3, gt=0, le=5e-3)
     # Parallax correction: the microscope camera's centre of projection above the focal plane (about the
     # objective's working distance; 0.15 m is the twin's) and its principal point (None: the image centre).
     # Off (None) by default: with 0.15 m on the twin, the live closed-loop benchmark trial (eye1, seed 0)

@@ -582,3 +582,62 @@ def test_a_base_reported_behind_the_tip_and_then_ahead_of_it_keeps_the_axis():
     plan = planner.update(_det(tip, 2 * tip - base, 0.03))  # the net's base flipped to the other side
     u = plan.dx_px / np.linalg.norm(plan.dx_px)
     assert u @ (tip - base) / np.linalg.norm(tip - base) == pytest.approx(1.0)
+
+
+def _still_and_locked(cfg, offset_steps=1):
+    """A planner locked at ``offset_steps`` grid steps beside a still tip (detections every 30 ms for 0.4 s)."""
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])
+    t = 0.0
+    planner.update(_det(tip, base, t))
+    order = [1, -1, 2, -2]  # the first ring's order from 0
+    for _ in range(order.index(offset_steps) + 1):
+        t = _missed(planner, tip, base, t, cfg.plane_misses_to_step)
+    planner.observe(scan_start=t, tip_found=True, confidence=0.9, tracking=True, now=t, tip_height_m=1e-3)
+    assert planner.plane_offset_m == pytest.approx(offset_steps * cfg.plane_step_m)
+    for _ in range(14):
+        t += 0.03
+        planner.update(_det(tip, base, t))
+    return planner, tip, base, t
+
+
+def test_a_locked_plane_beside_a_still_needle_is_moved_onto_it_by_one_cross_scan():
+    """The grid's +12 µm showed the tip, but the needle lies 3 µm beside the detected tip: once the tip stands
+    still one cross-scan behind it measures that and the plane moves there; the next time only after the tip
+    moved or was lowered."""
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=1)
+    planner, tip, base, t = _still_and_locked(cfg)
+    plan = planner.cross_plan()
+    assert plan is not None
+    behind_px = cfg.cross_scan_behind_m / cfg.microscope_px_m
+    assert plan.x0_px[0] == pytest.approx(tip[0] - behind_px)
+    needle = plan.x0_px + np.array([0.0, 3e-6 / cfg.microscope_px_m])
+    planner.observe_cross(CAL.voltage_for(needle), t)
+    assert planner.plane_offset_m == pytest.approx(3e-6) and planner.n_refined == 1
+    assert planner.cross_plan() is None  # refined: not again while it stands there
+    planner.observe(
+        scan_start=t + 0.01, tip_found=True, confidence=0.9, tracking=True, now=t + 0.01, tip_height_m=0.8e-3
+    )
+    assert planner.cross_plan() is not None  # lowered by 0.2 mm: the parallax moved the needed offset
+
+
+def test_a_refining_cross_scan_far_from_the_lock_is_not_the_needle():
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=1)
+    planner, tip, base, t = _still_and_locked(cfg)
+    plan = planner.cross_plan()
+    assert plan is not None
+    shadow = plan.x0_px + np.array([0.0, (cfg.plane_step_m + 2 * cfg.cross_refine_max_m) / cfg.microscope_px_m])
+    planner.observe_cross(CAL.voltage_for(shadow), t)
+    assert planner.plane_offset_m == pytest.approx(cfg.plane_step_m) and planner.n_refined == 0
+
+
+def test_no_refinement_while_the_tip_moves():
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, plane_misses_to_step=1)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])
+    planner.update(_det(tip, base, 0.0))
+    planner.observe(scan_start=0.0, tip_found=True, confidence=0.9, tracking=True, now=0.0)
+    for k in range(15):  # sliding 1 px per detection along the axis: locked, never still
+        d = np.array([float(k + 1), 0.0])
+        planner.update(_det(tip + d, base + d, 0.03 * (k + 1)))
+        assert planner.cross_plan() is None
