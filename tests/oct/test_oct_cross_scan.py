@@ -29,16 +29,31 @@ def test_the_needle_is_the_widest_deep_shadow():
     assert needle_aline(img) == pytest.approx(200.0)
 
 
-@pytest.mark.parametrize("kind", ["nothing", "vessel only", "one dark A-line"])
+def _deep_vessel(img, cols):
+    """A wide vessel shadowing the retina below it almost wholly; the inner layers above it stay."""
+    out = img.astype(float)
+    out[735:950, cols] = 16.0 + 0.15 * (out[735:950, cols] - 16.0)
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("kind", ["nothing", "vessel only", "deep wide vessel", "one dark A-line"])
 def test_no_needle_no_answer(kind):
     rng = np.random.default_rng(1)
     if kind == "nothing":
         img = _scan(rng)
     elif kind == "vessel only":
         img = _scan(rng, vessel_cols=slice(330, 400))
+    elif kind == "deep wide vessel":
+        img = _deep_vessel(_scan(rng), slice(370, 500))
     else:
         img = _scan(rng, shadow_cols=slice(250, 251))
     assert needle_aline(img) is None
+
+
+def test_a_needle_beside_a_deep_wide_vessel_is_still_the_needle():
+    rng = np.random.default_rng(2)
+    img = _deep_vessel(_scan(rng, shadow_cols=slice(200, 231)), slice(330, 480))
+    assert needle_aline(img) == pytest.approx(215.0)
 
 
 def test_degenerate_images_give_no_answer():
