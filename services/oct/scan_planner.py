@@ -607,7 +607,7 @@ class ScanPlanner:
         """The cross-scan's verdict: the galvo voltages at which its beam met the needle (None: it did not).
         The search then centres on the needle's offset beside the detected tip and starts there."""
         cross, self._cross = self._cross, None
-        if cross is None or needle_v is None:
+        if cross is None or needle_v is None or self._line is not None:  # held meanwhile: the line stays
             return
         centre, normal = cross
         c = self.config
