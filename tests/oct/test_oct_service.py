@@ -16,6 +16,7 @@ from services.oct.settings import CalibrationSettings, OctSettings
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import LocalBus, LocalHub
+from shared.devices import RawBScan
 from shared.geometry import point_line_distance
 
 FAST = CalibrationSettings(settle_frames=0, frames_per_point=1)
@@ -254,3 +255,50 @@ def test_tip_position_along_the_line_for_the_plane_search():
     p = m.BScanPerception(tip_px=np.array([245.5, 300.0]), tool_visible=True, geometry=g)
     assert _tip_along_m(p) == pytest.approx(-10 * 5.3e-6)  # 10 A-lines before the centre (255.5)
     assert _tip_along_m(m.BScanPerception(tip_px=np.array([245.5, 300.0]), tool_visible=False, geometry=g)) is None
+
+
+class _NeedleBesideTheLine(FakeScanner):
+    """A retina band in every B-scan, and the shadow of a needle lying along image x at ``needle_y_px``:
+    a scan across it (along image y) shows the shadow where its beam passes that line."""
+
+    def __init__(self, needle_y_px: float) -> None:
+        super().__init__(depth=256)
+        self.needle_y_px = needle_y_px
+
+    def acquire(self) -> RawBScan:
+        raw = super().acquire()
+        n = raw.image.shape[1]
+        tc = -1.0 + (2.0 * np.arange(n) + 1.0) / n
+        px = (raw.v0[None, :] + tc[:, None] * raw.dv[None, :]) @ R_FAKE.T + T_FAKE
+        img = raw.image.copy()
+        img[150:200, :] = 120
+        img[150:200, np.abs(px[:, 1] - self.needle_y_px) < 2.0] = 10
+        return RawBScan(img, raw.start_time, raw.end_time, raw.v0, raw.dv, raw.aline_spacing, raw.depth_spacing)
+
+
+def test_bscans_that_keep_missing_send_a_cross_scan_that_moves_the_plane_onto_the_needle(tmp_path):
+    """The microscope's tip lies 8 px (109 µm) beside the needle, beyond the plane search's grid: after six
+    B-scans missed it, the service scans across the needle, finds its shadow and plans the line there."""
+    _write_cal(tmp_path)
+    hub = LocalHub()
+    svc = OctService(LocalBus("oct", hub), _settings(tmp_path), scanner=_NeedleBesideTheLine(268.0))
+    try:
+        tip, base = np.array([350.0, 260.0]), np.array([300.0, 260.0])  # the axis along image x
+        det = m.ToolDetection(tip_px=tip, base_px=base, confidence=0.95, visible=True)
+        det.header.capture_time = time.time()
+        svc._on_detection(det)
+        planner = svc.planner
+        assert planner is not None
+        for _ in range(planner.config.cross_scan_after_misses):
+            now = svc.clock.now() + 1e-3
+            planner.observe(scan_start=now, tip_found=False, confidence=0.0, tracking=True, now=now)
+        assert svc.step() is None  # the cross-scan: not published
+        assert svc.counts["cross_scans"] == 1 and svc.counts["cross_found"] == 1
+        px_m = planner.config.microscope_px_m
+        assert abs(planner.plane_offset_m) == pytest.approx(8.0 * px_m, abs=0.5 * px_m)
+        line = svc.step()
+        assert line is not None and line.geometry.tracking
+        g = line.geometry
+        assert point_line_distance(np.array([350.0, 268.0]), g.x0_px, g.dx_px) < 0.5  # on the needle
+    finally:
+        svc.close()
