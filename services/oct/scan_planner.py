@@ -72,6 +72,7 @@ from typing import cast
 import numpy as np
 
 from services.oct.calibration import GalvoCalibration
+from services.oct.cross_scan import CrossScans, tip_still
 from shared.messages import ScanGeometry
 from shared.trust import MIN_CONFIDENCE
 
@@ -236,6 +237,25 @@ def clip_scan(
     return c, max(s, 0.0) * dv, True
 
 
+def extrapolate(
+    history: collections.deque[tuple[float, np.ndarray]], t_target: float, window_s: float, max_s: float
+) -> np.ndarray | None:
+    """The position in ``history`` ((time, px)) extrapolated to ``t_target`` (at most ``max_s`` past the newest)
+    by a line through those of the last ``window_s``; None with fewer than three."""
+    if not history:
+        return None
+    t_last = history[-1][0]
+    pts = [(t, x) for t, x in history if t >= t_last - window_s]
+    if len(pts) < 3:
+        return None
+    t = np.array([p[0] for p in pts]) - t_last
+    X = np.array([p[1] for p in pts])
+    if float(np.ptp(t)) < 1e-3:
+        return None
+    coef, *_ = np.linalg.lstsq(np.column_stack([np.ones_like(t), t]), X, rcond=None)
+    return coef[0] + coef[1] * float(np.clip(t_target - t_last, 0.0, max_s))
+
+
 class ScanPlanner:
     """Turns detections into scan plans; call ``update`` per detection and ``plan`` per B-scan."""
 
@@ -268,16 +288,8 @@ class ScanPlanner:
         self._tip_height_m: float | None = None  # tip above the ILM, from the latest B-scan that showed it
         self._line: tuple[np.ndarray, np.ndarray] | None = None  # (point, unit axis) held while the needle slides
         self._base_m = 0.0  # where the search grid is centred: the detected tip, or the latest cross-scan's needle
-        self._cross_misses = 0  # B-scans in a row that missed the tip, since the last hit or cross-scan
+        self.cross = CrossScans(config)
         self._cross: tuple[np.ndarray, np.ndarray] | None = None  # the cross-scan out: (centre px, unit normal)
-        self._cross_along: list[float] = []  # cross-scans still to run: where along the axis, in behind_m
-        self._refining = False  # the cross-scan out refines a lock (rather than looks for a lost needle)
-        self._refined = False  # the lock in place was refined (or tried) ...
-        self._refined_tip: np.ndarray | None = None  # ... with the detected tip here
-        self._refined_height: float | None = None  # ... and this high above the ILM
-        self.n_refined = 0
-        self.n_cross_scans = 0
-        self.n_cross_found = 0
         pp = config.camera_principal_px if config.camera_principal_px is not None else config.default_center_px
         self._pp = np.asarray(pp, dtype=float)
         if config.mode == "fixed" and config.fixed_center_px is not None:
@@ -411,7 +423,8 @@ class ScanPlanner:
             self._history.clear()
             self._offset_m, self._misses = 0.0, 0  # a new track: the old offset means nothing
             self._locked_m, self._lock_tip = 0.0, None
-            self._base_m, self._cross_misses, self._refined = 0.0, 0, False
+            self._base_m = 0.0
+            self.cross.new_track()
             self._restart_sweep(tip)
             self._tip_height_m = None  # until a B-scan of this track shows the tip
         elif self._lock_tip is not None and self._moved(tip, self._lock_tip):
@@ -493,15 +506,14 @@ class ScanPlanner:
         if self._good is None or not self._good.tracking:
             return  # no fresh microscope detection: a miss says nothing about the plane
         if tip_found and confidence >= c.plane_min_confidence:
-            if self._lock_tip is None or self._offset_m != self._locked_m:
-                self._refined = False  # a new lock: refine it once the needle stands still
-            self._misses = self._cross_misses = 0  # keep the offset that shows the tip, and search around it next time
+            self.cross.hit(new_lock=self._lock_tip is None or self._offset_m != self._locked_m)
+            self._misses = 0  # keep the offset that shows the tip, and search around it next time
             self._locked_m, self._search_i = self._offset_m, 0
             self._lock_tip = np.asarray(self._last_good.tip_px, float) if self._last_good is not None else None
             self._swept, self._sweep_tip = 1, self._lock_tip
             return
         self._misses += 1
-        self._cross_misses += 1
+        self.cross.misses += 1
         if self._misses < c.plane_misses_to_step:
             return
         self._misses = 0
@@ -536,93 +548,42 @@ class ScanPlanner:
             )
 
     def cross_plan(self) -> ScanPlan | None:
-        """A B-scan across the needle's axis, when the search asks for one (``cross_scan_after_misses``
-        B-scans in a row missed the tip); its result goes to ``observe_cross``.  None: none is due."""
-        c = self.config
+        """A B-scan across the needle's axis when ``cross`` asks for one; its result goes to ``observe_cross``."""
+        c, det = self.config, self._last_good
         usable = c.cross_scan and c.plane_search and c.mode == "track" and self._line is None
-        if not usable or self._last_good is None or self._axis is None or self._good is None or not self._good.tracking:
-            self._cross_along = []
+        if not usable or det is None or self._axis is None or self._good is None or not self._good.tracking:
+            self.cross.along = []
             return None
-        if not self._cross_along:
-            if self._cross_misses >= c.cross_scan_after_misses:
-                self._cross_misses, self._refining = 0, False
-                # Through the detected tip, then behind it and ahead: an estimate ahead of the true tip has no
-                # shaft under it, and a net's base (the axis's sign) may be flipped.
-                self._cross_along = [0.0, 1.0, -1.0]
-            elif c.cross_refine and self._lock_tip is not None and self._refine_due() and self._still():
-                self._refined, self._refining = True, True
-                self._refined_tip = np.asarray(self._last_good.tip_px, float).copy()
-                self._refined_height = self._tip_height_m
-                self._cross_along = [1.0]
-            else:
-                return None
-        side = self._cross_along.pop(0)
+        still = tip_still(self._history, c.cross_refine_still_px, c.cross_refine_still_s)
+        side = self.cross.next_along(self._lock_tip is not None, det.tip_px, self._tip_height_m, still)
+        if side is None:
+            return None
         axis = self._axis
+        centre = (
+            self.beam_point(np.asarray(det.tip_px, float)) - side * (c.cross_scan_behind_m / c.microscope_px_m) * axis
+        )
         normal = np.array([-axis[1], axis[0]])
-        tip = self.beam_point(np.asarray(self._last_good.tip_px, float))
-        centre = tip - side * (c.cross_scan_behind_m / c.microscope_px_m) * axis
         dx = (0.5 * c.cross_scan_length_m / c.microscope_px_m) * normal
         v0, dv, clamped = clip_scan(
             self.cal.voltage_for(centre), self.cal.delta_voltage_for(dx), self.v_min, self.v_max
         )
         self._cross = (centre, normal)
-        self.n_cross_scans += 1
-        return ScanPlan(
-            x0_px=centre,
-            dx_px=dx,
-            v0=v0,
-            dv=dv,
-            tracking=False,
-            stale=False,
-            clamped=clamped,
-            detection_seq=self._last_good.seq,
-            detection_time=self._last_good.time,
-            tip_px=np.asarray(self._last_good.tip_px, float),
-            reason="cross-scan",
-        )
-
-    def _refine_due(self) -> bool:
-        if not self._refined or self._refined_tip is None or self._last_good is None:
-            return True
-        c = self.config
-        moved = float(np.linalg.norm(np.asarray(self._last_good.tip_px, float) - self._refined_tip))
-        h0, h = self._refined_height, self._tip_height_m
-        lowered = h0 is not None and h is not None and abs(h - h0) > c.cross_refine_again_m
-        return moved > c.cross_refine_again_px or lowered
-
-    def _still(self) -> bool:
-        """The detected tip has stood within ``cross_refine_still_px`` for ``cross_refine_still_s``."""
-        c = self.config
-        if not self._history:
-            return False
-        t_last = self._history[-1][0]
-        pts = [x for t, x in self._history if t >= t_last - c.cross_refine_still_s]
-        span = t_last - min(t for t, _ in self._history if t >= t_last - c.cross_refine_still_s)
-        if len(pts) < 3 or span < 0.8 * c.cross_refine_still_s:
-            return False
-        a = np.asarray(pts)
-        return float(np.max(np.linalg.norm(a - a.mean(axis=0), axis=1))) <= c.cross_refine_still_px
+        tip = np.asarray(det.tip_px, float)
+        return ScanPlan(centre, dx, v0, dv, False, False, clamped, det.seq, det.time, tip, "cross-scan")
 
     def observe_cross(self, needle_v: np.ndarray | None, now: float) -> None:
         """The cross-scan's verdict: the galvo voltages at which its beam met the needle (None: it did not).
         The search then centres on the needle's offset beside the detected tip and starts there."""
-        cross, self._cross = self._cross, None
-        if cross is None or needle_v is None or self._line is not None:  # held meanwhile: the line stays
+        out, self._cross = self._cross, None
+        if out is None or needle_v is None or self._line is not None:  # held meanwhile: the line stays
             return
-        centre, normal = cross
-        c = self.config
-        across_m = float((self.cal.pixel_for(needle_v) - centre) @ normal) * c.microscope_px_m
-        if not math.isfinite(across_m) or abs(across_m) > c.cross_scan_max_offset_m:
+        across_m = float((self.cal.pixel_for(needle_v) - out[0]) @ out[1]) * self.config.microscope_px_m
+        if not self.cross.take(across_m, self._locked_m):
             return
-        if self._refining and abs(across_m - self._locked_m) > c.cross_refine_max_m:
-            return  # not the needle the lock shows
-        self.n_cross_found += 1
-        self.n_refined += int(self._refining)
-        self._cross_along, self._refined = [], True
         self._base_m = self._offset_m = self._locked_m = across_m
         self._lock_tip = np.asarray(self._last_good.tip_px, float) if self._last_good is not None else None
         self._misses = 0
-        self._restart_sweep(self._lock_tip if self._lock_tip is not None else centre)
+        self._restart_sweep(self._lock_tip if self._lock_tip is not None else out[0])
         self._changed_at = now
         self._replan("tracking (cross-scan)")
 
@@ -660,20 +621,7 @@ class ScanPlanner:
 
     def predicted_tip(self, t_target: float) -> np.ndarray | None:
         """Tip position (px) extrapolated to ``t_target`` by a linear fit over recent detections."""
-        if not self._history:
-            return None
-        t_last, tip_last = self._history[-1]
-        pts = [(t, x) for t, x in self._history if t >= t_last - self.config.predict_window_s]
-        if len(pts) < 3:
-            return None
-        t = np.array([p[0] for p in pts]) - t_last
-        X = np.array([p[1] for p in pts])
-        if float(np.ptp(t)) < 1e-3:
-            return None
-        A = np.column_stack([np.ones_like(t), t])
-        coef, *_ = np.linalg.lstsq(A, X, rcond=None)
-        h = float(np.clip(t_target - t_last, 0.0, self.config.max_predict_s))
-        return coef[0] + coef[1] * h
+        return extrapolate(self._history, t_target, self.config.predict_window_s, self.config.max_predict_s)
 
     def plan(self, now: float, t_target: float | None = None) -> ScanPlan:
         """The scan to use for a B-scan starting at ``now`` (receiver clock) and centred in time on

@@ -34,7 +34,7 @@ import numpy as np
 
 from services.oct.calibrate import DeviceGrab, sweep_and_fit
 from services.oct.calibration import Assessment, CalibrationError, GalvoCalibration, load_and_assess
-from services.oct.cross_scan import needle_aline
+from services.oct.cross_scan import needle_voltage
 from services.oct.scan_planner import Detection, PlannerConfig, ScanPlan, ScanPlanner, geometry_for
 from services.oct.settings import OctSettings
 from services.oct.volume import NextScan, ScanScheduler, VolumeRequestError
@@ -141,8 +141,6 @@ class OctService:
             "volumes": 0,
             "volume_rejected": 0,
             "acquire_errors": 0,
-            "cross_scans": 0,
-            "cross_found": 0,
         }
         self.det_sub = bus.subscribe(tp.TOOL_DETECTION, self._on_detection)
         self.vol_sub = bus.subscribe(tp.VOLUME_REQUEST, self._on_volume_request)
@@ -346,29 +344,18 @@ class OctService:
     def _cross_scan(self) -> bool:
         """A B-scan across the needle's axis, when the plane search asks for one; whether it ran."""
         with self._lock:
-            if self.planner is None or self.scheduler.busy:
-                return False
-            plan = self.planner.cross_plan()
+            plan = None if self.planner is None or self.scheduler.busy else self.planner.cross_plan()
         if plan is None:
             return False
-        n = self.s.scanner.n_alines
-        self.scanner.set_scan(ScanCommand(plan.v0.copy(), plan.dv.copy(), n))
+        self.scanner.set_scan(ScanCommand(plan.v0.copy(), plan.dv.copy(), self.s.scanner.n_alines))
         raw = self.scanner.acquire()
-        self.counts["cross_scans"] += 1
-        col = needle_aline(to_uint8(raw.image))
-        v = None
-        if col is not None:
-            tc = -1.0 + (2.0 * col + 1.0) / raw.image.shape[1]
-            v = np.asarray(raw.v0, float) + tc * np.asarray(raw.dv, float)
-            self.counts["cross_found"] += 1
         with self._lock:
             if self.planner is not None:
-                self.planner.observe_cross(v, self.clock.now())
+                self.planner.observe_cross(needle_voltage(raw.image, raw.v0, raw.dv), self.clock.now())
         return True
 
     def step(self) -> m.BScan | None:
-        """One B-scan: plan, acquire, hand over for publishing (tracking) or to the volume; or, when the
-        plane search asks for one, a cross-scan that stays here."""
+        """One B-scan: plan, acquire, hand over for publishing (tracking) or to the volume (or a cross-scan)."""
         if self._cross_scan():
             return None
         nxt = self.next_scan()

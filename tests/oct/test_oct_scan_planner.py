@@ -527,7 +527,7 @@ def test_b_scans_that_keep_missing_ask_for_cross_scans_through_behind_and_ahead_
         planner.observe_cross(None, t)  # nothing there
     assert centres == [0.0, -1.0, 1.0]  # through the tip, behind it (towards the base), ahead
     assert planner.cross_plan() is None  # until the next misses
-    assert planner.n_cross_scans == 3 and planner.n_cross_found == 0
+    assert planner.cross.n_scans == 3 and planner.cross.n_found == 0
 
 
 def test_a_cross_scan_that_finds_the_needle_moves_the_plane_there_beyond_the_search_grid():
@@ -544,7 +544,7 @@ def test_a_cross_scan_that_finds_the_needle_moves_the_plane_there_beyond_the_sea
     true_off = -150e-6
     needle_px = plan.x0_px + np.array([0.0, true_off / cfg.microscope_px_m])  # the planner's normal is +y here
     planner.observe_cross(CAL.voltage_for(needle_px), t)
-    assert planner.n_cross_found == 1 and planner.plane_offset_m == pytest.approx(true_off)
+    assert planner.cross.n_found == 1 and planner.plane_offset_m == pytest.approx(true_off)
     assert abs(true_off) > cfg.plane_max_offset_m
     track = planner.plan(t + 0.01)
     assert _perp_offset_m(planner, track, tip) == pytest.approx(true_off)
@@ -568,7 +568,7 @@ def test_a_cross_scan_outside_its_reach_or_a_held_line_changes_nothing():
     far = plan.x0_px + np.array([0.0, 1.2 * cfg.cross_scan_max_offset_m / cfg.microscope_px_m])
     before = planner.plane_offset_m
     planner.observe_cross(CAL.voltage_for(far), t)
-    assert planner.plane_offset_m == before and planner.n_cross_found == 0
+    assert planner.plane_offset_m == before and planner.cross.n_found == 0
     planner.hold_line(True)  # inserting: the line stays, no cross-scans
     _missed(planner, tip, base, t, 3)
     assert planner.cross_plan() is None
@@ -613,7 +613,7 @@ def test_a_locked_plane_beside_a_still_needle_is_moved_onto_it_by_one_cross_scan
     assert plan.x0_px[0] == pytest.approx(tip[0] - behind_px)
     needle = plan.x0_px + np.array([0.0, 3e-6 / cfg.microscope_px_m])
     planner.observe_cross(CAL.voltage_for(needle), t)
-    assert planner.plane_offset_m == pytest.approx(3e-6) and planner.n_refined == 1
+    assert planner.plane_offset_m == pytest.approx(3e-6) and planner.cross.n_refined == 1
     assert planner.cross_plan() is None  # refined: not again while it stands there
     planner.observe(
         scan_start=t + 0.01, tip_found=True, confidence=0.9, tracking=True, now=t + 0.01, tip_height_m=0.8e-3
@@ -628,7 +628,7 @@ def test_a_refining_cross_scan_far_from_the_lock_is_not_the_needle():
     assert plan is not None
     shadow = plan.x0_px + np.array([0.0, (cfg.plane_step_m + 2 * cfg.cross_refine_max_m) / cfg.microscope_px_m])
     planner.observe_cross(CAL.voltage_for(shadow), t)
-    assert planner.plane_offset_m == pytest.approx(cfg.plane_step_m) and planner.n_refined == 0
+    assert planner.plane_offset_m == pytest.approx(cfg.plane_step_m) and planner.cross.n_refined == 0
 
 
 def test_no_refinement_while_the_tip_moves():

@@ -293,7 +293,7 @@ def test_bscans_that_keep_missing_send_a_cross_scan_that_moves_the_plane_onto_th
             now = svc.clock.now() + 1e-3
             planner.observe(scan_start=now, tip_found=False, confidence=0.0, tracking=True, now=now)
         assert svc.step() is None  # the cross-scan: not published
-        assert svc.counts["cross_scans"] == 1 and svc.counts["cross_found"] == 1
+        assert planner.cross.n_scans == 1 and planner.cross.n_found == 1
         px_m = planner.config.microscope_px_m
         assert abs(planner.plane_offset_m) == pytest.approx(8.0 * px_m, abs=0.5 * px_m)
         line = svc.step()
