@@ -95,6 +95,9 @@ class CrossScans:
     def new_track(self) -> None:
         self.misses, self.along, self.refined_at = 0, [], None
 
+    def miss(self) -> None:
+        self.misses += 1
+
     def hit(self, new_lock: bool) -> None:
         self.misses = 0
         if new_lock:

@@ -513,7 +513,7 @@ class ScanPlanner:
             self._swept, self._sweep_tip = 1, self._lock_tip
             return
         self._misses += 1
-        self.cross.misses += 1
+        self.cross.miss()
         if self._misses < c.plane_misses_to_step:
             return
         self._misses = 0

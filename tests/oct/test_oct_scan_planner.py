@@ -530,17 +530,23 @@ def test_b_scans_that_keep_missing_ask_for_cross_scans_through_behind_and_ahead_
     assert planner.cross.n_scans == 3 and planner.cross.n_found == 0
 
 
+def _asking_for_a_cross_scan(after_misses):
+    """A planner (a needle along x) whose B-scans missed ``after_misses`` times, and the cross-scan it asks for."""
+    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, cross_scan_after_misses=after_misses)
+    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
+    tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])
+    planner.update(_det(tip, base, 0.0))
+    t = _missed(planner, tip, base, 0.0, after_misses)
+    plan = planner.cross_plan()
+    assert plan is not None
+    return cfg, planner, tip, base, t, plan
+
+
 def test_a_cross_scan_that_finds_the_needle_moves_the_plane_there_beyond_the_search_grid():
     """The microscope's tip is 150 µm beside the needle (a defocused start), further than the plane search
     reaches: the cross-scan measures it, the tracking line moves there and searches around it; once the
     detected tip moves on, the offset goes (it was that place's)."""
-    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, cross_scan_after_misses=2)
-    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
-    tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])
-    planner.update(_det(tip, base, 0.0))
-    t = _missed(planner, tip, base, 0.0, 2)
-    plan = planner.cross_plan()
-    assert plan is not None
+    cfg, planner, tip, base, t, plan = _asking_for_a_cross_scan(2)
     true_off = -150e-6
     needle_px = plan.x0_px + np.array([0.0, true_off / cfg.microscope_px_m])  # the planner's normal is +y here
     planner.observe_cross(CAL.voltage_for(needle_px), t)
@@ -558,13 +564,7 @@ def test_a_cross_scan_that_finds_the_needle_moves_the_plane_there_beyond_the_sea
 
 
 def test_a_cross_scan_outside_its_reach_or_a_held_line_changes_nothing():
-    cfg = PlannerConfig(angle_tau_s=0.0, predict=False, cross_scan_after_misses=1)
-    planner = ScanPlanner(CAL, V_MIN, V_MAX, cfg)
-    tip, base = np.array([320.0, 240.0]), np.array([270.0, 240.0])
-    planner.update(_det(tip, base, 0.0))
-    t = _missed(planner, tip, base, 0.0, 1)
-    plan = planner.cross_plan()
-    assert plan is not None
+    cfg, planner, tip, base, t, plan = _asking_for_a_cross_scan(1)
     far = plan.x0_px + np.array([0.0, 1.2 * cfg.cross_scan_max_offset_m / cfg.microscope_px_m])
     before = planner.plane_offset_m
     planner.observe_cross(CAL.voltage_for(far), t)
