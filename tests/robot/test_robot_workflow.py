@@ -96,6 +96,28 @@ class World:
         return (gm[0] / g.aline_spacing_m, gm[1] / g.depth_spacing_m), s
 
 
+def _lift_the_retina_onto_the_waiting_needle(w: World) -> dict:
+    """Holding for the injection: the RPE comes up to 8 µm below the tip over 0.5 s, stays 1 s, goes back
+    down over 0.5 s; what the needle did."""
+    ins, core = w.loop.workflow.insertion, w.loop.workflow.core
+    end, stops0 = ins._end(), len(w.stops)
+    lift = float(w.plant.tip[2] - (w.retina.z_ilm(w.plant.tip[:2]) - w.retina.thickness_m)) - 8e-6
+    n, backed = 25, 0.0
+    for k in range(n + 50):
+        if k < n:
+            w.retina.z_ilm0 += lift / n
+        up = w.step().workflow
+        backed = max(backed, float((end - w.plant.tip) @ ins.line_u))
+    rec = {"up": up, "backoffs_up": core.recoveries.get("tissue_backoff", 0), "backed_m": backed}
+    for k in range(n + 150):
+        if k < n:
+            w.retina.z_ilm0 -= lift / n
+        back = w.step().workflow
+    rec.update(back=back, backoffs_back=core.recoveries.get("tissue_backoff", 0))
+    rec.update(from_end_m=float(np.linalg.norm(w.plant.tip - end)), stops=len(w.stops) - stops0)
+    return rec
+
+
 @pytest.fixture(scope="module")
 def trial():
     """One autonomous trial; the magnification changes and the microscope moves mid-navigation."""
@@ -136,6 +158,7 @@ def trial():
     rec["depth_below_ilm"] = float(w.retina.z_ilm(w.plant.tip[:2]) - w.plant.tip[2])
     for _ in range(10):
         w.step()
+    rec["inject_rise"] = _lift_the_retina_onto_the_waiting_needle(w)
     done = w.run_until(TaskState.DONE, 600, {0: [cmd(K.RETRACT, t())]})
     rec["done"] = done
     rec["max_rcm"] = w.max_rcm
@@ -437,6 +460,18 @@ def test_tissue_rising_onto_the_needle_makes_it_back_off_along_its_axis(trial):
     assert wf2.insertion.backoff_to is None and outs2[-1].target.mode is MotionMode.INSERT
     assert outs2[-1].target.position is not None
     assert ins.rpe_backoff_m < ins.rpe_hold_m
+
+
+def test_tissue_rising_onto_the_needle_held_for_the_injection_backs_it_off_then_back_to_the_goal(trial):
+    """Breathing lifts the retina onto the needle waiting for the injection: it backs off along its axis,
+    and once the retina went back down it returns to the insertion's end point and holds there."""
+    r = trial["inject_rise"]
+    assert r["up"].state is TaskState.INJECT and r["backoffs_up"] == 1
+    assert r["backed_m"] > 10e-6  # behind the end point along the axis
+    assert r["back"].state is TaskState.INJECT and r["backoffs_back"] == 1
+    assert r["from_end_m"] < 5e-6
+    assert r["back"].target.mode is MotionMode.HOLD and "back at the subretinal goal" in r["back"].message
+    assert r["stops"] == 0
 
 
 def test_settings_refuse_a_backoff_band_outside_the_supervisors_margin():

@@ -159,7 +159,7 @@ class Workflow:
             return MotionTarget.hold(cast(np.ndarray, core.hold_p), core.p_rcm, direction=core.hold_d)
         if st is TaskState.NAVIGATE:
             return self.nav.target()
-        if st is TaskState.INSERT or (st is TaskState.INJECT and self.insertion.backing_off()):
+        if st is TaskState.INSERT or (st is TaskState.INJECT and self.insertion.moves_while_injecting()):
             return self.insertion.insert_target()
         if st is TaskState.RETRACT:
             return self.insertion.retract_target()

@@ -17,7 +17,9 @@ the trusted B-scan's, carried forward by the motion since, or lower if the retin
 (``RetinaMotion``: measured ahead of the tip, beyond its dimple, and predicted over the pipeline's
 latency).  When the tissue comes up closer than ``rpe_backoff_m`` onto the needle, during the insertion or while it holds for the injection, the
 needle backs off along its own axis until the tip is ``rpe_hold_m + rpe_hold_hysteresis_m`` above the
-RPE again, and the insertion goes on from there once the retina moves back.
+RPE again, and once the retina moves back it goes on to the goal: the insertion from there, and a needle
+holding for the injection back to the insertion's end point (the goal is where the operator clicked, not
+where breathing pushed the needle), no closer to the RPE than ``rpe_hold_m``.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ class Insertion:
         self.retract_dist = 0.0
         self.inserted = False  # the needle went in along the insertion line and is not yet retracted
         self.backoff_to: float | None = None  # while backing off: the distance along the line to back off to
+        self.returning = False  # holding for the injection: going back to the goal after a back-off
 
     def set_goal(self, col: float, row: float, distance_m: float) -> None:
         self.bscan_goal = np.array([col, row])
@@ -108,7 +111,8 @@ class Insertion:
         want = ins.rpe_hold_m + ins.rpe_hold_hysteresis_m
         if to_rpe_now >= want:
             if self.backoff_to is not None and core.state is TaskState.INJECT:
-                core.hold_p = cast(np.ndarray, core.p).copy()  # hold for the injection where it backed off to
+                self.returning = True
+                core.message = "the tissue moved back; returning to the subretinal goal"
             self.backoff_to = None
             return
         if self.backoff_to is None and to_rpe_now >= ins.rpe_backoff_m:
@@ -122,6 +126,7 @@ class Insertion:
             core.message = f"backing off along the axis: the tissue came up to {to_rpe_now * 1e6:.0f} µm above the RPE"
             core.event("backoff", core.message, to_rpe_m=to_rpe_now)
             self.backoff_to = target
+            self.returning = False
         else:
             self.backoff_to = min(self.backoff_to, target)
 
@@ -147,8 +152,14 @@ class Insertion:
         return f"holding: the tip is {to_rpe_now * 1e6:.0f} µm above the RPE (the retina came up)"
 
     def inject_step(self) -> None:
-        """Holding for the injection: back off along the axis if the tissue rises onto the still needle."""
+        """Holding for the injection: back off along the axis if the tissue rises onto the still needle, and
+        go back to the goal once it moved back."""
+        core = self.core
         self._plan_backoff(self._rpe_clearance())
+        if self.returning and core.settled_at(self._end()):
+            self.returning = False
+            core.hold_p = cast(np.ndarray, core.p).copy()
+            core.message = "back at the subretinal goal; holding for injection"
 
     def plan_retract(self) -> float:
         """Set the retraction line from where the tip is now; how far it retracts."""
@@ -161,6 +172,7 @@ class Insertion:
             u = cast(np.ndarray, core.d).copy()
             dist = ins.min_retract_m
         self.retract_o, self.retract_u, self.retract_dist = cast(np.ndarray, core.p).copy(), -u, dist
+        self.backoff_to, self.returning = None, False
         return dist
 
     def retract_step(self) -> None:
@@ -206,8 +218,9 @@ class Insertion:
             self.depth_limit(),
         )
 
-    def backing_off(self) -> bool:
-        return self.backoff_to is not None
+    def moves_while_injecting(self) -> bool:
+        """Holding for the injection, the needle moves along its axis: backing off, or back to the goal."""
+        return self.backoff_to is not None or self.returning
 
     def retract_target(self) -> MotionTarget:
         return MotionTarget.along_line(
