@@ -38,12 +38,16 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _die_with_parent() -> None:
+def die_with_parent(parent_pid: int | None = None) -> None:
+    """This process gets SIGTERM when its parent dies, however it dies (Linux; elsewhere nothing); with
+    ``parent_pid``, it exits at once if that parent is already gone."""
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except OSError:
         pass
+    if parent_pid is not None and os.getppid() != parent_pid:
+        os._exit(1)
 
 
 def spawn(
@@ -61,7 +65,7 @@ def spawn(
     increment = NICENESS.get(name, 0) if nice is None else nice
 
     def setup() -> None:
-        _die_with_parent()
+        die_with_parent()
         if increment > 0:
             os.nice(increment)
 

@@ -5,6 +5,7 @@ calibration, which is made before the workers start (by the trial that makes it 
 N workers give the serial campaign's records, in its order, about N times sooner on N free cores.
 Every worker loads the networks once and runs with ``threads`` threads and a passive OpenMP wait
 policy, set before torch loads, so the workers together never ask for more threads than the cores.
+Workers die with the campaign process, however it ends (a killed campaign leaves no trials running).
 """
 
 from __future__ import annotations
@@ -22,8 +23,11 @@ def worker_threads(workers: int, cores: int | None = None) -> int:
     return max(1, (cores or os.cpu_count() or 1) // max(1, workers))
 
 
-def _init_worker(threads: int) -> None:
+def _init_worker(threads: int, parent_pid: int) -> None:
+    from eyesurg.launcher import die_with_parent
     from shared.threads import POOL_VARIABLES, configure
+
+    die_with_parent(parent_pid)
 
     os.environ["EYESURG_THREADS"] = str(threads)
     os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
@@ -61,7 +65,7 @@ def run_all(
         max_workers=n,
         mp_context=multiprocessing.get_context("spawn"),
         initializer=_init_worker,
-        initargs=(worker_threads(n),),
+        initargs=(worker_threads(n), os.getpid()),
     ) as ex:
         for r in ex.map(runner, jobs):
             take(r)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+from pathlib import Path
 
 from eyesurg.trials.pool import run_all, worker_threads
 
@@ -40,3 +41,47 @@ def test_the_network_size_defaults_to_the_papers_in_lockstep_and_to_the_services
     assert parse([]).networks == "paper"
     assert parse(["--runtime", "live"]).networks is None
     assert parse(["--runtime", "live", "--networks", "student"]).networks == "student"
+
+
+_KILLED_CAMPAIGN = """
+import os, sys, time
+from eyesurg.trials.pool import run_all
+
+def job(path):
+    with open(path, "a") as f:
+        f.write(f"{os.getpid()}\\n")
+    time.sleep(120)
+
+if __name__ == "__main__":
+    run_all([sys.argv[1]] * 2, job, workers=2)
+"""
+
+
+def test_workers_die_with_a_killed_campaign(tmp_path):
+    """SIGKILL to the campaign process (nothing of it runs after) still ends its workers."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script, pids = tmp_path / "campaign.py", tmp_path / "pids"
+    script.write_text(_KILLED_CAMPAIGN)
+    main = subprocess.Popen([sys.executable, str(script), str(pids)], env={**os.environ, "PYTHONPATH": os.getcwd()})
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and (not pids.exists() or len(pids.read_text().split()) < 2):
+        time.sleep(0.1)
+    workers = [int(p) for p in pids.read_text().split()]
+    assert len(workers) == 2
+    main.send_signal(signal.SIGKILL)
+    main.wait()
+
+    def alive(pid: int) -> bool:  # a zombie nobody reaped yet has ended too
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except FileNotFoundError:
+            return False
+
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(alive(p) for p in workers):
+        time.sleep(0.1)
+    assert not any(alive(p) for p in workers)
