@@ -41,10 +41,10 @@ def _resolve(spec: str):
 
 
 def router_main(argv: list[str] | None = None) -> int:
-    import signal
     import threading
 
     from shared.bus import open_session, zenoh_config
+    from shared.signals import stop_on_signals
 
     ap = argparse.ArgumentParser(prog="eyesurg router")
     ap.add_argument("--listen", action="append", default=None, help="endpoint, e.g. tcp/127.0.0.1:7447")
@@ -54,8 +54,7 @@ def router_main(argv: list[str] | None = None) -> int:
         zenoh_config("router", listen=args.listen or ["tcp/127.0.0.1:7447"], config_file=args.config)
     )
     stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop_on_signals(stop)
     print(f"eyesurg router listening on {', '.join(args.listen or ['tcp/127.0.0.1:7447'])}", flush=True)
     stop.wait()
     session.close()

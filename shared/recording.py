@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import signal
 import struct
 import sys
 import threading
@@ -28,6 +27,7 @@ from mcap.writer import CompressionType, Writer
 from shared import messages as m
 from shared import topics as tp
 from shared.settings import SettingsError
+from shared.signals import stop_on_signals
 
 PROFILE = "eyesurg"
 ENCODING = "msgpack"
@@ -147,8 +147,7 @@ def record_main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     session, s = _session_from_settings(args.connect)
     stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop_on_signals(stop)
     if args.seconds:
         threading.Timer(args.seconds, stop.set).start()
     rec = record_session(session, args.file, s.prefix, s.rig, stop, {"rig": s.rig, "started": time.time()})

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 from collections.abc import Callable
@@ -18,6 +17,7 @@ from typing import Any, Protocol
 
 from shared.bus import ZenohBus, open_session, zenoh_config
 from shared.settings import ServiceSettings, SettingsError, load_settings
+from shared.signals import stop_on_signals
 from shared.threads import configure
 
 log = logging.getLogger(__name__)
@@ -53,13 +53,7 @@ def run_service(
         return 2
     logging.basicConfig(level=settings.log_level.upper(), format=f"%(asctime)s {name} %(levelname)s %(message)s")
     stop = threading.Event()
-
-    def on_signal(signum: int, _frame: Any) -> None:
-        log.info("signal %d: stopping", signum)
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop_on_signals(stop)
     session = session_for(settings)
     bus = ZenohBus(session, name, rig=settings.rig, prefix=settings.prefix)
     try:

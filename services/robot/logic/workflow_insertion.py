@@ -153,10 +153,15 @@ class Insertion:
 
     def inject_step(self) -> None:
         """Holding for the injection: back off along the axis if the tissue rises onto the still needle, and
-        go back to the goal once it moved back."""
-        core = self.core
+        go back to the goal once it moved back, deeper on a fresh trusted B-scan only (as the insertion)."""
+        core, trust = self.core, self.trust
         self._plan_backoff(self._rpe_clearance())
-        if self.returning and core.settled_at(self._end()):
+        if self.backoff_to is not None or not self.returning:
+            core.waiting = None
+            return
+        if core.hold_for_late(trust.bscan_hold(inserting=True) or trust.bscan_problem(need_ilm=False, inserting=True)):
+            return
+        if core.settled_at(self._end()):
             self.returning = False
             core.hold_p = cast(np.ndarray, core.p).copy()
             core.message = "back at the subretinal goal; holding for injection"
