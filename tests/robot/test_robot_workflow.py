@@ -730,13 +730,12 @@ def test_lost_needle_and_stale_detections_pause_navigation():
 
 
 # 320 µm: far for the supervisor (300 µm, less two cycles of motion) but near for the workflow (350 µm).
-@pytest.mark.parametrize("gap_m, pauses_after_s", [(1.0e-3, 4.0), (0.32e-3, 1.5), (0.2e-3, 1.5)])
+@pytest.mark.parametrize("gap_m, pauses_after_s", [(1.0e-3, 1.5), (0.32e-3, 1.5), (0.2e-3, 1.5)])
 def test_lowering_far_from_the_retina_tolerates_an_older_bscan(gap_m, pauses_after_s):
     """While lowering, a plane that lags the needle gives B-scans without the tip.  Far from the
-    retina (>= far_clearance_m by the last trusted B-scan) the motion goes on until far_hold_s and then
-    holds still while the OCT searches, until the last B-scan that showed the needle is far_search_s old;
-    near it, it holds still from hold_late_s, before the supervisor's 0.5 s limit, and pauses at
-    late_pause_s."""
+    retina (>= far_clearance_m by the last trusted B-scan) the motion goes on until far_hold_s; near it,
+    it holds still from hold_late_s, before the supervisor's 0.5 s limit.  Either way the workflow pauses
+    once the last B-scan that showed the needle is late_pause_s old."""
     wf = _navigating()
     retina = PlanarRetina(z_ilm0=P0[2] - gap_m, slope=np.zeros(2))
     d = KIN.needle_direction(Q0)
@@ -745,7 +744,7 @@ def test_lowering_far_from_the_retina_tolerates_an_older_bscan(gap_m, pauses_aft
     assert out.state is TaskState.NAVIGATE
     lost = replace(good, tip_px=None, base_px=None)
     t, paused_at, held_from = 0.04, None, None
-    while t < 5.0 and paused_at is None:
+    while t < 2.0 and paused_at is None:
         t = round(t + 0.04, 6)
         out = wf.step(t, _robot(t), _det(t, tip=(400.0, 300.0)), replace(lost, received_t=t))
         if out.state is TaskState.PAUSED:

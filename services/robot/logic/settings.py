@@ -114,10 +114,6 @@ class PerceptionSettings:
     # inference ~0.3 s): holding from 0.6 s leaves that time before late_pause_s, where a hold from
     # 1.0 s would leave only 0.5 s and the motion would pause.
     far_hold_s: float = 0.6
-    # ... and holds still while the OCT searches for the needle (plane search, cross-scans) until the last
-    # B-scan that showed it is far_search_s old, before asking the operator: far from the retina standing
-    # still costs nothing but time, and the microscope keeps the needle in view.
-    far_search_s: float = 4.0
 
 
 @dataclass(frozen=True)
@@ -151,9 +147,7 @@ class WorkflowSettings:
     # At 'confirm entry' the sclera point is this far behind the tip along the shaft (the twin's
     # start pose has the needle 10 mm through the sclera; a lab sets its own procedure's value).
     entry_offset_m: float = 0.010
-    # Robot pose history kept to pair perceptions with the pose at their capture; longer than
-    # perception.far_search_s, so a B-scan held for that long still says how far the tip is from the retina.
-    history_s: float = 5.0
+    history_s: float = 2.0  # robot pose history kept to pair detections with the pose at capture
     microscope_size_px: tuple[int, int] = (640, 480)  # (width, height) until a detection says
 
 
@@ -288,11 +282,6 @@ class RobotSettings:
     assist: AssistSettings = field(default_factory=AssistSettings)
 
     def __post_init__(self) -> None:
-        if self.workflow.history_s <= self.workflow.perception.far_search_s:
-            raise ValueError(
-                f"workflow.history_s ({self.workflow.history_s:.1f} s) must exceed workflow.perception.far_search_s "
-                f"({self.workflow.perception.far_search_s:.1f} s): the search would stop being far from the retina"
-            )
         wf, sup = self.workflow.perception.far_clearance_m, self.supervisor.far_clearance_m
         if wf < sup:
             raise ValueError(

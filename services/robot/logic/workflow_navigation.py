@@ -84,7 +84,7 @@ class Navigation:
             self._recover_step(new_det)
             return
         late = trust.detection_hold()
-        if late is None and self._stream_lost() is None:  # in either phase: the supervisor judges every deeper step
+        if late is None:  # in either phase: the supervisor judges every deeper step, aligning ones too
             late = trust.bscan_hold(moving_since=self.moving_since)
         if self.core.hold_for_late(late):
             return
@@ -104,7 +104,11 @@ class Navigation:
     def _problem(self) -> str | None:
         """Why navigation cannot go on with the perception it has, or None."""
         core, trust, ps = self.core, self.trust, self.core.s.perception
-        problem = trust.detection_problem() or self._stream_lost()
+        problem = trust.detection_problem()
+        if problem is None and trust.bscan_latest is not None:  # the B-scan stream itself is gone
+            silent = core.t - trust.bscan_latest.received_t  # since arrival: a slow stream is not a dead one
+            if silent > ps.bscan_stream_lost_s:
+                problem = f"no B-scan perception for {silent * 1e3:.0f} ms"
         if problem is None and self.phase is NavPhase.LOWER:
             problem = trust.bscan_problem()
         elif problem is None and trust.bscan is not None and core.t - self.moving_since > ps.late_pause_s:
@@ -112,16 +116,6 @@ class Navigation:
             # the hold covers, the supervisor would stop the next slightly deeper step; pause instead.
             problem = trust.bscan_problem(need_ilm=False)
         return problem
-
-    def _stream_lost(self) -> str | None:
-        """The B-scan stream itself is gone (no perception arrived for ``bscan_stream_lost_s``), or None."""
-        latest = self.trust.bscan_latest
-        if latest is None:
-            return None
-        silent = self.core.t - latest.received_t  # since arrival: a slow stream is not a dead one
-        if silent > self.core.s.perception.bscan_stream_lost_s:
-            return f"no B-scan perception for {silent * 1e3:.0f} ms"
-        return None
 
     def _start_recover(self, reason: str) -> None:
         core, nav = self.core, self.core.s.navigation

@@ -207,7 +207,7 @@ class PerceptionTrust:
         """Why to hold still for a B-scan: before the supervisor's staleness limit would stop a deeper step.
 
         The trusted B-scan is older than ``hold_late_s`` (``far_hold_s`` far from tissue) but not yet
-        ``late_pause_s`` (``far_search_s``) old, when the workflow pauses.  That holds whether nothing newer came at all (a
+        ``late_pause_s`` old, when the workflow pauses.  That holds whether nothing newer came at all (a
         slow pipeline) or newer B-scans lost the needle: standing still is as safe as a pause and lets the
         plane catch up with the needle.  While inserting, B-scans that lost the needle pause sooner
         (``insert_stale_s`` of them, or a trusted one ``bscan_stale_s`` old).  Navigating, within
@@ -216,7 +216,7 @@ class PerceptionTrust:
         b = self.bscan
         ps = self.core.s.perception
         far = not inserting and b is not None and self.far_from_tissue(b)
-        end = max(ps.late_pause_s, ps.bscan_far_stale_s, ps.far_search_s) if far else ps.late_pause_s
+        end = max(ps.late_pause_s, ps.bscan_far_stale_s) if far else ps.late_pause_s
         what = "B-scan perception"
         if self.bscan_latest is not b:
             what = "B-scan that shows the needle"
