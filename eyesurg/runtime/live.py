@@ -298,6 +298,7 @@ def run_live_campaign(
                     outc.trajectory,
                     time.perf_counter() - t0,
                     outc.notes,
+                    timeline=outc.timeline,
                 )
             )
             write_records(in_plan_order(results, ids), out)  # after every trial: a campaign cut short can resume

@@ -228,6 +228,7 @@ def run_lockstep_trial(
         time.perf_counter() - t0,
         out.notes + fired,
         conditions.to_dict() if conditions is not None else {},
+        out.timeline,
     )
 
 

@@ -11,6 +11,7 @@ process, simulated clock) and the live runtime (the real services over Zenoh).
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol, cast
@@ -24,6 +25,8 @@ from shared.twin.tool import ToolTruth
 from shared.twin.truth import BScanLabel, bscan_label, microscope_label
 
 NAV_STANDOFF_UM = 30.0
+TIMELINE_MAX = 400  # entries of a trial's timeline
+_NUMBER = re.compile(r"-?\d+(\.\d+)?")
 
 
 class TrialRig(Protocol):
@@ -84,6 +87,7 @@ class TrialOutcome:
     goals: dict[str, list[float]] = field(default_factory=dict)
     trajectory: dict[str, list[list[float]]] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)  # what the operator saw at each intervention
+    timeline: list[tuple[float, str, str]] = field(default_factory=list)  # what the screen showed, over time
 
 
 def _wait(rig: TrialRig, cond, timeout: float, step: float = 0.05) -> bool:
@@ -209,6 +213,8 @@ class TrialProcedure:
         self.cfg = cfg or OperatorConfig()
         self.interventions = 0
         self.notes: list[str] = []
+        self.timeline: list[tuple[float, str, str]] = []
+        self._shown: tuple[str, str] | None = None
         self._planned_insertion_m = math.nan
         self._goal_geometry: m.ScanGeometry | None = None
         self._click_mag = 1.0
@@ -223,6 +229,7 @@ class TrialProcedure:
         last_press = self.rig.now()
         while self.rig.now() < t_end:
             st = _state(self.rig)
+            self._note_screen()
             if st in done_states:
                 return
             if waiting_state is not None and st == waiting_state and self.rig.now() - last_press >= 1.0:
@@ -244,6 +251,17 @@ class TrialProcedure:
             self.rig.advance(0.05)
         t = self.rig.task()
         raise TrialFailed(f"timeout in state {_state(self.rig)!r} after {timeout:.0f} s: {t.message if t else ''}")
+
+    def _note_screen(self) -> None:
+        """Add the task's state and message to the timeline when they changed (numbers aside: a hold's
+        growing age is one entry), up to ``TIMELINE_MAX`` entries."""
+        t = self.rig.task()
+        if t is None or len(self.timeline) >= TIMELINE_MAX:
+            return
+        shown = (t.state, _NUMBER.sub("#", t.message))
+        if shown != self._shown:
+            self._shown = shown
+            self.timeline.append((round(self.rig.now() - self._t0, 2), t.state, t.message))
 
     # -- the trial --------------------------------------------------------------------------------
     def run(self) -> TrialOutcome:
@@ -312,11 +330,11 @@ class TrialProcedure:
             self.rig.command("retract")
             self._run_phase(("done",), self.cfg.retract_timeout_s)
             metrics.update(self._rcm_metrics())
-            return TrialOutcome(True, "", self.interventions, metrics, goals, traj, self.notes)
+            return TrialOutcome(True, "", self.interventions, metrics, goals, traj, self.notes, self.timeline)
         except TrialFailed as exc:
             metrics.update(self._rcm_metrics())
             metrics.update(self._recovery_metrics())
-            return TrialOutcome(False, str(exc), self.interventions, metrics, goals, traj, self.notes)
+            return TrialOutcome(False, str(exc), self.interventions, metrics, goals, traj, self.notes, self.timeline)
 
     def _navigation_metrics(self, goal_px: np.ndarray) -> dict[str, float]:
         truth = cast(ToolTruth, self.rig.truth())

@@ -64,6 +64,8 @@ class TrialResult:
     wall_s: float = 0.0
     notes: list[str] = field(default_factory=list)  # intervention reasons
     conditions: dict[str, Any] = field(default_factory=dict)  # a robustness trial's sampled conditions
+    # (seconds since the trial started, task state, message) whenever the operator's screen changed
+    timeline: list[tuple[float, str, str]] = field(default_factory=list)
 
     def row(self) -> dict[str, Any]:
         r = {

@@ -36,6 +36,12 @@ def test_records_report_and_figures_are_written(campaign):
     assert "| Needle insertion error (µm)" in md and "26.0 ± 12.0" in md
     for png in ("metrics.png", "durations.png", "trajectories.png", "ade_fde.png"):
         assert (campaign / png).stat().st_size > 1000
+    # The operator's screen over time: each state the trial went through, in order, with its message.
+    timeline = trials[0]["timeline"]
+    states = [state for _, state, _ in timeline]
+    assert "navigate" in states and "insert" in states and states.index("navigate") < states.index("insert")
+    times = [t for t, _, _ in timeline]
+    assert times == sorted(times) and all(isinstance(msg, str) for _, _, msg in timeline)
 
 
 def test_metrics_are_within_sane_bounds(campaign):
