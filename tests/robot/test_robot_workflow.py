@@ -798,6 +798,13 @@ def test_settings_refuse_a_workflow_far_clearance_below_the_supervisors():
         RobotSettings(workflow=WorkflowSettings(perception=PerceptionSettings(far_clearance_m=250e-6)))
 
 
+def test_settings_refuse_a_workflow_far_staleness_beyond_the_supervisors():
+    """Far from the retina the workflow may move on by an older B-scan only as long as the supervisor does."""
+    with pytest.raises(ValueError, match="bscan_far_stale_s"):
+        RobotSettings(workflow=WorkflowSettings(perception=PerceptionSettings(bscan_far_stale_s=2.0)))
+    RobotSettings(workflow=WorkflowSettings(perception=PerceptionSettings(bscan_far_stale_s=1.0)))
+
+
 def test_a_lost_bscan_stream_pauses_navigation_in_any_phase():
     """The OCT stopped: aligning needs no B-scan tip, but no B-scan at all for bscan_stream_lost_s pauses."""
     wf = _navigating()

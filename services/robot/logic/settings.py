@@ -289,6 +289,13 @@ class RobotSettings:
                 f"supervisor.far_clearance_m ({sup * 1e6:.0f} µm): the workflow would move on "
                 "where the supervisor stops it"
             )
+        wf_stale, sup_stale = self.workflow.perception.bscan_far_stale_s, self.supervisor.far_stale_s
+        if wf_stale > sup_stale:
+            raise ValueError(
+                f"workflow.perception.bscan_far_stale_s ({wf_stale:.2f} s) must not exceed supervisor.far_stale_s "
+                f"({sup_stale:.2f} s): the workflow would move on, far from the retina, by a B-scan the supervisor "
+                "no longer accepts as far"
+            )
         hold, margin = self.workflow.insertion.rpe_hold_m, self.supervisor.rpe_margin_m
         if hold <= margin:
             raise ValueError(
