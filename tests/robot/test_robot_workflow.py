@@ -510,6 +510,73 @@ def test_insertion_rides_out_pipeline_latency_but_not_stale_bscans(trial):
     assert wf.waits == 1  # still one hold: the pause ended it, it did not start another
 
 
+def _unsegmented_at_the_tip(b: BScanPerception) -> BScanPerception:
+    """The same B-scan with no layers segmented within reach of the tip's column (as under a shadow)."""
+    valid = np.asarray(b.layer_valid, bool).copy()
+    c = int(round(b.tip_px[0]))
+    valid[max(0, c - b.LAYER_REACH_COLS - 2) : c + b.LAYER_REACH_COLS + 3] = False
+    return replace(b, layer_valid=valid)
+
+
+def test_insertion_is_timed_on_the_bscan_that_shows_the_rpe_under_the_tip(trial):
+    """Trusted B-scans whose layers are unsegmented around the tip license no deeper step (the supervisor's
+    depth guard judges by the newest B-scan with the RPE under the tip): the insertion holds once that one is
+    hold_late_s old, goes on when the RPE shows again, and pauses (never a supervisor stop) once it is
+    late_pause_s old."""
+    wf, robot, b = _inserting(trial)
+    t, ps = robot.t, wf.s.perception
+    out = wf.step(t, replace(robot, t=t), None, replace(b, received_t=t))
+    assert out.target.mode is MotionMode.INSERT
+    seen = t
+    for _ in range(3):  # 0.45 s of trusted B-scans without the RPE under the tip
+        t += 0.15
+        out = wf.step(t, replace(robot, t=t), None, _unsegmented_at_the_tip(replace(b, received_t=t)))
+    assert t - seen > ps.hold_late_s
+    assert out.state is TaskState.INSERT and out.target.mode is MotionMode.HOLD
+    assert "shows the RPE under the needle tip (the last is 450 ms old)" in out.message
+    t += 0.05
+    out = wf.step(t, replace(robot, t=t), None, replace(b, received_t=t))  # the RPE again
+    assert out.state is TaskState.INSERT and out.target.mode is MotionMode.INSERT, out.message
+    seen = t
+    while t - seen <= ps.late_pause_s:
+        t += 0.15
+        out = wf.step(t, replace(robot, t=t), None, _unsegmented_at_the_tip(replace(b, received_t=t)))
+        if ps.hold_late_s < t - seen <= ps.late_pause_s:
+            assert out.state is TaskState.INSERT and out.target.mode is MotionMode.HOLD, out.message
+    assert out.state is TaskState.PAUSED and "no RPE segmentation under the needle tip" in out.message
+
+
+def test_the_plant_insertion_never_meets_the_depth_guard_on_bscans_without_the_rpe():
+    """Closed loop: during the insertion the B-scans lose the layers around the tip for 0.8 s; the needle
+    stands still (no supervisor stop), then reaches the goal."""
+    w = World(seed=5)
+    t = lambda: w.plant.t  # noqa: E731
+    w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
+    w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
+    w.step([cmd(K.START, t())])
+    w.run_until(TaskState.WAIT_BSCAN_GOAL, 1500)
+    goal_px, _ = w.bscan_goal_on_axis(100e-6)
+    w.step([cmd(K.BSCAN_GOAL, t(), goal_px)])
+    w.step([cmd(K.START, t())])
+    for _ in range(15):
+        w.step()
+    sense, k_end = w.sense, w.k + 40
+
+    def shadowed():
+        det, b = sense()
+        return det, (_unsegmented_at_the_tip(b) if b is not None and w.k < k_end else b)
+
+    w.sense = shadowed
+    held, stops0 = False, len(w.stops)
+    while w.k < k_end:
+        out = w.step()
+        held = held or "RPE under the needle tip" in out.workflow.message
+        assert out.workflow.state is TaskState.INSERT, out.workflow.message
+    assert held and len(w.stops) == stops0
+    w.run_until(TaskState.INJECT, 400)
+    assert len(w.stops) == stops0
+
+
 class SlowBScans(World):
     """B-scans every 0.3 s that arrive 0.3 s after capture (a 2-core live pipeline): ages 0.3-0.6 s."""
 

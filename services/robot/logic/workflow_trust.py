@@ -49,6 +49,9 @@ class PerceptionTrust:
         self.bscan: BScanPerception | None = None
         self.det_latest: MicroscopeDetection | None = None  # newest of any kind
         self.bscan_latest: BScanPerception | None = None
+        # Newest trusted B-scan with the RPE under the tip: what the supervisor judges a deeper step in
+        # tissue by (``Supervisor._depth_guard``), so holds and pauses while inserting are timed on it.
+        self.bscan_depth: BScanPerception | None = None
         self.motion = MotionCheck(core.s.motion_check)
         self.jacobian: Callable[[], np.ndarray] | None = None  # the servo's image Jacobian, for the motion check
         self._jumped: tuple[MicroscopeDetection, str] | None = None  # the newest detection the check refused
@@ -74,6 +77,8 @@ class PerceptionTrust:
             new_bscan = self.untrusted(bscan, "B-scan") is None
             if new_bscan:
                 self.bscan = bscan
+                if bscan.tip_to_rpe_m() is not None:
+                    self.bscan_depth = bscan
                 self._observe_retina(bscan)
         return new_det, new_bscan
 
@@ -92,7 +97,7 @@ class PerceptionTrust:
         """The tip's height above the RPE now: the trusted B-scan's, carried forward by the robot's motion
         since, and lower still by how far the retina rose since that B-scan's capture (predicted over the
         pipeline's latency)."""
-        b, core = self.bscan, self.core
+        b, core = self.bscan_depth, self.core
         carried = self.carried_forward(b, b.tip_to_rpe_m() if b is not None else None)
         if carried is None or b is None or core.p is None:
             return carried
@@ -184,6 +189,11 @@ class PerceptionTrust:
             problem = self.untrusted(self.bscan_latest, "B-scan")
         if problem is None and need_ilm and self.bscan is not None and self.bscan.tip_to_ilm_m() is None:
             return "no ILM segmentation below the needle tip"
+        if problem is None and inserting and self.bscan is not None and self.bscan_depth is not self.bscan:
+            # As long as ``bscan_hold`` holds for it: while the newest B-scan is the trusted one.
+            age = math.inf if self.bscan_depth is None else self._age(self.bscan_depth)
+            if age > (ps.late_pause_s if self.bscan_latest is self.bscan else ps.bscan_stale_s):
+                return f"no RPE segmentation under the needle tip for {age * 1e3:.0f} ms"
         return problem
 
     def hold_reason(self, trusted: Perception | None, what: str, start_s: float, end_s: float) -> str | None:
@@ -210,7 +220,9 @@ class PerceptionTrust:
         ``late_pause_s`` old, when the workflow pauses.  That holds whether nothing newer came at all (a
         slow pipeline) or newer B-scans lost the needle: standing still is as safe as a pause and lets the
         plane catch up with the needle.  While inserting, B-scans that lost the needle pause sooner
-        (``insert_stale_s`` of them, or a trusted one ``bscan_stale_s`` old).  Navigating, within
+        (``insert_stale_s`` of them, or a trusted one ``bscan_stale_s`` old), and the hold is timed on the
+        newest B-scan with the RPE under the tip (``bscan_depth``), as the supervisor's depth guard is: a
+        trusted B-scan whose layers are unsegmented around the tip licenses no deeper step.  Navigating, within
         ``late_pause_s`` of ``moving_since`` (when the motion started or resumed, on an older B-scan)
         the hold lasts until a B-scan shows the needle."""
         b = self.bscan
@@ -224,4 +236,6 @@ class PerceptionTrust:
                 end = ps.bscan_stale_s
         if not inserting and self.core.t - moving_since <= ps.late_pause_s:
             end = math.inf  # just started or resumed on an older B-scan: the plane gets late_pause_s to show it
+        if inserting and b is not None and self.bscan_depth is not b:
+            b, what = self.bscan_depth, "B-scan that shows the RPE under the needle tip"
         return self.hold_reason(b, what, ps.far_hold_s if far else ps.hold_late_s, end)
