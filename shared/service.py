@@ -3,13 +3,16 @@
 A service module provides a class with ``__init__(bus, settings)``, ``run(stop: threading.Event)``
 and optionally ``close()``; ``run_service`` does the rest: loads settings (exits 2 naming the bad
 field), opens the session described by ``settings.zenoh``, declares liveliness, publishes status
-every ``status_period_s`` and turns SIGINT/SIGTERM into ``stop``.
+every ``status_period_s`` and turns SIGINT/SIGTERM into ``stop``.  A stop that comes while the service is
+still being built (loading weights, exporting a graph: tens of seconds on a busy machine) ends the process
+at once: nothing has been published or commanded yet, and a launcher must not leave it running orphaned.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import threading
 from collections.abc import Callable
@@ -54,10 +57,12 @@ def run_service(
     logging.basicConfig(level=settings.log_level.upper(), format=f"%(asctime)s {name} %(levelname)s %(message)s")
     stop = threading.Event()
     stop_on_signals(stop)
+    starting = _Starting(stop)
     session = session_for(settings)
     bus = ZenohBus(session, name, rig=settings.rig, prefix=settings.prefix)
     try:
         svc = factory(bus, settings)
+        starting.started()  # from now on a stop goes through ``run`` and ``close``
     except Exception as exc:
         log.error("could not start: %s", exc)
         print(f"eyesurg-{name}: could not start: {exc}", file=sys.stderr)
@@ -77,3 +82,24 @@ def run_service(
         bus.close()
         session.close()
     return 0
+
+
+class _Starting:
+    """Until ``started()``, a stop exits the process (status 0); the lock keeps the two from crossing."""
+
+    def __init__(self, stop: threading.Event) -> None:
+        self._lock = threading.Lock()
+        self._started = False
+        self._stop = stop
+        threading.Thread(target=self._watch, name="stop-while-starting", daemon=True).start()
+
+    def started(self) -> None:
+        with self._lock:
+            self._started = True
+
+    def _watch(self) -> None:
+        self._stop.wait()
+        with self._lock:
+            if not self._started:
+                log.info("stopped while starting")
+                os._exit(0)

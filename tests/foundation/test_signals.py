@@ -34,3 +34,36 @@ def test_sigterm_stops_a_process_polling_its_stop_event():
         finally:
             p.kill()
         assert p.returncode == 0 and "stopped" in out
+
+
+_SLOW_START = """
+import sys, time
+from shared.service import run_service
+from shared.settings import ServiceSettings
+
+def build(bus, settings):
+    print("building", flush=True)
+    for _ in range(600):  # loading weights on a busy machine (Python code: signal handlers get to run)
+        time.sleep(0.1)
+
+sys.exit(run_service("slow", ServiceSettings, build, []))
+"""
+
+
+def test_a_service_stopped_while_it_is_still_being_built_exits_at_once():
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.getcwd(),
+        "EYESURG_ZENOH__MODE": "peer",
+        "EYESURG_ZENOH__CONNECT": "[]",
+        "EYESURG_ZENOH__MULTICAST": "false",
+    }
+    p = subprocess.Popen([sys.executable, "-c", _SLOW_START], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert p.stdout is not None and p.stdout.readline().strip() == "building"
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        p.wait(timeout=20)
+        assert p.returncode == 0 and time.monotonic() - t0 < 10
+    finally:
+        p.kill()
