@@ -704,6 +704,25 @@ def _det(t, conf=0.9, tip=(320.0, 240.0)):
     return MicroscopeDetection(t, tip, None if tip is None else (tip[0] - 50, tip[1]), conf)
 
 
+def _far_bscan(t, gap_m=1.0e-3):
+    """A B-scan showing the needle at Q0 this far above a level retina."""
+    return PlanarRetina(z_ilm0=P0[2] - gap_m, slope=np.zeros(2)).perceive(P0, KIN.needle_direction(Q0), t)
+
+
+def test_navigation_without_any_bscan_stands_still_then_pauses():
+    """Started with no B-scan that ever showed the needle (the plane still searching for it), aligning
+    stands still rather than meet the supervisor's depth guard, and pauses once late_pause_s passed."""
+    wf = _navigating()
+    t, ps = 0.02, wf.s.perception
+    while t + 0.04 <= 0.02 + ps.late_pause_s:
+        t = round(t + 0.04, 6)
+        out = wf.step(t, _robot(t), _det(t, tip=(300.0, 250.0)))
+        assert out.state is TaskState.NAVIGATE and out.target.mode is MotionMode.HOLD, out.message
+    t = round(t + 0.04, 6)
+    out = wf.step(t, _robot(t), _det(t, tip=(300.0, 250.0)))
+    assert out.state is TaskState.PAUSED and "no B-scan perception received" in out.message
+
+
 def test_entry_goal_and_start_transitions():
     wf = Workflow()
     out = wf.step(0.0, _robot(0.0))
@@ -723,6 +742,10 @@ def test_entry_goal_and_start_transitions():
     reply = wf.handle(cmd(K.START, 0.05))
     assert not reply.accepted and "no microscope detection" in reply.message
     out = wf.step(0.06, _robot(0.06), _det(0.06), commands=[cmd(K.START, 0.06)])
+    # No B-scan has shown the needle yet: it stands still (the supervisor would stop a deeper step) ...
+    assert out.state is TaskState.NAVIGATE and out.target.mode is MotionMode.HOLD
+    assert "holding for a B-scan that shows the needle" in out.message
+    out = wf.step(0.08, _robot(0.08), _det(0.08), _far_bscan(0.08))  # ... until one does
     assert out.state is TaskState.NAVIGATE and out.requires_microscope and out.target.mode is MotionMode.MOVE
     assert not wf.handle(cmd(K.BSCAN_GOAL, 0.06, (10.0, 10.0))).accepted  # wrong state
 
@@ -746,7 +769,7 @@ def _navigating(t0=0.0, settings=None):
 def test_xy_alignment_puts_a_floor_just_below_the_waypoint():
     """Lateral moves pivot the needle about the RCM; the MPC gets a depth limit so they never lower the tip."""
     wf = _navigating()
-    out = wf.step(0.04, _robot(0.04), _det(0.04, tip=(300.0, 250.0)))
+    out = wf.step(0.04, _robot(0.04), _det(0.04, tip=(300.0, 250.0)), _far_bscan(0.04, gap_m=3e-3))
     lim = out.target.depth_limit
     assert out.target.mode is MotionMode.MOVE and lim is not None
     floor = -lim.offset  # normal -Z: z >= floor
@@ -797,12 +820,13 @@ def test_lost_needle_and_stale_detections_pause_navigation():
 
 
 # 320 µm: far for the supervisor (300 µm, less two cycles of motion) but near for the workflow (350 µm).
-@pytest.mark.parametrize("gap_m, pauses_after_s", [(1.0e-3, 1.5), (0.32e-3, 1.5), (0.2e-3, 1.5)])
+@pytest.mark.parametrize("gap_m, pauses_after_s", [(1.0e-3, 4.0), (0.32e-3, 1.5), (0.2e-3, 1.5)])
 def test_lowering_far_from_the_retina_tolerates_an_older_bscan(gap_m, pauses_after_s):
     """While lowering, a plane that lags the needle gives B-scans without the tip.  Far from the
-    retina (>= far_clearance_m by the last trusted B-scan) the motion goes on until far_hold_s; near it,
-    it holds still from hold_late_s, before the supervisor's 0.5 s limit.  Either way the workflow pauses
-    once the last B-scan that showed the needle is late_pause_s old."""
+    retina (>= far_clearance_m by the last trusted B-scan) the motion goes on until far_hold_s and then
+    stands still for the plane to find the needle until the last B-scan that showed it is far_search_s
+    old; near it, it holds still from hold_late_s, before the supervisor's 0.5 s limit, and pauses once
+    that B-scan is late_pause_s old."""
     wf = _navigating()
     retina = PlanarRetina(z_ilm0=P0[2] - gap_m, slope=np.zeros(2))
     d = KIN.needle_direction(Q0)
@@ -811,7 +835,7 @@ def test_lowering_far_from_the_retina_tolerates_an_older_bscan(gap_m, pauses_aft
     assert out.state is TaskState.NAVIGATE
     lost = replace(good, tip_px=None, base_px=None)
     t, paused_at, held_from = 0.04, None, None
-    while t < 2.0 and paused_at is None:
+    while t < 5.0 and paused_at is None:
         t = round(t + 0.04, 6)
         out = wf.step(t, _robot(t), _det(t, tip=(400.0, 300.0)), replace(lost, received_t=t))
         if out.state is TaskState.PAUSED:
@@ -820,6 +844,8 @@ def test_lowering_far_from_the_retina_tolerates_an_older_bscan(gap_m, pauses_aft
         elif out.target.mode is MotionMode.HOLD and held_from is None:
             held_from = t  # standing still first, so the plane can catch up before the supervisor's limit
             assert "holding for a fresh B-scan that shows the needle" in out.message
+        elif held_from is not None:
+            assert out.target.mode is MotionMode.HOLD, out.message  # once held, it never moves on the old B-scan
     assert paused_at is not None and pauses_after_s < paused_at - 0.04 <= pauses_after_s + 0.05
     hold_s = wf.s.perception.far_hold_s if gap_m > 0.5e-3 else wf.s.perception.hold_late_s
     assert held_from is not None and hold_s < held_from - 0.04 <= hold_s + 0.05
@@ -952,12 +978,14 @@ def test_loop_holds_with_zero_velocity_and_no_stops_while_waiting():
 
 
 def test_loop_pauses_the_workflow_on_a_supervisor_stop():
-    """Navigation starts without any B-scan: the first deeper correction is stopped, the workflow pauses."""
-    loop = AutonomyLoop()
+    """A supervisor stricter on B-scan age than the workflow (0.05 s): aligning on one B-scan, the first
+    slightly deeper correction after it is stopped, and the workflow pauses."""
+    base = RobotSettings()
+    loop = AutonomyLoop(replace(base, supervisor=replace(base.supervisor, bscan_stale_s=0.05)))
     plant = KinematicPlant(Q0, 0.02, seed=1)
     cam = SyntheticCamera(centre_m=P0[:2].copy())
     first = [cmd(K.CONFIRM_ENTRY, 0.0), cmd(K.MICROSCOPE_GOAL, 0.0, GOAL_PX), cmd(K.START, 0.0)]
-    out = loop.step(plant.t, plant.measure(), cam.detect(plant.tip, plant.t), commands=first)
+    out = loop.step(plant.t, plant.measure(), cam.detect(plant.tip, plant.t), _far_bscan(0.0, 0.2e-3), first)
     assert [r.accepted for r in out.replies] == [True, True, True]
     for _ in range(100):
         if out.stop is not None:

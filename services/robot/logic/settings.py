@@ -114,6 +114,11 @@ class PerceptionSettings:
     # inference ~0.3 s): holding from 0.6 s leaves that time before late_pause_s, where a hold from
     # 1.0 s would leave only 0.5 s and the motion would pause.
     far_hold_s: float = 0.6
+    # A needle that was far from the retina when it began holding still, and has not moved since, waits up to
+    # far_search_s for the scan plane to show it again before pausing: standing still needs no B-scan (the
+    # supervisor judges only deeper steps), and the motion goes on only once a fresh one shows the needle.
+    # Live, a plane that lost the needle during a fast lateral move took 1-3 s to find it again.
+    far_search_s: float = 4.0
 
 
 @dataclass(frozen=True)

@@ -84,11 +84,14 @@ class Navigation:
             self._recover_step(new_det)
             return
         late = trust.detection_hold()
-        if late is None:  # in either phase: the supervisor judges every deeper step, aligning ones too
+        # In either phase: the supervisor judges every deeper step, aligning ones too.  A microscope that lost
+        # the needle is no reason to wait for the B-scan (the scan plane follows the microscope).
+        if late is None and trust.detection_problem() is None:
             late = trust.bscan_hold(moving_since=self.moving_since)
-        if self.core.hold_for_late(late):
+        stream_lost = self._bscan_stream_lost()  # no hold waits for a stream that stopped
+        if stream_lost is None and self.core.hold_for_late(late):
             return
-        problem = self._problem()
+        problem = stream_lost or self._problem()
         if problem is not None:
             lost = trust.detection_problem()
             if lost is not None and self.recoveries < self.core.s.navigation.max_recoveries:
@@ -105,17 +108,23 @@ class Navigation:
         """Why navigation cannot go on with the perception it has, or None."""
         core, trust, ps = self.core, self.trust, self.core.s.perception
         problem = trust.detection_problem()
-        if problem is None and trust.bscan_latest is not None:  # the B-scan stream itself is gone
-            silent = core.t - trust.bscan_latest.received_t  # since arrival: a slow stream is not a dead one
-            if silent > ps.bscan_stream_lost_s:
-                problem = f"no B-scan perception for {silent * 1e3:.0f} ms"
         if problem is None and self.phase is NavPhase.LOWER:
             problem = trust.bscan_problem()
-        elif problem is None and trust.bscan is not None and core.t - self.moving_since > ps.late_pause_s:
-            # Aligning needs no B-scan, but its moves are not all level: once the trusted one is past what
-            # the hold covers, the supervisor would stop the next slightly deeper step; pause instead.
+        elif problem is None and core.t - self.moving_since > ps.late_pause_s:
+            # Aligning needs no B-scan, but its moves are not all level: once the trusted one (or none at all)
+            # is past what the hold covers, the supervisor would stop the next slightly deeper step; pause instead.
             problem = trust.bscan_problem(need_ilm=False)
         return problem
+
+    def _bscan_stream_lost(self) -> str | None:
+        """The B-scan stream itself is gone (judged since arrival: a slow stream is not a dead one)."""
+        core, latest = self.core, self.trust.bscan_latest
+        if latest is None:
+            return None
+        silent = core.t - latest.received_t
+        if silent > core.s.perception.bscan_stream_lost_s:
+            return f"no B-scan perception for {silent * 1e3:.0f} ms"
+        return None
 
     def _start_recover(self, reason: str) -> None:
         core, nav = self.core, self.core.s.navigation

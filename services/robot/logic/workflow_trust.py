@@ -52,6 +52,7 @@ class PerceptionTrust:
         # Newest trusted B-scan with the RPE under the tip: what the supervisor judges a deeper step in
         # tissue by (``Supervisor._depth_guard``), so holds and pauses while inserting are timed on it.
         self.bscan_depth: BScanPerception | None = None
+        self._far_when_held = False  # the trusted B-scan was far from tissue when the current hold began
         self.motion = MotionCheck(core.s.motion_check)
         self.jacobian: Callable[[], np.ndarray] | None = None  # the servo's image Jacobian, for the motion check
         self._jumped: tuple[MicroscopeDetection, str] | None = None  # the newest detection the check refused
@@ -217,7 +218,8 @@ class PerceptionTrust:
         """Why to hold still for a B-scan: before the supervisor's staleness limit would stop a deeper step.
 
         The trusted B-scan is older than ``hold_late_s`` (``far_hold_s`` far from tissue) but not yet
-        ``late_pause_s`` old, when the workflow pauses.  That holds whether nothing newer came at all (a
+        ``late_pause_s`` old, when the workflow pauses (``far_search_s`` for a needle that was far from tissue
+        when it began holding still: it has not moved since).  That holds whether nothing newer came at all (a
         slow pipeline) or newer B-scans lost the needle: standing still is as safe as a pause and lets the
         plane catch up with the needle.  While inserting, B-scans that lost the needle pause sooner
         (``insert_stale_s`` of them, or a trusted one ``bscan_stale_s`` old), and the hold is timed on the
@@ -227,8 +229,21 @@ class PerceptionTrust:
         the hold lasts until a B-scan shows the needle."""
         b = self.bscan
         ps = self.core.s.perception
-        far = not inserting and b is not None and self.far_from_tissue(b)
+        if b is None:
+            # No B-scan has shown the needle yet: the supervisor would stop any deeper step (aligning moves
+            # are not all level), so the needle stands still while the scan plane looks for it.
+            if not inserting and self.core.t - moving_since <= ps.late_pause_s:
+                return "holding for a B-scan that shows the needle"
+            return None
+        far = not inserting and self.far_from_tissue(b)
+        holding = self.core.waiting is not None
+        if not holding:
+            self._far_when_held = far
+        elif self._far_when_held and not inserting:
+            far = True  # held still since it was judged far: the clearance has not shrunk by the robot's motion
         end = max(ps.late_pause_s, ps.bscan_far_stale_s) if far else ps.late_pause_s
+        if holding and far:
+            end = max(end, ps.far_search_s)
         what = "B-scan perception"
         if self.bscan_latest is not b:
             what = "B-scan that shows the needle"
