@@ -84,16 +84,16 @@ class Navigation:
             self._recover_step(new_det)
             return
         late = trust.detection_hold()
+        lost = trust.detection_problem()
         # In either phase: the supervisor judges every deeper step, aligning ones too.  A microscope that lost
         # the needle is no reason to wait for the B-scan (the scan plane follows the microscope).
-        if late is None and trust.detection_problem() is None:
+        if late is None and lost is None:
             late = trust.bscan_hold(moving_since=self.moving_since)
         stream_lost = self._bscan_stream_lost()  # no hold waits for a stream that stopped
         if stream_lost is None and self.core.hold_for_late(late):
             return
-        problem = stream_lost or self._problem()
+        problem = stream_lost or lost or self._bscan_problem()
         if problem is not None:
-            lost = trust.detection_problem()
             if lost is not None and self.recoveries < self.core.s.navigation.max_recoveries:
                 self._start_recover(lost)
             else:
@@ -104,17 +104,16 @@ class Navigation:
         if self.phase is NavPhase.LOWER:
             self._lower(new_bscan)
 
-    def _problem(self) -> str | None:
-        """Why navigation cannot go on with the perception it has, or None."""
+    def _bscan_problem(self) -> str | None:
+        """Why navigation cannot go on with the B-scans it has, or None."""
         core, trust, ps = self.core, self.trust, self.core.s.perception
-        problem = trust.detection_problem()
-        if problem is None and self.phase is NavPhase.LOWER:
-            problem = trust.bscan_problem()
-        elif problem is None and core.t - self.moving_since > ps.late_pause_s:
+        if self.phase is NavPhase.LOWER:
+            return trust.bscan_problem()
+        if core.t - self.moving_since > ps.late_pause_s:
             # Aligning needs no B-scan, but its moves are not all level: once the trusted one (or none at all)
             # is past what the hold covers, the supervisor would stop the next slightly deeper step; pause instead.
-            problem = trust.bscan_problem(need_ilm=False)
-        return problem
+            return trust.bscan_problem(need_ilm=False)
+        return None
 
     def _bscan_stream_lost(self) -> str | None:
         """The B-scan stream itself is gone (judged since arrival: a slow stream is not a dead one)."""
