@@ -225,8 +225,8 @@ class PerceptionTrust:
         (``insert_stale_s`` of them, or a trusted one ``bscan_stale_s`` old), and the hold is timed on the
         newest B-scan with the RPE under the tip (``bscan_depth``), as the supervisor's depth guard is: a
         trusted B-scan whose layers are unsegmented around the tip licenses no deeper step.  Navigating, within
-        ``late_pause_s`` of ``moving_since`` (when the motion started or resumed, on an older B-scan)
-        the hold lasts until a B-scan shows the needle."""
+        ``late_pause_s`` of ``moving_since`` (when the motion started or resumed, on an older B-scan, or
+        before any B-scan showed the needle) the hold lasts until a B-scan shows the needle."""
         b = self.bscan
         ps = self.core.s.perception
         if b is None:
