@@ -251,6 +251,6 @@ class PerceptionTrust:
                 end = ps.bscan_stale_s
         if not inserting and self.core.t - moving_since <= ps.late_pause_s:
             end = math.inf  # just started or resumed on an older B-scan: the plane gets late_pause_s to show it
-        if inserting and b is not None and self.bscan_depth is not b:
+        if inserting and self.bscan_depth is not b:
             b, what = self.bscan_depth, "B-scan that shows the RPE under the needle tip"
         return self.hold_reason(b, what, ps.far_hold_s if far else ps.hold_late_s, end)
