@@ -136,29 +136,49 @@ def test_a_lost_microscope_needle_is_looked_for_again_before_asking_the_operator
     from services.robot.logic.workflow import NavPhase, TaskState
 
     w, seen = _navigating_world()
+    nav = w.loop.workflow.nav
     seen["confidence"] = 0.1  # a glare: the network sees something, not confidently
-    phases, started = [], None
-    modes = []
-    for _ in range(60):  # 1.2 s without a trusted detection
+    trace, started = [], None
+    for _ in range(200):  # up to 4 s without a trusted detection
         out = w.step()
-        phases.append(out.workflow.phase)
-        modes.append(out.workflow.target.mode)
         if started is None and out.workflow.phase == "recover":
-            started = (w.loop.workflow.core.p.copy(), w.loop.workflow.core.d.copy())
+            started = (w.loop.workflow.core.p.copy(), w.loop.workflow.core.d.copy(), nav.seen_well_xy.copy())
+        if started is not None:
+            trace.append((out.workflow.target.mode, w.plant.tip.copy(), nav.recover_backed))
         assert out.workflow.state is TaskState.NAVIGATE, out.workflow.message
-    assert "recover" in phases and out.workflow.target.mode is MotionMode.HOLD and not w.stops  # backed off
+        if trace and trace[-1][0] is MotionMode.HOLD:
+            break
+    modes = [m for m, _, _ in trace]
+    assert modes[0] is MotionMode.RETRACT and modes[-1] is MotionMode.HOLD and not w.stops
     assert np.allclose(out.command.qdot, 0.0)  # standing still while it looks: no deeper motion on an old B-scan
-    assert MotionMode.RETRACT in modes  # on the needle's line first
-    p0, d0 = started
-    back = float((p0 - w.plant.tip) @ d0)
-    off_axis = float(np.linalg.norm((p0 - w.plant.tip) - back * d0))
-    assert back > 50e-6 and off_axis < 10e-6 and w.plant.tip[2] > p0[2]  # straight back along the axis, up
+    p0, d0, seen_well = started
+    backed = next(p for _, p, b in trace if b)  # where the back-off ended
+    back = float((p0 - backed) @ d0)
+    off_axis = float(np.linalg.norm((p0 - backed) - back * d0))
+    assert back > 50e-6 and off_axis < 10e-6 and backed[2] > p0[2]  # straight back along the axis, up
+    # Then rising a little, never lower, back to where the microscope last saw the needle confidently.
+    assert nav.recover_to is not None and np.linalg.norm(seen_well - p0[:2]) > 50e-6
+    assert min(p[2] for _, p, b in trace if b) > backed[2] - 2e-6
+    assert np.linalg.norm(w.plant.tip[:2] - seen_well) < 5e-6
     assert not out.workflow.requires_microscope
     del seen["confidence"]
     for _ in range(20):
         out = w.step()
-    assert out.workflow.state is TaskState.NAVIGATE and w.loop.workflow.nav.phase is not NavPhase.RECOVER
+    assert out.workflow.state is TaskState.NAVIGATE and nav.phase is not NavPhase.RECOVER
     assert out.workflow.recoveries.get("microscope_backoff") == 1
+
+
+def test_a_needle_lost_where_it_was_last_seen_well_backs_off_only():
+    from services.robot.logic.types import MotionMode
+
+    w, seen = _navigating_world(steps=120)  # aligned by now: the last confident detection is where it stands
+    seen["confidence"] = 0.1
+    modes = []
+    for _ in range(150):
+        out = w.step()
+        if out.workflow.phase == "recover":
+            modes.append(out.workflow.target.mode)
+    assert modes and modes[-1] is MotionMode.HOLD and w.loop.workflow.nav.recover_to is None and not w.stops
 
 
 def test_a_needle_that_stays_lost_pauses_after_looking_again():
@@ -167,8 +187,44 @@ def test_a_needle_that_stays_lost_pauses_after_looking_again():
     w, seen = _navigating_world()
     seen["confidence"] = 0.1  # a glare: the network sees something, not confidently
     s = w.settings.workflow.navigation
-    for _ in range(int((s.recover_timeout_s + 2.0) / w.dt)):
+    for _ in range(int((s.recover_timeout_s + s.recover_retrace_s + 2.0) / w.dt)):
         out = w.step()
         if out.workflow.state is TaskState.PAUSED:
             break
     assert out.workflow.state is TaskState.PAUSED and "looked again" in out.workflow.message
+
+
+def test_a_run_that_stands_still_while_the_robot_moves_is_no_needle_at_any_camera_rotation():
+    s = MotionCheckSettings()
+    for angle in (0.0, 2.0, 4.5):
+        c, si = np.cos(angle), np.sin(angle)
+        J = SCALE * np.array([[c, -si], [si, c]]) @ np.diag([1.0, -1.0 if angle > 3 else 1.0])
+        mc = MotionCheck(s)
+        p, tip, t = np.zeros(3), np.array([300.0, 200.0]), 0.0
+        assert mc.check(tip, p, t) is None
+        glare = tip + np.array([-20.0, 70.0])  # a bright spot beside the optic disc: it never moves
+        verdicts = []
+        for k in range(3 * s.reacquire_frames):  # the robot moves the needle back: 50 µm of XY per frame
+            p, t = p + np.array([-50e-6, 0.0, 15e-6]), t + 0.1
+            verdicts.append(mc.check(glare + 0.5 * (-1) ** k, p, t))
+        assert all(v is not None for v in verdicts) and mc.reacquired == 0
+        assert any("stood still" in v for v in verdicts)
+        for _ in range(2 * s.reacquire_frames):  # the robot stands still now: the spot is still no needle
+            t += 0.1
+            why = mc.check(glare, p, t)
+            assert why is not None and "stood still" in why
+        moved = tip + J @ (p[:2] - 0.0)
+        assert mc.check(moved, p, t + 0.1) is None  # the needle where the robot's motion put it
+
+
+def test_a_needle_seen_anew_that_moves_with_the_robot_is_reacquired():
+    mc = MotionCheck()
+    p, t = np.zeros(3), 0.0
+    assert mc.check(np.array([300.0, 200.0]), p, t) is None
+    tip = np.array([420.0, 260.0])  # the microscope moved: the needle is elsewhere, and moves with the robot
+    verdicts = []
+    for _ in range(MotionCheckSettings().reacquire_frames):
+        p, t = p + np.array([20e-6, 0.0, 0.0]), t + 0.1
+        tip = tip + SCALE * np.array([20e-6, 0.0])
+        verdicts.append(mc.check(tip, p, t))
+    assert verdicts[-1] is None and mc.reacquired == 1

@@ -158,7 +158,7 @@ def test_stale_detections_hold_then_pause_navigation_on_the_receivers_clock():
     for _ in range(50):  # 1.6 s: back off along the needle and look again
         r.step(None)
     assert r.task.state == "navigate" and "backing off" in r.task.message
-    for _ in range(110):  # nothing within recover_timeout_s: pause for the operator
+    for _ in range(210):  # nothing within recover_timeout_s (+ recover_retrace_s: it moved back): pause
         r.step(None)
     assert r.task.state == "paused" and "old" in r.task.message and "looked again" in r.task.message
     assert "resume" in r.task.waiting_for

@@ -10,7 +10,11 @@ position at its capture and refuses a new one that jumped further than that boun
 direction, so it holds for any camera rotation or a mirrored image, and before the Jacobian has
 learned anything.  A needle that really is somewhere else (the microscope moved, the reference was
 itself false) shows up as a run of rejected detections that agree with each other: after
-``reacquire_frames`` of them the newest becomes the reference.
+``reacquire_frames`` of them the newest becomes the reference, unless the run stood still in the image while
+the robot moved the needle (``run_motion_ratio``: a glare or the optic disc's rim does not move with the
+robot; judged on the magnitude of the motion alone, so again for any camera rotation or mirroring).  Such a
+spot is remembered for ``static_memory_s``: a run there never becomes the reference, not even once the robot
+stands still (only a needle tracked onto it, detection by detection within the bound, goes there).
 
 Plain Python and numpy; no I/O.
 """
@@ -44,6 +48,7 @@ class MotionCheck:
         """Forget the reference (a new trial, or the needle lost for long)."""
         self._ref: _Seen | None = None
         self._run: list[_Seen] = []
+        self._static: list[_Seen] = []  # spots a run stood still at while the robot moved
 
     def set_zoom(self, magnification: float, r: float, centre_px: np.ndarray) -> None:
         """The image zoomed by ``r`` about ``centre_px``: the reference moves with it."""
@@ -51,6 +56,7 @@ class MotionCheck:
         if self._ref is not None:
             self._ref = _Seen(zoom.rescale(self._ref.tip_px, r, centre_px), self._ref.p_m, self._ref.t)
         self._run = [_Seen(zoom.rescale(x.tip_px, r, centre_px), x.p_m, x.t) for x in self._run]
+        self._static = [_Seen(zoom.rescale(x.tip_px, r, centre_px), x.p_m, x.t) for x in self._static]
 
     def bound_px(self, a: _Seen, p_m: np.ndarray, t: float, jacobian: np.ndarray | None) -> float:
         s = self.s
@@ -68,14 +74,27 @@ class MotionCheck:
             self._accept(seen)
             return None
         jump = float(np.linalg.norm(seen.tip_px - self._ref.tip_px))
-        bound = self.bound_px(self._ref, seen.p_m, seen.t, jacobian)
-        if jump <= bound:
-            self._accept(seen)
-            return None
+        self._static = [x for x in self._static if seen.t - x.t <= self.s.static_memory_s]
+        if self._at_static(seen) and not self._at_static(self._ref):  # no needle was tracked onto the spot
+            self.rejected += 1
+            self._run = []
+            return f"microscope tip at a spot that stood still while the robot moved the needle ({jump:.0f} px off)"
         if self._run:
             last = self._run[-1]
             if float(np.linalg.norm(seen.tip_px - last.tip_px)) > self.bound_px(last, seen.p_m, seen.t, jacobian):
                 self._run = []
+        # Judged before the bound, which grows with the robot's motion and the time since the reference: a spot
+        # that stood still while the robot moved is no needle even once the bound reaches it.
+        still = self._run_stood_still([*self._run, seen]) if self._run else None
+        if still is not None:
+            self._static.append(seen)
+            self._run = []
+            self.rejected += 1
+            return still
+        bound = self.bound_px(self._ref, seen.p_m, seen.t, jacobian)
+        if jump <= bound:
+            self._accept(seen)
+            return None
         self._run.append(seen)
         if len(self._run) >= self.s.reacquire_frames:
             self.reacquired += 1
@@ -83,6 +102,21 @@ class MotionCheck:
             return None
         self.rejected += 1
         return f"microscope tip jumped {jump:.0f} px where the robot's motion explains at most {bound:.0f} px"
+
+    def _at_static(self, seen: _Seen) -> bool:
+        return any(float(np.linalg.norm(seen.tip_px - x.tip_px)) <= self.s.floor_px for x in self._static)
+
+    def _run_stood_still(self, run: list[_Seen]) -> str | None:
+        """Why a run of agreeing refused detections is not the needle: it barely moved while the robot moved it."""
+        s, first, last = self.s, run[0], run[-1]
+        expected = s.nominal_px_per_m * self.zoom * float(np.linalg.norm((last.p_m - first.p_m)[:2]))
+        seen = float(np.linalg.norm(last.tip_px - first.tip_px))
+        if expected > s.run_motion_min_px and seen < s.run_motion_ratio * expected:
+            return (
+                f"microscope tip stood still ({seen:.0f} px over {len(run)} detections) while the robot moved "
+                f"the needle ~{expected:.0f} px"
+            )
+        return None
 
     def _accept(self, seen: _Seen) -> None:
         self._ref = seen

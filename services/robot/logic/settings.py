@@ -55,6 +55,18 @@ class NavigationSettings:
     recover_backoff_m: float = 100e-6
     recover_timeout_s: float = 2.0
     max_recoveries: int = 2
+    # ... and, once backed off, move back in XY (rising a little, never lower) to where the tip was when
+    # the microscope last saw it with at least recover_retrace_confidence: the network saw the needle there, and a
+    # needle lost over a bright feature (the optic disc, a glare) stays lost under a back-off along its axis.
+    # Only where that lies between recover_retrace_min_m and recover_retrace_max_m from where the needle was lost;
+    # it adds up to recover_retrace_s to the time the recovery may take.
+    recover_retrace: bool = True
+    recover_retrace_confidence: float = 0.8
+    recover_retrace_min_m: float = 50e-6
+    recover_retrace_max_m: float = 1.5e-3
+    recover_retrace_s: float = 2.0
+    # The retrace rises this much per metre of XY: never deeper along the beam, so a stale B-scan does not stop it.
+    recover_retrace_rise: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -139,6 +151,13 @@ class MotionCheckSettings:
     # A run of this many rejected detections that agree with each other (the same bound, chained) is the
     # needle seen anew, not a false one: it becomes the reference.  Alternating true and false ones never are.
     reacquire_frames: int = 4
+    # ... unless the run stood still while the robot moved the needle: over the run the tip must move in the image
+    # by at least run_motion_ratio of the robot's XY motion at the nominal scale, once that exceeds
+    # run_motion_min_px.  A needle moves with the robot at any camera rotation or mirroring; a glare, a vessel or
+    # the optic disc's rim stays where it is.
+    run_motion_ratio: float = 0.3
+    run_motion_min_px: float = 8.0
+    static_memory_s: float = 10.0  # such a spot is no needle for this long
 
 
 @dataclass(frozen=True)

@@ -11,9 +11,11 @@ Two phases (paper, Sec. III):
            ``realign_px - realign_hysteresis_px``.
 
 ``recover`` the microscope view lost the needle (glare, defocus, a detection refused for contradicting
-           the robot's motion): back off ``recover_backoff_m`` along the needle's axis and look again;
-           a trusted detection captured after the back-off began resumes aligning from there, none
-           within ``recover_timeout_s`` pauses for the operator (at most ``max_recoveries`` per trial).
+           the robot's motion): back off ``recover_backoff_m`` along the needle's axis, then move back in XY
+           (rising a little, never deeper) to where the tip was when the microscope last saw it confidently, and
+           look again; a trusted detection captured after the back-off began resumes aligning from there,
+           none within ``recover_timeout_s`` (plus ``recover_retrace_s`` with a retrace) pauses for the
+           operator (at most ``max_recoveries`` per trial).
 
 Each cycle first asks perception trust whether to hold for a late perception or pause; aligning
 needs no B-scan, but once its trusted B-scan is past what the hold covers, the next slightly
@@ -58,7 +60,11 @@ class Navigation:
         self.recover_since = -math.inf
         self.recover_reason = ""
         self.recover_from: tuple[np.ndarray, np.ndarray] = (np.zeros(3), np.zeros(3))  # line start, direction
-        self.recover_held = False  # the back-off reached its end: holding still there
+        self.recover_backed = False  # the back-off reached its end
+        self.recover_to: np.ndarray | None = None  # the retrace's end (after the back-off), if any
+        self.recover_held = False  # the recovery's motion ended: holding still there
+        self.recover_deadline = math.inf
+        self.seen_well_xy: np.ndarray | None = None  # tip XY when the microscope last saw it confidently
 
     def set_goal(self, u: float, v: float) -> None:
         self.goal_px = np.array([u, v])
@@ -132,7 +138,9 @@ class Navigation:
         core.count("microscope_backoff")
         self.recover_since, self.recover_reason = core.t, reason
         self.recover_from = (cast(np.ndarray, core.p).copy(), -cast(np.ndarray, core.d))
-        self.recover_held = False
+        self.recover_backed = self.recover_held = False
+        self.recover_to = None
+        self.recover_deadline = core.t + nav.recover_timeout_s
         core.message = f"{reason}: backing off {nav.recover_backoff_m * 1e6:.0f} µm along the needle to look again"
         core.event("recover", core.message)
 
@@ -149,19 +157,44 @@ class Navigation:
             self._servo(det)
             return
         o, u = self.recover_from
-        if not self.recover_held and core.settled_at(o + nav.recover_backoff_m * u):
-            self.recover_held = True  # backed off: stand still (no servo corrections) while looking
-        if core.t - self.recover_since > nav.recover_timeout_s:
+        end = o + nav.recover_backoff_m * u
+        if not self.recover_backed and core.settled_at(end):
+            self.recover_backed = True
+            self.recover_to = self._retrace_to(o, end)
+            if self.recover_to is None:
+                self.recover_held = True  # backed off: stand still (no servo corrections) while looking
+            else:
+                self.recover_deadline += nav.recover_retrace_s
+                core.message = f"{self.recover_reason}: moving back to where the microscope last saw the needle"
+                core.event("recover", core.message)
+        elif self.recover_to is not None and not self.recover_held and core.settled_at(self.recover_to):
+            self.recover_held = True
+        if core.t > self.recover_deadline:
+            retraced = " and moved back to where it was last seen" if self.recover_to is not None else ""
             core.pause(
-                f"navigation paused: {self.recover_reason} (backed off {nav.recover_backoff_m * 1e6:.0f} µm "
+                f"navigation paused: {self.recover_reason} (backed off {nav.recover_backoff_m * 1e6:.0f} µm{retraced} "
                 f"and looked again for {nav.recover_timeout_s:.1f} s)"
             )
             self.realign()  # resuming starts with aligning
+
+    def _retrace_to(self, lost: np.ndarray, backed: np.ndarray) -> np.ndarray | None:
+        """Where the retrace ends: the confidently seen XY, a little above the backed-off height, if that lies far
+        enough from where the needle was lost (``lost``) to see it anew."""
+        nav = self.core.s.navigation
+        if not nav.recover_retrace or self.seen_well_xy is None:
+            return None
+        dist = float(np.linalg.norm(self.seen_well_xy - lost[:2]))
+        if not nav.recover_retrace_min_m <= dist <= nav.recover_retrace_max_m:
+            return None
+        level = float(np.linalg.norm(self.seen_well_xy - backed[:2]))
+        return np.array([self.seen_well_xy[0], self.seen_well_xy[1], backed[2] + nav.recover_retrace_rise * level])
 
     def _servo(self, det: MicroscopeDetection) -> None:
         """A trusted detection: update the image Jacobian and the XY waypoint, switch phase on the error."""
         nav, core = self.core.s.navigation, self.core
         p_cap = cast(np.ndarray, core.history.at(det.capture_t))  # the history holds this cycle's pose
+        if det.confidence >= nav.recover_retrace_confidence:
+            self.seen_well_xy = p_cap[:2].copy()
         step = self.servo.update(np.asarray(det.tip_px, float), p_cap)
         if step.jacobian_updated:
             core.event("jacobian", "image Jacobian updated", J=self.servo.jacobian.J.tolist())
@@ -246,6 +279,18 @@ class Navigation:
         if self.phase is NavPhase.RECOVER:  # straight back along the axis, on the line: away from the retina
             o, u = self.recover_from
             end = self.core.s.navigation.recover_backoff_m
+            if self.recover_to is not None:
+                # Then on a straight line that rises as it goes: never deeper along the beam, so no B-scan has to
+                # license it (the supervisor judges only deeper motion), and never below the backed-off height.
+                backed = o + end * u
+                floor = HalfSpace(-_Z, -(float(backed[2]) - self.core.s.navigation.reach_tol_m))
+                if self.recover_held:
+                    return MotionTarget.hold(self.recover_to, self.core.p_rcm, depth_limit=floor)
+                line = self.recover_to - backed
+                length = float(np.linalg.norm(line))
+                return MotionTarget.along_line(
+                    MotionMode.RETRACT, backed, line / length, length, self.core.p_rcm, depth_limit=floor
+                )
             if self.recover_held:
                 return MotionTarget.hold(o + end * u, self.core.p_rcm, direction=-u)
             return MotionTarget.along_line(MotionMode.RETRACT, o, u, end, self.core.p_rcm)
