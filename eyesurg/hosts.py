@@ -30,6 +30,12 @@ HOSTS: dict[str, tuple[str, ...]] = {
 #: controller runs at a higher priority than its perception hosts.
 NICENESS: dict[str, int] = {"robot": 0, "gateway": 2, "oct": 10, "camera": 10, "inference": 10}
 
+#: ... and where the OS allows it (Linux, root or CAP_SYS_NICE), the control loop runs under the real-time
+#: FIFO policy at this priority, as a lab's real-time controller does: niceness alone left its MPC solves
+#: 3-5x slower on a loaded 2-core machine (median 15 ms against 3 ms alone), past the solver's real-time limit.
+#: The loop sleeps between its 50 Hz cycles, and Linux keeps 5 % of each second for other tasks anyway.
+REALTIME_PRIORITY: dict[str, int] = {"robot": 10}
+
 INFERENCE_LOOPS = 2  # camera frames and B-scans, each in its own thread
 
 

@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 
 from eyesurg import access
-from eyesurg.hosts import NICENESS, SERVICES, thread_env
+from eyesurg.hosts import NICENESS, REALTIME_PRIORITY, SERVICES, thread_env
 
 
 def free_port() -> int:
@@ -63,11 +63,17 @@ def spawn(
         log_dir.mkdir(parents=True, exist_ok=True)
         out = open(log_dir / f"{name}.log", "ab")
     increment = NICENESS.get(name, 0) if nice is None else nice
+    realtime = REALTIME_PRIORITY.get(name, 0) if nice is None else 0
 
     def setup() -> None:
         die_with_parent()
         if increment > 0:
             os.nice(increment)
+        if realtime > 0 and hasattr(os, "sched_setscheduler"):
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(realtime))
+            except OSError:  # not permitted here (no CAP_SYS_NICE): niceness alone
+                pass
 
     return subprocess.Popen(args, env=env, stdout=out, stderr=subprocess.STDOUT if out else None, preexec_fn=setup)
 

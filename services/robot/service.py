@@ -13,6 +13,7 @@ camera and OCT in the other services.
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import threading
 import time
@@ -65,6 +66,7 @@ class RobotService:
                 )
             )
         bus.info["driver"] = settings.robot.type
+        bus.info["scheduling"] = _scheduling()
 
     def run(self, stop: threading.Event) -> None:
         sys.setswitchinterval(SWITCH_INTERVAL_S)  # this process is the robot service's own
@@ -87,6 +89,15 @@ class RobotService:
 
     def close(self) -> None:
         self.node.close()
+
+
+def _scheduling() -> str:
+    """This process's CPU scheduling, for ``eyesurg status``: the real-time FIFO policy where the host granted it."""
+    if not hasattr(os, "sched_getscheduler"):
+        return "default"
+    if os.sched_getscheduler(0) == os.SCHED_FIFO:
+        return f"fifo, priority {os.sched_getparam(0).sched_priority}"
+    return f"normal, nice {os.nice(0)}"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -533,6 +533,7 @@ class MPCController:
         settings.static_regularization_constant = s.static_regularization
         settings.max_iter = s.max_iter
         settings.iterative_refinement_enable = s.iterative_refinement
+        settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = s.solver_tolerance
         if s.solve_time_limit_s is not None:
             settings.time_limit = s.solve_time_limit_s
         self._cones = [clarabel.ZeroConeT(n_eq), clarabel.NonnegativeConeT(n_in)]
