@@ -159,7 +159,10 @@ def test_a_lost_microscope_needle_is_looked_for_again_before_asking_the_operator
     # Then rising a little, never lower, back to where the microscope last saw the needle confidently.
     assert nav.recover_to is not None and np.linalg.norm(seen_well - p0[:2]) > 50e-6
     assert min(p[2] for _, p, b in trace if b) > backed[2] - 2e-6
-    assert np.linalg.norm(w.plant.tip[:2] - seen_well) < 5e-6
+    # ... ending at most an overshoot past it (never settling back, which would be deeper along a rising line).
+    from services.robot.logic.workflow_navigation import RECOVER_OVERSHOOT_M
+
+    assert np.linalg.norm(w.plant.tip[:2] - seen_well) < 2 * RECOVER_OVERSHOOT_M + 5e-6
     assert not out.workflow.requires_microscope
     del seen["confidence"]
     for _ in range(20):
@@ -228,3 +231,75 @@ def test_a_needle_seen_anew_that_moves_with_the_robot_is_reacquired():
         tip = tip + SCALE * np.array([20e-6, 0.0])
         verdicts.append(mc.check(tip, p, t))
     assert verdicts[-1] is None and mc.reacquired == 1
+
+
+def test_a_reference_that_stands_still_while_the_robot_moves_is_forgotten():
+    mc = MotionCheck()
+    p, t = np.zeros(3), 0.0
+    glare = np.array([300.0, 294.0])
+    assert mc.check(glare, p, t) is None  # taken for the needle: nothing contradicted it yet
+    p, t = p + np.array([150e-6, 0.0, 0.0]), t + 0.3  # the robot moved the needle ~11 px
+    why = mc.check(glare + 0.5, p, t)
+    assert why is not None and "stood still" in why
+    assert mc.check(glare - 0.5, p, t + 0.1) is not None  # the spot stays refused, the robot still now
+    needle = np.array([330.0, 222.0])
+    assert mc.check(needle, p, t + 0.2) is None  # the next detection elsewhere is the reference
+
+
+def _glare_world(seed=7):
+    """A World whose microscope net reports a glare spot 60 px below the tip, at confidence 0.6, once the tip has
+    moved 100 µm from its start, until the tip is back within 40 µm of where it was last seen well (once: the
+    needle's next approach passes elsewhere); B-scans planned at that spot miss the needle (the OCT follows the
+    microscope)."""
+    from test_robot_workflow import GOAL_PX, World, cmd
+
+    from services.robot.logic.types import CommandKind as K
+
+    w = World(seed=seed)
+    sense = w.sense
+    state = {"on": False, "start": w.plant.tip[:2].copy(), "spot": None, "done": False}
+
+    def sense_glare():
+        det, b = sense()
+        nav = w.loop.workflow.nav
+        xy = w.plant.tip[:2]
+        if not state["on"] and not state["done"] and np.linalg.norm(xy - state["start"]) > 100e-6:
+            state["on"] = True
+            state["spot"] = np.asarray(w.cam.project(w.plant.tip), float) + [0.0, 60.0]
+        if state["on"] and nav.seen_well_xy is not None and np.linalg.norm(xy - nav.seen_well_xy) < 40e-6:
+            if nav.phase is not None and nav.phase.value == "recover":
+                state["on"], state["done"] = False, True  # back where the net saw it well: it sees the needle
+        if state["on"]:
+            if det is not None:
+                det = det.__class__(**{**det.__dict__, "tip_px": state["spot"].copy(), "confidence": 0.6})
+            if b is not None:
+                b = b.__class__(**{**b.__dict__, "tip_px": None, "base_px": None})
+        return det, b
+
+    w.sense = sense_glare
+    t = lambda: w.plant.t  # noqa: E731
+    w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
+    w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
+    w.step([cmd(K.START, t())])
+    return w, state
+
+
+def test_a_glare_taken_for_the_needle_is_found_out_by_moving_the_needle():
+    """The false spot passes the motion check while the needle stands still (holding for a B-scan that shows it);
+    the B-scans never do.  Before any pause, the needle backs off and moves back to where it was last seen well:
+    the spot does not move with it, so it is no needle, and the needle seen there resumes the alignment."""
+    from services.robot.logic.workflow import TaskState
+
+    w, state = _glare_world()
+    went_on, paused = False, []
+    for _ in range(int(15.0 / w.dt)):
+        out = w.step()
+        if out.workflow.state is TaskState.PAUSED:
+            paused.append(out.workflow.message)
+            break
+        if out.workflow.state is not TaskState.NAVIGATE:
+            break
+        went_on = went_on or (not state["on"] and out.workflow.recoveries.get("microscope_backoff", 0) >= 1)
+    assert not paused and not w.stops, (paused, w.stops)
+    assert out.workflow.recoveries.get("microscope_backoff", 0) >= 1 and went_on
+    assert w.loop.workflow.trust.motion.rejected > 0

@@ -38,8 +38,8 @@ def cmd(kind, t, px=None, **kw):
 class World:
     """Plant + synthetic camera and B-scan + the autonomy loop, stepped in lockstep."""
 
-    def __init__(self, seed=0):
-        self.settings = RobotSettings()
+    def __init__(self, seed=0, settings=None):
+        self.settings = settings or RobotSettings()
         self.dt = self.settings.mpc.dt
         self.loop = AutonomyLoop(self.settings, KIN)
         self.plant = KinematicPlant(Q0, self.dt, seed=seed)
@@ -617,8 +617,8 @@ def test_navigation_holds_for_late_bscans_instead_of_being_stopped():
 class LostWhileAligning(World):
     """The B-scan loses the needle 0.2 s into the alignment, for good; the ILM is 200 µm below the tip."""
 
-    def __init__(self, seed=0):
-        super().__init__(seed)
+    def __init__(self, seed=0, settings=None):
+        super().__init__(seed, settings)
         self.retina.z_ilm0 += 0.4e-3
         self.lost_from = None
 
@@ -632,8 +632,9 @@ class LostWhileAligning(World):
 def test_aligning_holds_then_pauses_when_the_bscan_loses_the_needle():
     """Aligning moves are not all level, so near the retina the supervisor would stop the first deeper one
     on a B-scan over 0.5 s old.  The workflow holds still from hold_late_s and pauses itself at late_pause_s;
-    it never moves on in between (it used to, from 0.5 s, into a supervisor stop)."""
-    w = LostWhileAligning(seed=4)
+    it never moves on in between (it used to, from 0.5 s, into a supervisor stop).  With no recovery left
+    (before that, the pause is a back-off to look again)."""
+    w = LostWhileAligning(seed=4, settings=replace(RobotSettings(), workflow=NO_RECOVERY))
     t = lambda: w.plant.t  # noqa: E731
     w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
     w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
@@ -819,6 +820,34 @@ def test_lost_needle_and_stale_detections_pause_navigation():
     assert out.state is TaskState.PAUSED and "ms old" in out.message
 
 
+def test_bscans_that_keep_missing_the_needle_make_it_back_off_and_look_again_before_a_pause():
+    """The B-scans at the microscope's tip keep missing the needle: the plane is off, or the microscope's tip is a
+    spot that is no needle, which only the robot's motion tells.  Before asking the operator the needle backs off
+    and looks again (only a detection captured once that motion ended resumes the alignment); with the B-scans
+    lost for good it pauses once the recoveries are spent, never stopped by the supervisor."""
+    w = LostWhileAligning(seed=4)
+    t = lambda: w.plant.t  # noqa: E731
+    w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
+    w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
+    w.step([cmd(K.START, t())])
+    w.lost_from = t() + 0.2
+    backoffs, out = [], None
+    for _ in range(1000):
+        out = w.step()
+        if out.workflow.phase == "recover" and (not backoffs or backoffs[-1][1] != "recover"):
+            backoffs.append((t() - w.lost_from, "recover", out.workflow.message))
+        elif out.workflow.phase != "recover" and backoffs and backoffs[-1][1] == "recover":
+            backoffs.append((t() - w.lost_from, out.workflow.phase, out.workflow.message))
+        if out.workflow.state is TaskState.PAUSED:
+            break
+    starts = [b for b in backoffs if b[1] == "recover"]
+    ps, nav = w.settings.workflow.perception, w.settings.workflow.navigation
+    assert len(starts) == nav.max_recoveries and "needle not detected in the B-scan" in starts[0][2]
+    assert ps.late_pause_s - 0.15 < starts[0][0] <= ps.late_pause_s + 0.1
+    assert out.workflow.state is TaskState.PAUSED and "needle not detected in the B-scan" in out.workflow.message
+    assert not w.stops
+
+
 # 320 µm: far for the supervisor (300 µm, less two cycles of motion) but near for the workflow (350 µm).
 @pytest.mark.parametrize("gap_m, pauses_after_s", [(1.0e-3, 4.0), (0.32e-3, 1.5), (0.2e-3, 1.5)])
 def test_lowering_far_from_the_retina_tolerates_an_older_bscan(gap_m, pauses_after_s):
@@ -826,8 +855,9 @@ def test_lowering_far_from_the_retina_tolerates_an_older_bscan(gap_m, pauses_aft
     retina (>= far_clearance_m by the last trusted B-scan) the motion goes on until far_hold_s and then
     stands still for the plane to find the needle until the last B-scan that showed it is far_search_s
     old; near it, it holds still from hold_late_s, before the supervisor's 0.5 s limit, and pauses once
-    that B-scan is late_pause_s old."""
-    wf = _navigating()
+    that B-scan is late_pause_s old.  With no recovery left (before that, the pause is a back-off to look
+    again)."""
+    wf = _navigating(settings=NO_RECOVERY)
     retina = PlanarRetina(z_ilm0=P0[2] - gap_m, slope=np.zeros(2))
     d = KIN.needle_direction(Q0)
     good = retina.perceive(P0, d, 0.04)
@@ -857,7 +887,7 @@ def test_resuming_on_an_old_bscan_holds_for_a_fresh_one_instead_of_pausing_again
     moves on once it does, and pauses only if it does not (rather than pausing again on the first cycle)."""
     ps = PerceptionSettings()
     for comes_back in (True, False):
-        wf = _navigating()
+        wf = _navigating(settings=NO_RECOVERY)  # no recovery left: the B-scan's loss pauses
         retina = PlanarRetina(z_ilm0=P0[2] - 0.2e-3, slope=np.zeros(2))
         good = retina.perceive(P0, KIN.needle_direction(Q0), 0.04)
         wf.step(0.04, _robot(0.04), _det(0.04, tip=(300.0, 250.0)), good)

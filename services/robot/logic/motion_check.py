@@ -10,11 +10,12 @@ position at its capture and refuses a new one that jumped further than that boun
 direction, so it holds for any camera rotation or a mirrored image, and before the Jacobian has
 learned anything.  A needle that really is somewhere else (the microscope moved, the reference was
 itself false) shows up as a run of rejected detections that agree with each other: after
-``reacquire_frames`` of them the newest becomes the reference, unless the run stood still in the image while
-the robot moved the needle (``run_motion_ratio``: a glare or the optic disc's rim does not move with the
-robot; judged on the magnitude of the motion alone, so again for any camera rotation or mirroring).  Such a
-spot is remembered for ``static_memory_s``: a run there never becomes the reference, not even once the robot
-stands still (only a needle tracked onto it, detection by detection within the bound, goes there).
+``reacquire_frames`` of them the newest becomes the reference.  Detections that stood still in the image
+while the robot moved the needle (``run_motion_ratio``: a glare or the optic disc's rim does not move with
+the robot; judged on the magnitude of the motion alone, so again for any camera rotation or mirroring) are
+no needle, whether a run of refused ones or the reference and the newest (the reference is then forgotten,
+and the next detection elsewhere becomes it).  Such a spot is remembered for ``static_memory_s``: a
+detection there is refused, even once the robot stands still, unless the needle was tracked onto it.
 
 Plain Python and numpy; no I/O.
 """
@@ -70,15 +71,25 @@ class MotionCheck:
         """Why the detection at ``tip_px`` (captured at ``t`` with the robot's tip at ``p_m``) contradicts the
         robot's motion, or None (it becomes the reference)."""
         seen = _Seen(np.asarray(tip_px, float).copy(), np.asarray(p_m, float).copy(), float(t))
-        if not self.s.enabled or self._ref is None:
+        if not self.s.enabled:
+            self._accept(seen)
+            return None
+        self._static = [x for x in self._static if seen.t - x.t <= self.s.static_memory_s]
+        # A spot that stood still while the robot moved is no needle, unless the needle was tracked onto it.
+        if self._at_static(seen) and (self._ref is None or not self._at_static(self._ref)):
+            self.rejected += 1
+            self._run = []
+            return "microscope tip at a spot that stood still while the robot moved the needle"
+        if self._ref is None:
             self._accept(seen)
             return None
         jump = float(np.linalg.norm(seen.tip_px - self._ref.tip_px))
-        self._static = [x for x in self._static if seen.t - x.t <= self.s.static_memory_s]
-        if self._at_static(seen) and not self._at_static(self._ref):  # no needle was tracked onto the spot
+        still = self._run_stood_still([self._ref, seen])
+        if still is not None:  # the reference itself was such a spot: forget it
+            self._static.append(seen)
+            self._ref, self._run = None, []
             self.rejected += 1
-            self._run = []
-            return f"microscope tip at a spot that stood still while the robot moved the needle ({jump:.0f} px off)"
+            return still
         if self._run:
             last = self._run[-1]
             if float(np.linalg.norm(seen.tip_px - last.tip_px)) > self.bound_px(last, seen.p_m, seen.t, jacobian):
@@ -107,15 +118,13 @@ class MotionCheck:
         return any(float(np.linalg.norm(seen.tip_px - x.tip_px)) <= self.s.floor_px for x in self._static)
 
     def _run_stood_still(self, run: list[_Seen]) -> str | None:
-        """Why a run of agreeing refused detections is not the needle: it barely moved while the robot moved it."""
+        """Why detections that agree (a run of refused ones, or the reference and a new one) are not the needle:
+        they barely moved while the robot moved it."""
         s, first, last = self.s, run[0], run[-1]
         expected = s.nominal_px_per_m * self.zoom * float(np.linalg.norm((last.p_m - first.p_m)[:2]))
         seen = float(np.linalg.norm(last.tip_px - first.tip_px))
         if expected > s.run_motion_min_px and seen < s.run_motion_ratio * expected:
-            return (
-                f"microscope tip stood still ({seen:.0f} px over {len(run)} detections) while the robot moved "
-                f"the needle ~{expected:.0f} px"
-            )
+            return f"microscope tip stood still ({seen:.0f} px) while the robot moved the needle ~{expected:.0f} px"
         return None
 
     def _accept(self, seen: _Seen) -> None:

@@ -213,15 +213,17 @@ class Insertion:
         return float(self.distance_m - (self.core.p - self.line_o) @ self.line_u)
 
     def insert_target(self) -> MotionTarget:
-        dist = cast(float, self.distance_m) if self.backoff_to is None else self.backoff_to
-        return MotionTarget.along_line(
-            MotionMode.INSERT,
-            cast(np.ndarray, self.line_o),
-            cast(np.ndarray, self.line_u),
-            dist,
-            self.core.p_rcm,
-            self.depth_limit(),
-        )
+        line_o, line_u = cast(np.ndarray, self.line_o), cast(np.ndarray, self.line_u)
+        if self.backoff_to is None:
+            dist, limit = cast(float, self.distance_m), self.depth_limit()
+        else:
+            # Backing off only ever goes back: a tip that overshot the back-off point stays where it is, and no
+            # plan goes deeper than the tip is now (the back-off runs on B-scans of any age, and the supervisor
+            # stops any deeper motion on one over 0.5 s old near the RPE).
+            progress = float((cast(np.ndarray, self.core.p) - line_o) @ line_u)
+            dist = min(self.backoff_to, progress)
+            limit = HalfSpace(line_u.copy(), float(line_u @ line_o) + progress)
+        return MotionTarget.along_line(MotionMode.INSERT, line_o, line_u, dist, self.core.p_rcm, limit)
 
     def moves_while_injecting(self) -> bool:
         """Holding for the injection, the needle moves along its axis: backing off, or back to the goal."""

@@ -15,7 +15,10 @@ Two phases (paper, Sec. III):
            (rising a little, never deeper) to where the tip was when the microscope last saw it confidently, and
            look again; a trusted detection captured after the back-off began resumes aligning from there,
            none within ``recover_timeout_s`` (plus ``recover_retrace_s`` with a retrace) pauses for the
-           operator (at most ``max_recoveries`` per trial).
+           operator (at most ``max_recoveries`` per trial).  B-scans that keep missing the needle start the
+           same recovery before a pause: the microscope's tip may be a spot that is no needle (a glare
+           beside the optic disc), and only moving the needle tells (``motion_check``); then only a detection
+           captured once the recovery's motion ended counts as the needle found.
 
 Each cycle first asks perception trust whether to hold for a late perception or pause; aligning
 needs no B-scan, but once its trusted B-scan is past what the hold covers, the next slightly
@@ -37,6 +40,7 @@ from services.robot.logic.workflow_core import NavPhase, TaskState, WorkflowCore
 from services.robot.logic.workflow_trust import PerceptionTrust
 
 _Z = np.array([0.0, 0.0, 1.0])
+RECOVER_OVERSHOOT_M = 25e-6  # a recovery's line may end this far past its end (the MPC's overshoot)
 
 
 class Navigation:
@@ -62,7 +66,11 @@ class Navigation:
         self.recover_from: tuple[np.ndarray, np.ndarray] = (np.zeros(3), np.zeros(3))  # line start, direction
         self.recover_backed = False  # the back-off reached its end
         self.recover_to: np.ndarray | None = None  # the retrace's end (after the back-off), if any
+        self.recover_line = np.zeros(3)  # the retrace: from where the back-off ended to recover_to
         self.recover_held = False  # the recovery's motion ended: holding still there
+        self.recover_held_t = math.inf  # ... since then
+        self.recover_hold_p = np.zeros(3)  # ... where
+        self.recover_after_motion = False  # only a detection captured after the motion ended ends the recovery
         self.recover_deadline = math.inf
         self.seen_well_xy: np.ndarray | None = None  # tip XY when the microscope last saw it confidently
 
@@ -100,8 +108,13 @@ class Navigation:
             return
         problem = stream_lost or lost or self._bscan_problem()
         if problem is not None:
-            if lost is not None and self.recoveries < self.core.s.navigation.max_recoveries:
+            can_recover = self.recoveries < self.core.s.navigation.max_recoveries
+            if lost is not None and can_recover:
                 self._start_recover(lost)
+            elif stream_lost is None and can_recover and self._bscans_lost_needle():
+                # The B-scans planned at the microscope's tip keep missing the needle: the plane is off, or the
+                # microscope's tip is a spot that is no needle (a glare), which only the robot's motion tells.
+                self._start_recover(problem, after_motion=True)
             else:
                 self.core.pause(f"navigation paused: {problem}")
             return
@@ -131,7 +144,14 @@ class Navigation:
             return f"no B-scan perception for {silent * 1e3:.0f} ms"
         return None
 
-    def _start_recover(self, reason: str) -> None:
+    def _bscans_lost_needle(self) -> bool:
+        """B-scans keep coming, and the newest did not show the needle."""
+        latest = self.trust.bscan_latest
+        return latest is not None and self.trust.untrusted(latest, "B-scan") is not None
+
+    def _start_recover(self, reason: str, after_motion: bool = False) -> None:
+        """``after_motion``: only a detection captured once the recovery's motion ended counts as the needle found
+        (the motion check has then seen whether the microscope's tip moves with the robot)."""
         core, nav = self.core, self.core.s.navigation
         self.phase = NavPhase.RECOVER
         self.recoveries += 1
@@ -139,6 +159,7 @@ class Navigation:
         self.recover_since, self.recover_reason = core.t, reason
         self.recover_from = (cast(np.ndarray, core.p).copy(), -cast(np.ndarray, core.d))
         self.recover_backed = self.recover_held = False
+        self.recover_after_motion, self.recover_held_t = after_motion, math.inf
         self.recover_to = None
         self.recover_deadline = core.t + nav.recover_timeout_s
         core.message = f"{reason}: backing off {nav.recover_backoff_m * 1e6:.0f} µm along the needle to look again"
@@ -147,28 +168,28 @@ class Navigation:
     def _recover_step(self, new_det: bool) -> None:
         core, nav = self.core, self.core.s.navigation
         det = self.trust.det
-        if new_det and det is not None and det.capture_t >= self.recover_since:
+        since = self.recover_held_t if self.recover_after_motion else self.recover_since
+        if new_det and det is not None and det.capture_t >= since:
             self.realign()
             self.wp = cast(np.ndarray, core.p).copy()
             self.arrived_t = None
             self.moving_since = core.t
             core.message = "found the needle again in the microscope view; aligning"
             core.event("info", core.message)
-            self._servo(det)
+            if self.trust.bscan_hold(moving_since=self.moving_since) is None:
+                self._servo(det)  # else standing still until a B-scan shows the needle (a move would be deeper)
             return
-        o, u = self.recover_from
-        end = o + nav.recover_backoff_m * u
-        if not self.recover_backed and core.settled_at(end):
+        if not self.recover_backed and self._line_done():
             self.recover_backed = True
-            self.recover_to = self._retrace_to(o, end)
+            self.recover_to = self._retrace_to(self.recover_from[0], cast(np.ndarray, core.p))
             if self.recover_to is None:
-                self.recover_held = True  # backed off: stand still (no servo corrections) while looking
+                self._hold_recovery()  # backed off: stand still (no servo corrections) while looking
             else:
                 self.recover_deadline += nav.recover_retrace_s
                 core.message = f"{self.recover_reason}: moving back to where the microscope last saw the needle"
                 core.event("recover", core.message)
-        elif self.recover_to is not None and not self.recover_held and core.settled_at(self.recover_to):
-            self.recover_held = True
+        elif self.recover_to is not None and not self.recover_held and self._line_done():
+            self._hold_recovery()
         if core.t > self.recover_deadline:
             retraced = " and moved back to where it was last seen" if self.recover_to is not None else ""
             core.pause(
@@ -177,17 +198,50 @@ class Navigation:
             )
             self.realign()  # resuming starts with aligning
 
+    def _line_done(self) -> bool:
+        """The recovery's line is done: the tip stands still at its end or past it."""
+        core, nav = self.core, self.core.s.navigation
+        o, u, end = self._recover_line()
+        p = cast(np.ndarray, core.p)
+        past = float((p - o) @ u) >= float((end - o) @ u) - nav.reach_tol_m  # the end moves with an overshoot
+        return (
+            past
+            and float(np.linalg.norm(p - end)) <= nav.reach_tol_m + RECOVER_OVERSHOOT_M
+            and (core.history.speed() <= nav.settle_speed_m_s)
+        )
+
+    def _hold_recovery(self) -> None:
+        """The recovery's motion ended: hold where the tip is (not where the line ended: settling back there after
+        an overshoot would be deeper)."""
+        self.recover_held, self.recover_held_t = True, self.core.t
+        self.recover_hold_p = cast(np.ndarray, self.core.p).copy()
+
+    def _recover_line(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The recovery's current line: origin, unit direction and end (the back-off's, then the retrace's, which
+        starts where the back-off ended)."""
+        if self.recover_to is None:
+            o, u = self.recover_from
+            length = self.core.s.navigation.recover_backoff_m
+        else:
+            o, length = self.recover_to - self.recover_line, float(np.linalg.norm(self.recover_line))
+            u = self.recover_line / length
+        # A tip that overshot the end (the line rises) stays where it is, up to this far: settling back is deeper.
+        progress = float((cast(np.ndarray, self.core.p) - o) @ u)
+        return o, u, o + float(np.clip(progress, length, length + RECOVER_OVERSHOOT_M)) * u
+
     def _retrace_to(self, lost: np.ndarray, backed: np.ndarray) -> np.ndarray | None:
         """Where the retrace ends: the confidently seen XY, a little above the backed-off height, if that lies far
         enough from where the needle was lost (``lost``) to see it anew."""
         nav = self.core.s.navigation
-        if not nav.recover_retrace or self.seen_well_xy is None:
-            return None
+        if not nav.recover_retrace or self.seen_well_xy is None or not self.trust.far_from_tissue(self.trust.bscan):
+            return None  # near tissue a lateral move needs fresh B-scans (its pivoting dips the tip by microns)
         dist = float(np.linalg.norm(self.seen_well_xy - lost[:2]))
         if not nav.recover_retrace_min_m <= dist <= nav.recover_retrace_max_m:
             return None
         level = float(np.linalg.norm(self.seen_well_xy - backed[:2]))
-        return np.array([self.seen_well_xy[0], self.seen_well_xy[1], backed[2] + nav.recover_retrace_rise * level])
+        to = np.array([self.seen_well_xy[0], self.seen_well_xy[1], backed[2] + nav.recover_retrace_rise * level])
+        self.recover_line = to - backed
+        return to
 
     def _servo(self, det: MicroscopeDetection) -> None:
         """A trusted detection: update the image Jacobian and the XY waypoint, switch phase on the error."""
@@ -276,24 +330,21 @@ class Navigation:
         return None
 
     def target(self) -> MotionTarget:
-        if self.phase is NavPhase.RECOVER:  # straight back along the axis, on the line: away from the retina
-            o, u = self.recover_from
-            end = self.core.s.navigation.recover_backoff_m
-            if self.recover_to is not None:
-                # Then on a straight line that rises as it goes: never deeper along the beam, so no B-scan has to
-                # license it (the supervisor judges only deeper motion), and never below the backed-off height.
-                backed = o + end * u
-                floor = HalfSpace(-_Z, -(float(backed[2]) - self.core.s.navigation.reach_tol_m))
-                if self.recover_held:
-                    return MotionTarget.hold(self.recover_to, self.core.p_rcm, depth_limit=floor)
-                line = self.recover_to - backed
-                length = float(np.linalg.norm(line))
-                return MotionTarget.along_line(
-                    MotionMode.RETRACT, backed, line / length, length, self.core.p_rcm, depth_limit=floor
-                )
+        if self.phase is NavPhase.RECOVER:
+            # Straight back along the axis, then (retracing) on a line that rises as it goes; never deeper than the
+            # tip is now, holding included: the recovery runs on B-scans of any age, and the supervisor stops any
+            # deeper motion (an overshoot settling back) on one over 0.5 s old near tissue.
+            o, u, end = self._recover_line()
+            floor = HalfSpace(-_Z, -float(cast(np.ndarray, self.core.p)[2]))
             if self.recover_held:
-                return MotionTarget.hold(o + end * u, self.core.p_rcm, direction=-u)
-            return MotionTarget.along_line(MotionMode.RETRACT, o, u, end, self.core.p_rcm)
+                # Where the tip is, raised with it while it still rises (stopping, it does not come back down).
+                self.recover_hold_p[2] = max(self.recover_hold_p[2], float(cast(np.ndarray, self.core.p)[2]))
+                return MotionTarget.hold(
+                    self.recover_hold_p.copy(), self.core.p_rcm, direction=-self.recover_from[1], depth_limit=floor
+                )
+            return MotionTarget.along_line(
+                MotionMode.RETRACT, o, u, float((end - o) @ u), self.core.p_rcm, depth_limit=floor
+            )
         return MotionTarget(
             MotionMode.MOVE, cast(np.ndarray, self.wp).copy(), self.core.p_rcm, depth_limit=self.depth_limit()
         )
