@@ -462,6 +462,23 @@ def test_tissue_rising_onto_the_needle_makes_it_back_off_along_its_axis(trial):
     assert ins.rpe_backoff_m < ins.rpe_hold_m
 
 
+def test_a_back_off_only_goes_back_and_never_plans_deeper_than_the_tip(trial):
+    """The back-off runs on B-scans of any age, and near the RPE the supervisor stops any deeper motion on one
+    over 0.5 s old: a tip that overshot the back-off point stays where it is, and no plan goes deeper than it."""
+    wf, _ = _rising(trial, [30.0, 24.0, 18.0, 13.0, 10.0])
+    ins = wf.insertion
+    o, u, back_to = ins.line_o, ins.line_u, ins.backoff_to
+    for progress in (back_to + 20e-6, back_to - 15e-6):  # still on the way back; overshot past the point
+        wf.core.p = o + progress * u
+        target = ins.insert_target()
+        dist = float((target.position - o) @ u)
+        assert dist == pytest.approx(min(back_to, progress), abs=1e-12)
+        assert target.depth_limit is not None and target.depth_limit.violation(wf.core.p) == pytest.approx(
+            0.0, abs=1e-12
+        )
+        assert target.depth_limit.violation(wf.core.p + 1e-6 * u) > 0.0  # deeper along the axis is out
+
+
 def test_tissue_rising_onto_the_needle_held_for_the_injection_backs_it_off_then_back_to_the_goal(trial):
     """Breathing lifts the retina onto the needle waiting for the injection: it backs off along its axis,
     and once the retina went back down it returns to the insertion's end point and holds there."""
