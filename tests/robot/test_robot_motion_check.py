@@ -105,12 +105,22 @@ def test_a_reported_zoom_during_navigation_keeps_the_goal_on_its_retinal_point(l
     assert miss_um < 10.0, f"tip {miss_um:.1f} µm from the clicked retinal point"
 
 
+def _start_navigating(w):
+    """Confirm the entry, click the microscope goal and start: the World navigates from its next step."""
+    from test_robot_workflow import GOAL_PX, cmd
+
+    from services.robot.logic.types import CommandKind as K
+
+    t = lambda: w.plant.t  # noqa: E731
+    w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
+    w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
+    w.step([cmd(K.START, t())])
+
+
 def _navigating_world(seed=7, steps=40, **seen):
     """A World navigating for ``steps`` cycles; ``seen`` (a dict, changed by the test) overrides fields of
     each microscope detection from then on (e.g. ``confidence`` for a glare, ``magnification`` for a zoom)."""
-    from test_robot_workflow import GOAL_PX, World, cmd
-
-    from services.robot.logic.types import CommandKind as K
+    from test_robot_workflow import World
 
     w = World(seed=seed)
     sense = w.sense
@@ -122,10 +132,7 @@ def _navigating_world(seed=7, steps=40, **seen):
         return det, b
 
     w.sense = sense_overridden
-    t = lambda: w.plant.t  # noqa: E731
-    w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
-    w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
-    w.step([cmd(K.START, t())])
+    _start_navigating(w)
     for _ in range(steps):
         w.step()
     return w, seen
@@ -251,9 +258,7 @@ def _glare_world(seed=7):
     moved 100 µm from its start, until the tip is back within 40 µm of where it was last seen well (once: the
     needle's next approach passes elsewhere); B-scans planned at that spot miss the needle (the OCT follows the
     microscope)."""
-    from test_robot_workflow import GOAL_PX, World, cmd
-
-    from services.robot.logic.types import CommandKind as K
+    from test_robot_workflow import World
 
     w = World(seed=seed)
     sense = w.sense
@@ -277,17 +282,14 @@ def _glare_world(seed=7):
         return det, b
 
     w.sense = sense_glare
-    t = lambda: w.plant.t  # noqa: E731
-    w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
-    w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
-    w.step([cmd(K.START, t())])
+    _start_navigating(w)
     return w, state
 
 
 def test_a_glare_taken_for_the_needle_is_found_out_by_moving_the_needle():
-    """The false spot passes the motion check while the needle stands still (holding for a B-scan that shows it);
-    the B-scans never do.  Before any pause, the needle backs off and moves back to where it was last seen well:
-    the spot does not move with it, so it is no needle, and the needle seen there resumes the alignment."""
+    """The net jumps to a glare spot 60 px off (refused), and B-scans planned there miss the needle.  Before any
+    pause the needle backs off and moves back to where it was last seen well; the spot does not move with it, so
+    it is no needle, and the needle seen there resumes the alignment."""
     from services.robot.logic.workflow import TaskState
 
     w, state = _glare_world()

@@ -190,6 +190,8 @@ class Navigation:
                 core.event("recover", core.message)
         elif self.recover_to is not None and not self.recover_held and self._line_done():
             self._hold_recovery()
+        elif self.recover_held:  # raised with a tip that still rises: stopping, it does not come back down
+            self.recover_hold_p[2] = max(self.recover_hold_p[2], float(cast(np.ndarray, core.p)[2]))
         if core.t > self.recover_deadline:
             retraced = " and moved back to where it was last seen" if self.recover_to is not None else ""
             core.pause(
@@ -337,8 +339,6 @@ class Navigation:
             o, u, end = self._recover_line()
             floor = HalfSpace(-_Z, -float(cast(np.ndarray, self.core.p)[2]))
             if self.recover_held:
-                # Where the tip is, raised with it while it still rises (stopping, it does not come back down).
-                self.recover_hold_p[2] = max(self.recover_hold_p[2], float(cast(np.ndarray, self.core.p)[2]))
                 return MotionTarget.hold(
                     self.recover_hold_p.copy(), self.core.p_rcm, direction=-self.recover_from[1], depth_limit=floor
                 )
