@@ -211,10 +211,10 @@ class MPCSettings:
     # it only buys fewer iterations on ill-conditioned problems, at about a third of the solve time.
     iterative_refinement: bool = False
     max_iter: int = 60
-    # Clarabel's duality-gap and feasibility tolerances (its defaults: 1e-8).  The plan is in mm and rad; at
-    # 1e-6 a solve takes one interior-point iteration less (a 2 mm move: 7 -> 6, median 4.2 -> 2.9 ms on a
-    # 2-core AMD EPYC) and the closed-loop tip path moves by at most 0.5 µm (a 200 µm insertion: 1.7 µm).
-    solver_tolerance: float = 1e-6
+    # Clarabel's duality-gap and feasibility tolerances (its defaults).  1e-6 saves one interior-point
+    # iteration, but `bench/bench_mpc.py` (horizon 20, 2-core AMD EPYC) then ends a 200 µm insertion 1.7 µm
+    # from its end point instead of 0.2 µm, and a 2 mm move 1.1 µm instead of 0.1 µm.
+    solver_tolerance: float = 1e-8
 
     def __post_init__(self) -> None:
         if not 1.0 < self.rate_hz <= 1000.0:
