@@ -151,7 +151,7 @@ def test_a_lost_microscope_needle_is_looked_for_again_before_asking_the_operator
         if started is None and out.workflow.phase == "recover":
             started = (w.loop.workflow.core.p.copy(), w.loop.workflow.core.d.copy(), nav.seen_well_xy.copy())
         if started is not None:
-            trace.append((out.workflow.target.mode, w.plant.tip.copy(), nav.recover_backed))
+            trace.append((out.workflow.target.mode, w.plant.tip.copy(), nav.recovery.backed))
         assert out.workflow.state is TaskState.NAVIGATE, out.workflow.message
         if trace and trace[-1][0] is MotionMode.HOLD:
             break
@@ -164,10 +164,10 @@ def test_a_lost_microscope_needle_is_looked_for_again_before_asking_the_operator
     off_axis = float(np.linalg.norm((p0 - backed) - back * d0))
     assert back > 50e-6 and off_axis < 10e-6 and backed[2] > p0[2]  # straight back along the axis, up
     # Then rising a little, never lower, back to where the microscope last saw the needle confidently.
-    assert nav.recover_to is not None and np.linalg.norm(seen_well - p0[:2]) > 50e-6
+    assert nav.recovery.retrace_end is not None and np.linalg.norm(seen_well - p0[:2]) > 50e-6
     assert min(p[2] for _, p, b in trace if b) > backed[2] - 2e-6
     # ... ending at most an overshoot past it (never settling back, which would be deeper along a rising line).
-    from services.robot.logic.workflow_navigation import RECOVER_OVERSHOOT_M
+    from services.robot.logic.workflow_recovery import RECOVER_OVERSHOOT_M
 
     assert np.linalg.norm(w.plant.tip[:2] - seen_well) < 2 * RECOVER_OVERSHOOT_M + 5e-6
     assert not out.workflow.requires_microscope
@@ -188,7 +188,7 @@ def test_a_needle_lost_where_it_was_last_seen_well_backs_off_only():
         out = w.step()
         if out.workflow.phase == "recover":
             modes.append(out.workflow.target.mode)
-    assert modes and modes[-1] is MotionMode.HOLD and w.loop.workflow.nav.recover_to is None and not w.stops
+    assert modes and modes[-1] is MotionMode.HOLD and w.loop.workflow.nav.recovery.retrace_end is None and not w.stops
 
 
 def test_a_needle_that_stays_lost_pauses_after_looking_again():

@@ -11,14 +11,12 @@ Two phases (paper, Sec. III):
            ``realign_px - realign_hysteresis_px``.
 
 ``recover`` the microscope view lost the needle (glare, defocus, a detection refused for contradicting
-           the robot's motion): back off ``recover_backoff_m`` along the needle's axis, then move back in XY
-           (rising a little, never deeper) to where the tip was when the microscope last saw it confidently, and
-           look again; a trusted detection captured after the back-off began resumes aligning from there,
-           none within ``recover_timeout_s`` (plus ``recover_retrace_s`` with a retrace) pauses for the
-           operator (at most ``max_recoveries`` per trial).  B-scans that keep missing the needle start the
-           same recovery before a pause: the microscope's tip may be a spot that is no needle (a glare
-           beside the optic disc), and only moving the needle tells (``motion_check``); then only a detection
-           captured once the recovery's motion ended counts as the needle found.
+           the robot's motion), or the B-scans keep missing it: ``workflow_recovery.Recovery`` backs the
+           needle off along its axis, retraces to where the microscope last saw it confidently and looks
+           again (at most ``max_recoveries`` per trial); found, navigation aligns from there, else it
+           pauses for the operator.  B-scans that miss the needle may mean the microscope's tip is a spot
+           that is no needle (a glare beside the optic disc), which only moving the needle tells
+           (``motion_check``).
 
 Each cycle first asks perception trust whether to hold for a late perception or pause; aligning
 needs no B-scan, but once its trusted B-scan is past what the hold covers, the next slightly
@@ -37,10 +35,10 @@ import numpy as np
 from services.robot.logic.servo import VisualServo2D
 from services.robot.logic.types import BScanPerception, HalfSpace, MicroscopeDetection, MotionMode, MotionTarget
 from services.robot.logic.workflow_core import NavPhase, TaskState, WorkflowCore
+from services.robot.logic.workflow_recovery import Outcome, Recovery
 from services.robot.logic.workflow_trust import PerceptionTrust
 
 _Z = np.array([0.0, 0.0, 1.0])
-RECOVER_OVERSHOOT_M = 25e-6  # a recovery's line may end this far past its end (the MPC's overshoot)
 
 
 class Navigation:
@@ -52,6 +50,7 @@ class Navigation:
         self.servo = VisualServo2D(core.s.servo)
         self.phase: NavPhase | None = None
         self.moving_since = -math.inf  # when navigation last started or resumed
+        self.recovery = Recovery(core, trust)
         self.new_trial()
 
     def new_trial(self) -> None:
@@ -60,18 +59,7 @@ class Navigation:
         self.arrived_t: float | None = None  # when the tip settled at the current lowering waypoint
         self.err_px: float | None = None
         self.realigning = False  # aligning again after the error passed realign_px while lowering
-        self.recoveries = 0
-        self.recover_since = -math.inf
-        self.recover_reason = ""
-        self.recover_from: tuple[np.ndarray, np.ndarray] = (np.zeros(3), np.zeros(3))  # line start, direction
-        self.recover_backed = False  # the back-off reached its end
-        self.recover_to: np.ndarray | None = None  # the retrace's end (after the back-off), if any
-        self.recover_line = np.zeros(3)  # the retrace: from where the back-off ended to recover_to
-        self.recover_held = False  # the recovery's motion ended: holding still there
-        self.recover_held_t = math.inf  # ... since then
-        self.recover_hold_p = np.zeros(3)  # ... where
-        self.recover_after_motion = False  # only a detection captured after the motion ended ends the recovery
-        self.recover_deadline = math.inf
+        self.recovery.new_trial()
         self.seen_well_xy: np.ndarray | None = None  # tip XY when the microscope last saw it confidently
 
     def set_goal(self, u: float, v: float) -> None:
@@ -108,7 +96,7 @@ class Navigation:
             return
         problem = stream_lost or lost or self._bscan_problem()
         if problem is not None:
-            can_recover = self.recoveries < self.core.s.navigation.max_recoveries
+            can_recover = self.recovery.available
             if lost is not None and can_recover:
                 self._start_recover(lost)
             elif stream_lost is None and can_recover and self._bscans_lost_needle():
@@ -150,26 +138,13 @@ class Navigation:
         return latest is not None and self.trust.untrusted(latest, "B-scan") is not None
 
     def _start_recover(self, reason: str, after_motion: bool = False) -> None:
-        """``after_motion``: only a detection captured once the recovery's motion ended counts as the needle found
-        (the motion check has then seen whether the microscope's tip moves with the robot)."""
-        core, nav = self.core, self.core.s.navigation
         self.phase = NavPhase.RECOVER
-        self.recoveries += 1
-        core.count("microscope_backoff")
-        self.recover_since, self.recover_reason = core.t, reason
-        self.recover_from = (cast(np.ndarray, core.p).copy(), -cast(np.ndarray, core.d))
-        self.recover_backed = self.recover_held = False
-        self.recover_after_motion, self.recover_held_t = after_motion, math.inf
-        self.recover_to = None
-        self.recover_deadline = core.t + nav.recover_timeout_s
-        core.message = f"{reason}: backing off {nav.recover_backoff_m * 1e6:.0f} µm along the needle to look again"
-        core.event("recover", core.message)
+        self.recovery.start(reason, self.seen_well_xy, after_motion=after_motion)
 
     def _recover_step(self, new_det: bool) -> None:
-        core, nav = self.core, self.core.s.navigation
-        det = self.trust.det
-        since = self.recover_held_t if self.recover_after_motion else self.recover_since
-        if new_det and det is not None and det.capture_t >= since:
+        outcome = self.recovery.step(new_det)
+        if outcome is Outcome.FOUND:
+            core = self.core
             self.realign()
             self.wp = cast(np.ndarray, core.p).copy()
             self.arrived_t = None
@@ -177,73 +152,9 @@ class Navigation:
             core.message = "found the needle again in the microscope view; aligning"
             core.event("info", core.message)
             if self.trust.bscan_hold(moving_since=self.moving_since) is None:
-                self._servo(det)  # else standing still until a B-scan shows the needle (a move would be deeper)
-            return
-        if not self.recover_backed and self._line_done():
-            self.recover_backed = True
-            self.recover_to = self._retrace_to(self.recover_from[0], cast(np.ndarray, core.p))
-            if self.recover_to is None:
-                self._hold_recovery()  # backed off: stand still (no servo corrections) while looking
-            else:
-                self.recover_deadline += nav.recover_retrace_s
-                core.message = f"{self.recover_reason}: moving back to where the microscope last saw the needle"
-                core.event("recover", core.message)
-        elif self.recover_to is not None and not self.recover_held and self._line_done():
-            self._hold_recovery()
-        elif self.recover_held:  # raised with a tip that still rises: stopping, it does not come back down
-            self.recover_hold_p[2] = max(self.recover_hold_p[2], float(cast(np.ndarray, core.p)[2]))
-        if core.t > self.recover_deadline:
-            retraced = " and moved back to where it was last seen" if self.recover_to is not None else ""
-            core.pause(
-                f"navigation paused: {self.recover_reason} (backed off {nav.recover_backoff_m * 1e6:.0f} µm{retraced} "
-                f"and looked again for {nav.recover_timeout_s:.1f} s)"
-            )
+                self._servo(self.recovery.found_by())  # else standing still until a B-scan shows the needle
+        elif outcome is Outcome.GAVE_UP:
             self.realign()  # resuming starts with aligning
-
-    def _line_done(self) -> bool:
-        """The recovery's line is done: the tip stands still at its end or past it."""
-        core, nav = self.core, self.core.s.navigation
-        o, u, end = self._recover_line()
-        p = cast(np.ndarray, core.p)
-        past = float((p - o) @ u) >= float((end - o) @ u) - nav.reach_tol_m  # the end moves with an overshoot
-        return (
-            past
-            and float(np.linalg.norm(p - end)) <= nav.reach_tol_m + RECOVER_OVERSHOOT_M
-            and (core.history.speed() <= nav.settle_speed_m_s)
-        )
-
-    def _hold_recovery(self) -> None:
-        """The recovery's motion ended: hold where the tip is (not where the line ended: settling back there after
-        an overshoot would be deeper)."""
-        self.recover_held, self.recover_held_t = True, self.core.t
-        self.recover_hold_p = cast(np.ndarray, self.core.p).copy()
-
-    def _recover_line(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The recovery's current line: origin, unit direction and end (the back-off's, then the retrace's, which
-        starts where the back-off ended)."""
-        if self.recover_to is None:
-            o, u = self.recover_from
-            length = self.core.s.navigation.recover_backoff_m
-        else:
-            o, length = self.recover_to - self.recover_line, float(np.linalg.norm(self.recover_line))
-            u = self.recover_line / length
-        # A tip that overshot the end (the line rises) stays where it is, up to this far: settling back is deeper.
-        progress = float((cast(np.ndarray, self.core.p) - o) @ u)
-        return o, u, o + float(np.clip(progress, length, length + RECOVER_OVERSHOOT_M)) * u
-
-    def _retrace_to(self, lost: np.ndarray, backed: np.ndarray) -> np.ndarray | None:
-        """Where the retrace ends: the confidently seen XY, a little above the backed-off height, if that lies far
-        enough from where the needle was lost (``lost``) to see it anew."""
-        nav = self.core.s.navigation
-        if not nav.recover_retrace or self.seen_well_xy is None or not self.trust.far_from_tissue(self.trust.bscan):
-            return None  # near tissue a lateral move needs fresh B-scans (its pivoting dips the tip by microns)
-        dist = float(np.linalg.norm(self.seen_well_xy - lost[:2]))
-        if not nav.recover_retrace_min_m <= dist <= nav.recover_retrace_max_m:
-            return None
-        level = float(np.linalg.norm(self.seen_well_xy - backed[:2]))
-        to = np.array([self.seen_well_xy[0], self.seen_well_xy[1], backed[2] + nav.recover_retrace_rise * level])
-        self.recover_line = to - backed
-        return to
 
     def _servo(self, det: MicroscopeDetection) -> None:
         """A trusted detection: update the image Jacobian and the XY waypoint, switch phase on the error."""
@@ -333,18 +244,7 @@ class Navigation:
 
     def target(self) -> MotionTarget:
         if self.phase is NavPhase.RECOVER:
-            # Straight back along the axis, then (retracing) on a line that rises as it goes; never deeper than the
-            # tip is now, holding included: the recovery runs on B-scans of any age, and the supervisor stops any
-            # deeper motion (an overshoot settling back) on one over 0.5 s old near tissue.
-            o, u, end = self._recover_line()
-            floor = HalfSpace(-_Z, -float(cast(np.ndarray, self.core.p)[2]))
-            if self.recover_held:
-                return MotionTarget.hold(
-                    self.recover_hold_p.copy(), self.core.p_rcm, direction=-self.recover_from[1], depth_limit=floor
-                )
-            return MotionTarget.along_line(
-                MotionMode.RETRACT, o, u, float((end - o) @ u), self.core.p_rcm, depth_limit=floor
-            )
+            return self.recovery.target()
         return MotionTarget(
             MotionMode.MOVE, cast(np.ndarray, self.wp).copy(), self.core.p_rcm, depth_limit=self.depth_limit()
         )
