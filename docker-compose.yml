@@ -86,6 +86,7 @@ services:
     profiles: [all, robot-host]
     depends_on: *depends
     command: ["robot", "--config", "deploy/hosts/robot.yaml"]
+    cap_add: [SYS_NICE]  # realtime_priority in deploy/hosts/robot.yaml: the control loop under FIFO
     environment:
       <<: [*env, *one-thread]
       EYESURG_ZENOH__CONFIG_FILE: /run/eyesurg/robot.json5

@@ -45,6 +45,10 @@ class RobotServiceSettings(ServiceSettings):
     robot: DeviceSettings = Field(default_factory=DeviceSettings)
     start_latched: bool = True  # come up with the e-stop engaged: a restart never moves by itself
     logic: LogicSettings = Field(default_factory=LogicSettings)
+    #: The real-time FIFO priority the service asks for its threads at start, where the host permits it (Linux,
+    #: root or CAP_SYS_NICE: a container needs ``cap_add: [SYS_NICE]``); 0 leaves its scheduling as started
+    #: (``eyesurg up`` starts it under FIFO already, ``eyesurg.hosts.REALTIME_PRIORITY``).
+    realtime_priority: int = Field(default=0, ge=0, le=99)
 
 
 class RobotService:
@@ -66,6 +70,8 @@ class RobotService:
                 )
             )
         bus.info["driver"] = settings.robot.type
+        if settings.realtime_priority > 0:
+            _request_fifo(settings.realtime_priority)
         bus.info["scheduling"] = _scheduling()
 
     def run(self, stop: threading.Event) -> None:
@@ -89,6 +95,21 @@ class RobotService:
 
     def close(self) -> None:
         self.node.close()
+
+
+def _request_fifo(priority: int) -> None:
+    """Every thread of this process (the bus's included) under the FIFO policy at ``priority``; threads started
+    later inherit it.  Where the host refuses, scheduling stays as it was and the log says so."""
+    if not hasattr(os, "sched_setscheduler") or os.sched_getscheduler(0) == os.SCHED_FIFO:
+        return
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(priority))
+        except ProcessLookupError:  # that thread ended meanwhile
+            continue
+        except OSError as exc:
+            log.warning("real-time priority %d refused (%s): running under normal scheduling", priority, exc)
+            return
 
 
 def _scheduling() -> str:
