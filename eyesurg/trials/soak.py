@@ -1,7 +1,8 @@
 """``eyesurg soak``: repeated live trials against the real services, watching for slow failure.
 
-Starts the stack (router + robot, oct, inference, gateway) on loopback, runs trials back to back
-for ``--minutes``, and samples every service once a second: resident memory (from /proc), the
+Starts the stack (router + robot, oct, camera, inference, gateway) on loopback, runs trials back to
+back for ``--minutes`` on the one stack (eye1, operator seeds ``--seed`` + i; each trial starts where
+the last one's retraction left the needle; ``--record`` writes each to ``OUT/trial-N.mcap``), and samples every service once a second: resident memory (from /proc), the
 rates and subscriber drops it reports in its ServiceStatus, and its liveliness.  At the end it
 prints the figures and checks them against stated bounds: memory growth per service after warm-up,
 no subscriber backlog (latest-only slots cannot grow; FIFO command queues must stay empty), and
@@ -15,10 +16,12 @@ bound is broken.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -183,6 +186,26 @@ def wait_until_perceiving(session: Any, timeout_s: float) -> bool:
         bus.close()
 
 
+@contextlib.contextmanager
+def _recording(session: Any, path: Path | None) -> Iterator[None]:
+    """Everything on the bus to ``path`` while the block runs (nothing if None)."""
+    if path is None:
+        yield
+        return
+    from shared.recording import record_session
+
+    stop = threading.Event()
+    th = threading.Thread(
+        target=record_session, args=(session, path, tp.DEFAULT_PREFIX, tp.DEFAULT_RIG, stop), daemon=True
+    )
+    th.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        th.join(10)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="eyesurg soak", description=__doc__.split("\n\n")[0])
     ap.add_argument("--minutes", type=float, default=10.0)
@@ -194,6 +217,7 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="the inference service's networks (default: its own choice, `networks: auto`)",
     )
+    ap.add_argument("--record", action="store_true", help="record each trial to OUT/trial-N.mcap (twin truth included)")
     args = ap.parse_args(argv)
     if args.minutes <= 0:
         ap.error("--minutes must be positive")
@@ -244,7 +268,8 @@ def main(argv: list[str] | None = None) -> int:
             if i > 0:
                 ready_for_next_trial(rig)
             rig.reset_samples()
-            out = TrialProcedure(rig, args.seed + i).run()
+            with _recording(session, args.out / f"trial-{i}.mcap" if args.record else None):
+                out = TrialProcedure(rig, args.seed + i).run()
             results.append({"trial": i, "success": out.success, "failure": out.failure})
             print(f"soak trial {i}: {'ok' if out.success else out.failure}", flush=True)
             i += 1
