@@ -1084,3 +1084,55 @@ def test_the_axial_task_states_the_oct_holds_its_line_in_are_workflow_states():
     from shared.messages import TaskState as TaskStateMessage
 
     assert TaskStateMessage.AXIAL_STATES <= {s.value for s in WorkflowState}
+
+
+@pytest.mark.parametrize("ilm_below_m", [1.4e-3, 0.3e-3])
+def test_a_retraction_with_nothing_inserted_rises_no_higher_than_its_clearance_above_the_ilm(ilm_below_m):
+    """Aborted while navigating, far above the retina: rising min_retract_m more would take the needle out of
+    the OCT's depth range for the next trial; the retraction stops where the tip is min_retract_m above the
+    ILM (nothing to do from higher up), for as long as the last B-scan that showed the ILM is recent."""
+    w = World(seed=1)
+    w.retina.z_ilm0 += 0.6e-3 - ilm_below_m  # the ILM this far below the start
+    t = lambda: w.plant.t  # noqa: E731
+    w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
+    w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
+    w.step([cmd(K.START, t())])
+    for _ in range(40):
+        w.step()
+    w.step([cmd(K.ABORT, t())])
+    for _ in range(150):  # 3 s held still: longer than the pose history
+        out = w.step()
+    assert out.workflow.state is TaskState.ABORTED
+    z0 = float(w.plant.tip[2])
+    above = z0 - float(w.retina.z_ilm(w.plant.tip[:2]))
+    out = w.step([cmd(K.RETRACT, t())])
+    done = w.run_until(TaskState.DONE, 400)
+    rise = float(w.plant.tip[2]) - z0
+    min_retract = w.settings.workflow.insertion.min_retract_m
+    if above >= min_retract:
+        assert "nothing to retract" in out.workflow.message and abs(rise) < 5e-6
+    else:
+        assert rise > 0.0 and float(w.plant.tip[2] - w.retina.z_ilm(w.plant.tip[:2])) == pytest.approx(
+            min_retract, abs=30e-6
+        )
+    assert done.workflow.state is TaskState.DONE and not w.stops
+
+
+def test_a_retraction_without_a_recent_bscan_of_the_ilm_goes_the_whole_way():
+    """No B-scan that showed the ILM within retract_ilm_age_s: nothing is known of the clearance, so the
+    retraction goes min_retract_m along the axis."""
+    w = World(seed=2)
+    t = lambda: w.plant.t  # noqa: E731
+    w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
+    w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
+    w.step([cmd(K.START, t())])
+    for _ in range(40):
+        w.step()
+    w.step([cmd(K.ABORT, t())])
+    sense = w.sense
+    w.sense = lambda: (sense()[0], None)  # type: ignore[method-assign]  # no more B-scans
+    trust = w.loop.workflow.trust
+    assert trust.ilm_z is not None
+    trust.ilm_z = (trust.ilm_z[0], trust.ilm_z[1] - w.settings.workflow.insertion.retract_ilm_age_s - 1.0)
+    out = w.step([cmd(K.RETRACT, t())])
+    assert f"retracting {w.settings.workflow.insertion.min_retract_m * 1e6:.0f} µm" in out.workflow.message

@@ -88,7 +88,11 @@ class InsertionSettings:
     rpe_backoff_m: float = 12e-6
     rpe_hold_max_s: float = 6.0
     retract_clearance_m: float = 500e-6  # retract this much beyond the insertion start point
-    min_retract_m: float = 500e-6  # shortest retraction when nothing was inserted
+    # With nothing inserted, a retraction goes min_retract_m along the axis, or less where the tip then stands
+    # min_retract_m above the ILM (by a trusted B-scan at most retract_ilm_age_s old; breathing moves the retina
+    # tens of µm): from high above the retina it would rise out of the OCT's depth range.
+    min_retract_m: float = 500e-6
+    retract_ilm_age_s: float = 30.0
 
 
 @dataclass(frozen=True)

@@ -240,7 +240,11 @@ class Commands:
             return self._resume()
         dist = self.insertion.plan_retract()
         core.paused_from = None
-        core.go(TaskState.RETRACT, f"retracting {dist * 1e6:.0f} µm along the needle axis")
+        if dist > 0.0:
+            core.go(TaskState.RETRACT, f"retracting {dist * 1e6:.0f} µm along the needle axis")
+        else:
+            clear = cast(float, self.trust.ilm_clearance(core.s.insertion.retract_ilm_age_s))  # 0 only if known
+            core.go(TaskState.RETRACT, f"nothing to retract: the tip is {clear * 1e6:.0f} µm above the ILM already")
         return core.accept("retracting")
 
     def _new_trial(self, cmd: OperatorCommand) -> CommandReply:

@@ -5,7 +5,9 @@
              at the line's end point, and the workflow holds for the injection.  The MPC's depth limit
              sits just past that end point.
 ``retract``  back along the axis: past the insertion start point by ``retract_clearance_m`` (at least
-             ``min_retract_m``), or ``min_retract_m`` along the needle when nothing was inserted.
+             ``min_retract_m``), or, when nothing was inserted, ``min_retract_m`` along the needle or less,
+             as far as the tip then stands ``min_retract_m`` above the ILM (nothing, from high above it:
+             rising further would take the needle out of the OCT's depth range for the next trial).
 
 While inserting, B-scans that miss the needle are tolerated for ``insert_stale_s`` and a late one
 makes the motion hold (perception trust).  Breathing lifts the retina under an inserting needle:
@@ -176,6 +178,10 @@ class Insertion:
         else:
             u = cast(np.ndarray, core.d).copy()
             dist = ins.min_retract_m
+            clearance = self.trust.ilm_clearance(ins.retract_ilm_age_s)
+            rise = -float(u[2])  # the tip's rise per metre back along the axis
+            if clearance is not None and rise > 1e-3:
+                dist = min(dist, max(0.0, ins.min_retract_m - clearance) / rise)
         self.retract_o, self.retract_u, self.retract_dist = cast(np.ndarray, core.p).copy(), -u, dist
         self.backoff_to, self.returning = None, False
         return dist

@@ -57,6 +57,9 @@ class PerceptionTrust:
         self.jacobian: Callable[[], np.ndarray] | None = None  # the servo's image Jacobian, for the motion check
         self._jumped: tuple[MicroscopeDetection, str] | None = None  # the newest detection the check refused
         self.retina = RetinaMotion()  # the retina's height ahead of the tip, from the trusted B-scans
+        # The ILM's height under the tip in the robot's frame, from the newest trusted B-scan that showed it,
+        # and that B-scan's capture time: how high above the retina the tip is, however long it held still.
+        self.ilm_z: tuple[float, float] | None = None
 
     def take(self, detection: MicroscopeDetection | None, bscan: BScanPerception | None) -> tuple[bool, bool]:
         """Take this cycle's new perceptions (``None``: nothing new); whether each brought a trusted one."""
@@ -81,6 +84,9 @@ class PerceptionTrust:
                 if bscan.tip_to_rpe_m() is not None:
                     self.bscan_depth = bscan
                 self._observe_retina(bscan)
+                to_ilm, p_cap = bscan.tip_to_ilm_m(), self.core.history.at(bscan.capture_t)
+                if to_ilm is not None and p_cap is not None:
+                    self.ilm_z = (float(p_cap[2]) - to_ilm, bscan.capture_t)
         return new_det, new_bscan
 
     def _along(self, p: np.ndarray) -> float:
@@ -170,6 +176,14 @@ class PerceptionTrust:
         if b is None or to_layer_m is None or core.p is None or not core.history.covers(b.capture_t):
             return None
         return to_layer_m - float(cast(np.ndarray, core.history.at(b.capture_t))[2] - core.p[2])  # covered: not None
+
+    def ilm_clearance(self, max_age_s: float) -> float | None:
+        """The tip's height above the ILM by the newest trusted B-scan that showed it (the retina taken as still
+        since), if that B-scan is at most ``max_age_s`` old."""
+        core = self.core
+        if self.ilm_z is None or core.p is None or core.t - self.ilm_z[1] > max_age_s:
+            return None
+        return float(core.p[2]) - self.ilm_z[0]
 
     def far_from_tissue(self, b: BScanPerception | None) -> bool:
         """The trusted B-scan ``b``'s ILM clearance, carried forward by the motion since, is still large."""
