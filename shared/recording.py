@@ -63,7 +63,10 @@ class Recorder:
         return ch
 
     def write(self, key: str, data: bytes, log_time_s: float, publish_time_s: float | None = None) -> None:
+        """Add one message; after ``close`` (a sample still in flight when recording stopped), nothing."""
         with self._lock:
+            if self._f.closed:
+                return
             ch = self._channel(key)
             self._w.add_message(
                 ch,

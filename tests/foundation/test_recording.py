@@ -21,6 +21,7 @@ def test_recorder_round_trip(tmp_path):
     rec.write(tp.TOOL_DETECTION.key(), m.encode(msg), 10.5, 10.0)
     rec.write(tp.ESTOP.key(), m.encode(m.EStop(reason="test")), 11.0)
     rec.close()
+    rec.write(tp.ESTOP.key(), m.encode(m.EStop(reason="in flight at the stop")), 12.0)  # dropped, no error
     items = list(read_recording(path))
     assert [i.key for i in items] == [tp.TOOL_DETECTION.key(), tp.ESTOP.key()]
     assert np.allclose(items[0].decode().tip_px, [3, 4]) and items[0].log_time_s == 10.5
