@@ -36,9 +36,6 @@ def run(
     window_rows: int | None = None,
     inference_env: dict[str, str] | None = None,
 ) -> dict:
-    from eyesurg.runtime.live import LiveRig
-    from eyesurg.trials.harness import TrialProcedure
-
     port = free_port()
     extra = {"EYESURG_LOG_LEVEL": "WARNING", **twin_env(twin_bscan_hz)}
     if profile:
@@ -55,6 +52,26 @@ def run(
     for s in ("robot", "oct", "camera", "inference"):
         procs.append(spawn([sys.executable, "-m", "eyesurg.cli", s], env, logs, s))
     session = open_session(zenoh_config("peer", [f"tcp/127.0.0.1:{port}"]))
+    try:
+        out = measure(session)
+    finally:
+        session.close()
+        stop_all(procs)
+    return {
+        "profile": profile or "full-rate",
+        **out,
+        "inference": {**out["inference"], "settings": inference_env or {}},
+        "bscan_window_rows": 512 if window_rows is None else window_rows,
+        "twin_oct_options": extra.get("EYESURG_SCANNER__OPTIONS", "{}"),
+    }
+
+
+def measure(session: object, seed: int = 0, ready_s: float = 180.0) -> dict:
+    """One autonomous trial (eye1, operator ``seed``) on the stack ``session`` reaches, and what its messages'
+    stamps and the services' status reports say about rates and latency."""
+    from eyesurg.runtime.live import LiveRig
+    from eyesurg.trials.harness import TrialProcedure
+
     e2e: list[float] = []
     cam_scan: list[float] = []
     used: set[int] = set()
@@ -75,59 +92,52 @@ def run(
             with lock:
                 cam_scan.append(upd - cap)
 
-    try:
-        deadline = time.time() + 180
-        while time.time() < deadline and not {"robot", "oct", "camera", "inference"} <= set(alive_services(session)):
-            time.sleep(0.5)
-        bus = ZenohBus(session, "bench", alive=False)
-        bus.subscribe(tp.ROBOT_COMMAND, on_cmd, latest_only=False)
-        bus.subscribe(tp.BSCAN_PERCEPTION, on_bscan_perc, latest_only=False)
-        rig = LiveRig(session, "eye1")
-        t0 = time.time()
-        outcome = TrialProcedure(rig, 0).run()
-        trial_s = time.time() - t0
-        status = collect_status(session, 3.0)
-        oct_s, inf_s, rob_s = status.get("oct"), status.get("inference"), status.get("robot")
-        chain = {
-            "acquired_hz": oct_s.pub_hz.get(tp.BSCAN.id) if oct_s else None,
-            "delivered_to_inference_hz": inf_s.sub_hz.get(tp.BSCAN.id) if inf_s else None,
-            "processed_hz": inf_s.pub_hz.get(tp.BSCAN_PERCEPTION.id) if inf_s else None,
-            "received_by_control_hz": rob_s.sub_hz.get(tp.BSCAN_PERCEPTION.id) if rob_s else None,
-            "camera_hz": oct_s.pub_hz.get(tp.CAMERA_FRAME.id) if oct_s else None,
-            "microscope_net_hz": inf_s.pub_hz.get(tp.TOOL_DETECTION.id) if inf_s else None,
-            "control_hz": rob_s.pub_hz.get(tp.ROBOT_COMMAND.id) if rob_s else None,
-        }
-        with lock:
-            used_rate = len(used) / trial_s if trial_s > 0 else 0.0
-        rig.close()
-        bus.close()
-        windowed = inf_s.info.get("bscan.windowed_fraction") if inf_s else None
-        info = inf_s.info if inf_s else {}
-        return {
-            "profile": profile or "full-rate",
-            "inference": {
-                "path": info.get("backend"),
-                "networks": info.get("networks"),
-                "microscope_cropped_fraction": info.get("microscope.cropped_fraction"),
-                "settings": inference_env or {},
-            },
-            "bscan_window_rows": 512 if window_rows is None else window_rows,
-            "bscan_windowed_fraction": windowed,
-            "twin_oct_options": extra.get("EYESURG_SCANNER__OPTIONS", "{}"),
-            "trial": {
-                "success": outcome.success,
-                "failure": outcome.failure,
-                "metrics": outcome.metrics,
-                "wall_s": trial_s,
-            },
-            "bscan_to_robot_command_ms": pct(e2e, 1e3),
-            "camera_to_scan_update_ms": pct(cam_scan, 1e3),
-            "bscans_used_by_control_hz": used_rate,
-            "chain_hz": chain,
-        }
-    finally:
-        session.close()
-        stop_all(procs)
+    deadline = time.time() + ready_s
+    while time.time() < deadline and not {"robot", "oct", "camera", "inference"} <= set(alive_services(session)):
+        time.sleep(0.5)
+    bus = ZenohBus(session, "bench", alive=False)
+    bus.subscribe(tp.ROBOT_COMMAND, on_cmd, latest_only=False)
+    bus.subscribe(tp.BSCAN_PERCEPTION, on_bscan_perc, latest_only=False)
+    rig = LiveRig(session, "eye1")
+    t0 = time.time()
+    outcome = TrialProcedure(rig, seed).run()
+    trial_s = time.time() - t0
+    status = collect_status(session, 3.0)
+    oct_s, inf_s, rob_s = status.get("oct"), status.get("inference"), status.get("robot")
+    cam_s = status.get("camera")
+    chain = {
+        "acquired_hz": oct_s.pub_hz.get(tp.BSCAN.id) if oct_s else None,
+        "delivered_to_inference_hz": inf_s.sub_hz.get(tp.BSCAN.id) if inf_s else None,
+        "processed_hz": inf_s.pub_hz.get(tp.BSCAN_PERCEPTION.id) if inf_s else None,
+        "received_by_control_hz": rob_s.sub_hz.get(tp.BSCAN_PERCEPTION.id) if rob_s else None,
+        "camera_hz": cam_s.pub_hz.get(tp.CAMERA_FRAME.id) if cam_s else None,
+        "microscope_net_hz": inf_s.pub_hz.get(tp.TOOL_DETECTION.id) if inf_s else None,
+        "control_hz": rob_s.pub_hz.get(tp.ROBOT_COMMAND.id) if rob_s else None,
+    }
+    with lock:
+        used_rate = len(used) / trial_s if trial_s > 0 else 0.0
+    rig.close()
+    bus.close()
+    info = inf_s.info if inf_s else {}
+    return {
+        "inference": {
+            "path": info.get("backend"),
+            "networks": info.get("networks"),
+            "microscope_cropped_fraction": info.get("microscope.cropped_fraction"),
+        },
+        "robot_scheduling": rob_s.info.get("scheduling") if rob_s else None,
+        "bscan_windowed_fraction": info.get("bscan.windowed_fraction"),
+        "trial": {
+            "success": outcome.success,
+            "failure": outcome.failure,
+            "metrics": outcome.metrics,
+            "wall_s": trial_s,
+        },
+        "bscan_to_robot_command_ms": pct(e2e, 1e3),
+        "camera_to_scan_update_ms": pct(cam_scan, 1e3),
+        "bscans_used_by_control_hz": used_rate,
+        "chain_hz": chain,
+    }
 
 
 def main() -> int:

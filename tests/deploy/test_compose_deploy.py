@@ -11,7 +11,7 @@ waits for every healthcheck, and takes it down again with its volumes.
   the deployment's observer identity, through the router's published port;
 * three hosts: the robot, OCT and GPU profiles as three compose projects, each on its own Docker
   network, the identities carried over with ``deploy/identities.sh``, and only the router's
-  published port between them.
+  published port between them; the UI served and the same trial through its gateway.
 """
 
 from __future__ import annotations
@@ -146,9 +146,24 @@ def _gateway_rig(session: Any, base: str, token: str) -> Any:
     return GatewayRig(session, "eye1")
 
 
-def test_one_machine_compose_up_healthy_ui_and_a_trial_through_the_gateway(tmp_path):
+def _trial_through_the_gateway(session: Any, base: str, token: str) -> Any:
+    """One autonomous trial (eye1, operator seed 0), goals and commands through the gateway's HTTP API."""
     from eyesurg.trials.harness import TrialProcedure
 
+    rig = _gateway_rig(session, base, token)
+    t_trial = time.monotonic()
+    outcome = TrialProcedure(rig, seed=0).run()
+    print(
+        f"deploy: trial ({NETWORKS} networks) {'succeeded' if outcome.success else 'FAILED: ' + outcome.failure} in "
+        f"{time.monotonic() - t_trial:.0f} s; metrics {json.dumps(outcome.metrics, default=str)[:600]}; "
+        f"refused by the robot: {rig.refusals}",
+        flush=True,
+    )
+    rig.close()
+    return outcome
+
+
+def test_one_machine_compose_up_healthy_ui_and_a_trial_through_the_gateway(tmp_path):
     assert subprocess.run(["docker", "image", "inspect", f"eyesurg:{VERSION}"], capture_output=True).returncode == 0, (
         "build the image first: make images"
     )
@@ -171,16 +186,7 @@ def test_one_machine_compose_up_healthy_ui_and_a_trial_through_the_gateway(tmp_p
         try:
             time.sleep(0.5)
             assert set(SERVICES) <= set(alive_services(session))
-            rig = _gateway_rig(session, base, token)
-            t_trial = time.monotonic()
-            outcome = TrialProcedure(rig, seed=0).run()
-            print(
-                f"deploy: trial ({NETWORKS} networks) {'succeeded' if outcome.success else 'FAILED: ' + outcome.failure} in "
-                f"{time.monotonic() - t_trial:.0f} s; metrics {json.dumps(outcome.metrics, default=str)[:600]}; "
-                f"refused by the robot: {rig.refusals}",
-                flush=True,
-            )
-            rig.close()
+            outcome = _trial_through_the_gateway(session, base, token)
         finally:
             session.close()
         assert outcome.success, outcome.failure
@@ -195,7 +201,14 @@ def test_three_hosts_as_three_projects_with_only_the_router_port_between_them(tm
     overlay = ("tests/deploy/compose.three-hosts.yml",)
     robot = Project("eyesurg-robot-host", "robot-host", ZENOH_PUBLISH=str(zport))
     octh = Project("eyesurg-oct-host", "oct-host", overlay, ZENOH_ROUTER=router)
-    gpu = Project("eyesurg-gpu-host", "gpu-host", overlay, ZENOH_ROUTER=router, EYESURG_HTTP_PUBLISH=str(http))
+    gpu = Project(
+        "eyesurg-gpu-host",
+        "gpu-host",
+        overlay,
+        ZENOH_ROUTER=router,
+        EYESURG_HTTP_PUBLISH=str(http),
+        EYESURG_NETWORKS=NETWORKS,
+    )
     hosts = (robot, octh, gpu)
     for p in hosts:
         p.down()
@@ -226,13 +239,16 @@ def test_three_hosts_as_three_projects_with_only_the_router_port_between_them(tm
             "exec", "-T", "oct", "python", "-c", "import socket; socket.gethostbyname('zenohd')", check=False
         )
         assert probe.returncode != 0, "the OCT host's containers see the robot host's network"
-        assert _get(f"http://127.0.0.1:{http}/")[0] == 200
+        base = f"http://127.0.0.1:{http}"
+        assert _get(f"{base}/")[0] == 200
         session = _observer(robot, tmp_path, zport)
         try:
             time.sleep(0.5)
             assert set(SERVICES) <= set(alive_services(session))
+            outcome = _trial_through_the_gateway(session, base, _token(gpu))
         finally:
             session.close()
+        assert outcome.success, outcome.failure
     finally:
         for p in hosts[::-1]:
             p.down()
