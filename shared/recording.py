@@ -111,13 +111,28 @@ def recording_metadata(path: str | Path) -> dict[str, str]:
     return {}
 
 
+#: The image topics: what a recording without images leaves out (most of the bytes, and of the recorder's work).
+IMAGE_TOPICS = (tp.CAMERA_FRAME, tp.CAMERA_PREVIEW, tp.BSCAN, tp.BSCAN_PREVIEW, tp.CSCAN)
+
+
 def record_session(
-    session: Any, path: str | Path, prefix: str, rig: str, stop: threading.Event, metadata: dict[str, Any] | None = None
+    session: Any,
+    path: str | Path,
+    prefix: str,
+    rig: str,
+    stop: threading.Event,
+    metadata: dict[str, Any] | None = None,
+    leave_out: tuple[tp.Topic, ...] = (),
 ) -> Recorder:
-    """Record every key under ``<prefix>/<rig>/**`` until ``stop`` is set."""
+    """Record every key under ``<prefix>/<rig>/**`` but the ``leave_out`` topics until ``stop`` is set."""
     rec = Recorder(path, metadata)
+    skip = {t.id for t in leave_out}
 
     def on_sample(sample: Any) -> None:
+        key = str(sample.key_expr)
+        topic = tp.topic_for_key(key) if skip else None
+        if topic is not None and topic.id in skip:
+            return
         data = sample.payload.to_bytes()
         now = time.time()
         cap: float
@@ -125,7 +140,7 @@ def record_session(
             cap = m.decode(data).header.capture_time
         except m.DecodeError:
             cap = now
-        rec.write(str(sample.key_expr), data, now, cap)
+        rec.write(key, data, now, cap)
 
     sub = session.declare_subscriber(f"{prefix}/{rig}/**", on_sample)
     stop.wait()

@@ -2,7 +2,8 @@
 
 Starts the stack (router + robot, oct, camera, inference, gateway) on loopback, runs trials back to
 back for ``--minutes`` on the one stack (eye1, operator seeds ``--seed`` + i; each trial starts where
-the last one's retraction left the needle; ``--record`` writes each to ``OUT/trial-N.mcap``), and samples every service once a second: resident memory (from /proc), the
+the last one's retraction left the needle; ``--record`` writes each to ``OUT/trial-N.mcap`` without the
+images), and samples every service once a second: resident memory (from /proc), the
 rates and subscriber drops it reports in its ServiceStatus, and its liveliness.  At the end it
 prints the figures and checks them against stated bounds: memory growth per service after warm-up,
 no subscriber backlog (latest-only slots cannot grow; FIFO command queues must stay empty), and
@@ -192,11 +193,14 @@ def _recording(session: Any, path: Path | None) -> Iterator[None]:
     if path is None:
         yield
         return
-    from shared.recording import record_session
+    from shared.recording import IMAGE_TOPICS, record_session
 
     stop = threading.Event()
     th = threading.Thread(
-        target=record_session, args=(session, path, tp.DEFAULT_PREFIX, tp.DEFAULT_RIG, stop), daemon=True
+        target=record_session,
+        args=(session, path, tp.DEFAULT_PREFIX, tp.DEFAULT_RIG, stop),
+        kwargs={"leave_out": IMAGE_TOPICS},
+        daemon=True,
     )
     th.start()
     try:
@@ -217,7 +221,12 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="the inference service's networks (default: its own choice, `networks: auto`)",
     )
-    ap.add_argument("--record", action="store_true", help="record each trial to OUT/trial-N.mcap (twin truth included)")
+    ap.add_argument(
+        "--record",
+        action="store_true",
+        help="record each trial to OUT/trial-N.mcap, twin truth included, images left out (recording them loads a "
+        "small machine enough to change the trials)",
+    )
     args = ap.parse_args(argv)
     if args.minutes <= 0:
         ap.error("--minutes must be positive")

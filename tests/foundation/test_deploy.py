@@ -83,6 +83,21 @@ def test_gpu_overlay_reserves_a_gpu_for_inference_with_the_cuda_image():
     assert gpu["inference"]["image"].endswith("-cu128}")
 
 
+def test_the_robot_asks_for_real_time_scheduling_and_the_realtime_overlay_gives_it_a_budget():
+    import yaml
+
+    from services.robot.service import RobotServiceSettings
+    from shared.settings import load_settings
+
+    robot = COMPOSE["services"]["robot"]
+    assert robot["cap_add"] == ["SYS_NICE"]
+    host = robot["command"][robot["command"].index("--config") + 1]
+    assert load_settings(RobotServiceSettings, ROOT / host).realtime_priority > 0
+    rt = _overlay("compose.realtime.yml")
+    assert set(rt) == {"robot"} and 0 < rt["robot"]["cpu_rt_runtime"] < 950000
+    assert yaml.safe_load((ROOT / host).read_text())["realtime_priority"] == 10
+
+
 def test_open_overlay_drops_access_control_everywhere():
     import zenoh
 
