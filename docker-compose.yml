@@ -30,6 +30,9 @@ x-env: &env
   EYESURG_ZENOH__CONNECT: '["${ZENOH_ROUTER:-tcp/zenohd:7447}"]'
   EYESURG_ZENOH__MODE: client
   EYESURG_LOG_LEVEL: ${EYESURG_LOG_LEVEL:-info}
+  # The services sharing this machine's cores (eyesurg.hosts.thread_env gives each its share): all of
+  # them by default; per host, e.g. EYESURG_HOST_SERVICES=inference,gateway on the GPU workstation.
+  EYESURG_HOST_SERVICES: ${EYESURG_HOST_SERVICES:-robot,oct,camera,inference,gateway}
 
 # One thread each for the light services (hosts.thread_env); inference takes the cores they leave.
 x-one-thread: &one-thread

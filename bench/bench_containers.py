@@ -33,8 +33,11 @@ NETWORKS = "student"
 SERVICES = ("router", "robot", "oct", "camera", "inference", "gateway")
 
 
+OVERLAYS: list[str] = ["deploy/compose.open.yml"]  # and --overlay's
+
+
 def _compose(project: str, env: dict[str, str], *args: str, check: bool = True) -> subprocess.CompletedProcess:
-    files = ["-f", str(ROOT / "docker-compose.yml"), "-f", str(ROOT / "deploy" / "compose.open.yml")]
+    files = [a for f in ("docker-compose.yml", *OVERLAYS) for a in ("-f", str(ROOT / f))]
     return subprocess.run(
         ["docker", "compose", "-p", project, *files, *args],
         cwd=ROOT,
@@ -109,7 +112,9 @@ def markdown(result: dict) -> str:
     lines = [
         "# Containers against bare processes",
         "",
-        f"`python bench/bench_containers.py --repeats {result['repeats']}` on {m['cpu']} ({m['cores']} cores); "
+        f"`python bench/bench_containers.py --repeats {result['repeats']}"
+        + "".join(f" --overlay {o}" for o in result["overlays"][1:])
+        + f"` on {m['cpu']} ({m['cores']} cores), containers with {', '.join(result['overlays'])}; "
         f"students on the twin, one trial per case, cases alternating; medians over the cases; ratio = containers / bare.",
         "",
         "| figure | bare | containers | ratio |",
@@ -131,13 +136,23 @@ def markdown(result: dict) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=1, help="cases of each kind, alternating")
+    ap.add_argument(
+        "--overlay",
+        action="append",
+        default=[],
+        help="another compose file for the containers, e.g. deploy/compose.realtime.yml",
+    )
     args = ap.parse_args()
+    OVERLAYS.extend(args.overlay)
     b: list[dict] = []
     c: list[dict] = []
     for _ in range(args.repeats):
         b.append(bare())
         c.append(in_containers())
-    result = emit("containers", {"repeats": args.repeats, "summary": summary(b, c), "bare": b, "containers": c})
+    result = emit(
+        "containers",
+        {"repeats": args.repeats, "overlays": OVERLAYS, "summary": summary(b, c), "bare": b, "containers": c},
+    )
     (RESULTS / "containers.md").write_text(markdown(result))
     return 0
 

@@ -135,8 +135,32 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from shared.threads import configure
 
+    try:
+        _host_thread_plan(name)
+    except ValueError as exc:
+        print(f"eyesurg: {exc}", file=sys.stderr)
+        return 2
     configure()  # before any subcommand loads torch
     return int(_resolve(COMMANDS[name][0])(rest) or 0)
+
+
+def _host_thread_plan(name: str) -> None:
+    """A service started on its own (a container) whose environment names the services sharing its machine
+    (``EYESURG_HOST_SERVICES``, comma-separated) gets its share of the cores from the host plan
+    (``eyesurg.hosts.thread_env``), as ``eyesurg up`` gives each process; variables already set win."""
+    import os
+
+    from eyesurg.hosts import SERVICES, thread_env
+
+    raw = os.environ.get("EYESURG_HOST_SERVICES", "")
+    if name not in SERVICES or not raw.strip():
+        return
+    together = [s.strip() for s in raw.split(",") if s.strip()]
+    unknown = sorted(set(together) - set(SERVICES))
+    if unknown or name not in together:
+        raise ValueError(f"EYESURG_HOST_SERVICES={raw!r} must list {name!r} and only services of {list(SERVICES)}")
+    for var, value in thread_env(name, together).items():
+        os.environ.setdefault(var, value)
 
 
 if __name__ == "__main__":

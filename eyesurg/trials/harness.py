@@ -273,12 +273,13 @@ class TrialProcedure:
                 self.rig,
                 lambda: (
                     self.rig.robot_state() is not None
+                    and self.rig.task() is not None  # else a latched robot would not be seen to need a reset
                     and self.rig.perception() is not None
                     and self.rig.detection() is not None
                 ),
                 20.0,
             ):
-                raise TrialFailed("no perception or robot state within 20 s")
+                raise TrialFailed("no perception, robot state or task state within 20 s")
             if _state(self.rig) == "estopped":  # a (re)started robot service comes up latched
                 self.rig.command("reset")
                 if not _wait(self.rig, lambda: _state(self.rig) == "wait_entry", 5.0):

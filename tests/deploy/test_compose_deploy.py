@@ -44,6 +44,17 @@ NETWORKS = os.environ.get("EYESURG_DEPLOY_NETWORKS", "student")
 SERVICES = ("robot", "oct", "camera", "inference", "gateway")
 
 
+def _dotenv(name: str) -> str:
+    """A variable of the repository's ``.env``, which a bare ``docker compose up`` reads."""
+    for line in (ROOT / ".env").read_text().splitlines():
+        if line.startswith(f"{name}="):
+            return line.split("=", 1)[1].strip()
+    raise KeyError(name)
+
+
+ONE_MACHINE = tuple(_dotenv("COMPOSE_FILE").split(":"))  # the files of a bare `docker compose up`
+
+
 class Project:
     """``docker compose -p NAME`` with its own ports, taken down with its volumes at the end."""
 
@@ -169,7 +180,11 @@ def test_one_machine_compose_up_healthy_ui_and_a_trial_through_the_gateway(tmp_p
     )
     zport, http = free_port(), free_port()
     project = Project(
-        "eyesurg-deploytest", ZENOH_PUBLISH=str(zport), EYESURG_HTTP_PUBLISH=str(http), EYESURG_NETWORKS=NETWORKS
+        "eyesurg-deploytest",
+        files=ONE_MACHINE[1:],
+        ZENOH_PUBLISH=str(zport),
+        EYESURG_HTTP_PUBLISH=str(http),
+        EYESURG_NETWORKS=NETWORKS,
     )
     project.down()
     t0 = time.monotonic()
@@ -199,8 +214,8 @@ def test_three_hosts_as_three_projects_with_only_the_router_port_between_them(tm
     zport, http = free_port(), free_port()
     router = f"tcp/host.docker.internal:{zport}"
     overlay = ("tests/deploy/compose.three-hosts.yml",)
-    robot = Project("eyesurg-robot-host", "robot-host", ZENOH_PUBLISH=str(zport))
-    octh = Project("eyesurg-oct-host", "oct-host", overlay, ZENOH_ROUTER=router)
+    robot = Project("eyesurg-robot-host", "robot-host", ZENOH_PUBLISH=str(zport), EYESURG_HOST_SERVICES="robot")
+    octh = Project("eyesurg-oct-host", "oct-host", overlay, ZENOH_ROUTER=router, EYESURG_HOST_SERVICES="oct,camera")
     gpu = Project(
         "eyesurg-gpu-host",
         "gpu-host",
@@ -208,6 +223,7 @@ def test_three_hosts_as_three_projects_with_only_the_router_port_between_them(tm
         ZENOH_ROUTER=router,
         EYESURG_HTTP_PUBLISH=str(http),
         EYESURG_NETWORKS=NETWORKS,
+        EYESURG_HOST_SERVICES="inference,gateway",
     )
     hosts = (robot, octh, gpu)
     for p in hosts:

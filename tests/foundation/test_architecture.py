@@ -132,6 +132,27 @@ def test_every_robot_logic_tunable_is_reachable_from_the_host_yaml(tmp_path):
     assert getattr(got, name) == 0.75
 
 
+def test_a_service_started_on_its_own_takes_its_share_of_the_host_from_the_host_plan(monkeypatch):
+    """A container names the services sharing its machine; the service gets what ``eyesurg up`` would give it."""
+    import os
+
+    from eyesurg.cli import _host_thread_plan
+    from eyesurg.hosts import SERVICES, thread_env
+
+    for var in ("EYESURG_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("EYESURG_HOST_SERVICES", ",".join(SERVICES))
+    _host_thread_plan("inference")
+    assert os.environ["EYESURG_THREADS"] == thread_env("inference", SERVICES)["EYESURG_THREADS"]
+    assert os.environ["OMP_NUM_THREADS"] == os.environ["EYESURG_THREADS"]
+    monkeypatch.setenv("EYESURG_THREADS", "3")  # set explicitly: kept
+    _host_thread_plan("inference")
+    assert os.environ["EYESURG_THREADS"] == "3"
+    monkeypatch.setenv("EYESURG_HOST_SERVICES", "inference,gatway")
+    with pytest.raises(ValueError, match="gatway"):
+        _host_thread_plan("inference")
+
+
 @pytest.mark.parametrize("cores", [2, 4, 8, 16, 64])
 def test_thread_plan_of_one_host(cores):
     from eyesurg.hosts import INFERENCE_LOOPS, SERVICES, thread_env

@@ -35,6 +35,19 @@ def test_compose_runs_router_init_and_services_from_the_project_image_only():
     assert "COMPOSE_PROFILES=all" in (ROOT / ".env").read_text().splitlines()
 
 
+def test_one_machine_shares_the_routers_memory_for_large_messages():
+    """A bare `docker compose up` adds the shared-memory overlay: every service's session in the router's IPC
+    namespace with shared memory on (through the router's TCP links the frames took a core of 2)."""
+    assert "COMPOSE_FILE=docker-compose.yml:deploy/compose.shm.yml" in (ROOT / ".env").read_text().splitlines()
+    shm = _overlay("compose.shm.yml")
+    assert set(shm) == {"router", *SERVICES} and shm["router"]["ipc"] == "shareable"
+    for name in SERVICES:
+        assert shm[name]["ipc"] == "service:router", name
+        assert shm[name]["environment"]["EYESURG_ZENOH__SHARED_MEMORY"] == "true", name
+    env = dict(COMPOSE["x-env"])
+    assert env["EYESURG_HOST_SERVICES"].endswith(",".join(SERVICES) + "}")
+
+
 def test_each_lab_machine_has_a_profile_for_its_part():
     by_profile: dict[str, set[str]] = {}
     for name, s in COMPOSE["services"].items():
