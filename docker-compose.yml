@@ -1,10 +1,13 @@
 # The lab deployment: a Zenoh router and the five services (robot, OCT, camera, inference, gateway),
 # all from the one project image (`make images`, deploy/build-images.sh), against the twin by default.
 #
-#   all on one machine:           make images && docker compose up          (.env: COMPOSE_PROFILES=all)
-#   the paper's three computers:  robot computer  -> docker compose --profile robot-host up   (router, init)
+#   all on one machine:           make images && docker compose up
+#                                 (.env: COMPOSE_PROFILES=all, COMPOSE_FILE adds deploy/compose.shm.yml)
+#   the paper's three computers:  each with COMPOSE_FILE=docker-compose.yml and EYESURG_HOST_SERVICES
+#                                 robot computer  -> docker compose --profile robot-host up   (router, init)
 #                                 OCT computer    -> docker compose --profile oct-host up
 #                                 GPU workstation -> docker compose --profile gpu-host up
+#   real time on cgroup v1:       -f deploy/compose.realtime.yml (and dockerd --cpu-rt-runtime)
 #   a GPU for inference:          docker compose -f docker-compose.yml -f deploy/compose.gpu.yml up
 #   no access control (dev only): docker compose -f docker-compose.yml -f deploy/compose.open.yml up
 #
@@ -89,7 +92,7 @@ services:
     profiles: [all, robot-host]
     depends_on: *depends
     command: ["robot", "--config", "deploy/hosts/robot.yaml"]
-    cap_add: [SYS_NICE]  # realtime_priority in deploy/hosts/robot.yaml: the control loop under FIFO
+    cap_add: [SYS_NICE]  # realtime_priority (deploy/hosts/robot.yaml): FIFO where the host's cgroups allow it
     environment:
       <<: [*env, *one-thread]
       EYESURG_ZENOH__CONFIG_FILE: /run/eyesurg/robot.json5

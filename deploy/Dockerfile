@@ -46,6 +46,12 @@ COPY eyesurg ./eyesurg
 COPY deploy ./deploy
 COPY models ./models
 RUN pip install -q --no-deps --no-build-isolation --no-cache-dir -e . && eyesurg --help >/dev/null
+# The robot's interpreter: a copy of Python with the file capability CAP_SYS_NICE (security.capability,
+# VFS revision 2, effective), so the unprivileged robot service may put its control loop under the
+# real-time FIFO policy.  Only a container granted the capability (cap_add) runs it (deploy/entrypoint.sh).
+RUN cp "$(readlink -f /opt/venv/bin/python)" /opt/venv/bin/python-rt \
+ && python -c "import os, struct; os.setxattr('/opt/venv/bin/python-rt', 'security.capability', \
+struct.pack('<5I', 0x02000001, 1 << 23, 0, 0, 0))"
 USER eyesurg
 ENTRYPOINT ["/app/deploy/entrypoint.sh"]
 CMD ["--help"]

@@ -15,4 +15,12 @@ if [ "${1:-}" = gateway ] && [ -n "${EYESURG_OPERATOR_TOKEN_FILE:-}" ]; then
   echo "eyesurg-gateway: operator link ${EYESURG_UI_URL:-http://127.0.0.1:8000/}#token=$EYESURG_OPERATOR_TOKEN" \
     "(commands need this token; without it the UI can only watch)"
 fi
+# The robot service runs on the interpreter that may ask for real-time scheduling (deploy/Dockerfile),
+# where the container was granted CAP_SYS_NICE (bit 23 of the bounding set); elsewhere exec would fail.
+if [ "${1:-}" = robot ] && [ -x /opt/venv/bin/python-rt ]; then
+  bounding="$(sed -n 's/^CapBnd:[[:space:]]*//p' /proc/self/status)"
+  if [ $(( (0x$bounding >> 23) & 1 )) -eq 1 ]; then
+    exec /opt/venv/bin/python-rt -m eyesurg.cli "$@"
+  fi
+fi
 exec eyesurg "$@"

@@ -1136,3 +1136,16 @@ def test_a_retraction_without_a_recent_bscan_of_the_ilm_goes_the_whole_way():
     trust.ilm_z = (trust.ilm_z[0], trust.ilm_z[1] - w.settings.workflow.insertion.retract_ilm_age_s - 1.0)
     out = w.step([cmd(K.RETRACT, t())])
     assert f"retracting {w.settings.workflow.insertion.min_retract_m * 1e6:.0f} µm" in out.workflow.message
+
+
+def test_a_new_trial_forgets_the_motion_checks_reference_and_static_spots():
+    """Between trials the needle was retracted and the microscope may have moved: the previous trial's
+    reference detection and the spots it found standing still say nothing about the next one."""
+    wf = _navigating()
+    motion = wf.trust.motion
+    assert motion.check(np.array([320.0, 240.0]), P0, 0.03) is None  # the reference
+    assert motion.check(np.array([100.0, 100.0]), P0, 0.04) is not None  # a jump: refused, in a run
+    motion._static.append(motion._run[-1])
+    assert wf.handle(cmd(K.ABORT, 0.05)).accepted
+    assert wf.handle(cmd(K.NEW_TRIAL, 0.06)).accepted
+    assert motion._ref is None and motion._static == [] and motion._run == []

@@ -55,7 +55,10 @@ class Commands:
         self.insertion = insertion
 
     def new_trial(self) -> None:
-        """Forget the goals and everything planned from them; the sclera point and the Jacobian stay."""
+        """Forget the goals and everything planned from them, and the motion check's reference detection and
+        static spots (the needle was retracted; the microscope may have moved); the sclera point and the
+        Jacobian stay."""
+        self.trust.motion.reset()
         self.nav.new_trial()
         self.insertion.new_trial()
         self.core.new_trial()
