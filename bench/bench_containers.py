@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -133,6 +134,18 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _docker_ready() -> str | None:
+    """Why the containers cannot run here, or None."""
+    version = re.search(r'^version = "(.+)"', (ROOT / "pyproject.toml").read_text(), re.M)
+    image = f"eyesurg:{os.environ.get('EYESURG_TAG') or (version.group(1) if version else '')}"
+    try:
+        if subprocess.run(["docker", "image", "inspect", image], capture_output=True, timeout=60).returncode != 0:
+            return f"no image {image} (make deploy-tools images)"
+    except (OSError, subprocess.SubprocessError) as exc:
+        return f"no Docker engine ({exc})"
+    return None
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=1, help="cases of each kind, alternating")
@@ -143,6 +156,10 @@ def main() -> int:
         help="another compose file for the containers, e.g. deploy/compose.realtime.yml",
     )
     args = ap.parse_args()
+    why = _docker_ready()
+    if why is not None:  # bench/run.py runs every benchmark: on a machine without Docker this one has nothing to do
+        print(f"bench_containers: skipped: {why}")
+        return 0
     OVERLAYS.extend(args.overlay)
     b: list[dict] = []
     c: list[dict] = []
