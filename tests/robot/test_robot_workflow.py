@@ -1086,6 +1086,16 @@ def test_the_axial_task_states_the_oct_holds_its_line_in_are_workflow_states():
     assert TaskStateMessage.AXIAL_STATES <= {s.value for s in WorkflowState}
 
 
+def _abort_while_navigating(w: World) -> None:
+    """Entry, goal and start, 0.8 s of navigation, then the operator aborts."""
+    w.step([cmd(K.CONFIRM_ENTRY, w.plant.t, shaft_offset_m=0.012)])
+    w.step([cmd(K.MICROSCOPE_GOAL, w.plant.t, GOAL_PX)])
+    w.step([cmd(K.START, w.plant.t)])
+    for _ in range(40):
+        w.step()
+    w.step([cmd(K.ABORT, w.plant.t)])
+
+
 @pytest.mark.parametrize("ilm_below_m", [1.4e-3, 0.3e-3])
 def test_a_retraction_with_nothing_inserted_rises_no_higher_than_its_clearance_above_the_ilm(ilm_below_m):
     """Aborted while navigating, far above the retina: rising min_retract_m more would take the needle out of
@@ -1094,12 +1104,7 @@ def test_a_retraction_with_nothing_inserted_rises_no_higher_than_its_clearance_a
     w = World(seed=1)
     w.retina.z_ilm0 += 0.6e-3 - ilm_below_m  # the ILM this far below the start
     t = lambda: w.plant.t  # noqa: E731
-    w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
-    w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
-    w.step([cmd(K.START, t())])
-    for _ in range(40):
-        w.step()
-    w.step([cmd(K.ABORT, t())])
+    _abort_while_navigating(w)
     for _ in range(150):  # 3 s held still: longer than the pose history
         out = w.step()
     assert out.workflow.state is TaskState.ABORTED
@@ -1123,12 +1128,7 @@ def test_a_retraction_without_a_recent_bscan_of_the_ilm_goes_the_whole_way():
     retraction goes min_retract_m along the axis."""
     w = World(seed=2)
     t = lambda: w.plant.t  # noqa: E731
-    w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
-    w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
-    w.step([cmd(K.START, t())])
-    for _ in range(40):
-        w.step()
-    w.step([cmd(K.ABORT, t())])
+    _abort_while_navigating(w)
     sense = w.sense
     w.sense = lambda: (sense()[0], None)  # type: ignore[method-assign]  # no more B-scans
     trust = w.loop.workflow.trust
