@@ -84,8 +84,9 @@ class PerceptionTrust:
                 if bscan.tip_to_rpe_m() is not None:
                     self.bscan_depth = bscan
                 self._observe_retina(bscan)
-                to_ilm, p_cap = bscan.tip_to_ilm_m(), self.core.history.at(bscan.capture_t)
-                if to_ilm is not None and p_cap is not None:
+                to_ilm = bscan.tip_to_ilm_m()
+                if to_ilm is not None and self.core.history.covers(bscan.capture_t):  # else the pose is not known
+                    p_cap = cast(np.ndarray, self.core.history.at(bscan.capture_t))
                     self.ilm_z = (float(p_cap[2]) - to_ilm, bscan.capture_t)
         return new_det, new_bscan
 
