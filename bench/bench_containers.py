@@ -17,6 +17,7 @@ import argparse
 import json
 import os
 import re
+import statistics
 import subprocess
 import sys
 import time
@@ -90,7 +91,7 @@ def bare() -> dict:
 
 def _median(cases: list[dict], key: str, sub: str | None = None) -> float | None:
     vals = [c[key][sub] if sub else c[key] for c in cases if (c[key].get(sub) if sub else c[key]) is not None]
-    return float(sorted(vals)[len(vals) // 2]) if vals else None
+    return float(statistics.median(vals)) if vals else None
 
 
 def summary(b: list[dict], c: list[dict]) -> dict:
