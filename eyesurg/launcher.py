@@ -54,7 +54,7 @@ def spawn(
     args: list[str], env: dict[str, str], log_dir: Path | None = None, name: str = "", nice: int | None = None
 ) -> subprocess.Popen:
     """Start ``args`` as a child that dies with us; for a service ``name``, ``nice`` defaults to ``NICENESS``
-    and the thread plan of a host running every service (``eyesurg.hosts.thread_env``) applies unless
+    (and, with it, the real-time priority of ``REALTIME_PRIORITY``, which the service requests) and the thread plan of a host running every service (``eyesurg.hosts.thread_env``) applies unless
     ``env`` already carries one."""
     if name in SERVICES and "EYESURG_THREADS" not in env:
         env = {**env, **thread_env(name, SERVICES)}
@@ -64,16 +64,13 @@ def spawn(
         out = open(log_dir / f"{name}.log", "ab")
     increment = NICENESS.get(name, 0) if nice is None else nice
     realtime = REALTIME_PRIORITY.get(name, 0) if nice is None else 0
+    if realtime > 0:  # the service asks for it itself (the robot's realtime_priority), as in a container
+        env = {"EYESURG_REALTIME_PRIORITY": str(realtime), **env}
 
     def setup() -> None:
         die_with_parent()
         if increment > 0:
             os.nice(increment)
-        if realtime > 0 and hasattr(os, "sched_setscheduler"):
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(realtime))
-            except OSError:  # not permitted here (no CAP_SYS_NICE): niceness alone
-                pass
 
     return subprocess.Popen(args, env=env, stdout=out, stderr=subprocess.STDOUT if out else None, preexec_fn=setup)
 

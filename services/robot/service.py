@@ -46,8 +46,8 @@ class RobotServiceSettings(ServiceSettings):
     start_latched: bool = True  # come up with the e-stop engaged: a restart never moves by itself
     logic: LogicSettings = Field(default_factory=LogicSettings)
     #: The real-time FIFO priority the service asks for its threads at start, where the host permits it (Linux,
-    #: root or CAP_SYS_NICE: a container needs ``cap_add: [SYS_NICE]``); 0 leaves its scheduling as started
-    #: (``eyesurg up`` starts it under FIFO already, ``eyesurg.hosts.REALTIME_PRIORITY``).
+    #: root or CAP_SYS_NICE: a container needs ``cap_add: [SYS_NICE]``); 0 leaves its scheduling as started.
+    #: ``eyesurg up`` and the live trials set it from ``eyesurg.hosts.REALTIME_PRIORITY``.
     realtime_priority: int = Field(default=0, ge=0, le=99)
 
 

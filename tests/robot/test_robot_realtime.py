@@ -29,11 +29,9 @@ done.set()
 
 
 def _may_use_fifo() -> bool:
-    try:
-        out = subprocess.run(["chrt", "-f", "1", "true"], capture_output=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return False
-    return out.returncode == 0
+    """Whether this host lets a process of this user take the FIFO policy (asked in a child)."""
+    probe = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"
+    return subprocess.run([sys.executable, "-c", probe], capture_output=True, timeout=30).returncode == 0
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="Linux scheduling")
@@ -44,3 +42,14 @@ def test_every_thread_runs_under_fifo_where_permitted_and_threads_started_later_
         assert got.stdout.split() == ["fifo,", "priority", "3", "True", "True"]
     else:  # refused: scheduling stays as it was, and the log says so
         assert got.stdout.startswith("normal") and "refused" in got.stderr
+
+
+def test_the_launcher_asks_the_robot_service_for_its_real_time_priority_and_no_other_service(tmp_path):
+    from eyesurg.hosts import REALTIME_PRIORITY
+    from eyesurg.launcher import spawn
+
+    show = [sys.executable, "-c", "import os; print(os.environ.get('EYESURG_REALTIME_PRIORITY', '-'))"]
+    for name in ("robot", "inference"):
+        assert spawn(show, {"PATH": os.environ.get("PATH", "")}, tmp_path, name).wait(30) == 0
+    got = {name: (tmp_path / f"{name}.log").read_text().strip() for name in ("robot", "inference")}
+    assert got == {"robot": str(REALTIME_PRIORITY["robot"]), "inference": "-"}
