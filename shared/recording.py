@@ -9,6 +9,7 @@ perception later.  ``eyesurg record`` / ``eyesurg replay`` are the commands.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import struct
@@ -147,6 +148,27 @@ def record_session(
     sub.undeclare()
     rec.close()
     return rec
+
+
+@contextlib.contextmanager
+def recording(session: Any, path: Path | None, leave_out: tuple[tp.Topic, ...] = ()) -> Iterator[None]:
+    """Record the default rig's keys (but ``leave_out``) to ``path`` while the block runs; None: nothing."""
+    if path is None:
+        yield
+        return
+    stop = threading.Event()
+    th = threading.Thread(
+        target=record_session,
+        args=(session, path, tp.DEFAULT_PREFIX, tp.DEFAULT_RIG, stop),
+        kwargs={"leave_out": leave_out},
+        daemon=True,
+    )
+    th.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        th.join(10)
 
 
 def _session_from_settings(connect: list[str] | None) -> tuple[Any, Any]:

@@ -24,6 +24,7 @@ from eyesurg.trials.report import TrialResult, trial_plan, write_records
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import ZenohBus, open_session, zenoh_config
+from shared.recording import recording
 
 TRUTH_HISTORY = 1000  # truths kept for truth_at: 20 s at the 50 Hz control rate
 
@@ -268,22 +269,9 @@ def run_live_campaign(
             if args.connect is not None and (i > 0 or len(results) > 0):
                 ready_for_next_trial(rig)
             rig.reset_samples()
-            recorder_stop, rec = None, None
-            if args.record:
-                from shared.recording import record_session
-
-                recorder_stop = threading.Event()
-                rec = threading.Thread(
-                    target=record_session,
-                    args=(session, out / f"trial-{eye}-{seed}.mcap", tp.DEFAULT_PREFIX, tp.DEFAULT_RIG, recorder_stop),
-                    daemon=True,
-                )
-                rec.start()
             t0 = time.perf_counter()
-            outc = TrialProcedure(rig, seed, OperatorConfig()).run()
-            if rec is not None and recorder_stop is not None:
-                recorder_stop.set()
-                rec.join(10)
+            with recording(session, out / f"trial-{eye}-{seed}.mcap" if args.record else None):
+                outc = TrialProcedure(rig, seed, OperatorConfig()).run()
             results.append(
                 TrialResult(
                     tid,

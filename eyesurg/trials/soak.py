@@ -17,12 +17,10 @@ bound is broken.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -187,29 +185,6 @@ def wait_until_perceiving(session: Any, timeout_s: float) -> bool:
         bus.close()
 
 
-@contextlib.contextmanager
-def _recording(session: Any, path: Path | None) -> Iterator[None]:
-    """Everything on the bus to ``path`` while the block runs (nothing if None)."""
-    if path is None:
-        yield
-        return
-    from shared.recording import IMAGE_TOPICS, record_session
-
-    stop = threading.Event()
-    th = threading.Thread(
-        target=record_session,
-        args=(session, path, tp.DEFAULT_PREFIX, tp.DEFAULT_RIG, stop),
-        kwargs={"leave_out": IMAGE_TOPICS},
-        daemon=True,
-    )
-    th.start()
-    try:
-        yield
-    finally:
-        stop.set()
-        th.join(10)
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="eyesurg soak", description=__doc__.split("\n\n")[0])
     ap.add_argument("--minutes", type=float, default=10.0)
@@ -235,6 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     from eyesurg.runtime.live import LiveRig, ready_for_next_trial
     from eyesurg.trials.harness import TrialProcedure
     from shared.bus import alive_services, open_session, zenoh_config
+    from shared.recording import IMAGE_TOPICS, recording
 
     args.out.mkdir(parents=True, exist_ok=True)
     port = free_port()
@@ -277,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
             if i > 0:
                 ready_for_next_trial(rig)
             rig.reset_samples()
-            with _recording(session, args.out / f"trial-{i}.mcap" if args.record else None):
+            with recording(session, args.out / f"trial-{i}.mcap" if args.record else None, IMAGE_TOPICS):
                 out = TrialProcedure(rig, args.seed + i).run()
             results.append({"trial": i, "success": out.success, "failure": out.failure})
             print(f"soak trial {i}: {'ok' if out.success else out.failure}", flush=True)

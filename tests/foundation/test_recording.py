@@ -67,23 +67,14 @@ def test_record_live_topics_then_replay_them(tmp_path, peer_factory, monkeypatch
 
 
 def test_a_recording_without_images_leaves_out_only_the_image_topics(tmp_path, peer_factory):
-    from shared.recording import IMAGE_TOPICS
+    from shared.recording import IMAGE_TOPICS, recording
 
     path = tmp_path / "no-images.mcap"
-    rec_session = peer_factory()
-    stop = threading.Event()
-    t = threading.Thread(
-        target=record_session,
-        args=(rec_session, path, "eyesurg", "rig0", stop),
-        kwargs={"leave_out": IMAGE_TOPICS},
-    )
-    t.start()
     bus = ZenohBus(peer_factory(), "gateway")
     ops, previews = bus.publisher(tp.OPERATOR), ZenohBus(peer_factory(), "camera").publisher(tp.CAMERA_PREVIEW)
-    assert ops.wait_for_subscribers(5) and previews.wait_for_subscribers(5)
-    previews.put(m.JpegImage(jpeg=b"\xff\xd8 not much of an image"))
-    ops.put(m.OperatorCommand(action="start"))
-    time.sleep(1.0)
-    stop.set()
-    t.join(5)
+    with recording(peer_factory(), path, IMAGE_TOPICS):
+        assert ops.wait_for_subscribers(5) and previews.wait_for_subscribers(5)
+        previews.put(m.JpegImage(jpeg=b"\xff\xd8 not much of an image"))
+        ops.put(m.OperatorCommand(action="start"))
+        time.sleep(1.0)
     assert [r.key for r in read_recording(path)] == [tp.OPERATOR.key()]
