@@ -14,13 +14,8 @@ containers / bare of the medians.  Needs Docker and the image (``make deploy-too
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import re
 import statistics
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -28,6 +23,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench.bench_closed_loop import measure, run  # noqa: E402
 from bench.common import RESULTS, emit  # noqa: E402
+from eyesurg.compose import ComposeProject, image_missing  # noqa: E402
 from eyesurg.launcher import free_port  # noqa: E402
 from shared.bus import open_session, zenoh_config  # noqa: E402
 
@@ -38,51 +34,26 @@ SERVICES = ("router", "robot", "oct", "camera", "inference", "gateway")
 OVERLAYS: list[str] = ["deploy/compose.open.yml"]  # and --overlay's
 
 
-def _compose(project: str, env: dict[str, str], *args: str, check: bool = True) -> subprocess.CompletedProcess:
-    files = [a for f in ("docker-compose.yml", *OVERLAYS) for a in ("-f", str(ROOT / f))]
-    return subprocess.run(
-        ["docker", "compose", "-p", project, *files, *args],
-        cwd=ROOT,
-        env=env,
-        check=check,
-        text=True,
-        capture_output=True,
-    )
-
-
-def _healthy(project: str, env: dict[str, str], timeout_s: float) -> float:
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout_s:
-        rows = [json.loads(x) for x in _compose(project, env, "ps", "-a", "--format", "json").stdout.splitlines() if x]
-        if len(rows) == 1 and isinstance(rows[0], list):
-            rows = rows[0]
-        health = {r["Service"]: r.get("Health") or r.get("State", "") for r in rows}
-        if all(health.get(s) == "healthy" for s in SERVICES):
-            return time.monotonic() - t0
-        time.sleep(5)
-    raise RuntimeError(f"compose stack not healthy after {timeout_s:.0f} s: {health}")
-
-
 def in_containers(healthy_s: float = 900.0) -> dict:
-    project, port = "eyesurg-bench", free_port()
-    env = {
-        **os.environ,
-        "COMPOSE_PROFILES": "all",
-        "ZENOH_PUBLISH": str(port),
-        "EYESURG_HTTP_PUBLISH": str(free_port()),
-        "EYESURG_NETWORKS": NETWORKS,
-    }
-    _compose(project, env, "down", "-v", "--timeout", "20", check=False)
+    port = free_port()
+    project = ComposeProject(
+        "eyesurg-bench",
+        OVERLAYS,
+        ZENOH_PUBLISH=str(port),
+        EYESURG_HTTP_PUBLISH=str(free_port()),
+        EYESURG_NETWORKS=NETWORKS,
+    )
+    project.down()
     try:
-        _compose(project, env, "up", "-d", "--quiet-pull")
-        took = _healthy(project, env, healthy_s)
+        project.up()
+        took = project.wait_healthy(SERVICES, healthy_s)
         session = open_session(zenoh_config("client", [f"tcp/127.0.0.1:{port}"]))
         try:
             return {"runtime": "containers", "healthy_after_up_s": took, **measure(session)}
         finally:
             session.close()
     finally:
-        _compose(project, env, "down", "-v", "--timeout", "20", check=False)
+        project.down()
 
 
 def bare() -> dict:
@@ -135,18 +106,6 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _docker_ready() -> str | None:
-    """Why the containers cannot run here, or None."""
-    version = re.search(r'^version = "(.+)"', (ROOT / "pyproject.toml").read_text(), re.M)
-    image = f"eyesurg:{os.environ.get('EYESURG_TAG') or (version.group(1) if version else '')}"
-    try:
-        if subprocess.run(["docker", "image", "inspect", image], capture_output=True, timeout=60).returncode != 0:
-            return f"no image {image} (make deploy-tools images)"
-    except (OSError, subprocess.SubprocessError) as exc:
-        return f"no Docker engine ({exc})"
-    return None
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=1, help="cases of each kind, alternating")
@@ -157,7 +116,7 @@ def main() -> int:
         help="another compose file for the containers, e.g. deploy/compose.realtime.yml",
     )
     args = ap.parse_args()
-    why = _docker_ready()
+    why = image_missing()
     if why is not None:  # bench/run.py runs every benchmark: on a machine without Docker this one has nothing to do
         print(f"bench_containers: skipped: {why}")
         return 0

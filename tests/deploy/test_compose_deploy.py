@@ -23,80 +23,38 @@ import subprocess
 import time
 import urllib.error
 import urllib.request
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
+from eyesurg.compose import ROOT, ComposeProject, dotenv, image, image_missing
 from eyesurg.launcher import free_port
 from shared import messages as m
 from shared.bus import alive_services, open_session, zenoh_config
 
 pytestmark = [pytest.mark.deploy, pytest.mark.slow, pytest.mark.timeout(3600)]
 
-ROOT = Path(__file__).resolve().parents[2]
-VERSION = re.search(r'^version = "(.+)"', (ROOT / "pyproject.toml").read_text(), re.M).group(1)  # type: ignore[union-attr]
 HEALTHY_S = float(os.environ.get("EYESURG_DEPLOY_HEALTHY_S", "1200"))  # a loaded 2-core machine is slow
 # The images hold CPU torch: on a small CPU the paper's networks deliver microscope detections older than
 # the robot accepts, so the one-machine trial runs the inference service's students (`networks: student`).
 NETWORKS = os.environ.get("EYESURG_DEPLOY_NETWORKS", "student")
 SERVICES = ("robot", "oct", "camera", "inference", "gateway")
+ONE_MACHINE = tuple(dotenv("COMPOSE_FILE").split(":"))  # the files of a bare `docker compose up`
 
 
-def _dotenv(name: str) -> str:
-    """A variable of the repository's ``.env``, which a bare ``docker compose up`` reads."""
-    for line in (ROOT / ".env").read_text().splitlines():
-        if line.startswith(f"{name}="):
-            return line.split("=", 1)[1].strip()
-    raise KeyError(name)
+class Project(ComposeProject):
+    """A compose project of the test, taken down with its volumes at the end."""
 
+    def __init__(self, name: str, profile: str = "all", overlays: tuple[str, ...] = (), **env: str) -> None:
+        super().__init__(name, overlays, profile, **env)
 
-ONE_MACHINE = tuple(_dotenv("COMPOSE_FILE").split(":"))  # the files of a bare `docker compose up`
-
-
-class Project:
-    """``docker compose -p NAME`` with its own ports, taken down with its volumes at the end."""
-
-    def __init__(self, name: str, profile: str = "all", files: tuple[str, ...] = (), **env: str) -> None:
-        self.name, self.profile = name, profile
-        self.files = [a for f in ("docker-compose.yml", *files) for a in ("-f", str(ROOT / f))]
-        self.env = {**os.environ, "COMPOSE_PROFILES": profile, **env}
-
-    def compose(self, *args: str, check: bool = True, **kw: Any) -> subprocess.CompletedProcess:
-        cmd = ["docker", "compose", "-p", self.name, *self.files, *args]
-        return subprocess.run(cmd, cwd=ROOT, env=self.env, check=check, text=True, capture_output=True, **kw)
-
-    def up(self) -> None:
-        self.compose("up", "-d", "--quiet-pull")
-
-    def down(self) -> None:
-        self.compose("down", "-v", "--timeout", "20", check=False)
-
-    def health(self) -> dict[str, str]:
-        out = self.compose("ps", "-a", "--format", "json").stdout
-        rows = [json.loads(line) for line in out.splitlines() if line.strip()]
-        if len(rows) == 1 and isinstance(rows[0], list):
-            rows = rows[0]
-        return {r["Service"]: r.get("Health") or r.get("State", "") for r in rows}
-
-    def wait_healthy(self, services: tuple[str, ...], timeout: float = HEALTHY_S) -> float:
-        t0 = time.monotonic()
-        states: dict[str, str] = {}
-        while time.monotonic() - t0 < timeout:
-            states = self.health()
-            if all(states.get(s) == "healthy" for s in services):
-                return time.monotonic() - t0
-            assert not any(states.get(s) == "unhealthy" and time.monotonic() - t0 > 600 for s in services), states
-            time.sleep(10)
-        logs = self.compose("logs", "--tail", "30", check=False).stdout
-        raise AssertionError(f"{self.name}: not healthy after {timeout:.0f} s: {states}\n{logs[-6000:]}")
-
-    def logs(self, service: str) -> str:
-        return self.compose("logs", "--no-log-prefix", service).stdout
-
-    def read(self, service: str, path: str) -> str:
-        return self.compose("exec", "-T", service, "cat", path).stdout
+    def wait_healthy(
+        self, services: Iterable[str], timeout_s: float = HEALTHY_S, unhealthy_after_s: float = 600.0
+    ) -> float:
+        return super().wait_healthy(services, timeout_s, unhealthy_after_s)
 
 
 def _get(url: str, timeout: float = 10.0) -> tuple[int, str]:
@@ -175,13 +133,11 @@ def _trial_through_the_gateway(session: Any, base: str, token: str) -> Any:
 
 
 def test_one_machine_compose_up_healthy_ui_and_a_trial_through_the_gateway(tmp_path):
-    assert subprocess.run(["docker", "image", "inspect", f"eyesurg:{VERSION}"], capture_output=True).returncode == 0, (
-        "build the image first: make images"
-    )
+    assert image_missing() is None, f"build the image first: make images ({image()})"
     zport, http = free_port(), free_port()
     project = Project(
         "eyesurg-deploytest",
-        files=ONE_MACHINE[1:],
+        overlays=ONE_MACHINE[1:],
         ZENOH_PUBLISH=str(zport),
         EYESURG_HTTP_PUBLISH=str(http),
         EYESURG_NETWORKS=NETWORKS,

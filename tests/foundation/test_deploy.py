@@ -167,3 +167,17 @@ def test_tls_overlay_gives_every_service_its_own_identity_and_the_router_its_cer
         assert "./deploy/zenoh/tls/certs:/app/deploy/zenoh/tls/certs:ro" in s["volumes"]
         text = (ROOT / cfg).read_text()
         assert f"deploy/zenoh/tls/certs/{name}.key" in text and "deploy/zenoh/tls/certs/ca.pem" in text
+
+
+def test_compose_helper_reads_both_forms_of_compose_ps_and_the_files_of_a_bare_up():
+    from eyesurg.compose import COMPOSE_FILE, ComposeProject, dotenv, parse_health
+
+    lines = '{"Service": "router", "State": "running", "Health": "healthy"}\n{"Service": "robot", "State": "exited"}\n'
+    listed = '[{"Service": "router", "State": "running", "Health": "starting"}]'
+    assert parse_health(lines) == {"router": "healthy", "robot": "exited"}
+    assert parse_health(listed) == {"router": "starting"}
+    files = dotenv("COMPOSE_FILE").split(":")
+    assert files[0] == COMPOSE_FILE
+    project = ComposeProject("p", files[1:], profile="robot-host", ZENOH_PUBLISH="7447")
+    assert project.files[1::2] == [str(ROOT / f) for f in files]
+    assert project.env["COMPOSE_PROFILES"] == "robot-host" and project.env["ZENOH_PUBLISH"] == "7447"
