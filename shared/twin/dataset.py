@@ -32,7 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -55,15 +55,25 @@ KINDS = ("microscope", "bscan")
 class PoseMix:
     """How often each needle situation is drawn: above the retina (of which ``high`` are 0.3-``max_height_m``
     above it, the defocused approach poses), indenting, inserted.  The default is the set the weights shipped
-    with; ``approach`` over-samples the high poses a trial starts from."""
+    with; ``approach`` over-samples the high poses a trial starts from.  ``on_glint`` of the microscope samples
+    have the tip moved under one of the camera-side specular reflections (a glint dot or a glare patch),
+    where a tip crossing one during navigation is hardest to see; ``glint`` draws them with the default
+    heights."""
 
     above: float = 0.45
     indenting: float = 0.20
     high: float = 0.5
     max_height_m: float = 2.0e-3
+    on_glint: float = 0.0
 
 
-POSE_MIXES = {"default": PoseMix(), "approach": PoseMix(above=0.8, indenting=0.1, high=0.8, max_height_m=2.3e-3)}
+POSE_MIXES = {
+    "default": PoseMix(),
+    "approach": PoseMix(above=0.8, indenting=0.1, high=0.8, max_height_m=2.3e-3),
+    "glint": PoseMix(above=0.7, indenting=0.15, high=0.5, on_glint=0.85),
+}
+GLINT_LEVEL = 40  # grey level of the specular map that counts as a reflection
+GLINT_MARGIN_PX = 40  # reflections this close to the frame's border are not aimed at
 
 
 @dataclass(frozen=True)
@@ -115,15 +125,23 @@ class _Scene:
 
 
 def sample_pose(
-    rig: Rig, rng: np.random.Generator, t: float, lateral_m: float = 2.5e-3, mix: PoseMix = PoseMix()
+    rig: Rig,
+    rng: np.random.Generator,
+    t: float,
+    lateral_m: float = 2.5e-3,
+    mix: PoseMix = PoseMix(),
+    tip_xy: np.ndarray | None = None,
 ) -> tuple[ToolTruth, int, float]:
-    """A needle pose and tissue state: (truth, mode, tip height above the undeformed ILM in m)."""
+    """A needle pose and tissue state: (truth, mode, tip height above the undeformed ILM in m); ``tip_xy``
+    puts the tip over that robot-frame point instead of the drawn one (the same draws otherwise)."""
     model, eye = rig.model, rig.eye
     q = rig.cfg.start_q_array().copy()
     q[3] += rng.uniform(-np.deg2rad(8), np.deg2rad(8))
     q[4] += rng.uniform(-np.deg2rad(8), np.deg2rad(8))
     tip0 = rig.cfg.start_tip()
     xy = tip0[:2] + rng.uniform(-lateral_m, lateral_m, 2)
+    if tip_xy is not None:
+        xy = np.asarray(tip_xy, float)[:2]
     O = eye.origin(t)
     xe = xy - O[:2]
     z_ilm = O[2] + float(eye.ilm_height(xe[0], xe[1]))
@@ -196,15 +214,53 @@ def _reset_optics(rig: Rig) -> None:
     rig.closed_eye = False
 
 
+def _glint_target(spec: np.ndarray, rng: np.random.Generator) -> np.ndarray | None:
+    """A pixel (u, v) inside one of the specular reflections (each reflection equally likely), with a little
+    scatter; None when the map has none away from the border."""
+    n, labels, _, centroids = cv2.connectedComponentsWithStats((spec > GLINT_LEVEL).astype(np.uint8))
+    h, w = spec.shape
+    m = GLINT_MARGIN_PX
+    inside = [k for k in range(1, n) if m <= centroids[k][0] < w - m and m <= centroids[k][1] < h - m]
+    if not inside:
+        return None
+    k = inside[int(rng.integers(len(inside)))]
+    vv, uu = np.nonzero(labels == k)
+    j = int(rng.integers(len(uu)))
+    return np.array([uu[j], vv[j]], float) + rng.normal(0.0, 2.0, 2)
+
+
+def _tip_xy_at_pixel(rig: Rig, truth: ToolTruth, target_px: np.ndarray) -> np.ndarray:
+    """The robot-frame (x, y) that puts the tip, at its height, at ``target_px`` in the microscope image."""
+    pose = rig.camera_pose()
+    tip = truth.tip_array.copy()
+    for _ in range(3):
+        uv = pose.project(tip)
+        J = np.stack([(pose.project(tip + d) - uv) / 1e-5 for d in (np.array([1e-5, 0, 0]), np.array([0, 1e-5, 0]))], 1)
+        tip[:2] += np.linalg.lstsq(J, np.asarray(target_px, float) - uv, rcond=None)[0]
+    return tip[:2]
+
+
 def render_microscope_sample(scene: _Scene, seed: int, i: int) -> dict:
     rng = np.random.default_rng([seed, i, 1])
     ei = int(rng.integers(len(scene.eyes)))
     rig = scene.rig(scene.eyes[ei])
     _set_optics(rig, rng)
     t = float(rng.uniform(0.0, 600.0))
+    drawn = rng.bit_generator.state
     truth, mode, height = sample_pose(rig, rng, t, mix=scene.mix)
     ren = scene.micro_renderer(scene.eyes[ei], int(rng.integers(4)))
-    img = ren.render(truth, t, rng, _micro_appearance(rng))
+    if scene.mix.on_glint > 0 and rng.random() < scene.mix.on_glint:
+        target = _glint_target(ren.specular_map, rng)
+        if target is not None:
+            after = rng.bit_generator.state
+            xy = _tip_xy_at_pixel(rig, truth, target)
+            rng.bit_generator.state = drawn
+            truth, mode, height = sample_pose(rig, rng, t, mix=scene.mix, tip_xy=xy)
+            rng.bit_generator.state = after
+    app = _micro_appearance(rng)
+    if scene.mix.on_glint > 0:
+        app = replace(app, specular=float(max(app.specular, rng.uniform(0.7, 1.5))))
+    img = ren.render(truth, t, rng, app)
     lab = microscope_label(rig, truth)
     _reset_optics(rig)
     return {
@@ -402,7 +458,8 @@ def main_dataset(argv: list[str] | None = None) -> int:
         "--mix",
         choices=sorted(POSE_MIXES),
         default="default",
-        help="pose mix: default, or approach (mostly defocused poses 0.3-2.3 mm above the retina)",
+        help="pose mix: default, approach (mostly defocused poses 0.3-2.3 mm above the retina), or glint "
+        "(microscope: most tips under a specular reflection)",
     )
     ap.add_argument(
         "--scans",

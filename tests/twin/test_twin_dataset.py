@@ -121,3 +121,25 @@ def test_cli_refuses_training_eyes_in_a_test_split(tmp_path: Path) -> None:
     assert main_dataset(["--kind", "microscope", "--n", "1", "--split", "test", "--out", str(tmp_path), "--quiet"]) == 0
     meta = json.loads((tmp_path / "meta.json").read_text())
     assert meta["eyes"] == ["eye1", "eye2", "eye3"]
+
+
+def test_glint_mix_puts_most_tips_under_a_specular_reflection() -> None:
+    from shared.twin.dataset import GLINT_LEVEL, _Scene, render_microscope_sample
+
+    def near_glint(scene: _Scene, seed: int, n: int) -> float:
+        hits = 0
+        for i in range(n):
+            s = render_microscope_sample(scene, seed, i)
+            rng = np.random.default_rng([seed, i, 1])
+            ei = int(rng.integers(len(scene.eyes)))
+            spec = np.maximum.reduce(
+                [scene.micro[(scene.eyes[ei], v)].specular_map for v in range(4) if (scene.eyes[ei], v) in scene.micro]
+            )
+            u, v = np.round(s["tip_px"]).astype(int)
+            win = spec[max(v - 6, 0) : v + 7, max(u - 6, 0) : u + 7]
+            hits += int(s["visible"] and win.size > 0 and win.max() > GLINT_LEVEL)
+        return hits / n
+
+    eyes = ["train1", "train2"]
+    assert near_glint(_Scene(eyes, POSE_MIXES["glint"]), 5, 16) >= 0.6
+    assert near_glint(_Scene(eyes, POSE_MIXES["default"]), 5, 16) <= 0.25
