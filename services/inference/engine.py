@@ -57,11 +57,25 @@ class WeightsError(RuntimeError):
 
 
 #: Each student's training runs, in order (each later one from the weights the one before left in models/).
-STUDENT_STAGES: dict[str, tuple[str, ...]] = {
-    "microscope": ("--lr 1e-3 --max-minutes 130", "--init-from models --lr 5e-4 --max-minutes 75"),
-    "layers": ("--lr 1e-3 --max-minutes 25",),
-    "bscan": ("--lr 1e-3 --max-minutes 50",),
-    "fused": ("--lr 1e-3 --max-minutes 130",),
+#: Each student's training stages: (datasets beside its teacher's, arguments); later stages start from the
+#: earlier one's weights (``--init-from models``).
+STUDENT_STAGES: dict[str, tuple[tuple[tuple[str, ...], str], ...]] = {
+    "microscope": (
+        ((), "--lr 1e-3 --max-minutes 130"),
+        ((), "--init-from models --lr 5e-4 --max-minutes 75"),
+        (
+            ("data/microscope_extra", "data/microscope_glint"),
+            "--init-from models --lr 3e-4 --hard-weight 1.0 --max-minutes 62",
+        ),
+    ),
+    "layers": (((), "--lr 1e-3 --max-minutes 25"),),
+    "bscan": (((), "--lr 1e-3 --max-minutes 50"),),
+    "fused": (((), "--lr 1e-3 --max-minutes 130"),),
+}
+#: How the student stages' own datasets are made (training eyes, seeds apart from the teacher's).
+STUDENT_DATASETS: dict[str, str] = {
+    "data/microscope_extra": "eyesurg dataset --kind microscope --n 1600 --seed 11 --out data/microscope_extra",
+    "data/microscope_glint": "eyesurg dataset --kind microscope --n 1400 --seed 13 --mix glint --out data/microscope_glint",
 }
 
 
@@ -70,20 +84,24 @@ def _student_command(net: str) -> str:
     kind = net.removesuffix("-student")
     teacher = retrain_command(kind).split(" && eyesurg train ")[0]
     if kind == "microscope":
-        val, args = (
+        val, data, crop = (
             "data/microscope_test --val-limit 300",
-            "--data data/microscope_train data/microscope_approach --crop 176 240",
+            ("data/microscope_train", "data/microscope_approach"),
+            "176 240",
         )
     elif kind == "layers":
-        val, args = "data/bscan_test", "--data data/bscan_train data/bscan_approach --crop 256 256"
+        val, data, crop = "data/bscan_test", ("data/bscan_train", "data/bscan_approach"), "256 256"
     else:
-        val = "data/bscan_tracking_test"
-        args = "--data data/bscan_train data/bscan_approach data/bscan_tracking data/bscan_tracking_approach --crop 256 256"
+        val, crop = "data/bscan_tracking_test", "256 256"
+        data = ("data/bscan_train", "data/bscan_approach", "data/bscan_tracking", "data/bscan_tracking_approach")
+    extra = sorted({d for more, _ in STUDENT_STAGES[kind] for d in more})
+    datasets = "".join(f" && {STUDENT_DATASETS[d]}" for d in extra)
     runs = " && ".join(
-        f"eyesurg train {kind} --size student {args} --val {val} --epochs 40 {stage}" for stage in STUDENT_STAGES[kind]
+        f"eyesurg train {kind} --size student --data {' '.join((*data, *more))} --crop {crop} --val {val} --epochs 40 {stage}"
+        for more, stage in STUDENT_STAGES[kind]
     )
     # The gate judges on the whole held-out set (the microscope's 2000 images; epochs are scored on 300 of them).
-    return f"{teacher} && {runs} && eyesurg gate {net} --val {val.split()[0]}"
+    return f"{teacher}{datasets} && {runs} && eyesurg gate {net} --val {val.split()[0]}"
 
 
 def retrain_command(net: str) -> str:
