@@ -83,6 +83,7 @@ def _student_command(net: str) -> str:
     """How a student is trained on its teacher's data and judged against it on its held-out set."""
     kind = net.removesuffix("-student")
     teacher = retrain_command(kind).split(" && eyesurg train ")[0]
+    data: tuple[str, ...]
     if kind == "microscope":
         val, data, crop = (
             "data/microscope_test --val-limit 300",
