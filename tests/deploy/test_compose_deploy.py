@@ -23,7 +23,6 @@ import subprocess
 import time
 import urllib.error
 import urllib.request
-from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -43,18 +42,6 @@ HEALTHY_S = float(os.environ.get("EYESURG_DEPLOY_HEALTHY_S", "1200"))  # a loade
 NETWORKS = os.environ.get("EYESURG_DEPLOY_NETWORKS", "student")
 SERVICES = ("robot", "oct", "camera", "inference", "gateway")
 ONE_MACHINE = tuple(dotenv("COMPOSE_FILE").split(":"))  # the files of a bare `docker compose up`
-
-
-class Project(ComposeProject):
-    """A compose project of the test, taken down with its volumes at the end."""
-
-    def __init__(self, name: str, profile: str = "all", overlays: tuple[str, ...] = (), **env: str) -> None:
-        super().__init__(name, overlays, profile, **env)
-
-    def wait_healthy(
-        self, services: Iterable[str], timeout_s: float = HEALTHY_S, unhealthy_after_s: float = 600.0
-    ) -> float:
-        return super().wait_healthy(services, timeout_s, unhealthy_after_s)
 
 
 def _get(url: str, timeout: float = 10.0) -> tuple[int, str]:
@@ -79,7 +66,7 @@ def _post(url: str, body: dict, token: str) -> tuple[int, dict]:
         return e.code, json.loads(e.read() or b"{}")
 
 
-def _observer(project: Project, tmp: Path, zenoh_port: int) -> Any:
+def _observer(project: ComposeProject, tmp: Path, zenoh_port: int) -> Any:
     """A session to the deployment's router as its observer identity, through the published port."""
     conf = tmp / "observer.json5"
     conf.write_text(project.read("router", "/run/eyesurg/observer.json5"))
@@ -87,7 +74,7 @@ def _observer(project: Project, tmp: Path, zenoh_port: int) -> Any:
     return open_session(zenoh_config("client", [f"tcp/127.0.0.1:{zenoh_port}"], config_file=conf))
 
 
-def _token(project: Project) -> str:
+def _token(project: ComposeProject) -> str:
     hit = re.search(r"#token=(\S+)", project.logs("gateway"))
     assert hit, "the gateway's log shows no operator link"
     return hit.group(1)
@@ -135,9 +122,9 @@ def _trial_through_the_gateway(session: Any, base: str, token: str) -> Any:
 def test_one_machine_compose_up_healthy_ui_and_a_trial_through_the_gateway(tmp_path):
     assert image_missing() is None, f"build the image first: make images ({image()})"
     zport, http = free_port(), free_port()
-    project = Project(
+    project = ComposeProject(
         "eyesurg-deploytest",
-        overlays=ONE_MACHINE[1:],
+        ONE_MACHINE[1:],
         ZENOH_PUBLISH=str(zport),
         EYESURG_HTTP_PUBLISH=str(http),
         EYESURG_NETWORKS=NETWORKS,
@@ -146,7 +133,7 @@ def test_one_machine_compose_up_healthy_ui_and_a_trial_through_the_gateway(tmp_p
     t0 = time.monotonic()
     try:
         project.up()
-        took = project.wait_healthy(("router", *SERVICES))
+        took = project.wait_healthy(("router", *SERVICES), HEALTHY_S)
         print(f"\ndeploy: every healthcheck healthy {took:.0f} s after `docker compose up`", flush=True)
         base = f"http://127.0.0.1:{http}"
         status, page = _get(f"{base}/")
@@ -170,12 +157,16 @@ def test_three_hosts_as_three_projects_with_only_the_router_port_between_them(tm
     zport, http = free_port(), free_port()
     router = f"tcp/host.docker.internal:{zport}"
     overlay = ("tests/deploy/compose.three-hosts.yml",)
-    robot = Project("eyesurg-robot-host", "robot-host", ZENOH_PUBLISH=str(zport), EYESURG_HOST_SERVICES="robot")
-    octh = Project("eyesurg-oct-host", "oct-host", overlay, ZENOH_ROUTER=router, EYESURG_HOST_SERVICES="oct,camera")
-    gpu = Project(
+    robot = ComposeProject(
+        "eyesurg-robot-host", (), "robot-host", ZENOH_PUBLISH=str(zport), EYESURG_HOST_SERVICES="robot"
+    )
+    octh = ComposeProject(
+        "eyesurg-oct-host", overlay, "oct-host", ZENOH_ROUTER=router, EYESURG_HOST_SERVICES="oct,camera"
+    )
+    gpu = ComposeProject(
         "eyesurg-gpu-host",
-        "gpu-host",
         overlay,
+        "gpu-host",
         ZENOH_ROUTER=router,
         EYESURG_HTTP_PUBLISH=str(http),
         EYESURG_NETWORKS=NETWORKS,
@@ -187,7 +178,7 @@ def test_three_hosts_as_three_projects_with_only_the_router_port_between_them(tm
     t0 = time.monotonic()
     try:
         robot.up()
-        robot.wait_healthy(("router", "robot"))
+        robot.wait_healthy(("router", "robot"), HEALTHY_S)
         for p, profile in ((octh, "oct-host"), (gpu, "gpu-host")):
             bundle = subprocess.run(
                 [str(ROOT / "deploy" / "identities.sh"), "export", profile],
@@ -203,8 +194,8 @@ def test_three_hosts_as_three_projects_with_only_the_router_port_between_them(tm
                 capture_output=True,
             )
             p.up()
-        octh.wait_healthy(("oct", "camera"))
-        gpu.wait_healthy(("inference", "gateway"))
+        octh.wait_healthy(("oct", "camera"), HEALTHY_S)
+        gpu.wait_healthy(("inference", "gateway"), HEALTHY_S)
         print(f"\ndeploy: three hosts healthy {time.monotonic() - t0:.0f} s after the first `up`", flush=True)
         # Separate networks: the OCT host cannot even resolve the robot host's containers.
         probe = octh.compose(
