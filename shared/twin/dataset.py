@@ -95,13 +95,33 @@ class ScanMix:
 SCAN_MIXES = {"default": ScanMix(), "tracking": ScanMix(misaligned=0.1, centre_spread=0.3, grazing=0.4)}
 
 
-class _Scene:
-    """Rigs and renderers per eye, reused across samples."""
+FIXED_LAYOUT_SEEDS = 1000  # the four microscope renderers of ``layouts="fixed"``: seeds 1000-1003
+# ``layouts="fresh"``: each sample's renderer seed is drawn from [base, base + 2**30), a range per split that
+# no trial camera (seeded by its trial seed) and no other split reaches.
+FRESH_LAYOUT_BASES = {"train": 1 << 30, "test": 1 << 31}
+LAYOUTS = ("fixed", "fresh")
 
-    def __init__(self, eyes: list[str], mix: PoseMix = PoseMix(), scans: ScanMix = ScanMix()) -> None:
+
+class _Scene:
+    """Rigs and renderers per eye, reused across samples.  ``layouts``: "fixed" draws each microscope
+    sample from four renderers (four camera layouts: specular reflections and fixed-pattern noise);
+    "fresh" gives each sample a renderer of its own, seeded in ``[layout_base, layout_base + 2**30)``."""
+
+    def __init__(
+        self,
+        eyes: list[str],
+        mix: PoseMix = PoseMix(),
+        scans: ScanMix = ScanMix(),
+        layouts: str = "fixed",
+        layout_base: int = FRESH_LAYOUT_BASES["train"],
+    ) -> None:
+        if layouts not in LAYOUTS:
+            raise ValueError(f"layouts must be one of {LAYOUTS}, not {layouts!r}")
         self.eyes = list(eyes)
         self.mix = mix
         self.scans = scans
+        self.layouts = layouts
+        self.layout_base = int(layout_base)
         self.cfg = load_twin_config()
         self.rigs: dict[str, Rig] = {}
         self.micro: dict[tuple[str, int], MicroscopeRenderer] = {}
@@ -115,8 +135,15 @@ class _Scene:
     def micro_renderer(self, eye: str, variant: int) -> MicroscopeRenderer:
         key = (eye, variant)
         if key not in self.micro:
-            self.micro[key] = MicroscopeRenderer(self.rig(eye), seed=1000 + variant)
+            self.micro[key] = MicroscopeRenderer(self.rig(eye), seed=FIXED_LAYOUT_SEEDS + variant)
         return self.micro[key]
+
+    def sample_renderer(self, eye: str, rng: np.random.Generator) -> MicroscopeRenderer:
+        """A microscope sample's renderer: one of the four fixed layouts, or a fresh one."""
+        variant = int(rng.integers(4))
+        if self.layouts == "fixed":
+            return self.micro_renderer(eye, variant)
+        return MicroscopeRenderer(self.rig(eye), seed=self.layout_base + int(rng.integers(1 << 30)))
 
     def bscan_renderer(self, eye: str) -> BScanRenderer:
         if eye not in self.bscan:
@@ -248,7 +275,7 @@ def render_microscope_sample(scene: _Scene, seed: int, i: int) -> dict:
     t = float(rng.uniform(0.0, 600.0))
     drawn = rng.bit_generator.state
     truth, mode, height = sample_pose(rig, rng, t, mix=scene.mix)
-    ren = scene.micro_renderer(scene.eyes[ei], int(rng.integers(4)))
+    ren = scene.sample_renderer(scene.eyes[ei], rng)
     if scene.mix.on_glint > 0 and rng.random() < scene.mix.on_glint:
         target = _glint_target(ren.specular_map, rng)
         if target is not None:
@@ -383,8 +410,11 @@ def render_dataset(
     progress: bool = True,
     mix: str = "default",
     scans: str = "default",
+    layouts: str = "fixed",
+    layout_base: int = FRESH_LAYOUT_BASES["train"],
 ) -> list[Path]:
-    """Render ``n`` labelled samples of ``kind`` into npz shards; returns the shard paths."""
+    """Render ``n`` labelled samples of ``kind`` into npz shards; returns the shard paths (``layouts``,
+    ``layout_base``: the microscope renderers, see ``_Scene``)."""
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")
     if not eyes:
@@ -397,7 +427,7 @@ def render_dataset(
         raise ValueError(f"mix must be one of {sorted(POSE_MIXES)}, not {mix!r}")
     if scans not in SCAN_MIXES:
         raise ValueError(f"scans must be one of {sorted(SCAN_MIXES)}, not {scans!r}")
-    scene = _Scene(eyes, POSE_MIXES[mix], SCAN_MIXES[scans])
+    scene = _Scene(eyes, POSE_MIXES[mix], SCAN_MIXES[scans], layouts, layout_base)
     fn = render_microscope_sample if kind == "microscope" else render_bscan_sample
     paths: list[Path] = []
     counts: dict[str, Any] = {"n": 0, "visible": 0, "mode": [0, 0, 0]}
@@ -429,6 +459,8 @@ def render_dataset(
         "scale": 2 if half else 1,
         "mix": mix,
         "scans": scans,
+        "layouts": layouts if kind == "microscope" else None,
+        "layout_base": layout_base if kind == "microscope" and layouts == "fresh" else None,
         "shards": [p.name for p in paths],
         "counts": counts,
         "mode_names": ["above", "indenting", "inserted"],
@@ -468,6 +500,14 @@ def main_dataset(argv: list[str] | None = None) -> int:
         help="B-scan lines: default (tip near the centre), or tracking (tip anywhere in the central 60 %%, "
         "grazing planes beside the needle)",
     )
+    ap.add_argument(
+        "--layouts",
+        choices=LAYOUTS,
+        default="fixed",
+        help="microscope camera layouts (specular reflections, fixed-pattern noise): fixed (four, the same "
+        "for both splits) or fresh (one per sample, from a seed range of the split's own that no trial "
+        "camera uses)",
+    )
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     eyes = args.eyes.split(",") if args.eyes else (training_eyes() if args.split == "train" else trial_eyes())
@@ -489,6 +529,8 @@ def main_dataset(argv: list[str] | None = None) -> int:
             progress=not args.quiet,
             mix=args.mix,
             scans=args.scans,
+            layouts=args.layouts,
+            layout_base=FRESH_LAYOUT_BASES[args.split],
         )
         print(f"{kind}: {n} samples in {len(paths)} shards under {args.out}")
     return 0

@@ -143,3 +143,24 @@ def test_glint_mix_puts_most_tips_under_a_specular_reflection() -> None:
     eyes = ["train1", "train2"]
     assert near_glint(_Scene(eyes, POSE_MIXES["glint"]), 5, 16) >= 0.6
     assert near_glint(_Scene(eyes, POSE_MIXES["default"]), 5, 16) <= 0.25
+
+
+def test_fresh_layouts_give_each_sample_a_camera_of_its_own_in_its_split_range() -> None:
+    """With ``layouts="fresh"`` no two samples share a specular layout, none is one of the four fixed
+    layouts, and the seeds lie in the split's own range (trial cameras use their small trial seeds)."""
+    from shared.twin.dataset import FRESH_LAYOUT_BASES, _Scene
+
+    fixed = _Scene(["train1"])
+    fixed_maps = [fixed.micro_renderer("train1", v).specular_map for v in range(4)]
+    base = FRESH_LAYOUT_BASES["test"]
+    fresh = _Scene(["train1"], layouts="fresh", layout_base=base)
+    rng = np.random.default_rng(3)
+    maps = [fresh.sample_renderer("train1", rng).specular_map for _ in range(4)]
+    for i, a in enumerate(maps):
+        assert not any(np.array_equal(a, f) for f in fixed_maps)
+        assert not any(np.array_equal(a, b) for b in maps[i + 1 :])
+    assert FRESH_LAYOUT_BASES["train"] + (1 << 30) <= base
+    assert np.array_equal(
+        fixed.sample_renderer("train1", np.random.default_rng(5)).specular_map,
+        fixed_maps[int(np.random.default_rng(5).integers(4))],
+    )
