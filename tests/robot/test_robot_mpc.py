@@ -216,3 +216,19 @@ def test_a_late_solve_counts_as_failed():
     for k in range(1, mpc.s.max_fallback_steps + 1):
         out = mpc.step(k * mpc.s.dt, Q0, target)
     assert out.command.source == "stop" and np.all(out.command.qdot == 0)
+
+
+def test_lateness_is_each_solves_own_time_not_the_solvers_setup():
+    """A solve is late by the time it took, on the controller's clock: Clarabel's own ``solve_time`` adds the
+    setup of the solver's construction, so a solver built while the machine was busy would make every later
+    solve read as late (in live soaks: SOLVER_FAILED on solves of 2 ms that Clarabel reported as 16 ms)."""
+    p0, d0, rcm = _setup()
+    target = MotionTarget(MotionMode.MOVE, p0 + np.array([1e-3, 0.0, 0.0]), rcm)
+    ticks = iter(np.arange(0.0, 100.0, 0.010))  # each clock read 10 ms after the last: every solve takes 10 ms
+    mpc = MPCController(MPCSettings(solve_time_limit_s=0.016), KIN, clock=lambda: float(next(ticks)))
+    outs = [mpc.step(k * mpc.s.dt, Q0, target) for k in range(3)]
+    assert all(o.command.source == "mpc" and o.solve_time_s == pytest.approx(0.010) for o in outs)
+    slow = iter(np.arange(0.0, 100.0, 0.020))
+    mpc = MPCController(MPCSettings(solve_time_limit_s=0.016), KIN, clock=lambda: float(next(slow)))
+    out = mpc.step(0.0, Q0, target)
+    assert out.command.source == "fallback" and "(late)" in out.status

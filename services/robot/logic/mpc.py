@@ -42,7 +42,9 @@ triangle, equalities use ``ZeroConeT``, no bound is infinite, so ``update()`` re
 
 from __future__ import annotations
 
+import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import cast
 
@@ -64,7 +66,7 @@ _OK = ("Solved", "AlmostSolved")
 class MPCOutput:
     command: JointVelocityCommand
     status: str  # Clarabel status, or "fallback"/"stopped" wording when the solve failed
-    solve_time_s: float  # Clarabel's own solve time
+    solve_time_s: float  # how long this cycle's Clarabel solve took (monotonic clock)
     iterations: int
     plan_m: np.ndarray  # (N, 3) planned tip positions
     q_predicted: np.ndarray  # the state the plan starts from (measured + commands in flight)
@@ -297,9 +299,16 @@ def _depth_rows(A: _Blocks, bvec: np.ndarray, row: int, N: int, depth_limit: Hal
 class MPCController:
     """Receding-horizon tip controller: ``step(t, q, target) -> MPCOutput`` once per cycle."""
 
-    def __init__(self, settings: MPCSettings | None = None, kinematics: Kinematics | None = None) -> None:
+    def __init__(
+        self,
+        settings: MPCSettings | None = None,
+        kinematics: Kinematics | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        """``clock`` (seconds, monotonic) times each solve against ``solve_time_limit_s``."""
         self.s = settings or MPCSettings()
         self.kin = kinematics or Kinematics()
+        self.clock = clock
         if self.s.horizon < 2:
             raise ValueError("horizon must be at least 2")
         self.N = int(self.s.horizon)
@@ -544,10 +553,14 @@ class MPCController:
     def _run_solver(self):
         """Solve; ``(z, info)`` with ``z`` None when the solve failed, was late or is not finite."""
         s = self.s
+        # Timed here: Clarabel's ``solve_time`` also counts the setup of the solver's construction, so on a
+        # solver built while the machine was busy every later solve would read as late.
+        t0 = self.clock()
         sol = self._solver.solve()
+        solve_time = self.clock() - t0
         status = str(sol.status)
-        late = s.solve_time_limit_s is not None and sol.solve_time > s.solve_time_limit_s
-        info = (status + (" (late)" if late else ""), float(sol.solve_time), int(sol.iterations))
+        late = s.solve_time_limit_s is not None and solve_time > s.solve_time_limit_s
+        info = (status + (" (late)" if late else ""), solve_time, int(sol.iterations))
         if status not in _OK or late:
             return None, info
         z = np.asarray(sol.x)
