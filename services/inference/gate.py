@@ -1,10 +1,12 @@
 """The gate a student network passes before it ships: its held-out errors against its teacher's, same set.
 
-``eyesurg gate NAME --val DIR`` evaluates the student ``NAME`` (e.g. ``microscope-student``) and its teacher
-(the paper-size net of the same kind) on the same held-out images through the same decoding, and writes the
-verdict into the student's card (``gate``): it ships only where every error is within 10 % of the teacher's
-and no failure rate is higher.  ``engine.student_ships`` reads that verdict; nothing else decides it.  Exit
-status: 0 ships, 1 does not, 2 nothing to judge (a missing network or held-out set; no verdict written).
+``eyesurg gate NAME --val DIR [DIR ...]`` evaluates the student ``NAME`` (e.g. ``microscope-student``) and its
+teacher (the paper-size net of the same kind) on the same held-out images through the same decoding, and writes
+the verdict into the student's card (``gate``): it ships only where, on every held-out set given, every error
+is within 10 % of the teacher's and no failure rate is higher (the first set's rows are the card's table, the
+others follow under ``gate["more"]``).  ``engine.student_ships`` reads that verdict; nothing else decides it.
+``--dry-run`` prints the verdict and writes nothing.  Exit status: 0 ships, 1 does not, 2 nothing to judge (a
+missing network or held-out set; no verdict written).
 """
 
 from __future__ import annotations
@@ -54,26 +56,41 @@ def student_gate(kind: str, student: dict[str, float], teacher: dict[str, float]
     return {"ships": all(r["passed"] for r in rows), "error_tolerance": ERROR_TOLERANCE, "rows": rows}
 
 
+def combined(verdicts: list[dict[str, Any]]) -> dict[str, Any]:
+    """One verdict from one per held-out set: the first set's rows, the others under ``more``; it ships
+    only where it ships on every set."""
+    gate = {**verdicts[0], "ships": all(v["ships"] for v in verdicts)}
+    if len(verdicts) > 1:
+        gate["more"] = verdicts[1:]
+    return gate
+
+
 def gate_lines(gate: dict[str, Any]) -> list[str]:
-    """The card's Markdown section for a gate verdict."""
+    """The card's Markdown section for a gate verdict (one table per held-out set)."""
     verdict = "ships" if gate["ships"] else "does not ship (the teacher runs instead)"
     lines = [
         "",
-        f"## Against the teacher (same held-out set): {verdict}",
+        f"## Against the teacher (same held-out sets): {verdict}",
         "",
-        f"Held-out set `{gate.get('val')}` ({gate.get('n')} images); errors may exceed the teacher's by "
-        f"{gate['error_tolerance']:.0%}, failure rates may not exceed them.",
-        "",
-        "| metric | student | teacher | bound | passed |",
-        "|---|---|---|---|---|",
+        f"Errors may exceed the teacher's by {gate['error_tolerance']:.0%}, failure rates may not exceed them, "
+        "on every set.",
     ]
 
     def fmt(v: float | None) -> str:
         return "-" if v is None or v != v else f"{v:.4g}"
 
-    for r in gate["rows"]:
-        s, t, b = fmt(r["student"]), fmt(r["teacher"]), fmt(r["bound"])
-        lines.append(f"| {r['metric']} | {s} | {t} | {b} | {'yes' if r['passed'] else 'no'} |")
+    for one in [gate, *gate.get("more", [])]:
+        passed = "passed" if all(r["passed"] for r in one["rows"]) else "not passed"
+        lines += [
+            "",
+            f"Held-out set `{one.get('val')}` ({one.get('n')} images): {passed}.",
+            "",
+            "| metric | student | teacher | bound | passed |",
+            "|---|---|---|---|---|",
+        ]
+        for r in one["rows"]:
+            s, t, b = fmt(r["student"]), fmt(r["teacher"]), fmt(r["bound"])
+            lines.append(f"| {r['metric']} | {s} | {t} | {b} | {'yes' if r['passed'] else 'no'} |")
     return lines
 
 
@@ -89,7 +106,13 @@ def _metrics(name: str, models_dir: str, val: str, limit: int | None, threads: i
 def main_gate(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="eyesurg gate", description=__doc__.split("\n")[0])
     p.add_argument("net", choices=[n for n in MODEL_NAMES if n.endswith("-student")])
-    p.add_argument("--val", required=True, help="held-out shards directory (the teacher card's held-out set)")
+    p.add_argument(
+        "--val",
+        required=True,
+        nargs="+",
+        help="held-out shards directories (first: the teacher card's held-out set); the student must pass on each",
+    )
+    p.add_argument("--dry-run", action="store_true", help="print the verdict, write nothing")
     p.add_argument("--val-limit", type=int, default=None)
     p.add_argument("--models", default="models", help="where the student and its card are")
     p.add_argument("--teacher-models", default="models", help="where the teacher is")
@@ -97,15 +120,19 @@ def main_gate(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
+    verdicts: list[dict[str, Any]] = []
     try:
-        student, card, n = _metrics(a.net, a.models, a.val, a.val_limit, a.threads)
-        kind = str(card["arch_kind"])
-        teacher, _, _ = _metrics(kind, a.teacher_models, a.val, a.val_limit, a.threads)
+        for val in a.val:
+            student, card, n = _metrics(a.net, a.models, val, a.val_limit, a.threads)
+            kind = str(card["arch_kind"])
+            teacher, _, _ = _metrics(kind, a.teacher_models, val, a.val_limit, a.threads)
+            verdicts.append({**student_gate(kind, student, teacher), "val": val, "n": n, "teacher": kind})
     except (WeightsError, OSError, ValueError, KeyError) as e:  # nothing to judge: no verdict is written
         print(f"eyesurg gate: {e}", file=sys.stderr)
         return 2
-    gate = {**student_gate(kind, student, teacher), "val": a.val, "n": n, "teacher": kind}
-    card["gate"] = gate
-    write_card(a.models, a.net, card)
+    gate = combined(verdicts)
+    if not a.dry_run:
+        card["gate"] = gate
+        write_card(a.models, a.net, card)
     print(json.dumps(_finite(gate), indent=1))
     return 0 if gate["ships"] else 1

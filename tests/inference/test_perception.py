@@ -539,3 +539,20 @@ def test_a_layer_student_is_judged_on_the_failures_of_a_layer_network():
         worse = {**student, failure: teacher[failure] * 1.5}
         assert not student_gate("layers", worse, teacher)["ships"], failure
     assert not student_gate("layers", {**student, "ilm_mae_px": 0.34}, teacher)["ships"]
+
+
+def test_a_student_ships_only_where_it_passes_on_every_held_out_set():
+    from services.inference.gate import combined, gate_lines, student_gate
+
+    teacher = {"tip_median_px": 1.0, "tip_p95_px": 4.0, "base_median_px": 2.0, "base_p95_px": 8.0}
+    teacher |= {"tip_fail_rate": 0.02, "tip_unflagged_fail_rate": 0.01}
+    teacher |= {"good_rejected_rate": 0.005, "not_visible_false_alarm": 0.03}
+    standard = {**student_gate("microscope", teacher, teacher), "val": "data/a", "n": 10}
+    glare = {**student_gate("microscope", {**teacher, "tip_fail_rate": 0.05}, teacher), "val": "data/b", "n": 4}
+    assert standard["ships"] and not glare["ships"]
+    assert combined([standard])["ships"] and "more" not in combined([standard])
+    both = combined([standard, glare])
+    assert not both["ships"] and both["val"] == "data/a" and both["more"][0]["val"] == "data/b"
+    text = "\n".join(gate_lines(both))
+    assert "does not ship" in text and "`data/a` (10 images): passed" in text
+    assert "`data/b` (4 images): not passed" in text and "| tip_fail_rate | 0.05 | 0.02 | 0.02 | no |" in text
