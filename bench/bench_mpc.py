@@ -3,7 +3,8 @@
 Closed loop on the kinematic plant (noise, one step of delay) for a 2 mm move and a 200 µm
 insertion, at each horizon, with the shipped settings (no iterative refinement) and, in the same run,
 with Clarabel's iterative refinement on (``refined``, and the ratio of the medians).  ``solve`` is
-Clarabel's own solve time; ``cycle`` is the whole ``MPCController.step`` (matrix assembly, solve,
+the Clarabel solve call as the controller times it (``perf_counter``; Clarabel's own ``solve_time`` also
+counts its construction's setup); ``cycle`` is the whole ``MPCController.step`` (matrix assembly, solve,
 joint mapping) measured with ``perf_counter``.
 
     python bench/bench_mpc.py [--horizons 15 20] [--steps 250]
