@@ -26,6 +26,8 @@ from shared.twin.truth import BScanLabel, bscan_label, microscope_label
 
 NAV_STANDOFF_UM = 30.0
 TIMELINE_MAX = 400  # entries of a trial's timeline
+VOLUME_WAIT_S = 10.0  # for a volume acquired with the needle at rest, after the insertion
+VOLUME_REST_M = 5e-6  # a volume's tip this close to where the insertion ended: acquired at rest
 _NUMBER = re.compile(r"-?\d+(\.\d+)?")
 
 
@@ -391,6 +393,22 @@ class TrialProcedure:
             f"no acceptable subretinal goal: {reply.message if 'reply' in dir() else 'needle not in B-scan'}"
         )
 
+    def _volume_at_rest(self, since: float, timeout_s: float, rest_tip_m: np.ndarray) -> m.CScan | None:
+        """The first volume received since ``since`` acquired with the needle tip where it came to rest at the
+        end of the insertion (``rest_tip_m``), as the injection site is judged: the robot scans one on reaching
+        the goal and again each time it comes back after backing off from rising tissue, and one acquired
+        meanwhile shows the needle short of the goal.  The last one received if none within ``timeout_s``."""
+        t_end = self.rig.now() + timeout_s
+        last: m.CScan | None = None
+        while self.rig.now() < t_end:
+            v = self.rig.volume(after=since)
+            if v is not None and v is not last:
+                last = v
+                if v.geometries and _tip_offset_m(self.rig, v, rest_tip_m) <= VOLUME_REST_M:
+                    return v
+            self.rig.advance(0.1)
+        return last
+
     def _insertion_metrics(self, goal: np.ndarray, insert_t0: float, traj: dict) -> dict[str, float]:
         out: dict[str, float] = {}
         samples = [(t, st, s) for t, st, s in self.rig.samples() if t >= insert_t0 and st == self.states.insert]
@@ -407,10 +425,8 @@ class TrialProcedure:
             out["ade_um"], out["fde_um"] = ade, fde
             traj["tip_m"] = tips[:: max(1, len(tips) // 200)].tolist()
         truth = self.rig.truth()
-        vol = self.rig.volume(after=self.rig.now() - 0.5)
-        if vol is None:
-            self.rig.advance(0.1)
-            vol = _poll_volume(self.rig, 10.0)
+        rest = np.asarray(truth.tip, float) if truth is not None else np.full(3, np.nan)
+        vol = self._volume_at_rest(insert_t0, VOLUME_WAIT_S, rest)
         if vol is None or not vol.geometries:
             out["volume_missing"] = 1.0
             return out
@@ -449,11 +465,13 @@ class TrialProcedure:
         return {"rcm_mean_um": float(e.mean()), "rcm_max_um": float(e.max())}
 
 
-def _poll_volume(rig: TrialRig, timeout: float) -> m.CScan | None:
-    t_end = rig.now() + timeout
-    while rig.now() < t_end:
-        v = rig.volume(after=-math.inf)
-        if v is not None:
-            return v
-        rig.advance(0.1)
-    return None
+def _tip_offset_m(rig: TrialRig, vol: m.CScan, rest_tip_m: np.ndarray) -> float:
+    """How far from ``rest_tip_m`` the needle tip was while ``vol`` was acquired (the twin's truth at each
+    slice's start and end)."""
+    tips = [
+        np.asarray(tr.tip, float)
+        for g in vol.geometries
+        for t in (g.start_time, g.end_time)
+        if (tr := rig.truth_at(t)) is not None
+    ]
+    return float(np.linalg.norm(np.asarray(tips) - rest_tip_m, axis=1).max()) if tips else 0.0

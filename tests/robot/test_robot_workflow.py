@@ -100,7 +100,7 @@ def _lift_the_retina_onto_the_waiting_needle(w: World) -> dict:
     """Holding for the injection: the RPE comes up to 8 µm below the tip over 0.5 s, stays 1 s, goes back
     down over 0.5 s; what the needle did."""
     ins, core = w.loop.workflow.insertion, w.loop.workflow.core
-    end, stops0 = ins._end(), len(w.stops)
+    end, stops0, events0 = ins._end(), len(w.stops), len(w.events)
     lift = float(w.plant.tip[2] - (w.retina.z_ilm(w.plant.tip[:2]) - w.retina.thickness_m)) - 8e-6
     n, backed = 25, 0.0
     for k in range(n + 50):
@@ -115,6 +115,7 @@ def _lift_the_retina_onto_the_waiting_needle(w: World) -> dict:
         back = w.step().workflow
     rec.update(back=back, backoffs_back=core.recoveries.get("tissue_backoff", 0))
     rec.update(from_end_m=float(np.linalg.norm(w.plant.tip - end)), stops=len(w.stops) - stops0)
+    rec["volume_requests"] = sum(e.kind == "volume_request" for e in w.events[events0:])
     return rec
 
 
@@ -489,6 +490,7 @@ def test_tissue_rising_onto_the_needle_held_for_the_injection_backs_it_off_then_
     assert r["from_end_m"] < 5e-6
     assert r["back"].target.mode is MotionMode.HOLD and "back at the subretinal goal" in r["back"].message
     assert r["stops"] == 0
+    assert r["volume_requests"] == 1  # the injection site scanned again, the needle back at the goal
 
 
 def test_settings_refuse_a_backoff_band_outside_the_supervisors_margin():

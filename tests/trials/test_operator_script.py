@@ -4,6 +4,7 @@ by ``raise_um`` after the workflow refused a click as too close to the RPE."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from eyesurg.trials.harness import OperatorConfig, choose_bscan_goal
 
@@ -62,3 +63,42 @@ def test_the_operator_presses_start_again_when_the_workflow_still_waits():
     rig = _StubbornRig()
     TrialProcedure(rig, 0)._run_phase(("inject", "done"), 10.0, "wait_bscan_goal")
     assert rig.presses == 2 and rig.t < 3.0 and rig.state == "inject"
+
+
+def test_the_insertion_error_is_read_from_a_volume_acquired_with_the_needle_at_rest():
+    """A volume acquired while the needle backed off from rising tissue shows it short of the goal; the
+    evaluation waits for the one the robot scans once the needle is back (the last one if none comes)."""
+    from types import SimpleNamespace
+
+    from eyesurg.trials.harness import TrialProcedure
+    from shared import messages as m
+
+    def volume(t0: float) -> m.CScan:
+        return m.CScan(
+            geometries=[m.ScanGeometry(start_time=t0 + 0.1 * k, end_time=t0 + 0.1 * k + 0.08) for k in range(5)]
+        )
+
+    class Rig:
+        def __init__(self, arrivals: list[tuple[float, m.CScan]]) -> None:
+            self.t, self.arrivals = 0.0, arrivals
+
+        def now(self) -> float:
+            return self.t
+
+        def advance(self, dt: float) -> None:
+            self.t += dt
+
+        def volume(self, after: float):
+            got = [v for t, v in self.arrivals if after <= t <= self.t]
+            return got[-1] if got else None
+
+        def truth_at(self, t: float):
+            backing_off = 1.2 <= t < 2.6  # 40 µm back along the axis, then at the goal again
+            return SimpleNamespace(tip=[0.0, 0.0, 40e-6 if backing_off else 0.0])
+
+    moved, still = volume(1.0), volume(3.0)
+    rig = Rig([(2.0, moved), (4.0, still)])
+    assert TrialProcedure(rig, 0)._volume_at_rest(0.0, 10.0, np.zeros(3)) is still
+    assert rig.now() == pytest.approx(4.0, abs=0.15)
+    rig = Rig([(2.0, moved)])
+    assert TrialProcedure(rig, 0)._volume_at_rest(0.0, 5.0, np.zeros(3)) is moved  # none at rest: the last one

@@ -167,6 +167,8 @@ class Insertion:
             self.returning = False
             core.hold_p = cast(np.ndarray, core.p).copy()
             core.message = "back at the subretinal goal; holding for injection"
+            # A volume acquired while the needle backed off shows it short of the goal: scan again.
+            core.event("volume_request", "volume scan for the insertion error (back at the goal)")
 
     def plan_retract(self) -> float:
         """Set the retraction line from where the tip is now; how far it retracts."""
