@@ -61,7 +61,7 @@ def sweep(
     The spot moves from image to image while everything else (card texture, a reflection, an
     instrument left in the field) stays put, so the per-pixel median of all the sweep's images is
     the scene without the spot; it is subtracted before detection.  A point whose spot is hidden
-    gives no detection and is left out.
+    gives no detection and is left out, as is one cut off by the image edge (its centroid is biased).
     """
     grid = np.asarray(grid, dtype=float)
     images: list[np.ndarray] = []
@@ -80,9 +80,10 @@ def sweep(
     found_v, found_x, missing, prom = [], [], [], []
     for i, (v, img) in enumerate(zip(grid, images)):
         spot = find_spot(img, background=background)
-        if spot is None:
+        if spot is None or spot.clipped:
             missing.append(v.tolist())
-            log(f"  point {i:2d}  V = [{v[0]:+.3f}, {v[1]:+.3f}]  no spot found")
+            why = "no spot found" if spot is None else "spot cut off by the image edge"
+            log(f"  point {i:2d}  V = [{v[0]:+.3f}, {v[1]:+.3f}]  {why}")
             continue
         found_v.append(v)
         found_x.append(spot.x_px)

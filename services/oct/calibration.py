@@ -381,6 +381,7 @@ class Spot:
     x_px: np.ndarray  # (2,) [u, v], sub-pixel
     prominence: float  # peak response over the image's robust noise level
     peak: float
+    clipped: bool = False  # the spot's region touches the image edge: its centroid is pulled inward
 
 
 def find_spot(
@@ -399,7 +400,8 @@ def find_spot(
     version must stand ``min_prominence`` robust standard deviations (MAD) above the rest of the
     image, otherwise None (no spot, or only noise).  The position is the weighted centroid of the
     connected region above half the peak around it, which stays centred on a saturated,
-    flat-topped spot.
+    flat-topped spot.  A region that touches the image edge is cut off there, so its centroid lies
+    inside the true centre; such a spot is returned with ``clipped`` set, and a fit leaves it out.
     """
     import cv2
 
@@ -432,7 +434,10 @@ def find_spot(
     region = labels == labels[v - v0, u - u0]
     w = np.where(region, win - half, 0.0)
     vv, uu = np.mgrid[v0:v1, u0:u1]
+    h_img, w_img = sm.shape
+    rows, cols = vv[region], uu[region]
+    clipped = bool(rows.min() == 0 or cols.min() == 0 or rows.max() == h_img - 1 or cols.max() == w_img - 1)
     tot = float(w.sum())
     if tot <= 0:
-        return Spot(np.array([float(u), float(v)]), prominence, peak)
-    return Spot(np.array([float((w * uu).sum() / tot), float((w * vv).sum() / tot)]), prominence, peak)
+        return Spot(np.array([float(u), float(v)]), prominence, peak, clipped)
+    return Spot(np.array([float((w * uu).sum() / tot), float((w * vv).sum() / tot)]), prominence, peak, clipped)

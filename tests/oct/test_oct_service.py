@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import threading
 import time
+from typing import cast
 
 import numpy as np
 import pytest
 from conftest import R_FAKE, T_FAKE, FakeScanner, SpotCamera
 
-from services.oct.calibrate import sweep_and_fit
-from services.oct.calibration import CalibrationError, calibrate, find_spot, voltage_grid
+from services.oct.calibrate import sweep, sweep_and_fit
+from services.oct.calibration import CalibrationError, Spot, calibrate, find_spot, voltage_grid
 from services.oct.service import OctService
 from services.oct.settings import CalibrationSettings, OctSettings
 from shared import messages as m
@@ -40,6 +41,39 @@ def test_find_spot_subpixel_and_rejects_noise(sigma, amplitude):
     assert max(errs) < 0.3
     sc.set_viewing_card(False)
     assert find_spot(cam.read().image) is None  # noise and uneven illumination only
+
+
+def _gaussian_spot(centre, sigma=1.8, size=(480, 640)):
+    vv, uu = np.mgrid[0 : size[0], 0 : size[1]].astype(np.float32)
+    img = 120.0 + 120.0 * np.exp(-((uu - centre[0]) ** 2 + (vv - centre[1]) ** 2) / (2 * sigma**2))
+    return np.repeat(img[..., None], 3, axis=2).astype(np.uint8)
+
+
+@pytest.mark.parametrize("centre", [(320.0, 0.8), (0.6, 200.0), (639.2, 100.0), (300.0, 479.0)])
+def test_find_spot_flags_a_spot_cut_off_by_the_image_edge(centre):
+    spot = find_spot(_gaussian_spot(centre))
+    assert spot is not None and spot.clipped
+    assert not cast(Spot, find_spot(_gaussian_spot((centre[0] * 0.5 + 160, centre[1] * 0.5 + 120)))).clipped
+
+
+def test_sweep_leaves_out_spots_cut_off_by_the_image_edge():
+    """A grid whose corner parks the spot on the image edge: the sweep drops that point (its centroid is
+    pulled inward) instead of letting it fail the fit."""
+
+    class EdgeCamera(SpotCamera):
+        def spot_px(self) -> np.ndarray:
+            return np.array([0.7, 0.0]) if np.allclose(self.scanner.beam, [2.0, 2.0]) else super().spot_px()
+
+    sc = FakeScanner()
+    res = sweep(
+        sc,
+        _grab(EdgeCamera(sc, noise=4.0)),
+        voltage_grid(np.array([-2.0, -2.0]), np.array([2.0, 2.0]), 5, margin=0.0),
+        time.time,
+        settle_frames=0,
+        frames_per_point=1,
+    )
+    assert res.missing == [[2.0, 2.0]] and len(res.voltages) == 24
 
 
 def test_sweep_and_fit_recovers_the_galvo_map():
