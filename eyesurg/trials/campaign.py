@@ -203,11 +203,17 @@ def run_lockstep_trial(
     eye: str, seed: int, args: argparse.Namespace, engine: Any, cal_dir: str, conditions: Any = None
 ) -> TrialResult:
     from eyesurg.runtime.lockstep import LockstepRig
+    from services.oct.calibration import CalibrationError
 
     mode = args.mode
     cfg = lockstep_config(args, eye=eye, seed=seed, engine=engine, calibration_dir=cal_dir, conditions=conditions)
     t0 = time.perf_counter()
-    rig = LockstepRig(cfg)
+    tid = lockstep_trial_id(mode, eye, seed, conditions)
+    cond = conditions.to_dict() if conditions is not None else {}
+    try:
+        rig = LockstepRig(cfg)
+    except CalibrationError as e:  # the rig cannot track the tool: a failed trial, not a failed campaign
+        return TrialResult(tid, eye, mode, seed, False, f"galvo calibration refused: {e}", conditions=cond)
     try:
         states = ASSISTED if mode == "robot-assisted" else AUTONOMOUS
         out = TrialProcedure(rig, seed, OperatorConfig(), states).run()
@@ -215,7 +221,7 @@ def run_lockstep_trial(
     finally:
         rig.close()
     return TrialResult(
-        lockstep_trial_id(mode, eye, seed, conditions),
+        tid,
         eye,
         mode,
         seed,
@@ -227,7 +233,7 @@ def run_lockstep_trial(
         out.trajectory,
         time.perf_counter() - t0,
         out.notes + fired,
-        conditions.to_dict() if conditions is not None else {},
+        cond,
         out.timeline,
     )
 
@@ -260,6 +266,7 @@ def prepare_calibrations(jobs: list[Job]) -> None:
     run, before workers share the folder."""
     from eyesurg.runtime.lockstep import LockstepRig
     from eyesurg.trials import pool
+    from services.oct.calibration import CalibrationError
 
     done: set[str] = set()
     for eye, seed, args, cal_dir, cond in jobs:
@@ -274,7 +281,10 @@ def prepare_calibrations(jobs: list[Job]) -> None:
             calibration_dir=cal_dir,
             conditions=cond,
         )
-        LockstepRig(cfg).close()
+        try:
+            LockstepRig(cfg).close()
+        except CalibrationError:
+            pass  # refused: each trial of that rig records the refusal as its failure
 
 
 def run_jobs(
