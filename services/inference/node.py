@@ -16,6 +16,7 @@ import numpy as np
 from shared import messages as m
 from shared import topics as tp
 from shared.bus import BaseBus, RateMeter
+from shared.keypoints import MICRO_BASE_PX, MICRO_LABEL_WIDTH_PX, MICRO_SPACING_TOL_PX, spacing_error_px
 from shared.trust import MIN_CONFIDENCE
 
 from .crop import CropConfig, FrameCrop
@@ -31,6 +32,9 @@ class Engine(Protocol):
 @dataclass
 class InferenceConfig:
     min_confidence: float = MIN_CONFIDENCE  # below this a keypoint is reported as not visible
+    # A confident microscope base this much closer to or farther from the tip than the labels' spacing
+    # (shared.keypoints) means the tip is on something else: the tip is reported as not visible.
+    spacing_tol_px: float = MICRO_SPACING_TOL_PX
     model_version: str = ""
 
 
@@ -70,9 +74,15 @@ class InferenceNode:
         )
         header.stamp("inference:microscope:done", clock.now())
         conf = float(getattr(kp, "tip_confidence", kp.confidence))
-        self.crop.update(kp.tip_px, kp.base_px, conf, float(getattr(kp, "base_confidence", kp.confidence)))
-        # Visibility rests on the tip; the base only orients the axis and is reported with it.
-        visible = conf >= self.config.min_confidence and _inside(kp.tip_px, w, h)
+        base_conf = float(getattr(kp, "base_confidence", kp.confidence))
+        cfg = self.config
+        # Visibility rests on the tip; the base only orients the axis and is reported with it, but a confident
+        # base at the wrong distance from the tip says the pair is not one needle.
+        one_needle = base_conf < cfg.min_confidence or (
+            spacing_error_px(kp.tip_px, kp.base_px, MICRO_BASE_PX * w / MICRO_LABEL_WIDTH_PX) <= cfg.spacing_tol_px
+        )
+        self.crop.update(kp.tip_px, kp.base_px, conf if one_needle else 0.0, base_conf)
+        visible = conf >= cfg.min_confidence and _inside(kp.tip_px, w, h) and one_needle
         self.tool_pub.put(
             m.ToolDetection(
                 header=header,

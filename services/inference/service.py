@@ -75,7 +75,7 @@ class InferenceService:
             settings.microscope_crop,
         )
         version = getattr(engine, "version", "") or ("fused" if settings.fused else "three-nets")
-        self.node = InferenceNode(bus, engine, InferenceConfig(settings.min_confidence, str(version)))
+        self.node = InferenceNode(bus, engine, InferenceConfig(settings.min_confidence, model_version=str(version)))
         bus.info["backend"] = engine.backend.path
         bus.info["networks"] = ",".join(f"{n}={s}" for n, s in engine.sizes.items())
 

@@ -3,7 +3,7 @@
 Label conventions (also those of the datasets):
 
 * microscope: ``tip_px = [u, v]`` (column, row) of the true tip's projection, through the same camera
-  model that draws the needle; ``base_px = tip_px + 50 px`` along the projected shaft towards the
+  model that draws the needle; ``base_px = tip_px + 50 px`` (``shared.keypoints``) along the projected shaft towards the
   handle; ``visible`` when the tip projects inside the image (and inside the pupil in closed-eye mode).
 * B-scan: ``tip_px = [col, row]`` of the tip in the scan geometry (column from the scan parameter
   ``t = -1 + (2 col + 1)/n``, row = depth below the zero-delay plane / depth spacing); ``base_px =
@@ -28,12 +28,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.devices import RawBScan
+from shared.keypoints import BSCAN_BASE_PX, MICRO_BASE_PX
 from shared.twin.bscan import BScanGeometry, bscan_geometry
 from shared.twin.rig import Rig
 from shared.twin.tool import ToolTruth
-
-MICRO_BASE_PX = 50.0
-BSCAN_BASE_PX = 100.0
 
 
 @dataclass

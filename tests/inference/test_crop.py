@@ -126,3 +126,25 @@ def test_node_crops_after_a_confident_frame():
         assert det is not None and det.visible and abs(det.tip_px[0] - 320) < 1e-6
     assert engine.calls[0] is None and all(c is not None for c in engine.calls[1:])
     assert node.rate_info()["microscope.cropped_fraction"] == "0.67"
+
+
+class _SplitEngine(_Engine):
+    """A confident tip on a glare with the base on the true shaft, 120 px away."""
+
+    def detect_microscope(self, image, crop=None):
+        self.calls.append(crop)
+        return eng.KeypointResult((420.0, 240.0), (300.0, 240.0), 0.8, 0.9)
+
+
+def test_a_confident_base_at_the_wrong_distance_from_the_tip_makes_the_tip_not_visible():
+    hub, clock = LocalHub(), SimClock(0.0)
+    engine = _SplitEngine()
+    node = InferenceNode(LocalBus("inference", hub, clock=clock), engine)
+    pub = LocalBus("camera", hub, clock=clock).publisher(tp.CAMERA_FRAME)
+    out = LocalBus("robot", hub, clock=clock).subscribe(tp.TOOL_DETECTION)
+    for i in range(2):
+        pub.put(m.CameraFrame(header=m.Header("camera", i, clock.now()), image=np.zeros((*FRAME, 3), np.uint8)))
+        assert node.process_frame(0)
+        det = out.recv(0)
+        assert det is not None and not det.visible
+    assert engine.calls == [None, None]  # never trusted enough to crop around

@@ -305,3 +305,66 @@ def test_a_glare_taken_for_the_needle_is_found_out_by_moving_the_needle():
     assert not paused and not w.stops, (paused, w.stops)
     assert out.workflow.recoveries.get("microscope_backoff", 0) >= 1 and went_on
     assert w.loop.workflow.trust.motion.rejected > 0
+
+
+def _started_under_a_glare(clear_beyond_m: float):
+    """A World whose microscope sees only a glare (confidence 0.1) while the tip is within
+    ``clear_beyond_m`` (XY) of where it stood when navigation was started, and the needle beyond."""
+    from test_robot_workflow import World
+
+    w = World(seed=7)
+    sense = w.sense
+    start_xy = w.plant.tip[:2].copy()
+
+    def glare_at_the_start():
+        det, b = sense()
+        if det is not None and np.linalg.norm(w.plant.tip[:2] - start_xy) < clear_beyond_m:
+            det = det.__class__(**{**det.__dict__, "confidence": 0.1})
+        return det, b
+
+    w.sense = glare_at_the_start
+    for _ in range(5):
+        w.step()
+    _start_navigating(w)
+    return w, start_xy
+
+
+def test_a_start_under_a_glare_looks_around_for_the_needle_then_navigates():
+    from services.robot.logic.workflow import NavPhase, TaskState
+
+    w, start_xy = _started_under_a_glare(clear_beyond_m=150e-6)
+    wf = w.loop.workflow
+    assert wf.state is TaskState.NAVIGATE and wf.nav.phase is NavPhase.RECOVER, wf.core.message
+    z0, lowest = float(w.plant.tip[2]), np.inf
+    for _ in range(200):
+        out = w.step()
+        assert out.workflow.state is TaskState.NAVIGATE, out.workflow.message
+        if wf.nav.phase is not NavPhase.RECOVER:
+            break
+        lowest = min(lowest, float(w.plant.tip[2]))
+    assert wf.nav.phase is not NavPhase.RECOVER and np.linalg.norm(w.plant.tip[:2] - start_xy) > 150e-6
+    assert lowest > z0 - 2e-6 and not w.stops  # it looked from higher up, never lower than the start
+    assert out.workflow.recoveries.get("microscope_search") == 1
+    for _ in range(40):
+        out = w.step()
+    assert out.workflow.state is TaskState.NAVIGATE and wf.nav.phase is not NavPhase.RECOVER
+
+
+def test_a_needle_not_seen_from_any_search_point_pauses_and_says_where_it_looked():
+    from services.robot.logic.workflow import TaskState
+
+    w, _ = _started_under_a_glare(clear_beyond_m=1.0)
+    nav = w.settings.workflow.navigation
+    budget = len(nav.search_offsets_m) * (nav.search_leg_s + nav.search_look_s) + 2.0
+    for _ in range(int(budget / w.dt)):
+        out = w.step()
+        if out.workflow.state is TaskState.PAUSED:
+            break
+    assert out.workflow.state is TaskState.PAUSED and "looked for it from 8 points" in out.workflow.message
+    assert not w.stops
+    from test_robot_workflow import cmd
+
+    from services.robot.logic.types import CommandKind as K
+
+    reply = w.loop.workflow.handle(cmd(K.RESUME, w.plant.t))
+    assert not reply.accepted and "cannot resume" in reply.message  # the glare is still all it sees

@@ -67,6 +67,25 @@ class NavigationSettings:
     recover_retrace_s: float = 2.0
     # The retrace rises this much per metre of XY: never deeper along the beam, so a stale B-scan does not stop it.
     recover_retrace_rise: float = 0.1
+    # Look around instead of refusing: a start pressed while the microscope does not see the tip (a glare or a
+    # reflection over it at the start pose) is accepted and visits each of search_offsets_m (robot XY from the
+    # start), holding search_look_s at each, until a trusted detection arrives; none from any of them pauses.
+    # Every point lies search_rise times its XY distance from the start above the start height: steeper
+    # than the retina under the needle (the bowl's slope near the posterior pole), so no point nears tissue.
+    start_search: bool = True
+    search_offsets_m: tuple[tuple[float, float], ...] = (
+        (200e-6, 0.0),
+        (0.0, 200e-6),
+        (-200e-6, 0.0),
+        (0.0, -200e-6),
+        (300e-6, 300e-6),
+        (-300e-6, 300e-6),
+        (-300e-6, -300e-6),
+        (300e-6, -300e-6),
+    )
+    search_rise: float = 0.3
+    search_look_s: float = 0.8
+    search_leg_s: float = 3.0  # a leg that has not ended by then is taken as ended (held where the tip is)
 
 
 @dataclass(frozen=True)

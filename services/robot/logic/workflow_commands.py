@@ -13,7 +13,8 @@ current state, or whose goal breaks a rule, is rejected with the reason and chan
   ``shared.goals`` (the ones the gateway checks too); its tip-goal distance is the insertion
   distance.  With ``auto_start`` an accepted goal starts its phase at once.
 * ``start`` and ``resume`` of a navigation or insertion need the newest perception they rely on
-  to be trusted; ``pause`` stops a moving state; ``abort`` holds; ``retract`` works from any
+  to be trusted, except a navigation start while fresh detections do not see the tip: that one looks
+  for it around the start (``workflow_recovery``); ``pause`` stops a moving state; ``abort`` holds; ``retract`` works from any
   state with a recorded sclera point; ``new_trial`` from ``done`` or ``aborted`` with the needle
   out returns to ``wait_microscope_goal`` (the sclera point kept).
 """
@@ -183,6 +184,10 @@ class Commands:
             if self.nav.goal_px is None:
                 return core.reject("click the goal in the microscope view first")
             problem = self.trust.detection_problem(strict=True)
+            if problem is not None and self.trust.tip_unseen() and self.nav.recovery.search_available:
+                core.go(TaskState.NAVIGATE, "navigating: looking for the needle")
+                self.nav.begin_search(problem)
+                return core.accept("navigation started: looking for the needle in the microscope view")
             if problem is not None:
                 return core.reject(f"cannot start navigation: {problem}")
             self.nav.begin()

@@ -10,7 +10,8 @@ Two phases (paper, Sec. III):
            above ``realign_px`` goes back to aligning, until it is back under
            ``realign_px - realign_hysteresis_px``.
 
-``recover`` the microscope view lost the needle (glare, defocus, a detection refused for contradicting
+``recover`` navigation started while the microscope does not see the tip: the recovery looks around the
+           start for it (a search); or the microscope view lost the needle (glare, defocus, a detection refused for contradicting
            the robot's motion), or the B-scans keep missing it: ``workflow_recovery.Recovery`` backs the
            needle off along its axis, retraces to where the microscope last saw it confidently and looks
            again (at most ``max_recoveries`` per trial); found, navigation aligns from there, else it
@@ -136,6 +137,12 @@ class Navigation:
         """B-scans keep coming, and the newest did not show the needle."""
         latest = self.trust.bscan_latest
         return latest is not None and self.trust.untrusted(latest, "B-scan") is not None
+
+    def begin_search(self, reason: str) -> None:
+        """Start navigation by looking for a tip the microscope does not see (``Recovery.start_search``)."""
+        self.begin()
+        self.phase = NavPhase.RECOVER
+        self.recovery.start_search(reason)
 
     def _start_recover(self, reason: str, after_motion: bool = False) -> None:
         self.phase = NavPhase.RECOVER

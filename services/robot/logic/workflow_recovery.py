@@ -8,6 +8,12 @@ looks.  A trusted detection captured after the recovery began, or, for one start
 B-scans kept missing the needle, after its motion ended, counts as the needle found; none by the
 deadline (``recover_timeout_s``, plus ``recover_retrace_s`` with a retrace) gives up.
 
+A *search* looks around instead: started when navigation is started while the microscope does not see
+the tip at all (a glare over it at the start pose), it visits the ``search_offsets_m`` around the start one
+after the other, each higher above the start than ``search_rise`` times its XY distance from it, and holds
+``search_look_s`` at each; a trusted detection captured since the search began ends it, none after the
+last point gives up.
+
 Every line it moves on ends where the tip stands still at its end or up to ``RECOVER_OVERSHOOT_M``
 past it (settling back after an overshoot would move deeper), and every target keeps the tip from
 going deeper than it is now: the recovery runs on B-scans of any age.
@@ -56,10 +62,18 @@ class Recovery:
         self.after_motion = False  # only a detection captured after the motion ended ends the recovery
         self.deadline = math.inf
         self.seen_well_xy: np.ndarray | None = None  # where the retrace goes, fixed at the start
+        self.search_points: list[np.ndarray] | None = None  # a search's points still to visit (None: no search)
+        self.searches = 0
 
     @property
     def available(self) -> bool:
         return self.count < self.core.s.navigation.max_recoveries
+
+    @property
+    def search_available(self) -> bool:
+        """One search per trial: a start with the tip unseen."""
+        nav = self.core.s.navigation
+        return nav.start_search and bool(nav.search_offsets_m) and self.searches == 0
 
     def start(self, reason: str, seen_well_xy: np.ndarray | None, after_motion: bool = False) -> None:
         """``seen_well_xy``: the tip's XY when the microscope last saw it confidently; ``after_motion``: only a
@@ -75,7 +89,25 @@ class Recovery:
         self.retrace_end = None
         self.seen_well_xy = None if seen_well_xy is None else seen_well_xy.copy()
         self.deadline = core.t + nav.recover_timeout_s
+        self.search_points = None
         core.message = f"{reason}: backing off {nav.recover_backoff_m * 1e6:.0f} µm along the needle to look again"
+        core.event("recover", core.message)
+
+    def start_search(self, reason: str) -> None:
+        """Look for the unseen tip from the points around where it is now."""
+        core, nav = self.core, self.core.s.navigation
+        self.searches += 1
+        core.count("microscope_search")
+        p0 = cast(np.ndarray, core.p).copy()
+        self.since, self.reason = core.t, reason
+        self.start_line = (p0, -cast(np.ndarray, core.d))
+        self.backed, self.after_motion, self.deadline = True, False, math.inf
+        self.seen_well_xy = None
+        self.search_points = [
+            p0 + np.array([dx, dy, nav.search_rise * math.hypot(dx, dy)]) for dx, dy in nav.search_offsets_m
+        ]
+        self._next_leg()
+        core.message = f"{reason}: looking for it from {len(nav.search_offsets_m)} points around the start"
         core.event("recover", core.message)
 
     def step(self, new_det: bool) -> Outcome | None:
@@ -84,7 +116,10 @@ class Recovery:
         det = self.trust.det
         since = self.held_t if self.after_motion else self.since
         if new_det and det is not None and det.capture_t >= since:
+            self.search_points = None
             return Outcome.FOUND
+        if self.search_points is not None:
+            return self._search_step()
         if not self.backed and self._line_done():
             self.backed = True
             self.retrace_end = self._retrace_end(self.start_line[0], cast(np.ndarray, core.p))
@@ -106,6 +141,36 @@ class Recovery:
             )
             return Outcome.GAVE_UP
         return None
+
+    def _search_step(self) -> Outcome | None:
+        core, nav = self.core, self.core.s.navigation
+        points = cast(list[np.ndarray], self.search_points)
+        if not self.held and (self._line_done() or core.t > self.deadline):
+            self._hold()
+        elif self.held:
+            self.hold_p[2] = max(self.hold_p[2], float(cast(np.ndarray, core.p)[2]))
+            if core.t - self.held_t >= nav.search_look_s:
+                if points:
+                    self._next_leg()
+                else:
+                    self.search_points = None
+                    radius = max(math.hypot(dx, dy) for dx, dy in nav.search_offsets_m)
+                    core.pause(
+                        f"navigation paused: {self.reason} (looked for it from {len(nav.search_offsets_m)} points "
+                        f"up to {radius * 1e6:.0f} µm around the start)"
+                    )
+                    return Outcome.GAVE_UP
+        return None
+
+    def _next_leg(self) -> None:
+        """Move on to the search's next point, from where the tip is."""
+        core, nav = self.core, self.core.s.navigation
+        to = cast(list[np.ndarray], self.search_points).pop(0)
+        p = cast(np.ndarray, core.p)
+        to = np.array([to[0], to[1], max(float(to[2]), float(p[2]))])  # never lower than the tip is
+        self.retrace, self.retrace_end = to - p, to
+        self.held, self.held_t = False, math.inf
+        self.deadline = core.t + nav.search_leg_s
 
     def found_by(self) -> MicroscopeDetection:
         """The detection that ended the recovery (after ``step`` returned FOUND)."""

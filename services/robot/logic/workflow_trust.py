@@ -171,6 +171,15 @@ class PerceptionTrust:
             problem = self.untrusted(self.det_latest, "microscope view")
         return problem
 
+    def tip_unseen(self) -> bool:
+        """Fresh microscope detections arrive, and the newest does not see the tip (or not confidently)."""
+        latest = self.det_latest
+        return (
+            latest is not None
+            and self._age(latest) <= self.core.s.perception.detection_stale_s
+            and (latest.tip_px is None or latest.confidence < self.core.s.perception.min_confidence)
+        )
+
     def carried_forward(self, b: BScanPerception | None, to_layer_m: float | None) -> float | None:
         """A tip-to-layer depth from B-scan ``b``, less how far the tip has moved down since its capture."""
         core = self.core
