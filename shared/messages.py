@@ -234,7 +234,7 @@ class ToolDetection(Message):
     """Needle tip and base in the microscope image (px, [u, v]) from the microscope network."""
 
     KIND: ClassVar[str] = "tool_detection"
-    VERSION: ClassVar[int] = 2
+    VERSION: ClassVar[int] = 3
     tip_px: np.ndarray = arr("float64", 2, default_factory=lambda: np.zeros(2))
     base_px: np.ndarray = arr("float64", 2, default_factory=lambda: np.zeros(2))
     confidence: float = 0.0
@@ -244,6 +244,9 @@ class ToolDetection(Message):
     image_height: int = 480
     model_version: str = ""
     magnification: float = 0.0  # the zoom of the frame it came from (0: not reported)
+    # The tip was not seen and stands where the confident base and the needle's last seen axis put it: good
+    # enough to steer the scan plane and the servo across a glare, never to learn from or to end a search.
+    tip_estimated: bool = False
 
 
 @dataclass

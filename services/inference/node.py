@@ -4,6 +4,11 @@ No threads and no device I/O: each ``process_*`` call takes the newest input (la
 slow network never builds a backlog), runs the engine and publishes the result with the input's
 header stamps carried forward plus ``inference:<net>:start``/``done`` stamps.  The Zenoh service
 runs the two calls in two loops; the lockstep runtime calls them on its simulated clock.
+
+A microscope tip the network loses while it still sees the base confidently (a glare over the tip) is
+placed where the base and the needle's axis from the last confident pair put it, for
+``tip_from_base_s``, and marked ``tip_estimated``: the scan plane and the servo follow the needle across
+the glare, and the robot neither learns from the estimate nor takes it as the needle found.
 """
 
 from __future__ import annotations
@@ -35,10 +40,13 @@ class InferenceConfig:
     # A confident microscope base this much closer to or farther from the tip than the labels' spacing
     # (shared.keypoints) means the tip is on something else: the tip is reported as not visible.
     spacing_tol_px: float = MICRO_SPACING_TOL_PX
+    # A tip the network loses (a glare over it) while the base stays confident is reported where the base and
+    # the needle's axis from the last confident pair put it, for at most this long after that pair's capture.
+    tip_from_base_s: float = 1.5
     model_version: str = ""
 
 
-def _inside(px: tuple[float, float], width: int, height: int) -> bool:
+def _inside(px: tuple[float, float] | np.ndarray, width: int, height: int) -> bool:
     return bool(np.isfinite(px).all() and 0 <= px[0] < width and 0 <= px[1] < height)
 
 
@@ -57,6 +65,8 @@ class InferenceNode:
         self.crop = FrameCrop(CropConfig(size=tuple(getattr(engine, "microscope_crop", (0, 0)))))  # type: ignore[arg-type]
         self.rates = {"microscope": RateMeter(), "bscan": RateMeter()}
         self._seq = {"microscope": 0, "bscan": 0}
+        # The newest confident tip-base pair: its capture time and the needle's image axis (unit, base to tip).
+        self._axis: tuple[float, np.ndarray] | None = None
 
     def process_frame(self, timeout: float | None = None) -> bool:
         frame = self.frames.recv(timeout)
@@ -83,10 +93,22 @@ class InferenceNode:
         )
         self.crop.update(kp.tip_px, kp.base_px, conf if one_needle else 0.0, base_conf)
         visible = conf >= cfg.min_confidence and _inside(kp.tip_px, w, h) and one_needle
+        tip, spacing = np.asarray(kp.tip_px, float), MICRO_BASE_PX * w / MICRO_LABEL_WIDTH_PX
+        base_seen = base_conf >= cfg.min_confidence and _inside(kp.base_px, w, h)
+        estimated = False
+        t_cap = frame.header.capture_time
+        if visible and base_seen:
+            axis = tip - np.asarray(kp.base_px, float)
+            self._axis = (t_cap, axis / max(float(np.hypot(*axis)), 1e-9))
+        elif not visible and conf < cfg.min_confidence and base_seen and self._axis is not None:
+            if 0.0 <= t_cap - self._axis[0] <= cfg.tip_from_base_s:
+                guess = np.asarray(kp.base_px, float) + spacing * self._axis[1]
+                if _inside(guess, w, h):
+                    tip, conf, visible, estimated = guess, base_conf, True, True
         self.tool_pub.put(
             m.ToolDetection(
                 header=header,
-                tip_px=np.array(kp.tip_px),
+                tip_px=tip,
                 base_px=np.array(kp.base_px),
                 confidence=conf,
                 visible=bool(visible),
@@ -95,6 +117,7 @@ class InferenceNode:
                 image_height=h,
                 model_version=self.config.model_version,
                 magnification=float(frame.magnification),
+                tip_estimated=estimated,
             )
         )
         self.rates["microscope"].tick()

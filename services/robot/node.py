@@ -80,6 +80,7 @@ def to_detection(msg: m.ToolDetection, received: float) -> lt.MicroscopeDetectio
         latency_s=_latency(msg, received),
         image_size=(w, h) if sane else (640, 480),
         magnification=float(msg.magnification) if zoom.known(msg.magnification) else 0.0,
+        estimated=bool(msg.tip_estimated) and visible,
     )
 
 

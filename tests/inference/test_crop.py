@@ -148,3 +148,39 @@ def test_a_confident_base_at_the_wrong_distance_from_the_tip_makes_the_tip_not_v
         det = out.recv(0)
         assert det is not None and not det.visible
     assert engine.calls == [None, None]  # never trusted enough to crop around
+
+
+class _GlareEngine(_Engine):
+    """A confident needle, then a glare over its tip: the base stays confident, the tip does not."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.glare = False
+
+    def detect_microscope(self, image, crop=None):
+        self.calls.append(crop)
+        if self.glare:
+            return eng.KeypointResult((500.0, 400.0), (290.0, 230.0), 0.1, 0.9)
+        return eng.KeypointResult((340.0, 270.0), (300.0, 240.0), 0.9, 0.9)
+
+
+def test_a_tip_under_a_glare_is_placed_from_the_base_for_a_while_and_marked_estimated():
+    hub, clock = LocalHub(), SimClock(0.0)
+    engine = _GlareEngine()
+    node = InferenceNode(LocalBus("inference", hub, clock=clock), engine)
+    pub = LocalBus("camera", hub, clock=clock).publisher(tp.CAMERA_FRAME)
+    out = LocalBus("robot", hub, clock=clock).subscribe(tp.TOOL_DETECTION)
+
+    def frame(i: int, t: float):
+        pub.put(m.CameraFrame(header=m.Header("camera", i, t), image=np.zeros((*FRAME, 3), np.uint8)))
+        assert node.process_frame(0)
+        return out.recv(0)
+
+    det = frame(0, 0.0)
+    assert det.visible and not det.tip_estimated
+    engine.glare = True
+    det = frame(1, 1.0)
+    assert det.visible and det.tip_estimated and det.confidence == 0.9
+    np.testing.assert_allclose(det.tip_px, [290.0 + 40.0, 230.0 + 30.0])  # 50 px along the last axis (4, 3)/5
+    det = frame(2, 1.0 + node.config.tip_from_base_s)  # too long since the tip was last seen
+    assert not det.visible and not det.tip_estimated

@@ -103,14 +103,12 @@ def _twin_sweep(mag, settings):
 
 
 def test_the_twin_calibrates_at_a_high_zoom_and_records_it():
-    import pytest
-
-    from services.oct.calibration import CalibrationError
-
     cal = _twin_sweep(1.3, CalibrationSettings())
     assert cal.max_px < 1.5 and cal.notes["outer_points"] and cal.magnification == 1.3
-    with pytest.raises(CalibrationError, match="residuals too large"):  # the corners' distortion, without the radius
-        _twin_sweep(1.3, CalibrationSettings(max_spot_radius_px=1e4))
+    # Without the radius the grid reaches the distorted corners: the fit still holds (spots the image edge cuts
+    # off are left out), but the corners' distortion triples its worst residual.
+    wide = _twin_sweep(1.3, CalibrationSettings(max_spot_radius_px=1e4))
+    assert wide.residuals_px.size > cal.residuals_px.size and wide.max_px > 2 * cal.max_px
 
 
 def test_an_absurd_magnification_is_ignored(tmp_path):

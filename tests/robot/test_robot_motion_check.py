@@ -368,3 +368,26 @@ def test_a_needle_not_seen_from_any_search_point_pauses_and_says_where_it_looked
 
     reply = w.loop.workflow.handle(cmd(K.RESUME, w.plant.t))
     assert not reply.accepted and "cannot resume" in reply.message  # the glare is still all it sees
+
+
+def test_a_tip_placed_from_the_base_steers_but_is_never_learned_from_nor_taken_as_aligned():
+    from services.robot.logic.workflow import NavPhase
+
+    w, seen = _navigating_world(steps=0, estimated=True)
+    wf = w.loop.workflow
+    J0 = wf.servo.jacobian.J.copy()
+    tip0 = w.plant.tip[:2].copy()
+    errors = []
+    for _ in range(150):
+        w.step()
+        assert wf.nav.phase is not NavPhase.LOWER
+        if wf.nav.err_px is not None:
+            errors.append(wf.nav.err_px)
+    np.testing.assert_array_equal(wf.servo.jacobian.J, J0)
+    assert np.linalg.norm(w.plant.tip[:2] - tip0) > 50e-6 and errors[-1] < 0.2 * errors[0]  # it steered to the goal
+    del seen["estimated"]
+    phases = []
+    for _ in range(200):
+        w.step()
+        phases.append(wf.nav.phase)
+    assert NavPhase.LOWER in phases  # tips it saw confirmed the alignment

@@ -117,10 +117,11 @@ class VisualServo2D:
     def set_goal(self, goal_px: np.ndarray) -> None:
         self.goal_px = np.asarray(goal_px, float).copy()
 
-    def update(self, tip_px: np.ndarray, tip_p_at_capture: np.ndarray) -> ServoStep:
+    def update(self, tip_px: np.ndarray, tip_p_at_capture: np.ndarray, learn: bool = True) -> ServoStep:
+        """``learn``: the tip was seen, so the pair may update the image Jacobian."""
         if self.goal_px is None:
             raise RuntimeError("no microscope goal set")
-        updated = self.jacobian.observe(tip_px, tip_p_at_capture)
+        updated = self.jacobian.observe(tip_px, tip_p_at_capture) if learn else False
         err = self.goal_px - np.asarray(tip_px, float)
         wp = np.asarray(tip_p_at_capture, float)[:2] + self.jacobian.correction(err)
         return ServoStep(err, wp, updated)

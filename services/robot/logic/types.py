@@ -43,6 +43,9 @@ class MicroscopeDetection:
     latency_s: float = 0.0  # capture -> receipt estimate (>= 0 used)
     image_size: tuple[int, int] = (640, 480)  # (width, height)
     magnification: float = 0.0  # the microscope's zoom at capture as the camera reported it (0: unknown)
+    # The tip was not seen, only placed from the base and the needle's axis (``m.ToolDetection.tip_estimated``):
+    # the servo steers on it but neither learns from it nor takes it as the needle found or aligned.
+    estimated: bool = False
 
     @property
     def capture_t(self) -> float:

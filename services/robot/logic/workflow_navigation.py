@@ -4,7 +4,9 @@ Two phases (paper, Sec. III):
 
 ``align``  2D visual servoing in the robot's XY plane with the Broyden image Jacobian
            (``servo.VisualServo2D``): each trusted microscope detection, paired with the robot pose
-           at its capture, moves the XY waypoint; aligned at ``align_px`` of pixel error.
+           at its capture, moves the XY waypoint; aligned at ``align_px`` of pixel error.  A tip placed
+           from the base across a glare (``MicroscopeDetection.estimated``) moves the waypoint but
+           neither updates the Jacobian nor counts as aligned.
 ``lower``  steps along -Z, each one sized from a trusted B-scan captured after the previous step
            settled, until the tip is ``hover_m`` (30 µm) above the ILM point below it; a pixel error
            above ``realign_px`` goes back to aligning, until it is back under
@@ -167,16 +169,16 @@ class Navigation:
         """A trusted detection: update the image Jacobian and the XY waypoint, switch phase on the error."""
         nav, core = self.core.s.navigation, self.core
         p_cap = cast(np.ndarray, core.history.at(det.capture_t))  # the history holds this cycle's pose
-        if det.confidence >= nav.recover_retrace_confidence:
+        if det.confidence >= nav.recover_retrace_confidence and not det.estimated:
             self.seen_well_xy = p_cap[:2].copy()
-        step = self.servo.update(np.asarray(det.tip_px, float), p_cap)
+        step = self.servo.update(np.asarray(det.tip_px, float), p_cap, learn=not det.estimated)
         if step.jacobian_updated:
             core.event("jacobian", "image Jacobian updated", J=self.servo.jacobian.J.tolist())
         err = float(np.linalg.norm(step.error_px))
         self.err_px = err
         if self.phase is NavPhase.ALIGN:
             done_px = max(0.0, nav.realign_px - nav.realign_hysteresis_px) if self.realigning else nav.align_px
-            if err <= done_px:
+            if err <= done_px and not det.estimated:  # aligned only on a tip the microscope saw
                 self.wp = np.array([p_cap[0], p_cap[1], cast(np.ndarray, self.wp)[2]])
                 self.phase = NavPhase.LOWER
                 self.realigning = False

@@ -115,7 +115,7 @@ class Recovery:
         core, nav = self.core, self.core.s.navigation
         det = self.trust.det
         since = self.held_t if self.after_motion else self.since
-        if new_det and det is not None and det.capture_t >= since:
+        if new_det and det is not None and not det.estimated and det.capture_t >= since:
             self.search_points = None
             return Outcome.FOUND
         if self.search_points is not None:
