@@ -68,6 +68,7 @@ def _tool(det: tuple[float, m.ToolDetection] | None, now: float) -> dict[str, An
         "tip": _vec(d.tip_px, 2),
         "base": _vec(d.base_px, 2),
         "confidence": _f(d.confidence, 3),
+        "estimated": d.tip_estimated,
         "frame_seq": d.frame_seq,
         "age_s": _f(now - t_d, 3),
         "model_version": d.model_version,

@@ -113,19 +113,31 @@ class _Engine:
         raise NotImplementedError
 
 
+class _Microscope:
+    """An inference node on a local bus, fed camera frames one at a time."""
+
+    def __init__(self, engine: _Engine) -> None:
+        hub, clock = LocalHub(), SimClock(0.0)
+        self.node = InferenceNode(LocalBus("inference", hub, clock=clock), engine)
+        self.pub = LocalBus("camera", hub, clock=clock).publisher(tp.CAMERA_FRAME)
+        self.out = LocalBus("robot", hub, clock=clock).subscribe(tp.TOOL_DETECTION)
+
+    def frame(self, i: int, t: float = 0.0) -> m.ToolDetection:
+        self.pub.put(m.CameraFrame(header=m.Header("camera", i, t), image=np.zeros((*FRAME, 3), np.uint8)))
+        assert self.node.process_frame(0)
+        det = self.out.recv(0)
+        assert det is not None
+        return det
+
+
 def test_node_crops_after_a_confident_frame():
-    hub, clock = LocalHub(), SimClock(0.0)
     engine = _Engine()
-    node = InferenceNode(LocalBus("inference", hub, clock=clock), engine)
-    pub = LocalBus("camera", hub, clock=clock).publisher(tp.CAMERA_FRAME)
-    out = LocalBus("robot", hub, clock=clock).subscribe(tp.TOOL_DETECTION)
+    mic = _Microscope(engine)
     for i in range(3):
-        pub.put(m.CameraFrame(header=m.Header("camera", i, clock.now()), image=np.zeros((*FRAME, 3), np.uint8)))
-        assert node.process_frame(0)
-        det = out.recv(0)
-        assert det is not None and det.visible and abs(det.tip_px[0] - 320) < 1e-6
+        det = mic.frame(i)
+        assert det.visible and abs(det.tip_px[0] - 320) < 1e-6
     assert engine.calls[0] is None and all(c is not None for c in engine.calls[1:])
-    assert node.rate_info()["microscope.cropped_fraction"] == "0.67"
+    assert mic.node.rate_info()["microscope.cropped_fraction"] == "0.67"
 
 
 class _SplitEngine(_Engine):
@@ -137,16 +149,9 @@ class _SplitEngine(_Engine):
 
 
 def test_a_confident_base_at_the_wrong_distance_from_the_tip_makes_the_tip_not_visible():
-    hub, clock = LocalHub(), SimClock(0.0)
     engine = _SplitEngine()
-    node = InferenceNode(LocalBus("inference", hub, clock=clock), engine)
-    pub = LocalBus("camera", hub, clock=clock).publisher(tp.CAMERA_FRAME)
-    out = LocalBus("robot", hub, clock=clock).subscribe(tp.TOOL_DETECTION)
-    for i in range(2):
-        pub.put(m.CameraFrame(header=m.Header("camera", i, clock.now()), image=np.zeros((*FRAME, 3), np.uint8)))
-        assert node.process_frame(0)
-        det = out.recv(0)
-        assert det is not None and not det.visible
+    mic = _Microscope(engine)
+    assert not any(mic.frame(i).visible for i in range(2))
     assert engine.calls == [None, None]  # never trusted enough to crop around
 
 
@@ -165,22 +170,13 @@ class _GlareEngine(_Engine):
 
 
 def test_a_tip_under_a_glare_is_placed_from_the_base_for_a_while_and_marked_estimated():
-    hub, clock = LocalHub(), SimClock(0.0)
     engine = _GlareEngine()
-    node = InferenceNode(LocalBus("inference", hub, clock=clock), engine)
-    pub = LocalBus("camera", hub, clock=clock).publisher(tp.CAMERA_FRAME)
-    out = LocalBus("robot", hub, clock=clock).subscribe(tp.TOOL_DETECTION)
-
-    def frame(i: int, t: float):
-        pub.put(m.CameraFrame(header=m.Header("camera", i, t), image=np.zeros((*FRAME, 3), np.uint8)))
-        assert node.process_frame(0)
-        return out.recv(0)
-
-    det = frame(0, 0.0)
+    mic = _Microscope(engine)
+    det = mic.frame(0, 0.0)
     assert det.visible and not det.tip_estimated
     engine.glare = True
-    det = frame(1, 1.0)
+    det = mic.frame(1, 1.0)
     assert det.visible and det.tip_estimated and det.confidence == 0.9
     np.testing.assert_allclose(det.tip_px, [290.0 + 40.0, 230.0 + 30.0])  # 50 px along the last axis (4, 3)/5
-    det = frame(2, 1.0 + node.config.tip_from_base_s)  # too long since the tip was last seen
+    det = mic.frame(2, 1.0 + mic.node.config.tip_from_base_s)  # too long since the tip was last seen
     assert not det.visible and not det.tip_estimated

@@ -223,7 +223,8 @@
     }
     if (o.tool && s.tool && s.tool.visible && s.tool.tip && s.tool.base) {
       drawAxis(v, c, s.tool.base, s.tool.tip, COLORS.tool);
-      label(c, v.toCanvas(s.tool.tip), `tip ${(100 * (s.tool.confidence || 0)).toFixed(0)}%`, COLORS.tool, "left");
+      const what = s.tool.estimated ? "tip placed from the base" : "tip";
+      label(c, v.toCanvas(s.tool.tip), `${what} ${(100 * (s.tool.confidence || 0)).toFixed(0)}%`, COLORS.tool, "left");
     }
     if (o.goals && s.task && s.task.microscope_goal) {
       const g = v.toCanvas(s.task.microscope_goal);
