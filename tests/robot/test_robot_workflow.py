@@ -1151,3 +1151,23 @@ def test_a_new_trial_forgets_the_motion_checks_reference_and_static_spots():
     assert wf.handle(cmd(K.ABORT, 0.05)).accepted
     assert wf.handle(cmd(K.NEW_TRIAL, 0.06)).accepted
     assert motion._ref is None and motion._static == [] and motion._run == []
+
+
+def test_the_hover_follows_the_retina_while_waiting_for_the_bscan_goal():
+    """Breathing lifts the retina 40 µm and lowers it 40 µm below where it was while the operator picks
+    the B-scan goal: the tip stays about hover_m above the ILM, and no supervisor stop."""
+    w = World(seed=4)
+    t = lambda: w.plant.t  # noqa: E731
+    w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
+    w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
+    w.step([cmd(K.START, t())])
+    w.run_until(TaskState.WAIT_BSCAN_GOAL, 1500)
+    hover, z0 = w.settings.workflow.navigation.hover_m, w.retina.z_ilm0
+    stops0, gaps = len(w.stops), []
+    for z in list(np.linspace(0.0, 40e-6, 50)) + [40e-6] * 50 + list(np.linspace(40e-6, -40e-6, 100)) + [-40e-6] * 60:
+        w.retina.z_ilm0 = z0 + z
+        out = w.step()
+        assert out.workflow.state is TaskState.WAIT_BSCAN_GOAL
+        gaps.append(float(w.plant.tip[2] - w.retina.z_ilm(w.plant.tip[:2])))
+    assert len(w.stops) == stops0
+    assert min(gaps) > 0.5 * hover and abs(gaps[-1] - hover) < 8e-6, (min(gaps), gaps[-1])

@@ -43,6 +43,10 @@ class NavigationSettings:
     realign_hysteresis_px: float = 0.5
     hover_m: float = 30e-6  # stop this far above the ILM point below the tip (paper)
     depth_tol_m: float = 5e-6  # accepted error on the hover distance
+    # Waiting for the B-scan goal, the tip follows the retina's motion at hover_m above the ILM
+    # (workflow_hover), moving when the predicted error exceeds hover_track_tol_m.
+    hover_track: bool = True
+    hover_track_tol_m: float = 3e-6
     lower_step_m: float = 100e-6  # largest single lowering step along -Z
     reach_tol_m: float = 3e-6  # a waypoint counts as reached within this distance ...
     settle_speed_m_s: float = 20e-6  # ... and below this tip speed

@@ -63,6 +63,7 @@ from services.robot.logic.types import (
 )
 from services.robot.logic.workflow_commands import Commands
 from services.robot.logic.workflow_core import MOTION_STATES, NavPhase, TaskState, WorkflowCore
+from services.robot.logic.workflow_hover import HoverTracker
 from services.robot.logic.workflow_insertion import Insertion
 from services.robot.logic.workflow_navigation import Navigation
 from services.robot.logic.workflow_output import WorkflowOutput, waiting_for
@@ -106,6 +107,7 @@ class Workflow:
         self.commands = Commands(self.core, self.trust, self.nav, self.insertion)
         self.trust.jacobian = lambda: self.nav.servo.jacobian.J
         self.zoom = ZoomFollower(self.core, self.trust, self.nav)
+        self.hover = HoverTracker(self.core, self.trust)
         self._replies: list[CommandReply] = []
 
     # ---- inputs ------------------------------------------------------------------------------
@@ -125,6 +127,8 @@ class Workflow:
             return
         if core.state in MOTION_STATES:
             core.pause(f"supervisor stop {stop.code.value}: {stop.message}")
+        elif core.state is TaskState.WAIT_BSCAN_GOAL:
+            self.hover.stop()
 
     def step(
         self,
@@ -149,6 +153,10 @@ class Workflow:
             self.insertion.inject_step()
         elif state is TaskState.RETRACT:
             self.insertion.retract_step()
+        if self.core.state is TaskState.WAIT_BSCAN_GOAL:
+            self.hover.step(new_bscan)
+        else:
+            self.hover.reset()
         return self.output(mark_delivered=True)
 
     # ---- outputs -----------------------------------------------------------------------------
@@ -163,6 +171,9 @@ class Workflow:
             return self.insertion.insert_target()
         if st is TaskState.RETRACT:
             return self.insertion.retract_target()
+        hover = self.hover.target() if st is TaskState.WAIT_BSCAN_GOAL else None
+        if hover is not None:
+            return hover
         return MotionTarget.hold(cast(np.ndarray, core.hold_p), core.p_rcm, direction=core.hold_d)
 
     def output(self, mark_delivered: bool = False) -> WorkflowOutput:
