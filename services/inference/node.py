@@ -5,8 +5,8 @@ slow network never builds a backlog), runs the engine and publishes the result w
 header stamps carried forward plus ``inference:<net>:start``/``done`` stamps.  The Zenoh service
 runs the two calls in two loops; the lockstep runtime calls them on its simulated clock.
 
-A microscope tip the network loses while it still sees the base confidently (a glare over the tip) is
-placed where the base and the needle's axis from the last confident pair put it, for
+A microscope tip the network loses, or puts on something else (a glare), while it still sees the base
+confidently is placed where the base and the needle's axis from the last confident pair put it, for
 ``tip_from_base_s``, and marked ``tip_estimated``: the scan plane and the servo follow the needle across
 the glare, and the robot neither learns from the estimate nor takes it as the needle found.
 """
@@ -40,8 +40,9 @@ class InferenceConfig:
     # A confident microscope base this much closer to or farther from the tip than the labels' spacing
     # (shared.keypoints) means the tip is on something else: the tip is reported as not visible.
     spacing_tol_px: float = MICRO_SPACING_TOL_PX
-    # A tip the network loses (a glare over it) while the base stays confident is reported where the base and
-    # the needle's axis from the last confident pair put it, for at most this long after that pair's capture.
+    # A tip the network loses (a glare over it), or puts at the wrong distance from a confident base, is
+    # reported where the base and the needle's axis from the last confident pair put it, for at most this
+    # long after that pair's capture (the robot's motion check judges the estimate like any detection).
     tip_from_base_s: float = 1.5
     model_version: str = ""
 
@@ -100,7 +101,7 @@ class InferenceNode:
         if visible and base_seen:
             axis = tip - np.asarray(kp.base_px, float)
             self._axis = (t_cap, axis / max(float(np.hypot(*axis)), 1e-9))
-        elif not visible and conf < cfg.min_confidence and base_seen and self._axis is not None:
+        elif not visible and base_seen and self._axis is not None:  # tip lost, or on something else
             if 0.0 <= t_cap - self._axis[0] <= cfg.tip_from_base_s:
                 guess = np.asarray(kp.base_px, float) + spacing * self._axis[1]
                 if _inside(guess, w, h):

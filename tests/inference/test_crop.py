@@ -161,11 +161,12 @@ class _GlareEngine(_Engine):
     def __init__(self) -> None:
         super().__init__()
         self.glare = False
+        self.glare_confidence = 0.1
 
     def detect_microscope(self, image, crop=None):
         self.calls.append(crop)
         if self.glare:
-            return eng.KeypointResult((500.0, 400.0), (290.0, 230.0), 0.1, 0.9)
+            return eng.KeypointResult((500.0, 400.0), (290.0, 230.0), self.glare_confidence, 0.9)
         return eng.KeypointResult((340.0, 270.0), (300.0, 240.0), 0.9, 0.9)
 
 
@@ -180,3 +181,14 @@ def test_a_tip_under_a_glare_is_placed_from_the_base_for_a_while_and_marked_esti
     np.testing.assert_allclose(det.tip_px, [290.0 + 40.0, 230.0 + 30.0])  # 50 px along the last axis (4, 3)/5
     det = mic.frame(2, 1.0 + mic.node.config.tip_from_base_s)  # too long since the tip was last seen
     assert not det.visible and not det.tip_estimated
+
+
+def test_a_confident_tip_on_a_glare_far_from_the_base_is_replaced_by_one_placed_from_the_base():
+    engine = _GlareEngine()
+    mic = _Microscope(engine)
+    assert mic.frame(0, 0.0).visible
+    engine.glare = True
+    engine.glare_confidence = 0.7  # the network is sure of the spot 210 px from the base
+    det = mic.frame(1, 0.5)
+    assert det.visible and det.tip_estimated
+    np.testing.assert_allclose(det.tip_px, [330.0, 260.0])
