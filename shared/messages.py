@@ -247,6 +247,7 @@ class ToolDetection(Message):
     # The tip was not seen and stands where the confident base and the needle's last seen axis put it: good
     # enough to steer the scan plane and the servo across a glare, never to learn from or to end a search.
     tip_estimated: bool = False
+    base_confidence: float = 0.0  # the network's confidence in the base (0 to 1)
 
 
 @dataclass

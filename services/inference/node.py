@@ -119,6 +119,7 @@ class InferenceNode:
                 model_version=self.config.model_version,
                 magnification=float(frame.magnification),
                 tip_estimated=estimated,
+                base_confidence=base_conf,
             )
         )
         self.rates["microscope"].tick()

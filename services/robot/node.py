@@ -72,6 +72,7 @@ def to_detection(msg: m.ToolDetection, received: float) -> lt.MicroscopeDetectio
     w, h = int(msg.image_width), int(msg.image_height)
     sane = 0 < w <= MAX_IMAGE_PX and 0 < h <= MAX_IMAGE_PX and 0.0 <= msg.confidence <= 1.0
     visible = bool(msg.visible and sane and _inside(msg.tip_px, w, h) and np.isfinite(msg.base_px).all())
+    base_seen = bool(sane and _inside(msg.base_px, w, h) and 0.0 <= msg.base_confidence <= 1.0)
     return lt.MicroscopeDetection(
         received_t=received,
         tip_px=(float(msg.tip_px[0]), float(msg.tip_px[1])) if visible else None,
@@ -81,6 +82,7 @@ def to_detection(msg: m.ToolDetection, received: float) -> lt.MicroscopeDetectio
         image_size=(w, h) if sane else (640, 480),
         magnification=float(msg.magnification) if zoom.known(msg.magnification) else 0.0,
         estimated=bool(msg.tip_estimated) and visible,
+        base_confidence=float(msg.base_confidence) if base_seen else 0.0,
     )
 
 

@@ -319,7 +319,7 @@ def _started_under_a_glare(clear_beyond_m: float):
     def glare_at_the_start():
         det, b = sense()
         if det is not None and np.linalg.norm(w.plant.tip[:2] - start_xy) < clear_beyond_m:
-            det = det.__class__(**{**det.__dict__, "confidence": 0.1})
+            det = det.__class__(**{**det.__dict__, "confidence": 0.1, "base_confidence": 0.9})
         return det, b
 
     w.sense = glare_at_the_start

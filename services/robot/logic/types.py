@@ -46,6 +46,7 @@ class MicroscopeDetection:
     # The tip was not seen, only placed from the base and the needle's axis (``m.ToolDetection.tip_estimated``):
     # the servo steers on it but neither learns from it nor takes it as the needle found or aligned.
     estimated: bool = False
+    base_confidence: float = 0.0  # 0 unless the base lies in the image with a sane confidence
 
     @property
     def capture_t(self) -> float:

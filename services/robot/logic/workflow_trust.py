@@ -172,12 +172,13 @@ class PerceptionTrust:
         return problem
 
     def tip_unseen(self) -> bool:
-        """Fresh microscope detections arrive, and the newest does not see the tip (or not confidently)."""
-        latest = self.det_latest
+        """Fresh microscope detections arrive, and the newest sees the needle's base confidently but not its tip."""
+        latest, ps = self.det_latest, self.core.s.perception
         return (
             latest is not None
-            and self._age(latest) <= self.core.s.perception.detection_stale_s
-            and (latest.tip_px is None or latest.confidence < self.core.s.perception.min_confidence)
+            and self._age(latest) <= ps.detection_stale_s
+            and (latest.tip_px is None or latest.confidence < ps.min_confidence)
+            and latest.base_confidence >= ps.min_confidence
         )
 
     def carried_forward(self, b: BScanPerception | None, to_layer_m: float | None) -> float | None:
