@@ -84,6 +84,14 @@ class World:
             f"did not reach {state} in {max_steps} steps; now {out.workflow.state}: {out.workflow.message}"
         )
 
+    def navigate_to_hover(self):
+        """Confirm the entry, click the microscope goal, start, and navigate until the B-scan goal is asked."""
+        t = self.plant.t
+        self.step([cmd(K.CONFIRM_ENTRY, t, shaft_offset_m=0.012)])
+        self.step([cmd(K.MICROSCOPE_GOAL, self.plant.t, GOAL_PX)])
+        self.step([cmd(K.START, self.plant.t)])
+        return self.run_until(TaskState.WAIT_BSCAN_GOAL, 1500)
+
     def bscan_goal_on_axis(self, depth_below_ilm_m: float):
         """A goal pixel on the needle's axis in the current B-scan, this far below the ILM."""
         b = self.retina.perceive(self.plant.tip, KIN.needle_direction(self.plant.q), self.plant.t)
@@ -570,10 +578,7 @@ def test_the_plant_insertion_never_meets_the_depth_guard_on_bscans_without_the_r
     stands still (no supervisor stop), then reaches the goal."""
     w = World(seed=5)
     t = lambda: w.plant.t  # noqa: E731
-    w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
-    w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
-    w.step([cmd(K.START, t())])
-    w.run_until(TaskState.WAIT_BSCAN_GOAL, 1500)
+    w.navigate_to_hover()
     goal_px, _ = w.bscan_goal_on_axis(100e-6)
     w.step([cmd(K.BSCAN_GOAL, t(), goal_px)])
     w.step([cmd(K.START, t())])
@@ -1157,11 +1162,7 @@ def test_the_hover_follows_the_retina_while_waiting_for_the_bscan_goal():
     """Breathing lifts the retina 40 µm and lowers it 40 µm below where it was while the operator picks
     the B-scan goal: the tip stays about hover_m above the ILM, and no supervisor stop."""
     w = World(seed=4)
-    t = lambda: w.plant.t  # noqa: E731
-    w.step([cmd(K.CONFIRM_ENTRY, t(), shaft_offset_m=0.012)])
-    w.step([cmd(K.MICROSCOPE_GOAL, t(), GOAL_PX)])
-    w.step([cmd(K.START, t())])
-    w.run_until(TaskState.WAIT_BSCAN_GOAL, 1500)
+    w.navigate_to_hover()
     hover, z0 = w.settings.workflow.navigation.hover_m, w.retina.z_ilm0
     stops0, gaps = len(w.stops), []
     for z in list(np.linspace(0.0, 40e-6, 50)) + [40e-6] * 50 + list(np.linspace(40e-6, -40e-6, 100)) + [-40e-6] * 60:
