@@ -3,15 +3,15 @@
 Starts the stack (router + robot, oct, camera, inference, gateway) on loopback, runs trials back to
 back for ``--minutes`` on the one stack (eye1, operator seeds ``--seed`` + i; each trial starts where
 the last one's retraction left the needle; ``--record`` writes each to ``OUT/trial-N.mcap`` without the
-images), and samples every service once a second: resident memory (from /proc), the
-rates and subscriber drops it reports in its ServiceStatus, and its liveliness.  At the end it
-prints the figures and checks them against stated bounds: memory growth per service after warm-up,
-no subscriber backlog (latest-only slots cannot grow; FIFO command queues must stay empty), and
-no drop of the achieved rates between the first and the last part of the run.  On a machine where the
-networks use all the cores, what a service achieves depends on what the procedure is doing (navigation
-loads the B-scan networks, a paused stack does not), so a rate is compared between samples taken in
-the same workflow state, each at least one rate window after the state changed.  Exit code 1 if a
-bound is broken.
+images), and samples every service once a second: resident memory (from /proc), the rates and
+subscriber drops it reports in its ServiceStatus, and its liveliness.  At the end it writes the
+figures to ``OUT/soak.json`` (every sample to ``OUT/samples.jsonl``) and checks them against stated
+bounds: memory growth per service after warm-up, no subscriber backlog (latest-only slots cannot
+grow; FIFO command queues must stay empty), and no drop of the achieved rates between the first and
+the last part of the run.  On a machine where the networks use all the cores, what a service
+achieves depends on what the procedure is doing (navigation loads the B-scan networks, a paused
+stack does not), so a rate is compared between samples taken in the same workflow state, each at
+least one rate window after the state changed.  Exit code 1 if a bound is broken.
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ class Bounds:
     rate_window_s: float = 2.0
     rate_resolution_msgs: float = 2.0
     rate_min_samples: int = 5  # per window and workflow state, for a rate to be compared at all
+    rate_drop_p: float = 0.01  # the last window lower than the first beyond their spread (sustained_drop)
     warmup_s: float = 60.0
 
 
@@ -158,12 +159,23 @@ def rate_drop(k: str, by_state: dict[str, list[dict[str, Any]]], bounds: Bounds)
         if len(vals) < 2 * bounds.rate_min_samples:
             continue
         w = max(bounds.rate_min_samples, len(vals) // 5)
-        a, b = float(np.median(vals[:w])), float(np.median(vals[-w:]))
+        first, last = vals[:w], vals[-w:]
+        a, b = float(np.median(first)), float(np.median(last))
         resolvable = (a - b) * bounds.rate_window_s >= bounds.rate_resolution_msgs
         label = state or "any"
-        if a > 1.0 and b < (1.0 - bounds.rate_drop_fraction) * a and resolvable:
+        if a > 1.0 and b < (1.0 - bounds.rate_drop_fraction) * a and resolvable and sustained_drop(first, last, bounds):
             return label, f"{k}: rate fell from {a:.1f} to {b:.1f} Hz (state {label})"
         return label, ""
+
+
+def sustained_drop(first: list[float], last: list[float], bounds: Bounds) -> bool:
+    """Are the last window's rates lower than the first's beyond the spread within each (one-sided
+    Mann-Whitney U at ``rate_drop_p``)?  On a machine whose cores the networks share, a service's rate
+    swings by a third from one second to the next (camera frames 18-30 Hz within one navigation); two
+    medians of five such samples differ by 25 % without anything slowing down."""
+    from scipy import stats
+
+    return bool(stats.mannwhitneyu(first, last, alternative="greater").pvalue < bounds.rate_drop_p)
     return None
 
 
@@ -271,6 +283,8 @@ def main(argv: list[str] | None = None) -> int:
             "broken_bounds": broken,
         }
         (args.out / "soak.json").write_text(json.dumps(report, indent=1))
+        with (args.out / "samples.jsonl").open("w") as f:
+            f.writelines(json.dumps(row) + "\n" for row in sampler.samples)
         print(json.dumps(report, indent=1))
         return 1 if broken else 0
     finally:

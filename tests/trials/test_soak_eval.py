@@ -65,3 +65,14 @@ def test_samples_just_after_a_state_change_are_left_out():
     groups = settled_by_state(rows, 2.0)
     assert [r["t"] for r in groups["a"]] == [float(i) for i in range(2, 10)]
     assert [r["t"] for r in groups["b"]] == [float(i) for i in range(12, 20)]
+
+
+def test_a_rate_swinging_from_second_to_second_is_not_a_drop_but_a_sustained_fall_is():
+    # Camera frames on a 2-core machine during navigation swing 15-30 Hz from one second to the next:
+    # here the last five samples' median is 29 % below the first five's, yet two of them are as high.
+    def rows(hz: list[float]):
+        return [{"t": float(i), "state": "navigate", "camera.pub.camera/frame": v} for i, v in enumerate(hz)]
+
+    first = [25.0, 25.0] + [30.0, 22.0, 29.0, 21.0, 28.0]  # the first two settle after the state change
+    assert evaluate(rows(first + [16.0, 29.0, 15.0, 30.0, 20.0]), Bounds(warmup_s=0))[1] == []
+    assert evaluate(rows(first + [15.0, 14.0, 16.0, 13.0, 20.0]), Bounds(warmup_s=0))[1]
