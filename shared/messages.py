@@ -143,7 +143,7 @@ class Message:
 @dataclass
 class CameraFrame(Message):
     KIND: ClassVar[str] = "camera_frame"
-    VERSION: ClassVar[int] = 2
+    VERSION: ClassVar[int] = 3
     image: np.ndarray = arr(
         "uint8",
         None,
@@ -154,6 +154,8 @@ class CameraFrame(Message):
     )
     exposure_s: float = 0.0
     magnification: float = 0.0  # the zoom the camera driver reported (0: not reported)
+    # [u, v] the zoom scales the image about, as measured at zoom changes (empty: not measured yet)
+    zoom_centre_px: np.ndarray = arr("float64", None, max_shape=(2,), default_factory=lambda: np.zeros(0))
 
 
 @dataclass
@@ -234,7 +236,7 @@ class ToolDetection(Message):
     """Needle tip and base in the microscope image (px, [u, v]) from the microscope network."""
 
     KIND: ClassVar[str] = "tool_detection"
-    VERSION: ClassVar[int] = 3
+    VERSION: ClassVar[int] = 4
     tip_px: np.ndarray = arr("float64", 2, default_factory=lambda: np.zeros(2))
     base_px: np.ndarray = arr("float64", 2, default_factory=lambda: np.zeros(2))
     confidence: float = 0.0
@@ -244,6 +246,7 @@ class ToolDetection(Message):
     image_height: int = 480
     model_version: str = ""
     magnification: float = 0.0  # the zoom of the frame it came from (0: not reported)
+    zoom_centre_px: np.ndarray = arr("float64", None, max_shape=(2,), default_factory=lambda: np.zeros(0))  # frame's
     # The tip was not seen and stands where the confident base and the needle's last seen axis put it: good
     # enough to steer the scan plane and the servo across a glare, never to learn from or to end a search.
     tip_estimated: bool = False

@@ -4,7 +4,10 @@ A zoom scales the image about the principal point, which lies within a few pixel
 centre on a surgical microscope; a point at ``x`` at magnification ``m0`` appears at
 ``c + (m1 / m0) (x - c)`` at ``m1``.  Camera drivers that read the zoom encoder report the
 magnification with each frame (``CameraFrame.magnification``, passed on in ``ToolDetection``); 0 means
-not reported, and then nothing is rescaled here (the robot's Broyden update absorbs the change).
+not reported, and then nothing is rescaled here (the robot's Broyden update absorbs the change).  The
+camera node measures ``c`` from the images at each zoom change (``services/camera/zoom_centre.py``)
+and sends it with every frame (``zoom_centre_px``; empty until measured, and then the image centre
+stands in): at a quarter zoom step, five pixels between the two are more than a pixel of goal.
 """
 
 from __future__ import annotations
@@ -34,6 +37,15 @@ def ratio(now: float | None, then: float | None) -> float:
 
 def image_centre(width: int, height: int) -> np.ndarray:
     return np.array([(width - 1) / 2.0, (height - 1) / 2.0])
+
+
+def centre(measured_px: np.ndarray | tuple[float, float] | None, width: int, height: int) -> np.ndarray:
+    """The zoom centre to scale about: the measured one when it lies inside the image, else the image centre."""
+    if measured_px is not None:
+        c = np.asarray(measured_px, float).reshape(-1)
+        if c.shape == (2,) and np.all(np.isfinite(c)) and 0 <= c[0] <= width - 1 and 0 <= c[1] <= height - 1:
+            return c
+    return image_centre(width, height)
 
 
 def rescale(x_px: np.ndarray, r: float, centre_px: np.ndarray) -> np.ndarray:

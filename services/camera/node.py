@@ -8,7 +8,8 @@ consumers do not care which host publishes.
 Full-rate frames go out from the capture thread with their capture timestamps; the JPEG preview
 is encoded in a second thread from the latest frame only, so the browser's stream never delays
 the full-rate path.  Each frame carries the zoom the driver reports or, when it cannot tell, the one
-estimated from the images (``zoom_estimate``; setting ``zoom_estimate: off`` reports none).
+estimated from the images (``zoom_estimate``; setting ``zoom_estimate: off`` reports none), and the
+point the zoom scales about as measured at the reported zoom changes so far (``zoom_centre``).
 """
 
 from __future__ import annotations
@@ -17,7 +18,10 @@ import logging
 import math
 import threading
 
+import numpy as np
+
 from services.camera.settings import CameraSettings
+from services.camera.zoom_centre import ZoomCentre
 from services.camera.zoom_estimate import ZoomEstimator
 from shared import messages as m
 from shared import topics as tp
@@ -55,6 +59,7 @@ class CameraNode:
         self.errors = 0
         self.paused = threading.Event()  # set: frames are read but not published (calibration owns them)
         self.zoom = ZoomEstimator() if settings.zoom_estimate == "auto" else None
+        self.zoom_centre = ZoomCentre()
 
     def step(self) -> m.CameraFrame | None:
         """Read one frame and publish it (and offer it to the preview)."""
@@ -64,10 +69,14 @@ class CameraNode:
         mag = frame.magnification
         if mag is None and self.zoom is not None:  # the driver cannot tell: estimate it from the images
             mag = self.zoom.update(frame.image, float(frame.capture_time))
+        else:
+            self.zoom_centre.observe(frame.image, mag)
+        centre = self.zoom_centre.centre_px
         msg = m.CameraFrame(
             image=frame.image,
             exposure_s=float(frame.exposure_s),
             magnification=float(mag) if mag is not None and math.isfinite(mag) and mag > 0 else 0.0,
+            zoom_centre_px=np.zeros(0) if centre is None else centre,
         )
         msg.header.capture_time = float(frame.capture_time)
         msg.header.stamp("camera:captured", float(frame.capture_time))

@@ -118,6 +118,7 @@ class InferenceNode:
                 image_height=h,
                 model_version=self.config.model_version,
                 magnification=float(frame.magnification),
+                zoom_centre_px=np.asarray(frame.zoom_centre_px, float),
                 tip_estimated=estimated,
                 base_confidence=base_conf,
             )

@@ -269,12 +269,12 @@ class OctService:
 
     def _follow_zoom(self, det: m.ToolDetection) -> None:
         """The zoom of the detection's frame against the calibration's (a calibration made without a
-        reported zoom counts as made at the nominal one)."""
+        reported zoom counts as made at the nominal one), about the centre the camera measured."""
         if self.cal is None or not zoom.known(det.magnification):
             return
         w, h = int(det.image_width), int(det.image_height)
         if 0 < w <= 65536 and 0 < h <= 65536:
-            self._zoom_centre = zoom.image_centre(w, h)
+            self._zoom_centre = zoom.centre(det.zoom_centre_px, w, h)
         r = zoom.ratio(float(det.magnification), self.cal.magnification or 1.0)
         if r != self.zoom:
             log.info("microscope zoom %.3f x the calibration's: scan planning follows it", r)

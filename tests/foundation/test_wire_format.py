@@ -158,8 +158,9 @@ def test_the_envelope_and_array_dtypes_are_those_of_the_schemas():
         assert f"| {key} |" in text
     versions = {c.KIND: c.VERSION for c in m.ALL_MESSAGES}
     zoomed = {"camera_frame", "tool_detection", "task_state"}
-    assert versions["tool_detection"] == 3 and "`tool_detection` at version 3" in text
-    assert {versions[k] for k in zoomed - {"tool_detection"}} == {2} and "is at version 2" in text
+    assert versions["tool_detection"] == 4 and "`tool_detection` at version 4" in text
+    assert versions["camera_frame"] == 3 and "`camera_frame` is at version 3" in text
+    assert versions["task_state"] == 2 and "`task_state` at version 2" in text
     assert {v for k, v in versions.items() if k not in zoomed} == {1} and "every other kind is at version 1" in text
     dtypes = {f.metadata["array"].dtype for c in SCHEMAS for f in dataclasses.fields(c) if "array" in f.metadata}
     for d in dtypes:

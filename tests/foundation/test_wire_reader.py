@@ -35,7 +35,8 @@ def _sample(tp: Any, f: dataclasses.Field | None, rng: np.random.Generator, name
     """A non-default value for a field (arrays of random content and free lengths 1 to 5)."""
     if f is not None and "array" in f.metadata:
         spec = f.metadata["array"]
-        shape = tuple(int(rng.integers(1, 6)) if s is None else s for s in spec.shape)
+        bounds = spec.max_shape or (5,) * len(spec.shape)
+        shape = tuple(int(rng.integers(1, min(5, b) + 1)) if s is None else s for s, b in zip(spec.shape, bounds))
         dt = np.dtype(spec.dtype)
         if dt.kind == "f":
             a = rng.normal(size=shape).astype(dt)

@@ -58,7 +58,11 @@ def _array(spec: m.ArraySpec) -> st.SearchStrategy[np.ndarray]:
 
     @st.composite
     def build(draw: Any) -> np.ndarray:
-        shape = tuple(draw(st.integers(0, 4)) if s is None else s for s in spec.shape)
+        bounds = spec.max_shape or (None,) * len(spec.shape)
+        shape = tuple(
+            draw(st.integers(0, min(4, b if b is not None else 4))) if s is None else s
+            for s, b in zip(spec.shape, bounds)
+        )
         n = math.prod(shape)
         if dt.kind == "f":
             elems = st.floats(width=dt.itemsize * 8, allow_infinity=False, allow_nan=not spec.finite)

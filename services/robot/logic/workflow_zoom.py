@@ -4,8 +4,8 @@ A zoom scales the image about (nearly) its centre, so the clicked microscope goa
 another retinal point afterwards, and the image Jacobian is off by the zoom ratio.  When a
 detection's magnification differs from the last one, ``ZoomFollower`` rescales the image Jacobian
 (``BroydenJacobian.rescale``) and the motion check's reference at once, and keeps the goal on its
-retinal point by scaling it about the image centre (a principal point a few pixels off the centre
-costs a fraction of a pixel per 10 % of zoom).  The goal is not carried relative to the tip: a zoom
+retinal point by scaling it about the zoom centre the camera measured at that change
+(``services/camera/zoom_centre.py``; the image centre until one was measured).  The goal is not carried relative to the tip: a zoom
 estimated from the images (``services/camera/zoom_estimate.py``) is reported a few frames late, when
 the detections before the report already show the new zoom.
 """
@@ -31,14 +31,14 @@ class ZoomFollower:
             return
         if self.magnification is None:
             self.magnification = det.magnification
-            self.trust.motion.set_zoom(det.magnification, 1.0, zoom.image_centre(*det.image_size))
+            self.trust.motion.set_zoom(det.magnification, 1.0, zoom.centre(det.zoom_centre_px, *det.image_size))
             return
         r = zoom.ratio(det.magnification, self.magnification)
         if r == 1.0:
             return
         self.magnification = det.magnification
         self.core.count("zoom_followed")
-        centre = zoom.image_centre(*det.image_size)
+        centre = zoom.centre(det.zoom_centre_px, *det.image_size)
         goal = self.nav.goal_px
         if goal is not None:
             g = zoom.rescale(goal, r, centre)
