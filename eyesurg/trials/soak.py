@@ -166,6 +166,7 @@ def rate_drop(k: str, by_state: dict[str, list[dict[str, Any]]], bounds: Bounds)
         if a > 1.0 and b < (1.0 - bounds.rate_drop_fraction) * a and resolvable and sustained_drop(first, last, bounds):
             return label, f"{k}: rate fell from {a:.1f} to {b:.1f} Hz (state {label})"
         return label, ""
+    return None
 
 
 def sustained_drop(first: list[float], last: list[float], bounds: Bounds) -> bool:
@@ -176,7 +177,6 @@ def sustained_drop(first: list[float], last: list[float], bounds: Bounds) -> boo
     from scipy import stats
 
     return bool(stats.mannwhitneyu(first, last, alternative="greater").pvalue < bounds.rate_drop_p)
-    return None
 
 
 def wait_until_perceiving(session: Any, timeout_s: float) -> bool:

@@ -83,7 +83,16 @@ def to_detection(msg: m.ToolDetection, received: float) -> lt.MicroscopeDetectio
         magnification=float(msg.magnification) if zoom.known(msg.magnification) else 0.0,
         estimated=bool(msg.tip_estimated) and visible,
         base_confidence=float(msg.base_confidence) if base_seen else 0.0,
+        zoom_centre_px=_zoom_centre(msg, w, h) if sane else None,
     )
+
+
+def _zoom_centre(msg: m.ToolDetection, w: int, h: int) -> tuple[float, float] | None:
+    """The measured zoom centre when it is one (two finite values inside the image)."""
+    if len(msg.zoom_centre_px) != 2:
+        return None
+    c = zoom.centre(msg.zoom_centre_px, w, h)
+    return (float(c[0]), float(c[1])) if np.allclose(c, msg.zoom_centre_px) else None
 
 
 def geometry_ok(g: m.ScanGeometry) -> bool:
@@ -117,7 +126,14 @@ def to_bscan(msg: m.BScanPerception, received: float) -> lt.BScanPerception | No
         ilm_row=ilm,
         rpe_row=rpe,
         layer_valid=valid,
-        geometry=lt.BScanGeometry(g.aline_spacing_m, g.depth_spacing_m, n, depth),
+        geometry=lt.BScanGeometry(
+            g.aline_spacing_m,
+            g.depth_spacing_m,
+            n,
+            depth,
+            x0_px=(float(g.x0_px[0]), float(g.x0_px[1])),
+            dx_px=(float(g.dx_px[0]), float(g.dx_px[1])),
+        ),
         latency_s=_latency(msg, received),
     )
 

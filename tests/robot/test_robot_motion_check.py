@@ -356,12 +356,17 @@ def test_a_needle_not_seen_from_any_search_point_pauses_and_says_where_it_looked
     w, _ = _started_under_a_glare(clear_beyond_m=1.0)
     nav = w.settings.workflow.navigation
     budget = len(nav.search_offsets_m) * (nav.search_leg_s + nav.search_look_s) + 2.0
+    rec, legs = w.loop.workflow.nav.recovery, {}
     for _ in range(int(budget / w.dt)):
         out = w.step()
+        if rec.search_points is not None:
+            legs[tuple(rec.retrace_end)] = rec.retrace.copy()
         if out.workflow.state is TaskState.PAUSED:
             break
     assert out.workflow.state is TaskState.PAUSED and "looked for it from 8 points" in out.workflow.message
     assert not w.stops
+    # every leg climbs, also between two points as high: a level move dips the tip by pivoting about the RCM
+    assert len(legs) == 8 and all(v[2] >= nav.recover_retrace_rise * np.hypot(v[0], v[1]) - 1e-9 for v in legs.values())
     from test_robot_workflow import cmd
 
     from services.robot.logic.types import CommandKind as K

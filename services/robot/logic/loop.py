@@ -1,6 +1,7 @@
 """One control cycle, wired the same way in the Zenoh service and in the lockstep simulation.
 
-``AutonomyLoop``: workflow -> MPC -> supervisor -> joint velocities; while the workflow holds
+``AutonomyLoop``: (a tip the microscope network lost, placed from the B-scan: ``tip_from_bscan``)
+-> workflow -> MPC -> supervisor -> joint velocities; while the workflow holds
 (waiting for the operator, paused, injecting) the command is zero velocity, ramped down by the
 supervisor's acceleration clamp, and the MPC idles.  Supervisor stops pause the
 workflow (an e-stop marks it e-stopped), the MPC is told what was actually sent, and e-stop and
@@ -22,6 +23,7 @@ from services.robot.logic.kinematics import Kinematics
 from services.robot.logic.mpc import MPCController, MPCOutput
 from services.robot.logic.settings import RobotSettings
 from services.robot.logic.supervisor import Supervisor, SupervisorContext
+from services.robot.logic.tip_from_bscan import TipFromBScan
 from services.robot.logic.types import (
     BScanPerception,
     CommandKind,
@@ -69,6 +71,8 @@ class AutonomyLoop:
         self.mpc = MPCController(self.settings.mpc, self.kin)
         self.supervisor = Supervisor(self.settings.supervisor, self.kin)
         self._seen = _Perception()
+        perception = self.settings.workflow.perception
+        self.tip_from_bscan = TipFromBScan(perception.min_confidence, perception.detection_stale_s)
 
     def _couple(self, cmd: OperatorCommand) -> None:
         """E-stop and reset act on the supervisor as well as on the workflow."""
@@ -91,6 +95,7 @@ class AutonomyLoop:
         bscan: BScanPerception | None = None,
         commands: tuple[OperatorCommand, ...] | list = (),
     ) -> LoopOutput:
+        detection = self.tip_from_bscan.fill(t, detection, bscan)
         self._seen.take(detection, bscan)
         for cmd in commands:
             self._couple(cmd)

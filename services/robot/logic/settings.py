@@ -69,7 +69,9 @@ class NavigationSettings:
     recover_retrace_min_m: float = 50e-6
     recover_retrace_max_m: float = 1.5e-3
     recover_retrace_s: float = 2.0
-    # The retrace rises this much per metre of XY: never deeper along the beam, so a stale B-scan does not stop it.
+    # The retrace, and each search leg, rises at least this much per metre of XY: a level lateral move dips the
+    # tip by pivoting about the RCM (3 % of its speed), and without a B-scan showing the tip the supervisor stops
+    # any motion deeper along the beam.
     recover_retrace_rise: float = 0.1
     # Look around instead of refusing: a start pressed while the microscope does not see the tip (a glare or a
     # reflection over it at the start pose) is accepted and visits each of search_offsets_m (robot XY from the

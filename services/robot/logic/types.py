@@ -47,6 +47,10 @@ class MicroscopeDetection:
     # the servo steers on it but neither learns from it nor takes it as the needle found or aligned.
     estimated: bool = False
     base_confidence: float = 0.0  # 0 unless the base lies in the image with a sane confidence
+    zoom_centre_px: tuple[float, float] | None = None  # what the zoom scales about, as measured (None: not yet)
+    # The microscope did not see the tip and a B-scan did: the tip stands where the B-scan's tip column lies
+    # in the image (``tip_from_bscan``); ``estimated`` as well, but good enough to count as aligned.
+    from_bscan: bool = False
 
     @property
     def capture_t(self) -> float:
@@ -59,6 +63,16 @@ class BScanGeometry:
     depth_spacing_m: float  # depth per row
     n_alines: int
     n_depth: int = 1024
+    # Where the scan line lay in the microscope image (``m.ScanGeometry``): column c at x0 + t dx with
+    # t = -1 + (2c + 1) / n_alines; None when the B-scan's sender did not say.
+    x0_px: tuple[float, float] | None = None
+    dx_px: tuple[float, float] | None = None
+
+    def column_to_image_px(self, col: float) -> np.ndarray | None:
+        if self.x0_px is None or self.dx_px is None:
+            return None
+        t = -1.0 + (2.0 * col + 1.0) / self.n_alines
+        return np.asarray(self.x0_px, float) + t * np.asarray(self.dx_px, float)
 
 
 @dataclass(frozen=True)
@@ -106,6 +120,10 @@ class BScanPerception:
             return None
         rpe = self.rpe_at(self.tip_px[0])
         return None if rpe is None else (rpe - self.tip_px[1]) * self.geometry.depth_spacing_m
+
+    def tip_image_px(self) -> np.ndarray | None:
+        """Where the tip the B-scan shows lies in the microscope image (the scan line at its column)."""
+        return None if self.tip_px is None else self.geometry.column_to_image_px(self.tip_px[0])
 
     def to_metric(self, col_row: tuple[float, float] | np.ndarray) -> np.ndarray:
         """(col, row) px -> (lateral, depth) m in the B-scan plane (anisotropic spacing)."""

@@ -6,7 +6,8 @@ Two phases (paper, Sec. III):
            (``servo.VisualServo2D``): each trusted microscope detection, paired with the robot pose
            at its capture, moves the XY waypoint; aligned at ``align_px`` of pixel error.  A tip placed
            from the base across a glare (``MicroscopeDetection.estimated``) moves the waypoint but
-           neither updates the Jacobian nor counts as aligned.
+           neither updates the Jacobian nor counts as aligned; one placed from a B-scan that shows it
+           (``from_bscan``) counts as aligned.
 ``lower``  steps along -Z, each one sized from a trusted B-scan captured after the previous step
            settled, until the tip is ``hover_m`` (30 µm) above the ILM point below it; a pixel error
            above ``realign_px`` goes back to aligning, until it is back under
@@ -178,7 +179,7 @@ class Navigation:
         self.err_px = err
         if self.phase is NavPhase.ALIGN:
             done_px = max(0.0, nav.realign_px - nav.realign_hysteresis_px) if self.realigning else nav.align_px
-            if err <= done_px and not det.estimated:  # aligned only on a tip the microscope saw
+            if err <= done_px and (det.from_bscan or not det.estimated):  # on a tip seen in either view
                 self.wp = np.array([p_cap[0], p_cap[1], cast(np.ndarray, self.wp)[2]])
                 self.phase = NavPhase.LOWER
                 self.realigning = False

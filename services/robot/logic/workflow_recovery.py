@@ -11,7 +11,7 @@ deadline (``recover_timeout_s``, plus ``recover_retrace_s`` with a retrace) give
 A *search* looks around instead: started when navigation is started while the microscope does not see
 the tip at all (a glare over it at the start pose), it visits the ``search_offsets_m`` around the start one
 after the other, each higher above the start than ``search_rise`` times its XY distance from it, and holds
-``search_look_s`` at each; a trusted detection captured since the search began ends it, none after the
+``search_look_s`` at each (a leg from a point as high climbs ``recover_retrace_rise`` of its length); a trusted detection captured since the search began ends it, none after the
 last point gives up.
 
 Every line it moves on ends where the tip stands still at its end or up to ``RECOVER_OVERSHOOT_M``
@@ -167,7 +167,8 @@ class Recovery:
         core, nav = self.core, self.core.s.navigation
         to = cast(list[np.ndarray], self.search_points).pop(0)
         p = cast(np.ndarray, core.p)
-        to = np.array([to[0], to[1], max(float(to[2]), float(p[2]))])  # never lower than the tip is
+        climb = nav.recover_retrace_rise * float(np.hypot(*(to[:2] - p[:2])))  # rising: the pivot's dip stays up
+        to = np.array([to[0], to[1], max(float(to[2]), float(p[2]) + climb)])
         self.retrace, self.retrace_end = to - p, to
         self.held, self.held_t = False, math.inf
         self.deadline = core.t + nav.search_leg_s
