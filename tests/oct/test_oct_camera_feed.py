@@ -120,3 +120,23 @@ def test_sim_truth_feed_over_the_bus():
     got = feed.truth(3.1)
     assert got.tip == t.tip and got.punctured and got.indentation == 2e-5
     feed.close()
+
+
+def test_frames_carry_the_zoom_centre_measured_at_a_reported_zoom_step():
+    from shared.twin.drivers import SimCamera
+
+    hub = LocalHub()
+    bus, other = LocalBus("camera", hub), LocalBus("inference", hub)
+    frames = other.subscribe(tp.CAMERA_FRAME, latest_only=False)
+    cam = SimCamera(clock=SimClock(0.0), seed=2, eye="eye2")
+    node = CameraNode(bus, CameraSettings(), cam)
+    for _ in range(3):
+        node.step()
+    before = [frames.recv(0.1) for _ in range(3)]
+    assert all(f.zoom_centre_px.shape == (0,) and f.magnification == 1.0 for f in before)  # nothing measured yet
+    cam.set_magnification(1.3)
+    node.step()
+    after = frames.recv(0.1)
+    assert after.magnification == pytest.approx(1.3)
+    assert np.linalg.norm(after.zoom_centre_px - cam.rig.camera_pose().pp) < 2.0
+    node.close()

@@ -232,11 +232,13 @@ def _roundtrip(msg: m.Message) -> m.Message:
 
 
 def _sane_detection(d) -> list[str]:
-    if d.tip_px is None:
-        return []
     w, h = d.image_size
-    u, v = d.tip_px
     out = []
+    if d.zoom_centre_px is not None and not (0.0 <= d.zoom_centre_px[0] < w and 0.0 <= d.zoom_centre_px[1] < h):
+        out.append(f"zoom centre {d.zoom_centre_px} outside {w}x{h}")
+    if d.tip_px is None:
+        return out
+    u, v = d.tip_px
     if not (w > 0 and h > 0):
         out.append(f"image size {d.image_size}")
     if not (0.0 <= u < w and 0.0 <= v < h):
@@ -304,6 +306,7 @@ def test_nan_layer_rows_are_never_usable(data):
 
 @UNIT
 @example(_detection((1e9, -5.0)))
+@example(replace(_detection(GOAL_PX), zoom_centre_px=np.array([1e9, -5.0])))
 @example(_detection(GOAL_PX, w=0, h=480))
 @given(msg=out_of_image_detection() | bad_size_detection())
 def test_detections_outside_the_image_are_not_usable(msg):

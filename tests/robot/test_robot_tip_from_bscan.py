@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
 
 from services.robot.logic.tip_from_bscan import TipFromBScan
 from services.robot.logic.types import BScanGeometry, BScanPerception, MicroscopeDetection
@@ -90,5 +92,19 @@ def test_a_glare_over_the_goal_ends_navigation_aligned_on_tips_the_bscans_place(
     out = w.navigate_to_hover()
     assert out.workflow.state is TaskState.WAIT_BSCAN_GOAL and not w.stops
     assert w.loop.tip_from_bscan.placed > 0
+    assert out.workflow.recoveries["tip_from_bscan"] == w.loop.tip_from_bscan.placed
     err_px = np.linalg.norm(w.cam.project(w.plant.tip) - np.asarray(GOAL_PX))
     assert err_px < 2.0, err_px
+
+
+finite = st.floats(-1e12, 1e12, allow_nan=False)
+
+
+@given(x0=st.tuples(finite, finite), dx=st.tuples(finite, finite), col=st.floats(0.0, 511.0))
+def test_a_placed_tip_always_lies_inside_the_image(x0, dx, col):
+    f = TipFromBScan(0.3, 0.5)
+    f.fill(1.0, LOST, None)
+    b = _bscan(tip_col=col)
+    b = replace(b, geometry=replace(b.geometry, x0_px=x0, dx_px=dx))
+    det = f.fill(1.05, None, b)
+    assert det is None or (0.0 <= det.tip_px[0] <= 639.0 and 0.0 <= det.tip_px[1] <= 479.0)

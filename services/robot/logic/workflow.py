@@ -142,6 +142,8 @@ class Workflow:
         self.core.begin_cycle(t, robot)
         if detection is not None:
             self.zoom.follow(detection)
+            if detection.from_bscan:
+                self.core.count("tip_from_bscan")
         new_det, new_bscan = self.trust.take(detection, bscan)
         self._replies = [self.handle(cmd) for cmd in commands]
         state = self.core.state
